@@ -1,0 +1,67 @@
+"""The one place that converts frames and quaternion orders.
+
+Conventions (documented here and nowhere else):
+- *World* is the leader's world: +Z up, right-handed, metres (URDF and viser convention). The
+  robot base sits at a placement `T_world_base` in it (identity until the user places it).
+- *WebXR* reference space: +Y up, -Z forward, right-handed, metres. A WebXR point (x, y, z)
+  maps to world (x, -z, y): a +90 degree rotation about X (`C_WORLD_XR`). Orientations are
+  conjugated, `R_world = C R_xr C^T`, so a controller held level in XR is level in the world.
+- Quaternions: viser and this package's JSON messages use **wxyz**; WebXR / three.js use
+  **xyzw**. Pinocchio's `pin.Quaternion(w, x, y, z)` constructor takes wxyz too.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pinocchio as pin
+
+C_WORLD_XR = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def _unit(q: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(q))
+    if not math.isfinite(n) or n < 1e-9:
+        raise ValueError(f"quaternion {q.tolist()} has no usable norm")
+    return q / n
+
+
+def wxyz_to_xyzw(q) -> np.ndarray:
+    w, x, y, z = np.asarray(q, dtype=float)
+    return np.array([x, y, z, w])
+
+
+def xyzw_to_wxyz(q) -> np.ndarray:
+    x, y, z, w = np.asarray(q, dtype=float)
+    return np.array([w, x, y, z])
+
+
+def se3_from_pos_wxyz(position, wxyz) -> pin.SE3:
+    w, x, y, z = _unit(np.asarray(wxyz, dtype=float))
+    return pin.SE3(pin.Quaternion(w, x, y, z).toRotationMatrix(), np.asarray(position, dtype=float))
+
+
+def se3_to_pos_wxyz(pose: pin.SE3) -> tuple[np.ndarray, np.ndarray]:
+    q = pin.Quaternion(pose.rotation)
+    return pose.translation.copy(), np.array([q.w, q.x, q.y, q.z])
+
+
+def xr_to_world(position_xr, quat_xyzw) -> pin.SE3:
+    """A WebXR pose (position, xyzw quaternion) as a world pose."""
+    r_xr = se3_from_pos_wxyz(np.zeros(3), xyzw_to_wxyz(quat_xyzw)).rotation
+    return pin.SE3(C_WORLD_XR @ r_xr @ C_WORLD_XR.T, C_WORLD_XR @ np.asarray(position_xr, float))
+
+
+def world_to_xr(pose: pin.SE3) -> tuple[np.ndarray, np.ndarray]:
+    """A world pose as WebXR (position, xyzw quaternion)."""
+    r_xr = C_WORLD_XR.T @ pose.rotation @ C_WORLD_XR
+    _, wxyz = se3_to_pos_wxyz(pin.SE3(r_xr, np.zeros(3)))
+    return C_WORLD_XR.T @ pose.translation, wxyz_to_xyzw(wxyz)
+
+
+def upright(pose: pin.SE3) -> pin.SE3:
+    """Keep position and heading (yaw about world Z) only: a robot base is never tilted."""
+    x_axis = pose.rotation[:, 0]
+    yaw = math.atan2(x_axis[1], x_axis[0]) if np.hypot(x_axis[0], x_axis[1]) > 1e-6 else 0.0
+    return pin.SE3(pin.utils.rpyToMatrix(0.0, 0.0, yaw), pose.translation.copy())
