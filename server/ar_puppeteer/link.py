@@ -1,0 +1,147 @@
+"""zenoh sessions and the typed publishers/subscribers both ends of the link use.
+
+Publishing options are chosen here, once (rationale in docs/protocol.md):
+- `command`: priority REAL_TIME, congestion control DROP, express. A target is absolute, so a
+  dropped one is simply superseded by the next; the follower refuses any target farther than
+  `max_step_rad` from where it is, so a gap can never become a jump, and stale ones are refused
+  by source timestamp. Never blocking keeps the leader loop's timing.
+- `state`: priority INTERACTIVE_HIGH, DROP, express: only the newest state matters.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import zenoh
+
+from ar_puppeteer.wire import joint_state
+from ar_puppeteer.wire.attachment import Attachment, AttachmentError, sender_id
+from ar_puppeteer.wire.keys import Keys
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    mode: str = "peer"  # "peer" | "client" | "router"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    lease_ms: int = 1000  # a hung peer is declared gone after this (liveliness)
+
+
+def zenoh_config(cfg: LinkConfig) -> zenoh.Config:
+    if cfg.mode not in ("peer", "client", "router"):
+        from ar_puppeteer.errors import ConfigError
+
+        raise ConfigError(f"zenoh mode '{cfg.mode}' is not one of: peer, client, router")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    conf.insert_json5("transport/link/tx/lease", json.dumps(cfg.lease_ms))
+    conf.insert_json5("timestamping/enabled", json.dumps(False))
+    return conf
+
+
+def open_session(cfg: LinkConfig) -> zenoh.Session:
+    """Open a session; the caller owns it and must close it (`with open_session(...) as s:`)."""
+    return zenoh.open(zenoh_config(cfg))
+
+
+def session_sender(session: zenoh.Session) -> bytes:
+    return sender_id(session.info.zid())
+
+
+class JointStatePublisher:
+    """Publishes CDR JointState samples with the sequence/timestamp/sender attachment."""
+
+    def __init__(self, session: zenoh.Session, key: str, names: tuple[str, ...],
+                 priority: zenoh.Priority = zenoh.Priority.REAL_TIME):
+        self.names = tuple(names)
+        self.sender = session_sender(session)
+        self.sender_hex = self.sender.hex()
+        self._seq = 0
+        self._pub = session.declare_publisher(
+            key, priority=priority, congestion_control=zenoh.CongestionControl.DROP, express=True)
+
+    def publish(self, position: np.ndarray, velocity: np.ndarray | None = None,
+                effort: np.ndarray | None = None) -> int:
+        stamp = time.time_ns()
+        self._seq += 1
+        payload = joint_state.encode(joint_state.JointStateMsg(
+            names=self.names, position=position,
+            velocity=np.zeros(0) if velocity is None else velocity,
+            effort=np.zeros(0) if effort is None else effort, stamp_ns=stamp))
+        self._pub.put(payload, attachment=Attachment(self._seq, stamp, self.sender).encode())
+        return self._seq
+
+    def close(self) -> None:
+        self._pub.undeclare()
+
+
+class CommandPublisher(JointStatePublisher):
+    """Leader side: joint targets (rad) + gripper (m) on `<root>/command`."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, names: tuple[str, ...]):
+        super().__init__(session, keys.command, names, zenoh.Priority.REAL_TIME)
+
+    def send(self, q: np.ndarray, gripper_m: float) -> int:
+        return self.publish(np.append(np.asarray(q, dtype=float), float(gripper_m)))
+
+
+@dataclass(frozen=True)
+class FollowerState:
+    q: np.ndarray          # rad, arm joints
+    qdot: np.ndarray       # rad/s
+    gripper_m: float
+    stamp_ns: int          # follower's source timestamp
+    received_s: float      # time.monotonic() at reception
+    seq: int
+    names: tuple[str, ...] = field(default=())
+
+
+class StateSubscriber:
+    """Keeps the newest follower state; optional callback runs on zenoh's thread (keep it short)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, n_joints: int,
+                 on_state: Callable[[FollowerState], None] | None = None):
+        self._n = n_joints
+        self._lock = threading.Lock()
+        self._latest: FollowerState | None = None
+        self._on_state = on_state
+        self.rejected = 0
+        self.received = 0
+        self._sub = session.declare_subscriber(keys.state, self._handle)
+
+    def _handle(self, sample: zenoh.Sample) -> None:
+        try:
+            att = Attachment.decode(None if sample.attachment is None else sample.attachment.to_bytes())
+            msg = joint_state.decode(sample.payload.to_bytes())
+        except (AttachmentError, joint_state.DecodeError):
+            self.rejected += 1
+            return
+        n = self._n
+        pos, vel = msg.position, msg.velocity
+        if pos.shape != (n + 1,) or not np.all(np.isfinite(pos)):
+            self.rejected += 1
+            return
+        state = FollowerState(q=pos[:n].copy(), qdot=vel[:n].copy() if vel.shape == (n + 1,) else np.zeros(n),
+                              gripper_m=float(pos[n]), stamp_ns=att.stamp_ns,
+                              received_s=time.monotonic(), seq=att.seq, names=msg.names)
+        with self._lock:
+            self._latest = state
+            self.received += 1
+        if self._on_state is not None:
+            self._on_state(state)
+
+    def latest(self) -> FollowerState | None:
+        with self._lock:
+            return self._latest
+
+    def close(self) -> None:
+        self._sub.undeclare()

@@ -1,0 +1,65 @@
+"""Key expressions. All keys live under `<prefix>/<robot>/`; see docs/protocol.md."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from ar_puppeteer.errors import ConfigError
+
+_SEGMENT = re.compile(r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")
+
+
+@dataclass(frozen=True)
+class Keys:
+    prefix: str = "puppeteer"
+    robot: str = "panda"
+
+    def __post_init__(self):
+        for label, value in (("prefix", self.prefix), ("robot", self.robot)):
+            if not _SEGMENT.match(value):
+                raise ConfigError(f"{label} '{value}' is not a valid key segment: use letters, "
+                                  "digits, '_', '-' and '/' between segments (no '*', '$', '#')")
+
+    @property
+    def root(self) -> str:
+        return f"{self.prefix}/{self.robot}"
+
+    @property
+    def command(self) -> str:
+        return f"{self.root}/command"
+
+    @property
+    def state(self) -> str:
+        return f"{self.root}/state"
+
+    @property
+    def follower_status(self) -> str:
+        return f"{self.root}/follower/status"
+
+    @property
+    def follower_alive(self) -> str:
+        return f"{self.root}/alive/follower"
+
+    def leader_alive(self, sender_hex: str) -> str:
+        return f"{self.root}/alive/leader/{sender_hex}"
+
+    @property
+    def leader_alive_any(self) -> str:
+        return f"{self.root}/alive/leader/*"
+
+    @property
+    def leader_input(self) -> str:
+        return f"{self.root}/leader/input"
+
+    @property
+    def leader_status(self) -> str:
+        return f"{self.root}/leader/status"
+
+    @property
+    def recorder_control(self) -> str:
+        return f"{self.root}/recorder/control"
+
+    @property
+    def recorder_status(self) -> str:
+        return f"{self.root}/recorder/status"
