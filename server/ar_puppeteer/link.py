@@ -80,6 +80,15 @@ class JointStatePublisher:
         self._pub.put(payload, attachment=Attachment(self._seq, stamp, self.sender).encode())
         return self._seq
 
+    def next_seq(self) -> int:
+        """Reserve the next sequence number (for callers that build their own samples)."""
+        self._seq += 1
+        return self._seq
+
+    def put_raw(self, payload: bytes, attachment: bytes | None) -> None:
+        """Publish pre-built bytes with this publisher's QoS (tests craft malformed samples)."""
+        self._pub.put(payload, attachment=attachment)
+
     def close(self) -> None:
         self._pub.undeclare()
 

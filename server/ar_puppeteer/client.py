@@ -1,0 +1,295 @@
+"""Public headless API: drive a follower from a script or a test, and `ar-puppeteer probe`.
+
+```python
+from ar_puppeteer.client import FollowerClient
+with FollowerClient("tcp/127.0.0.1:7447") as fc:
+    s = fc.wait_for_state()
+    q = s.q.copy(); q[3] += 0.1
+    fc.stream(lambda t: (q, s.gripper_m), rate_hz=100, duration_s=3)
+    print(fc.status()["status"], fc.latest_state().q[3])
+```
+
+The client connects to the follower's router endpoint (client mode, scouting off) and, by
+default, acts as a well-behaved leader: it declares `alive/leader/<sender_hex>` so the follower
+can tell when it is gone and bind a new leader.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+import zenoh
+
+from ar_puppeteer.config import RobotConfig, load_robot
+from ar_puppeteer.link import CommandPublisher, FollowerState, LinkConfig, StateSubscriber, open_session
+from ar_puppeteer.wire import joint_state
+from ar_puppeteer.wire.attachment import Attachment
+from ar_puppeteer.wire.keys import Keys
+
+Target = tuple[np.ndarray, float]   # (arm joints rad, gripper m)
+
+
+class FollowerClient:
+    """A session connected to a follower: send targets, read states, status and liveliness."""
+
+    def __init__(self, connect: str | Sequence[str] = "tcp/127.0.0.1:7447", keys: Keys | None = None,
+                 robot: str | RobotConfig = "panda", mode: str = "client", leader_token: bool = True):
+        self.robot = robot if isinstance(robot, RobotConfig) else load_robot(robot)
+        self.keys = keys or Keys(robot=self.robot.name)
+        endpoints = (connect,) if isinstance(connect, str) else tuple(connect)
+        self.session = open_session(LinkConfig(mode=mode, connect=endpoints))
+        try:
+            self._cmd = CommandPublisher(self.session, self.keys, self.robot.joint_names)
+            self.sender = self._cmd.sender
+            self.sender_hex = self._cmd.sender_hex
+            self._states = StateSubscriber(self.session, self.keys, self.robot.n_joints,
+                                           on_state=self._on_state)
+            self._cond = threading.Condition()
+            self._alive = threading.Event()
+            self.follower_alive_changed_s: float | None = None   # monotonic, last token change
+            self._alive_sub = self.session.liveliness().declare_subscriber(
+                self.keys.follower_alive, self._on_follower_token, history=True)
+            self._token = (self.session.liveliness().declare_token(self.keys.leader_alive(self.sender_hex))
+                           if leader_token else None)
+        except Exception:
+            self.session.close()
+            raise
+
+    # lifecycle
+    def close(self) -> None:
+        if self.session.is_closed():
+            return
+        for ent in (self._token, self._alive_sub):
+            if ent is not None:
+                ent.undeclare()
+        self._states.close()
+        self._cmd.close()
+        self.session.close()
+
+    def __enter__(self) -> "FollowerClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def drop_leader_token(self) -> None:
+        """Undeclare this client's leader token (as if the leader had gone away)."""
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+
+    # commands
+    def send(self, q, gripper_m: float) -> int:
+        """One target (7 joints rad, gripper m); returns its sequence number."""
+        return self._cmd.send(np.asarray(q, dtype=float), gripper_m)
+
+    def encode_command(self, q, gripper_m: float, names: Sequence[str] | None = None,
+                       stamp_ns: int | None = None) -> bytes:
+        """CDR payload of a command, for crafting samples by hand (`send_raw`)."""
+        position = np.append(np.asarray(q, dtype=float), float(gripper_m))
+        return joint_state.encode(joint_state.JointStateMsg(
+            names=tuple(self.robot.joint_names if names is None else names), position=position,
+            stamp_ns=time.time_ns() if stamp_ns is None else stamp_ns))
+
+    def make_attachment(self, seq: int | None = None, stamp_ns: int | None = None,
+                        sender: bytes | None = None) -> bytes:
+        """Attachment bytes; `seq=None` takes the next number of this client's sequence."""
+        return Attachment(self._cmd.next_seq() if seq is None else seq,
+                          time.time_ns() if stamp_ns is None else stamp_ns,
+                          self.sender if sender is None else sender).encode()
+
+    def send_raw(self, payload: bytes, attachment: bytes | None) -> None:
+        self._cmd.put_raw(payload, attachment)
+
+    def stream(self, target: Target | Callable[[float], Target], rate_hz: float = 100.0,
+               duration_s: float | None = None, stop: threading.Event | None = None) -> int:
+        """Send `target` (fixed, or `target(t_s)` since start) at `rate_hz` until `duration_s`
+        elapsed or `stop` is set; absolute deadlines. Returns the number of commands sent."""
+        period = 1.0 / rate_hz
+        start = time.monotonic()
+        deadline, sent = start, 0
+        while True:
+            now = time.monotonic()
+            if (duration_s is not None and now - start >= duration_s) or (stop is not None and stop.is_set()):
+                return sent
+            q, g = target(now - start) if callable(target) else target
+            self.send(q, g)
+            sent += 1
+            deadline += period
+            if deadline < now:
+                deadline = now
+            time.sleep(max(0.0, deadline - time.monotonic()))
+
+    # state
+    def _on_state(self, _state: FollowerState) -> None:
+        with self._cond:
+            self._cond.notify_all()
+
+    def latest_state(self) -> FollowerState | None:
+        return self._states.latest()
+
+    @property
+    def states_received(self) -> int:
+        return self._states.received
+
+    def wait_for_state(self, timeout_s: float = 5.0, after_seq: int | None = None) -> FollowerState:
+        """The newest state (with `seq > after_seq` if given); raises TimeoutError."""
+        end = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                s = self._states.latest()
+                if s is not None and (after_seq is None or s.seq > after_seq):
+                    return s
+                left = end - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"no follower state on {self.keys.state} within {timeout_s} s")
+                self._cond.wait(left)
+
+    def wait_until(self, predicate: Callable[[FollowerState], bool], timeout_s: float = 5.0) -> FollowerState:
+        """The first state satisfying `predicate`; raises TimeoutError with the last state seen."""
+        end = time.monotonic() + timeout_s
+        last = None
+        while time.monotonic() < end:
+            s = self.wait_for_state(max(0.01, end - time.monotonic()), None if last is None else last.seq)
+            if predicate(s):
+                return s
+            last = s
+        raise TimeoutError(f"condition not met within {timeout_s} s; last state q={None if last is None else last.q}")
+
+    # status and liveliness
+    def status(self, timeout_s: float = 2.0) -> dict:
+        """Query the follower's status (queryable on follower/status)."""
+        for reply in self.session.get(self.keys.follower_status, timeout=timeout_s):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+        raise TimeoutError(f"no reply on {self.keys.follower_status} within {timeout_s} s")
+
+    def wait_status(self, predicate: Callable[[dict], bool], timeout_s: float = 5.0,
+                    poll_s: float = 0.05) -> dict:
+        end = time.monotonic() + timeout_s
+        st = None
+        while True:
+            try:
+                st = self.status(timeout_s=max(0.2, min(2.0, end - time.monotonic())))
+            except TimeoutError:
+                st = None
+            if st is not None and predicate(st):
+                return st
+            if time.monotonic() >= end:
+                raise TimeoutError(f"status condition not met within {timeout_s} s; last: {st}")
+            time.sleep(poll_s)
+
+    def _on_follower_token(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._alive.set()
+        else:
+            self._alive.clear()
+        self.follower_alive_changed_s = time.monotonic()
+        with self._cond:
+            self._cond.notify_all()
+
+    def follower_alive(self) -> bool:
+        """Whether the follower's liveliness token (alive/follower) is currently present."""
+        return self._alive.is_set()
+
+    def wait_follower_alive(self, alive: bool = True, timeout_s: float = 5.0) -> None:
+        """Wait until the follower's token is present (`alive=True`) or gone; raises TimeoutError."""
+        end = time.monotonic() + timeout_s
+        with self._cond:
+            while self._alive.is_set() != alive:
+                left = end - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"follower token {'never appeared' if alive else 'still present'} "
+                                       f"after {timeout_s} s")
+                self._cond.wait(left)
+
+
+# `ar-puppeteer probe`
+@dataclass(frozen=True)
+class _Common:
+    connect: str = "tcp/127.0.0.1:7447"
+    """follower router endpoint"""
+    prefix: str = "puppeteer"
+    robot: str = "panda"
+    timeout_s: float = 5.0
+
+
+@dataclass(frozen=True)
+class State(_Common):
+    """print the newest follower state as JSON"""
+
+
+@dataclass(frozen=True)
+class Status(_Common):
+    """query and print follower/status"""
+
+
+@dataclass(frozen=True)
+class Alive(_Common):
+    """exit 0 if the follower's liveliness token is present, 1 if not"""
+
+
+@dataclass(frozen=True)
+class Step(_Common):
+    """stream the current position with one joint offset, then report where the follower got"""
+
+    joint: int = 1
+    """joint number, 1-based (panda_joint1 .. panda_joint7)"""
+    delta: float = 0.1
+    """offset in rad (at most the follower's max_step_rad)"""
+    rate_hz: float = 100.0
+    duration_s: float = 3.0
+
+
+def _probe(cmd: _Common) -> int:
+    robot = load_robot(cmd.robot)
+    with FollowerClient(cmd.connect, Keys(cmd.prefix, robot.name), robot,
+                        leader_token=isinstance(cmd, Step)) as fc:
+        if isinstance(cmd, Status):
+            print(json.dumps(fc.status(cmd.timeout_s), indent=2))
+            return 0
+        if isinstance(cmd, Alive):
+            try:
+                fc.wait_follower_alive(True, min(cmd.timeout_s, 1.0))
+            except TimeoutError:
+                print("follower: gone")
+                return 1
+            print("follower: alive")
+            return 0
+        s = fc.wait_for_state(cmd.timeout_s)
+        if isinstance(cmd, State):
+            print(json.dumps({"seq": s.seq, "stamp_ns": s.stamp_ns, "names": list(s.names),
+                              "q": s.q.tolist(), "qdot": s.qdot.tolist(), "gripper_m": s.gripper_m}))
+            return 0
+        if not 1 <= cmd.joint <= robot.n_joints:
+            print(f"--joint must be 1..{robot.n_joints}", file=sys.stderr)
+            return 2
+        j = cmd.joint - 1
+        q = s.q.copy()
+        q[j] += cmd.delta
+        fc.stream((q, s.gripper_m), cmd.rate_hz, cmd.duration_s)
+        end = fc.wait_for_state(cmd.timeout_s)
+        st = fc.status(cmd.timeout_s)
+        print(json.dumps({"joint": robot.arm_joints[j], "start_rad": float(s.q[j]), "target_rad": float(q[j]),
+                          "reached_rad": float(end.q[j]), "error_rad": float(q[j] - end.q[j]),
+                          "accepted": st["commands_accepted"], "last_reject_reason": st["last_reject_reason"]}))
+        return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    import tyro
+
+    cmd = tyro.extras.subcommand_cli_from_dict(
+        {"state": State, "status": Status, "alive": Alive, "step": Step}, args=argv,
+        description="headless follower client")
+    try:
+        return _probe(cmd)
+    except TimeoutError as exc:
+        print(f"probe: {exc}", file=sys.stderr)
+        return 1

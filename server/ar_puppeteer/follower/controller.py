@@ -1,0 +1,146 @@
+"""The follower's control loop: low-pass the received target, PD torques, watchdog, pacing.
+
+One thread owns the loop. Other threads only swap in a new target (`set_target`, a reference
+swap, atomic under the GIL) and read snapshots; nothing here takes a lock per tick.
+
+Timing: the loop integrates on *measured* elapsed time. This VM preempts processes for 20-100 ms,
+so a late tick is split into sub-steps no longer than one nominal period (the sim stays stable),
+up to `max_catchup_s`; anything longer is dropped (the sim slows down rather than blowing up).
+A tick that came more than 1.5 periods after the previous one counts as an overrun.
+
+Hold: with no valid command for `watchdog_s` the filtered target freezes where it is (it moved
+continuously, so there is no jump) and the PD keeps the arm there, its D term damping what motion
+is left; the gripper target freezes at the measured opening. The arm settles on the frozen target
+a little beyond where it was (the filter's and the PD's lag), never away from it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import threading
+import time
+from typing import Callable
+
+import numpy as np
+
+from ar_puppeteer.config import FollowerConfig
+from ar_puppeteer.follower.backend import Backend, BackendState
+
+
+def reduce_timer_slack() -> None:
+    """Ask Linux for 1 us timer slack on this thread (default 50 us) so sleep() wakes on time
+    without spinning. Best effort: a no-op elsewhere."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(29, 1000, 0, 0, 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        pass
+
+
+class Controller:
+    def __init__(self, backend: Backend, config: FollowerConfig, control_rate_hz: float | None = None,
+                 max_catchup_s: float = 0.05):
+        self.backend = backend
+        self.rate_hz = float(control_rate_hz or config.control_rate_hz)
+        self.period_s = 1.0 / self.rate_hz
+        self.watchdog_s = config.watchdog_s
+        self.max_catchup_s = max(max_catchup_s, self.period_s)
+        self._one_minus_a = 1.0 - config.lowpass_alpha   # alpha is per tick at control_rate_hz
+        self.kp = np.asarray(config.gains.kp_nm_per_rad, dtype=float)
+        self.kd = np.asarray(config.gains.kd_nms_per_rad, dtype=float)
+        self._target: tuple[np.ndarray, float] | None = None
+        self._last_valid_s = float("-inf")
+        self.holding = True
+        self.hold_since_s: float | None = None   # monotonic time the current hold began
+        self.q_filt: np.ndarray | None = None
+        self.state: BackendState | None = None
+        self._gripper_cmd = 0.0
+        self._last_tick_s: float | None = None
+        self.ticks = 0
+        self.substeps = 0
+        self.overruns = 0
+        self.dropped_s = 0.0        # time lost to stalls longer than max_catchup_s
+        self.busy_s = 0.0           # time spent inside step() (the bench reads it)
+
+    def start(self, state: BackendState, now_s: float) -> None:
+        """Begin holding the measured position."""
+        self.state = state
+        self.q_filt = state.q.copy()
+        self._gripper_cmd = state.gripper_m
+        self._last_tick_s = now_s
+        self.hold_since_s = now_s
+
+    def set_target(self, q: np.ndarray, gripper_m: float, now_s: float) -> None:
+        """A validated command (any thread). Resumes motion if the loop was holding."""
+        self._target = (q, gripper_m)
+        self._last_valid_s = now_s
+
+    @property
+    def last_valid_s(self) -> float:
+        return self._last_valid_s
+
+    def references(self) -> tuple[np.ndarray, ...]:
+        """What a new target's step is measured from: the filtered target, and while holding
+        also the measured position (motion resumes only near where the arm is)."""
+        q_filt, state = self.q_filt, self.state
+        if self.holding and state is not None:
+            return (q_filt, state.q)
+        return (q_filt,)
+
+    def step(self, now_s: float) -> int:
+        """One loop iteration covering the time since the previous one; returns sub-steps run."""
+        t0 = time.perf_counter()
+        elapsed = now_s - self._last_tick_s
+        self._last_tick_s = now_s
+        period = self.period_s
+        if elapsed > 1.5 * period:
+            self.overruns += 1
+        if elapsed > self.max_catchup_s:
+            self.dropped_s += elapsed - self.max_catchup_s
+            elapsed = self.max_catchup_s
+        n = max(1, math.ceil(elapsed / period - 1e-6))
+        dt = elapsed / n
+        target = self._target
+        hold = target is None or now_s - self._last_valid_s > self.watchdog_s
+        if hold != self.holding:
+            self.holding = hold
+            if hold:
+                self.hold_since_s = now_s
+                self._gripper_cmd = self.backend.read_state().gripper_m
+        if not hold:
+            self._gripper_cmd = target[1]
+        a = 1.0 - self._one_minus_a ** (dt * self.rate_hz)
+        backend, kp, kd = self.backend, self.kp, self.kd
+        q_filt = self.q_filt
+        for _ in range(n):
+            st = backend.read_state()
+            if not hold:
+                q_filt = q_filt + a * (target[0] - q_filt)
+            backend.apply_command(kp * (q_filt - st.q) - kd * st.qdot, q_filt, self._gripper_cmd, dt)
+        self.q_filt = q_filt
+        self.state = backend.read_state()
+        self.ticks += 1
+        self.substeps += n
+        self.busy_s += time.perf_counter() - t0
+        return n
+
+    def run(self, stop: threading.Event, on_tick: Callable[[float], None] | None = None) -> None:
+        """Paced loop until `stop` is set: absolute deadlines, so a late wake-up does not shift
+        the schedule; after a stall longer than a period the schedule restarts from now."""
+        reduce_timer_slack()
+        period = self.period_s
+        clock = time.monotonic
+        deadline = clock()
+        self._last_tick_s = deadline   # start-up time before the loop is not a stall
+        while not stop.is_set():
+            now = clock()
+            self.step(now)
+            if on_tick is not None:
+                on_tick(now)
+            deadline += period
+            now = clock()
+            if deadline < now - period:
+                deadline = now
+            delay = deadline - now
+            if delay > 0:
+                time.sleep(delay)

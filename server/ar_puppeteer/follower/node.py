@@ -1,0 +1,282 @@
+"""`ar-puppeteer follower`: the follower process.
+
+Owns one zenoh session in router mode (leaders, viewers and recorders connect to it; no zenohd),
+the backend, and three kinds of threads: the 1 kHz control thread (controller + state publisher),
+zenoh's callback threads (command validation, liveliness, status queries) and the main thread
+(status publisher, signal handling). Protocol: docs/protocol.md.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import zenoh
+
+from ar_puppeteer.config import RobotConfig, load_robot
+from ar_puppeteer.follower.backend import Backend, backend_names, make_backend
+from ar_puppeteer.follower.controller import Controller
+from ar_puppeteer.follower.validation import REASONS, CommandValidator, ValidationConfig, Verdict
+from ar_puppeteer.link import JointStatePublisher, LinkConfig, open_session
+from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.wire import PROTOCOL_VERSION
+from ar_puppeteer.wire.keys import Keys
+
+log = logging.getLogger("ar_puppeteer.follower")
+
+
+@dataclass(frozen=True)
+class FollowerOptions:
+    """Follower process options (`ar-puppeteer follower --help`)."""
+
+    robot: str = "panda"
+    """robot name (urdf/<robot>.toml) or path to a robot TOML"""
+    backend: str = "sim"
+    """arm backend; `sim` simulates the arm"""
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    """zenoh endpoints this follower's router listens on"""
+    prefix: str = "puppeteer"
+    """key prefix: keys live under <prefix>/<robot>/"""
+    state_rate_hz: float | None = None
+    """state publish rate (default: robot TOML [follower] state_rate_hz; at most the control rate)"""
+    control_rate_hz: float | None = None
+    """control loop rate (default: robot TOML [follower] control_rate_hz)"""
+    status_rate_hz: float = 2.0
+    """follower/status publish rate (it is also a queryable)"""
+    multicast: bool = False
+    """enable zenoh multicast scouting (off: peers must connect to a listen endpoint)"""
+    rebind_after_s: float = 2.0
+    """a bound leader that never declared a liveliness token may be replaced after this silence"""
+    future_tolerance_s: float = 0.05
+    """accept command stamps at most this far in the future (clock skew between hosts)"""
+    max_catchup_s: float = 0.05
+    """longest stall the control loop integrates through in sub-steps; beyond, time is dropped"""
+    log_level: str = "INFO"
+
+
+class _RateLimitedLog:
+    """One log line per reason per `interval_s`, with a count of the lines it swallowed."""
+
+    def __init__(self, interval_s: float = 1.0):
+        self.interval_s = interval_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def warning(self, reason: str, msg: str, now_s: float) -> None:
+        if now_s - self._last.get(reason, float("-inf")) < self.interval_s:
+            self._suppressed[reason] = self._suppressed.get(reason, 0) + 1
+            return
+        skipped = self._suppressed.pop(reason, 0)
+        self._last[reason] = now_s
+        log.warning("command rejected (%s): %s%s", reason, msg,
+                    f" [+{skipped} more since last line]" if skipped else "")
+
+
+class FollowerNode:
+    """The follower, usable in-process: `with FollowerNode(opts) as node: node.wait()`.
+
+    `on_command(verdict, received_ns)` (optional, runs on zenoh's thread) lets a benchmark see
+    every command with its reception time."""
+
+    def __init__(self, options: FollowerOptions = FollowerOptions(), robot: RobotConfig | None = None,
+                 backend: Backend | None = None,
+                 on_command: Callable[[Verdict, int], None] | None = None):
+        self.options = options
+        self.robot = robot or load_robot(options.robot)
+        self.keys = Keys(options.prefix, self.robot.name)
+        self.model = RobotModel(self.robot)
+        self.backend = backend or make_backend(options.backend, self.model)
+        fcfg = self.robot.follower
+        self.controller = Controller(self.backend, fcfg, options.control_rate_hz, options.max_catchup_s)
+        rate = options.state_rate_hz or fcfg.state_rate_hz
+        self.state_rate_hz = float(min(rate, self.controller.rate_hz))
+        self.validator = CommandValidator(self.robot, self.model, ValidationConfig(
+            max_step_rad=fcfg.max_step_rad, max_command_age_s=fcfg.max_command_age_s,
+            future_tolerance_s=options.future_tolerance_s, rebind_after_s=options.rebind_after_s))
+        self.on_command = on_command
+        self.stop_event = threading.Event()
+        self._lock = threading.Lock()          # validator + counters (zenoh threads)
+        self._reject_log = _RateLimitedLog()
+        self.commands_accepted = 0
+        self.rejected = {r: 0 for r in REASONS}
+        self.last_reject_reason: str | None = None
+        self.last_reject_detail: str | None = None
+        self.states_published = 0
+        self._rate_window = (time.monotonic(), 0, 0)  # (t, ticks, states) for measured rates
+        self._rates = (0.0, 0.0)
+        self._session: zenoh.Session | None = None
+        self._thread: threading.Thread | None = None
+        self._entities: list = []
+        self._state_pub: JointStatePublisher | None = None
+        self._status_pub = None
+        self._next_state_s = 0.0
+
+    # lifecycle
+    def start(self) -> "FollowerNode":
+        o = self.options
+        first = self.backend.connect()
+        self.controller.start(first, time.monotonic())
+        self._session = open_session(LinkConfig(mode="router", listen=tuple(o.listen),
+                                                multicast_scouting=o.multicast))
+        s, k = self._session, self.keys
+        self._state_pub = JointStatePublisher(s, k.state, self.robot.joint_names,
+                                              priority=zenoh.Priority.INTERACTIVE_HIGH)
+        self._status_pub = s.declare_publisher(k.follower_status, congestion_control=zenoh.CongestionControl.DROP)
+        self._entities += [
+            s.liveliness().declare_subscriber(k.leader_alive_any, self._on_leader_token, history=True),
+            s.declare_subscriber(k.command, self._on_command),
+            s.declare_queryable(k.follower_status, self._on_status_query),
+        ]
+        self._thread = threading.Thread(target=self._control_thread, name="follower-control", daemon=True)
+        self._thread.start()
+        self._entities.append(s.liveliness().declare_token(k.follower_alive))
+        log.info("follower ready: robot=%s backend=%s listen=%s keys=%s/ control=%.0f Hz state=%.0f Hz",
+                 self.robot.name, self.backend.name, ",".join(o.listen), k.root,
+                 self.controller.rate_hz, self.state_rate_hz)
+        return self
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self._session is not None:
+            for ent in reversed(self._entities):
+                try:
+                    ent.undeclare()
+                except Exception:  # already gone with a closing session: nothing left to release
+                    pass
+            self._entities.clear()
+            self._session.close()
+            self._session = None
+        self.backend.disconnect()
+
+    def __enter__(self) -> "FollowerNode":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def wait(self) -> None:
+        """Publish status until stopped (the main thread's job in the process)."""
+        period = 1.0 / max(self.options.status_rate_hz, 0.1)
+        while not self.stop_event.wait(period):
+            self._publish_status()
+
+    # control thread
+    def _control_thread(self) -> None:
+        self._next_state_s = time.monotonic()
+        try:
+            self.controller.run(self.stop_event, self._after_tick)
+        except Exception:
+            log.exception("control loop failed; stopping the follower")
+            self.stop_event.set()
+
+    def _after_tick(self, now_s: float) -> None:
+        if now_s < self._next_state_s:
+            return
+        self._next_state_s += 1.0 / self.state_rate_hz
+        if self._next_state_s < now_s:
+            self._next_state_s = now_s + 1.0 / self.state_rate_hz
+        st = self.controller.state
+        self._state_pub.publish(np.append(st.q, st.gripper_m), np.append(st.qdot, 0.0),
+                                np.append(st.effort, 0.0))
+        self.states_published += 1
+
+    # zenoh callbacks
+    def _on_command(self, sample: zenoh.Sample) -> None:
+        now_ns, now_s = time.time_ns(), time.monotonic()
+        att = sample.attachment
+        raw_att = None if att is None else att.to_bytes()
+        payload = sample.payload.to_bytes()
+        with self._lock:
+            verdict = self.validator.check(payload, raw_att, now_ns, now_s, self.controller.references())
+            if verdict.ok:
+                cmd = verdict.command
+                self.controller.set_target(cmd.q, cmd.gripper_m, now_s)
+                self.commands_accepted += 1
+            else:
+                self.rejected[verdict.reason] += 1
+                self.last_reject_reason, self.last_reject_detail = verdict.reason, verdict.detail
+                self._reject_log.warning(verdict.reason, verdict.detail, now_s)
+        if self.on_command is not None:
+            self.on_command(verdict, now_ns)
+
+    def _on_leader_token(self, sample: zenoh.Sample) -> None:
+        sender_hex = str(sample.key_expr).rsplit("/", 1)[-1]
+        present = sample.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            self.validator.leader_token(sender_hex, present)
+        log.info("leader token %s %s", sender_hex, "appeared" if present else "gone")
+
+    def _on_status_query(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.follower_status, json.dumps(self.status()))
+
+    # status
+    def status(self) -> dict:
+        c = self.controller
+        now = time.monotonic()
+        t0, ticks0, states0 = self._rate_window
+        if now - t0 >= 0.5:
+            dt = now - t0
+            self._rates = ((c.ticks - ticks0) / dt, (self.states_published - states0) / dt)
+            self._rate_window = (now, c.ticks, self.states_published)
+        with self._lock:
+            bound = self.validator.bound_leader
+            rejected = dict(self.rejected)
+            accepted = self.commands_accepted
+            last_reason, last_detail = self.last_reject_reason, self.last_reject_detail
+        status = "holding" if c.holding else "following"
+        if c.holding and accepted == 0:
+            status = "waiting"
+        last_valid = c.last_valid_s
+        return {
+            "v": PROTOCOL_VERSION, "t_ns": time.time_ns(), "status": status,
+            "robot": self.robot.name, "backend": self.backend.name, "holding": c.holding,
+            "bound_leader": bound, "commands_accepted": accepted, "rejected": rejected,
+            "last_reject_reason": last_reason, "last_reject_detail": last_detail,
+            "last_command_age_s": None if last_valid == float("-inf") else round(now - last_valid, 4),
+            "control_rate_hz": c.rate_hz, "control_rate_hz_measured": round(self._rates[0], 1),
+            "overruns": c.overruns, "ticks": c.ticks, "dropped_s": round(c.dropped_s, 4),
+            "state_rate_hz": self.state_rate_hz, "state_rate_hz_measured": round(self._rates[1], 1),
+        }
+
+    def _publish_status(self) -> None:
+        if self._status_pub is not None:
+            self._status_pub.put(json.dumps(self.status()))
+
+
+def main(argv: list[str] | None = None) -> int:
+    import tyro
+
+    from ar_puppeteer.errors import ArPuppeteerError
+
+    opts = tyro.cli(FollowerOptions, args=argv, description=__doc__.split("\n\n")[0] +
+                    f" Backends: {', '.join(backend_names())}.")
+    logging.basicConfig(level=opts.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        node = FollowerNode(opts)
+    except ArPuppeteerError as exc:
+        log.error("%s", exc)
+        return 2
+    stop = node.stop_event
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        node.start()
+    except Exception as exc:  # e.g. the listen endpoint is taken: say so and exit non-zero
+        log.error("follower failed to start: %s", exc)
+        node.stop()
+        return 1
+    try:
+        node.wait()
+    finally:
+        node.stop()
+    log.info("follower stopped")
+    return 0
