@@ -1,0 +1,1 @@
+"""Demonstration recording (LeRobot v3 datasets fed over zenoh) and episode replay."""
