@@ -1,0 +1,281 @@
+"""Inverse kinematics for the leader: damped least squares with a joint-limit active set.
+
+This is Algorithm 1 of "Puppeteer Your Robot" (iterate from the current joints, 6-D pose error,
+full Gauss-Newton step), written so that it runs at drag rate from Python:
+
+- The error is `log6(oMf^-1 * target)`, a twist in the end-effector (LOCAL) frame, paired with
+  the LOCAL frame Jacobian. Both come from one `forwardKinematics` + `computeJointJacobians`
+  pass; `updateFramePlacement` refreshes `oMf` explicitly, because the LOCAL variant of
+  `computeFrameJacobian` does not (see FIELD-NOTES).
+- The damped step `dq = J^T (J J^T + lambda^2 I)^-1 e` is a 6x6 SPD system solved with three
+  BLAS/LAPACK calls (`dsyrk`, `dposv`, `dgemv`) on Fortran-ordered views: no pinv, no copies.
+- Joints that the step would push out of `[q_min, q_max]` are clamped to the limit, frozen
+  (their Jacobian columns zeroed) and the step is re-solved for the others, so the result is
+  always inside the limits and a limited joint does not stall the rest (plain clipping does).
+- Python call overhead dominates (each numpy/pinocchio call is ~1 us), so the hot path avoids
+  temporaries and does the scalar bookkeeping on Python floats.
+
+`check_velocity` is the second gate the paper applies to an IK result before it may drive the
+virtual arm: it refuses a frame whose end-effector or joint speed exceeds the thresholds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+from scipy.linalg import blas, lapack
+
+from ar_puppeteer.robot_model import RobotModel
+
+_dsyrk = blas.dsyrk
+_dgemv = blas.dgemv
+_dposv = lapack.dposv
+
+
+@dataclass(frozen=True)
+class IkConfig:
+    max_iterations: int = 20
+    tol_position_m: float = 1e-4
+    tol_rotation_rad: float = 1e-3
+    damping: float = 1e-6          # DLS lambda^2
+    nullspace_gain: float = 0.0    # pull toward rest posture per iteration, 0 = off
+
+
+@dataclass(frozen=True)
+class IkResult:
+    q: np.ndarray                  # rad, always within the model's [q_min, q_max]
+    converged: bool
+    iterations: int                # steps taken
+    position_error_m: float
+    rotation_error_rad: float
+    reason: str | None             # None when converged
+
+
+@dataclass(frozen=True)
+class VelocityCheck:
+    ok: bool
+    ee_speed_m_s: float
+    joint_speed_rad_s: np.ndarray
+    reason: str | None             # None when ok
+
+
+def _reach_bound_m(model: pin.Model, frame_id: int) -> tuple[float, np.ndarray]:
+    """Upper bound on the distance from the first joint's origin to the EE frame, any q.
+
+    For a chain of revolute joints each joint origin sits at a fixed distance from the previous
+    one, so the sum of those distances bounds the reach. With another joint type the bound is
+    unknown (infinite) and "unreachable" is never claimed.
+    """
+    origin = model.jointPlacements[1].translation.copy()
+    total = 0.0
+    for j in range(1, model.njoints):
+        if not model.joints[j].shortname().startswith("JointModelR"):
+            return math.inf, origin
+        if j > 1:
+            total += float(np.linalg.norm(model.jointPlacements[j].translation))
+    frame = model.frames[frame_id]
+    total += float(np.linalg.norm(frame.placement.translation))
+    return total, origin
+
+
+class IkSolver:
+    """Solves for joints that put the EE frame at a target pose (robot base frame).
+
+    Owns a private `pin.Data`, so it never disturbs `model.data`; one solver per thread.
+    """
+
+    def __init__(self, model: RobotModel, config: IkConfig = IkConfig()):
+        if config.max_iterations < 0:
+            raise ValueError(f"max_iterations must be >= 0, got {config.max_iterations}")
+        if not (config.tol_position_m > 0 and config.tol_rotation_rad > 0):
+            raise ValueError("IK tolerances must be positive")
+        if not config.damping >= 0:
+            raise ValueError(f"damping must be >= 0, got {config.damping}")
+        self.robot = model
+        self.config = config
+        self._model = model.model
+        self._data = model.model.createData()
+        self._fid = model.ee_frame_id
+        self._n = model.nq
+        self._names = model.config.arm_joints
+        self._q_min = model.q_min.copy()
+        self._q_max = model.q_max.copy()
+        self._lo = self._q_min.tolist()
+        self._hi = self._q_max.tolist()
+        self._q_rest = model.q_rest.copy()
+        # dsyrk adds J J^T to this (upper triangle); Fortran order so nothing is copied.
+        self._lam = np.asfortranarray(config.damping * np.eye(6))
+        self._tp2 = config.tol_position_m ** 2
+        self._tr2 = config.tol_rotation_rad ** 2
+        self._reach_m, self._reach_origin = _reach_bound_m(self._model, self._fid)
+
+    # -- public ---------------------------------------------------------------------------
+    def solve(self, target: pin.SE3, q_start: np.ndarray) -> IkResult:
+        """Iterate from `q_start` towards `target`; the returned q is always within limits."""
+        q, bad = self._start(q_start)
+        if bad is not None:
+            return IkResult(q, False, 0, math.inf, math.inf, bad)
+        model, data, fid = self._model, self._data, self._fid
+        lam, tp2, tr2 = self._lam, self._tp2, self._tr2
+        lo, hi = self._lo, self._hi
+        gain = self.config.nullspace_gain
+        fk, place, log6 = pin.forwardKinematics, pin.updateFramePlacement, pin.log6
+        joint_jacobians, frame_jacobian, local = (pin.computeJointJacobians,
+                                                  pin.getFrameJacobian, pin.LOCAL)
+        max_it = self.config.max_iterations
+        it = 0
+        stuck = None
+        while True:
+            fk(model, data, q)
+            err_se3 = place(model, data, fid).actInv(target)
+            err = log6(err_se3).vector
+            v0, v1, v2, w0, w1, w2 = err.tolist()
+            sp = v0 * v0 + v1 * v1 + v2 * v2
+            sr = w0 * w0 + w1 * w1 + w2 * w2
+            if sp <= tp2 and sr <= tr2:
+                # log6's linear part equals the position error only to first order: confirm.
+                pos2 = float(np.dot(err_se3.translation, err_se3.translation))
+                if pos2 <= tp2:
+                    return IkResult(q, True, it, math.sqrt(pos2), math.sqrt(sr), None)
+            elif not math.isfinite(sp + sr):
+                return IkResult(self._fallback(q_start), False, it, math.inf, math.inf,
+                                "target pose is not finite")
+            if it >= max_it:
+                break
+            joint_jacobians(model, data)
+            jt = frame_jacobian(model, data, fid, local).T   # 7x6, Fortran-ordered view
+            if gain == 0.0:
+                a = _dsyrk(1.0, jt, beta=1.0, c=lam, trans=1)
+                _, x, info = _dposv(a, err, overwrite_a=1)
+                cand = q + _dgemv(1.0, jt, x)
+                ok = info == 0
+                if ok:
+                    for qi, li, hi_ in zip(cand.tolist(), lo, hi):
+                        if not li <= qi <= hi_:
+                            ok = False
+                            break
+                if not ok:
+                    cand, stuck = self._constrained_step(q, jt, err, 0.0)
+            else:
+                cand, stuck = self._constrained_step(q, jt, err, gain)
+            it += 1
+            if stuck is not None:
+                break
+            q = cand
+        return self._failure(q, target, it, stuck)
+
+    # -- helpers --------------------------------------------------------------------------
+    def _start(self, q_start) -> tuple[np.ndarray, str | None]:
+        """Copy of q_start clipped into the limits, or a reason it cannot be used."""
+        q = np.array(q_start, dtype=float)
+        if q.shape != (self._n,):
+            return self._q_rest.copy(), (f"q_start must have shape ({self._n},), "
+                                         f"got {q.shape}")
+        for qi, li, hi in zip(q.tolist(), self._lo, self._hi):
+            if not li <= qi <= hi:
+                if not np.all(np.isfinite(q)):
+                    return self._q_rest.copy(), "q_start is not finite"
+                np.clip(q, self._q_min, self._q_max, out=q)
+                break
+        return q, None
+
+    def _fallback(self, q_start) -> np.ndarray:
+        q, bad = self._start(q_start)
+        return q
+
+    def _constrained_step(self, q: np.ndarray, jt: np.ndarray, err: np.ndarray,
+                          gain: float) -> tuple[np.ndarray, str | None]:
+        """Step with the active set: clamp violators to their limit, freeze them, re-solve.
+
+        Also adds the null-space pull `gain * (q_rest - q)` on the free joints when gain > 0:
+        `dq = z + J^T (J J^T + lambda^2 I)^-1 (e - J z)` keeps the task step unchanged to first
+        order while moving the redundant joint toward the rest posture.
+        """
+        n = self._n
+        jt = np.array(jt, order="F")          # private copy: frozen columns get zeroed
+        free = np.ones(n, dtype=bool)
+        fixed = np.zeros(n)                   # step of the frozen joints (to their limit)
+        q_min, q_max = self._q_min, self._q_max
+        for _ in range(n + 1):
+            base = fixed.copy()
+            if gain != 0.0:
+                base[free] += gain * (self._q_rest[free] - q[free])
+            rhs = err - jt.T @ base
+            if free.any():
+                a = _dsyrk(1.0, jt, beta=1.0, c=self._lam, trans=1)
+                _, x, info = _dposv(a, rhs, overwrite_a=1)
+                if info != 0:
+                    return q, "singular step (damping is 0 at a singular configuration)"
+                dq = base + _dgemv(1.0, jt, x)
+            else:
+                dq = base
+            cand = q + dq
+            out = free & ((cand < q_min) | (cand > q_max))
+            if not out.any():
+                break
+            clamped = np.clip(cand, q_min, q_max)
+            fixed[out] = clamped[out] - q[out]
+            free &= ~out
+            jt[out, :] = 0.0
+        cand = np.clip(cand, q_min, q_max)    # float round-off at the limit only
+        if not free.any() and np.max(np.abs(cand - q)) < 1e-12:
+            names = ", ".join(self._names[i] for i in range(n))
+            return q, f"stuck at joint limits ({names})"
+        return cand, None
+
+    def _failure(self, q: np.ndarray, target: pin.SE3, it: int, stuck: str | None) -> IkResult:
+        fk_pose = self.robot.fk(q, self._data)
+        pos = float(np.linalg.norm(target.translation - fk_pose.translation))
+        rot = float(np.linalg.norm(pin.log3(fk_pose.rotation.T @ target.rotation)))
+        residual = f"residual {pos * 1e3:.1f} mm / {math.degrees(rot):.1f} deg"
+        dist = float(np.linalg.norm(target.translation - self._reach_origin))
+        if dist > self._reach_m:
+            reason = (f"target unreachable: {dist:.2f} m from {self._names[0]}, reach "
+                      f"<= {self._reach_m:.2f} m ({residual})")
+        elif stuck is not None:
+            reason = f"{stuck} after {it} iterations: {residual}"
+        else:
+            reason = f"no convergence after {it} iterations: {residual}"
+        return IkResult(q, False, it, pos, rot, reason)
+
+
+def check_velocity(model: RobotModel, q_from: np.ndarray, q_to: np.ndarray, dt_s: float,
+                   ee_speed_max_m_s: float, joint_speed_max_rad_s: float | np.ndarray,
+                   *, data: pin.Data | None = None) -> VelocityCheck:
+    """Refuse a move from q_from to q_to within one frame of dt_s if it is too fast.
+
+    The EE speed is the straight-line distance between the two FK positions over dt_s; joint
+    speeds are |dq| / dt_s. Thresholds come from `RobotConfig.thresholds`. `data` lets a caller
+    on another thread use its own `pin.Data` (default: `model.data`).
+    """
+    n = model.nq
+    a = np.asarray(q_from, dtype=float)
+    b = np.asarray(q_to, dtype=float)
+    nan = np.full(n, np.nan)
+    if a.shape != (n,) or b.shape != (n,):
+        return VelocityCheck(False, math.nan, nan,
+                             f"joint vectors must have shape ({n},), got {a.shape} and {b.shape}")
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        return VelocityCheck(False, math.nan, nan, "joint vectors are not finite")
+    if not (math.isfinite(dt_s) and dt_s > 0.0):
+        return VelocityCheck(False, math.nan, nan, f"frame period must be > 0 s, got {dt_s}")
+    limit = np.broadcast_to(np.asarray(joint_speed_max_rad_s, dtype=float), (n,))
+    joint_speed = np.abs(b - a) / dt_s
+    p_from = model.fk(a, data).translation
+    p_to = model.fk(b, data).translation
+    ee_speed = float(np.linalg.norm(p_to - p_from)) / dt_s
+    reasons = []
+    if ee_speed > ee_speed_max_m_s:
+        reasons.append(f"end-effector speed {ee_speed:.2f} m/s > {ee_speed_max_m_s:.2f} m/s")
+    over = joint_speed / limit
+    worst = int(np.argmax(over))
+    if over[worst] > 1.0:
+        names = model.config.arm_joints
+        count = int(np.sum(over > 1.0))
+        more = f" (and {count - 1} more)" if count > 1 else ""
+        reasons.append(f"joint {names[worst]} speed {joint_speed[worst]:.2f} rad/s > "
+                       f"{limit[worst]:.2f} rad/s{more}")
+    return VelocityCheck(not reasons, ee_speed, joint_speed, "; ".join(reasons) or None)
