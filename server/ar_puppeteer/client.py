@@ -89,6 +89,11 @@ class FollowerClient:
         """One target (7 joints rad, gripper m); returns its sequence number."""
         return self._cmd.send(np.asarray(q, dtype=float), gripper_m)
 
+    @property
+    def last_seq(self) -> int:
+        """The sequence number of the last command this client sent or reserved."""
+        return self._cmd.seq
+
     def encode_command(self, q, gripper_m: float, names: Sequence[str] | None = None,
                        stamp_ns: int | None = None) -> bytes:
         """CDR payload of a command, for crafting samples by hand (`send_raw`)."""

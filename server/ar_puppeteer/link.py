@@ -80,6 +80,11 @@ class JointStatePublisher:
         self._pub.put(payload, attachment=Attachment(self._seq, stamp, self.sender).encode())
         return self._seq
 
+    @property
+    def seq(self) -> int:
+        """The last sequence number used (0 before the first sample)."""
+        return self._seq
+
     def next_seq(self) -> int:
         """Reserve the next sequence number (for callers that build their own samples)."""
         self._seq += 1

@@ -1,0 +1,126 @@
+"""Shared fixtures: free ports and real follower subprocesses.
+
+`follower_proc` (one per test) and `follower_proc_module` (shared by a module) are factories:
+
+    def test_x(follower_proc):
+        f = follower_proc("--state-rate-hz", "200")
+        with FollowerClient(f.endpoint, f.keys) as fc: ...
+
+Each call starts `python -m ar_puppeteer.cli follower --listen tcp/127.0.0.1:<free port> ...`,
+waits for its "follower ready" log line and returns a `FollowerProcess`; teardown kills every
+follower the factory started (SIGTERM, then SIGKILL), even when the test failed.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from ar_puppeteer.wire.keys import Keys
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (bind to port 0)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class FollowerProcess:
+    proc: subprocess.Popen
+    endpoint: str          # "tcp/127.0.0.1:PORT", what clients connect to
+    port: int
+    keys: Keys
+    log_path: Path
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def terminate(self, timeout_s: float = 5.0) -> int:
+        """SIGTERM and wait; returns the exit code (SIGKILL if it does not exit in time)."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                return self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+        return self.proc.wait(timeout_s)
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(5.0)
+
+
+class FollowerFactory:
+    def __init__(self, tmp_dir: Path):
+        self.tmp_dir = tmp_dir
+        self.started: list[FollowerProcess] = []
+
+    def __call__(self, *args: str, robot: str = "panda", prefix: str = "puppeteer",
+                 ready_timeout_s: float = 30.0) -> FollowerProcess:
+        last_log = ""
+        for _attempt in range(3):  # a free port can be taken between probe and bind: retry
+            port = free_port()
+            endpoint = f"tcp/127.0.0.1:{port}"
+            log_path = self.tmp_dir / f"follower-{port}.log"
+            cmd = [sys.executable, "-m", "ar_puppeteer.cli", "follower", "--robot", robot,
+                   "--prefix", prefix, "--listen", endpoint, *args]
+            with open(log_path, "wb") as out:
+                proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
+                                        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+            fp = FollowerProcess(proc, endpoint, port, Keys(prefix, robot), log_path)
+            self.started.append(fp)
+            end = time.monotonic() + ready_timeout_s
+            while time.monotonic() < end and proc.poll() is None:
+                if "follower ready" in fp.log():
+                    return fp
+                time.sleep(0.05)
+            last_log = fp.log()
+            fp.kill()
+            if "follower failed to start" not in last_log:
+                break
+        raise RuntimeError(f"follower did not become ready:\n{last_log}")
+
+    def close(self) -> None:
+        for fp in self.started:
+            try:
+                fp.terminate(3.0)
+            finally:
+                if fp.proc.poll() is None:
+                    fp.kill()
+
+
+@pytest.fixture
+def follower_proc(tmp_path):
+    factory = FollowerFactory(tmp_path)
+    try:
+        yield factory
+    finally:
+        factory.close()
+
+
+@pytest.fixture(scope="module")
+def follower_proc_module(tmp_path_factory):
+    factory = FollowerFactory(tmp_path_factory.mktemp("follower"))
+    try:
+        yield factory
+    finally:
+        factory.close()
+
+
+@pytest.fixture(name="free_port")
+def free_port_fixture() -> int:
+    return free_port()

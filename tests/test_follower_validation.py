@@ -1,0 +1,164 @@
+"""Each validation rule, one test each: the follower does not move and counts the reason.
+
+Every bad command carries a target 0.05 rad away from the arm on joint 1, so a command wrongly
+accepted would visibly move it; the last test shows such a command does move it when valid.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from ar_puppeteer.client import FollowerClient
+from ar_puppeteer.config import load_robot
+from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.wire.attachment import Attachment
+
+ROBOT = load_robot("panda")
+MODEL = RobotModel(ROBOT)
+OFFSET = 0.05
+
+
+@pytest.fixture(scope="module")
+def follower(follower_proc_module):
+    return follower_proc_module()
+
+
+@pytest.fixture(scope="module")
+def leader(follower):
+    """The bound leader: sends a few valid commands at the current position, then goes quiet."""
+    with FollowerClient(follower.endpoint, follower.keys, ROBOT) as fc:
+        s = fc.wait_for_state(10.0)
+        for _ in range(5):
+            fc.send(s.q, s.gripper_m)
+            time.sleep(0.01)
+        fc.wait_status(lambda st: st["bound_leader"] == fc.sender_hex and st["commands_accepted"] >= 1)
+        yield fc
+
+
+def _target(fc):
+    s = fc.wait_for_state()
+    q = s.q.copy()
+    q[0] += OFFSET
+    return s, q
+
+
+def assert_rejected(fc, reason, send, count=1):
+    """Run `send()`, wait for the follower to count `reason`, check nothing else changed."""
+    before = fc.status()
+    s0 = fc.wait_for_state()
+    send()
+    st = fc.wait_status(lambda st: st["rejected"][reason] >= before["rejected"][reason] + count, 3.0)
+    assert st["last_reject_reason"] == reason
+    assert st["commands_accepted"] == before["commands_accepted"]
+    others = {r: n for r, n in st["rejected"].items() if r != reason}
+    assert others == {r: n for r, n in before["rejected"].items() if r != reason}
+    time.sleep(0.15)
+    s1 = fc.wait_for_state(after_seq=fc.wait_for_state().seq)
+    assert np.abs(s1.q - s0.q).max() < 1e-4, "a rejected command moved the arm"
+    assert s1.gripper_m == pytest.approx(s0.gripper_m, abs=1e-5)
+    assert fc.status()["holding"]
+    return st
+
+
+def test_missing_or_malformed_attachment(leader):
+    s, q = _target(leader)
+    payload = leader.encode_command(q, s.gripper_m)
+
+    def send():
+        leader.send_raw(payload, None)
+        leader.send_raw(payload, b"AP\x01\x00garbage")
+    st = assert_rejected(leader, "attachment", send, count=2)
+    assert "bytes" in st["last_reject_detail"]
+
+
+def test_malformed_payload(leader):
+    assert_rejected(leader, "payload",
+                    lambda: leader.send_raw(b"\x00\x01\x00\x00not a joint state", leader.make_attachment()))
+
+
+def test_wrong_length(leader):
+    s, q = _target(leader)
+    payload = leader.encode_command(q[:6], s.gripper_m, names=ROBOT.joint_names[:6] + (ROBOT.gripper_joint,))
+    assert_rejected(leader, "length", lambda: leader.send_raw(payload, leader.make_attachment()))
+
+
+def test_misordered_or_unknown_joint_names(leader):
+    s, q = _target(leader)
+    names = list(ROBOT.joint_names)
+    swapped = [names[1], names[0], *names[2:]]
+    unknown = [*names[:6], "elbow", names[7]]
+
+    def send():
+        leader.send_raw(leader.encode_command(q, s.gripper_m, names=swapped), leader.make_attachment())
+        leader.send_raw(leader.encode_command(q, s.gripper_m, names=unknown), leader.make_attachment())
+    assert_rejected(leader, "names", send, count=2)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_nan_or_inf(leader, bad):
+    s, q = _target(leader)
+    q[2] = bad
+    assert_rejected(leader, "nonfinite", lambda: leader.send(q, s.gripper_m))
+
+
+def test_outside_joint_limits(leader):
+    s, q = _target(leader)
+    q_lim = q.copy()
+    q_lim[4] = MODEL.q_max[4] + 0.01   # also a big step: the limit is checked first
+
+    def send():
+        leader.send(q_lim, s.gripper_m)
+        leader.send(q, ROBOT.gripper_open_m + 0.01)   # gripper beyond its travel
+    assert_rejected(leader, "limits", send, count=2)
+
+
+def test_step_larger_than_max_step(leader):
+    s, q = _target(leader)
+    q[0] = s.q[0] + ROBOT.follower.max_step_rad + 0.05
+    assert_rejected(leader, "step", lambda: leader.send(q, s.gripper_m))
+
+
+def test_stale_source_timestamp(leader):
+    s, q = _target(leader)
+    old = time.time_ns() - int(2 * ROBOT.follower.max_command_age_s * 1e9)
+    assert_rejected(leader, "stale", lambda: leader.send_raw(
+        leader.encode_command(q, s.gripper_m, stamp_ns=old), leader.make_attachment(stamp_ns=old)))
+
+
+def test_timestamp_from_the_future(leader):
+    s, q = _target(leader)
+    future = time.time_ns() + 1_000_000_000
+    assert_rejected(leader, "future", lambda: leader.send_raw(
+        leader.encode_command(q, s.gripper_m, stamp_ns=future), leader.make_attachment(stamp_ns=future)))
+
+
+def test_sequence_repeating_or_going_backwards(leader):
+    s, q = _target(leader)
+    payload = leader.encode_command(q, s.gripper_m)
+
+    def send():
+        leader.send_raw(payload, leader.make_attachment(seq=1))   # accepted long ago
+        leader.send_raw(payload, leader.make_attachment(seq=0))
+    assert_rejected(leader, "sequence", send, count=2)
+
+
+def test_sender_other_than_bound_leader(leader, follower):
+    with FollowerClient(follower.endpoint, follower.keys, ROBOT) as intruder:
+        s = intruder.wait_for_state()
+        q = s.q.copy()
+        q[0] += OFFSET
+        assert_rejected(leader, "sender", lambda: intruder.send(q, s.gripper_m))
+        assert leader.status()["bound_leader"] == leader.sender_hex
+
+
+def test_valid_command_is_accepted_and_moves(leader):
+    """The control for all of the above: the same kind of target, valid, does move the arm."""
+    s, q = _target(leader)
+    before = leader.status()["commands_accepted"]
+    leader.stream((q, s.gripper_m), 100.0, duration_s=0.5)
+    assert leader.status()["commands_accepted"] > before
+    moved = leader.wait_until(lambda st: st.q[0] - s.q[0] > OFFSET / 2, timeout_s=3.0)
+    assert moved.q[0] > s.q[0]

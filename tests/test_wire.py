@@ -1,0 +1,155 @@
+"""The wire format, checked against an independent CDR implementation (pycdr2) and byte by byte."""
+# (no `from __future__ import annotations`: pycdr2 needs real annotation objects)
+
+
+import struct
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from pycdr2 import IdlStruct
+from pycdr2.types import float64, int32, sequence, uint32
+
+from ar_puppeteer.client import FollowerClient
+from ar_puppeteer.config import load_robot
+from ar_puppeteer.link import LinkConfig, open_session
+from ar_puppeteer.wire import PROTOCOL_VERSION, joint_state
+from ar_puppeteer.wire.attachment import SIZE, Attachment, AttachmentError
+from ar_puppeteer.wire.keys import Keys
+
+from conftest import free_port
+
+
+# sensor_msgs/msg/JointState written out independently of rosbags, for pycdr2
+@dataclass
+class Time(IdlStruct, typename="builtin_interfaces/msg/Time"):
+    sec: int32
+    nanosec: uint32
+
+
+@dataclass
+class Header(IdlStruct, typename="std_msgs/msg/Header"):
+    stamp: Time
+    frame_id: str
+
+
+@dataclass
+class JointState(IdlStruct, typename="sensor_msgs/msg/JointState"):
+    header: Header
+    name: sequence[str]
+    position: sequence[float64]
+    velocity: sequence[float64]
+    effort: sequence[float64]
+
+
+ROBOT = load_robot("panda")
+STAMP_NS = 1_765_000_000_123_456_789
+
+
+def _msg() -> joint_state.JointStateMsg:
+    return joint_state.JointStateMsg(
+        names=ROBOT.joint_names, position=np.array([0.1, -0.7, 0.2, -2.3, 0.05, 1.6, 0.8, 0.02]),
+        velocity=np.linspace(-1, 1, 8), effort=np.arange(8.0) * 0.5, stamp_ns=STAMP_NS)
+
+
+def test_payload_decodes_with_pycdr2_to_same_joint_state():
+    msg = _msg()
+    raw = joint_state.encode(msg)
+    assert raw[:4] == bytes([0x00, 0x01, 0x00, 0x00])   # CDR little-endian encapsulation
+    ref = JointState.deserialize(raw)
+    assert ref.header.stamp.sec == STAMP_NS // 1_000_000_000
+    assert ref.header.stamp.nanosec == STAMP_NS % 1_000_000_000
+    assert ref.header.frame_id == ""
+    assert tuple(ref.name) == ROBOT.joint_names
+    assert list(ref.position) == msg.position.tolist()
+    assert list(ref.velocity) == msg.velocity.tolist()
+    assert list(ref.effort) == msg.effort.tolist()
+
+
+def test_pycdr2_bytes_decode_with_our_codec():
+    ref = JointState(header=Header(Time(12, 345), "base"), name=list(ROBOT.joint_names),
+                     position=[0.5] * 8, velocity=[], effort=[1.0] * 8)
+    got = joint_state.decode(ref.serialize())
+    assert got.names == ROBOT.joint_names
+    assert got.stamp_ns == 12 * 1_000_000_000 + 345 and got.frame_id == "base"
+    assert got.position.tolist() == [0.5] * 8 and got.velocity.size == 0
+    assert got.effort.tolist() == [1.0] * 8
+
+
+def test_truncated_payload_is_a_decode_error():
+    raw = joint_state.encode(_msg())
+    with pytest.raises(joint_state.DecodeError):
+        joint_state.decode(raw[: len(raw) // 2])
+
+
+def test_attachment_layout_byte_by_byte():
+    sender = bytes(range(0xA0, 0xB0))
+    raw = Attachment(seq=0x0102030405060708, stamp_ns=STAMP_NS, sender=sender).encode()
+    assert SIZE == 36 and len(raw) == 36
+    assert raw[0:2] == b"AP"
+    assert raw[2] == PROTOCOL_VERSION == 1
+    assert raw[3] == 0                                          # flags
+    assert raw[4:12] == bytes([8, 7, 6, 5, 4, 3, 2, 1])          # uint64 LE
+    assert raw[12:20] == STAMP_NS.to_bytes(8, "little", signed=True)
+    assert raw[20:36] == sender
+    assert Attachment.decode(raw) == Attachment(0x0102030405060708, STAMP_NS, sender)
+
+
+@pytest.mark.parametrize("raw, why", [
+    (None, "no attachment"),
+    (b"AP\x01\x00" + bytes(31), "35 bytes"),
+    (b"XX\x01\x00" + bytes(32), "magic"),
+    (b"AP\x02\x00" + bytes(32), "version 2"),
+])
+def test_bad_attachments_are_refused(raw, why):
+    with pytest.raises(AttachmentError, match=why):
+        Attachment.decode(raw)
+
+
+def test_negative_stamp_roundtrips():
+    raw = Attachment(1, -5, bytes(16)).encode()
+    assert struct.unpack_from("<q", raw, 12)[0] == -5 and Attachment.decode(raw).stamp_ns == -5
+
+
+def test_key_table():
+    k = Keys("lab", "panda")
+    assert (k.command, k.state, k.follower_status, k.follower_alive) == (
+        "lab/panda/command", "lab/panda/state", "lab/panda/follower/status", "lab/panda/alive/follower")
+    assert k.leader_alive("ab" * 16) == "lab/panda/alive/leader/" + "ab" * 16
+    assert k.leader_alive_any == "lab/panda/alive/leader/*"
+
+
+def test_command_sample_on_zenoh_has_cdr_payload_and_attachment():
+    """A command as it crosses a real router: pycdr2 decodes it, the attachment names the sender."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    got: list = []
+    arrived = threading.Event()
+
+    def on_sample(sample):
+        got.append((sample.payload.to_bytes(), sample.attachment.to_bytes()))
+        arrived.set()
+
+    with open_session(LinkConfig(mode="router", listen=(endpoint,))) as router:
+        sub = router.declare_subscriber(Keys().command, on_sample)
+        try:
+            with FollowerClient(endpoint, Keys(), ROBOT, leader_token=False) as fc:
+                q = np.array([0.1, -0.7, 0.2, -2.3, 0.05, 1.6, 0.8])
+                seq = None
+                for _ in range(100):   # the client's subscription may need a moment to propagate
+                    seq = fc.send(q, 0.03)
+                    if arrived.wait(0.05):
+                        break
+                assert arrived.is_set(), "no command reached the router"
+                payload, att_raw = got[-1]
+                att = Attachment.decode(att_raw)
+                assert att.sender == fc.sender and len(fc.sender_hex) == 32
+                assert 1 <= att.seq <= seq
+        finally:
+            sub.undeclare()
+    assert payload[:4] == bytes([0, 1, 0, 0])
+    ref = JointState.deserialize(payload)
+    assert tuple(ref.name) == ROBOT.joint_names
+    assert list(ref.position) == [*q.tolist(), 0.03]
+    stamp = ref.header.stamp.sec * 1_000_000_000 + ref.header.stamp.nanosec
+    assert abs(stamp - att.stamp_ns) < 1_000_000   # payload header and attachment share the stamp
