@@ -1,0 +1,220 @@
+// ar-puppeteer headset page: connection screen, then an immersive-ar (or -vr) session that
+// streams both controllers' grip poses and buttons every XR frame and draws what the leader says.
+import * as THREE from 'three';
+import { Link } from './net.js';
+import { Panel } from './panel.js';
+import { Robot, loadRobot, makeSphere, makeBaseMarker, makeController } from './scene.js';
+
+const state = {
+  connected: false, hello: null, status: null, statusCount: 0, sent: 0, mode: null,
+  firstRenderMs: null, meshesLoaded: false, rttMs: null, refused: null, error: null,
+};
+window.arpState = state;  // read by the tests and the benchmark; the page itself never needs it
+
+const $ = (id) => document.getElementById(id);
+function setLine(id, text, cls) {
+  const el = $(id);
+  el.textContent = text;
+  el.className = cls;
+}
+
+// ---------------------------------------------------------------- three.js scene
+const renderer = new THREE.WebGLRenderer({ antialias: true, alpha: true });
+renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
+renderer.setSize(window.innerWidth, window.innerHeight);
+renderer.xr.enabled = true;
+renderer.xr.setReferenceSpaceType('local-floor');
+$('view').appendChild(renderer.domElement);
+
+const scene = new THREE.Scene();
+const background = new THREE.Color(0x1d2127);
+scene.background = background;
+const camera = new THREE.PerspectiveCamera(60, window.innerWidth / window.innerHeight, 0.02, 50);
+camera.position.set(1.3, 1.25, 1.5);
+camera.lookAt(0, 0.45, 0);
+scene.add(camera);
+scene.add(new THREE.HemisphereLight(0xffffff, 0x404850, 2.2));
+const sun = new THREE.DirectionalLight(0xffffff, 1.6);
+sun.position.set(1, 3, 2);
+scene.add(sun);
+const grid = new THREE.GridHelper(4, 20, 0x556070, 0x363c46);
+scene.add(grid);
+
+const panel = new Panel();
+panel.mesh.position.set(0, -0.16, -0.55);
+panel.mesh.rotation.x = -0.25;
+camera.add(panel.mesh);
+
+const base = makeBaseMarker();
+scene.add(base);
+let sphere = null;
+let arm = null;
+let ghost = null;
+const controllers = { right: makeController(0x2f7de1), left: makeController(0xe8b93c) };
+scene.add(controllers.right, controllers.left);
+
+window.addEventListener('resize', () => {
+  camera.aspect = window.innerWidth / window.innerHeight;
+  camera.updateProjectionMatrix();
+  renderer.setSize(window.innerWidth, window.innerHeight);
+});
+
+// ---------------------------------------------------------------- link to the leader
+const token = new URLSearchParams(location.search).get('token') || '';
+const wsUrl = `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/ws?token=${encodeURIComponent(token)}`;
+
+function onHello(msg) {
+  state.hello = msg;
+  state.connected = true;
+  if (!sphere) {
+    sphere = makeSphere(msg.sphere_radius_m);
+    scene.add(sphere);
+  }
+  if (!arm) {
+    loadRobot(msg.mesh).then((gltf) => {
+      arm = new Robot(gltf, msg.links, false);
+      ghost = new Robot(gltf, msg.links, true);
+      scene.add(arm.root, ghost.root);
+      state.meshesLoaded = true;
+      if (state.status) applyStatus(state.status);
+    }).catch((e) => { state.error = `meshes: ${e}`; });
+  }
+  updateConnectScreen();
+}
+
+function applyStatus(s) {
+  if (arm) {
+    arm.setPoses(s.arm);
+    ghost.setPoses(s.ghost);
+    ghost.setGhostOk(s.ghost_ok);
+  }
+  if (sphere && s.sphere_xr) {
+    sphere.position.fromArray(s.sphere_xr.p);
+    sphere.userData.setState(s.sphere);
+  }
+  if (s.base_xr) {
+    base.position.fromArray(s.base_xr.p);
+    base.quaternion.fromArray(s.base_xr.q);
+  }
+}
+
+function onStatus(s) {
+  state.status = s;
+  state.statusCount += 1;
+  if (s.echo) state.rttMs = performance.now() - s.echo.ms;
+  applyStatus(s);
+  updateConnectScreen();
+}
+
+function onLinkState(text, cls) {
+  if (cls !== 'ok') state.connected = false;
+  if (link && link.refused) state.refused = link.refused;
+  setLine('st-server', text, cls);
+  updateConnectScreen();
+}
+
+function updateConnectScreen() {
+  const s = state.status;
+  if (s) {
+    setLine('st-follower', s.follower_present ? 'Follower: present' : `Follower: ${s.connection}`,
+            s.follower_present ? 'ok' : 'wait');
+    const lock = s.locked ? `Leader: locked (${(s.lock_reasons || []).join(', ') || s.message})`
+                          : (s.streaming ? 'Leader: streaming' : 'Leader: ready');
+    setLine('st-lock', lock, s.locked ? 'wait' : 'ok');
+  }
+  $('enter').disabled = !(state.connected && state.hello) || !!state.mode;
+}
+
+function panelLines() {
+  const s = state.status;
+  if (!state.connected) return [[state.refused ? 'REFUSED' : 'NO SERVER', '#ff6060', 34],
+                                [state.refused || 'reconnecting…', '#dddddd', 22]];
+  if (!s) return [['WAITING', '#e8b93c', 34], ['waiting for leader status', '#dddddd', 22]];
+  const head = s.locked ? ['LOCKED', '#ff6060', 34]
+                        : (s.streaming ? ['STREAMING', '#3ccf6e', 34] : ['READY', '#8fb8ff', 34]);
+  const why = s.locked ? (s.lock_reasons || []).join(', ') || s.message
+                       : `sphere ${s.sphere}${s.fault_reason ? ': ' + s.fault_reason : ''}`;
+  const lat = state.rttMs == null ? '–' : `${state.rttMs.toFixed(0)} ms`;
+  return [head, [why, '#dddddd', 22], [`round trip ${lat}   follower ${s.follower_present ? 'ok' : 'missing'}`, '#aab3bf', 22]];
+}
+
+const link = new Link(wsUrl, { onHello, onStatus, onState: onLinkState });
+state.link = link;
+
+// ---------------------------------------------------------------- XR session
+async function chooseMode() {
+  if (!navigator.xr) return null;
+  if (await navigator.xr.isSessionSupported('immersive-ar').catch(() => false)) return 'immersive-ar';
+  if (await navigator.xr.isSessionSupported('immersive-vr').catch(() => false)) return 'immersive-vr';
+  return null;
+}
+
+async function enterXr() {
+  const mode = await chooseMode();
+  if (!mode) {
+    setLine('st-lock', 'This browser has no WebXR (open the page in the Quest browser over https)', 'bad');
+    return;
+  }
+  const session = await navigator.xr.requestSession(mode, { requiredFeatures: ['local-floor'] });
+  state.mode = mode;
+  scene.background = mode === 'immersive-ar' ? null : background;  // passthrough shows through
+  grid.visible = mode !== 'immersive-ar';
+  session.addEventListener('end', () => {
+    state.mode = null;
+    scene.background = background;
+    grid.visible = true;
+    controllers.right.visible = controllers.left.visible = false;
+    $('connect').style.display = '';
+    updateConnectScreen();
+  });
+  await renderer.xr.setSession(session);
+  $('connect').style.display = 'none';
+  updateConnectScreen();
+}
+$('enter').addEventListener('click', () => { enterXr().catch((e) => { state.error = String(e); setLine('st-lock', `XR failed: ${e}`, 'bad'); }); });
+
+function pressed(gp, i) { return !!(gp && gp.buttons[i] && gp.buttons[i].pressed); }
+function value(gp, i) {
+  const v = gp && gp.buttons[i] ? gp.buttons[i].value : 0;
+  return Number.isFinite(v) ? Math.min(1, Math.max(0, v)) : 0;
+}
+
+function readHands(frame) {
+  // Controllers by handedness, never by index (arrival order varies); grip pose in local-floor.
+  const ref = renderer.xr.getReferenceSpace();
+  const out = { right: null, left: null };
+  for (const src of frame.session.inputSources) {
+    if (src.handedness !== 'right' && src.handedness !== 'left') continue;
+    const space = src.gripSpace || src.targetRaySpace;
+    const pose = space && frame.getPose(space, ref);
+    const shape = controllers[src.handedness];
+    if (!pose) { shape.visible = false; continue; }
+    const p = pose.transform.position;
+    const q = pose.transform.orientation;
+    shape.visible = true;
+    shape.position.set(p.x, p.y, p.z);
+    shape.quaternion.set(q.x, q.y, q.z, q.w);
+    const gp = src.gamepad;
+    const hand = { p: [p.x, p.y, p.z], q: [q.x, q.y, q.z, q.w], trigger: value(gp, 0) };
+    if (src.handedness === 'right') { hand.a = pressed(gp, 4); hand.b = pressed(gp, 5); }
+    else { hand.x = pressed(gp, 4); hand.y = pressed(gp, 5); }
+    out[src.handedness] = hand;
+  }
+  return out;
+}
+
+let lastPanel = 0;
+renderer.setAnimationLoop((time, frame) => {
+  if (frame) {
+    const hands = readHands(frame);
+    if (link.send({ t: 'input', right: hands.right, left: hands.left })) state.sent += 1;
+  }
+  if (time - lastPanel > 100) {
+    panel.update(panelLines());
+    lastPanel = time;
+  }
+  renderer.render(scene, camera);
+  if (state.firstRenderMs === null && state.meshesLoaded && arm && arm.root.visible) {
+    state.firstRenderMs = performance.now();
+  }
+});

@@ -1,0 +1,106 @@
+// Scene pieces: the virtual arm, its ghost, the grasp sphere, the base marker, the controllers.
+// Link poses arrive in XR coordinates from the server, so nothing here does kinematics.
+import * as THREE from 'three';
+import { GLTFLoader } from 'three/examples/jsm/loaders/GLTFLoader.js';
+
+export const SPHERE_COLORS = { IDLE: 0xffffff, HOVER: 0x2f6fff, GRASPED: 0x22cc55, FAULT: 0xff3030 };
+const GHOST_OK = 0x33dd66;
+const GHOST_BAD = 0xff3b3b;
+
+export class Robot {
+  // Link groups for one arm; `ghost` draws every mesh with one shared transparent material.
+  constructor(gltfScene, links, ghost) {
+    this.root = new THREE.Group();
+    this.links = links.map((name) => {
+      const g = new THREE.Group();
+      g.name = name;
+      g.visible = false;
+      this.root.add(g);
+      return g;
+    });
+    this.material = ghost
+      ? new THREE.MeshStandardMaterial({ color: GHOST_OK, transparent: true, opacity: 0.38,
+                                        depthWrite: false, roughness: 0.7 })
+      : null;
+    const index = new Map(links.map((n, i) => [n, i]));
+    const meshes = [];
+    gltfScene.traverse((o) => { if (o.isMesh) meshes.push(o); });
+    for (const m of meshes) {
+      const link = (m.name || m.parent?.name || '').split('__')[0];
+      const i = index.get(link);
+      if (i === undefined) continue;
+      const copy = ghost ? new THREE.Mesh(m.geometry, this.material) : m.clone();
+      copy.position.set(0, 0, 0);
+      copy.quaternion.identity();
+      copy.scale.set(1, 1, 1);
+      if (ghost) copy.renderOrder = 2;
+      this.links[i].add(copy);
+    }
+  }
+
+  setPoses(flat) {
+    if (!flat) {
+      this.root.visible = false;
+      return;
+    }
+    this.root.visible = true;
+    for (let i = 0; i < this.links.length; i++) {
+      const o = i * 7;
+      const g = this.links[i];
+      g.position.set(flat[o], flat[o + 1], flat[o + 2]);
+      g.quaternion.set(flat[o + 3], flat[o + 4], flat[o + 5], flat[o + 6]);
+      g.visible = true;
+    }
+  }
+
+  setGhostOk(ok) {
+    if (this.material) this.material.color.setHex(ok ? GHOST_OK : GHOST_BAD);
+  }
+}
+
+export function loadRobot(url) {
+  return new Promise((resolve, reject) => new GLTFLoader().load(url, (g) => resolve(g.scene), undefined, reject));
+}
+
+export function makeSphere(radius) {
+  const mat = new THREE.MeshStandardMaterial({ color: SPHERE_COLORS.IDLE, transparent: true,
+                                              opacity: 0.35, depthWrite: false });
+  const mesh = new THREE.Mesh(new THREE.SphereGeometry(radius, 32, 16), mat);
+  mesh.renderOrder = 3;
+  const ring = new THREE.Mesh(new THREE.TorusGeometry(radius, radius * 0.04, 8, 48),
+                              new THREE.MeshBasicMaterial({ color: 0xffffff }));
+  mesh.add(ring);
+  mesh.userData.setState = (state) => {
+    const c = SPHERE_COLORS[state] ?? SPHERE_COLORS.IDLE;
+    mat.color.setHex(c);
+    ring.material.color.setHex(c);
+  };
+  return mesh;
+}
+
+export function makeBaseMarker() {
+  const ring = new THREE.Mesh(new THREE.RingGeometry(0.1, 0.12, 48),
+                              new THREE.MeshBasicMaterial({ color: 0x2f7de1, side: THREE.DoubleSide }));
+  // The marker lies in the base's XY plane (world floor); its local Z is the base's up axis.
+  return ring;
+}
+
+export function makeController(color) {
+  // A Touch-controller-sized stand-in drawn from primitives (no CDN models on an offline LAN).
+  const g = new THREE.Group();
+  const bodyMat = new THREE.MeshStandardMaterial({ color: 0x2b2f36, roughness: 0.6 });
+  const body = new THREE.Mesh(new THREE.CylinderGeometry(0.017, 0.021, 0.11, 16), bodyMat);
+  body.rotation.x = Math.PI / 2 - 0.35;
+  body.position.set(0, -0.01, 0.03);
+  g.add(body);
+  const ring = new THREE.Mesh(new THREE.TorusGeometry(0.04, 0.006, 8, 32),
+                              new THREE.MeshStandardMaterial({ color, roughness: 0.4 }));
+  ring.position.set(0, 0.02, -0.03);
+  ring.rotation.x = 0.5;
+  g.add(ring);
+  const tip = new THREE.Mesh(new THREE.SphereGeometry(0.008, 12, 8),
+                             new THREE.MeshBasicMaterial({ color: 0xffffff }));
+  g.add(tip);  // the grip point the server uses
+  g.visible = false;
+  return g;
+}
