@@ -59,5 +59,6 @@ class Attachment:
 
 def sender_id(zid) -> bytes:
     """16 bytes from a zenoh session id (`session.info.zid()`), zero-padded on the right."""
-    raw = bytes.fromhex(str(zid))
+    text = str(zid)
+    raw = bytes.fromhex(text if len(text) % 2 == 0 else "0" + text)  # zids drop leading zeros
     return raw[:16].ljust(16, b"\0")
