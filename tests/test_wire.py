@@ -153,3 +153,12 @@ def test_command_sample_on_zenoh_has_cdr_payload_and_attachment():
     assert list(ref.position) == [*q.tolist(), 0.03]
     stamp = ref.header.stamp.sec * 1_000_000_000 + ref.header.stamp.nanosec
     assert abs(stamp - att.stamp_ns) < 1_000_000   # payload header and attachment share the stamp
+
+
+@pytest.mark.parametrize("zid", ["4edf327a9adbe3bac74cf965294cbc20", "edf327a9adbe3bac74cf965294cbc20", "a1"])
+def test_sender_id_from_any_zid_string(zid):
+    """zenoh prints a session id without its leading zero nibble: odd-length hex must work too."""
+    from ar_puppeteer.wire.attachment import sender_id
+
+    sid = sender_id(zid)
+    assert len(sid) == 16 and sid.hex().rstrip("0").lstrip("0") == zid.rstrip("0").lstrip("0")
