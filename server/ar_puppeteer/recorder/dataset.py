@@ -404,6 +404,8 @@ class DatasetWriter:
         cols["index"] = np.arange(start, start + length, dtype=np.int64)
         cols["task_index"] = np.full(length, task_index, dtype=np.int64)
         names = list(self.features)
+        cols = {k: np.asarray(cols[k]).astype(_DTYPES[self.features[k].dtype].to_pandas_dtype())
+                for k in names}  # stats describe the stored (cast) values
         table = pa.Table.from_arrays([_column(self.features[k], cols[k]) for k in names],
                                      schema=pa.schema([(k, self.features[k].arrow_type) for k in names]))
         chunk, file = _location(ep, self.chunks_size)
