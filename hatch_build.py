@@ -14,7 +14,10 @@ import shutil
 import subprocess
 from pathlib import Path
 
-from hatchling.builders.hooks.plugin.interface import BuildHookInterface
+try:
+    from hatchling.builders.hooks.plugin.interface import BuildHookInterface
+except ImportError:  # tests import build_web() without hatchling; hatch always has it
+    BuildHookInterface = object
 
 INPUTS = ("index.html", "build.mjs", "package.json", "package-lock.json")
 STAMP = ".inputs"

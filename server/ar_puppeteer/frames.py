@@ -65,3 +65,14 @@ def upright(pose: pin.SE3) -> pin.SE3:
     x_axis = pose.rotation[:, 0]
     yaw = math.atan2(x_axis[1], x_axis[0]) if np.hypot(x_axis[0], x_axis[1]) > 1e-6 else 0.0
     return pin.SE3(pin.utils.rpyToMatrix(0.0, 0.0, yaw), pose.translation.copy())
+
+
+def world_to_xr_object(pose: pin.SE3) -> tuple[np.ndarray, np.ndarray]:
+    """The WebXR transform (position, xyzw) that draws a world-placed object in its own axes.
+
+    For geometry authored in a Z-up frame (URDF link meshes, a floor marker): x_xr = C^T T x,
+    so R_xr = C^T R with no conjugation, unlike `world_to_xr`, whose result is a pose of a body
+    whose axes follow the WebXR convention (a controller).
+    """
+    _, wxyz = se3_to_pos_wxyz(pin.SE3(C_WORLD_XR.T @ pose.rotation, np.zeros(3)))
+    return C_WORLD_XR.T @ pose.translation, wxyz_to_xyzw(wxyz)

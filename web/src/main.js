@@ -30,8 +30,8 @@ const scene = new THREE.Scene();
 const background = new THREE.Color(0x1d2127);
 scene.background = background;
 const camera = new THREE.PerspectiveCamera(60, window.innerWidth / window.innerHeight, 0.02, 50);
-camera.position.set(1.3, 1.25, 1.5);
-camera.lookAt(0, 0.45, 0);
+camera.position.set(1.1, 1.0, 1.2);
+camera.lookAt(0, 0.4, 0);
 scene.add(camera);
 scene.add(new THREE.HemisphereLight(0xffffff, 0x404850, 2.2));
 const sun = new THREE.DirectionalLight(0xffffff, 1.6);
@@ -44,6 +44,7 @@ const panel = new Panel();
 panel.mesh.position.set(0, -0.16, -0.55);
 panel.mesh.rotation.x = -0.25;
 camera.add(panel.mesh);
+panel.mesh.visible = false;  // in view only inside XR; the connection screen shows it on desktop
 
 const base = makeBaseMarker();
 scene.add(base);
@@ -91,7 +92,9 @@ function applyStatus(s) {
   if (sphere && s.sphere_xr) {
     sphere.position.fromArray(s.sphere_xr.p);
     sphere.userData.setState(s.sphere);
+    state.sphereColor = sphere.material.color.getHex();
   }
+  if (ghost) state.ghostColor = ghost.material.color.getHex();
   if (s.base_xr) {
     base.position.fromArray(s.base_xr.p);
     base.quaternion.fromArray(s.base_xr.q);
@@ -164,10 +167,12 @@ async function enterXr() {
     scene.background = background;
     grid.visible = true;
     controllers.right.visible = controllers.left.visible = false;
+    panel.mesh.visible = false;
     $('connect').style.display = '';
     updateConnectScreen();
   });
   await renderer.xr.setSession(session);
+  panel.mesh.visible = true;
   $('connect').style.display = 'none';
   updateConnectScreen();
 }

@@ -19,7 +19,7 @@ export class Robot {
       return g;
     });
     this.material = ghost
-      ? new THREE.MeshStandardMaterial({ color: GHOST_OK, transparent: true, opacity: 0.38,
+      ? new THREE.MeshStandardMaterial({ color: GHOST_OK, transparent: true, opacity: 0.3,
                                         depthWrite: false, roughness: 0.7 })
       : null;
     const index = new Map(links.map((n, i) => [n, i]));
@@ -32,7 +32,9 @@ export class Robot {
       const copy = ghost ? new THREE.Mesh(m.geometry, this.material) : m.clone();
       copy.position.set(0, 0, 0);
       copy.quaternion.identity();
-      copy.scale.set(1, 1, 1);
+      // The ghost is drawn a hair larger so it shows around the arm when both coincide.
+      const k = ghost ? 1.012 : 1;
+      copy.scale.set(k, k, k);
       if (ghost) copy.renderOrder = 2;
       this.links[i].add(copy);
     }

@@ -200,13 +200,14 @@ class LinkPoser:
         pin.framesForwardKinematics(self.model, self.data, q)
         out: list[float] = []
         for fid in self.frame_ids:
-            p, quat = frames.world_to_xr(base * self.data.oMf[fid])
+            p, quat = frames.world_to_xr_object(base * self.data.oMf[fid])
             out.extend(round(float(v), 5) for v in (*p, *quat))
         return out
 
 
 def _pose_xr(pose_j: dict) -> dict:
-    p, quat = frames.world_to_xr(frames.se3_from_pos_wxyz(pose_j["position"], pose_j["wxyz"]))
+    """A status pose (world, wxyz) as the XR transform of a Z-up object placed there."""
+    p, quat = frames.world_to_xr_object(frames.se3_from_pos_wxyz(pose_j["position"], pose_j["wxyz"]))
     return {"p": [round(float(v), 5) for v in p], "q": [round(float(v), 6) for v in quat]}
 
 
@@ -257,6 +258,7 @@ class XrServer:
         self.last_input: dict[str, XrInput] = {}   # source -> newest valid message
         self.cert_info: certs.CertInfo | None = None
         self._status_cache: tuple[int, dict] | None = None
+        self._sockets: set = set()   # open WebSocket connections (loop thread only)
 
     # ---------------------------------------------------------------- lifecycle
     def __enter__(self) -> "XrServer":
@@ -277,7 +279,7 @@ class XrServer:
         self.cert_info = certs.ensure_cert(cert, key, directory=cert_dir)
         self._ssl = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
         self._ssl.load_cert_chain(self.cert_info.cert_path, self.cert_info.key_path)
-        config = self._robot or getattr(self.leader, "config", None)
+        config = self._robot or getattr(getattr(self.leader, "robot", None), "config", None)
         if not isinstance(config, RobotConfig):
             config = load_robot(self.leader.status().robot)
         self.robot = config
@@ -329,6 +331,18 @@ class XrServer:
             await self._stop.wait()
             server.close(close_connections=True)
             await server.wait_closed()
+
+    def drop_connections(self, code: int = 1012, reason: str = "leader restarting") -> None:
+        """Close every page's socket (the pages reconnect; their grasps are released)."""
+        loop = self._loop
+        if loop is None or loop.is_closed():
+            return
+
+        async def close_all():
+            await asyncio.gather(*(ws.close(code, reason) for ws in list(self._sockets)),
+                                 return_exceptions=True)
+
+        asyncio.run_coroutine_threadsafe(close_all(), loop).result(5.0)
 
     # ---------------------------------------------------------------- addresses
     @property
@@ -425,6 +439,7 @@ class XrServer:
         conn = next(self._ids)
         source = f"xr:{conn}"
         self.connections += 1
+        self._sockets.add(ws)
         state = {"b": False, "x": False, "echo": None}
         await ws.send(json.dumps({
             "t": "hello", "v": PROTOCOL_VERSION, "conn": conn, "source": source,
@@ -446,6 +461,7 @@ class XrServer:
             pass
         finally:
             sender.cancel()
+            self._sockets.discard(ws)
             self.connections -= 1
             self.last_input.pop(source, None)
             self._submit(InputEvent(source=source, disconnect=True))

@@ -1,0 +1,221 @@
+"""XR server over real TLS with a Python WebSocket client: token, assets, validation, disconnect.
+
+Real parts: a sim follower subprocess, a real `Leader` connected to it over zenoh, the real
+`XrServer` on a free port; the client trusts the generated certificate (its IP SAN is checked).
+"""
+
+from __future__ import annotations
+
+import json
+import ssl
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+
+from ar_puppeteer import frames
+from ar_puppeteer.leader.pipeline import Leader
+from ar_puppeteer.leader.xr_server import CLOSE_BAD_TOKEN, XrServer, parse_input, XrMessageError
+from ar_puppeteer.link import LinkConfig
+from ar_puppeteer.robot_model import RobotModel
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def ensure_page_built() -> None:
+    """Rebuild web_dist when web/ changed since the install (needs npm); fail clearly otherwise."""
+    sys.path.insert(0, str(ROOT))
+    try:
+        import hatch_build
+
+        hatch_build.build_web(ROOT)
+    finally:
+        sys.path.remove(str(ROOT))
+
+
+def wait_for(pred, timeout_s: float = 5.0, what: str = "condition"):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.02)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def rig(follower_proc_module, tmp_path_factory):
+    ensure_page_built()
+    tmp = tmp_path_factory.mktemp("xr")
+    f = follower_proc_module()
+    leader = Leader(RobotModel.load(), LinkConfig(mode="client", connect=(f.endpoint,)))
+    leader.start()
+    xr = XrServer(leader, host="127.0.0.1", port=0, cert_dir=tmp / "cfg", cache_dir=tmp / "cache",
+                  announce=False)
+    try:
+        xr.start()
+        wait_for(lambda: leader.status().follower_present and not leader.status().locked, 15,
+                 "leader aligned to the follower")
+        yield leader, xr
+    finally:
+        xr.stop()
+        leader.stop()
+
+
+def tls(xr: XrServer) -> ssl.SSLContext:
+    ctx = ssl.create_default_context(cafile=str(xr.cert_info.cert_path))
+    return ctx  # hostname 127.0.0.1 must match an IP SAN of the generated certificate
+
+
+def ws_url(xr: XrServer, token: str | None = None) -> str:
+    return f"wss://127.0.0.1:{xr.port}/ws?token={xr.token if token is None else token}"
+
+
+def hand(p, q=(0.0, 0.0, 0.0, 1.0), **buttons) -> dict:
+    return {"p": list(p), "q": list(q), **buttons}
+
+
+def input_msg(seq: int, right=None, left=None) -> str:
+    return json.dumps({"t": "input", "seq": seq, "ms": 1.0, "right": right, "left": left})
+
+
+def test_page_and_assets_served_with_budget(rig):
+    _, xr = rig
+    ctx = tls(xr)
+    with urllib.request.urlopen(xr.url, context=ctx, timeout=5) as r:
+        assert r.status == 200
+        html = r.read().decode()
+    assert "Enter AR" in html and 'src="app.js"' in html
+    sizes = xr.asset_bytes()
+    assert sizes["/app.js"] > 100_000 and sizes["/robot.glb"] > 50_000
+    assert sum(sizes.values()) <= 5 * 1024 * 1024
+    req = urllib.request.Request(f"https://127.0.0.1:{xr.port}/app.js",
+                                 headers={"Accept-Encoding": "gzip"})
+    with urllib.request.urlopen(req, context=ctx, timeout=5) as r:
+        assert r.headers["Content-Encoding"] == "gzip"
+        assert r.headers["Content-Type"].startswith("text/javascript")
+    assert "iwer" not in (xr._web_dir / "app.js").read_text().lower()  # the emulator is test-only
+
+
+def test_page_without_or_with_wrong_token_is_refused(rig):
+    _, xr = rig
+    ctx = tls(xr)
+    for suffix in ("/", "/?token=wrong", "/index.html"):
+        with pytest.raises(urllib.error.HTTPError) as err:
+            urllib.request.urlopen(f"https://127.0.0.1:{xr.port}{suffix}", context=ctx, timeout=5)
+        assert err.value.code == 403
+        assert "token" in err.value.read().decode()
+
+
+def test_websocket_wrong_token_closed_with_reason(rig):
+    _, xr = rig
+    for token in ("wrong", ""):
+        with connect(ws_url(xr, token), ssl=tls(xr), open_timeout=5) as ws:
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=5)
+        assert closed.value.rcvd.code == CLOSE_BAD_TOKEN
+        assert "token" in closed.value.rcvd.reason
+
+
+def test_hello_then_status_in_xr_coordinates(rig):
+    leader, xr = rig
+    with connect(ws_url(xr), ssl=tls(xr), open_timeout=5) as ws:
+        hello = json.loads(ws.recv(timeout=5))
+        assert hello["t"] == "hello" and hello["robot"] == "panda"
+        assert hello["links"][0] == "panda_link0" and "panda_hand" in hello["links"]
+        assert hello["sphere_radius_m"] == pytest.approx(0.08)
+        status = json.loads(ws.recv(timeout=5))
+    assert status["t"] == "status" and status["follower_present"] is True
+    assert len(status["arm"]) == 7 * len(hello["links"])
+    assert status["ghost"] is not None and status["ghost_ok"] is True
+    ee = leader.status().ee
+    p_xr, _ = frames.world_to_xr(frames.se3_from_pos_wxyz(ee.position, ee.wxyz))
+    assert np.allclose(status["sphere_xr"]["p"], p_xr, atol=0.01)
+    assert status["sphere_xr"]["p"][1] > 0.3  # Y up in XR: the EE is above the floor
+
+
+def test_bad_messages_counted_and_ignored(rig):
+    _, xr = rig
+    nan = '{"t":"input","seq":1,"ms":1,"right":{"p":[NaN,0,0],"q":[0,0,0,1]},"left":null}'
+    bad = {
+        "malformed_json": "{not json",
+        "not_finite": nan,
+        "bad_type": input_msg(2, right=hand([0, 1, 0], a="yes")),
+        "bad_shape": input_msg(3, right=hand([0, 1])),
+        "non_unit_quaternion": input_msg(4, right=hand([0, 1, 0], q=(0, 0, 0, 3))),
+        "out_of_range": input_msg(5, right=hand([0, 1, 0], trigger=1.5)),
+    }
+    before = dict(xr.rejected)
+    with connect(ws_url(xr), ssl=tls(xr), open_timeout=5) as ws:
+        ws.recv(timeout=5)
+        for raw in bad.values():
+            ws.send(raw)
+        ws.send(b"\x00binary")
+        ws.send(input_msg(9, right=hand([0.1, 1.0, -0.3])))
+        source = wait_for(lambda: next(iter(xr.last_input), None), 5, "the valid message")
+        assert xr.last_input[source].seq == 9
+    for code in [*bad, "binary"]:
+        assert xr.rejected.get(code, 0) == before.get(code, 0) + 1, code
+
+
+def test_parse_input_rules():
+    ok = parse_input(input_msg(1, right=hand([0, 1, 0], q=(0, 0, 0, 1.001), trigger=0.5, a=True)))
+    assert ok.right.a and ok.right.trigger == 0.5 and abs(ok.right.quat_xyzw[3] - 1) < 1e-9
+    for raw, code in [('[1,2]', "bad_shape"), ('{"t":"other"}', "bad_shape"),
+                      (input_msg(1) + " " * 5000, "too_large"),
+                      (json.dumps({"t": "input", "seq": 1.5}), "bad_type"),
+                      (json.dumps({"t": "input", "extra": 1}), "bad_shape"),
+                      (input_msg(1, left=hand([0, 1, 0], a=True)), "bad_shape"),
+                      (input_msg(1, right=hand([0, 200, 0])), "out_of_range")]:
+        with pytest.raises(XrMessageError) as err:
+            parse_input(raw)
+        assert err.value.code == code, raw
+
+
+def test_socket_drop_releases_grasp(rig):
+    leader, xr = rig
+    ee = leader.status().ee
+    p_xr, q_xr = frames.world_to_xr(frames.se3_from_pos_wxyz(ee.position, ee.wxyz))
+    inside = hand(p_xr + np.array([0.01, 0.0, 0.0]), q_xr)
+    ws = connect(ws_url(xr), ssl=tls(xr), open_timeout=5)
+    try:
+        hello = json.loads(ws.recv(timeout=5))
+        ws.send(input_msg(1, right={**inside, "a": False}))
+        wait_for(lambda: leader.status().sphere == "HOVER", 5, "HOVER")
+        ws.send(input_msg(2, right={**inside, "a": True}))
+        wait_for(lambda: leader.status().sphere == "GRASPED", 5, "GRASPED")
+        assert leader.status().operator == hello["source"]
+    finally:
+        ws.close()
+    wait_for(lambda: leader.status().operator is None, 5, "the grasp released on disconnect")
+    assert leader.status().sphere != "GRASPED"
+
+
+def test_server_drop_closes_pages(rig):
+    _, xr = rig
+    with connect(ws_url(xr), ssl=tls(xr), open_timeout=5) as ws:
+        ws.recv(timeout=5)
+        wait_for(lambda: xr.connections >= 1, 5, "connection counted")
+        xr.drop_connections(1012, "test restart")
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                ws.recv(timeout=5)
+    assert closed.value.rcvd.code == 1012
+    wait_for(lambda: xr.connections == 0, 5, "connection gone")
+
+
+def test_banner_prints_url_with_token_and_qr(rig, tmp_path):
+    import io
+
+    leader, xr = rig
+    out = io.StringIO()
+    xr._out = out
+    xr.print_banner()
+    text = out.getvalue()
+    assert f"https://127.0.0.1:{xr.port}/?token={xr.token}" in text
+    assert "\u2588" in text or "\u2580" in text  # the QR code's block characters
