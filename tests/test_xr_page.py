@@ -1,0 +1,312 @@
+"""The headset page end to end: real Chromium, IWER (injected by the test only), the real XR
+server and Leader, and a real sim follower subprocess whose published state and received
+commands are read over zenoh.
+
+IWER emulates a Quest 3; controllers are driven with `device.controllers.<hand>.position` and
+`updateButtonValue(...)`, exactly the buttons the page maps (A/B/X, trigger).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from playwright.sync_api import sync_playwright
+
+from ar_puppeteer import frames
+from ar_puppeteer.leader.pipeline import Leader
+from ar_puppeteer.leader.xr_server import XrServer
+from ar_puppeteer.link import LinkConfig, StateSubscriber, open_session
+from ar_puppeteer.config import load_robot, robots_dir
+from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.wire import joint_state
+
+from test_xr_server import ensure_page_built, wait_for
+
+ROOT = Path(__file__).resolve().parent.parent
+ARTIFACTS = ROOT / "artifacts"
+IWER = ROOT / "web" / "node_modules" / "iwer" / "build" / "iwer.min.js"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                 "--ignore-certificate-errors"]
+BLUE, GREEN, RED = 0x2F6FFF, 0x22CC55, 0xFF3030
+DEVICE = """
+window.__xrDevice = new IWER.XRDevice(IWER.metaQuest3);
+window.__xrDevice.installRuntime({forceInstall: true});
+"""
+
+
+class CommandWatch:
+    """Every command the follower's router delivers, with its arrival time (own zenoh session)."""
+
+    def __init__(self, session, keys):
+        self.lock = threading.Lock()
+        self.samples: list[tuple[float, np.ndarray]] = []
+        self._sub = session.declare_subscriber(keys.command, self._on)
+
+    def _on(self, sample) -> None:
+        msg = joint_state.decode(sample.payload.to_bytes())
+        with self.lock:
+            self.samples.append((time.monotonic(), msg.position.copy()))
+
+    def since(self, t: float) -> list[np.ndarray]:
+        with self.lock:
+            return [p for ts, p in self.samples if ts >= t]
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+@pytest.fixture(scope="module")
+def rig(follower_proc_module, tmp_path_factory):
+    if not IWER.is_file():
+        pytest.fail(f"IWER (npm devDependency) missing at {IWER}: run `npm ci` in web/")
+    ensure_page_built()
+    ARTIFACTS.mkdir(exist_ok=True)
+    tmp = tmp_path_factory.mktemp("xrpage")
+    f = follower_proc_module()
+    # Software WebGL in Chromium competes for the 2 cores with the follower's 1 kHz loop: allow
+    # the leader 1 s without follower state (not 0.25 s) so a scheduling stall is not a lock.
+    toml = (robots_dir() / "panda.toml").read_text()
+    assert "follower_timeout_s = 0.25" in toml
+    (tmp / "panda.toml").write_text(toml.replace("follower_timeout_s = 0.25",
+                                                 "follower_timeout_s = 1.0"))
+    model = RobotModel(load_robot(tmp / "panda.toml"))
+    session = open_session(LinkConfig(mode="client", connect=(f.endpoint,)))
+    state = StateSubscriber(session, f.keys, model.config.n_joints)
+    commands = CommandWatch(session, f.keys)
+    leader = Leader(model, LinkConfig(mode="client", connect=(f.endpoint,))).start()
+    xr = XrServer(leader, host="127.0.0.1", port=0, cert_dir=tmp / "cfg", cache_dir=tmp / "cache",
+                  announce=False)
+    pw = browser = None
+    try:
+        xr.start()
+        wait_for(lambda: leader.status().follower_present and not leader.status().locked, 15,
+                 "leader aligned to the follower")
+        pw = sync_playwright().start()
+        browser = pw.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        context = browser.new_context(viewport={"width": 720, "height": 480},
+                                      ignore_https_errors=True)
+        page = context.new_page()
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.add_init_script(path=str(IWER))
+        page.add_init_script(script=DEVICE)
+        page.goto(xr.url)
+        page.wait_for_function("window.arpState && window.arpState.firstRenderMs !== null",
+                               timeout=30000)
+        assert page.inner_text("#st-server") == "Server: connected"
+        assert page.inner_text("#st-follower") == "Follower: present"
+        page.screenshot(path=str(ARTIFACTS / "xr_connect.png"))
+        page.click("#enter")
+        page.wait_for_function("window.arpState.mode !== null", timeout=15000)
+        yield {"leader": leader, "xr": xr, "page": page, "state": state, "commands": commands,
+               "model": model, "browser": browser, "errors": errors}
+    finally:
+        if browser is not None:
+            browser.close()
+        if pw is not None:
+            pw.stop()
+        xr.stop()
+        leader.stop()
+        commands.close()
+        state.close()
+        session.close()
+
+
+def set_controller(page, side: str, p) -> None:
+    page.evaluate(f"([x, y, z]) => window.__xrDevice.controllers.{side}.position.set(x, y, z)",
+                  [float(v) for v in p])
+
+
+def button(page, side: str, name: str, value: float) -> None:
+    page.evaluate(f"(v) => window.__xrDevice.controllers.{side}.updateButtonValue('{name}', v)",
+                  float(value))
+
+
+def page_state(page, key: str):
+    return page.evaluate(f"window.arpState.{key}")
+
+
+def received_right(xr: XrServer):
+    """The newest right-hand grip position (XR) the server received from the page."""
+    msgs = [m for m in xr.last_input.values() if m.right is not None]
+    return None if not msgs else np.array(msgs[-1].right.position)
+
+
+def grip_offset(rig, set_p) -> np.ndarray:
+    """IWER's grip pose sits a few cm from the set (target-ray) position: measure it."""
+    page, xr = rig["page"], rig["xr"]
+    set_controller(page, "right", set_p)
+    wait_for(lambda: received_right(xr) is not None and
+             np.linalg.norm(received_right(xr) - set_p) < 0.2, 5, "controller pose at the server")
+    time.sleep(0.2)
+    return received_right(xr) - np.asarray(set_p)
+
+
+def sphere_xr(xr: XrServer) -> np.ndarray:
+    return np.array(xr.status_message()["sphere_xr"]["p"])
+
+
+def follower_ee_world(rig) -> np.ndarray:
+    st = rig["state"].latest()
+    base = rig["leader"].base_pose()
+    return (base * rig["model"].fk(st.q)).translation
+
+
+def move_into_sphere(rig, offset) -> None:
+    page, xr = rig["page"], rig["xr"]
+    set_controller(page, "right", sphere_xr(xr) - offset)
+    wait_for(lambda: page_state(page, "status.sphere") == "HOVER" and
+             page_state(page, "sphereColor") == BLUE, 5, "blue sphere (HOVER)")
+
+
+def test_enter_ar_and_place_base_with_b(rig):
+    page, xr, leader = rig["page"], rig["xr"], rig["leader"]
+    assert page_state(page, "mode") == "immersive-ar"
+    assert page.evaluate("document.getElementById('connect').style.display") == "none"
+    set_p = np.array([0.3, 0.8, -0.7])
+    grip_offset(rig, set_p)
+    assert leader.status().base.position == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+    button(page, "right", "b-button", 1.0)
+    wait_for(lambda: np.linalg.norm(leader.status().base.position) > 0.5, 5, "base placed")
+    button(page, "right", "b-button", 0.0)
+    msg = next(m for m in xr.last_input.values() if m.right is not None)
+    want = frames.upright(frames.xr_to_world(msg.right.position, msg.right.quat_xyzw))
+    assert np.allclose(leader.status().base.position, want.translation, atol=2e-3)
+    b = leader.status().base
+    assert b.position[2] == pytest.approx(want.translation[2], abs=2e-3)  # XR y -> world z
+    # The page draws the base marker where the leader put it (in XR coordinates).
+    marker = page.evaluate("(() => { const s = window.arpState.status; return s.base_xr.p; })()")
+    assert np.allclose(marker, msg.right.position, atol=5e-3)
+
+
+def test_grasp_move_fault_and_regrasp(rig):
+    page, xr, leader, commands = rig["page"], rig["xr"], rig["leader"], rig["commands"]
+    offset = grip_offset(rig, sphere_xr(xr) + np.array([0.0, 0.3, 0.0]))
+    assert page_state(page, "status.sphere") == "IDLE"
+    move_into_sphere(rig, offset)
+    button(page, "right", "a-button", 1.0)
+    wait_for(lambda: page_state(page, "status.sphere") == "GRASPED" and
+             page_state(page, "sphereColor") == GREEN, 5, "green sphere (GRASPED)")
+    page.screenshot(path=str(ARTIFACTS / "xr_grasped.png"))
+    start = follower_ee_world(rig)
+    # 5 cm along XR +X (= world +X) over one second, a step every 10 ms.
+    page.evaluate("""(d) => new Promise((done) => {
+        const c = window.__xrDevice.controllers.right.position;
+        const x0 = c.x, t0 = performance.now();
+        const id = setInterval(() => {
+            const k = Math.min(1, (performance.now() - t0) / 1000);
+            c.x = x0 + d * k;
+            if (k >= 1) { clearInterval(id); done(); }
+        }, 10);
+    })""", 0.05)
+    end = time.monotonic() + 6.0
+    moved = follower_ee_world(rig) - start
+    while moved[0] < 0.04 and time.monotonic() < end:
+        time.sleep(0.05)
+        moved = follower_ee_world(rig) - start
+    st = leader.status()
+    assert moved[0] >= 0.04, (f"follower moved {moved.round(4).tolist()} m; leader: sphere "
+                              f"{st.sphere} fault {st.fault_reason} locked {st.lock_reasons}")
+    assert abs(moved[1]) < 0.015 and abs(moved[2]) < 0.015, moved
+    assert leader.status().sphere == "GRASPED" and not leader.status().locked
+    time.sleep(1.0)  # let the virtual arm settle so the held target is constant
+    # Teleport the controller 1 m: the grasp faults, the sphere turns red, no new target goes out.
+    before_fault = follower_ee_world(rig)
+    p = np.array(page.evaluate("(() => { const c = window.__xrDevice.controllers.right.position;"
+                               " return [c.x, c.y, c.z]; })()"))
+    set_controller(page, "right", p + np.array([1.0, 0.0, 0.0]))
+    wait_for(lambda: page_state(page, "status.sphere") == "FAULT" and
+             page_state(page, "sphereColor") == RED, 5, "red sphere (FAULT)")
+    assert leader.status().fault_reason
+    t_fault = time.monotonic()
+    held = np.array(leader.status().command_q)
+    time.sleep(0.8)
+    after = commands.since(t_fault)
+    assert after, "the leader keeps streaming its (held) target"
+    drift = max(float(np.max(np.abs(c[:7] - held))) for c in after)
+    assert drift < 2e-3, f"a new target reached the follower after the fault ({drift:.4f} rad)"
+    assert np.linalg.norm(follower_ee_world(rig) - before_fault) < 0.01
+    page.screenshot(path=str(ARTIFACTS / "xr_fault.png"))
+    # Release A, come back into the sphere, press again: grasped (green) again.
+    button(page, "right", "a-button", 0.0)
+    wait_for(lambda: page_state(page, "status.sphere") in ("IDLE", "HOVER"), 5, "fault cleared")
+    move_into_sphere(rig, offset)
+    button(page, "right", "a-button", 1.0)
+    wait_for(lambda: page_state(page, "status.sphere") == "GRASPED" and
+             page_state(page, "sphereColor") == GREEN, 5, "green again after regrasp")
+    button(page, "right", "a-button", 0.0)
+    wait_for(lambda: leader.status().operator is None, 5, "released")
+
+
+def test_trigger_drives_gripper(rig):
+    page, leader, commands = rig["page"], rig["leader"], rig["commands"]
+    rc = rig["model"].config
+    want = rc.gripper_open_m + 0.8 * (rc.gripper_closed_m - rc.gripper_open_m)
+    button(page, "right", "trigger", 0.8)
+    wait_for(lambda: abs(leader.status().command_gripper_m - want) < 1e-6, 5, "gripper command")
+    t = time.monotonic()
+    sent = wait_for(lambda: commands.since(t), 5, "a command with the gripper")
+    assert sent[-1][7] == pytest.approx(want, abs=1e-6)
+    button(page, "right", "trigger", 0.0)
+    wait_for(lambda: abs(leader.status().command_gripper_m - rc.gripper_open_m) < 1e-6, 5,
+             "gripper open again")
+
+
+def test_left_x_realigns(rig):
+    page, xr, leader = rig["page"], rig["xr"], rig["leader"]
+    offset = grip_offset(rig, sphere_xr(xr) + np.array([0.0, 0.3, 0.0]))
+    move_into_sphere(rig, offset)
+    button(page, "right", "a-button", 1.0)
+    wait_for(lambda: leader.status().sphere == "GRASPED", 5, "GRASPED")
+    applied = leader.status().events_applied
+    button(page, "left", "x-button", 1.0)
+    # Realign releases the grasp although A is still held, and sets leader := follower.
+    wait_for(lambda: leader.status().sphere != "GRASPED", 5, "grasp released by realign")
+    st = leader.status()
+    assert st.events_applied > applied and st.operator is None
+    assert np.allclose(st.q, st.follower_q, atol=0.02)
+    button(page, "left", "x-button", 0.0)
+    button(page, "right", "a-button", 0.0)
+    time.sleep(0.3)
+    assert leader.status().sphere != "GRASPED"
+
+
+def test_page_reconnects_after_dropped_socket(rig):
+    page, xr, leader = rig["page"], rig["xr"], rig["leader"]
+    sources_before = set(xr.last_input)
+    xr.drop_connections(1012, "test restart")
+    wait_for(lambda: page_state(page, "link.reconnects") >= 1 and page_state(page, "connected"),
+             10, "the page to reconnect")
+    wait_for(lambda: set(xr.last_input) - sources_before, 5, "input from the new connection")
+    count = page_state(page, "statusCount")
+    wait_for(lambda: page_state(page, "statusCount") > count + 5, 5, "status flowing again")
+    assert not rig["errors"], rig["errors"]
+
+
+def test_wrong_token_refused(rig):
+    xr, browser = rig["xr"], rig["browser"]
+    context = browser.new_context(ignore_https_errors=True)
+    try:
+        page = context.new_page()
+        resp = page.goto(f"https://127.0.0.1:{xr.port}/?token=wrong")
+        assert resp.status == 403
+        assert "token" in page.inner_text("body")
+        page.screenshot(path=str(ARTIFACTS / "xr_refused.png"))
+    finally:
+        context.close()
+    # A page whose token stops being valid (leader restarted) shows the refusal, no retry loop.
+    page, good = rig["page"], xr.token
+    xr.token = "rotated-" + good
+    try:
+        xr.drop_connections(1012, "token rotated")
+        wait_for(lambda: page_state(page, "refused"), 10, "the page to show the refusal")
+        assert "token" in page_state(page, "refused")
+        assert "refused" in page.evaluate("document.getElementById('st-server').textContent")
+    finally:
+        xr.token = good
