@@ -33,6 +33,11 @@ from ar_puppeteer.robot_model import RobotModel
 _dsyrk = blas.dsyrk
 _dgemv = blas.dgemv
 _dposv = lapack.dposv
+_dpotrs = lapack.dpotrs
+
+# Reuse a Jacobian only below this weighted squared error (sum of (error / tolerance)^2):
+# ~20x the tolerance, i.e. ~2 mm / 20 mrad with the defaults, where J barely changes per step.
+_CHORD_MAX_E2 = 400.0
 
 
 @dataclass(frozen=True)
@@ -42,6 +47,7 @@ class IkConfig:
     tol_rotation_rad: float = 1e-3
     damping: float = 1e-6          # DLS lambda^2
     nullspace_gain: float = 0.0    # pull toward rest posture per iteration, 0 = off
+    max_step_rad: float = 0.35     # trust region: 2-norm cap of one joint step
 
 
 @dataclass(frozen=True)
@@ -87,6 +93,8 @@ class IkSolver:
     Owns a private `pin.Data`, so it never disturbs `model.data`; one solver per thread.
     """
 
+    _reuse_jacobian = True
+
     def __init__(self, model: RobotModel, config: IkConfig = IkConfig()):
         if config.max_iterations < 0:
             raise ValueError(f"max_iterations must be >= 0, got {config.max_iterations}")
@@ -94,6 +102,8 @@ class IkSolver:
             raise ValueError("IK tolerances must be positive")
         if not config.damping >= 0:
             raise ValueError(f"damping must be >= 0, got {config.damping}")
+        if not config.max_step_rad > 0:
+            raise ValueError(f"max_step_rad must be > 0, got {config.max_step_rad}")
         self.robot = model
         self.config = config
         self._model = model.model
@@ -115,9 +125,10 @@ class IkSolver:
     # -- public ---------------------------------------------------------------------------
     def solve(self, target: pin.SE3, q_start: np.ndarray) -> IkResult:
         """Iterate from `q_start` towards `target`; the returned q is always within limits."""
-        q, bad = self._start(q_start)
-        if bad is not None:
-            return IkResult(q, False, 0, math.inf, math.inf, bad)
+        q = np.array(q_start, dtype=float)
+        if q.shape != (self._n,):
+            return IkResult(self._q_rest.copy(), False, 0, math.inf, math.inf,
+                            f"q_start must have shape ({self._n},), got {q.shape}")
         model, data, fid = self._model, self._data, self._fid
         lam, tp2, tr2 = self._lam, self._tp2, self._tr2
         lo, hi = self._lo, self._hi
@@ -125,9 +136,14 @@ class IkSolver:
         fk, place, log6 = pin.forwardKinematics, pin.updateFramePlacement, pin.log6
         joint_jacobians, frame_jacobian, local = (pin.computeJointJacobians,
                                                   pin.getFrameJacobian, pin.LOCAL)
+        dsyrk, dposv, dpotrs, dgemv = _dsyrk, _dposv, _dpotrs, _dgemv
         max_it = self.config.max_iterations
         it = 0
         stuck = None
+        jt = fac = None
+        reuse_below = -1.0   # reuse the last factorization while the error is below this
+        chord, reused = self._reuse_jacobian, False
+        max_step2 = self.config.max_step_rad ** 2
         while True:
             fk(model, data, q)
             err_se3 = place(model, data, fid).actInv(target)
@@ -139,28 +155,49 @@ class IkSolver:
                 # log6's linear part equals the position error only to first order: confirm.
                 pos2 = float(np.dot(err_se3.translation, err_se3.translation))
                 if pos2 <= tp2:
+                    if it == 0 and not self._inside(q):
+                        np.clip(q, self._q_min, self._q_max, out=q)   # bad start: retry
+                        continue
                     return IkResult(q, True, it, math.sqrt(pos2), math.sqrt(sr), None)
             elif not math.isfinite(sp + sr):
-                return IkResult(self._fallback(q_start), False, it, math.inf, math.inf,
-                                "target pose is not finite")
+                return self._not_finite(q_start, it)
             if it >= max_it:
                 break
-            joint_jacobians(model, data)
-            jt = frame_jacobian(model, data, fid, local).T   # 7x6, Fortran-ordered view
-            if gain == 0.0:
-                a = _dsyrk(1.0, jt, beta=1.0, c=lam, trans=1)
-                _, x, info = _dposv(a, err, overwrite_a=1)
-                cand = q + _dgemv(1.0, jt, x)
+            e2 = sp / tp2 + sr / tr2
+            fresh = e2 > reuse_below
+            if fresh and chord:
+                chord = not reused   # a reused J that did not contract: never reuse again
+            reused = not fresh
+            if fresh:
+                joint_jacobians(model, data)
+                jt = frame_jacobian(model, data, fid, local).T   # 7x6 Fortran view of J
+            ok = gain == 0.0
+            if ok:
+                if fresh:
+                    fac, x, info = dposv(dsyrk(1.0, jt, 1.0, lam, 1), err, 0, 1)
+                else:
+                    # Chord step: near the solution J barely changes, so the previous
+                    # Cholesky factor of J J^T + lambda^2 I still gives a contracting step.
+                    x, info = dpotrs(fac, err)
+                # |dq|^2 = x.(J J^T) x <= x.err: cap the step (a trust region) so a
+                # near-singular J cannot fling the arm across the workspace in one step.
+                step2 = float(np.dot(x, err))
+                scale = 1.0 if step2 <= max_step2 else math.sqrt(max_step2 / step2)
+                cand = dgemv(scale, jt, x, 1.0, q)            # q + scale J^T x
                 ok = info == 0
-                if ok:
-                    for qi, li, hi_ in zip(cand.tolist(), lo, hi):
-                        if not li <= qi <= hi_:
-                            ok = False
-                            break
-                if not ok:
-                    cand, stuck = self._constrained_step(q, jt, err, 0.0)
+                for qi, li, hi_ in zip(cand.tolist(), lo, hi):
+                    if not li <= qi <= hi_:
+                        ok = False
+                        break
+            if ok:
+                # In the quadratic regime the next error is far smaller; reuse J only then.
+                reuse_below = min(e2 / 16.0, _CHORD_MAX_E2) if chord else -1.0
             else:
+                if not fresh:
+                    joint_jacobians(model, data)
+                    jt = frame_jacobian(model, data, fid, local).T
                 cand, stuck = self._constrained_step(q, jt, err, gain)
+                reuse_below = -1.0
             it += 1
             if stuck is not None:
                 break
@@ -168,62 +205,61 @@ class IkSolver:
         return self._failure(q, target, it, stuck)
 
     # -- helpers --------------------------------------------------------------------------
-    def _start(self, q_start) -> tuple[np.ndarray, str | None]:
-        """Copy of q_start clipped into the limits, or a reason it cannot be used."""
-        q = np.array(q_start, dtype=float)
-        if q.shape != (self._n,):
-            return self._q_rest.copy(), (f"q_start must have shape ({self._n},), "
-                                         f"got {q.shape}")
+    def _inside(self, q: np.ndarray) -> bool:
         for qi, li, hi in zip(q.tolist(), self._lo, self._hi):
             if not li <= qi <= hi:
-                if not np.all(np.isfinite(q)):
-                    return self._q_rest.copy(), "q_start is not finite"
-                np.clip(q, self._q_min, self._q_max, out=q)
-                break
-        return q, None
+                return False
+        return True
 
-    def _fallback(self, q_start) -> np.ndarray:
-        q, bad = self._start(q_start)
-        return q
+    def _not_finite(self, q_start, it: int) -> IkResult:
+        q = np.array(q_start, dtype=float)
+        if not np.all(np.isfinite(q)):
+            return IkResult(self._q_rest.copy(), False, it, math.inf, math.inf,
+                            "q_start is not finite")
+        return IkResult(np.clip(q, self._q_min, self._q_max), False, it, math.inf, math.inf,
+                        "target pose is not finite")
 
     def _constrained_step(self, q: np.ndarray, jt: np.ndarray, err: np.ndarray,
                           gain: float) -> tuple[np.ndarray, str | None]:
         """Step with the active set: clamp violators to their limit, freeze them, re-solve.
 
-        Also adds the null-space pull `gain * (q_rest - q)` on the free joints when gain > 0:
-        `dq = z + J^T (J J^T + lambda^2 I)^-1 (e - J z)` keeps the task step unchanged to first
-        order while moving the redundant joint toward the rest posture.
+        With gain > 0 it also pulls the free joints toward the rest posture inside the null
+        space: `dq = z + J^T (J J^T + lambda^2 I)^-1 (e - J z)`, `z = gain (q_rest - q)`, which
+        leaves the task-space step unchanged to first order.
         """
         n = self._n
-        jt = np.array(jt, order="F")          # private copy: frozen columns get zeroed
+        jt = np.array(jt, order="F")          # private copy: frozen columns of J get zeroed
         free = np.ones(n, dtype=bool)
-        fixed = np.zeros(n)                   # step of the frozen joints (to their limit)
+        fixed = np.zeros(n)                   # steps of the frozen joints (onto their limit)
         q_min, q_max = self._q_min, self._q_max
+        max_step = self.config.max_step_rad
         for _ in range(n + 1):
             base = fixed.copy()
             if gain != 0.0:
                 base[free] += gain * (self._q_rest[free] - q[free])
-            rhs = err - jt.T @ base
+            dq = base
             if free.any():
-                a = _dsyrk(1.0, jt, beta=1.0, c=self._lam, trans=1)
-                _, x, info = _dposv(a, rhs, overwrite_a=1)
+                a = _dsyrk(1.0, jt, 1.0, self._lam, 1)
+                _, x, info = _dposv(a, err - jt.T @ base, 0, 1)
                 if info != 0:
-                    return q, "singular step (damping is 0 at a singular configuration)"
+                    return q, "singular step (zero damping at a singular configuration)"
                 dq = base + _dgemv(1.0, jt, x)
-            else:
-                dq = base
+            size = float(np.linalg.norm(dq))
+            if size > max_step:
+                dq *= max_step / size
             cand = q + dq
             out = free & ((cand < q_min) | (cand > q_max))
             if not out.any():
                 break
-            clamped = np.clip(cand, q_min, q_max)
-            fixed[out] = clamped[out] - q[out]
+            fixed[out] = np.clip(cand[out], q_min[out], q_max[out]) - q[out]
             free &= ~out
             jt[out, :] = 0.0
-        cand = np.clip(cand, q_min, q_max)    # float round-off at the limit only
-        if not free.any() and np.max(np.abs(cand - q)) < 1e-12:
-            names = ", ".join(self._names[i] for i in range(n))
-            return q, f"stuck at joint limits ({names})"
+        cand = np.clip(cand, q_min, q_max)    # round-off at a limit only
+        if float(np.max(np.abs(cand - q))) < 1e-12:
+            frozen = [self._names[i] for i in np.flatnonzero(~free)]
+            if frozen:
+                return q, f"stuck at joint limits ({', '.join(frozen)})"
+            return q, "no progress (singular configuration)"
         return cand, None
 
     def _failure(self, q: np.ndarray, target: pin.SE3, it: int, stuck: str | None) -> IkResult:

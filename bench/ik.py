@@ -1,0 +1,141 @@
+"""IK benchmark: ar_puppeteer's solver vs a naive Algorithm 1 (pinv + clipping), same run.
+
+Cases are reachable by construction: a warm start q0 (random, inside the limits) and a target
+pose that is the FK of a nearby in-limit q, accepted only when the end-effector moves by the
+requested distance and angle:
+
+- drag: 1-2 cm and 2-5 deg (one viser/XR drag update at ~20-90 Hz)
+- jump: 10-20 cm and 0-20 deg (a re-grasp far from the current pose)
+
+Run: /work/venv/bin/python bench/ik.py [--samples N] [--seed S]
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import math
+import time
+
+import numpy as np
+import pinocchio as pin
+
+from ar_puppeteer.ik import IkConfig, IkSolver
+from ar_puppeteer.robot_model import RobotModel
+
+
+def sample_cases(robot: RobotModel, rng: np.random.Generator, count: int,
+                 pos_m: tuple[float, float], rot_rad: tuple[float, float]):
+    """(q_start, target, q_target) triples with the EE displacement inside the given ranges."""
+    span = robot.q_max - robot.q_min
+    lo, hi = robot.q_min + 0.05 * span, robot.q_max - 0.05 * span
+    data = robot.new_data()
+    cases = []
+    while len(cases) < count:
+        q0 = rng.uniform(lo, hi)
+        p0 = robot.fk(q0, data)
+        j = robot.jacobian(q0, data)
+        u = rng.normal(size=robot.nq)
+        rate = float(np.linalg.norm(j[:3] @ u))
+        if rate < 1e-6:
+            continue
+        q1 = q0 + u * (rng.uniform(*pos_m) / rate)
+        if not robot.within_limits(q1):
+            continue
+        p1 = robot.fk(q1, data)
+        dp = float(np.linalg.norm(p1.translation - p0.translation))
+        dr = float(np.linalg.norm(pin.log3(p0.rotation.T @ p1.rotation)))
+        if pos_m[0] <= dp <= pos_m[1] and rot_rad[0] <= dr <= rot_rad[1]:
+            cases.append((q0, p1, q1))
+    return cases
+
+
+class NaiveIk:
+    """Algorithm 1 as usually written: world-aligned Jacobian, pinv, full step, np.clip."""
+
+    def __init__(self, robot: RobotModel, config: IkConfig = IkConfig()):
+        self.robot, self.config = robot, config
+        self.data = robot.new_data()
+
+    def solve(self, target: pin.SE3, q_start: np.ndarray):
+        r, m, d, fid = self.robot, self.robot.model, self.data, self.robot.ee_frame_id
+        q = np.clip(np.array(q_start, dtype=float), r.q_min, r.q_max)
+        for it in range(self.config.max_iterations + 1):
+            jac = pin.computeFrameJacobian(m, d, q, fid, pin.LOCAL_WORLD_ALIGNED)
+            pose = d.oMf[fid]
+            local = pin.log6(pose.actInv(target)).vector
+            err = np.concatenate([pose.rotation @ local[:3], pose.rotation @ local[3:]])
+            if (np.linalg.norm(target.translation - pose.translation) <= self.config.tol_position_m
+                    and np.linalg.norm(err[3:]) <= self.config.tol_rotation_rad):
+                return q, True, it
+            if it == self.config.max_iterations:
+                break
+            q = np.clip(q + np.linalg.pinv(jac) @ err, r.q_min, r.q_max)
+        return q, False, self.config.max_iterations
+
+
+def run(solve, robot: RobotModel, cases) -> dict:
+    """Time each solve; success = converged, within 1 mm / 0.5 deg of the target, in limits."""
+    times, iters, ok = [], [], 0
+    data = robot.new_data()
+    gc.disable()
+    try:
+        for q0, target, _ in cases:
+            t0 = time.perf_counter_ns()
+            q, converged, it = solve(target, q0)
+            times.append(time.perf_counter_ns() - t0)
+            iters.append(it)
+            pose = robot.fk(q, data)
+            dp = float(np.linalg.norm(pose.translation - target.translation))
+            dr = float(np.linalg.norm(pin.log3(pose.rotation.T @ target.rotation)))
+            if converged and dp <= 1e-3 and dr <= math.radians(0.5) and robot.within_limits(q):
+                ok += 1
+    finally:
+        gc.enable()
+    us = np.asarray(times) / 1e3
+    return {"median": float(np.median(us)), "p99": float(np.percentile(us, 99)),
+            "iters": float(np.mean(iters)), "success": ok / len(cases)}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--samples", type=int, default=3000)
+    parser.add_argument("--seed", type=int, default=7)
+    args = parser.parse_args()
+    robot = RobotModel.load("panda")
+    rng = np.random.default_rng(args.seed)
+    suites = {
+        "drag 1-2 cm / 2-5 deg": sample_cases(robot, rng, args.samples, (0.01, 0.02),
+                                               (math.radians(2), math.radians(5))),
+        "jump 10-20 cm / 0-20 deg": sample_cases(robot, rng, args.samples, (0.10, 0.20),
+                                                  (0.0, math.radians(20))),
+    }
+    ours = IkSolver(robot)
+    naive = NaiveIk(robot)
+
+    def solve_ours(target, q0):
+        r = ours.solve(target, q0)
+        return r.q, r.converged, r.iterations
+
+    solvers = {"ar_puppeteer IkSolver": solve_ours, "naive pinv + clip": naive.solve}
+    for solve in solvers.values():           # warm up caches and lazy imports
+        run(solve, robot, next(iter(suites.values()))[:200])
+    print(f"IK benchmark, Panda 7-DoF, {args.samples} samples per suite, seed {args.seed}, "
+          f"tol 0.1 mm / 1 mrad, cap {IkConfig().max_iterations} iterations")
+    header = f"{'suite':26s} {'solver':22s} {'median us':>10s} {'p99 us':>9s} " \
+             f"{'mean it':>8s} {'success':>8s}"
+    print(header)
+    print("-" * len(header))
+    for suite, cases in suites.items():
+        rows = {name: run(solve, robot, cases) for name, solve in solvers.items()}
+        for name, r in rows.items():
+            print(f"{suite:26s} {name:22s} {r['median']:10.1f} {r['p99']:9.1f} "
+                  f"{r['iters']:8.2f} {r['success'] * 100:7.1f}%")
+        a, b = rows["ar_puppeteer IkSolver"], rows["naive pinv + clip"]
+        print(f"{suite:26s} {'ratio naive / ours':22s} {b['median'] / a['median']:9.2f}x "
+              f"{b['p99'] / a['p99']:8.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
