@@ -39,11 +39,22 @@ class FollowerClient:
     """A session connected to a follower: send targets, read states, status and liveliness."""
 
     def __init__(self, connect: str | Sequence[str] = "tcp/127.0.0.1:7447", keys: Keys | None = None,
-                 robot: str | RobotConfig = "panda", mode: str = "client", leader_token: bool = True):
+                 robot: str | RobotConfig = "panda", mode: str = "client", leader_token: bool = True,
+                 connect_timeout_s: float = 0.0):
+        """`connect_timeout_s` > 0 retries while the follower is not up yet (client mode
+        fails at once when no router answers)."""
         self.robot = robot if isinstance(robot, RobotConfig) else load_robot(robot)
         self.keys = keys or Keys(robot=self.robot.name)
         endpoints = (connect,) if isinstance(connect, str) else tuple(connect)
-        self.session = open_session(LinkConfig(mode=mode, connect=endpoints))
+        end = time.monotonic() + connect_timeout_s
+        while True:
+            try:
+                self.session = open_session(LinkConfig(mode=mode, connect=endpoints))
+                break
+            except zenoh.ZError:
+                if time.monotonic() >= end:
+                    raise
+                time.sleep(0.1)
         try:
             self._cmd = CommandPublisher(self.session, self.keys, self.robot.joint_names)
             self.sender = self._cmd.sender

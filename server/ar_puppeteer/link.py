@@ -1,10 +1,14 @@
 """zenoh sessions and the typed publishers/subscribers both ends of the link use.
 
 Publishing options are chosen here, once (rationale in docs/protocol.md):
-- `command`: priority REAL_TIME, congestion control DROP, express. A target is absolute, so a
-  dropped one is simply superseded by the next; the follower refuses any target farther than
-  `max_step_rad` from where it is, so a gap can never become a jump, and stale ones are refused
-  by source timestamp. Never blocking keeps the leader loop's timing.
+- `command`: priority REAL_TIME, congestion control DROP, batched (express off). A target is
+  absolute, so a dropped one is simply superseded by the next; the follower refuses any target
+  farther than `max_step_rad` from where it is, so a gap can never become a jump, and stale ones
+  are refused by source timestamp. Never blocking keeps the leader loop's timing. Not express:
+  measured (bench/link.py, FIELD-NOTES), express gives every sample its own batch, so after a VM
+  stall the few-batch queue is full and DROP discards hundreds of samples at 500-1000 Hz; batched,
+  the backlog shares a batch and none is lost, at the same median latency (measured: batching
+  only merges what is already queued behind a busy link).
 - `state`: priority INTERACTIVE_HIGH, DROP, express: only the newest state matters.
 """
 
@@ -61,13 +65,13 @@ class JointStatePublisher:
     """Publishes CDR JointState samples with the sequence/timestamp/sender attachment."""
 
     def __init__(self, session: zenoh.Session, key: str, names: tuple[str, ...],
-                 priority: zenoh.Priority = zenoh.Priority.REAL_TIME):
+                 priority: zenoh.Priority = zenoh.Priority.REAL_TIME, express: bool = True):
         self.names = tuple(names)
         self.sender = session_sender(session)
         self.sender_hex = self.sender.hex()
         self._seq = 0
         self._pub = session.declare_publisher(
-            key, priority=priority, congestion_control=zenoh.CongestionControl.DROP, express=True)
+            key, priority=priority, congestion_control=zenoh.CongestionControl.DROP, express=express)
 
     def publish(self, position: np.ndarray, velocity: np.ndarray | None = None,
                 effort: np.ndarray | None = None) -> int:
@@ -102,7 +106,7 @@ class CommandPublisher(JointStatePublisher):
     """Leader side: joint targets (rad) + gripper (m) on `<root>/command`."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, names: tuple[str, ...]):
-        super().__init__(session, keys.command, names, zenoh.Priority.REAL_TIME)
+        super().__init__(session, keys.command, names, zenoh.Priority.REAL_TIME, express=False)
 
     def send(self, q: np.ndarray, gripper_m: float) -> int:
         return self.publish(np.append(np.asarray(q, dtype=float), float(gripper_m)))

@@ -35,6 +35,7 @@ class Verdict:
     command: Command | None
     reason: str | None = None   # one of REASONS when refused
     detail: str = ""
+    attachment: Attachment | None = None   # when it parsed, also for refused commands
 
     @property
     def ok(self) -> bool:
@@ -114,6 +115,11 @@ class CommandValidator:
             att = Attachment.decode(attachment)
         except AttachmentError as exc:
             return Verdict(None, "attachment", str(exc))
+        v = self._check(att, payload, now_ns, now_s, references)
+        return Verdict(v.command, v.reason, v.detail, att)
+
+    def _check(self, att: Attachment, payload: bytes, now_ns: int, now_s: float,
+               references: tuple[np.ndarray, ...]) -> Verdict:
         try:
             msg = joint_state.decode(payload)
         except joint_state.DecodeError as exc:

@@ -1,0 +1,332 @@
+"""Benchmark of the leader -> follower link and the follower's control loop.
+
+    /work/venv/bin/python bench/link.py [--seconds 4]
+
+The follower node runs in this process (the real `FollowerNode`, its zenoh router, its 1 kHz
+loop), so its command callback gives the reception time. A child process plays the leader: it
+connects in client mode and streams valid commands at 50, 100 and 500 Hz, then the same rates as
+plain UDP datagrams to a socket in this process (the floor, same machine, same run). One-way
+latency = reception `time.time_ns()` - the sender's stamp (one clock). The leader stamps before
+CDR-encoding, as `CommandPublisher.send` does, so the zenoh figures include the encode.
+
+Also: command QoS variants at 500 Hz, the control step's cost against its floor (one ABA call),
+the 1 kHz overrun rate, watchdog reaction (last command -> holding) and liveliness loss after
+SIGKILL of a follower subprocess and of the leader child.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+UDP_FMT = struct.Struct("<IQq")   # phase index, seq, stamp_ns
+RATES = (50, 100, 500)
+QOS = {  # name -> (congestion control, express)
+    "drop+express": ("DROP", True),
+    "block+express": ("BLOCK", True),
+    "drop, batched": ("DROP", False),
+}
+
+
+def _free_port(kind=socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ---------------------------------------------------------------- leader child
+def child(endpoint: str, udp_port: int, seconds: float) -> int:
+    import zenoh
+
+    from ar_puppeteer.client import FollowerClient
+
+    def pace(rate, fn):
+        period, start = 1.0 / rate, time.monotonic()
+        deadline, n = start, 0
+        while time.monotonic() - start < seconds:
+            fn()
+            n += 1
+            deadline += period
+            time.sleep(max(0.0, deadline - time.monotonic()))
+        return n
+
+    with FollowerClient(endpoint) as fc:
+        s = fc.wait_for_state(10.0)
+        q, g = s.q.copy(), s.gripper_m
+        for _ in range(20):          # let the subscription settle before measuring
+            fc.send(q, g)
+            time.sleep(0.01)
+        print(json.dumps({"ready": True, "sender": fc.sender_hex}), flush=True)
+        time.sleep(0.3)
+        udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        for i, rate in enumerate(RATES):
+            first = fc.last_seq + 1
+            n = pace(rate, lambda: fc.send(q, g))
+            print(json.dumps({"phase": f"zenoh {rate}", "first": first, "last": fc.last_seq, "sent": n}), flush=True)
+            time.sleep(0.4)
+            seq = [0]
+
+            def send_udp(i=i):
+                seq[0] += 1
+                udp.sendto(UDP_FMT.pack(i, seq[0], time.time_ns()), ("127.0.0.1", udp_port))
+            n = pace(rate, send_udp)
+            print(json.dumps({"phase": f"udp {rate}", "index": i, "sent": n}), flush=True)
+            time.sleep(0.2)
+        for name, (cc, express) in QOS.items():
+            pub = fc.session.declare_publisher(fc.keys.command, priority=zenoh.Priority.REAL_TIME,
+                                               congestion_control=getattr(zenoh.CongestionControl, cc),
+                                               express=express)
+            first = fc.last_seq + 1
+
+            def send_variant(pub=pub):
+                t = time.time_ns()
+                pub.put(fc.encode_command(q, g, stamp_ns=t), attachment=fc.make_attachment(stamp_ns=t))
+            n = pace(500, send_variant)
+            pub.undeclare()
+            print(json.dumps({"phase": f"qos {name}", "first": first, "last": fc.last_seq, "sent": n}), flush=True)
+            time.sleep(0.4)
+        for _ in range(5):           # bursts: each end is a watchdog sample
+            for _ in range(20):
+                fc.send(q, g)
+                time.sleep(0.01)
+            time.sleep(0.35)
+        print(json.dumps({"phase": "done"}), flush=True)
+        time.sleep(60)               # wait to be SIGKILLed (liveliness loss of a leader)
+    return 0
+
+
+# ---------------------------------------------------------------- helpers
+def pct(values, p):
+    return float(np.percentile(values, p)) if len(values) else float("nan")
+
+
+class Table:
+    def __init__(self):
+        self.rows = []
+
+    def add(self, metric, value, floor=None, target=None, ok=None, unit=""):
+        ratio = "" if floor in (None, 0) or value is None else f"{value / floor:.1f}x"
+        self.rows.append((metric, _fmt(value, unit), _fmt(floor, unit), ratio, target or "",
+                          "" if ok is None else ("ok" if ok else "MISS")))
+
+    def print(self):
+        head = ("metric", "measured", "floor", "ratio", "target", "")
+        widths = [max(len(str(r[i])) for r in [head, *self.rows]) for i in range(6)]
+        line = lambda r: "  ".join(str(c).ljust(w) for c, w in zip(r, widths))
+        print(line(head))
+        print("  ".join("-" * w for w in widths))
+        for r in self.rows:
+            print(line(r))
+
+
+def _fmt(v, unit):
+    if v is None:
+        return ""
+    if isinstance(v, str):
+        return v
+    return f"{v:.3g} {unit}".strip() if isinstance(v, float) else f"{v} {unit}".strip()
+
+
+# ---------------------------------------------------------------- parent
+def control_step_cost(n=3000):
+    """Controller.step in a tight loop (sim backend, no zenoh) vs its floor: one ABA call."""
+    import pinocchio as pin
+
+    from ar_puppeteer.config import load_robot
+    from ar_puppeteer.follower.controller import Controller
+    from ar_puppeteer.follower.sim import SimBackend
+    from ar_puppeteer.robot_model import RobotModel
+
+    robot = load_robot("panda")
+    model = RobotModel(robot)
+    sim = SimBackend(model)
+    ctl = Controller(sim, robot.follower)
+    t = 0.0
+    ctl.start(sim.connect(), t)
+    ctl.set_target(model.q_rest + 0.01, 0.02, t)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        t += 1e-3
+        ctl.set_target(ctl._target[0], 0.02, t)
+        ctl.step(t)
+    step_us = (time.perf_counter() - t0) / n * 1e6
+    d = sim.dynamics
+    tau = np.zeros(model.nq)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        pin.aba(d.model, d.data, d.q, d.qdot, tau)
+    aba_us = (time.perf_counter() - t0) / n * 1e6
+    t0 = time.perf_counter()
+    for _ in range(n):
+        d.step(tau, 1e-3)
+    dyn_us = (time.perf_counter() - t0) / n * 1e6
+    return step_us, dyn_us, aba_us
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=4.0, help="per rate and per QoS variant")
+    ap.add_argument("--child", nargs=2, metavar=("ENDPOINT", "UDP_PORT"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        return child(args.child[0], int(args.child[1]), args.seconds)
+
+    from ar_puppeteer.client import FollowerClient
+    from ar_puppeteer.follower.node import FollowerNode, FollowerOptions
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    recv: list[tuple[int, int, int, bool]] = []   # seq, stamp_ns, recv_ns, accepted
+
+    def on_command(verdict, recv_ns):
+        a = verdict.attachment
+        if a is not None:
+            recv.append((a.seq, a.stamp_ns, recv_ns, verdict.ok))
+
+    udp_recv: list[tuple[int, int, int, int]] = []
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.bind(("127.0.0.1", 0))
+    udp.settimeout(0.2)
+    stop = threading.Event()
+
+    def udp_loop():
+        while not stop.is_set():
+            try:
+                data = udp.recv(64)
+            except socket.timeout:
+                continue
+            now = time.time_ns()
+            i, seq, stamp = UDP_FMT.unpack(data)
+            udp_recv.append((i, seq, stamp, now))
+
+    holds: list[float] = []
+    node = FollowerNode(FollowerOptions(listen=(endpoint,)), on_command=on_command)
+    node.start()
+    threading.Thread(target=udp_loop, daemon=True).start()
+
+    def watch_holds():
+        c, seen = node.controller, node.controller.hold_since_s
+        while not stop.is_set():
+            h = c.hold_since_s
+            if h != seen and c.holding and c.last_valid_s > float("-inf"):
+                holds.append(h - c.last_valid_s)
+                seen = h
+            time.sleep(0.002)
+    threading.Thread(target=watch_holds, daemon=True).start()
+
+    phases = {}
+    leader = subprocess.Popen([sys.executable, __file__, "--seconds", str(args.seconds), "--child",
+                               endpoint, str(udp.getsockname()[1])], stdout=subprocess.PIPE, text=True)
+    ticks0 = overruns0 = busy0 = 0
+    sender = None
+    try:
+        for line in leader.stdout:
+            msg = json.loads(line)
+            if msg.get("ready"):
+                sender = msg["sender"]
+                c = node.controller
+                ticks0, overruns0, busy0, sub0 = c.ticks, c.overruns, c.busy_s, c.substeps
+                t_run0 = time.monotonic()
+                continue
+            if msg["phase"] == "done":
+                break
+            phases[msg["phase"]] = msg
+        c = node.controller
+        ticks, overruns, busy, subs = c.ticks - ticks0, c.overruns - overruns0, c.busy_s - busy0, c.substeps - sub0
+        run_s = time.monotonic() - t_run0
+        # leader liveliness loss: SIGKILL the child, wait for its token to leave the follower
+        t_kill = time.monotonic()
+        leader.send_signal(signal.SIGKILL)
+        leader_loss_s = None
+        while time.monotonic() - t_kill < 5.0:
+            if sender not in node.validator.binding.alive_tokens:
+                leader_loss_s = time.monotonic() - t_kill
+                break
+            time.sleep(0.0005)
+    finally:
+        if leader.poll() is None:
+            leader.kill()
+        leader.wait(5)
+        stop.set()
+        node.stop()
+
+    table = Table()
+    arr = np.array(recv, dtype=np.int64) if recv else np.zeros((0, 4), np.int64)   # all received
+    rejected = sum(1 for r in recv if not r[3])
+    reasons = {k: v for k, v in node.rejected.items() if v}
+    for i, rate in enumerate(RATES):
+        ph = phases[f"zenoh {rate}"]
+        sel = arr[(arr[:, 0] >= ph["first"]) & (arr[:, 0] <= ph["last"])]
+        lat_us = (sel[:, 2] - sel[:, 1]) / 1e3
+        u = np.array([r for r in udp_recv if r[0] == i], dtype=np.int64)
+        ulat_us = (u[:, 3] - u[:, 2]) / 1e3 if len(u) else np.zeros(0)
+        usent = phases[f"udp {rate}"]["sent"]
+        p50, p99, fp50, fp99 = pct(lat_us, 50), pct(lat_us, 99), pct(ulat_us, 50), pct(ulat_us, 99)
+        table.add(f"command latency p50 @ {rate} Hz", p50, fp50, "<= 500 us", p50 <= 500, "us")
+        table.add(f"command latency p99 @ {rate} Hz", p99, fp99, "<= 3000 us", p99 <= 3000, "us")
+        lost = ph["sent"] - len(np.unique(sel[:, 0]))
+        table.add(f"lost @ {rate} Hz (of {ph['sent']})", lost, None, "0 @ 500 Hz" if rate == 500 else "",
+                  lost == 0 if rate == 500 else None)
+        table.add(f"  udp floor lost @ {rate} Hz (of {usent})", usent - len(u))
+    for name in QOS:
+        ph = phases[f"qos {name}"]
+        sel = arr[(arr[:, 0] >= ph["first"]) & (arr[:, 0] <= ph["last"])]
+        lat_us = (sel[:, 2] - sel[:, 1]) / 1e3
+        lost = ph["sent"] - len(np.unique(sel[:, 0]))
+        table.add(f"qos {name} @ 500 Hz p50/p99/lost", f"{pct(lat_us, 50):.0f}/{pct(lat_us, 99):.0f} us/{lost}")
+    table.add("commands rejected (VM stalls -> stale)", f"{rejected} {reasons or ''}".strip())
+
+    step_us, dyn_us, aba_us = control_step_cost()
+    table.add("control step (isolated, 1 substep)", step_us, aba_us, "<= 10 us", step_us <= 10, "us")
+    table.add("  of which ArmDynamics.step", dyn_us, aba_us, "", None, "us")
+    per_tick = busy / max(ticks, 1) * 1e6
+    table.add("control tick in the node (under load)", per_tick, aba_us, "", None, "us")
+    table.add("loop rate measured", ticks / run_s, None, "1000 Hz", None, "Hz")
+    rate_over = overruns / max(ticks, 1) * 100
+    table.add("1 kHz overruns (> 1.5 periods)", rate_over, None, "< 2 %", rate_over < 2, "%")
+    table.add("  substeps per tick", subs / max(ticks, 1))
+    wd = np.array(holds) * 1e3
+    wd_target = node.controller.watchdog_s * 1e3
+    table.add(f"watchdog reaction p50/max (n={len(wd)})", f"{pct(wd, 50):.1f}/{wd.max() if len(wd) else float('nan'):.1f} ms",
+              None, f"watchdog_s + 1 tick = {wd_target + 1:.0f} ms",
+              bool(len(wd)) and pct(wd, 50) <= wd_target + 5)
+    table.add("leader token loss after SIGKILL", None if leader_loss_s is None else leader_loss_s * 1e3,
+              None, "", None, "ms")
+
+    # follower token loss after SIGKILL of a follower subprocess
+    losses = []
+    for _ in range(3):
+        ep = f"tcp/127.0.0.1:{_free_port()}"
+        proc = subprocess.Popen([sys.executable, "-m", "ar_puppeteer.cli", "follower", "--listen", ep],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            with FollowerClient(ep, leader_token=False, connect_timeout_s=30.0) as fc:
+                fc.wait_follower_alive(True, 30.0)
+                time.sleep(0.2)
+                t0 = time.monotonic()
+                proc.kill()
+                fc.wait_follower_alive(False, 5.0)
+                losses.append((fc.follower_alive_changed_s - t0) * 1e3)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait(5)
+    table.add("follower token loss after SIGKILL (max of 3)", max(losses), None, "", None, "ms")
+    print(f"\nar-puppeteer link benchmark ({os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}), "
+          f"{args.seconds:g} s per phase\n")
+    table.print()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
