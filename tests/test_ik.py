@@ -1,0 +1,305 @@
+"""IK solver and velocity gate on the real Panda model (no mocks)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from ar_puppeteer.ik import IkConfig, IkResult, IkSolver, VelocityCheck, check_velocity
+from ar_puppeteer.robot_model import RobotModel
+
+# In-limit seeds: the SRDF rest pose and two others spread over the workspace.
+SEEDS = [
+    None,  # q_rest
+    np.array([0.5, 0.2, -0.3, -1.8, 0.4, 2.0, -0.5]),
+    np.array([-1.0, -0.4, 0.8, -2.6, -0.6, 1.2, 1.5]),
+]
+
+
+@pytest.fixture(scope="module")
+def robot() -> RobotModel:
+    return RobotModel.load("panda")
+
+
+@pytest.fixture(scope="module")
+def solver(robot) -> IkSolver:
+    return IkSolver(robot)
+
+
+def pose_error(robot: RobotModel, q: np.ndarray, target: pin.SE3) -> tuple[float, float]:
+    pose = robot.fk(q, robot.new_data())
+    pos = float(np.linalg.norm(pose.translation - target.translation))
+    rot = float(np.linalg.norm(pin.log3(pose.rotation.T @ target.rotation)))
+    return pos, rot
+
+
+def in_limits(robot: RobotModel, q: np.ndarray) -> bool:
+    return bool(np.all(q >= robot.q_min) and np.all(q <= robot.q_max))
+
+
+def test_random_reachable_targets_all_converge(robot, solver):
+    rng = np.random.default_rng(20240611)
+    failures = []
+    count = 0
+    for seed in SEEDS:
+        q_seed = robot.q_rest.copy() if seed is None else seed
+        assert in_limits(robot, q_seed)
+        for _ in range(200):
+            q_goal = np.clip(q_seed + rng.uniform(-0.3, 0.3, robot.nq), robot.q_min, robot.q_max)
+            target = robot.fk(q_goal)
+            result = solver.solve(target, q_seed)
+            count += 1
+            pos, rot = pose_error(robot, result.q, target)
+            if not (result.converged and pos <= 1e-3 and rot <= math.radians(0.5)
+                    and in_limits(robot, result.q) and result.reason is None):
+                failures.append((q_goal.round(3).tolist(), result.reason, pos, rot))
+            # The reported errors are the real ones.
+            assert result.position_error_m == pytest.approx(pos, abs=1e-9)
+            assert result.rotation_error_rad == pytest.approx(rot, abs=1e-9)
+    assert count >= 500
+    assert failures == []
+
+
+def test_converged_result_meets_the_configured_tolerance(robot, solver):
+    q_goal = robot.q_rest + np.array([0.1, -0.1, 0.1, 0.2, -0.1, 0.1, 0.2])
+    target = robot.fk(q_goal)
+    result = solver.solve(target, robot.q_rest)
+    assert result.converged and 1 <= result.iterations <= solver.config.max_iterations
+    pos, rot = pose_error(robot, result.q, target)
+    assert pos <= 1e-4 and rot <= 1e-3
+
+
+def test_already_at_target_takes_no_step(robot, solver):
+    result = solver.solve(robot.fk(robot.q_rest), robot.q_rest)
+    assert result.converged and result.iterations == 0
+    np.testing.assert_array_equal(result.q, robot.q_rest)
+
+
+def test_result_is_a_new_array(robot, solver):
+    q_start = robot.q_rest.copy()
+    result = solver.solve(robot.fk(robot.q_rest + 0.05), q_start)
+    np.testing.assert_array_equal(q_start, robot.q_rest)   # input untouched
+    result.q[0] = 99.0
+    np.testing.assert_array_equal(q_start, robot.q_rest)
+
+
+def test_solver_does_not_disturb_model_data(robot, solver):
+    pin.framesForwardKinematics(robot.model, robot.data, robot.q_rest)
+    before = robot.data.oMf[robot.ee_frame_id].copy()
+    solver.solve(robot.fk(robot.q_rest + 0.2, robot.new_data()), robot.q_rest - 0.1)
+    assert robot.data.oMf[robot.ee_frame_id].isApprox(before)
+
+
+def _fd_jacobian(robot: RobotModel, q: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    """World-aligned Jacobian by central differences of FK (linear; angular via log3)."""
+    data = robot.new_data()
+    jac = np.zeros((6, robot.nq))
+    for i in range(robot.nq):
+        dq = np.zeros(robot.nq)
+        dq[i] = h
+        plus, minus = robot.fk(q + dq, data), robot.fk(q - dq, data)
+        jac[:3, i] = (plus.translation - minus.translation) / (2 * h)
+        jac[3:, i] = pin.log3(plus.rotation @ minus.rotation.T) / (2 * h)
+    return jac
+
+
+def test_jacobians_match_finite_differences(robot):
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        q = rng.uniform(robot.q_min, robot.q_max)
+        fd = _fd_jacobian(robot, q)
+        world = robot.jacobian(q, robot.new_data())
+        np.testing.assert_allclose(world, fd, atol=1e-6)
+        # The solver's path: FK + joint Jacobians + explicit frame placement, LOCAL frame.
+        data = robot.new_data()
+        pin.forwardKinematics(robot.model, data, q)
+        rotation = pin.updateFramePlacement(robot.model, data, robot.ee_frame_id).rotation
+        pin.computeJointJacobians(robot.model, data)
+        local = pin.getFrameJacobian(robot.model, data, robot.ee_frame_id, pin.LOCAL)
+        np.testing.assert_allclose(np.vstack([rotation @ local[:3], rotation @ local[3:]]), fd,
+                                   atol=1e-6)
+        np.testing.assert_allclose(rotation, robot.fk(q, robot.new_data()).rotation, atol=1e-12)
+
+
+def test_unreachable_target_fails_with_reason_and_stays_in_limits(robot, solver):
+    target = pin.SE3(np.eye(3), np.array([3.0, 0.0, 0.5]))
+    result = solver.solve(target, robot.q_rest)
+    assert not result.converged
+    assert result.reason is not None and "unreachable" in result.reason
+    assert in_limits(robot, result.q)
+    assert result.iterations <= solver.config.max_iterations
+    assert result.position_error_m > 1.5
+
+
+def test_unconverged_reason_reports_iterations_and_residual(robot):
+    tight = IkSolver(robot, IkConfig(max_iterations=1))
+    target = robot.fk(robot.q_rest + np.array([0.3, 0.3, -0.3, 0.3, 0.3, -0.3, 0.3]))
+    result = tight.solve(target, robot.q_rest)
+    assert not result.converged and result.iterations == 1
+    assert result.reason.startswith("no convergence after 1 iterations: residual ")
+    assert "mm" in result.reason and "deg" in result.reason
+    assert in_limits(robot, result.q)
+
+
+@pytest.mark.parametrize("joint, side", [(0, "max"), (3, "max"), (5, "min"), (1, "min")])
+def test_target_with_a_joint_at_its_limit(robot, solver, joint, side):
+    q_goal = robot.q_rest.copy()
+    q_goal[joint] = robot.q_max[joint] if side == "max" else robot.q_min[joint]
+    target = robot.fk(q_goal)
+    q_start = q_goal.copy()
+    q_start[joint] += -0.4 if side == "max" else 0.4     # the full step overshoots the limit
+    q_start = np.clip(q_start, robot.q_min, robot.q_max)
+    result = solver.solve(target, q_start)
+    assert in_limits(robot, result.q)
+    if result.converged:
+        pos, rot = pose_error(robot, result.q, target)
+        assert pos <= 1e-4 and rot <= 1e-3
+    else:
+        assert result.reason
+
+
+@pytest.mark.parametrize("joint, side", [(2, "max"), (2, "min"), (6, "min"), (1, "min")])
+def test_active_set_reaches_targets_that_clipping_stalls_on(robot, solver, joint, side):
+    """Goals with one joint within 0.05 rad of a limit; the others moved up to 0.4 rad.
+
+    Here a solver that merely clips each step stalls on 25-60 % of the goals (measured while
+    writing this test), because the clipped joint keeps absorbing the step.
+    """
+    rng = np.random.default_rng(100 + joint)
+    limit = robot.q_max[joint] if side == "max" else robot.q_min[joint]
+    inward = -1.0 if side == "max" else 1.0
+    for _ in range(40):
+        q_goal = robot.q_rest.copy()
+        q_goal[joint] = limit + inward * rng.uniform(0.0, 0.05)
+        others = [j for j in range(robot.nq) if j != joint]
+        q_goal[others] += rng.uniform(-0.4, 0.4, len(others))
+        q_goal = np.clip(q_goal, robot.q_min, robot.q_max)
+        result = solver.solve(robot.fk(q_goal), robot.q_rest)
+        assert in_limits(robot, result.q)
+        assert result.converged, result.reason
+
+
+def test_start_outside_limits_is_clipped(robot, solver):
+    q_start = robot.q_rest.copy()
+    q_start[3] = robot.q_max[3] + 0.3
+    result = solver.solve(robot.fk(robot.q_rest), q_start)
+    assert in_limits(robot, result.q)
+    assert result.converged
+
+
+def test_bad_inputs_are_refused_with_reasons(robot, solver):
+    target = robot.fk(robot.q_rest)
+    nan_start = robot.q_rest.copy()
+    nan_start[2] = np.nan
+    r = solver.solve(target, nan_start)
+    assert not r.converged and r.reason == "q_start is not finite" and in_limits(robot, r.q)
+    r = solver.solve(target, np.zeros(6))
+    assert not r.converged and "shape" in r.reason and in_limits(robot, r.q)
+    bad_target = pin.SE3(np.eye(3), np.array([np.nan, 0.0, 0.5]))
+    r = solver.solve(bad_target, robot.q_rest)
+    assert not r.converged and r.reason == "target pose is not finite"
+    np.testing.assert_array_equal(r.q, robot.q_rest)
+
+
+def test_nullspace_pull_keeps_convergence_and_moves_toward_rest(robot):
+    plain = IkSolver(robot)
+    pulled = IkSolver(robot, IkConfig(nullspace_gain=0.5))
+    rng = np.random.default_rng(5)
+    q_seed = SEEDS[1]
+    closer = 0
+    for _ in range(40):
+        target = robot.fk(np.clip(q_seed + rng.uniform(-0.3, 0.3, 7), robot.q_min, robot.q_max))
+        a, b = plain.solve(target, q_seed), pulled.solve(target, q_seed)
+        assert a.converged and b.converged, b.reason
+        assert in_limits(robot, b.q)
+        closer += np.linalg.norm(b.q - robot.q_rest) < np.linalg.norm(a.q - robot.q_rest)
+    assert closer >= 30
+
+
+def test_invalid_config_is_refused(robot):
+    with pytest.raises(ValueError):
+        IkSolver(robot, IkConfig(tol_position_m=0.0))
+    with pytest.raises(ValueError):
+        IkSolver(robot, IkConfig(max_step_rad=-1.0))
+
+
+# -- velocity gate ---------------------------------------------------------------------------
+
+def test_ten_cm_jump_in_one_frame_is_rejected_naming_the_ee_limit(robot, solver):
+    thr = robot.config.thresholds
+    start = robot.fk(robot.q_rest)
+    target = pin.SE3(start.rotation, start.translation + np.array([0.0, 0.10, 0.0]))
+    result = solver.solve(target, robot.q_rest)
+    assert result.converged
+    check = check_velocity(robot, robot.q_rest, result.q, 0.011, thr.ee_speed_max_m_s,
+                           thr.joint_speed_max_rad_s)
+    assert isinstance(check, VelocityCheck)
+    assert not check.ok
+    assert check.ee_speed_m_s == pytest.approx(0.10 / 0.011, rel=1e-3)
+    assert f"end-effector speed {0.10 / 0.011:.2f} m/s > {thr.ee_speed_max_m_s:.2f} m/s" \
+        in check.reason
+
+
+def test_joint_speed_violation_names_the_joint(robot):
+    thr = robot.config.thresholds
+    q_to = robot.q_rest.copy()
+    q_to[6] += 0.02            # the TCP sits on joint 7's axis: the EE does not translate
+    check = check_velocity(robot, robot.q_rest, q_to, 0.011, thr.ee_speed_max_m_s,
+                           thr.joint_speed_max_rad_s)
+    assert not check.ok
+    assert check.ee_speed_m_s < 0.01
+    assert check.reason == (f"joint panda_joint7 speed {0.02 / 0.011:.2f} rad/s > "
+                            f"{thr.joint_speed_max_rad_s:.2f} rad/s")
+    np.testing.assert_allclose(check.joint_speed_rad_s, np.abs(q_to - robot.q_rest) / 0.011)
+
+
+def test_worst_joint_is_named_when_several_are_too_fast(robot):
+    q_to = robot.q_rest + np.array([0.0, 0.0, 0.015, 0.0, 0.03, 0.0, 0.0])
+    check = check_velocity(robot, robot.q_rest, q_to, 0.011, 100.0, 1.0)
+    assert not check.ok
+    assert check.reason.startswith("joint panda_joint5 speed") and "(and 1 more)" in check.reason
+
+
+def test_small_step_passes(robot, solver):
+    thr = robot.config.thresholds
+    start = robot.fk(robot.q_rest)
+    target = pin.SE3(start.rotation, start.translation + np.array([0.001, 0.0, -0.0005]))
+    result = solver.solve(target, robot.q_rest)
+    assert result.converged
+    check = check_velocity(robot, robot.q_rest, result.q, 0.011, thr.ee_speed_max_m_s,
+                           thr.joint_speed_max_rad_s)
+    assert check.ok and check.reason is None
+    assert check.ee_speed_m_s == pytest.approx(math.hypot(0.001, 0.0005) / 0.011, rel=0.05)
+    assert np.all(check.joint_speed_rad_s <= thr.joint_speed_max_rad_s)
+
+
+def test_thresholds_come_from_the_caller(robot):
+    q_to = robot.q_rest.copy()
+    q_to[6] += 0.02
+    assert not check_velocity(robot, robot.q_rest, q_to, 0.011, 2.0, 1.0).ok
+    assert check_velocity(robot, robot.q_rest, q_to, 0.011, 2.0, 2.0).ok
+    per_joint = np.full(7, 1.0)
+    per_joint[6] = 2.0
+    assert check_velocity(robot, robot.q_rest, q_to, 0.011, 2.0, per_joint).ok
+
+
+def test_velocity_gate_refuses_bad_inputs(robot):
+    nan = robot.q_rest.copy()
+    nan[0] = np.inf
+    for args, word in [((robot.q_rest, nan, 0.011), "finite"),
+                       ((robot.q_rest, robot.q_rest, 0.0), "period"),
+                       ((robot.q_rest, robot.q_rest, math.nan), "period"),
+                       ((robot.q_rest, robot.q_rest[:6], 0.011), "shape")]:
+        check = check_velocity(robot, *args, 2.0, 1.0)
+        assert not check.ok and word in check.reason
+
+
+def test_result_types(robot, solver):
+    result = solver.solve(robot.fk(robot.q_rest), robot.q_rest)
+    assert isinstance(result, IkResult)
+    with pytest.raises(AttributeError):
+        result.converged = False  # frozen
+    assert result.q.dtype == np.float64 and result.q.shape == (7,)
