@@ -103,6 +103,13 @@ def _get(table: dict, key: str, where: str):
     return table[key]
 
 
+def _float(table: dict, key: str, where: str) -> float:
+    value = _get(table, key, where)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{where}.{key}: expected a number, got {value!r}")
+    return float(value)
+
+
 def _floats(table: dict, key: str, where: str, n: int | None) -> tuple[float, ...]:
     value = _get(table, key, where)
     try:
@@ -167,22 +174,22 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotConfig:
         package_dirs=dirs,
         arm_joints=arm_joints,
         gripper_joint=str(_get(model, "gripper_joint", f"{where}[model]")),
-        gripper_open_m=float(_get(model, "gripper_open_m", f"{where}[model]")),
-        gripper_closed_m=float(_get(model, "gripper_closed_m", f"{where}[model]")),
+        gripper_open_m=_float(model, "gripper_open_m", f"{where}[model]"),
+        gripper_closed_m=_float(model, "gripper_closed_m", f"{where}[model]"),
         ee_frame=str(_get(model, "ee_frame", f"{where}[model]")),
         base_frame=str(_get(model, "base_frame", f"{where}[model]")),
         rest_q_rad=_floats(posture, "rest_q_rad", f"{where}[posture]", n),
-        rest_gripper_m=float(_get(posture, "rest_gripper_m", f"{where}[posture]")),
-        position_margin_rad=float(_get(limits, "position_margin_rad", f"{where}[limits]")),
+        rest_gripper_m=_float(posture, "rest_gripper_m", f"{where}[posture]"),
+        position_margin_rad=_float(limits, "position_margin_rad", f"{where}[limits]"),
         velocity_max_rad_s=_floats(limits, "velocity_max_rad_s", f"{where}[limits]", n),
-        sphere_radius_m=float(_get(_get(raw, "grasp", where), "sphere_radius_m", f"{where}[grasp]")),
-        thresholds=Thresholds(**{k: float(_get(thr, k, f"{where}[thresholds]"))
+        sphere_radius_m=_float(_get(raw, "grasp", where), "sphere_radius_m", f"{where}[grasp]"),
+        thresholds=Thresholds(**{k: _float(thr, k, f"{where}[thresholds]")
                                  for k in Thresholds.__dataclass_fields__}),
         virtual_arm=_gains(varm, f"{where}[virtual_arm]", n),
-        virtual_arm_substep_s=float(_get(varm, "substep_s", f"{where}[virtual_arm]")),
+        virtual_arm_substep_s=_float(varm, "substep_s", f"{where}[virtual_arm]"),
         follower=FollowerConfig(
             gains=_gains(fol, f"{where}[follower]", n),
-            **{k: float(_get(fol, k, f"{where}[follower]"))
+            **{k: _float(fol, k, f"{where}[follower]")
                for k in ("lowpass_alpha", "control_rate_hz", "state_rate_hz", "max_step_rad",
                          "watchdog_s", "max_command_age_s")},
         ),
