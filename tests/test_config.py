@@ -1,0 +1,161 @@
+"""Robot TOML loading: the shipped Panda values and every way a TOML can be wrong."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from ar_puppeteer.config import available_robots, load_robot, robots_dir
+from ar_puppeteer.errors import ArPuppeteerError, ConfigError
+
+PANDA_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
+
+
+@pytest.fixture()
+def panda_text() -> str:
+    return (robots_dir() / "panda.toml").read_text()
+
+
+def write(tmp_path: Path, text: str, name: str = "robot.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def replace_line(text: str, key: str, new_line: str | None, section: str | None = None) -> str:
+    """Replace (or drop, new_line=None) the first `key = ...` line, optionally in [section]."""
+    lines = text.splitlines()
+    current = None
+    for i, line in enumerate(lines):
+        header = re.match(r"\[(\w+)\]", line.strip())
+        if header:
+            current = header.group(1)
+            continue
+        if re.match(rf"{re.escape(key)}\s*=", line) and (section is None or current == section):
+            j = i   # a list value may continue over several lines
+            while "".join(lines[i:j + 1]).count("[") > "".join(lines[i:j + 1]).count("]"):
+                j += 1
+            del lines[i:j + 1]
+            if new_line is not None:
+                lines.insert(i, new_line)
+            return "\n".join(lines) + "\n"
+    raise AssertionError(f"{key} not found in section {section}")
+
+
+def test_panda_values():
+    cfg = load_robot("panda")
+    assert cfg.name == "panda"
+    assert cfg.n_joints == 7
+    assert cfg.arm_joints == PANDA_JOINTS
+    assert cfg.joint_names == (*PANDA_JOINTS, "panda_finger_joint1")
+    assert cfg.ee_frame == "panda_hand_tcp"
+    assert cfg.base_frame == "panda_link0"
+    assert cfg.urdf_path.is_file() and cfg.urdf_path.name == "panda.urdf"
+    assert cfg.gripper_open_m == 0.04 and cfg.gripper_closed_m == 0.0
+    assert cfg.rest_q_rad == pytest.approx((0.0, -0.785398, 0.0, -2.35619, 0.0, 1.5707, 0.785398))
+    # Follower: the paper's gains and low-pass.
+    assert cfg.follower.gains.kp_nm_per_rad == (600.0, 600.0, 600.0, 250.0, 150.0, 50.0, 1.0)
+    assert cfg.follower.gains.kd_nms_per_rad == (50.0, 50.0, 20.0, 20.0, 20.0, 10.0, 1.0)
+    assert cfg.follower.lowpass_alpha == 0.02
+    assert cfg.follower.control_rate_hz == 1000.0
+    thr = cfg.thresholds
+    assert thr.ee_speed_max_m_s == 2.0
+    assert thr.joint_speed_max_rad_s == 1.0
+    assert thr.divergence_rad == 0.2
+    assert thr.virtual_joint_speed_max_rad_s == 1.0
+    assert thr.follower_timeout_s == 0.25
+    assert cfg.position_margin_rad == 0.01
+    assert len(cfg.velocity_max_rad_s) == 7
+    assert cfg.sphere_radius_m == 0.08
+
+
+def test_load_by_path_equals_load_by_name(tmp_path, panda_text):
+    by_path = load_robot(write(tmp_path, panda_text, "copy.toml"))
+    by_name = load_robot("panda")
+    assert by_path.arm_joints == by_name.arm_joints
+    assert by_path.follower == by_name.follower
+    assert by_path.thresholds == by_name.thresholds
+    assert by_path.urdf_path == by_name.urdf_path
+
+
+def test_config_is_frozen():
+    cfg = load_robot("panda")
+    with pytest.raises(AttributeError):
+        cfg.ee_frame = "elsewhere"
+
+
+def test_unknown_robot_lists_available():
+    assert "panda" in available_robots()
+    with pytest.raises(ConfigError) as exc:
+        load_robot("ur5e_nonexistent")
+    assert "ur5e_nonexistent" in str(exc.value)
+    assert "panda" in str(exc.value)
+    assert isinstance(exc.value, ArPuppeteerError)
+
+
+def test_missing_toml_path(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_robot(tmp_path / "nope.toml")
+
+
+def test_bad_toml(tmp_path, panda_text):
+    path = write(tmp_path, panda_text.replace("[model]", "[model"))
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_robot(path)
+
+
+@pytest.mark.parametrize("key, section", [
+    ("ee_frame", "model"),
+    ("arm_joints", "model"),
+    ("rest_q_rad", "posture"),
+    ("follower_timeout_s", "thresholds"),
+    ("kd_nms_per_rad", "follower"),
+    ("lowpass_alpha", "follower"),
+])
+def test_missing_key_is_named(tmp_path, panda_text, key, section):
+    path = write(tmp_path, replace_line(panda_text, key, None, section))
+    with pytest.raises(ConfigError) as exc:
+        load_robot(path)
+    assert f"'{key}'" in str(exc.value)
+    assert section in str(exc.value)
+
+
+def test_missing_table_is_named(tmp_path, panda_text):
+    text = panda_text.replace("[thresholds]", "[thresholds_renamed]")
+    with pytest.raises(ConfigError, match="'thresholds'"):
+        load_robot(write(tmp_path, text))
+
+
+@pytest.mark.parametrize("key, section, line", [
+    ("kp_nm_per_rad", "follower", "kp_nm_per_rad = [600.0, 600.0, 600.0, 250.0, 150.0, 50.0]"),
+    ("rest_q_rad", "posture", "rest_q_rad = [0.0, 0.0]"),
+    ("velocity_max_rad_s", "limits", "velocity_max_rad_s = [1, 2, 3, 4, 5, 6, 7, 8]"),
+])
+def test_wrong_list_length(tmp_path, panda_text, key, section, line):
+    path = write(tmp_path, replace_line(panda_text, key, line, section))
+    with pytest.raises(ConfigError) as exc:
+        load_robot(path)
+    assert key in str(exc.value) and "expected 7 values" in str(exc.value)
+
+
+def test_non_numeric_list(tmp_path, panda_text):
+    line = 'kd_nms_per_rad = [50.0, "fifty", 20.0, 20.0, 20.0, 10.0, 1.0]'
+    path = write(tmp_path, replace_line(panda_text, "kd_nms_per_rad", line, "follower"))
+    with pytest.raises(ConfigError, match="kd_nms_per_rad: expected a list of numbers"):
+        load_robot(path)
+
+
+def test_non_numeric_scalar(tmp_path, panda_text):
+    line = 'ee_speed_max_m_s = "fast"'
+    path = write(tmp_path, replace_line(panda_text, "ee_speed_max_m_s", line, "thresholds"))
+    with pytest.raises(ConfigError, match="ee_speed_max_m_s: expected a number"):
+        load_robot(path)
+
+
+def test_missing_urdf(tmp_path, panda_text):
+    line = 'urdf = "does/not/exist.urdf"'
+    path = write(tmp_path, replace_line(panda_text, "urdf", line, "model"))
+    with pytest.raises(ConfigError, match="URDF not found"):
+        load_robot(path)
