@@ -51,6 +51,8 @@ class LeaderConfig:
     max_tick_rate_hz: float = 200.0    # event-driven ticks never closer than this
     status_rate_hz: float = 30.0       # `leader/status` publishing
     queue_size: int = 1024
+    auto_realign_after_s: float | None = None  # demo: realign by itself once the follower has
+    # been back (live, fresh) this long while nobody holds the arm; None = operator realigns
 
 
 @dataclass
@@ -109,6 +111,7 @@ class Leader:
         self._grasp_source: str | None = None
         self._operator: str | None = None
         self._initialised = False
+        self._follower_ok_since: float | None = None
         self._comms_latched = False
         self._follower_lost_reason: str | None = None
         self._target_q = self._arm.q
@@ -244,6 +247,7 @@ class Leader:
         if self._last_step_t is not None:
             self._arm.step(max(0.0, now - self._last_step_t))
         self._last_step_t = now
+        self._maybe_auto_realign(state, now)
         locked = True
         if state is not None and self._initialised:
             q, qdot = self._arm.q, self._arm.qdot
@@ -282,6 +286,24 @@ class Leader:
         if reason is not None and not self._comms_latched:
             self._comms_latched = True
             self._follower_lost_reason = reason
+
+    def _maybe_auto_realign(self, state: FollowerState | None, now: float) -> None:
+        """Realigning never moves the follower (leader := follower), so it is safe to do it
+        unattended when nobody holds the arm; only the demo enables it (see LeaderConfig)."""
+        ok = self._follower_ok(state, now)
+        if not ok:
+            self._follower_ok_since = None
+            return
+        if self._follower_ok_since is None:
+            self._follower_ok_since = now
+        after = self.config.auto_realign_after_s
+        locked = self._comms_latched or self._gate.locked
+        if (after is not None and locked and self._initialised and self._operator is None
+                and self._grasp.state not in (SphereState.GRASPED, SphereState.FAULT)
+                and now - self._follower_ok_since >= after):
+            self._realign(state, now)
+            self._notice = ("realigned automatically after the follower came back",
+                            time.monotonic() + 3.0)
 
     def _follower_ok(self, state: FollowerState | None, now: float) -> bool:
         io = self._io

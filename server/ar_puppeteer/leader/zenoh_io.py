@@ -16,10 +16,23 @@ import zenoh
 
 from ar_puppeteer.leader.status import LeaderStatus
 from ar_puppeteer.link import (CommandPublisher, FollowerState, LinkConfig, StateSubscriber,
-                               open_session)
+                               zenoh_config)
 from ar_puppeteer.wire.keys import Keys
 
 MAX_RECORDER_STATUS_BYTES = 8192
+
+
+def leader_zenoh_config(link: LinkConfig) -> zenoh.Config:
+    """The shared config, plus: start even if the follower is not up yet, and keep retrying.
+
+    A leader is started before (or restarted independently of) its follower; in peer mode zenoh
+    then opens the session anyway and connects as soon as the follower's router listens.
+    """
+    conf = zenoh_config(link)
+    conf.insert_json5("connect/exit_on_failure", "false")
+    conf.insert_json5("connect/retry", json.dumps(
+        {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
+    return conf
 
 
 class LeaderLink:
@@ -29,13 +42,20 @@ class LeaderLink:
                  on_input: Callable[[bytes], None] | None = None):
         self.keys = keys
         self.endpoint = ",".join(link.connect) or ",".join(link.listen) or "(scouting)"
-        self.session = open_session(link)
+        self.session = zenoh.open(leader_zenoh_config(link))
         self._lock = threading.Lock()
         self._follower_tokens: set[str] = set()
         self._liveliness_seen = False
         self._follower_changes = 0
         self._recorder_status: dict | None = None
         self._on_input = on_input
+        try:
+            self._declare(keys, joint_names, n_joints)
+        except Exception:
+            self.session.close()
+            raise
+
+    def _declare(self, keys: Keys, joint_names: tuple[str, ...], n_joints: int) -> None:
         self.commands = CommandPublisher(self.session, keys, joint_names)
         self.sender_hex = self.commands.sender_hex
         self.state = StateSubscriber(self.session, keys, n_joints)
