@@ -83,19 +83,28 @@ def child(endpoint: str, udp_port: int, seconds: float) -> int:
             n = pace(rate, send_udp)
             print(json.dumps({"phase": f"udp {rate}", "index": i, "sent": n}), flush=True)
             time.sleep(0.2)
-        for name, (cc, express) in QOS.items():
-            pub = fc.session.declare_publisher(fc.keys.command, priority=zenoh.Priority.REAL_TIME,
-                                               congestion_control=getattr(zenoh.CongestionControl, cc),
-                                               express=express)
-            first = fc.last_seq + 1
+        pubs = {name: fc.session.declare_publisher(
+            fc.keys.command, priority=zenoh.Priority.REAL_TIME,
+            congestion_control=getattr(zenoh.CongestionControl, cc), express=express)
+            for name, (cc, express) in QOS.items()}
+        slices = {name: [] for name in QOS}
+        whole = seconds
+        seconds = whole / 4
+        for _round in range(4):      # interleaved slices, so a stall does not hit one variant only
+            for name, pub in pubs.items():
+                first = fc.last_seq + 1
 
-            def send_variant(pub=pub):
-                t = time.time_ns()
-                pub.put(fc.encode_command(q, g, stamp_ns=t), attachment=fc.make_attachment(stamp_ns=t))
-            n = pace(500, send_variant)
+                def send_variant(pub=pub):
+                    t = time.time_ns()
+                    pub.put(fc.encode_command(q, g, stamp_ns=t), attachment=fc.make_attachment(stamp_ns=t))
+                n = pace(500, send_variant)
+                slices[name].append((first, fc.last_seq, n))
+                time.sleep(0.05)
+        seconds = whole
+        for name, pub in pubs.items():
             pub.undeclare()
-            print(json.dumps({"phase": f"qos {name}", "first": first, "last": fc.last_seq, "sent": n}), flush=True)
-            time.sleep(0.4)
+            print(json.dumps({"phase": f"qos {name}", "slices": slices[name]}), flush=True)
+        time.sleep(0.4)
         for _ in range(5):           # bursts: each end is a watchdog sample
             for _ in range(20):
                 fc.send(q, g)
@@ -139,7 +148,18 @@ def _fmt(v, unit):
 
 
 # ---------------------------------------------------------------- parent
-def control_step_cost(n=3000):
+def _best_us(fn, n=1000, repeats=5):
+    """Best of `repeats` runs of `n` calls, in us per call: the least disturbed by preemption."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / n * 1e6)
+    return best
+
+
+def control_step_cost():
     """Controller.step in a tight loop (sim backend, no zenoh) vs its floor: one ABA call."""
     import pinocchio as pin
 
@@ -152,25 +172,19 @@ def control_step_cost(n=3000):
     model = RobotModel(robot)
     sim = SimBackend(model)
     ctl = Controller(sim, robot.follower)
-    t = 0.0
-    ctl.start(sim.connect(), t)
-    ctl.set_target(model.q_rest + 0.01, 0.02, t)
-    t0 = time.perf_counter()
-    for _ in range(n):
-        t += 1e-3
-        ctl.set_target(ctl._target[0], 0.02, t)
-        ctl.step(t)
-    step_us = (time.perf_counter() - t0) / n * 1e6
+    clock = [0.0]
+    target = model.q_rest + 0.01
+    ctl.start(sim.connect(), 0.0)
+
+    def one_tick():
+        clock[0] += 1e-3
+        ctl.set_target(target, 0.02, clock[0])
+        ctl.step(clock[0])
+    step_us = _best_us(one_tick)
     d = sim.dynamics
     tau = np.zeros(model.nq)
-    t0 = time.perf_counter()
-    for _ in range(n):
-        pin.aba(d.model, d.data, d.q, d.qdot, tau)
-    aba_us = (time.perf_counter() - t0) / n * 1e6
-    t0 = time.perf_counter()
-    for _ in range(n):
-        d.step(tau, 1e-3)
-    dyn_us = (time.perf_counter() - t0) / n * 1e6
+    aba_us = _best_us(lambda: pin.aba(d.model, d.data, d.q, d.qdot, tau))
+    dyn_us = _best_us(lambda: d.step(tau, 1e-3))
     return step_us, dyn_us, aba_us
 
 
@@ -279,15 +293,16 @@ def main() -> int:
                   lost == 0 if rate == 500 else None)
         table.add(f"  udp floor lost @ {rate} Hz (of {usent})", usent - len(u))
     for name in QOS:
-        ph = phases[f"qos {name}"]
-        sel = arr[(arr[:, 0] >= ph["first"]) & (arr[:, 0] <= ph["last"])]
-        lat_us = (sel[:, 2] - sel[:, 1]) / 1e3
-        lost = ph["sent"] - len(np.unique(sel[:, 0]))
+        lat_us, lost = [], 0
+        for first, last, sent in phases[f"qos {name}"]["slices"]:
+            sel = arr[(arr[:, 0] >= first) & (arr[:, 0] <= last)]
+            lat_us.extend((sel[:, 2] - sel[:, 1]) / 1e3)
+            lost += sent - len(np.unique(sel[:, 0]))
         table.add(f"qos {name} @ 500 Hz p50/p99/lost", f"{pct(lat_us, 50):.0f}/{pct(lat_us, 99):.0f} us/{lost}")
     table.add("commands rejected (VM stalls -> stale)", f"{rejected} {reasons or ''}".strip())
 
     step_us, dyn_us, aba_us = control_step_cost()
-    table.add("control step (isolated, 1 substep)", step_us, aba_us, "<= 10 us", step_us <= 10, "us")
+    table.add("control step (isolated, best of 5)", step_us, aba_us, "<= 10 us", step_us <= 10, "us")
     table.add("  of which ArmDynamics.step", dyn_us, aba_us, "", None, "us")
     per_tick = busy / max(ticks, 1) * 1e6
     table.add("control tick in the node (under load)", per_tick, aba_us, "", None, "us")

@@ -4,7 +4,8 @@ One thread owns the loop. Other threads only swap in a new target (`set_target`,
 swap, atomic under the GIL) and read snapshots; nothing here takes a lock per tick.
 
 Timing: the loop integrates on *measured* elapsed time. This VM preempts processes for 20-100 ms,
-so a late tick is split into sub-steps no longer than one nominal period (the sim stays stable),
+so a late tick is split into sub-steps no longer than `max_substep_periods` nominal periods (1.5:
+an on-time tick that woke 0.1 ms late stays one step; the sim checks it is stable at that length),
 up to `max_catchup_s`; anything longer is dropped (the sim slows down rather than blowing up).
 A tick that came more than 1.5 periods after the previous one counts as an overrun.
 
@@ -39,12 +40,16 @@ def reduce_timer_slack() -> None:
 
 class Controller:
     def __init__(self, backend: Backend, config: FollowerConfig, control_rate_hz: float | None = None,
-                 max_catchup_s: float = 0.05):
+                 max_catchup_s: float = 0.05, max_substep_periods: float = 1.5):
         self.backend = backend
         self.rate_hz = float(control_rate_hz or config.control_rate_hz)
         self.period_s = 1.0 / self.rate_hz
         self.watchdog_s = config.watchdog_s
         self.max_catchup_s = max(max_catchup_s, self.period_s)
+        self.max_substep_s = max_substep_periods * self.period_s
+        check = getattr(backend, "check_stable", None)
+        if check is not None:   # a simulation: refuse gains that blow up at the longest sub-step
+            check(config.gains.kd_nms_per_rad, self.max_substep_s)
         self._one_minus_a = 1.0 - config.lowpass_alpha   # alpha is per tick at control_rate_hz
         self.kp = np.asarray(config.gains.kp_nm_per_rad, dtype=float)
         self.kd = np.asarray(config.gains.kd_nms_per_rad, dtype=float)
@@ -98,7 +103,7 @@ class Controller:
         if elapsed > self.max_catchup_s:
             self.dropped_s += elapsed - self.max_catchup_s
             elapsed = self.max_catchup_s
-        n = max(1, math.ceil(elapsed / period - 1e-6))
+        n = max(1, math.ceil(elapsed / self.max_substep_s))
         dt = elapsed / n
         target = self._target
         hold = target is None or now_s - self._last_valid_s > self.watchdog_s

@@ -28,6 +28,10 @@ class SimBackend(Backend):
         self._tau = np.zeros(robot.nq)
         self.connected = False
 
+    def check_stable(self, kd_nms_per_rad, dt_s: float) -> float:
+        """Raises UnstableGainsError if these gains would blow up at sub-steps of `dt_s`."""
+        return self.dynamics.check_stable(kd_nms_per_rad, dt_s, who="sim follower")
+
     def connect(self) -> BackendState:
         self.dynamics.reset(self._q0)
         self.connected = True
