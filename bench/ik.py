@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import gc
 import math
+import os
 import time
 
 import numpy as np
@@ -121,7 +122,8 @@ def main() -> int:
     for solve in solvers.values():           # warm up caches and lazy imports
         run(solve, robot, next(iter(suites.values()))[:200])
     print(f"IK benchmark, Panda 7-DoF, {args.samples} samples per suite, seed {args.seed}, "
-          f"tol 0.1 mm / 1 mrad, cap {IkConfig().max_iterations} iterations")
+          f"tol 0.1 mm / 1 mrad, cap {IkConfig().max_iterations} iterations, "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     header = f"{'suite':26s} {'solver':22s} {'median us':>10s} {'p99 us':>9s} " \
              f"{'mean it':>8s} {'success':>8s}"
     print(header)

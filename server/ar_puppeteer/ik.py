@@ -4,16 +4,22 @@ This is Algorithm 1 of "Puppeteer Your Robot" (iterate from the current joints, 
 full Gauss-Newton step), written so that it runs at drag rate from Python:
 
 - The error is `log6(oMf^-1 * target)`, a twist in the end-effector (LOCAL) frame, paired with
-  the LOCAL frame Jacobian. Both come from one `forwardKinematics` + `computeJointJacobians`
-  pass; `updateFramePlacement` refreshes `oMf` explicitly, because the LOCAL variant of
-  `computeFrameJacobian` does not (see FIELD-NOTES).
+  the LOCAL frame Jacobian. FK is `forwardKinematics` + `updateFramePlacement` (explicit,
+  because the LOCAL variant of `computeFrameJacobian` refreshes neither `oMi` nor `oMf`, see
+  FIELD-NOTES); the Jacobian is `computeJointJacobians` + `getFrameJacobian` on that same pass.
 - The damped step `dq = J^T (J J^T + lambda^2 I)^-1 e` is a 6x6 SPD system solved with three
   BLAS/LAPACK calls (`dsyrk`, `dposv`, `dgemv`) on Fortran-ordered views: no pinv, no copies.
 - Joints that the step would push out of `[q_min, q_max]` are clamped to the limit, frozen
   (their Jacobian columns zeroed) and the step is re-solved for the others, so the result is
   always inside the limits and a limited joint does not stall the rest (plain clipping does).
-- Python call overhead dominates (each numpy/pinocchio call is ~1 us), so the hot path avoids
-  temporaries and does the scalar bookkeeping on Python floats.
+- Full steps, except that one step's joint-space 2-norm is capped (`max_step_rad`): near a
+  singularity a tiny-damped step can otherwise fling the arm away; this took 10-20 cm jumps
+  from ~99 % to 100 % convergence (bench/ik.py) and never binds on drag steps.
+- Close to the solution (quadratic regime) the previous Cholesky factor is reused for one more
+  step (a chord step: `dpotrs` only, no new Jacobian); a reuse that fails to contract turns
+  reuse off for the rest of the solve.
+- Python call overhead dominates (each numpy/pinocchio call costs ~1 us, often more on this
+  VM), so the hot path avoids temporaries and does scalar bookkeeping on Python floats.
 
 `check_velocity` is the second gate the paper applies to an IK result before it may drive the
 virtual arm: it refuses a frame whose end-effector or joint speed exceeds the thresholds.
@@ -152,13 +158,12 @@ class IkSolver:
             sp = v0 * v0 + v1 * v1 + v2 * v2
             sr = w0 * w0 + w1 * w1 + w2 * w2
             if sp <= tp2 and sr <= tr2:
-                # log6's linear part equals the position error only to first order: confirm.
-                pos2 = float(np.dot(err_se3.translation, err_se3.translation))
-                if pos2 <= tp2:
-                    if it == 0 and not self._inside(q):
-                        np.clip(q, self._q_min, self._q_max, out=q)   # bad start: retry
-                        continue
-                    return IkResult(q, True, it, math.sqrt(pos2), math.sqrt(sr), None)
+                # |log6 linear part| bounds the position error from above (|t| = |V(w) v|
+                # <= |v|) and equals it up to a factor 1 - O(|w|^2) ~ 1e-7 here.
+                if it == 0 and not self._inside(q):
+                    np.clip(q, self._q_min, self._q_max, out=q)   # bad start: retry
+                    continue
+                return IkResult(q, True, it, math.sqrt(sp), math.sqrt(sr), None)
             elif not math.isfinite(sp + sr):
                 return self._not_finite(q_start, it)
             if it >= max_it:
@@ -179,9 +184,10 @@ class IkSolver:
                     # Chord step: near the solution J barely changes, so the previous
                     # Cholesky factor of J J^T + lambda^2 I still gives a contracting step.
                     x, info = dpotrs(fac, err)
-                # |dq|^2 = x.(J J^T) x <= x.err: cap the step (a trust region) so a
+                # |dq|^2 = x.(J J^T) x <= x.e: cap the step (a trust region) so a
                 # near-singular J cannot fling the arm across the workspace in one step.
-                step2 = float(np.dot(x, err))
+                x0, x1, x2, x3, x4, x5 = x.tolist()
+                step2 = x0 * v0 + x1 * v1 + x2 * v2 + x3 * w0 + x4 * w1 + x5 * w2
                 scale = 1.0 if step2 <= max_step2 else math.sqrt(max_step2 / step2)
                 cand = dgemv(scale, jt, x, 1.0, q)            # q + scale J^T x
                 ok = info == 0
