@@ -219,3 +219,22 @@ def test_banner_prints_url_with_token_and_qr(rig, tmp_path):
     text = out.getvalue()
     assert f"https://127.0.0.1:{xr.port}/?token={xr.token}" in text
     assert "\u2588" in text or "\u2580" in text  # the QR code's block characters
+
+
+def test_batched_link_transform_matches_single():
+    import pinocchio as pin
+
+    rng = np.random.default_rng(3)
+    poses = [pin.SE3.Random() for _ in range(50)]
+    for _ in range(20):  # 180-degree turns about random axes: the quaternion sign-sensitive case
+        axis = rng.normal(size=3)
+        poses.append(pin.SE3(pin.exp3(axis / np.linalg.norm(axis) * np.pi), rng.normal(size=3)))
+    batch = frames.world_to_xr_objects(np.stack([p.homogeneous for p in poses]))
+    for pose, row in zip(poses, batch):
+        p, q = frames.world_to_xr_object(pose)
+        assert np.allclose(row[:3], p, atol=1e-12)
+        assert np.allclose(row[3:], q if np.dot(q, row[3:]) >= 0 else -q, atol=1e-12)
+        # Drawn in its own axes: the object's +Z (up in the world) is +Y (up) in XR.
+    up = frames.world_to_xr_objects(np.eye(4)[None])[0]
+    r = pin.Quaternion(up[6], up[3], up[4], up[5]).toRotationMatrix()
+    assert np.allclose(r @ [0, 0, 1], [0, 1, 0], atol=1e-12)

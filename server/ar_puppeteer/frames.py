@@ -76,3 +76,43 @@ def world_to_xr_object(pose: pin.SE3) -> tuple[np.ndarray, np.ndarray]:
     """
     _, wxyz = se3_to_pos_wxyz(pin.SE3(C_WORLD_XR.T @ pose.rotation, np.zeros(3)))
     return C_WORLD_XR.T @ pose.translation, wxyz_to_xyzw(wxyz)
+
+
+def _quat_xyzw_batch(r: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotations -> (N, 4) unit xyzw quaternions, w >= 0 (Shepperd: stable near 180 deg)."""
+    n = r.shape[0]
+    tr = r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2]
+    pick = np.argmax(np.stack([tr, r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]], axis=1), axis=1)
+    q = np.empty((n, 4))  # x, y, z, w
+    for k in range(4):
+        m = pick == k
+        if not np.any(m):
+            continue
+        a = r[m]
+        if k == 0:
+            s = 2.0 * np.sqrt(1.0 + tr[m])
+            q[m] = np.stack([(a[:, 2, 1] - a[:, 1, 2]) / s, (a[:, 0, 2] - a[:, 2, 0]) / s,
+                             (a[:, 1, 0] - a[:, 0, 1]) / s, 0.25 * s], axis=1)
+        else:
+            i = k - 1
+            j, l = (i + 1) % 3, (i + 2) % 3
+            s = 2.0 * np.sqrt(np.maximum(1.0 + a[:, i, i] - a[:, j, j] - a[:, l, l], 1e-300))
+            out = np.empty((a.shape[0], 4))
+            out[:, i] = 0.25 * s
+            out[:, j] = (a[:, j, i] + a[:, i, j]) / s
+            out[:, l] = (a[:, l, i] + a[:, i, l]) / s
+            out[:, 3] = (a[:, l, j] - a[:, j, l]) / s
+            q[m] = out
+    q *= np.where(q[:, 3:4] < 0.0, -1.0, 1.0)
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def world_to_xr_objects(transforms: np.ndarray) -> np.ndarray:
+    """`world_to_xr_object` for a stack of (N, 4, 4) world transforms -> (N, 7) [p, xyzw].
+
+    One vectorised pass, for streaming every link of two arms to the headset each frame.
+    """
+    t = np.asarray(transforms, dtype=float)
+    rot = np.einsum("ij,njk->nik", C_WORLD_XR.T, t[:, :3, :3])
+    pos = t[:, :3, 3] @ C_WORLD_XR  # (C^T p)^T = p^T C
+    return np.concatenate([pos, _quat_xyzw_batch(rot)], axis=1)

@@ -190,18 +190,28 @@ class LinkPoser:
                        for i in range(1, self.model.njoints)
                        if self.model.names[i] not in arm and self.model.joints[i].nq == 1]
         self.q = pin.neutral(self.model)
+        self._cache: dict[bytes, list[float]] = {}
 
     def poses(self, q_arm, gripper_m: float, base: pin.SE3) -> list[float]:
-        """Flat [px, py, pz, qx, qy, qz, qw] per link, XR reference space, rounded to 0.1 mm."""
+        """Flat [px, py, pz, qx, qy, qz, qw] per link, XR reference space, rounded to 0.01 mm.
+
+        Vectorised and cached on its inputs: it runs in the leader's process at the status rate,
+        and time spent here is taken from the owner loop (the GIL).
+        """
         q = self.q.copy()
         q[self.arm_idx] = np.asarray(q_arm, dtype=float)
         for idx, lo, hi in self.finger:
             q[idx] = min(max(float(gripper_m), lo), hi)
+        key = q.tobytes() + base.homogeneous.tobytes()
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
         pin.framesForwardKinematics(self.model, self.data, q)
-        out: list[float] = []
-        for fid in self.frame_ids:
-            p, quat = frames.world_to_xr_object(base * self.data.oMf[fid])
-            out.extend(round(float(v), 5) for v in (*p, *quat))
+        local = np.stack([self.data.oMf[fid].homogeneous for fid in self.frame_ids])
+        out = np.round(frames.world_to_xr_objects(base.homogeneous @ local), 5).ravel().tolist()
+        if len(self._cache) >= 8:
+            self._cache.pop(next(iter(self._cache)))
+        self._cache[key] = out
         return out
 
 
