@@ -37,9 +37,8 @@ class LeaderOptions:
     """viser UI port (viser moves to the next free port if it is taken)"""
     rate_hz: float = 50.0
     """command rate without input; input events are applied as they arrive"""
-    zenoh_mode: str = "peer"
-    """zenoh session mode: peer (connects to --follower, retrying until it is up) or client
-    (must reach the follower's router at start)"""
+    zenoh_mode: str = "client"
+    """zenoh session mode: client of the follower's router (retried until it answers) or peer"""
     xr_port: int = 0
     """headset HTTPS/WSS port (e.g. 8443); 0 = no headset server"""
     xr_host: str | None = None

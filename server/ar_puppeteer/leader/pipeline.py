@@ -345,14 +345,17 @@ class Leader:
             if self._grasp_source == src:
                 self._grasp_source = None
             return
-        if self._operator is not None and src != self._operator:
-            if ev.grasp:
-                self._ignored += 1
-            return
         s = self._sources.setdefault(src, _Source())
         rising_place = ev.place and not s.place
         rising_realign = ev.realign and not s.realign
         s.place, s.realign = ev.place, ev.realign
+        if self._operator is not None and src != self._operator:
+            # Someone else holds the arm. Keep this source's button history (so a button it
+            # held all along is no rising edge later) but apply nothing.
+            s.pressed = ev.grasp
+            if ev.grasp:
+                self._ignored += 1
+            return
         if ev.record is not None:
             self._forward_record(ev)
         if rising_realign:

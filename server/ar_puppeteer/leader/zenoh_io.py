@@ -7,6 +7,7 @@ input event (`on_input`); the owner loop reads the rest through the small access
 from __future__ import annotations
 
 import json
+import logging
 import threading
 import time
 from typing import Callable
@@ -20,45 +21,89 @@ from ar_puppeteer.link import (CommandPublisher, FollowerState, LinkConfig, Stat
 from ar_puppeteer.wire.keys import Keys
 
 MAX_RECORDER_STATUS_BYTES = 8192
+log = logging.getLogger("ar_puppeteer.leader")
 
 
 def leader_zenoh_config(link: LinkConfig) -> zenoh.Config:
-    """The shared config, plus: start even if the follower is not up yet, and keep retrying.
-
-    A leader is started before (or restarted independently of) its follower; in peer mode zenoh
-    then opens the session anyway and connects as soon as the follower's router listens.
-    """
+    """The shared config; a peer also keeps retrying its connect endpoints in the background."""
     conf = zenoh_config(link)
-    conf.insert_json5("connect/exit_on_failure", "false")
-    conf.insert_json5("connect/retry", json.dumps(
-        {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
+    if link.mode == "peer":
+        conf.insert_json5("connect/exit_on_failure", "false")
+        conf.insert_json5("connect/retry", json.dumps(
+            {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
     return conf
 
 
 class LeaderLink:
-    """Owns the leader's zenoh session and declarations; `close()` undeclares and closes them."""
+    """Owns the leader's zenoh session and declarations; `close()` undeclares and closes them.
+
+    The leader may start before its follower. In client mode (the default: the follower's
+    router forwards between its clients; two peers behind one router do not see each other) a
+    session cannot open until the router answers, so a background thread retries the open
+    until it succeeds or `close()` is called; until then the accessors report no follower and
+    sends are dropped.
+    """
+
+    RETRY_S = 0.3
 
     def __init__(self, link: LinkConfig, keys: Keys, joint_names: tuple[str, ...], n_joints: int,
                  on_input: Callable[[bytes], None] | None = None):
         self.keys = keys
+        self.link = link
         self.endpoint = ",".join(link.connect) or ",".join(link.listen) or "(scouting)"
-        self.session = zenoh.open(leader_zenoh_config(link))
+        self.session: zenoh.Session | None = None
         self._lock = threading.Lock()
         self._follower_tokens: set[str] = set()
         self._liveliness_seen = False
         self._follower_changes = 0
         self._recorder_status: dict | None = None
         self._on_input = on_input
-        try:
-            self._declare(keys, joint_names, n_joints)
-        except Exception:
-            self.session.close()
-            raise
+        self._names, self._n = tuple(joint_names), n_joints
+        self._ready = threading.Event()
+        self._stop = threading.Event()
+        self.open_attempts = 0
+        self.last_open_error: str | None = None
+        self.sender_hex = ""
+        self._thread = threading.Thread(target=self._connect_loop, name="leader-zenoh-open",
+                                        daemon=True)
+        self._thread.start()
 
-    def _declare(self, keys: Keys, joint_names: tuple[str, ...], n_joints: int) -> None:
-        self.commands = CommandPublisher(self.session, keys, joint_names)
+    @property
+    def ready(self) -> bool:
+        return self._ready.is_set()
+
+    def wait_ready(self, timeout_s: float) -> bool:
+        return self._ready.wait(timeout_s)
+
+    def _connect_loop(self) -> None:
+        while not self._stop.is_set():
+            self.open_attempts += 1
+            try:
+                session = zenoh.open(leader_zenoh_config(self.link))
+            except zenoh.ZError as exc:
+                self.last_open_error = str(exc)
+                if self.open_attempts == 1:
+                    log.info("follower router not reachable yet at %s; retrying", self.endpoint)
+                self._stop.wait(self.RETRY_S)
+                continue
+            try:
+                if self._stop.is_set():
+                    session.close()
+                    return
+                self.session = session
+                self._declare(self.keys)
+            except Exception:
+                log.exception("leader zenoh declarations failed")
+                session.close()
+                self.session = None
+                return
+            self._ready.set()
+            return
+
+    def _declare(self, keys: Keys) -> None:
+        self.commands = CommandPublisher(self.session, keys, self._names)
         self.sender_hex = self.commands.sender_hex
-        self.state = StateSubscriber(self.session, keys, n_joints)
+        self.state = StateSubscriber(self.session, keys, self._n)
         self._status_pub = self.session.declare_publisher(
             keys.leader_status, congestion_control=zenoh.CongestionControl.DROP)
         self._recorder_pub = self.session.declare_publisher(keys.recorder_control)
@@ -96,7 +141,7 @@ class LeaderLink:
 
     # --- read by the owner loop -------------------------------------------------------------
     def latest_state(self) -> FollowerState | None:
-        return self.state.latest()
+        return self.state.latest() if self.ready else None
 
     def follower_alive(self) -> bool:
         """True while a follower liveliness token is declared."""
@@ -114,17 +159,23 @@ class LeaderLink:
 
     # --- written by the owner loop ----------------------------------------------------------
     def send_command(self, q: np.ndarray, gripper_m: float) -> int:
-        return self.commands.send(q, gripper_m)
+        return self.commands.send(q, gripper_m) if self.ready else 0
 
     def publish_status(self, status: LeaderStatus) -> None:
-        self._status_pub.put(status.to_json())
+        if self.ready:
+            self._status_pub.put(status.to_json())
 
     def send_recorder_control(self, message: dict) -> None:
-        self._recorder_pub.put(json.dumps(message))
+        if self.ready:
+            self._recorder_pub.put(json.dumps(message))
 
     def close(self) -> None:
-        """Undeclare everything, then close the session (the liveliness token goes with it)."""
+        """Stop retrying, undeclare everything, close the session (the token goes with it)."""
         self._on_input = None
+        self._stop.set()
+        self._thread.join(timeout=10.0)
+        if not self._ready.is_set():
+            return
         for thing in (self._input_sub, self._recorder_sub, self._alive_sub, self._token,
                       self._recorder_pub, self._status_pub):
             try:
