@@ -166,6 +166,9 @@ def parse_event(raw: bytes | str, source_prefix: str = "zenoh:") -> InputEvent:
     name = obj.get("source", "anon")
     if not isinstance(name, str):
         raise InputEventError(BAD_TYPE, "source must be a string")
+    if not _SOURCE.match(name):
+        raise InputEventError(BAD_VALUE, f"source {name!r} must be 1-64 chars of letters, "
+                              "digits, '_', '-', '.', ':'")
     for key in _BOOL_KEYS:
         if key in obj and not isinstance(obj[key], bool):
             raise InputEventError(BAD_TYPE, f"'{key}' must be true or false")
