@@ -358,9 +358,10 @@ class XrServer:
     @property
     def urls(self) -> list[str]:
         """Page URLs with the token: LAN addresses first, then localhost (adb reverse)."""
-        hosts = []
         if self.host in ("0.0.0.0", "", "::"):
             hosts = certs.lan_ips() + ["localhost"]
+        elif self.host.startswith("127.") or self.host in ("localhost", "::1"):
+            hosts = [self.host, "localhost"] if self.host != "localhost" else ["localhost"]
         else:
             hosts = [self.host]
         return [f"https://{h}:{self.port}/?token={self.token}" for h in hosts]
@@ -374,6 +375,9 @@ class XrServer:
 
         out = self._out or sys.stdout
         lines = ["", "Headset (Meta Quest browser): open", *[f"  {u}" for u in self.urls]]
+        if self.host.startswith("127.") or self.host in ("localhost", "::1"):
+            lines.append(f"  (loopback only: over USB run `adb reverse tcp:{self.port} "
+                         f"tcp:{self.port}`; for Wi-Fi start with --xr-host 0.0.0.0)")
         if self.cert_info is not None and self.cert_info.generated:
             lines.append(f"  (new self-signed certificate {self.cert_info.cert_path}: accept it once "
                          "on the headset, see docs/headset.md)")
