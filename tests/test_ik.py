@@ -182,6 +182,25 @@ def test_active_set_reaches_targets_that_clipping_stalls_on(robot, solver, joint
         assert result.converged, result.reason
 
 
+def test_pinned_joint_is_named_when_the_solve_stalls(robot, solver):
+    """From this start the elbow (joint 4) runs into its upper limit and the rest cannot finish.
+
+    The goal is reachable (it is the FK of q_goal), just not by this descent; the solver must
+    stop early, stay within limits and say which joint is pinned.
+    """
+    q_start = np.array([1.71, -0.47, 2.52, -0.36, -2.07, 1.0, -2.44])
+    q_goal = np.array([1.79, 0.04, 2.56, -0.97, -2.36, 1.19, -2.29])
+    result = solver.solve(robot.fk(q_goal), q_start)
+    assert in_limits(robot, result.q)
+    if result.converged:     # a better solver may get there: then it must be right
+        pos, rot = pose_error(robot, result.q, robot.fk(q_goal))
+        assert pos <= 1e-4 and rot <= 1e-3
+    else:
+        assert "panda_joint4" in result.reason
+        assert result.q[3] == pytest.approx(robot.q_max[3])
+        assert result.iterations < solver.config.max_iterations
+
+
 def test_start_outside_limits_is_clipped(robot, solver):
     q_start = robot.q_rest.copy()
     q_start[3] = robot.q_max[3] + 0.3

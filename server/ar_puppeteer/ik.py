@@ -44,6 +44,12 @@ _dpotrs = lapack.dpotrs
 # Reuse a Jacobian only below this weighted squared error (sum of (error / tolerance)^2):
 # ~20x the tolerance, i.e. ~2 mm / 20 mrad with the defaults, where J barely changes per step.
 _CHORD_MAX_E2 = 400.0
+# Give up when, with joints pinned at limits, the error has not dropped below _PROGRESS x
+# its best for _MAX_IDLE iterations.
+_PROGRESS = 0.98
+_MAX_IDLE = 3
+# Only a start this far (m) from the target can be beyond the reach bound: test it only then.
+_FAR_M = 0.05
 
 
 @dataclass(frozen=True)
@@ -122,6 +128,7 @@ class IkSolver:
         self._lo = self._q_min.tolist()
         self._hi = self._q_max.tolist()
         self._q_rest = model.q_rest.copy()
+        self._rest = self._q_rest.tolist()
         # dsyrk adds J J^T to this (upper triangle); Fortran order so nothing is copied.
         self._lam = np.asfortranarray(config.damping * np.eye(6))
         self._tp2 = config.tol_position_m ** 2
@@ -150,6 +157,8 @@ class IkSolver:
         reuse_below = -1.0   # reuse the last factorization while the error is below this
         chord, reused = self._reuse_jacobian, False
         max_step2 = self.config.max_step_rad ** 2
+        best_e2, idle = math.inf, 0
+        at_limit = False
         while True:
             fk(model, data, q)
             err_se3 = place(model, data, fid).actInv(target)
@@ -169,6 +178,15 @@ class IkSolver:
             if it >= max_it:
                 break
             e2 = sp / tp2 + sr / tr2
+            if e2 < best_e2 * _PROGRESS:
+                best_e2, idle = e2, 0
+            elif at_limit:
+                idle += 1    # only joints pinned at a limit make a stall: give up early
+                if idle >= _MAX_IDLE:
+                    stuck = "stalled at joint limits"
+                    break
+            if it == 0 and sp > _FAR_M ** 2 and self._beyond_reach(target):
+                break    # certainly unreachable: do not spend the iterations
             fresh = e2 > reuse_below
             if fresh and chord:
                 chord = not reused   # a reused J that did not contract: never reuse again
@@ -176,7 +194,7 @@ class IkSolver:
             if fresh:
                 joint_jacobians(model, data)
                 jt = frame_jacobian(model, data, fid, local).T   # 7x6 Fortran view of J
-            ok = gain == 0.0
+            ok = gain == 0.0 and not at_limit
             if ok:
                 if fresh:
                     fac, x, info = dposv(dsyrk(1.0, jt, 1.0, lam, 1), err, 0, 1)
@@ -204,6 +222,8 @@ class IkSolver:
                     jt = frame_jacobian(model, data, fid, local).T
                 cand, stuck = self._constrained_step(q, jt, err, gain)
                 reuse_below = -1.0
+                # A joint held at its limit is likely held again: go to the active set directly.
+                at_limit = not self._inside_open(cand)
             it += 1
             if stuck is not None:
                 break
@@ -216,6 +236,16 @@ class IkSolver:
             if not li <= qi <= hi:
                 return False
         return True
+
+    def _inside_open(self, q: np.ndarray) -> bool:
+        """Strictly inside: no joint sits on a limit."""
+        for qi, li, hi in zip(q.tolist(), self._lo, self._hi):
+            if not li < qi < hi:
+                return False
+        return True
+
+    def _beyond_reach(self, target: pin.SE3) -> bool:
+        return float(np.linalg.norm(target.translation - self._reach_origin)) > self._reach_m
 
     def _not_finite(self, q_start, it: int) -> IkResult:
         q = np.array(q_start, dtype=float)
@@ -231,42 +261,48 @@ class IkSolver:
 
         With gain > 0 it also pulls the free joints toward the rest posture inside the null
         space: `dq = z + J^T (J J^T + lambda^2 I)^-1 (e - J z)`, `z = gain (q_rest - q)`, which
-        leaves the task-space step unchanged to first order.
+        leaves the task-space step unchanged to first order. The per-joint bookkeeping is on
+        Python floats: for 7 joints that is cheaper than numpy masks.
         """
         n = self._n
+        lo, hi, rest = self._lo, self._hi, self._rest
         jt = np.array(jt, order="F")          # private copy: frozen columns of J get zeroed
-        free = np.ones(n, dtype=bool)
-        fixed = np.zeros(n)                   # steps of the frozen joints (onto their limit)
-        q_min, q_max = self._q_min, self._q_max
+        ql = q.tolist()
+        free = [True] * n
+        fixed = [0.0] * n                     # steps of the frozen joints (onto their limit)
         max_step = self.config.max_step_rad
         for _ in range(n + 1):
-            base = fixed.copy()
-            if gain != 0.0:
-                base[free] += gain * (self._q_rest[free] - q[free])
-            dq = base
-            if free.any():
-                a = _dsyrk(1.0, jt, 1.0, self._lam, 1)
-                _, x, info = _dposv(a, err - jt.T @ base, 0, 1)
+            base = [fixed[i] if not free[i] else gain * (rest[i] - ql[i]) if gain else 0.0
+                    for i in range(n)]
+            base_arr = np.array(base)
+            if any(free):
+                rhs = err - jt.T @ base_arr if any(base) else err
+                _, x, info = _dposv(_dsyrk(1.0, jt, 1.0, self._lam, 1), rhs, 0, 1)
                 if info != 0:
                     return q, "singular step (zero damping at a singular configuration)"
-                dq = base + _dgemv(1.0, jt, x)
-            size = float(np.linalg.norm(dq))
-            if size > max_step:
-                dq *= max_step / size
-            cand = q + dq
-            out = free & ((cand < q_min) | (cand > q_max))
-            if not out.any():
+                dq = _dgemv(1.0, jt, x, 1.0, base_arr).tolist()    # base + J^T x
+            else:
+                dq = base
+            size = math.sqrt(sum(d * d for d in dq))
+            scale = 1.0 if size <= max_step else max_step / size
+            cand = [qi + scale * di for qi, di in zip(ql, dq)]
+            newly_frozen = False
+            for i in range(n):
+                if free[i] and not lo[i] <= cand[i] <= hi[i]:
+                    limit = lo[i] if cand[i] < lo[i] else hi[i]
+                    fixed[i] = limit - ql[i]
+                    free[i] = False
+                    jt[i, :] = 0.0
+                    newly_frozen = True
+            if not newly_frozen:
                 break
-            fixed[out] = np.clip(cand[out], q_min[out], q_max[out]) - q[out]
-            free &= ~out
-            jt[out, :] = 0.0
-        cand = np.clip(cand, q_min, q_max)    # round-off at a limit only
-        if float(np.max(np.abs(cand - q))) < 1e-12:
-            frozen = [self._names[i] for i in np.flatnonzero(~free)]
+        cand = [min(max(c, li), hi_) for c, li, hi_ in zip(cand, lo, hi)]  # round-off only
+        if max(abs(c - qi) for c, qi in zip(cand, ql)) < 1e-12:
+            frozen = [self._names[i] for i in range(n) if not free[i]]
             if frozen:
                 return q, f"stuck at joint limits ({', '.join(frozen)})"
             return q, "no progress (singular configuration)"
-        return cand, None
+        return np.array(cand), None
 
     def _failure(self, q: np.ndarray, target: pin.SE3, it: int, stuck: str | None) -> IkResult:
         fk_pose = self.robot.fk(q, self._data)
@@ -281,6 +317,10 @@ class IkSolver:
             reason = f"{stuck} after {it} iterations: {residual}"
         else:
             reason = f"no convergence after {it} iterations: {residual}"
+        pinned = [name for name, qi, li, hi in zip(self._names, q.tolist(), self._lo, self._hi)
+                  if qi - li < 1e-6 or hi - qi < 1e-6]
+        if pinned and not (stuck or "").startswith("stuck at joint limits"):
+            reason += f"; at limits: {', '.join(pinned)}"
         return IkResult(q, False, it, pos, rot, reason)
 
 
