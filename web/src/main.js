@@ -41,7 +41,7 @@ const grid = new THREE.GridHelper(4, 20, 0x556070, 0x363c46);
 scene.add(grid);
 
 const panel = new Panel();
-panel.mesh.position.set(0, -0.16, -0.55);
+panel.mesh.position.set(0, -0.2, -0.6);
 panel.mesh.rotation.x = -0.25;
 camera.add(panel.mesh);
 panel.mesh.visible = false;  // in view only inside XR; the connection screen shows it on desktop
@@ -131,14 +131,14 @@ function updateConnectScreen() {
 function panelLines() {
   const s = state.status;
   if (!state.connected) return [[state.refused ? 'REFUSED' : 'NO SERVER', '#ff6060', 34],
-                                [state.refused || 'reconnecting…', '#dddddd', 22]];
-  if (!s) return [['WAITING', '#e8b93c', 34], ['waiting for leader status', '#dddddd', 22]];
-  const head = s.locked ? ['LOCKED', '#ff6060', 34]
-                        : (s.streaming ? ['STREAMING', '#3ccf6e', 34] : ['READY', '#8fb8ff', 34]);
+                                [state.refused || 'reconnecting…', '#dddddd', 28]];
+  if (!s) return [['WAITING', '#e8b93c', 34], ['waiting for leader status', '#dddddd', 28]];
+  const head = s.locked ? ['LOCKED', '#ff6060', 40]
+                        : (s.streaming ? ['STREAMING', '#3ccf6e', 40] : ['READY', '#8fb8ff', 40]);
   const why = s.locked ? (s.lock_reasons || []).join(', ') || s.message
                        : `sphere ${s.sphere}${s.fault_reason ? ': ' + s.fault_reason : ''}`;
   const lat = state.rttMs == null ? '–' : `${state.rttMs.toFixed(0)} ms`;
-  return [head, [why, '#dddddd', 22], [`round trip ${lat}   follower ${s.follower_present ? 'ok' : 'missing'}`, '#aab3bf', 22]];
+  return [head, [why, '#dddddd', 28], [`rtt ${lat}  follower ${s.follower_present ? 'ok' : 'missing'}`, '#aab3bf', 28]];
 }
 
 const link = new Link(wsUrl, { onHello, onStatus, onState: onLinkState });

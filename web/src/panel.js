@@ -10,7 +10,7 @@ export class Panel {
     this.texture = new THREE.CanvasTexture(this.canvas);
     this.texture.colorSpace = THREE.SRGBColorSpace;
     const mat = new THREE.MeshBasicMaterial({ map: this.texture, transparent: true, depthTest: false });
-    this.mesh = new THREE.Mesh(new THREE.PlaneGeometry(0.24, 0.09), mat);
+    this.mesh = new THREE.Mesh(new THREE.PlaneGeometry(0.32, 0.12), mat);
     this.mesh.renderOrder = 10;
     this.last = '';
   }
@@ -29,7 +29,7 @@ export class Panel {
     for (const [text, color, size] of lines) {
       c.fillStyle = color;
       c.font = `${size || 30}px sans-serif`;
-      c.fillText(text.slice(0, 40), 22, y);
+      c.fillText(text.slice(0, 34), 22, y);
       y += (size || 30) + 14;
     }
     this.texture.needsUpdate = true;

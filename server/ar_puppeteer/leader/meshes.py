@@ -20,7 +20,7 @@ import numpy as np
 from ar_puppeteer.config import RobotConfig
 from ar_puppeteer.errors import ArPuppeteerError
 
-_FORMAT_VERSION = 2  # bump when the conversion changes, so old caches are not reused
+_FORMAT_VERSION = 3  # bump when the conversion changes, so old caches are not reused
 
 
 class MeshError(ArPuppeteerError):
@@ -161,8 +161,9 @@ def load_meshes(config: RobotConfig, directory: Path | None = None,
     if glb_path.is_file() and meta_path.is_file():
         try:
             meta = json.loads(meta_path.read_text())
-            return RobotMeshes(glb_path.read_bytes(), tuple(meta["links"]), glb_path,
-                               int(meta["faces"]))
+            glb = glb_path.read_bytes()
+            if glb[:4] == b"glTF" and len(glb) == int(meta["bytes"]):
+                return RobotMeshes(glb, tuple(meta["links"]), glb_path, int(meta["faces"]))
         except (OSError, ValueError, KeyError, TypeError):
             pass  # a damaged cache entry is rebuilt below
     glb, links, faces = build_glb(config, max_faces_per_link)
@@ -170,5 +171,5 @@ def load_meshes(config: RobotConfig, directory: Path | None = None,
     tmp = glb_path.with_suffix(".tmp")
     tmp.write_bytes(glb)
     os.replace(tmp, glb_path)
-    meta_path.write_text(json.dumps({"links": list(links), "faces": faces}))
+    meta_path.write_text(json.dumps({"links": list(links), "faces": faces, "bytes": len(glb)}))
     return RobotMeshes(glb, links, glb_path, faces)

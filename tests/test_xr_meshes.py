@@ -1,0 +1,47 @@
+"""GLB conversion of the URDF visuals: every link present, decimated under budget, cached."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import trimesh
+
+from ar_puppeteer.config import load_robot
+from ar_puppeteer.leader.meshes import load_meshes
+
+
+def test_glb_has_every_visual_link_decimated(tmp_path):
+    robot = load_robot("panda")
+    meshes = load_meshes(robot, tmp_path)
+    assert meshes.path.parent == tmp_path / "meshes"
+    assert meshes.links == ("panda_link0", "panda_link1", "panda_link2", "panda_link3",
+                            "panda_link4", "panda_link5", "panda_link6", "panda_link7",
+                            "panda_hand", "panda_leftfinger", "panda_rightfinger")
+    assert 50_000 < len(meshes.glb) < 1_500_000          # link0 alone was 1.5 MB undecimated
+    assert meshes.faces <= 2500 * len(meshes.links) * 1.1
+    scene = trimesh.load(io.BytesIO(meshes.glb), file_type="glb")
+    names = {n.split("__")[0] for n in scene.graph.nodes_geometry}
+    assert names == set(meshes.links)
+    # Geometry stays in its link frame: link0 (the base) sits on z = 0 and is ~0.14 m tall.
+    link0 = [scene.geometry[n] for n in scene.graph.nodes_geometry if n.startswith("panda_link0__")]
+    lo = np.min([g.bounds[0] for g in link0], axis=0)
+    hi = np.max([g.bounds[1] for g in link0], axis=0)
+    assert abs(lo[2]) < 0.01 and 0.1 < hi[2] < 0.2
+    # Colours survive (the Panda is white with dark joints).
+    colors = {tuple(g.visual.material.baseColorFactor[:3]) for g in scene.geometry.values()}
+    assert len(colors) >= 2
+
+
+def test_cache_reused_and_keyed_on_budget(tmp_path):
+    robot = load_robot("panda")
+    first = load_meshes(robot, tmp_path)
+    mtime = first.path.stat().st_mtime_ns
+    again = load_meshes(robot, tmp_path)
+    assert again.path == first.path and again.path.stat().st_mtime_ns == mtime
+    assert again.glb == first.glb
+    smaller = load_meshes(robot, tmp_path, max_faces_per_link=500)
+    assert smaller.path != first.path and len(smaller.glb) < len(first.glb)
+    first.path.write_bytes(b"")  # a damaged cache entry is rebuilt, never served
+    rebuilt = load_meshes(robot, tmp_path)
+    assert rebuilt.glb[:4] == b"glTF" and len(rebuilt.glb) == len(first.glb)
