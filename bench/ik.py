@@ -75,27 +75,41 @@ class NaiveIk:
         return q, False, self.config.max_iterations
 
 
-def run(solve, robot: RobotModel, cases) -> dict:
-    """Time each solve; success = converged, within 1 mm / 0.5 deg of the target, in limits."""
-    times, iters, ok = [], [], 0
+def run(solvers: dict, robot: RobotModel, cases, block: int = 100) -> dict:
+    """Time each solve. Solvers alternate in blocks of cases, so each runs with warm caches
+    and load bursts on this shared VM hit them alike.
+
+    Success = converged, within 1 mm / 0.5 deg of the target (checked by FK) and in limits.
+    """
     data = robot.new_data()
-    gc.disable()
-    try:
-        for q0, target, _ in cases:
-            t0 = time.perf_counter_ns()
-            q, converged, it = solve(target, q0)
-            times.append(time.perf_counter_ns() - t0)
-            iters.append(it)
-            pose = robot.fk(q, data)
-            dp = float(np.linalg.norm(pose.translation - target.translation))
-            dr = float(np.linalg.norm(pin.log3(pose.rotation.T @ target.rotation)))
-            if converged and dp <= 1e-3 and dr <= math.radians(0.5) and robot.within_limits(q):
-                ok += 1
-    finally:
-        gc.enable()
-    us = np.asarray(times) / 1e3
-    return {"median": float(np.median(us)), "p99": float(np.percentile(us, 99)),
-            "iters": float(np.mean(iters)), "success": ok / len(cases)}
+    stats = {name: ([], [], [0]) for name in solvers}
+    for start in range(0, len(cases), block):
+        chunk = cases[start:start + block]
+        for name, solve in solvers.items():
+            times, iters, ok = stats[name]
+            results = []
+            gc.disable()
+            try:
+                for q0, target, _ in chunk:
+                    t0 = time.perf_counter_ns()
+                    results.append(solve(target, q0))
+                    times.append(time.perf_counter_ns() - t0)
+            finally:
+                gc.enable()
+            for (q, converged, it), (_, target, _) in zip(results, chunk):
+                iters.append(it)
+                pose = robot.fk(q, data)
+                dp = float(np.linalg.norm(pose.translation - target.translation))
+                dr = float(np.linalg.norm(pin.log3(pose.rotation.T @ target.rotation)))
+                if (converged and dp <= 1e-3 and dr <= math.radians(0.5)
+                        and robot.within_limits(q)):
+                    ok[0] += 1
+    out = {}
+    for name, (times, iters, ok) in stats.items():
+        us = np.asarray(times) / 1e3
+        out[name] = {"median": float(np.median(us)), "p99": float(np.percentile(us, 99)),
+                     "iters": float(np.mean(iters)), "success": ok[0] / len(cases)}
+    return out
 
 
 def main() -> int:
@@ -119,8 +133,7 @@ def main() -> int:
         return r.q, r.converged, r.iterations
 
     solvers = {"ar_puppeteer IkSolver": solve_ours, "naive pinv + clip": naive.solve}
-    for solve in solvers.values():           # warm up caches and lazy imports
-        run(solve, robot, next(iter(suites.values()))[:200])
+    run(solvers, robot, next(iter(suites.values()))[:200])   # warm up caches, lazy imports
     print(f"IK benchmark, Panda 7-DoF, {args.samples} samples per suite, seed {args.seed}, "
           f"tol 0.1 mm / 1 mrad, cap {IkConfig().max_iterations} iterations, "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
@@ -129,7 +142,7 @@ def main() -> int:
     print(header)
     print("-" * len(header))
     for suite, cases in suites.items():
-        rows = {name: run(solve, robot, cases) for name, solve in solvers.items()}
+        rows = run(solvers, robot, cases)
         for name, r in rows.items():
             print(f"{suite:26s} {name:22s} {r['median']:10.1f} {r['p99']:9.1f} "
                   f"{r['iters']:8.2f} {r['success'] * 100:7.1f}%")

@@ -105,7 +105,7 @@ class IkSolver:
     Owns a private `pin.Data`, so it never disturbs `model.data`; one solver per thread.
     """
 
-    _reuse_jacobian = True
+    _reuse_jacobian = True   # chord steps near the solution; False = a fresh J every step
 
     def __init__(self, model: RobotModel, config: IkConfig = IkConfig()):
         if config.max_iterations < 0:
