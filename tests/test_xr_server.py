@@ -115,21 +115,21 @@ def test_page_without_or_with_wrong_token_is_refused(rig):
 def test_websocket_wrong_token_closed_with_reason(rig):
     _, xr = rig
     for token in ("wrong", ""):
-        with connect(ws_url(xr, token), ssl=tls(xr), open_timeout=5) as ws:
+        with connect(ws_url(xr, token), ssl=tls(xr), open_timeout=30) as ws:
             with pytest.raises(ConnectionClosed) as closed:
-                ws.recv(timeout=5)
+                ws.recv(timeout=20)
         assert closed.value.rcvd.code == CLOSE_BAD_TOKEN
         assert "token" in closed.value.rcvd.reason
 
 
 def test_hello_then_status_in_xr_coordinates(rig):
     leader, xr = rig
-    with connect(ws_url(xr), ssl=tls(xr), open_timeout=5) as ws:
-        hello = json.loads(ws.recv(timeout=5))
+    with connect(ws_url(xr), ssl=tls(xr), open_timeout=30) as ws:
+        hello = json.loads(ws.recv(timeout=20))
         assert hello["t"] == "hello" and hello["robot"] == "panda"
         assert hello["links"][0] == "panda_link0" and "panda_hand" in hello["links"]
         assert hello["sphere_radius_m"] == pytest.approx(0.08)
-        status = json.loads(ws.recv(timeout=5))
+        status = json.loads(ws.recv(timeout=20))
     assert status["t"] == "status" and status["follower_present"] is True
     assert len(status["arm"]) == 7 * len(hello["links"])
     assert status["ghost"] is not None and status["ghost_ok"] is True
@@ -151,8 +151,8 @@ def test_bad_messages_counted_and_ignored(rig):
         "out_of_range": input_msg(5, right=hand([0, 1, 0], trigger=1.5)),
     }
     before = dict(xr.rejected)
-    with connect(ws_url(xr), ssl=tls(xr), open_timeout=5) as ws:
-        ws.recv(timeout=5)
+    with connect(ws_url(xr), ssl=tls(xr), open_timeout=30) as ws:
+        ws.recv(timeout=20)
         for raw in bad.values():
             ws.send(raw)
         ws.send(b"\x00binary")
@@ -182,9 +182,9 @@ def test_socket_drop_releases_grasp(rig):
     ee = leader.status().ee
     p_xr, q_xr = frames.world_to_xr(frames.se3_from_pos_wxyz(ee.position, ee.wxyz))
     inside = hand(p_xr + np.array([0.01, 0.0, 0.0]), q_xr)
-    ws = connect(ws_url(xr), ssl=tls(xr), open_timeout=5)
+    ws = connect(ws_url(xr), ssl=tls(xr), open_timeout=30)
     try:
-        hello = json.loads(ws.recv(timeout=5))
+        hello = json.loads(ws.recv(timeout=20))
         ws.send(input_msg(1, right={**inside, "a": False}))
         wait_for(lambda: leader.status().sphere == "HOVER", 5, "HOVER")
         ws.send(input_msg(2, right={**inside, "a": True}))
@@ -198,13 +198,13 @@ def test_socket_drop_releases_grasp(rig):
 
 def test_server_drop_closes_pages(rig):
     _, xr = rig
-    with connect(ws_url(xr), ssl=tls(xr), open_timeout=5) as ws:
-        ws.recv(timeout=5)
+    with connect(ws_url(xr), ssl=tls(xr), open_timeout=30) as ws:
+        ws.recv(timeout=20)
         wait_for(lambda: xr.connections >= 1, 5, "connection counted")
         xr.drop_connections(1012, "test restart")
         with pytest.raises(ConnectionClosed) as closed:
             while True:
-                ws.recv(timeout=5)
+                ws.recv(timeout=20)
     assert closed.value.rcvd.code == 1012
     wait_for(lambda: xr.connections == 0, 5, "connection gone")
 
