@@ -21,11 +21,9 @@ from ar_puppeteer import frames
 from ar_puppeteer.leader.pipeline import Leader
 from ar_puppeteer.leader.xr_server import XrServer
 from ar_puppeteer.link import LinkConfig, StateSubscriber, open_session
-from ar_puppeteer.config import load_robot, robots_dir
-from ar_puppeteer.robot_model import RobotModel
 from ar_puppeteer.wire import joint_state
 
-from test_xr_server import ensure_page_built, wait_for
+from test_xr_server import ensure_page_built, tolerant_model, wait_aligned, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 ARTIFACTS = ROOT / "artifacts"
@@ -69,13 +67,7 @@ def rig(follower_proc_module, tmp_path_factory):
     ARTIFACTS.mkdir(exist_ok=True)
     tmp = tmp_path_factory.mktemp("xrpage")
     f = follower_proc_module()
-    # Software WebGL in Chromium competes for the 2 cores with the follower's 1 kHz loop: allow
-    # the leader 1 s without follower state (not 0.25 s) so a scheduling stall is not a lock.
-    toml = (robots_dir() / "panda.toml").read_text()
-    assert "follower_timeout_s = 0.25" in toml
-    (tmp / "panda.toml").write_text(toml.replace("follower_timeout_s = 0.25",
-                                                 "follower_timeout_s = 1.0"))
-    model = RobotModel(load_robot(tmp / "panda.toml"))
+    model = tolerant_model(tmp)
     session = open_session(LinkConfig(mode="client", connect=(f.endpoint,)))
     state = StateSubscriber(session, f.keys, model.config.n_joints)
     commands = CommandWatch(session, f.keys)
@@ -85,8 +77,7 @@ def rig(follower_proc_module, tmp_path_factory):
     pw = browser = None
     try:
         xr.start()
-        wait_for(lambda: leader.status().follower_present and not leader.status().locked, 15,
-                 "leader aligned to the follower")
+        wait_aligned(leader)
         pw = sync_playwright().start()
         browser = pw.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
         context = browser.new_context(viewport={"width": 720, "height": 480},

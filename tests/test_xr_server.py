@@ -19,6 +19,8 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from ar_puppeteer import frames
+from ar_puppeteer.config import load_robot, robots_dir
+from ar_puppeteer.leader.events import InputEvent
 from ar_puppeteer.leader.pipeline import Leader
 from ar_puppeteer.leader.xr_server import CLOSE_BAD_TOKEN, XrServer, parse_input, XrMessageError
 from ar_puppeteer.link import LinkConfig
@@ -48,19 +50,46 @@ def wait_for(pred, timeout_s: float = 5.0, what: str = "condition"):
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
+def tolerant_model(tmp: Path) -> RobotModel:
+    """The Panda with 1 s (not 0.25 s) of follower silence allowed before the leader locks.
+
+    Chromium's software WebGL and the follower's 1 kHz loop share 2 busy cores here: a
+    scheduling stall must not latch a comms-loss lock in the middle of a test.
+    """
+    toml = (robots_dir() / "panda.toml").read_text()
+    assert "follower_timeout_s = 0.25" in toml
+    (tmp / "panda.toml").write_text(toml.replace("follower_timeout_s = 0.25",
+                                                 "follower_timeout_s = 1.0"))
+    return RobotModel(load_robot(tmp / "panda.toml"))
+
+
+def wait_aligned(leader: Leader, timeout_s: float = 20.0) -> None:
+    """Until the leader streams to a present follower; realigns if a stall latched a lock."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        st = leader.status()
+        if st.follower_present and not st.locked:
+            return
+        if st.follower_present and st.comms_lost:
+            leader.submit(InputEvent(source="test:setup", realign=True))
+            time.sleep(0.1)
+            leader.submit(InputEvent(source="test:setup", realign=False))
+        time.sleep(0.1)
+    raise AssertionError(f"leader never aligned: {leader.status().lock_reasons}")
+
+
 @pytest.fixture(scope="module")
 def rig(follower_proc_module, tmp_path_factory):
     ensure_page_built()
     tmp = tmp_path_factory.mktemp("xr")
     f = follower_proc_module()
-    leader = Leader(RobotModel.load(), LinkConfig(mode="client", connect=(f.endpoint,)))
+    leader = Leader(tolerant_model(tmp), LinkConfig(mode="client", connect=(f.endpoint,)))
     leader.start()
     xr = XrServer(leader, host="127.0.0.1", port=0, cert_dir=tmp / "cfg", cache_dir=tmp / "cache",
                   announce=False)
     try:
         xr.start()
-        wait_for(lambda: leader.status().follower_present and not leader.status().locked, 15,
-                 "leader aligned to the follower")
+        wait_aligned(leader)
         yield leader, xr
     finally:
         xr.stop()
