@@ -124,6 +124,26 @@ def test_jacobians_match_finite_differences(robot):
         np.testing.assert_allclose(rotation, robot.fk(q, robot.new_data()).rotation, atol=1e-12)
 
 
+def test_drag_along_a_path_stays_continuous(robot, solver):
+    """A 20 cm circle in 1 cm steps with a slow wrist roll, each solve warm-started from the
+    last result, as the leader does: every step converges and no joint jumps."""
+    start = robot.fk(robot.q_rest)
+    q = robot.q_rest.copy()
+    steps = 126                         # ~1 cm per step on a 0.1 m radius circle
+    for k in range(1, steps + 1):
+        a = 2 * math.pi * k / steps
+        offset = np.array([0.1 * (math.cos(a) - 1.0), 0.1 * math.sin(a), 0.03 * math.sin(2 * a)])
+        target = pin.SE3(start.rotation @ pin.exp3(np.array([0.0, 0.0, 0.3 * math.sin(a)])),
+                         start.translation + offset)
+        result = solver.solve(target, q)
+        assert result.converged, (k, result.reason)
+        assert np.max(np.abs(result.q - q)) < 0.1, k
+        assert in_limits(robot, result.q)
+        q = result.q
+    pos, rot = pose_error(robot, q, start)
+    assert pos < 1e-4 and rot < 1e-3
+
+
 def test_unreachable_target_fails_with_reason_and_stays_in_limits(robot, solver):
     target = pin.SE3(np.eye(3), np.array([3.0, 0.0, 0.5]))
     result = solver.solve(target, robot.q_rest)
