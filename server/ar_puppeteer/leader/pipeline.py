@@ -7,6 +7,7 @@ and, per tick:
     input events -> Grasp (controller pose in the robot BASE frame = T_world_base^-1 * pose)
     -> IK (warm start: the previous target, which is the virtual q at grasp time)
     -> check_velocity over the frame period -> on failure Grasp.fault(reason), nothing applied
+    -> set point ramped toward the IK solution (<= 0.7 x the virtual joint-speed limit)
     -> VirtualArm.set_target, step(elapsed) -> SafetyGate.check(virtual vs follower)
     -> publish the virtual arm's q + gripper on `command` unless LOCKED.
 
@@ -43,6 +44,7 @@ from ar_puppeteer.robot_model import RobotModel
 from ar_puppeteer.wire.keys import Keys
 
 MAX_FRAME_PERIOD_S = 0.1
+SLEW_FRACTION = 0.7   # set point speed, as a fraction of the virtual joint-speed lock threshold
 
 
 @dataclass(frozen=True)
@@ -114,7 +116,10 @@ class Leader:
         self._follower_ok_since: float | None = None
         self._comms_latched = False
         self._follower_lost_reason: str | None = None
-        self._target_q = self._arm.q
+        self._target_q = self._arm.q      # last accepted IK solution (warm start, velocity ref)
+        self._goal_q = self._arm.q        # where the virtual arm is headed
+        self._setpoint_q = self._arm.q    # goal approached at a bounded joint speed
+        self._slew_rad_s = SLEW_FRACTION * rc.thresholds.virtual_joint_speed_max_rad_s
         self._last_target_t = 0.0
         self._last_step_t: float | None = None
         self._gripper_m = rc.rest_gripper_m
@@ -245,7 +250,9 @@ class Leader:
             self._apply(ev, now, state)
         self._events_applied += len(events)
         if self._last_step_t is not None:
-            self._arm.step(max(0.0, now - self._last_step_t))
+            elapsed = max(0.0, now - self._last_step_t)
+            self._slew(elapsed)
+            self._arm.step(elapsed)
         self._last_step_t = now
         self._maybe_auto_realign(state, now)
         locked = True
@@ -268,6 +275,20 @@ class Leader:
         if io is not None and now - self._last_status_pub >= 1.0 / self.config.status_rate_hz:
             self._last_status_pub = now
             io.publish_status(status)
+
+    def _slew(self, elapsed_s: float) -> None:
+        """Move the virtual arm's set point toward the goal at a bounded joint speed.
+
+        Input can arrive in bursts (a browser on software WebGL sends a drag point every second
+        or two); a step in the PD set point would make the virtual arm overshoot the virtual
+        joint-speed limit and lock the gate, so the set point ramps instead.
+        """
+        delta = self._goal_q - self._setpoint_q
+        if not np.any(delta):
+            return
+        lim = self._slew_rad_s * min(elapsed_s, MAX_FRAME_PERIOD_S)
+        self._setpoint_q = self._setpoint_q + np.clip(delta, -lim, lim)
+        self._arm.set_target(self._setpoint_q)
 
     def _follower_update(self, now: float, state: FollowerState | None, io) -> None:
         """Start-up (leader := follower on the first state) and communication-loss latching."""
@@ -316,6 +337,8 @@ class Leader:
         self._arm.reset(state.q)
         self._arm.set_target(state.q)
         self._target_q = self._arm.q
+        self._goal_q = self._arm.q
+        self._setpoint_q = self._arm.q
         self._last_target_t = now
         self._gripper_m = float(state.gripper_m)
         self._gate.request_realign()
@@ -408,8 +431,8 @@ class Leader:
             self._velocity_fault = True
             self._grasp.fault(f"too fast: {vc.reason}")
             return
-        self._arm.set_target(result.q)
         self._target_q = np.asarray(result.q, dtype=float).copy()
+        self._goal_q = self._target_q
         self._last_target_t = now
 
     def _forward_record(self, ev: InputEvent) -> None:

@@ -33,7 +33,7 @@ log = logging.getLogger("ar_puppeteer.leader")
 
 SPHERE_RGB = {"IDLE": (255, 255, 255), "HOVER": (40, 90, 255), "GRASPED": (40, 200, 60),
               "FAULT": (230, 30, 30)}
-GHOST_ALIGNED_RGBA = (0.15, 0.85, 0.25, 0.35)
+GHOST_ALIGNED_RGBA = (0.15, 0.85, 0.25, 0.3)
 GHOST_LOCKED_RGBA = (0.95, 0.1, 0.1, 0.45)
 MAX_FACES_PER_MESH = 1500   # the Panda's COLLADA visuals total ~135k faces; browsers want far fewer
 
@@ -192,8 +192,9 @@ class ViserUi:
             self.drag_events += 1
             pose = pin.SE3(np.eye(3), start[1] + (p - start[0]))
             if event.phase == "end":
+                # No pose on release: viser reports no hover, so the sphere goes back to IDLE.
                 self._drag.pop(cid, None)
-                self._submit(cid, pose=pose, grasp=False)
+                self._submit(cid, pose=None, grasp=False)
             else:
                 self._submit(cid, pose=pose, grasp=True)
 

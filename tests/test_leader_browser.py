@@ -1,0 +1,146 @@
+"""The desktop UI in a real browser: headless Chromium renders the viser scene, and a mouse drag
+on the grasp sphere moves the (subprocess) follower.
+
+The camera is set per client on connect to look at the end effector, so the sphere is in the
+middle of the canvas. Software WebGL is slow here: waits are generous and the drag is retried.
+Screenshots land in artifacts/ for a human to look at.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ar_puppeteer.leader.pipeline import Leader, LeaderConfig
+from ar_puppeteer.leader.viser_ui import ViserUi
+from ar_puppeteer.link import LinkConfig
+from ar_puppeteer.robot_model import RobotModel
+
+playwright = pytest.importorskip("playwright.sync_api")
+
+ARTIFACTS = Path(__file__).resolve().parent.parent / "artifacts"
+CHROMIUM = "/usr/bin/chromium"
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+W, H = 960, 640
+
+
+def _wait(predicate, timeout_s: float, what: str, poll_s: float = 0.05):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(poll_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def _pixels(png: bytes) -> np.ndarray:
+    from io import BytesIO
+
+    from PIL import Image
+
+    return np.asarray(Image.open(BytesIO(png)).convert("RGB")).astype(int)
+
+
+@pytest.fixture
+def ui_rig(follower_proc, free_port):
+    if not Path(CHROMIUM).exists():
+        pytest.skip(f"{CHROMIUM} not installed")
+    fp = follower_proc()
+    robot = RobotModel.load("panda")
+    # As in `ar-puppeteer demo`: a page load can starve the sim follower past the state timeout
+    # on this machine; the leader then realigns by itself once nobody holds the arm.
+    leader = Leader(robot, LinkConfig(mode="client", connect=(fp.endpoint,)), fp.keys,
+                    LeaderConfig(auto_realign_after_s=1.0)).start()
+    ui = None
+    try:
+        ui = ViserUi(leader, host="127.0.0.1", port=free_port)
+        _wait(lambda: not leader.status().locked, 15.0, "leader aligned with the follower")
+        yield leader, ui, robot
+    finally:
+        if ui is not None:
+            ui.close()
+        leader.stop()
+
+
+def test_browser_renders_scene_and_mouse_drag_moves_follower(ui_rig):
+    leader, ui, robot = ui_rig
+    ARTIFACTS.mkdir(exist_ok=True)
+    ee0 = np.array(leader.status().ee.position)
+    fq0 = np.array(leader.status().follower_q)
+    with playwright.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": W, "height": H})
+            page.goto(ui.url, timeout=60_000)
+            page.wait_for_selector("canvas", timeout=60_000)
+
+            counts = []
+
+            def rendered():
+                png = page.screenshot(timeout=60_000)
+                (ARTIFACTS / "leader_browser_last.png").write_bytes(png)
+                img = _pixels(png)
+                centre = img[H // 2 - 160:H // 2 + 160, W // 2 - 240:W // 2 + 160]
+                dark = int(np.sum(np.sum(centre, axis=-1) < 330))             # arm shading and dark parts
+                spread = np.max(centre, axis=-1) - np.min(centre, axis=-1)
+                ghost = int(np.sum(spread > 40))   # the tinted ghost (green aligned / red locked)
+                counts.append((dark, ghost))
+                return (dark, ghost) if dark > 100 and ghost > 300 else None
+
+            try:
+                _wait(rendered, 90.0, "robot and ghost pixels on the canvas", 1.0)
+            except AssertionError:
+                raise AssertionError(f"(dark, ghost) pixel counts seen: {counts[-5:]}") from None
+            page.screenshot(path=str(ARTIFACTS / "leader_browser_before_drag.png"))
+
+            cam = np.array(ui.camera_offset, dtype=float)
+            forward = -cam / np.linalg.norm(cam)
+            right = np.cross(forward, [0.0, 0.0, 1.0])
+            right /= np.linalg.norm(right)
+            moved = None
+            for _attempt in range(3):
+                _wait(lambda: not leader.status().locked, 15.0, "aligned before dragging")
+                before = ui.drag_events
+                page.mouse.move(W / 2, H / 2)
+                time.sleep(0.3)
+                page.mouse.down()
+                # Small steps, slow enough for the velocity gate (software WebGL makes each
+                # move wait for a frame anyway).
+                for k in range(1, 13):
+                    page.mouse.move(W / 2 + 4 * k, H / 2)
+                    time.sleep(0.08)
+                page.mouse.up()
+                try:
+                    moved = _wait(lambda: _follower_moved(leader, robot, fq0, right), 8.0,
+                                  "the follower to move")
+                    break
+                except AssertionError:
+                    if ui.drag_events > before and leader.status().sphere == "FAULT":
+                        leader.submit_json('{"source": "test", "grasp": false}')
+                    continue
+            assert moved is not None, (f"drag did not move the follower (drag events "
+                                       f"{ui.drag_events}, status {leader.status().message})")
+            assert ui.drag_events >= 3
+            page.screenshot(path=str(ARTIFACTS / "leader_browser_after_drag.png"))
+        finally:
+            browser.close()
+    st = leader.status()
+    assert st.sphere in ("IDLE", "HOVER"), "drag end released the grasp"
+    ee1 = np.array(st.ee.position)
+    assert np.dot(ee1 - ee0, right) > 0.02, (ee0, ee1)
+
+
+def _follower_moved(leader, robot, fq0, right) -> float | None:
+    st = leader.status()
+    if st.follower_q is None:
+        return None
+    base = leader.base_pose()
+    p0 = (base * robot.fk(fq0, robot.new_data())).translation
+    p1 = (base * robot.fk(np.array(st.follower_q), robot.new_data())).translation
+    d = float(np.dot(p1 - p0, right))
+    return d if d > 0.02 else None
