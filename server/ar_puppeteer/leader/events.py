@@ -71,8 +71,9 @@ class InputEvent:
     disconnect: bool = False        # the source is gone: release its grasp
 
 
-def check_event(event: object) -> InputEventError | None:
-    """Why `event` must be refused, or None. Used for events built in-process (viser, XR)."""
+def check_event(event: object, pose_checked: bool = False) -> InputEventError | None:
+    """Why `event` must be refused, or None. Used for events built in-process (viser, XR);
+    `pose_checked` skips the rotation-matrix test for a pose `pose_from_json` just built."""
     if not isinstance(event, InputEvent):
         return InputEventError(BAD_TYPE, f"expected an InputEvent, got {type(event).__name__}")
     if not isinstance(event.source, str) or not _SOURCE.match(event.source):
@@ -81,7 +82,7 @@ def check_event(event: object) -> InputEventError | None:
     for key in _BOOL_KEYS:
         if not isinstance(getattr(event, key), bool):
             return InputEventError(BAD_TYPE, f"'{key}' must be true or false")
-    if event.pose is not None:
+    if event.pose is not None and not pose_checked:
         if not isinstance(event.pose, pin.SE3):
             return InputEventError(BAD_TYPE, "pose must be a pinocchio.SE3 or None")
         m = event.pose.homogeneous
@@ -110,13 +111,13 @@ def check_event(event: object) -> InputEventError | None:
     return None
 
 
-def _numbers(value, n: int, what: str) -> np.ndarray:
+def _numbers(value, n: int, what: str) -> list[float]:
     if not isinstance(value, list) or len(value) != n:
         raise InputEventError(BAD_TYPE, f"{what} must be a list of {n} numbers")
     if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):
         raise InputEventError(BAD_TYPE, f"{what} must contain only numbers")
-    out = np.asarray(value, dtype=float)
-    if not np.all(np.isfinite(out)):
+    out = [float(v) for v in value]
+    if not all(math.isfinite(v) for v in out):
         raise InputEventError(NOT_FINITE, f"{what} contains NaN or inf")
     return out
 
@@ -133,13 +134,13 @@ def pose_from_json(value) -> pin.SE3:
         raise InputEventError(BAD_TYPE, f"pose is missing {missing}")
     p = _numbers(value["position"], 3, "pose.position")
     q = _numbers(value["wxyz"], 4, "pose.wxyz")
-    if np.max(np.abs(p)) > POSITION_LIMIT_M:
+    if max(abs(v) for v in p) > POSITION_LIMIT_M:
         raise InputEventError(OUT_OF_RANGE, f"pose.position beyond {POSITION_LIMIT_M} m")
-    norm = float(np.linalg.norm(q))
+    norm = math.sqrt(sum(v * v for v in q))
     if abs(norm - 1.0) > QUAT_NORM_TOL:
         raise InputEventError(NON_UNIT_QUATERNION, f"pose.wxyz has norm {norm:.6f}, expected 1")
-    w, x, y, z = q / norm
-    return pin.SE3(pin.Quaternion(w, x, y, z).toRotationMatrix(), p)
+    w, x, y, z = (v / norm for v in q)
+    return pin.SE3(pin.Quaternion(w, x, y, z).toRotationMatrix(), np.array(p))
 
 
 def pose_to_json(pose: pin.SE3) -> dict:
@@ -185,7 +186,7 @@ def parse_event(raw: bytes | str, source_prefix: str = "zenoh:") -> InputEvent:
                        gripper=None if gripper is None else float(gripper),
                        record=obj.get("record"), task=obj.get("task"),
                        disconnect=obj.get("disconnect", False))
-    err = check_event(event)
+    err = check_event(event, pose_checked=True)
     if err is not None:
         raise err
     return event

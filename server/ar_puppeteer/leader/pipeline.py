@@ -149,15 +149,18 @@ class Leader:
         self._build_status(time.monotonic(), None)
 
     # --- lifecycle ---------------------------------------------------------------------------
-    def start(self) -> "Leader":
+    def start(self, owner_thread: bool = True) -> "Leader":
+        """Open the zenoh link and start the owner loop. `owner_thread=False` (bench/) leaves
+        the caller to drive `tick()` itself, from one thread."""
         from ar_puppeteer.leader.zenoh_io import LeaderLink
 
         rc = self.robot.config
         self._io = LeaderLink(self.link_config, self.keys, rc.joint_names, self._n,
                               on_input=self.submit_json)
         self._build_status(time.monotonic(), None)
-        self._thread = threading.Thread(target=self._run, name="leader-owner", daemon=True)
-        self._thread.start()
+        if owner_thread:
+            self._thread = threading.Thread(target=self._run, name="leader-owner", daemon=True)
+            self._thread.start()
         return self
 
     def stop(self) -> None:
@@ -191,6 +194,9 @@ class Leader:
         if err is not None:
             self._reject(err)
             return False
+        return self._enqueue(event)
+
+    def _enqueue(self, event: InputEvent) -> bool:
         try:
             self._queue.put_nowait(event)
         except queue.Full:
@@ -201,11 +207,11 @@ class Leader:
     def submit_json(self, raw: bytes | str, source_prefix: str = "zenoh:") -> bool:
         """Parse a JSON input event (docs/protocol.md) and submit it; bad ones are counted."""
         try:
-            event = parse_event(raw, source_prefix)
+            event = parse_event(raw, source_prefix)   # validated, pose included
         except InputEventError as err:
             self._reject(err)
             return False
-        return self.submit(event)
+        return self._enqueue(event)
 
     def status(self) -> LeaderStatus:
         with self._status_lock:
@@ -218,7 +224,7 @@ class Leader:
 
     # --- owner loop --------------------------------------------------------------------------
     def _run(self) -> None:
-        last_tick = time.monotonic()
+        last_tick = last_event_tick = time.monotonic()
         while not self.stop_event.is_set():
             now = time.monotonic()
             events: list[InputEvent] = []
@@ -226,9 +232,11 @@ class Leader:
                 first = self._queue.get(timeout=max(0.0, last_tick + self._period - now))
                 if first is not None:
                     events.append(first)
-                wait = last_tick + self._min_tick - time.monotonic()
-                if wait > 0:
-                    self.stop_event.wait(wait)
+                    # Throttle only event-driven ticks (a flood of input), never the first
+                    # event after a periodic tick: that one is applied at once.
+                    wait = last_event_tick + self._min_tick - time.monotonic()
+                    if wait > 0:
+                        self.stop_event.wait(wait)
                 while True:
                     ev = self._queue.get_nowait()
                     if ev is not None:
@@ -238,6 +246,8 @@ class Leader:
             if self.stop_event.is_set():
                 break
             last_tick = time.monotonic()
+            if events:
+                last_event_tick = last_tick
             self.tick(last_tick, events)
 
     def tick(self, now: float, events: list[InputEvent]) -> None:
@@ -426,7 +436,7 @@ class Leader:
         dt = min(max(now - self._last_target_t, self._period), MAX_FRAME_PERIOD_S)
         thr = self._thr
         vc = check_velocity(self.robot, self._target_q, result.q, dt, thr.ee_speed_max_m_s,
-                            np.full(self._n, thr.joint_speed_max_rad_s))
+                            thr.joint_speed_max_rad_s, data=self._data)
         if not vc.ok:
             self._velocity_fault = True
             self._grasp.fault(f"too fast: {vc.reason}")
