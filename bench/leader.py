@@ -13,7 +13,8 @@ Baseline: the same two hops without the pipeline: a relay session in this proces
 every ping from the operator, and the operator times put -> echo.
 
 Pipeline cost: `Leader.event_tick_us`, the owner-loop ticks that applied at least one event
-(grasp, IK, velocity check, set point, virtual arm step, gate, publish, status snapshot).
+(grasp, IK, velocity check, set point, virtual arm step, gate, publish), wall time and the
+owner thread's CPU time (the difference is time other threads held the GIL or the CPU).
 Targets: pipeline p99 <= 0.5 ms, input -> command p99 <= 3 ms.
 """
 
@@ -175,8 +176,10 @@ def main() -> int:
                 while leader.status().locked and time.monotonic() < deadline:
                     time.sleep(0.05)
                 leader.event_tick_us.clear()
+                leader.event_tick_cpu_us.clear()
                 lat, lost = run_leader(leader, op, keys, robot, args.events, period)
                 ticks = list(leader.event_tick_us)
+                cpu = list(leader.event_tick_cpu_us)
                 st = leader.status()
             finally:
                 leader.stop()
@@ -191,8 +194,10 @@ def main() -> int:
         ("zenoh relay round (baseline)", f50, f99, "", ""),
         ("input -> command (leader)", pct(lat, 50), pct(lat, 99), "3000",
          f"{pct(lat, 50) / f50:.1f}x / {pct(lat, 99) / f99:.1f}x"),
-        ("pipeline tick per event", pct(ticks, 50), pct(ticks, 99), "500",
+        ("pipeline tick per event (wall)", pct(ticks, 50), pct(ticks, 99), "500",
          f"{pct(ticks, 50) / f50:.2f}x / {pct(ticks, 99) / f99:.2f}x"),
+        ("pipeline tick per event (CPU)", pct(cpu, 50), pct(cpu, 99), "",
+         f"{pct(cpu, 50) / f50:.2f}x / {pct(cpu, 99) / f99:.2f}x"),
     ]
     print(f"\nleader bench: {args.events} events at {args.rate_hz:.0f} Hz, loopback, "
           f"{os.cpu_count()} CPUs")

@@ -145,7 +145,9 @@ class Leader:
         self._last_rejection: str | None = None
         self._status_lock = threading.Lock()
         self._status: LeaderStatus | None = None
-        self.event_tick_us: collections.deque = collections.deque(maxlen=20000)  # for bench/
+        # Wall and thread-CPU time of ticks that applied events (bench/ reads them).
+        self.event_tick_us: collections.deque = collections.deque(maxlen=20000)
+        self.event_tick_cpu_us: collections.deque = collections.deque(maxlen=20000)
         self._build_status(time.monotonic(), None)
 
     # --- lifecycle ---------------------------------------------------------------------------
@@ -253,6 +255,7 @@ class Leader:
     def tick(self, now: float, events: list[InputEvent]) -> None:
         """One pipeline pass (the owner thread calls this; so does bench/ on a stopped leader)."""
         t0 = time.perf_counter()
+        c0 = time.thread_time()
         io = self._io
         state = io.latest_state() if io is not None else None
         self._follower_update(now, state, io)
@@ -281,6 +284,7 @@ class Leader:
         self._tick_us = (time.perf_counter() - t0) * 1e6
         if events:
             self.event_tick_us.append(self._tick_us)
+            self.event_tick_cpu_us.append((time.thread_time() - c0) * 1e6)
         status = self._build_status(now, state)
         if io is not None and now - self._last_status_pub >= 1.0 / self.config.status_rate_hz:
             self._last_status_pub = now
