@@ -1,0 +1,181 @@
+"""`ar-puppeteer demo` and `ar-puppeteer leader` as real processes.
+
+The demo must come up by itself, supervise its sim follower (a killed follower is restarted and
+the leader recovers), and leave nothing running when stopped. The leader warns when its UI
+listens on all interfaces.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+import zenoh
+
+from ar_puppeteer.link import LinkConfig, open_session
+from ar_puppeteer.wire.keys import Keys
+
+
+class Proc:
+    """A subprocess whose merged output is collected by a reader thread."""
+
+    def __init__(self, *args: str):
+        self.proc = subprocess.Popen([sys.executable, "-m", "ar_puppeteer.cli", *args],
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.lines: list[str] = []
+        self._lock = threading.Lock()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for raw in self.proc.stdout:
+            with self._lock:
+                self.lines.append(raw.decode(errors="replace").rstrip("\n"))
+
+    def text(self) -> str:
+        with self._lock:
+            return "\n".join(self.lines)
+
+    def wait_for(self, pattern: str, timeout_s: float, start: int = 0) -> re.Match:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._lock:
+                tail = "\n".join(self.lines[start:])
+            m = re.search(pattern, tail)
+            if m:
+                return m
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"no /{pattern}/ within {timeout_s} s; output:\n{self.text()}")
+
+    def n_lines(self) -> int:
+        with self._lock:
+            return len(self.lines)
+
+    def stop(self, timeout_s: float = 15.0) -> int | None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5.0)
+                return None
+        return self.proc.returncode
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie is not alive
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+def _leader_status(endpoint: str, keys: Keys, predicate, timeout_s: float) -> dict:
+    got: list[dict] = []
+    cond = threading.Condition()
+
+    def on_status(sample: zenoh.Sample) -> None:
+        with cond:
+            got.append(json.loads(sample.payload.to_bytes()))
+            cond.notify_all()
+
+    deadline = time.monotonic() + timeout_s
+    while True:  # a just-restarted follower's router may not listen yet
+        try:
+            session = open_session(LinkConfig(mode="client", connect=(endpoint,)))
+            break
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+    with session as s:
+        sub = s.declare_subscriber(keys.leader_status, on_status)
+        try:
+            with cond:
+                while True:
+                    if got and predicate(got[-1]):
+                        return got[-1]
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        raise AssertionError(f"leader status never matched; last: "
+                                             f"{got[-1] if got else None}")
+                    cond.wait(left)
+        finally:
+            sub.undeclare()
+
+
+def _aligned(s: dict) -> bool:
+    return s["connection"] == "connected" and not s["locked"] and s["streaming"]
+
+
+def test_demo_supervises_the_follower_and_cleans_up(free_port):
+    demo = Proc("demo", "--port", str(free_port))
+    pids: list[int] = []
+    try:
+        m = demo.wait_for(r"simulated follower pid (\d+) on (tcp/127\.0\.0\.1:\d+)", 60.0)
+        pids.append(int(m.group(1)))
+        endpoint = m.group(2)
+        demo.wait_for(rf"leader ready: open http://127\.0\.0\.1:{free_port}", 60.0)
+        keys = Keys()
+        st = _leader_status(endpoint, keys, _aligned, 30.0)
+        assert st["follower_q"] is not None and st["robot"] == "panda"
+
+        mark = demo.n_lines()
+        os.kill(pids[0], signal.SIGKILL)
+        demo.wait_for(r"simulated follower exited with code -9; restarting", 10.0, mark)
+        m = demo.wait_for(r"simulated follower pid (\d+) on " + re.escape(endpoint), 10.0, mark)
+        pids.append(int(m.group(1)))
+        assert pids[1] != pids[0]
+        # The leader notices, then realigns by itself once the new follower is up (demo only).
+        st = _leader_status(endpoint, keys, _aligned, 40.0)
+        assert st["commands_sent"] > 0
+    finally:
+        code = demo.stop()
+    assert code == 0, demo.text()
+    time.sleep(0.5)
+    assert not any(_pid_alive(p) for p in pids), "the demo left a follower running"
+
+
+def test_leader_warns_when_listening_on_all_interfaces(free_port):
+    leader = Proc("leader", "--host", "0.0.0.0", "--port", str(free_port),
+                  "--follower", "tcp/127.0.0.1:1")
+    try:
+        leader.wait_for(r"leader ready: open http://127\.0\.0\.1:\d+", 60.0)
+        assert "WARNING: the leader UI listens on all interfaces" in leader.text()
+    finally:
+        code = leader.stop()
+    assert code == 0, leader.text()
+
+
+def test_leader_rejects_bad_options():
+    out = subprocess.run([sys.executable, "-m", "ar_puppeteer.cli", "leader", "--robot", "nope",
+                          "--follower", "tcp/127.0.0.1:1"], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 2
+    assert "unknown robot 'nope'" in out.stderr and "panda" in out.stderr
+
+
+@pytest.mark.parametrize("cmd", ["leader", "demo"])
+def test_help(cmd):
+    out = subprocess.run([sys.executable, "-m", "ar_puppeteer.cli", cmd, "--help"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0
+    for flag in ("--robot", "--prefix", "--host", "--port", "--rate-hz"):
+        assert flag in out.stdout
+    if cmd == "leader":
+        assert "--follower" in out.stdout and "--xr-port" in out.stdout
