@@ -28,19 +28,22 @@ import collections
 import queue
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
 
 from ar_puppeteer.frames import upright
 from ar_puppeteer.grasp import Grasp, SphereState
+from ar_puppeteer.ik import IkSolver, check_velocity
 from ar_puppeteer.leader import status as st
 from ar_puppeteer.leader.events import (QUEUE_FULL, InputEvent, InputEventError, check_event,
                                         parse_event)
 from ar_puppeteer.leader.status import LeaderStatus, PoseJ
 from ar_puppeteer.link import FollowerState, LinkConfig
 from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.safety import SafetyGate
+from ar_puppeteer.virtual_arm import VirtualArm
 from ar_puppeteer.wire.keys import Keys
 
 MAX_FRAME_PERIOD_S = 0.1
@@ -85,10 +88,6 @@ class Leader:
 
     def __init__(self, robot: RobotModel, link: LinkConfig, keys: Keys | None = None,
                  config: LeaderConfig = LeaderConfig(), base: pin.SE3 | None = None):
-        from ar_puppeteer.ik import IkSolver
-        from ar_puppeteer.safety import SafetyGate
-        from ar_puppeteer.virtual_arm import VirtualArm
-
         self.robot = robot
         self.keys = keys if keys is not None else Keys(robot=robot.config.name)
         self.config = config
@@ -100,7 +99,7 @@ class Leader:
         self._data = robot.new_data()
         self._arm = VirtualArm.from_config(robot)
         self._ik = IkSolver(robot)
-        self._gate = SafetyGate(rc.thresholds, self._n)
+        self._gate = SafetyGate(rc.thresholds, self._n, joint_names=rc.arm_joints)
         self._grasp = Grasp(rc.sphere_radius_m)
         self._queue: queue.Queue = queue.Queue(maxsize=config.queue_size)
         self._io = None
@@ -428,8 +427,6 @@ class Leader:
             self._ik_fault = self._velocity_fault = False
 
     def _solve(self, target: pin.SE3, now: float) -> None:
-        from ar_puppeteer.ik import check_velocity
-
         t0 = time.perf_counter()
         result = self._ik.solve(target, self._target_q)
         self._ik_us = (time.perf_counter() - t0) * 1e6
