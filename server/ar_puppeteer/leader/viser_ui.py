@@ -105,6 +105,58 @@ def inflated(urdf, offset_m: float = 0.004):
     return out
 
 
+class FastPoser:
+    """Poses a ViserUrdf's joint frames from joint values without yourdfpy's scene graph.
+
+    `ViserUrdf.update_cfg` costs ~8 ms per call here (yourdfpy transforms for every frame), which
+    at 30 Hz for two arms holds the GIL long enough to starve the owner loop. Only revolute and
+    prismatic joints move, and each moving frame's pose is origin * joint motion: a few
+    microseconds. Frames are taken from the ViserUrdf in its own joint order.
+    """
+
+    def __init__(self, viser_urdf, joint_names: tuple[str, ...]):
+        import yourdfpy
+
+        urdf = viser_urdf._urdf
+        frames = viser_urdf._joint_frames
+        # One slow pass poses every frame, fixed joints included; later passes touch only
+        # the moving ones.
+        viser_urdf.update_cfg(np.zeros(len(viser_urdf.get_actuated_joint_names())))
+        joints = list(urdf.joint_map.values())
+        index = {name: i for i, name in enumerate(joint_names)}
+        self._moving = []   # (frame, kind, origin 4x4, axis, cfg index, multiplier, offset)
+        for frame, joint in zip(frames, joints):
+            assert isinstance(joint, yourdfpy.Joint)
+            if joint.type not in ("revolute", "continuous", "prismatic"):
+                continue
+            src, mult, off = joint.name, 1.0, 0.0
+            if joint.mimic is not None:
+                src = joint.mimic.joint
+                mult = float(joint.mimic.multiplier if joint.mimic.multiplier is not None else 1.0)
+                off = float(joint.mimic.offset if joint.mimic.offset is not None else 0.0)
+            if src not in index:
+                continue
+            origin = np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=float)
+            axis = np.asarray(joint.axis if joint.axis is not None else (1.0, 0.0, 0.0), float)
+            self._moving.append((frame, joint.type, origin, axis / np.linalg.norm(axis),
+                                 index[src], mult, off))
+
+    def apply(self, values: np.ndarray) -> None:
+        for frame, kind, origin, axis, i, mult, off in self._moving:
+            v = mult * float(values[i]) + off
+            if kind == "prismatic":
+                frame.position = origin[:3, 3] + origin[:3, :3] @ (axis * v)
+            else:
+                rot = origin[:3, :3] @ pin.AngleAxis(v, axis).matrix()
+                quat = pin.Quaternion(rot)
+                frame.wxyz = (quat.w, quat.x, quat.y, quat.z)
+
+
+def _quantised(values, step: float = 1e-4) -> tuple:
+    """Change detection that ignores sub-0.1 mrad jitter (a resting sim arm still creeps)."""
+    return tuple(round(float(v) / step) for v in values)
+
+
 def _cfg(status_q, gripper_m: float | None, n_actuated: int) -> np.ndarray:
     q = list(status_q)
     q += [0.0 if gripper_m is None else float(gripper_m)] * (n_actuated - len(q))
@@ -148,7 +200,14 @@ class ViserUi:
                                 mesh_color_override=GHOST_LOCKED_RGBA),
         }
         self.ghosts["locked"].show_visual = False
-        self._n_act = len(self.robot_urdf.get_actuated_joint_names())
+        self._act_names = tuple(self.robot_urdf.get_actuated_joint_names())
+        self._n_act = len(self._act_names)
+        try:
+            self._posers = {"robot": FastPoser(self.robot_urdf, self._act_names),
+                            **{k: FastPoser(g, self._act_names) for k, g in self.ghosts.items()}}
+        except (AttributeError, AssertionError) as exc:  # another viser layout: slow but correct
+            log.warning("fast URDF posing unavailable (%s); using ViserUrdf.update_cfg", exc)
+            self._posers = None
         status = leader.status()
         self.sphere = scene.add_icosphere("/sphere", radius=status.sphere_radius_m,
                                           color=SPHERE_RGB["IDLE"], opacity=0.35,
@@ -281,18 +340,26 @@ class ViserUi:
         self._last[key] = value
         return True
 
+    def _pose(self, key: str, viser_urdf, q, gripper_m) -> None:
+        cfg = _cfg(q, gripper_m, self._n_act)
+        if self._posers is None:
+            viser_urdf.update_cfg(cfg)
+        else:
+            self._posers[key].apply(cfg)
+
     def apply_status(self, s: LeaderStatus, numbers: bool = True) -> None:
         if self._changed("base", (s.base.position, s.base.wxyz)):
             self.base_frame.position = s.base.position
             self.base_frame.wxyz = s.base.wxyz
-        if self._changed("q", (s.q, s.gripper_m)):
-            self.robot_urdf.update_cfg(_cfg(s.q, s.gripper_m, self._n_act))
+        if self._changed("q", _quantised((*s.q, s.gripper_m))):
+            self._pose("robot", self.robot_urdf, s.q, s.gripper_m)
         ghost_key = "locked" if s.locked else "aligned"
         if self._changed("ghost", ghost_key):
             self.ghosts[ghost_key].show_visual = True
             self.ghosts["aligned" if s.locked else "locked"].show_visual = False
-        if s.follower_q is not None and self._changed("fq", (ghost_key, s.follower_q)):
-            self.ghosts[ghost_key].update_cfg(_cfg(s.follower_q, s.follower_gripper_m, self._n_act))
+        if s.follower_q is not None and self._changed(
+                "fq", (ghost_key, _quantised((*s.follower_q, s.follower_gripper_m or 0.0)))):
+            self._pose(ghost_key, self.ghosts[ghost_key], s.follower_q, s.follower_gripper_m)
         if self._changed("ee", s.ee.position):
             self.sphere.position = s.ee.position
         if self._changed("sphere", s.sphere):
@@ -336,7 +403,8 @@ class ViserUi:
         while not self.stop_event.wait(period):
             ticks += 1
             try:
-                self.apply_status(self.leader.status(), numbers=ticks % 6 == 0)
+                with self.server.atomic():
+                    self.apply_status(self.leader.status(), numbers=ticks % 6 == 0)
             except Exception:  # a UI hiccup must not stop the refresh thread
                 log.exception("viser refresh failed")
 
