@@ -123,14 +123,19 @@ def _aligned(s: dict) -> bool:
     return s["connection"] == "connected" and not s["locked"] and s["streaming"]
 
 
-def test_demo_supervises_the_follower_and_cleans_up(free_port):
-    demo = Proc("demo", "--port", str(free_port))
+def test_demo_supervises_the_follower_and_cleans_up(free_port, tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "config"))  # the headset certificate
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))    # the headset meshes
+    xr_port = free_port + 1 if free_port < 65000 else free_port - 1
+    demo = Proc("demo", "--port", str(free_port), "--xr-port", str(xr_port))
     pids: list[int] = []
     try:
         m = demo.wait_for(r"simulated follower pid (\d+) on (tcp/127\.0\.0\.1:\d+)", 60.0)
         pids.append(int(m.group(1)))
         endpoint = m.group(2)
         demo.wait_for(rf"leader ready: open http://127\.0\.0\.1:{free_port}", 60.0)
+        demo.wait_for(rf"https://127\.0\.0\.1:{xr_port}/\?token=\w+", 30.0)  # headset page
+        assert (tmp_path / "config" / "ar-puppeteer").is_dir()
         keys = Keys()
         st = _leader_status(endpoint, keys, _aligned, 30.0)
         assert st["follower_q"] is not None and st["robot"] == "panda"
@@ -153,7 +158,7 @@ def test_demo_supervises_the_follower_and_cleans_up(free_port):
 
 def test_leader_warns_when_listening_on_all_interfaces(free_port):
     leader = Proc("leader", "--host", "0.0.0.0", "--port", str(free_port),
-                  "--follower", "tcp/127.0.0.1:1")
+                  "--follower", "tcp/127.0.0.1:1", "--xr-port", "0")
     try:
         leader.wait_for(r"leader ready: open http://127\.0\.0\.1:\d+", 60.0)
         assert "WARNING: the leader UI listens on all interfaces" in leader.text()

@@ -59,7 +59,9 @@ def test_replay_reproduces_recorded_path_on_fresh_follower(tmp_path, follower_pr
         st = fc2.status()
         end = fc2.wait_for_state().q
     assert st["commands_accepted"] == len(ep["timestamp"]) and not any(st["rejected"].values())
-    assert np.abs(end - ep["action"][-1, :7]).max() < 0.05
+    # The follower lags its targets (low-pass + PD), so the end is compared with the recorded
+    # end state, not with the last action.
+    assert np.abs(end - ep["observation.state"][-1, :7]).max() < 0.05
 
 
 def _synthetic_episode(root, start_offset: np.ndarray, frames: int = 30, step_j1: float = 0.002):

@@ -39,8 +39,8 @@ class LeaderOptions:
     """command rate without input; input events are applied as they arrive"""
     zenoh_mode: str = "client"
     """zenoh session mode: client of the follower's router (retried until it answers) or peer"""
-    xr_port: int = 0
-    """headset HTTPS/WSS port (e.g. 8443); 0 = no headset server"""
+    xr_port: int = 8443
+    """headset HTTPS/WSS port; 0 = no headset server"""
     xr_host: str | None = None
     """headset server listen address (default: same as --host)"""
     cert: str | None = None

@@ -45,8 +45,11 @@ class DemoOptions:
     """command rate without input"""
     follower_port: int = 0
     """loopback port of the simulated follower's router; 0 = pick a free one"""
-    xr_port: int = 0
-    """headset HTTPS/WSS port (e.g. 8443); 0 = desktop only"""
+    xr_port: int = 8443
+    """headset HTTPS/WSS port; 0 = desktop only"""
+    xr_host: str = "127.0.0.1"
+    """headset server listen address: 127.0.0.1 works over USB (`adb reverse`); 0.0.0.0 serves
+    the Quest over Wi-Fi (prints a warning)"""
     auto_realign_s: float | None = 1.0
     """realign by itself once the follower has been back this long and nobody holds the arm
     (a loaded machine stalls the sim follower now and then); 0 or negative = never"""
@@ -147,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
         return run_leader(LeaderOptions(robot=opts.robot, follower=(supervisor.endpoint,),
                                         prefix=opts.prefix, host=opts.host, port=opts.port,
                                         rate_hz=opts.rate_hz, xr_port=opts.xr_port,
+                                        xr_host=opts.xr_host,
                                         auto_realign_s=(opts.auto_realign_s if opts.auto_realign_s
                                                         and opts.auto_realign_s > 0 else None),
                                         log_level=opts.log_level))
