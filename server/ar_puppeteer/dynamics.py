@@ -28,6 +28,8 @@ class ArmDynamics:
         self.data = model.createData()
         self.q = robot.q_rest.copy()
         self.qdot = np.zeros(robot.nq)
+        self._lo = robot.model.lowerPositionLimit.tolist()
+        self._hi = robot.model.upperPositionLimit.tolist()
 
     def reset(self, q, qdot=None) -> None:
         self.q = np.asarray(q, dtype=float).copy()
@@ -36,14 +38,42 @@ class ArmDynamics:
     def step(self, tau: np.ndarray, dt_s: float) -> None:
         """One integration step; a joint that hits its limit stops there (velocity zeroed)."""
         qdd = pin.aba(self.model, self.data, self.q, self.qdot, tau)
-        self.qdot = self.qdot + qdd * dt_s
-        q = self.q + self.qdot * dt_s
-        lo, hi = self.robot.model.lowerPositionLimit, self.robot.model.upperPositionLimit
-        hit = (q < lo) | (q > hi)
-        if hit.any():
-            q = np.clip(q, lo, hi)
-            self.qdot = np.where(hit, 0.0, self.qdot)
-        self.q = q
+        ql, vl = self.q.tolist(), self.qdot.tolist()
+        self._integrate(ql, vl, qdd.tolist(), dt_s)
+        self.q, self.qdot = np.array(ql), np.array(vl)
+
+    def step_pd(self, target, kp, kd, dt_s: float, n: int) -> None:
+        """`n` steps under tau = kp (target - q) - kd qdot, recomputed every step.
+
+        The same physics as `step`; the 7-element arithmetic runs on Python floats because
+        per-call numpy overhead (~1.5 us a ufunc) costs twice the ABA itself at this size.
+        """
+        if n <= 0:
+            return
+        kpl, kdl, tl = (np.asarray(x, dtype=float).tolist() for x in (kp, kd, target))
+        q, v = self.q.copy(), self.qdot.copy()  # ABA's inputs, refreshed in place
+        ql, vl = q.tolist(), v.tolist()
+        tau = np.empty(len(ql))
+        rng = range(len(ql))
+        for _ in range(n):
+            tau[:] = [kpl[i] * (tl[i] - ql[i]) - kdl[i] * vl[i] for i in rng]
+            self._integrate(ql, vl, pin.aba(self.model, self.data, q, v, tau).tolist(), dt_s)
+            q[:] = ql
+            v[:] = vl
+        self.q, self.qdot = q, v
+
+    def _integrate(self, ql: list, vl: list, qdd: list, dt_s: float) -> None:
+        """Semi-implicit Euler on Python floats, in place; joints stop at their limits."""
+        lo, hi = self._lo, self._hi
+        for i in range(len(ql)):
+            v = vl[i] + qdd[i] * dt_s
+            q = ql[i] + v * dt_s
+            if q < lo[i]:
+                q, v = lo[i], 0.0
+            elif q > hi[i]:
+                q, v = hi[i], 0.0
+            vl[i] = v
+            ql[i] = q
 
     def stability_margin(self, kd_nms_per_rad, dt_s: float, q=None) -> float:
         """dt * largest eigenvalue of M^-1 Kd; explicit damping is stable below 2 (keep < 1)."""

@@ -114,8 +114,6 @@ class VirtualArm:
         dt = self.substep_s
         n = int(budget / dt + 1e-9)
         self._remainder_s = max(0.0, budget - n * dt)
-        dyn, kp, kd, target = self._dyn, self._kp, self._kd, self._target
-        for _ in range(n):
-            dyn.step(kp * (target - dyn.q) - kd * dyn.qdot, dt)
+        self._dyn.step_pd(self._target, self._kp, self._kd, dt, n)
         self.substeps += n
         self.sim_time_s += n * dt
