@@ -153,10 +153,54 @@ def run_leader(leader: Leader, op, keys: Keys, robot: RobotModel, n: int,
     return out, lost
 
 
+def run_kill_reaction(robot: RobotModel, keys: Keys, trials: int) -> tuple[list[float], list[float]]:
+    """SIGKILL the follower mid-grasp: ms until the leader reports locked + comms_lost, and, as
+    the floor, ms until a plain liveliness subscriber in this process sees the token go."""
+    leader_ms, floor_ms = [], []
+    for _ in range(trials):
+        port = free_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        log = Path(tempfile.mkdtemp(prefix="bench-leader-kill-")) / "follower.log"
+        follower = start_follower(port, log)
+        client = LinkConfig(mode="client", connect=(endpoint,))
+        gone = Waiter()
+        try:
+            with open_session(client) as watch, Leader(robot, client, keys) as leader:
+                sub = watch.liveliness().declare_subscriber(
+                    keys.follower_alive,
+                    lambda s: gone.mark("gone") if str(s.kind).endswith("DELETE") else None)
+                deadline = time.monotonic() + 20
+                while leader.status().locked and time.monotonic() < deadline:
+                    time.sleep(0.02)
+                centre = np.array(leader.status().ee.position)
+                leader.submit(InputEvent("bench", pin.SE3(np.eye(3), centre), grasp=True))
+                time.sleep(0.3)
+                t0 = time.perf_counter()
+                follower.kill()
+                t_leader = None
+                while time.perf_counter() - t0 < 5.0:
+                    st = leader.status()
+                    if st.locked and st.comms_lost:
+                        t_leader = time.perf_counter()
+                        break
+                    time.sleep(0.001)
+                t_floor = gone.wait("gone", 2.0)
+                if t_leader is not None:
+                    leader_ms.append((t_leader - t0) * 1e3)
+                if t_floor is not None:
+                    floor_ms.append((t_floor - t0) * 1e3)
+                sub.undeclare()
+        finally:
+            follower.kill()
+            follower.wait(5)
+    return leader_ms, floor_ms
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--events", type=int, default=500)
     ap.add_argument("--rate-hz", type=float, default=50.0)
+    ap.add_argument("--kill-trials", type=int, default=5)
     args = ap.parse_args()
     period = 1.0 / args.rate_hz
     robot = RobotModel.load("panda")
@@ -189,6 +233,7 @@ def main() -> int:
             follower.wait(5)
         except subprocess.TimeoutExpired:
             follower.kill()
+    kill_ms, kill_floor_ms = run_kill_reaction(robot, keys, args.kill_trials)
     f50, f99 = pct(floor, 50), pct(floor, 99)
     rows = [
         ("zenoh relay round (baseline)", f50, f99, "", ""),
@@ -207,6 +252,10 @@ def main() -> int:
     print(f"samples: baseline {len(floor)}, latency {len(lat)} (lost {lost}), ticks {len(ticks)}; "
           f"leader commands sent {st.commands_sent}, rejected events {sum(st.rejected.values())}, "
           f"last sphere {st.sphere}")
+    k50, kmax, l50 = pct(kill_ms, 50), max(kill_ms, default=math.nan), pct(kill_floor_ms, 50)
+    print(f"\nfollower SIGKILLed mid-grasp ({len(kill_ms)}/{args.kill_trials} trials): leader "
+          f"locked + comms_lost after p50 {k50:.1f} ms, max {kmax:.1f} ms (target <= 150 ms); "
+          f"liveliness token gone (baseline) p50 {l50:.1f} ms; ratio {k50 / l50:.1f}x")
     return 0
 
 

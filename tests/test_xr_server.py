@@ -267,3 +267,25 @@ def test_batched_link_transform_matches_single():
     up = frames.world_to_xr_objects(np.eye(4)[None])[0]
     r = pin.Quaternion(up[6], up[3], up[4], up[5]).toRotationMatrix()
     assert np.allclose(r @ [0, 0, 1], [0, 1, 0], atol=1e-12)
+
+
+def test_left_y_toggles_recording_through_recorder_control(rig):
+    """Y (left) starts an episode on its rising edge only; holding it sends nothing more."""
+    leader, xr = rig
+    got: list[dict] = []
+    session = leader._io.session
+    sub = session.declare_subscriber(leader.keys.recorder_control,
+                                     lambda s: got.append(json.loads(s.payload.to_bytes())))
+    try:
+        time.sleep(0.3)
+        left = hand([-0.2, 1.0, -0.3])
+        with connect(ws_url(xr), ssl=tls(xr), open_timeout=30) as ws:
+            ws.recv(timeout=20)
+            ws.send(input_msg(1, left={**left, "y": False}))
+            ws.send(input_msg(2, left={**left, "y": True}))
+            ws.send(input_msg(3, left={**left, "y": True}))
+            wait_for(lambda: got, 5, "a recorder/control message")
+            time.sleep(0.3)
+    finally:
+        sub.undeclare()
+    assert got == [{"cmd": "start", "task": "headset demonstration"}]

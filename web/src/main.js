@@ -138,7 +138,11 @@ function panelLines() {
   const why = s.locked ? (s.lock_reasons || []).join(', ') || s.message
                        : `sphere ${s.sphere}${s.fault_reason ? ': ' + s.fault_reason : ''}`;
   const lat = state.rttMs == null ? '–' : `${state.rttMs.toFixed(0)} ms`;
-  return [head, [why, '#dddddd', 28], [`rtt ${lat}  follower ${s.follower_present ? 'ok' : 'missing'}`, '#aab3bf', 28]];
+  const rec = s.recording;
+  const recLine = !rec ? ['Y: record (no recorder running)', '#7d8590', 26]
+    : rec.active ? [`REC ● ${rec.task || ''} ep ${rec.episode ?? ''}`, '#ff5050', 26]
+      : ['Y: start recording', '#aab3bf', 26];
+  return [head, [why, '#dddddd', 28], [`rtt ${lat}  follower ${s.follower_present ? 'ok' : 'missing'}`, '#aab3bf', 28], recLine];
 }
 
 const link = new Link(wsUrl, { onHello, onStatus, onState: onLinkState });

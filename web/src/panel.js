@@ -5,12 +5,12 @@ export class Panel {
   constructor() {
     this.canvas = document.createElement('canvas');
     this.canvas.width = 512;
-    this.canvas.height = 192;
+    this.canvas.height = 240;
     this.ctx = this.canvas.getContext('2d');
     this.texture = new THREE.CanvasTexture(this.canvas);
     this.texture.colorSpace = THREE.SRGBColorSpace;
     const mat = new THREE.MeshBasicMaterial({ map: this.texture, transparent: true, depthTest: false });
-    this.mesh = new THREE.Mesh(new THREE.PlaneGeometry(0.32, 0.12), mat);
+    this.mesh = new THREE.Mesh(new THREE.PlaneGeometry(0.32, 0.15), mat);
     this.mesh.renderOrder = 10;
     this.last = '';
   }
@@ -20,10 +20,10 @@ export class Panel {
     if (key === this.last) return;
     this.last = key;
     const c = this.ctx;
-    c.clearRect(0, 0, 512, 192);
+    c.clearRect(0, 0, 512, 240);
     c.fillStyle = 'rgba(15, 18, 22, 0.82)';
     c.beginPath();
-    c.roundRect(0, 0, 512, 192, 22);
+    c.roundRect(0, 0, 512, 240, 22);
     c.fill();
     let y = 46;
     for (const [text, color, size] of lines) {

@@ -75,6 +75,8 @@ NON_UNIT_QUATERNION = "non_unit_quaternion"
 SUBMIT_FAILED = "submit_failed"
 
 
+HEADSET_TASK = "headset demonstration"  # task text when Y starts the first episode
+
 class XrServerError(ArPuppeteerError):
     """The XR server could not start (port in use, no page build, bad certificate)."""
 
@@ -454,7 +456,7 @@ class XrServer:
         source = f"xr:{conn}"
         self.connections += 1
         self._sockets.add(ws)
-        state = {"b": False, "x": False, "echo": None}
+        state = {"b": False, "x": False, "y": False, "echo": None}
         await ws.send(json.dumps({
             "t": "hello", "v": PROTOCOL_VERSION, "conn": conn, "source": source,
             "robot": self.robot.name, "links": list(self.mesh_links), "mesh": self.mesh_url,
@@ -484,12 +486,21 @@ class XrServer:
         right, left = msg.right, msg.left
         b = bool(right and right.b)
         x = bool(left and left.a)
-        place, realign = b and not state["b"], x and not state["x"]
-        state["b"], state["x"] = b, x
+        y = bool(left and left.b)
+        place, realign, record = b and not state["b"], x and not state["x"], y and not state["y"]
+        state["b"], state["x"], state["y"] = b, x, y
         pose = frames.xr_to_world(right.position, right.quat_xyzw) if right is not None else None
         return InputEvent(source=source, pose=pose, grasp=bool(right and right.a),
                           place=place and pose is not None, realign=realign,
-                          gripper=right.trigger if right is not None else None)
+                          gripper=right.trigger if right is not None else None,
+                          **(self._record_toggle() if record else {}))
+
+    def _record_toggle(self) -> dict:
+        """Left Y starts an episode (task: the last one recorded, or HEADSET_TASK) or stops it."""
+        rec = self.leader.status().recording or {}
+        if rec.get("active"):
+            return {"record": "stop"}
+        return {"record": "start", "task": rec.get("task") or HEADSET_TASK}
 
     def _submit(self, event: InputEvent) -> None:
         try:
