@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
+import zenoh
 
 from ar_puppeteer.leader.events import InputEvent, event_to_json
 from ar_puppeteer.leader.pipeline import Leader, LeaderConfig
@@ -168,7 +169,8 @@ def run_kill_reaction(robot: RobotModel, keys: Keys, trials: int) -> tuple[list[
             with open_session(client) as watch, Leader(robot, client, keys) as leader:
                 sub = watch.liveliness().declare_subscriber(
                     keys.follower_alive,
-                    lambda s: gone.mark("gone") if str(s.kind).endswith("DELETE") else None)
+                    lambda s: gone.mark("gone") if s.kind == zenoh.SampleKind.DELETE else None,
+                    history=True)
                 deadline = time.monotonic() + 20
                 while leader.status().locked and time.monotonic() < deadline:
                     time.sleep(0.02)

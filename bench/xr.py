@@ -123,6 +123,7 @@ def ws_client(url: str, cafile: str, n: int) -> list[tuple[float, float]]:
     from websockets.sync.client import connect
 
     ctx = ssl.create_default_context(cafile=cafile)
+    ctx.maximum_version = ssl.TLSVersion.TLSv1_2  # see tls() in tests/test_xr_server.py
     sent = []
     stop = threading.Event()
     with connect(url, ssl=ctx, compression=None) as ws:

@@ -98,6 +98,10 @@ def rig(follower_proc_module, tmp_path_factory):
 
 def tls(xr: XrServer) -> ssl.SSLContext:
     ctx = ssl.create_default_context(cafile=str(xr.cert_info.cert_path))
+    # websockets' *sync* client over TLS 1.3 hung in about 1 of 150 opening handshakes here (the
+    # request never left the client); its asyncio client (0 of 1000) and TLS 1.2 (0 of 600)
+    # never did, so the server is not at fault. The browser path is covered by test_xr_page.
+    ctx.maximum_version = ssl.TLSVersion.TLSv1_2
     return ctx  # hostname 127.0.0.1 must match an IP SAN of the generated certificate
 
 
