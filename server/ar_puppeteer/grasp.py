@@ -45,7 +45,7 @@ class GraspOutput:
 
 
 def _finite_pose(pose: pin.SE3) -> bool:
-    return bool(np.all(np.isfinite(pose.translation)) and np.all(np.isfinite(pose.rotation)))
+    return all(map(math.isfinite, pose.homogeneous.ravel().tolist()))  # floats: cheaper at 4x4
 
 
 class Grasp:

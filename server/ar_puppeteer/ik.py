@@ -336,28 +336,32 @@ def check_velocity(model: RobotModel, q_from: np.ndarray, q_to: np.ndarray, dt_s
     n = model.nq
     a = np.asarray(q_from, dtype=float)
     b = np.asarray(q_to, dtype=float)
-    nan = np.full(n, np.nan)
     if a.shape != (n,) or b.shape != (n,):
-        return VelocityCheck(False, math.nan, nan,
+        return VelocityCheck(False, math.nan, np.full(n, np.nan),
                              f"joint vectors must have shape ({n},), got {a.shape} and {b.shape}")
-    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
-        return VelocityCheck(False, math.nan, nan, "joint vectors are not finite")
+    # Python floats: this runs once per leader frame and numpy's per-call cost dominates at n=7.
+    al, bl = a.tolist(), b.tolist()
+    if not all(map(math.isfinite, al + bl)):
+        return VelocityCheck(False, math.nan, np.full(n, np.nan), "joint vectors are not finite")
     if not (math.isfinite(dt_s) and dt_s > 0.0):
-        return VelocityCheck(False, math.nan, nan, f"frame period must be > 0 s, got {dt_s}")
-    limit = np.broadcast_to(np.asarray(joint_speed_max_rad_s, dtype=float), (n,))
-    joint_speed = np.abs(b - a) / dt_s
-    p_from = model.fk(a, data).translation
-    p_to = model.fk(b, data).translation
-    ee_speed = float(np.linalg.norm(p_to - p_from)) / dt_s
+        return VelocityCheck(False, math.nan, np.full(n, np.nan),
+                             f"frame period must be > 0 s, got {dt_s}")
+    limit = (np.asarray(joint_speed_max_rad_s, dtype=float).tolist()
+             if np.ndim(joint_speed_max_rad_s) else [float(joint_speed_max_rad_s)] * n)
+    speed = [abs(y - x) / dt_s for x, y in zip(al, bl)]
+    joint_speed = np.array(speed)
+    fx, fy, fz = model.fk(a, data).translation.tolist()
+    tx, ty, tz = model.fk(b, data).translation.tolist()
+    ee_speed = math.sqrt((tx - fx) ** 2 + (ty - fy) ** 2 + (tz - fz) ** 2) / dt_s
     reasons = []
     if ee_speed > ee_speed_max_m_s:
         reasons.append(f"end-effector speed {ee_speed:.2f} m/s > {ee_speed_max_m_s:.2f} m/s")
-    over = joint_speed / limit
-    worst = int(np.argmax(over))
+    over = [v / lim for v, lim in zip(speed, limit)]
+    worst = max(range(n), key=over.__getitem__)
     if over[worst] > 1.0:
         names = model.config.arm_joints
-        count = int(np.sum(over > 1.0))
+        count = sum(1 for o in over if o > 1.0)
         more = f" (and {count - 1} more)" if count > 1 else ""
-        reasons.append(f"joint {names[worst]} speed {joint_speed[worst]:.2f} rad/s > "
+        reasons.append(f"joint {names[worst]} speed {speed[worst]:.2f} rad/s > "
                        f"{limit[worst]:.2f} rad/s{more}")
     return VelocityCheck(not reasons, ee_speed, joint_speed, "; ".join(reasons) or None)

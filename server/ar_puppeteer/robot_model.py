@@ -60,8 +60,8 @@ class RobotModel:
     def fk(self, q: np.ndarray, data: pin.Data | None = None) -> pin.SE3:
         """End-effector pose in the robot base frame."""
         d = self.data if data is None else data
-        pin.framesForwardKinematics(self.model, d, q)
-        return d.oMf[self.ee_frame_id].copy()
+        pin.forwardKinematics(self.model, d, q)  # joints only: the EE frame is updated alone
+        return pin.updateFramePlacement(self.model, d, self.ee_frame_id).copy()
 
     def jacobian(self, q: np.ndarray, data: pin.Data | None = None) -> np.ndarray:
         """6 x nq world-aligned Jacobian at the EE frame (linear rows first); refreshes oMf too."""

@@ -86,9 +86,10 @@ class VirtualArm:
             raise ValueError(f"{what}: expected {n} numbers, got {x!r}") from None
         if v.shape != (n,):
             raise ValueError(f"{what}: expected shape ({n},), got {v.shape}")
-        bad = np.flatnonzero(~np.isfinite(v))
-        if bad.size:
-            raise ValueError(f"{what}: non-finite value at joint index {bad.tolist()}")
+        values = v.tolist()
+        if not all(map(math.isfinite, values)):
+            bad = [i for i, x in enumerate(values) if not math.isfinite(x)]
+            raise ValueError(f"{what}: non-finite value at joint index {bad}")
         return v
 
     def reset(self, q, qdot=None) -> None:

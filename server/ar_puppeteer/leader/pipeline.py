@@ -296,11 +296,12 @@ class Leader:
         or two); a step in the PD set point would make the virtual arm overshoot the virtual
         joint-speed limit and lock the gate, so the set point ramps instead.
         """
-        delta = self._goal_q - self._setpoint_q
-        if not np.any(delta):
+        goal, setpoint = self._goal_q.tolist(), self._setpoint_q.tolist()
+        if goal == setpoint:
             return
         lim = self._slew_rad_s * min(elapsed_s, MAX_FRAME_PERIOD_S)
-        self._setpoint_q = self._setpoint_q + np.clip(delta, -lim, lim)
+        self._setpoint_q = np.array([s + min(max(g - s, -lim), lim)
+                                     for g, s in zip(goal, setpoint)])
         self._arm.set_target(self._setpoint_q)
 
     def _follower_update(self, now: float, state: FollowerState | None, io) -> None:
