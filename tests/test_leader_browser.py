@@ -18,6 +18,7 @@ from ar_puppeteer.leader.pipeline import Leader, LeaderConfig
 from ar_puppeteer.leader.viser_ui import ViserUi
 from ar_puppeteer.link import LinkConfig
 from ar_puppeteer.robot_model import RobotModel
+from waiting import wait_until as _wait
 
 playwright = pytest.importorskip("playwright.sync_api")
 
@@ -26,16 +27,6 @@ CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 W, H = 960, 640
-
-
-def _wait(predicate, timeout_s: float, what: str, poll_s: float = 0.05):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(poll_s)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 def _pixels(png: bytes) -> np.ndarray:

@@ -25,21 +25,12 @@ from ar_puppeteer.link import LinkConfig, StateSubscriber, open_session
 from ar_puppeteer.robot_model import RobotModel
 from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.attachment import Attachment
+from waiting import wait_until
 
 
 @pytest.fixture(scope="module")
 def robot() -> RobotModel:
     return RobotModel.load("panda")
-
-
-def wait_until(predicate, timeout_s: float, what: str, poll_s: float = 0.01):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(poll_s)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 class Operator:

@@ -23,6 +23,7 @@ from ar_puppeteer.robot_model import RobotModel
 from ar_puppeteer.wire.keys import Keys
 from test_dataset import run_lerobot_reader
 from test_recorder_support import RecorderFactory, control, recorder_status, wait_recorder
+from waiting import wait_until as _wait
 
 FPS = 30
 
@@ -38,16 +39,6 @@ def recorders(tmp_path):
 
 def _session(endpoint: str):
     return open_session(LinkConfig(mode="client", connect=(endpoint,)))
-
-
-def _wait(predicate, timeout_s: float, what: str):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise TimeoutError(what)
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:

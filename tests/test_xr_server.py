@@ -25,6 +25,7 @@ from ar_puppeteer.leader.pipeline import Leader
 from ar_puppeteer.leader.xr_server import CLOSE_BAD_TOKEN, XrServer, parse_input, XrMessageError
 from ar_puppeteer.link import LinkConfig
 from ar_puppeteer.robot_model import RobotModel
+from waiting import wait_until as wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -38,16 +39,6 @@ def ensure_page_built() -> None:
         hatch_build.build_web(ROOT)
     finally:
         sys.path.remove(str(ROOT))
-
-
-def wait_for(pred, timeout_s: float = 5.0, what: str = "condition"):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 def tolerant_model(tmp: Path) -> RobotModel:
