@@ -124,3 +124,15 @@ def follower_proc_module(tmp_path_factory):
 @pytest.fixture(name="free_port")
 def free_port_fixture() -> int:
     return free_port()
+
+
+@pytest.fixture
+def recorders(tmp_path):
+    """Factory of recorder subprocesses (tests/test_recorder_support.py), all stopped after."""
+    from test_recorder_support import RecorderFactory
+
+    factory = RecorderFactory(tmp_path)
+    try:
+        yield factory
+    finally:
+        factory.close()

@@ -10,7 +10,6 @@ import time
 
 import numpy as np
 import pinocchio as pin
-import pytest
 
 from ar_puppeteer.client import FollowerClient
 from ar_puppeteer.config import load_robot
@@ -22,19 +21,10 @@ from ar_puppeteer.recorder.recorder import Recorder, RecorderConfig
 from ar_puppeteer.robot_model import RobotModel
 from ar_puppeteer.wire.keys import Keys
 from test_dataset import run_lerobot_reader
-from test_recorder_support import RecorderFactory, control, recorder_status, wait_recorder
+from test_recorder_support import control, recorder_status, wait_recorder
 from waiting import wait_until as _wait
 
 FPS = 30
-
-
-@pytest.fixture
-def recorders(tmp_path):
-    factory = RecorderFactory(tmp_path)
-    try:
-        yield factory
-    finally:
-        factory.close()
 
 
 def _session(endpoint: str):

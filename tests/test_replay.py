@@ -17,19 +17,10 @@ from ar_puppeteer.recorder.dataset import DatasetWriter, read_episode
 from ar_puppeteer.recorder.recorder import RECORDER_FLAGS, LEADER_FLAGS, dataset_features
 from ar_puppeteer.recorder.replay import ReplayError, ReplaySettings, check_episode, main, replay_episode
 from ar_puppeteer.robot_model import RobotModel
-from test_recorder_support import RecorderFactory, control, wait_recorder
+from test_recorder_support import control, wait_recorder
 
 ROBOT = load_robot("panda")
 MODEL = RobotModel(ROBOT)
-
-
-@pytest.fixture
-def recorders(tmp_path):
-    factory = RecorderFactory(tmp_path)
-    try:
-        yield factory
-    finally:
-        factory.close()
 
 
 def test_replay_reproduces_recorded_path_on_fresh_follower(tmp_path, follower_proc, recorders):
