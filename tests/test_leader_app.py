@@ -134,7 +134,7 @@ def test_demo_supervises_the_follower_and_cleans_up(free_port, tmp_path, monkeyp
         pids.append(int(m.group(1)))
         endpoint = m.group(2)
         demo.wait_for(rf"leader ready: open http://127\.0\.0\.1:{free_port}", 60.0)
-        demo.wait_for(rf"https://127\.0\.0\.1:{xr_port}/\?token=\w+", 30.0)  # headset page
+        demo.wait_for(rf"https://127\.0\.0\.1:{xr_port}/\?token=[\w-]+", 30.0)  # headset page
         assert (tmp_path / "config" / "ar-puppeteer").is_dir()
         keys = Keys()
         st = _leader_status(endpoint, keys, _aligned, 30.0)
