@@ -15,7 +15,14 @@ from ar_puppeteer.robot_model import RobotModel
 
 
 class ArmDynamics:
-    """State (q, qdot) advanced by semi-implicit Euler under joint torques."""
+    """State (q, qdot) advanced by semi-implicit Euler under joint torques.
+
+    The state lives in Python float lists (`q_list`, `qdot_list`), replaced by fresh lists on
+    every step and never mutated afterwards, so another thread may hold them as a snapshot.
+    ABA reads one persistent numpy buffer (q | qdot | tau) filled by a single assignment per
+    step: at 7 joints a numpy call costs more than the arithmetic, so the per-joint work stays
+    on floats.
+    """
 
     def __init__(self, robot: RobotModel, armature_kgm2=None, gravity_compensated: bool = True):
         self.robot = robot
@@ -26,46 +33,57 @@ class ArmDynamics:
             model.gravity = pin.Motion.Zero()
         self.model = model
         self.data = model.createData()
-        self.q = robot.q_rest.copy()
-        self.qdot = np.zeros(robot.nq)
+        n = robot.nq
+        self._n = n
+        self._buf = np.zeros(3 * n)   # ABA's inputs: q | qdot | tau, views below
+        self._qa, self._va, self._ta = self._buf[:n], self._buf[n:2 * n], self._buf[2 * n:]
         self._lo = robot.model.lowerPositionLimit.tolist()
         self._hi = robot.model.upperPositionLimit.tolist()
+        self.reset(robot.q_rest)
+
+    @property
+    def q(self) -> np.ndarray:
+        """rad; a new array (a copy of the current state)."""
+        return np.array(self.q_list)
+
+    @property
+    def qdot(self) -> np.ndarray:
+        """rad/s; a new array."""
+        return np.array(self.qdot_list)
 
     def reset(self, q, qdot=None) -> None:
-        self.q = np.asarray(q, dtype=float).copy()
-        self.qdot = np.zeros(self.robot.nq) if qdot is None else np.asarray(qdot, dtype=float).copy()
+        q = np.asarray(q, dtype=float)
+        v = np.zeros(self._n) if qdot is None else np.asarray(qdot, dtype=float)
+        self._set(q.tolist(), v.tolist())
 
-    def step(self, tau: np.ndarray, dt_s: float) -> None:
-        """One integration step; a joint that hits its limit stops there (velocity zeroed)."""
-        qdd = pin.aba(self.model, self.data, self.q, self.qdot, tau)
-        ql, vl = self.q.tolist(), self.qdot.tolist()
-        self._integrate(ql, vl, qdd.tolist(), dt_s)
-        self.q, self.qdot = np.array(ql), np.array(vl)
+    def _set(self, ql: list, vl: list) -> None:
+        self.q_list, self.qdot_list = ql, vl
+
+    def _aba(self, tau: list) -> list:
+        """Accelerations at the current state under `tau` (a list)."""
+        self._buf[:] = self.q_list + self.qdot_list + tau
+        return pin.aba(self.model, self.data, self._qa, self._va, self._ta).tolist()
+
+    def step(self, tau, dt_s: float) -> None:
+        """One integration step under `tau` (N m, any float sequence); a joint that hits its
+        limit stops there (velocity zeroed)."""
+        qdd = self._aba(tau if isinstance(tau, list) else np.asarray(tau, dtype=float).tolist())
+        self._set(*self._integrate(self.q_list, self.qdot_list, qdd, dt_s))
 
     def step_pd(self, target, kp, kd, dt_s: float, n: int) -> None:
-        """`n` steps under tau = kp (target - q) - kd qdot, recomputed every step.
-
-        The same physics as `step`; the 7-element arithmetic runs on Python floats because
-        per-call numpy overhead (~1.5 us a ufunc) costs twice the ABA itself at this size.
-        """
+        """`n` steps under tau = kp (target - q) - kd qdot, recomputed every step."""
         if n <= 0:
             return
         kpl, kdl, tl = (np.asarray(x, dtype=float).tolist() for x in (kp, kd, target))
-        q, v = self.q.copy(), self.qdot.copy()  # ABA's inputs, refreshed in place
-        ql, vl = q.tolist(), v.tolist()
-        tau = np.empty(len(ql))
-        rng = range(len(ql))
         for _ in range(n):
-            tau[:] = [kpl[i] * (tl[i] - ql[i]) - kdl[i] * vl[i] for i in rng]
-            self._integrate(ql, vl, pin.aba(self.model, self.data, q, v, tau).tolist(), dt_s)
-            q[:] = ql
-            v[:] = vl
-        self.q, self.qdot = q, v
+            ql, vl = self.q_list, self.qdot_list
+            qdd = self._aba([p * (t - q) - d * v for p, d, t, q, v in zip(kpl, kdl, tl, ql, vl)])
+            self._set(*self._integrate(ql, vl, qdd, dt_s))
 
-    def _integrate(self, ql: list, vl: list, qdd: list, dt_s: float) -> None:
-        """Semi-implicit Euler on Python floats, in place; joints stop at their limits."""
-        lo, hi = self._lo, self._hi
-        for i in range(len(ql)):
+    def _integrate(self, ql: list, vl: list, qdd: list, dt_s: float) -> tuple[list, list]:
+        """Semi-implicit Euler on Python floats into new lists; joints stop at their limits."""
+        ql, vl, lo, hi = ql[:], vl[:], self._lo, self._hi
+        for i in range(self._n):
             v = vl[i] + qdd[i] * dt_s
             q = ql[i] + v * dt_s
             if q < lo[i]:
@@ -74,6 +92,7 @@ class ArmDynamics:
                 q, v = hi[i], 0.0
             vl[i] = v
             ql[i] = q
+        return ql, vl
 
     def stability_margin(self, kd_nms_per_rad, dt_s: float, q=None) -> float:
         """dt * largest eigenvalue of M^-1 Kd; explicit damping is stable below 2 (keep < 1)."""

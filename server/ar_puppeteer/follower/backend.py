@@ -9,9 +9,8 @@ The controller always passes both, so a backend simply uses the one its hardware
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Callable, ClassVar, NamedTuple
+from typing import Callable, ClassVar, NamedTuple, Sequence
 
-import numpy as np
 
 from ar_puppeteer.config import RobotConfig
 from ar_puppeteer.errors import ConfigError
@@ -19,12 +18,16 @@ from ar_puppeteer.robot_model import RobotModel
 
 
 class BackendState(NamedTuple):
-    """Measured arm state. A NamedTuple, not a dataclass: one is built per 1 kHz tick."""
+    """Measured arm state. A NamedTuple, not a dataclass: one is built per 1 kHz tick.
 
-    q: np.ndarray          # rad, arm joints
-    qdot: np.ndarray       # rad/s
-    effort: np.ndarray     # N m, torque last applied (measured on a real arm)
-    gripper_m: float       # finger travel, m
+    The vectors are float sequences (lists or arrays) that the backend never mutates once
+    returned: the controller works on Python floats, which at 7 joints beat numpy calls.
+    """
+
+    q: Sequence[float]          # rad, arm joints
+    qdot: Sequence[float]       # rad/s
+    effort: Sequence[float]     # N m, torque last applied (measured on a real arm)
+    gripper_m: float            # finger travel, m
 
 
 class Backend(ABC):
@@ -46,8 +49,8 @@ class Backend(ABC):
         """The newest measured state; cheap, called every control tick."""
 
     @abstractmethod
-    def apply_command(self, tau_nm: np.ndarray, q_target_rad: np.ndarray, gripper_target_m: float,
-                      dt_s: float) -> None:
+    def apply_command(self, tau_nm: Sequence[float], q_target_rad: Sequence[float],
+                      gripper_target_m: float, dt_s: float) -> None:
         """Apply one control step. A simulation advances by `dt_s`; real hardware ignores it
         (its time passes by itself) and takes `tau_nm` or `q_target_rad` according to `mode`."""
 

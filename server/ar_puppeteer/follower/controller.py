@@ -51,14 +51,15 @@ class Controller:
         if check is not None:   # a simulation: refuse gains that blow up at the longest sub-step
             check(config.gains.kd_nms_per_rad, self.max_substep_s)
         self._one_minus_a = 1.0 - config.lowpass_alpha   # alpha is per tick at control_rate_hz
-        self.kp = np.asarray(config.gains.kp_nm_per_rad, dtype=float)
-        self.kd = np.asarray(config.gains.kd_nms_per_rad, dtype=float)
-        self._target: tuple[np.ndarray, float] | None = None
+        # Python floats: at 7 joints a list comprehension beats a numpy ufunc call here.
+        self._kp = [float(x) for x in config.gains.kp_nm_per_rad]
+        self._kd = [float(x) for x in config.gains.kd_nms_per_rad]
+        self._target: tuple[list[float], float] | None = None
         self._last_valid_s = float("-inf")
         self.holding = True
         self.hold_since_s: float | None = None   # monotonic time the current hold began
-        self.q_filt: np.ndarray | None = None
-        self.state: BackendState | None = None
+        self._qf: list[float] | None = None       # filtered target, rad (a new list per tick)
+        self.state: BackendState | None = None    # measured at the start of the last tick
         self._gripper_cmd = 0.0
         self._last_tick_s: float | None = None
         self.ticks = 0
@@ -70,26 +71,33 @@ class Controller:
     def start(self, state: BackendState, now_s: float) -> None:
         """Begin holding the measured position."""
         self.state = state
-        self.q_filt = state.q.copy()
+        self._qf = [float(x) for x in state.q]
         self._gripper_cmd = state.gripper_m
         self._last_tick_s = now_s
         self.hold_since_s = now_s
 
-    def set_target(self, q: np.ndarray, gripper_m: float, now_s: float) -> None:
-        """A validated command (any thread). Resumes motion if the loop was holding."""
-        self._target = (q, gripper_m)
+    def set_target(self, q, gripper_m: float, now_s: float) -> None:
+        """A validated command (any thread). Resumes motion if the loop was holding. The
+        conversion to floats happens here, on the caller's thread, not in the 1 kHz loop."""
+        self._target = (np.asarray(q, dtype=float).tolist(), float(gripper_m))
         self._last_valid_s = now_s
 
     @property
     def last_valid_s(self) -> float:
         return self._last_valid_s
 
+    @property
+    def q_filt(self) -> np.ndarray | None:
+        """The low-passed target the PD tracks, rad (a copy)."""
+        qf = self._qf
+        return None if qf is None else np.array(qf)
+
     def references(self) -> tuple[np.ndarray, ...]:
         """What a new target's step is measured from: the filtered target, and while holding
         also the measured position (motion resumes only near where the arm is)."""
         q_filt, state = self.q_filt, self.state
         if self.holding and state is not None:
-            return (q_filt, state.q)
+            return (q_filt, np.array(state.q, dtype=float))
         return (q_filt,)
 
     def step(self, now_s: float) -> int:
@@ -97,13 +105,12 @@ class Controller:
         t0 = time.perf_counter()
         elapsed = now_s - self._last_tick_s
         self._last_tick_s = now_s
-        period = self.period_s
-        if elapsed > 1.5 * period:
+        if elapsed > 1.5 * self.period_s:
             self.overruns += 1
         if elapsed > self.max_catchup_s:
             self.dropped_s += elapsed - self.max_catchup_s
             elapsed = self.max_catchup_s
-        n = max(1, math.ceil(elapsed / self.max_substep_s))
+        n = 1 if elapsed <= self.max_substep_s else math.ceil(elapsed / self.max_substep_s)
         dt = elapsed / n
         target = self._target
         hold = target is None or now_s - self._last_valid_s > self.watchdog_s
@@ -114,16 +121,18 @@ class Controller:
                 self._gripper_cmd = self.backend.read_state().gripper_m
         if not hold:
             self._gripper_cmd = target[1]
-        a = 1.0 - self._one_minus_a ** (dt * self.rate_hz)
-        backend, kp, kd = self.backend, self.kp, self.kd
-        q_filt = self.q_filt
+            goal = target[0]
+            a = 1.0 - self._one_minus_a ** (dt * self.rate_hz)
+        backend, kp, kd, grip = self.backend, self._kp, self._kd, self._gripper_cmd
+        qf = self._qf
         for _ in range(n):
             st = backend.read_state()
             if not hold:
-                q_filt = q_filt + a * (target[0] - q_filt)
-            backend.apply_command(kp * (q_filt - st.q) - kd * st.qdot, q_filt, self._gripper_cmd, dt)
-        self.q_filt = q_filt
-        self.state = backend.read_state()
+                qf = [f + a * (g - f) for f, g in zip(qf, goal)]
+            backend.apply_command([p * (f - x) - d * v for p, d, f, x, v in
+                                   zip(kp, kd, qf, st.q, st.qdot)], qf, grip, dt)
+        self._qf = qf
+        self.state = st
         self.ticks += 1
         self.substeps += n
         self.busy_s += time.perf_counter() - t0

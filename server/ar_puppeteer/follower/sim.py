@@ -25,7 +25,7 @@ class SimBackend(Backend):
         self._g_lo = min(robot.config.gripper_closed_m, robot.config.gripper_open_m)
         self._g_hi = max(robot.config.gripper_closed_m, robot.config.gripper_open_m)
         self.gripper_m = float(np.clip(robot.config.rest_gripper_m, self._g_lo, self._g_hi))
-        self._tau = np.zeros(robot.nq)
+        self._tau = [0.0] * robot.nq
         self.connected = False
 
     def check_stable(self, kd_nms_per_rad, dt_s: float) -> float:
@@ -39,7 +39,7 @@ class SimBackend(Backend):
 
     def read_state(self) -> BackendState:
         d = self.dynamics
-        return BackendState(d.q, d.qdot, self._tau, self.gripper_m)
+        return BackendState(d.q_list, d.qdot_list, self._tau, self.gripper_m)
 
     def apply_command(self, tau_nm, q_target_rad, gripper_target_m, dt_s) -> None:
         self._tau = tau_nm
