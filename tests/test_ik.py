@@ -124,6 +124,22 @@ def test_jacobians_match_finite_differences(robot):
         np.testing.assert_allclose(rotation, robot.fk(q, robot.new_data()).rotation, atol=1e-12)
 
 
+def test_lie_group_difference_is_the_log6_error(robot):
+    """The solver's error is SE(3) `difference` on (xyz, quaternion) vectors; it must be the
+    twist log6(oMf^-1 target) in the EE frame, including for large rotations (up to ~pi)."""
+    rng = np.random.default_rng(9)
+    difference = pin.liegroups.SE3().difference
+    for k in range(20):
+        a = robot.fk(rng.uniform(robot.q_min, robot.q_max), robot.new_data())
+        angle = 0.01 if k < 5 else rng.uniform(0.0, 3.1)
+        axis = rng.normal(size=3)
+        b = pin.SE3(a.rotation @ pin.exp3(angle * axis / np.linalg.norm(axis)),
+                    a.translation + rng.uniform(-0.3, 0.3, 3))
+        twist = difference(pin.SE3ToXYZQUAT(a), pin.SE3ToXYZQUAT(b))
+        np.testing.assert_allclose(twist, pin.log6(a.actInv(b)).vector, atol=1e-9)
+        assert np.linalg.norm(twist[3:]) == pytest.approx(angle, abs=1e-9)
+
+
 def test_drag_along_a_path_stays_continuous(robot, solver):
     """A 20 cm circle in 1 cm steps with a slow wrist roll, each solve warm-started from the
     last result, as the leader does: every step converges and no joint jumps."""

@@ -4,14 +4,19 @@ This is Algorithm 1 of "Puppeteer Your Robot" (iterate from the current joints, 
 full Gauss-Newton step), written so that it runs at drag rate from Python:
 
 - The error is `log6(oMf^-1 * target)`, a twist in the end-effector (LOCAL) frame, paired with
-  the LOCAL frame Jacobian. FK is `forwardKinematics` + `updateFramePlacement` (explicit,
-  because the LOCAL variant of `computeFrameJacobian` refreshes neither `oMi` nor `oMf`, see
-  FIELD-NOTES); the Jacobian is `computeJointJacobians` + `getFrameJacobian` on that same pass.
+  the LOCAL frame Jacobian. It is computed as the SE(3) Lie-group `difference` of the two poses
+  as (xyz, quaternion) vectors: the same twist in one call fewer than `SE3.actInv` + `log6` +
+  `Motion.vector`. FK is `forwardKinematics` + `updateFramePlacement` (explicit, because the
+  LOCAL variant of `computeFrameJacobian` refreshes neither `oMi` nor `oMf`, see FIELD-NOTES);
+  the Jacobian is `computeJointJacobians` + `getFrameJacobian` on that same pass.
 - The damped step `dq = J^T (J J^T + lambda^2 I)^-1 e` is a 6x6 SPD system solved with three
   BLAS/LAPACK calls (`dsyrk`, `dposv`, `dgemv`) on Fortran-ordered views: no pinv, no copies.
 - Joints that the step would push out of `[q_min, q_max]` are clamped to the limit, frozen
   (their Jacobian columns zeroed) and the step is re-solved for the others, so the result is
   always inside the limits and a limited joint does not stall the rest (plain clipping does).
+  A start outside the limits is clipped first. The solver keeps a lower bound on the distance
+  to the nearest limit; a step shorter than it cannot leave the box, so only longer steps look
+  at the individual joints.
 - Full steps, except that one step's joint-space 2-norm is capped (`max_step_rad`): near a
   singularity a tiny-damped step can otherwise fling the arm away; this took 10-20 cm jumps
   from ~99 % to 100 % convergence (bench/ik.py) and never binds on drag steps.
@@ -29,6 +34,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from operator import sub as _sub
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -40,6 +47,13 @@ _dsyrk = blas.dsyrk
 _dgemv = blas.dgemv
 _dposv = lapack.dposv
 _dpotrs = lapack.dpotrs
+_fk = pin.forwardKinematics
+_place = pin.updateFramePlacement
+_jacobians = pin.computeJointJacobians
+_frame_jacobian = pin.getFrameJacobian
+_LOCAL = pin.LOCAL
+_to_xyzquat = pin.SE3ToXYZQUAT
+_tuple_new = tuple.__new__
 
 # Reuse a Jacobian only below this weighted squared error (sum of (error / tolerance)^2):
 # ~20x the tolerance, i.e. ~2 mm / 20 mrad with the defaults, where J barely changes per step.
@@ -49,7 +63,7 @@ _CHORD_MAX_E2 = 400.0
 _PROGRESS = 0.98
 _MAX_IDLE = 3
 # Only a start this far (m) from the target can be beyond the reach bound: test it only then.
-_FAR_M = 0.05
+_FAR2 = 0.05 ** 2
 
 
 @dataclass(frozen=True)
@@ -62,8 +76,10 @@ class IkConfig:
     max_step_rad: float = 0.35     # trust region: 2-norm cap of one joint step
 
 
-@dataclass(frozen=True)
-class IkResult:
+class IkResult(NamedTuple):
+    """Immutable like a frozen dataclass; a NamedTuple because solve() builds one per call and
+    a frozen dataclass's __init__ costs ~1.5 us more."""
+
     q: np.ndarray                  # rad, always within the model's [q_min, q_max]
     converged: bool
     iterations: int                # steps taken
@@ -122,6 +138,7 @@ class IkSolver:
         self._data = model.model.createData()
         self._fid = model.ee_frame_id
         self._n = model.nq
+        self._shape = (model.nq,)
         self._names = model.config.arm_joints
         self._q_min = model.q_min.copy()
         self._q_max = model.q_max.copy()
@@ -134,96 +151,108 @@ class IkSolver:
         self._tp2 = config.tol_position_m ** 2
         self._tr2 = config.tol_rotation_rad ** 2
         self._reach_m, self._reach_origin = _reach_bound_m(self._model, self._fid)
+        self._max_it = config.max_iterations
+        self._max_step = config.max_step_rad
+        self._max_step2 = config.max_step_rad ** 2
+        # What solve() needs every call, unpacked in one go.
+        self._hot = (self._model, self._data, self._fid, self._lam, self._tp2, self._tr2,
+                     1.0 / self._tp2, 1.0 / self._tr2, self._lo, self._hi,
+                     config.nullspace_gain == 0.0, pin.liegroups.SE3().difference)
 
     # -- public ---------------------------------------------------------------------------
     def solve(self, target: pin.SE3, q_start: np.ndarray) -> IkResult:
         """Iterate from `q_start` towards `target`; the returned q is always within limits."""
         q = np.array(q_start, dtype=float)
-        if q.shape != (self._n,):
+        if q.shape != self._shape:
             return IkResult(self._q_rest.copy(), False, 0, math.inf, math.inf,
                             f"q_start must have shape ({self._n},), got {q.shape}")
-        model, data, fid = self._model, self._data, self._fid
-        lam, tp2, tr2 = self._lam, self._tp2, self._tr2
-        lo, hi = self._lo, self._hi
-        gain = self.config.nullspace_gain
-        fk, place, log6 = pin.forwardKinematics, pin.updateFramePlacement, pin.log6
-        joint_jacobians, frame_jacobian, local = (pin.computeJointJacobians,
-                                                  pin.getFrameJacobian, pin.LOCAL)
-        dsyrk, dposv, dpotrs, dgemv = _dsyrk, _dposv, _dpotrs, _dgemv
-        max_it = self.config.max_iterations
+        model, data, fid, lam, tp2, tr2, ip2, ir2, lo, hi, plain, difference = self._hot
+        goal = _to_xyzquat(target)
+        ql = q.tolist()
+        # Distance to the nearest limit, kept as a lower bound while stepping (see below).
+        margin = min(min(map(_sub, ql, lo)), min(map(_sub, hi, ql)))
+        if not margin >= 0.0:                    # outside the limits, or not finite
+            if not all(map(math.isfinite, ql)):
+                return self._not_finite(q_start, 0)
+            np.clip(q, self._q_min, self._q_max, out=q)
+            margin = 0.0
+        max_it, max_step2 = self._max_it, self._max_step2
+        chord = self._reuse_jacobian
         it = 0
         stuck = None
         jt = fac = None
         reuse_below = -1.0   # reuse the last factorization while the error is below this
-        chord, reused = self._reuse_jacobian, False
-        max_step2 = self.config.max_step_rad ** 2
+        reused = False
         best_e2, idle = math.inf, 0
-        at_limit = False
         while True:
-            fk(model, data, q)
-            err_se3 = place(model, data, fid).actInv(target)
-            err = log6(err_se3).vector
+            _fk(model, data, q)
+            # log6(oMf^-1 target), via the SE(3) Lie group on (xyz, quaternion): one call
+            # fewer than SE3.actInv + log6 + Motion.vector, and no SE3/Motion temporaries.
+            err = difference(_to_xyzquat(_place(model, data, fid)), goal)
             v0, v1, v2, w0, w1, w2 = err.tolist()
             sp = v0 * v0 + v1 * v1 + v2 * v2
             sr = w0 * w0 + w1 * w1 + w2 * w2
             if sp <= tp2 and sr <= tr2:
                 # |log6 linear part| bounds the position error from above (|t| = |V(w) v|
                 # <= |v|) and equals it up to a factor 1 - O(|w|^2) ~ 1e-7 here.
-                if it == 0 and not self._inside(q):
-                    np.clip(q, self._q_min, self._q_max, out=q)   # bad start: retry
-                    continue
-                return IkResult(q, True, it, math.sqrt(sp), math.sqrt(sr), None)
-            elif not math.isfinite(sp + sr):
+                return _tuple_new(IkResult, (q, True, it, math.sqrt(sp), math.sqrt(sr), None))
+            e2 = sp * ip2 + sr * ir2                 # squared error in units of the tolerance
+            if not e2 < math.inf:
                 return self._not_finite(q_start, it)
             if it >= max_it:
                 break
-            e2 = sp / tp2 + sr / tr2
             if e2 < best_e2 * _PROGRESS:
                 best_e2, idle = e2, 0
-            elif at_limit:
+            elif margin <= 0.0:
                 idle += 1    # only joints pinned at a limit make a stall: give up early
                 if idle >= _MAX_IDLE:
                     stuck = "stalled at joint limits"
                     break
-            if it == 0 and sp > _FAR_M ** 2 and self._beyond_reach(target):
+            if it == 0 and sp > _FAR2 and self._beyond_reach(target):
                 break    # certainly unreachable: do not spend the iterations
             fresh = e2 > reuse_below
-            if fresh and chord:
-                chord = not reused   # a reused J that did not contract: never reuse again
-            reused = not fresh
             if fresh:
-                joint_jacobians(model, data)
-                jt = frame_jacobian(model, data, fid, local).T   # 7x6 Fortran view of J
-            ok = gain == 0.0 and not at_limit
-            if ok:
+                if reused:
+                    chord = False   # a reused factor that did not converge: never reuse again
+                _jacobians(model, data)                   # on the oMi of _fk above
+                jt = _frame_jacobian(model, data, fid, _LOCAL).T   # 7x6 Fortran view of J
+            reused = not fresh
+            ok = False
+            if plain and margin > 0.0:      # no null-space pull, no joint on a limit
                 if fresh:
-                    fac, x, info = dposv(dsyrk(1.0, jt, 1.0, lam, 1), err, 0, 1)
+                    fac, x, info = _dposv(_dsyrk(1.0, jt, 1.0, lam, 1), err, 0, 1)
                 else:
                     # Chord step: near the solution J barely changes, so the previous
                     # Cholesky factor of J J^T + lambda^2 I still gives a contracting step.
-                    x, info = dpotrs(fac, err)
-                # |dq|^2 = x.(J J^T) x <= x.e: cap the step (a trust region) so a
-                # near-singular J cannot fling the arm across the workspace in one step.
-                x0, x1, x2, x3, x4, x5 = x.tolist()
-                step2 = x0 * v0 + x1 * v1 + x2 * v2 + x3 * w0 + x4 * w1 + x5 * w2
-                scale = 1.0 if step2 <= max_step2 else math.sqrt(max_step2 / step2)
-                cand = dgemv(scale, jt, x, 1.0, q)            # q + scale J^T x
-                ok = info == 0
-                for qi, li, hi_ in zip(cand.tolist(), lo, hi):
-                    if not li <= qi <= hi_:
-                        ok = False
-                        break
+                    x, info = _dpotrs(fac, err)
+                if info == 0:
+                    # |dq|^2 = x.(J J^T) x <= x.e: cap the step (a trust region) so a
+                    # near-singular J cannot fling the arm across the workspace in one step.
+                    x0, x1, x2, x3, x4, x5 = x.tolist()
+                    step2 = x0 * v0 + x1 * v1 + x2 * v2 + x3 * w0 + x4 * w1 + x5 * w2
+                    if step2 <= max_step2:
+                        scale, bound = 1.0, math.sqrt(step2) + 1e-9
+                    else:
+                        scale, bound = math.sqrt(max_step2 / step2), self._max_step + 1e-9
+                    cand = _dgemv(scale, jt, x, 1.0, q)            # q + scale J^T x
+                    # No joint moves by more than |dq| <= bound: a step shorter than the margin
+                    # stays inside without looking at the joints; only a longer one is checked.
+                    if bound < margin:
+                        margin -= bound
+                        ok = True
+                    else:
+                        cl = cand.tolist()
+                        margin = min(min(map(_sub, cl, lo)), min(map(_sub, hi, cl)))
+                        ok = margin >= 0.0
             if ok:
                 # In the quadratic regime the next error is far smaller; reuse J only then.
                 reuse_below = min(e2 / 16.0, _CHORD_MAX_E2) if chord else -1.0
             else:
                 if not fresh:
-                    joint_jacobians(model, data)
-                    jt = frame_jacobian(model, data, fid, local).T
-                cand, stuck = self._constrained_step(q, jt, err, gain)
+                    _jacobians(model, data)
+                    jt = _frame_jacobian(model, data, fid, _LOCAL).T
+                cand, stuck, margin = self._constrained_step(q, jt, err)
                 reuse_below = -1.0
-                # A joint held at its limit is likely held again: go to the active set directly.
-                at_limit = not self._inside_open(cand)
             it += 1
             if stuck is not None:
                 break
@@ -231,19 +260,6 @@ class IkSolver:
         return self._failure(q, target, it, stuck)
 
     # -- helpers --------------------------------------------------------------------------
-    def _inside(self, q: np.ndarray) -> bool:
-        for qi, li, hi in zip(q.tolist(), self._lo, self._hi):
-            if not li <= qi <= hi:
-                return False
-        return True
-
-    def _inside_open(self, q: np.ndarray) -> bool:
-        """Strictly inside: no joint sits on a limit."""
-        for qi, li, hi in zip(q.tolist(), self._lo, self._hi):
-            if not li < qi < hi:
-                return False
-        return True
-
     def _beyond_reach(self, target: pin.SE3) -> bool:
         return float(np.linalg.norm(target.translation - self._reach_origin)) > self._reach_m
 
@@ -255,15 +271,17 @@ class IkSolver:
         return IkResult(np.clip(q, self._q_min, self._q_max), False, it, math.inf, math.inf,
                         "target pose is not finite")
 
-    def _constrained_step(self, q: np.ndarray, jt: np.ndarray, err: np.ndarray,
-                          gain: float) -> tuple[np.ndarray, str | None]:
+    def _constrained_step(self, q: np.ndarray, jt: np.ndarray,
+                          err: np.ndarray) -> tuple[np.ndarray, str | None, float]:
         """Step with the active set: clamp violators to their limit, freeze them, re-solve.
 
         With gain > 0 it also pulls the free joints toward the rest posture inside the null
         space: `dq = z + J^T (J J^T + lambda^2 I)^-1 (e - J z)`, `z = gain (q_rest - q)`, which
         leaves the task-space step unchanged to first order. The per-joint bookkeeping is on
-        Python floats: for 7 joints that is cheaper than numpy masks.
+        Python floats: for 7 joints that is cheaper than numpy masks. Returns the new q, why it
+        is stuck (None if it moved) and its distance to the nearest limit (0 when one is held).
         """
+        gain = self.config.nullspace_gain
         n = self._n
         lo, hi, rest = self._lo, self._hi, self._rest
         jt = np.array(jt, order="F")          # private copy: frozen columns of J get zeroed
@@ -279,7 +297,7 @@ class IkSolver:
                 rhs = err - jt.T @ base_arr if any(base) else err
                 _, x, info = _dposv(_dsyrk(1.0, jt, 1.0, self._lam, 1), rhs, 0, 1)
                 if info != 0:
-                    return q, "singular step (zero damping at a singular configuration)"
+                    return q, "singular step (zero damping at a singular configuration)", 0.0
                 dq = _dgemv(1.0, jt, x, 1.0, base_arr).tolist()    # base + J^T x
             else:
                 dq = base
@@ -300,9 +318,10 @@ class IkSolver:
         if max(abs(c - qi) for c, qi in zip(cand, ql)) < 1e-12:
             frozen = [self._names[i] for i in range(n) if not free[i]]
             if frozen:
-                return q, f"stuck at joint limits ({', '.join(frozen)})"
-            return q, "no progress (singular configuration)"
-        return np.array(cand), None
+                return q, f"stuck at joint limits ({', '.join(frozen)})", 0.0
+            return q, "no progress (singular configuration)", 0.0
+        margin = min(min(map(_sub, cand, lo)), min(map(_sub, hi, cand)))
+        return np.array(cand), None, margin
 
     def _failure(self, q: np.ndarray, target: pin.SE3, it: int, stuck: str | None) -> IkResult:
         fk_pose = self.robot.fk(q, self._data)
