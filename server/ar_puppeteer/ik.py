@@ -54,10 +54,16 @@ _frame_jacobian = pin.getFrameJacobian
 _LOCAL = pin.LOCAL
 _to_xyzquat = pin.SE3ToXYZQUAT
 _tuple_new = tuple.__new__
+_sqrt = math.sqrt
+_INF = math.inf
 
 # Reuse a Jacobian only below this weighted squared error (sum of (error / tolerance)^2):
 # ~20x the tolerance, i.e. ~2 mm / 20 mrad with the defaults, where J barely changes per step.
 _CHORD_MAX_E2 = 400.0
+_CHORD_FRACTION = 1.0 / 16.0
+# Above this weighted squared error (~3 cm / 0.3 rad) the next step is nearly always a fresh
+# one (measured on bench/ik.py's jumps): compute its Jacobian together with the FK.
+_FAR_E2 = 1e5
 # Give up when, with joints pinned at limits, the error has not dropped below _PROGRESS x
 # its best for _MAX_IDLE iterations.
 _PROGRESS = 0.98
@@ -151,13 +157,12 @@ class IkSolver:
         self._tp2 = config.tol_position_m ** 2
         self._tr2 = config.tol_rotation_rad ** 2
         self._reach_m, self._reach_origin = _reach_bound_m(self._model, self._fid)
-        self._max_it = config.max_iterations
-        self._max_step = config.max_step_rad
-        self._max_step2 = config.max_step_rad ** 2
+        self._origin = self._reach_origin.tolist()
         # What solve() needs every call, unpacked in one go.
         self._hot = (self._model, self._data, self._fid, self._lam, self._tp2, self._tr2,
                      1.0 / self._tp2, 1.0 / self._tr2, self._lo, self._hi,
-                     config.nullspace_gain == 0.0, pin.liegroups.SE3().difference)
+                     config.nullspace_gain == 0.0, pin.liegroups.SE3().difference,
+                     config.max_iterations, config.max_step_rad ** 2)
 
     # -- public ---------------------------------------------------------------------------
     def solve(self, target: pin.SE3, q_start: np.ndarray) -> IkResult:
@@ -166,26 +171,32 @@ class IkSolver:
         if q.shape != self._shape:
             return IkResult(self._q_rest.copy(), False, 0, math.inf, math.inf,
                             f"q_start must have shape ({self._n},), got {q.shape}")
-        model, data, fid, lam, tp2, tr2, ip2, ir2, lo, hi, plain, difference = self._hot
+        (model, data, fid, lam, tp2, tr2, ip2, ir2, lo, hi, plain, difference, max_it,
+         max_step2) = self._hot
         goal = _to_xyzquat(target)
         ql = q.tolist()
-        # Distance to the nearest limit, kept as a lower bound while stepping (see below).
+        # Distance to the nearest limit, then kept as a lower bound while stepping (see below).
         margin = min(min(map(_sub, ql, lo)), min(map(_sub, hi, ql)))
         if not margin >= 0.0:                    # outside the limits, or not finite
             if not all(map(math.isfinite, ql)):
                 return self._not_finite(q_start, 0)
             np.clip(q, self._q_min, self._q_max, out=q)
             margin = 0.0
-        max_it, max_step2 = self._max_it, self._max_step2
         chord = self._reuse_jacobian
         it = 0
         stuck = None
-        jt = fac = None
+        fac = None
         reuse_below = -1.0   # reuse the last factorization while the error is below this
         reused = False
-        best_e2, idle = math.inf, 0
+        best_e2, idle = _INF, 0
+        # FK and all joint Jacobians cost one call together, two apart: take them together
+        # when this iteration will likely need a fresh J (the first, and far from the target).
+        with_jacobian = True
         while True:
-            _fk(model, data, q)
+            if with_jacobian:
+                _jacobians(model, data, q)           # forwardKinematics + joint Jacobians
+            else:
+                _fk(model, data, q)
             # log6(oMf^-1 target), via the SE(3) Lie group on (xyz, quaternion): one call
             # fewer than SE3.actInv + log6 + Motion.vector, and no SE3/Motion temporaries.
             err = difference(_to_xyzquat(_place(model, data, fid)), goal)
@@ -195,9 +206,9 @@ class IkSolver:
             if sp <= tp2 and sr <= tr2:
                 # |log6 linear part| bounds the position error from above (|t| = |V(w) v|
                 # <= |v|) and equals it up to a factor 1 - O(|w|^2) ~ 1e-7 here.
-                return _tuple_new(IkResult, (q, True, it, math.sqrt(sp), math.sqrt(sr), None))
+                return _tuple_new(IkResult, (q, True, it, _sqrt(sp), _sqrt(sr), None))
             e2 = sp * ip2 + sr * ir2                 # squared error in units of the tolerance
-            if not e2 < math.inf:
+            if not e2 < _INF:
                 return self._not_finite(q_start, it)
             if it >= max_it:
                 break
@@ -208,16 +219,17 @@ class IkSolver:
                 if idle >= _MAX_IDLE:
                     stuck = "stalled at joint limits"
                     break
-            if it == 0 and sp > _FAR2 and self._beyond_reach(target):
+            if it == 0 and sp > _FAR2 and self._beyond_reach(goal):
                 break    # certainly unreachable: do not spend the iterations
             fresh = e2 > reuse_below
             if fresh:
                 if reused:
                     chord = False   # a reused factor that did not converge: never reuse again
-                _jacobians(model, data)                   # on the oMi of _fk above
+                if not with_jacobian:
+                    _jacobians(model, data)           # on the oMi of _fk above
                 jt = _frame_jacobian(model, data, fid, _LOCAL).T   # 7x6 Fortran view of J
             reused = not fresh
-            ok = False
+            it += 1
             if plain and margin > 0.0:      # no null-space pull, no joint on a limit
                 if fresh:
                     fac, x, info = _dposv(_dsyrk(1.0, jt, 1.0, lam, 1), err, 0, 1)
@@ -231,37 +243,46 @@ class IkSolver:
                     x0, x1, x2, x3, x4, x5 = x.tolist()
                     step2 = x0 * v0 + x1 * v1 + x2 * v2 + x3 * w0 + x4 * w1 + x5 * w2
                     if step2 <= max_step2:
-                        scale, bound = 1.0, math.sqrt(step2) + 1e-9
+                        cand = _dgemv(1.0, jt, x, 1.0, q)             # q + J^T x
+                        bound = _sqrt(step2) + 1e-9
                     else:
-                        scale, bound = math.sqrt(max_step2 / step2), self._max_step + 1e-9
-                    cand = _dgemv(scale, jt, x, 1.0, q)            # q + scale J^T x
+                        cand = _dgemv(_sqrt(max_step2 / step2), jt, x, 1.0, q)
+                        bound = _sqrt(max_step2) + 1e-9
                     # No joint moves by more than |dq| <= bound: a step shorter than the margin
                     # stays inside without looking at the joints; only a longer one is checked.
                     if bound < margin:
                         margin -= bound
-                        ok = True
                     else:
                         cl = cand.tolist()
                         margin = min(min(map(_sub, cl, lo)), min(map(_sub, hi, cl)))
-                        ok = margin >= 0.0
-            if ok:
-                # In the quadratic regime the next error is far smaller; reuse J only then.
-                reuse_below = min(e2 / 16.0, _CHORD_MAX_E2) if chord else -1.0
-            else:
-                if not fresh:
+                    if margin >= 0.0:
+                        q = cand
+                        if chord:
+                            # In the quadratic regime the next error is far smaller: reuse
+                            # J only then, and expect a fresh J only while still far.
+                            reuse_below = min(e2 * _CHORD_FRACTION, _CHORD_MAX_E2)
+                            with_jacobian = e2 > _FAR_E2
+                        else:
+                            reuse_below, with_jacobian = -1.0, True
+                        continue
+            # The step left the box (or cannot be taken plainly): the active set, on this J.
+            if not fresh:
+                if not with_jacobian:
                     _jacobians(model, data)
-                    jt = _frame_jacobian(model, data, fid, _LOCAL).T
-                cand, stuck, margin = self._constrained_step(q, jt, err)
-                reuse_below = -1.0
-            it += 1
+                jt = _frame_jacobian(model, data, fid, _LOCAL).T
+            q, stuck, margin = self._constrained_step(q, jt, err)
+            reuse_below = -1.0
+            with_jacobian = True
             if stuck is not None:
                 break
-            q = cand
         return self._failure(q, target, it, stuck)
 
     # -- helpers --------------------------------------------------------------------------
-    def _beyond_reach(self, target: pin.SE3) -> bool:
-        return float(np.linalg.norm(target.translation - self._reach_origin)) > self._reach_m
+    def _beyond_reach(self, goal: np.ndarray) -> bool:
+        """Is the target (as xyz + quaternion) farther from the first joint than any reach?"""
+        x, y, z = goal[:3].tolist()
+        ox, oy, oz = self._origin
+        return (x - ox) ** 2 + (y - oy) ** 2 + (z - oz) ** 2 > self._reach_m ** 2
 
     def _not_finite(self, q_start, it: int) -> IkResult:
         q = np.array(q_start, dtype=float)
