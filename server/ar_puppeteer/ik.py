@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from operator import sub as _sub
 from typing import NamedTuple
 
 import numpy as np
@@ -47,6 +46,7 @@ _dsyrk = blas.dsyrk
 _dgemv = blas.dgemv
 _dposv = lapack.dposv
 _dpotrs = lapack.dpotrs
+_ddot = blas.ddot
 _fk = pin.forwardKinematics
 _place = pin.updateFramePlacement
 _jacobians = pin.computeJointJacobians
@@ -100,6 +100,22 @@ class VelocityCheck:
     ee_speed_m_s: float
     joint_speed_rad_s: np.ndarray
     reason: str | None             # None when ok
+
+
+def _margin(q: list[float], lo: list[float], hi: list[float]) -> float:
+    """Distance from q to the nearest joint limit, negative when outside (NaN is ignored).
+
+    A plain loop on Python floats: for 7 joints it is cheaper than min(map(...)) or numpy.
+    """
+    m = _INF
+    for qi, low, high in zip(q, lo, hi):
+        d = qi - low
+        if d < m:
+            m = d
+        d = high - qi
+        if d < m:
+            m = d
+    return m
 
 
 def _reach_bound_m(model: pin.Model, frame_id: int) -> tuple[float, np.ndarray]:
@@ -176,8 +192,9 @@ class IkSolver:
         goal = _to_xyzquat(target)
         ql = q.tolist()
         # Distance to the nearest limit, then kept as a lower bound while stepping (see below).
-        margin = min(min(map(_sub, ql, lo)), min(map(_sub, hi, ql)))
-        if not margin >= 0.0:                    # outside the limits, or not finite
+        margin = _margin(ql, lo, hi)
+        total = sum(ql)
+        if not (margin >= 0.0 and total == total):       # outside the limits, or NaN
             if not all(map(math.isfinite, ql)):
                 return self._not_finite(q_start, 0)
             np.clip(q, self._q_min, self._q_max, out=q)
@@ -240,8 +257,7 @@ class IkSolver:
                 if info == 0:
                     # |dq|^2 = x.(J J^T) x <= x.e: cap the step (a trust region) so a
                     # near-singular J cannot fling the arm across the workspace in one step.
-                    x0, x1, x2, x3, x4, x5 = x.tolist()
-                    step2 = x0 * v0 + x1 * v1 + x2 * v2 + x3 * w0 + x4 * w1 + x5 * w2
+                    step2 = _ddot(x, err)
                     if step2 <= max_step2:
                         cand = _dgemv(1.0, jt, x, 1.0, q)             # q + J^T x
                         bound = _sqrt(step2) + 1e-9
@@ -253,8 +269,7 @@ class IkSolver:
                     if bound < margin:
                         margin -= bound
                     else:
-                        cl = cand.tolist()
-                        margin = min(min(map(_sub, cl, lo)), min(map(_sub, hi, cl)))
+                        margin = _margin(cand.tolist(), lo, hi)
                     if margin >= 0.0:
                         q = cand
                         if chord:
@@ -341,8 +356,7 @@ class IkSolver:
             if frozen:
                 return q, f"stuck at joint limits ({', '.join(frozen)})", 0.0
             return q, "no progress (singular configuration)", 0.0
-        margin = min(min(map(_sub, cand, lo)), min(map(_sub, hi, cand)))
-        return np.array(cand), None, margin
+        return np.array(cand), None, _margin(cand, lo, hi)
 
     def _failure(self, q: np.ndarray, target: pin.SE3, it: int, stuck: str | None) -> IkResult:
         fk_pose = self.robot.fk(q, self._data)
