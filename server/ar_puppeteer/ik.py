@@ -60,7 +60,10 @@ _INF = math.inf
 # Reuse a Jacobian only below this weighted squared error (sum of (error / tolerance)^2):
 # ~20x the tolerance, i.e. ~2 mm / 20 mrad with the defaults, where J barely changes per step.
 _CHORD_MAX_E2 = 400.0
+# ... and only when the error shrank to 1/16 of the last (quadratic regime); the bound is
+# e2 * _CHORD_FRACTION, capped at _CHORD_MAX_E2 from _CHORD_FROM_E2 on.
 _CHORD_FRACTION = 1.0 / 16.0
+_CHORD_FROM_E2 = _CHORD_MAX_E2 / _CHORD_FRACTION
 # Above this weighted squared error (~3 cm / 0.3 rad) the next step is nearly always a fresh
 # one (measured on bench/ik.py's jumps): compute its Jacobian together with the FK.
 _FAR_E2 = 1e5
@@ -192,9 +195,9 @@ class IkSolver:
         goal = _to_xyzquat(target)
         ql = q.tolist()
         # Distance to the nearest limit, then kept as a lower bound while stepping (see below).
+        # A NaN joint passes here unnoticed but makes the first error NaN: _not_finite then.
         margin = _margin(ql, lo, hi)
-        total = sum(ql)
-        if not (margin >= 0.0 and total == total):       # outside the limits, or NaN
+        if margin < 0.0:                                  # outside the limits, or infinite
             if not all(map(math.isfinite, ql)):
                 return self._not_finite(q_start, 0)
             np.clip(q, self._q_min, self._q_max, out=q)
@@ -275,7 +278,8 @@ class IkSolver:
                         if chord:
                             # In the quadratic regime the next error is far smaller: reuse
                             # J only then, and expect a fresh J only while still far.
-                            reuse_below = min(e2 * _CHORD_FRACTION, _CHORD_MAX_E2)
+                            reuse_below = (e2 * _CHORD_FRACTION if e2 < _CHORD_FROM_E2
+                                           else _CHORD_MAX_E2)
                             with_jacobian = e2 > _FAR_E2
                         else:
                             reuse_below, with_jacobian = -1.0, True
