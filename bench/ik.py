@@ -77,7 +77,8 @@ class NaiveIk:
 
 def run(solvers: dict, robot: RobotModel, cases, block: int = 100) -> dict:
     """Time each solve. Solvers alternate in blocks of cases, so each runs with warm caches
-    and load bursts on this shared VM hit them alike.
+    and load bursts on this shared VM hit them alike. `solvers` maps a name to (solve, unpack):
+    only the solve call is timed; unpack turns its result into (q, converged, iterations).
 
     Success = converged, within 1 mm / 0.5 deg of the target (checked by FK) and in limits.
     """
@@ -85,7 +86,7 @@ def run(solvers: dict, robot: RobotModel, cases, block: int = 100) -> dict:
     stats = {name: ([], [], [0]) for name in solvers}
     for start in range(0, len(cases), block):
         chunk = cases[start:start + block]
-        for name, solve in solvers.items():
+        for name, (solve, unpack) in solvers.items():
             times, iters, ok = stats[name]
             results = []
             gc.disable()
@@ -96,7 +97,8 @@ def run(solvers: dict, robot: RobotModel, cases, block: int = 100) -> dict:
                     times.append(time.perf_counter_ns() - t0)
             finally:
                 gc.enable()
-            for (q, converged, it), (_, target, _) in zip(results, chunk):
+            for result, (_, target, _) in zip(results, chunk):
+                q, converged, it = unpack(result)
                 iters.append(it)
                 pose = robot.fk(q, data)
                 dp = float(np.linalg.norm(pose.translation - target.translation))
@@ -128,11 +130,8 @@ def main() -> int:
     ours = IkSolver(robot)
     naive = NaiveIk(robot)
 
-    def solve_ours(target, q0):
-        r = ours.solve(target, q0)
-        return r.q, r.converged, r.iterations
-
-    solvers = {"ar_puppeteer IkSolver": solve_ours, "naive pinv + clip": naive.solve}
+    solvers = {"ar_puppeteer IkSolver": (ours.solve, lambda r: (r.q, r.converged, r.iterations)),
+               "naive pinv + clip": (naive.solve, lambda r: r)}
     run(solvers, robot, next(iter(suites.values()))[:200])   # warm up caches, lazy imports
     print(f"IK benchmark, Panda 7-DoF, {args.samples} samples per suite, seed {args.seed}, "
           f"tol 0.1 mm / 1 mrad, cap {IkConfig().max_iterations} iterations, "
