@@ -86,6 +86,34 @@ def test_result_is_a_new_array(robot, solver):
     np.testing.assert_array_equal(q_start, robot.q_rest)
 
 
+def test_start_array_is_never_handed_back(robot, solver):
+    """The solver reads q_start without copying it: every way out must still return a new
+    array (converged at once, unreachable at once, no iterations allowed, clipped start)."""
+    zero_it = IkSolver(robot, IkConfig(max_iterations=0))
+    outside = robot.q_rest.copy()
+    outside[3] = robot.q_max[3] + 0.2
+    cases = [(solver, robot.fk(robot.q_rest), robot.q_rest.copy()),
+             (solver, pin.SE3(np.eye(3), np.array([3.0, 0.0, 0.5])), robot.q_rest.copy()),
+             (zero_it, robot.fk(robot.q_rest + 0.1), robot.q_rest.copy()),
+             (solver, robot.fk(robot.q_rest), outside)]
+    for ik, target, q_start in cases:
+        before = q_start.copy()
+        result = ik.solve(target, q_start)
+        assert result.q is not q_start and not np.shares_memory(result.q, q_start)
+        np.testing.assert_array_equal(q_start, before)
+    # A strided view and a plain list are accepted as well, with the same answer.
+    wide = np.zeros(2 * robot.nq)
+    wide[::2] = robot.q_rest
+    target = robot.fk(robot.q_rest + 0.05)
+    a = solver.solve(target, wide[::2])
+    b = solver.solve(target, robot.q_rest.tolist())
+    c = solver.solve(target, robot.q_rest)
+    assert a.converged and b.converged and c.converged
+    np.testing.assert_array_equal(a.q, c.q)
+    np.testing.assert_array_equal(b.q, c.q)
+    np.testing.assert_array_equal(wide[::2], robot.q_rest)
+
+
 def test_solver_does_not_disturb_model_data(robot, solver):
     pin.framesForwardKinematics(robot.model, robot.data, robot.q_rest)
     before = robot.data.oMf[robot.ee_frame_id].copy()

@@ -186,7 +186,9 @@ class IkSolver:
     # -- public ---------------------------------------------------------------------------
     def solve(self, target: pin.SE3, q_start: np.ndarray) -> IkResult:
         """Iterate from `q_start` towards `target`; the returned q is always within limits."""
-        q = np.array(q_start, dtype=float)
+        # No copy: q is never written in place (each step makes a new array); a result that is
+        # still the start is copied on return, so the caller's array is never handed back.
+        q = np.asarray(q_start, dtype=float)
         if q.shape != self._shape:
             return IkResult(self._q_rest.copy(), False, 0, math.inf, math.inf,
                             f"q_start must have shape ({self._n},), got {q.shape}")
@@ -200,7 +202,7 @@ class IkSolver:
         if margin < 0.0:                                  # outside the limits, or infinite
             if not all(map(math.isfinite, ql)):
                 return self._not_finite(q_start, 0)
-            np.clip(q, self._q_min, self._q_max, out=q)
+            q = np.clip(q, self._q_min, self._q_max)
             margin = 0.0
         chord = self._reuse_jacobian
         it = 0
@@ -226,7 +228,8 @@ class IkSolver:
             if sp <= tp2 and sr <= tr2:
                 # |log6 linear part| bounds the position error from above (|t| = |V(w) v|
                 # <= |v|) and equals it up to a factor 1 - O(|w|^2) ~ 1e-7 here.
-                return _tuple_new(IkResult, (q, True, it, _sqrt(sp), _sqrt(sr), None))
+                return _tuple_new(IkResult, (q if it else q.copy(), True, it, _sqrt(sp),
+                                             _sqrt(sr), None))
             e2 = sp * ip2 + sr * ir2                 # squared error in units of the tolerance
             if not e2 < _INF:
                 return self._not_finite(q_start, it)
@@ -379,7 +382,7 @@ class IkSolver:
                   if qi - li < 1e-6 or hi - qi < 1e-6]
         if pinned and not (stuck or "").startswith("stuck at joint limits"):
             reason += f"; at limits: {', '.join(pinned)}"
-        return IkResult(q, False, it, pos, rot, reason)
+        return IkResult(q.copy(), False, it, pos, rot, reason)   # q may be the caller's
 
 
 def check_velocity(model: RobotModel, q_from: np.ndarray, q_to: np.ndarray, dt_s: float,
