@@ -77,6 +77,35 @@ def test_pycdr2_bytes_decode_with_our_codec():
     assert got.effort.tolist() == [1.0] * 8
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_encoder_bytes_equal_rosbags_and_pycdr2_for_any_shape(seed):
+    """The struct encoder must lay out padding exactly as the reference serializers do, for
+    names and frame ids of every length mod 4 and empty or odd-length sequences."""
+    from rosbags.typesys import Stores, get_typestore
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    t = store.types
+    rng = np.random.default_rng(seed)
+    for _ in range(100):
+        names = tuple("j" * int(rng.integers(0, 9)) + str(i) for i in range(int(rng.integers(0, 9))))
+        frame_id = "f" * int(rng.integers(0, 7))
+        arrays = [rng.uniform(-5, 5, int(rng.choice([0, len(names), rng.integers(0, 9)])))
+                  for _ in range(3)]
+        stamp = int(rng.integers(0, 2**31 - 1)) * 1_000_000_000 + int(rng.integers(0, 10**9))
+        raw = joint_state.encode(joint_state.JointStateMsg(
+            names=names, position=arrays[0], velocity=arrays[1], effort=arrays[2],
+            stamp_ns=stamp, frame_id=frame_id))
+        sec, nsec = divmod(stamp, 1_000_000_000)
+        ros = t["sensor_msgs/msg/JointState"](
+            header=t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec),
+                                            frame_id=frame_id),
+            name=list(names), position=arrays[0], velocity=arrays[1], effort=arrays[2])
+        assert raw == bytes(store.serialize_cdr(ros, "sensor_msgs/msg/JointState"))
+        ref = JointState(header=Header(Time(sec, nsec), frame_id), name=list(names),
+                         position=arrays[0].tolist(), velocity=arrays[1].tolist(),
+                         effort=arrays[2].tolist())
+        assert raw == ref.serialize()
+
+
 def test_truncated_payload_is_a_decode_error():
     raw = joint_state.encode(_msg())
     with pytest.raises(joint_state.DecodeError):

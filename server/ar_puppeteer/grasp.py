@@ -13,7 +13,6 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 
-import numpy as np
 import pinocchio as pin
 
 
@@ -89,7 +88,7 @@ class Grasp:
         if controller is None:
             self._inside = False
         else:
-            dist = float(np.linalg.norm(controller.translation - ee.translation))
+            dist = math.dist(controller.translation.tolist(), ee.translation.tolist())
             self._inside = dist <= self.radius_m
 
         state = self._state

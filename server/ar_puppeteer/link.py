@@ -73,14 +73,11 @@ class JointStatePublisher:
         self._pub = session.declare_publisher(
             key, priority=priority, congestion_control=zenoh.CongestionControl.DROP, express=express)
 
-    def publish(self, position: np.ndarray, velocity: np.ndarray | None = None,
-                effort: np.ndarray | None = None) -> int:
+    def publish(self, position, velocity=(), effort=()) -> int:
+        """One sample; vectors are float sequences (lists are cheapest)."""
         stamp = time.time_ns()
         self._seq += 1
-        payload = joint_state.encode(joint_state.JointStateMsg(
-            names=self.names, position=position,
-            velocity=np.zeros(0) if velocity is None else velocity,
-            effort=np.zeros(0) if effort is None else effort, stamp_ns=stamp))
+        payload = joint_state.encode_fields(self.names, position, velocity, effort, stamp)
         self._pub.put(payload, attachment=Attachment(self._seq, stamp, self.sender).encode())
         return self._seq
 
@@ -108,8 +105,8 @@ class CommandPublisher(JointStatePublisher):
     def __init__(self, session: zenoh.Session, keys: Keys, names: tuple[str, ...]):
         super().__init__(session, keys.command, names, zenoh.Priority.REAL_TIME, express=False)
 
-    def send(self, q: np.ndarray, gripper_m: float) -> int:
-        return self.publish(np.append(np.asarray(q, dtype=float), float(gripper_m)))
+    def send(self, q, gripper_m: float) -> int:
+        return self.publish(np.asarray(q, dtype=float).tolist() + [float(gripper_m)])
 
 
 @dataclass(frozen=True)

@@ -70,7 +70,8 @@ class RobotModel:
                                         pin.LOCAL_WORLD_ALIGNED)
 
     def clip(self, q: np.ndarray) -> np.ndarray:
-        return np.clip(q, self.q_min, self.q_max)
+        """q clipped into [q_min, q_max] (a new array); two ufuncs cost less than np.clip."""
+        return np.minimum(np.maximum(q, self.q_min), self.q_max)
 
     def within_limits(self, q: np.ndarray, tol: float = 1e-9) -> bool:
         return bool(np.all(q >= self.q_min - tol) and np.all(q <= self.q_max + tol))

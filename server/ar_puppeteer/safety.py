@@ -28,7 +28,7 @@ CATEGORIES = ("waiting_for_follower", "follower_timeout", "divergence", "virtual
 class GateDecision:
     locked: bool
     reasons: tuple[str, ...]            # empty when unlocked
-    divergence_rad: np.ndarray | None   # |leader - follower| per joint, when both are valid
+    divergence_rad: tuple[float, ...] | None  # |leader - follower| per joint, rad, when both valid
 
 
 def _label(j: int, names: Sequence[str] | None) -> str:
@@ -43,6 +43,9 @@ def validate_joint_vector(x, n: int, q_min=None, q_max=None, *,
     """
     if x is None:
         return f"missing (expected {n} numbers)"
+    if (q_min is None and q_max is None and type(x) is np.ndarray and x.shape == (n,)
+            and x.dtype == np.float64 and all(map(math.isfinite, x.tolist()))):
+        return None   # the common case, checked on floats (numpy calls cost more at n=7)
     try:
         v = np.asarray(x, dtype=float)
     except (TypeError, ValueError):
@@ -147,16 +150,17 @@ class SafetyGate:
                                                       f"future: clocks disagree"))
         divergence = None
         if lq_err is None and fq_ok:
-            divergence = np.abs(np.asarray(leader_q, float) - np.asarray(follower_q, float))
-            for j in np.flatnonzero(divergence > thr.divergence_rad):
-                found.append(("divergence", f"{self._name(j)} diverged {divergence[j]:.3f} rad > "
-                                            f"{thr.divergence_rad:.3f} rad"))
+            divergence = tuple(abs(a - b) for a, b in zip(np.asarray(leader_q, float).tolist(),
+                                                      np.asarray(follower_q, float).tolist()))
+            limit = thr.divergence_rad
+            found += [("divergence", f"{self._name(j)} diverged {d:.3f} rad > {limit:.3f} rad")
+                      for j, d in enumerate(divergence) if d > limit]
         if lqd_err is None:
-            speed = np.abs(np.asarray(leader_qdot, float))
             limit = thr.virtual_joint_speed_max_rad_s
-            for j in np.flatnonzero(speed > limit):
-                found.append(("virtual_speed", f"{self._name(j)} virtual speed {speed[j]:.3f} "
-                                               f"rad/s > {limit:.3f} rad/s"))
+            found += [("virtual_speed", f"{self._name(j)} virtual speed {abs(v):.3f} rad/s > "
+                                        f"{limit:.3f} rad/s")
+                      for j, v in enumerate(np.asarray(leader_qdot, float).tolist())
+                      if abs(v) > limit]
         return found, divergence
 
     def check(self, now_s: float, leader_q, leader_qdot, follower_q,

@@ -45,6 +45,7 @@ class VirtualArm:
         self.gains = gains
         self.substep_s = float(substep_s)
         self._kp, self._kd = kp, kd
+        self._kp_list, self._kd_list = kp.tolist(), kd.tolist()
         self._dyn = ArmDynamics(model, arm, gravity_compensated=True)
         q_init = model.q_rest.copy() if q0 is None else self._vector(q0, "q0")
         self._dyn.reset(q_init)
@@ -55,7 +56,7 @@ class VirtualArm:
             margins.append(self._dyn.check_stable(kd, self.substep_s, who="virtual arm"))
             self._dyn.reset(q_init)
         self.stability_margin = max(margins)
-        self._target = q_init.copy()
+        self._keep_target(q_init.copy())
         self._remainder_s = 0.0
         self.sim_time_s = 0.0   # total simulated time, s
         self.substeps = 0       # substeps integrated since construction
@@ -68,11 +69,11 @@ class VirtualArm:
 
     @property
     def q(self) -> np.ndarray:
-        return self._dyn.q.copy()
+        return self._dyn.q        # a new array on every access
 
     @property
     def qdot(self) -> np.ndarray:
-        return self._dyn.qdot.copy()
+        return self._dyn.qdot
 
     @property
     def target(self) -> np.ndarray:
@@ -80,6 +81,9 @@ class VirtualArm:
 
     def _vector(self, x, what: str) -> np.ndarray:
         n = self.model.nq
+        if (type(x) is np.ndarray and x.shape == (n,) and x.dtype == np.float64
+                and all(map(math.isfinite, x.tolist()))):
+            return x.copy()   # the common case, checked on floats
         try:
             v = np.array(x, dtype=float)
         except (TypeError, ValueError):
@@ -97,12 +101,15 @@ class VirtualArm:
         qv = self._vector(q, "reset q")
         qd = None if qdot is None else self._vector(qdot, "reset qdot")
         self._dyn.reset(qv, qd)
-        self._target = qv.copy()
+        self._keep_target(qv.copy())
         self._remainder_s = 0.0
 
     def set_target(self, q_target) -> None:
         """New joint target; clipped into the model's (margin-reduced) limits, off the stops."""
-        self._target = self.model.clip(self._vector(q_target, "virtual arm target"))
+        self._keep_target(self.model.clip(self._vector(q_target, "virtual arm target")))
+
+    def _keep_target(self, q: np.ndarray) -> None:
+        self._target, self._target_list = q, q.tolist()
 
     def step(self, elapsed_s: float) -> None:
         """Advance by the measured frame time in fixed substeps; the fraction left over is kept."""
@@ -115,6 +122,6 @@ class VirtualArm:
         dt = self.substep_s
         n = int(budget / dt + 1e-9)
         self._remainder_s = max(0.0, budget - n * dt)
-        self._dyn.step_pd(self._target, self._kp, self._kd, dt, n)
+        self._dyn.step_pd(self._target_list, self._kp_list, self._kd_list, dt, n)
         self.substeps += n
         self.sim_time_s += n * dt

@@ -16,7 +16,6 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
-import numpy as np
 import zenoh
 
 from ar_puppeteer.config import RobotConfig, load_robot
@@ -185,8 +184,7 @@ class FollowerNode:
         if self._next_state_s < now_s:
             self._next_state_s = now_s + 1.0 / self.state_rate_hz
         st = self.controller.state
-        self._state_pub.publish(np.append(st.q, st.gripper_m), np.append(st.qdot, 0.0),
-                                np.append(st.effort, 0.0))
+        self._state_pub.publish([*st.q, st.gripper_m], [*st.qdot, 0.0], [*st.effort, 0.0])
         self.states_published += 1
 
     # zenoh callbacks

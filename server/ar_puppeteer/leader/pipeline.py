@@ -18,13 +18,16 @@ own position because the virtual arm was just reset to it.
 
 Timing: a tick runs as soon as events arrive (so input -> command latency is the pipeline cost,
 not a frame wait), and at least every `1 / rate_hz` without input; event-driven ticks are never
-closer than `1 / max_tick_rate_hz`. The velocity check uses the time since the previous accepted
+closer than `1 / max_tick_rate_hz`. Between ticks the loop advances the virtual arm (its 1 kHz
+substeps) every `1 / sim_advance_hz` without publishing: simulated time is paid for as it passes,
+so an event's tick only integrates the few milliseconds since the last advance. The velocity check uses the time since the previous accepted
 target, clamped to [1 / rate_hz, 0.1 s], as the frame period.
 """
 
 from __future__ import annotations
 
 import collections
+import math
 import queue
 import threading
 import time
@@ -33,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from ar_puppeteer.errors import ConfigError
 from ar_puppeteer.frames import upright
 from ar_puppeteer.grasp import Grasp, SphereState
 from ar_puppeteer.ik import IkSolver, check_velocity
@@ -54,6 +58,8 @@ SLEW_FRACTION = 0.7   # set point speed, as a fraction of the virtual joint-spee
 class LeaderConfig:
     rate_hz: float = 50.0              # command rate without input (and the minimum frame period)
     max_tick_rate_hz: float = 200.0    # event-driven ticks never closer than this
+    sim_advance_hz: float = 200.0      # between ticks the virtual arm is advanced this often
+    # (no publishing), so an event's tick integrates at most 1 / sim_advance_hz of simulation
     status_rate_hz: float = 30.0       # `leader/status` publishing
     queue_size: int = 1024
     auto_realign_after_s: float | None = None  # demo: realign by itself once the follower has
@@ -88,6 +94,10 @@ class Leader:
 
     def __init__(self, robot: RobotModel, link: LinkConfig, keys: Keys | None = None,
                  config: LeaderConfig = LeaderConfig(), base: pin.SE3 | None = None):
+        for name in ("rate_hz", "max_tick_rate_hz", "sim_advance_hz", "status_rate_hz"):
+            value = getattr(config, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"LeaderConfig.{name} must be a finite number > 0, got {value!r}")
         self.robot = robot
         self.keys = keys if keys is not None else Keys(robot=robot.config.name)
         self.config = config
@@ -226,11 +236,15 @@ class Leader:
     # --- owner loop --------------------------------------------------------------------------
     def _run(self) -> None:
         last_tick = last_event_tick = time.monotonic()
+        advance_period = 1.0 / self.config.sim_advance_hz
+        self._advance(last_tick)    # simulated time starts now
         while not self.stop_event.is_set():
             now = time.monotonic()
+            due_tick = last_tick + self._period
+            due = min(due_tick, self._last_step_t + advance_period)
             events: list[InputEvent] = []
             try:
-                first = self._queue.get(timeout=max(0.0, last_tick + self._period - now))
+                first = self._queue.get(timeout=max(0.0, due - now))
                 if first is not None:
                     events.append(first)
                     # Throttle only event-driven ticks (a flood of input), never the first
@@ -246,7 +260,11 @@ class Leader:
                 pass
             if self.stop_event.is_set():
                 break
-            last_tick = time.monotonic()
+            now = time.monotonic()
+            if not events and now < due_tick:
+                self._advance(now)   # simulation only: nothing to publish yet
+                continue
+            last_tick = now
             if events:
                 last_event_tick = last_tick
             self.tick(last_tick, events)
@@ -261,11 +279,7 @@ class Leader:
         for ev in events:
             self._apply(ev, now, state)
         self._events_applied += len(events)
-        if self._last_step_t is not None:
-            elapsed = max(0.0, now - self._last_step_t)
-            self._slew(elapsed)
-            self._arm.step(elapsed)
-        self._last_step_t = now
+        self._advance(now)
         self._maybe_auto_realign(state, now)
         locked = True
         if state is not None and self._initialised:
@@ -288,6 +302,14 @@ class Leader:
         if io is not None and now - self._last_status_pub >= 1.0 / self.config.status_rate_hz:
             self._last_status_pub = now
             io.publish_status(status)
+
+    def _advance(self, now: float) -> None:
+        """Ramp the set point and integrate the virtual arm up to `now`."""
+        if self._last_step_t is not None:
+            elapsed = max(0.0, now - self._last_step_t)
+            self._slew(elapsed)
+            self._arm.step(elapsed)
+        self._last_step_t = now
 
     def _slew(self, elapsed_s: float) -> None:
         """Move the virtual arm's set point toward the goal at a bounded joint speed.
