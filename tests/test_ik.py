@@ -141,15 +141,24 @@ def test_jacobians_match_finite_differences(robot):
         fd = _fd_jacobian(robot, q)
         world = robot.jacobian(q, robot.new_data())
         np.testing.assert_allclose(world, fd, atol=1e-6)
-        # The solver's path: FK + joint Jacobians + explicit frame placement, LOCAL frame.
-        data = robot.new_data()
-        pin.forwardKinematics(robot.model, data, q)
-        rotation = pin.updateFramePlacement(robot.model, data, robot.ee_frame_id).rotation
-        pin.computeJointJacobians(robot.model, data)
-        local = pin.getFrameJacobian(robot.model, data, robot.ee_frame_id, pin.LOCAL)
-        np.testing.assert_allclose(np.vstack([rotation @ local[:3], rotation @ local[3:]]), fd,
-                                   atol=1e-6)
-        np.testing.assert_allclose(rotation, robot.fk(q, robot.new_data()).rotation, atol=1e-12)
+        # The solver's two paths, on a Data left at another q: FK then joint Jacobians, or
+        # both in one computeJointJacobians(q); then explicit frame placement, LOCAL frame.
+        for together in (False, True):
+            data = robot.new_data()
+            pin.forwardKinematics(robot.model, data, robot.q_rest)
+            pin.computeJointJacobians(robot.model, data)
+            if together:
+                pin.computeJointJacobians(robot.model, data, q)
+            else:
+                pin.forwardKinematics(robot.model, data, q)
+            rotation = pin.updateFramePlacement(robot.model, data, robot.ee_frame_id).rotation
+            if not together:
+                pin.computeJointJacobians(robot.model, data)
+            local = pin.getFrameJacobian(robot.model, data, robot.ee_frame_id, pin.LOCAL)
+            np.testing.assert_allclose(np.vstack([rotation @ local[:3], rotation @ local[3:]]),
+                                       fd, atol=1e-6)
+            np.testing.assert_allclose(rotation, robot.fk(q, robot.new_data()).rotation,
+                                       atol=1e-12)
 
 
 def test_lie_group_difference_is_the_log6_error(robot):
@@ -246,6 +255,40 @@ def test_active_set_reaches_targets_that_clipping_stalls_on(robot, solver, joint
         assert result.converged, result.reason
 
 
+def test_starts_a_hair_from_a_limit_stay_inside(robot, solver):
+    """Starts 1e-9..1e-2 rad from a limit, goals a drag step away and inside the limits: the
+    step-size shortcut of the limit test must never let a joint out, and all converge."""
+    rng = np.random.default_rng(17)
+    for joint in range(robot.nq):
+        for side in ("min", "max"):
+            for gap in (1e-9, 1e-6, 1e-4, 1e-2):
+                q_start = robot.q_rest.copy()
+                q_start[joint] = robot.q_min[joint] + gap if side == "min" \
+                    else robot.q_max[joint] - gap
+                q_goal = np.clip(q_start + rng.uniform(-0.05, 0.05, robot.nq),
+                                 robot.q_min, robot.q_max)
+                result = solver.solve(robot.fk(q_goal), q_start)
+                assert in_limits(robot, result.q), (joint, side, gap)
+                assert result.converged, (joint, side, gap, result.reason)
+
+
+def test_goals_on_a_limit_from_nearby_starts_stay_inside(robot, solver):
+    """1000 solves from 0.02-0.3 rad short of a limit to goals with that joint on the limit
+    and the others moved up to 0.4 rad: several steps head for the limit, so the solver's
+    running lower bound on the distance to it must shrink with every step (with a bound that
+    did not, ~0.4 % of these ended outside the limits)."""
+    rng = np.random.default_rng(1)
+    for _ in range(1000):
+        joint, at_min = int(rng.integers(robot.nq)), bool(rng.integers(2))
+        q_start = rng.uniform(robot.q_min + 0.3, robot.q_max - 0.3)
+        gap = rng.uniform(0.02, 0.3)
+        q_start[joint] = robot.q_min[joint] + gap if at_min else robot.q_max[joint] - gap
+        q_goal = np.clip(q_start + rng.uniform(-0.4, 0.4, robot.nq), robot.q_min, robot.q_max)
+        q_goal[joint] = robot.q_min[joint] if at_min else robot.q_max[joint]
+        result = solver.solve(robot.fk(q_goal), q_start)
+        assert in_limits(robot, result.q), (q_start.tolist(), q_goal.tolist())
+
+
 def test_pinned_joint_is_named_when_the_solve_stalls(robot, solver):
     """From this start the elbow (joint 4) runs into its upper limit and the rest cannot finish.
 
@@ -275,10 +318,13 @@ def test_start_outside_limits_is_clipped(robot, solver):
 
 def test_bad_inputs_are_refused_with_reasons(robot, solver):
     target = robot.fk(robot.q_rest)
-    nan_start = robot.q_rest.copy()
-    nan_start[2] = np.nan
-    r = solver.solve(target, nan_start)
-    assert not r.converged and r.reason == "q_start is not finite" and in_limits(robot, r.q)
+    for joint in range(robot.nq):       # NaN or inf in any joint, even the wrist roll
+        for bad in (np.nan, np.inf):
+            bad_start = robot.q_rest.copy()
+            bad_start[joint] = bad
+            r = solver.solve(target, bad_start)
+            assert not r.converged and r.reason == "q_start is not finite", (joint, bad)
+            assert in_limits(robot, r.q)
     r = solver.solve(target, np.zeros(6))
     assert not r.converged and "shape" in r.reason and in_limits(robot, r.q)
     bad_target = pin.SE3(np.eye(3), np.array([np.nan, 0.0, 0.5]))

@@ -6,11 +6,13 @@ full Gauss-Newton step), written so that it runs at drag rate from Python:
 - The error is `log6(oMf^-1 * target)`, a twist in the end-effector (LOCAL) frame, paired with
   the LOCAL frame Jacobian. It is computed as the SE(3) Lie-group `difference` of the two poses
   as (xyz, quaternion) vectors: the same twist in one call fewer than `SE3.actInv` + `log6` +
-  `Motion.vector`. FK is `forwardKinematics` + `updateFramePlacement` (explicit, because the
-  LOCAL variant of `computeFrameJacobian` refreshes neither `oMi` nor `oMf`, see FIELD-NOTES);
-  the Jacobian is `computeJointJacobians` + `getFrameJacobian` on that same pass.
+  `Motion.vector`. FK is `forwardKinematics`, or `computeJointJacobians(q)` (FK and all joint
+  Jacobians in one pass) when the iteration will likely need a fresh J, then an explicit
+  `updateFramePlacement` (the LOCAL variant of `computeFrameJacobian` refreshes neither `oMi`
+  nor `oMf`, see FIELD-NOTES); J is `getFrameJacobian(LOCAL)` on that same pass.
 - The damped step `dq = J^T (J J^T + lambda^2 I)^-1 e` is a 6x6 SPD system solved with three
-  BLAS/LAPACK calls (`dsyrk`, `dposv`, `dgemv`) on Fortran-ordered views: no pinv, no copies.
+  BLAS/LAPACK calls (`dsyrk`, `dposv`, `dgemv`) on Fortran-ordered views: no pinv, no copies;
+  `ddot` gives the step's size bound for the trust region and the limit test below.
 - Joints that the step would push out of `[q_min, q_max]` are clamped to the limit, frozen
   (their Jacobian columns zeroed) and the step is re-solved for the others, so the result is
   always inside the limits and a limited joint does not stall the rest (plain clipping does).
@@ -24,7 +26,8 @@ full Gauss-Newton step), written so that it runs at drag rate from Python:
   step (a chord step: `dpotrs` only, no new Jacobian); a reuse that fails to contract turns
   reuse off for the rest of the solve.
 - Python call overhead dominates (each numpy/pinocchio call costs ~1 us, often more on this
-  VM), so the hot path avoids temporaries and does scalar bookkeeping on Python floats.
+  VM), so the hot path makes as few calls as it can (a 2-iteration drag solve: 27 of them),
+  avoids temporaries and does scalar bookkeeping on Python floats.
 
 `check_velocity` is the second gate the paper applies to an IK result before it may drive the
 virtual arm: it refuses a frame whose end-effector or joint speed exceeds the thresholds.
