@@ -106,6 +106,54 @@ def test_encoder_bytes_equal_rosbags_and_pycdr2_for_any_shape(seed):
         assert raw == ref.serialize()
 
 
+@pytest.mark.parametrize("big_endian", [False, True])
+def test_decoder_agrees_with_rosbags_on_any_shape(big_endian):
+    from pycdr2 import Endianness
+    from rosbags.typesys import Stores, get_typestore
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        names = ["n" * int(rng.integers(0, 9)) + str(i) for i in range(int(rng.integers(0, 9)))]
+        arrays = [rng.uniform(-5, 5, int(rng.integers(0, 10))).tolist() for _ in range(3)]
+        ref = JointState(header=Header(Time(int(rng.integers(-2**31, 2**31)),
+                                            int(rng.integers(0, 2**32))), "w" * int(rng.integers(0, 6))),
+                         name=names, position=arrays[0], velocity=arrays[1], effort=arrays[2])
+        raw = ref.serialize(endianness=Endianness.Big if big_endian else Endianness.Little)
+        got = joint_state.decode(raw)
+        want = store.deserialize_cdr(raw, "sensor_msgs/msg/JointState")
+        assert got.names == tuple(want.name) == tuple(names)
+        assert got.frame_id == want.header.frame_id
+        assert got.stamp_ns == want.header.stamp.sec * 1_000_000_000 + want.header.stamp.nanosec
+        for mine, theirs, given in zip((got.position, got.velocity, got.effort),
+                                       (want.position, want.velocity, want.effort), arrays):
+            assert mine.dtype == np.float64 and mine.tolist() == list(theirs) == given
+
+
+def test_decoder_refuses_every_truncation_and_survives_garbage():
+    """Untrusted input: a cut message always fails, and random corruption either decodes or
+    raises DecodeError, never anything else (the follower must keep running)."""
+    raw = joint_state.encode(_msg())
+    for cut in range(len(raw)):
+        with pytest.raises(joint_state.DecodeError):
+            joint_state.decode(raw[:cut])
+    rng = np.random.default_rng(5)
+    for _ in range(3000):
+        bad = bytearray(raw)
+        for i in rng.integers(0, len(bad), int(rng.integers(1, 6))):
+            bad[i] = int(rng.integers(0, 256))
+        try:
+            msg = joint_state.decode(bytes(bad))
+        except joint_state.DecodeError:
+            continue
+        assert len(msg.position) + len(msg.velocity) + len(msg.effort) <= len(raw) // 8
+    huge = bytearray(raw)
+    # header 0-4, stamp 4-12, frame_id "" 12-17 (+3 pad), name count 20-24, first name's length:
+    assert raw[20:24] == (8).to_bytes(4, "little")
+    huge[24:28] = (2**32 - 1).to_bytes(4, "little")      # 4 GiB
+    with pytest.raises(joint_state.DecodeError, match="overruns"):
+        joint_state.decode(bytes(huge))
+
+
 def test_truncated_payload_is_a_decode_error():
     raw = joint_state.encode(_msg())
     with pytest.raises(joint_state.DecodeError):

@@ -1,11 +1,12 @@
 """CDR `sensor_msgs/msg/JointState`, the payload of `command` and `state`.
 
 Little-endian CDR with the 4-byte encapsulation header `00 01 00 00`, the same bytes
-zenoh-bridge-ros2dds forwards to and from ROS 2. Decoding uses the `rosbags` deserializer
-(it checks lengths and bounds on untrusted input). Encoding is written here with `struct`:
-the names and frame id are constant per publisher, so their bytes are built once and a message
-costs one `pack` (~5 us against ~26 us through rosbags' object model, on every leader command).
-tests/test_wire.py checks the bytes against rosbags and pycdr2.
+zenoh-bridge-ros2dds forwards to and from ROS 2. Both directions are written here with
+`struct` because they run on every command and state sample: encoding builds the constant
+names/frame-id bytes once per publisher and packs a message in one call (~5 us against ~26 us
+through rosbags' object model); decoding bounds-checks every length against the buffer before
+using it (the payload is untrusted) and reads the arrays with `np.frombuffer`.
+tests/test_wire.py checks both against rosbags and pycdr2, and fuzzes the decoder.
 """
 
 from __future__ import annotations
@@ -15,10 +16,6 @@ import struct
 from dataclasses import dataclass, field
 
 import numpy as np
-from rosbags.typesys import Stores, get_typestore
-
-_TYPE = "sensor_msgs/msg/JointState"
-_STORE = get_typestore(Stores.ROS2_HUMBLE)
 _EMPTY = np.zeros(0)
 
 
@@ -93,16 +90,67 @@ def encode_fields(names: tuple[str, ...], position, velocity=(), effort=(), stam
 
 
 def decode(raw: bytes) -> JointStateMsg:
+    """Parse untrusted bytes; anything malformed raises DecodeError (nothing else)."""
     try:
-        ros = _STORE.deserialize_cdr(bytes(raw), _TYPE)
-    except Exception as exc:  # the library raises several types for truncated/garbled input
+        return _decode(bytes(raw))
+    except (struct.error, ValueError, UnicodeDecodeError, OverflowError) as exc:
         raise DecodeError(f"not a CDR JointState: {exc}") from None
-    stamp = ros.header.stamp
-    return JointStateMsg(
-        names=tuple(ros.name),
-        position=np.asarray(ros.position, dtype=np.float64),
-        velocity=np.asarray(ros.velocity, dtype=np.float64),
-        effort=np.asarray(ros.effort, dtype=np.float64),
-        stamp_ns=int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec),
-        frame_id=ros.header.frame_id,
-    )
+
+
+# frame-id + names bytes already parsed (they are constant per publisher) -> (frame_id, names)
+_SEEN_BLOCKS: dict[bytes, tuple[str, tuple[str, ...]]] = {}
+
+
+def _decode(b: bytes) -> JointStateMsg:
+    """CDR of either byte order; every length is checked against what is left of the buffer."""
+    if len(b) < 4 or b[0] != 0 or b[1] not in (0, 1):
+        raise ValueError(f"encapsulation header {b[:4].hex() or 'missing'} is not plain CDR")
+    e = "<" if b[1] == 1 else ">"
+    u32 = struct.Struct(e + "I").unpack_from
+    size = len(b)
+
+    def aligned(at: int, n: int) -> int:
+        return at + (-(at - 4) % n)   # CDR offsets start after the 4-byte header
+
+    def string(at: int) -> tuple[str, int]:
+        at = aligned(at, 4)
+        (length,) = u32(b, at)
+        at += 4
+        if length > size - at:
+            raise ValueError(f"string of {length} bytes at offset {at} overruns {size} bytes")
+        return b[at:at + max(length - 1, 0)].decode(), at + length   # length counts the NUL
+
+    sec, nsec = struct.unpack_from(e + "iI", b, 4)
+    for block, (frame_id, names) in _SEEN_BLOCKS.items():   # a stream repeats its names
+        if b.startswith(block, 12):
+            at = 12 + len(block)
+            break
+    else:
+        frame_id, at = string(12)
+        at = aligned(at, 4)
+        (count,) = u32(b, at)
+        at += 4
+        if count > (size - at) // 4:
+            raise ValueError(f"{count} names cannot fit in {size - at} bytes")
+        names = []
+        for _ in range(count):
+            name, at = string(at)
+            names.append(name)
+        names = tuple(names)
+        if len(_SEEN_BLOCKS) < 16:
+            _SEEN_BLOCKS[b[12:at]] = (frame_id, names)
+    arrays = []
+    for _ in range(3):
+        at = aligned(at, 4)
+        (count,) = u32(b, at)
+        at += 4
+        if count:
+            at = aligned(at, 8)
+            if count > (size - at) // 8:
+                raise ValueError(f"{count} float64 values cannot fit in {size - at} bytes")
+            arrays.append(np.frombuffer(b, e + "f8", count, at).astype(np.float64))
+            at += 8 * count
+        else:
+            arrays.append(np.zeros(0))
+    return JointStateMsg(names=names, position=arrays[0], velocity=arrays[1],
+                         effort=arrays[2], stamp_ns=sec * 1_000_000_000 + nsec, frame_id=frame_id)
