@@ -100,8 +100,9 @@ class IkResult(NamedTuple):
     reason: str | None             # None when converged
 
 
-@dataclass(frozen=True)
-class VelocityCheck:
+class VelocityCheck(NamedTuple):
+    """Immutable like a frozen dataclass; a NamedTuple because one is built per leader frame."""
+
     ok: bool
     ee_speed_m_s: float
     joint_speed_rad_s: np.ndarray
@@ -398,22 +399,20 @@ def check_velocity(model: RobotModel, q_from: np.ndarray, q_to: np.ndarray, dt_s
     on another thread use its own `pin.Data` (default: `model.data`).
     """
     n = model.nq
-    a = np.asarray(q_from, dtype=float)
-    b = np.asarray(q_to, dtype=float)
-    if a.shape != (n,) or b.shape != (n,):
+    a, al = _joint_floats(q_from, n)
+    b, bl = _joint_floats(q_to, n)
+    if al is None or bl is None:
         return VelocityCheck(False, math.nan, np.full(n, np.nan),
                              f"joint vectors must have shape ({n},), got {a.shape} and {b.shape}")
     # Python floats: this runs once per leader frame and numpy's per-call cost dominates at n=7.
-    al, bl = a.tolist(), b.tolist()
     if not all(map(math.isfinite, al + bl)):
         return VelocityCheck(False, math.nan, np.full(n, np.nan), "joint vectors are not finite")
     if not (math.isfinite(dt_s) and dt_s > 0.0):
         return VelocityCheck(False, math.nan, np.full(n, np.nan),
                              f"frame period must be > 0 s, got {dt_s}")
-    limit = (np.asarray(joint_speed_max_rad_s, dtype=float).tolist()
-             if np.ndim(joint_speed_max_rad_s) else [float(joint_speed_max_rad_s)] * n)
+    limit = ([float(joint_speed_max_rad_s)] * n if isinstance(joint_speed_max_rad_s, (int, float))
+             else np.asarray(joint_speed_max_rad_s, dtype=float).tolist())
     speed = [abs(y - x) / dt_s for x, y in zip(al, bl)]
-    joint_speed = np.array(speed)
     fx, fy, fz = model.fk(a, data).translation.tolist()
     tx, ty, tz = model.fk(b, data).translation.tolist()
     ee_speed = math.sqrt((tx - fx) ** 2 + (ty - fy) ** 2 + (tz - fz) ** 2) / dt_s
@@ -421,11 +420,17 @@ def check_velocity(model: RobotModel, q_from: np.ndarray, q_to: np.ndarray, dt_s
     if ee_speed > ee_speed_max_m_s:
         reasons.append(f"end-effector speed {ee_speed:.2f} m/s > {ee_speed_max_m_s:.2f} m/s")
     over = [v / lim for v, lim in zip(speed, limit)]
-    worst = max(range(n), key=over.__getitem__)
-    if over[worst] > 1.0:
+    if max(over) > 1.0:
+        worst = over.index(max(over))
         names = model.config.arm_joints
         count = sum(1 for o in over if o > 1.0)
         more = f" (and {count - 1} more)" if count > 1 else ""
         reasons.append(f"joint {names[worst]} speed {speed[worst]:.2f} rad/s > "
                        f"{limit[worst]:.2f} rad/s{more}")
-    return VelocityCheck(not reasons, ee_speed, joint_speed, "; ".join(reasons) or None)
+    return VelocityCheck(not reasons, ee_speed, np.array(speed), "; ".join(reasons) or None)
+
+
+def _joint_floats(x, n: int) -> tuple[np.ndarray, list | None]:
+    """(array, its floats), or (array, None) when x is not a length-n vector."""
+    v = x if type(x) is np.ndarray and x.dtype == np.float64 else np.asarray(x, dtype=float)
+    return v, (v.tolist() if v.shape == (n,) else None)
