@@ -18,9 +18,11 @@ own position because the virtual arm was just reset to it.
 
 Timing: a tick runs as soon as events arrive (so input -> command latency is the pipeline cost,
 not a frame wait), and at least every `1 / rate_hz` without input; event-driven ticks are never
-closer than `1 / max_tick_rate_hz`. Between ticks the loop advances the virtual arm (its 1 kHz
-substeps) every `1 / sim_advance_hz` without publishing: simulated time is paid for as it passes,
-so an event's tick only integrates the few milliseconds since the last advance. The velocity check uses the time since the previous accepted
+closer than `1 / max_tick_rate_hz`. The virtual arm (its 1 kHz substeps) is time-driven, not
+event-driven: the loop advances it every `1 / sim_advance_hz` between ticks, without publishing,
+and a tick integrates only if the last advance is older than that. So an event's tick pays for
+grasp, IK, gate and publish, and the command it sends is the arm as of at most 5 ms ago (the arm
+answers a new set point over ~100 ms anyway). The velocity check uses the time since the previous accepted
 target, clamped to [1 / rate_hz, 0.1 s], as the frame period.
 """
 
@@ -117,6 +119,7 @@ class Leader:
         self._base = pin.SE3.Identity() if base is None else base.copy()
         self._period = 1.0 / config.rate_hz
         self._min_tick = 1.0 / config.max_tick_rate_hz
+        self._advance_period = 1.0 / config.sim_advance_hz
         # owner-loop state
         self._sources: dict[str, _Source] = {}
         self._grasp_source: str | None = None
@@ -236,7 +239,7 @@ class Leader:
     # --- owner loop --------------------------------------------------------------------------
     def _run(self) -> None:
         last_tick = last_event_tick = time.monotonic()
-        advance_period = 1.0 / self.config.sim_advance_hz
+        advance_period = self._advance_period
         self._advance(last_tick)    # simulated time starts now
         while not self.stop_event.is_set():
             now = time.monotonic()
@@ -279,7 +282,8 @@ class Leader:
         for ev in events:
             self._apply(ev, now, state)
         self._events_applied += len(events)
-        self._advance(now)
+        if self._last_step_t is None or now - self._last_step_t >= self._advance_period:
+            self._advance(now)   # else the owner loop advanced the arm moments ago
         self._maybe_auto_realign(state, now)
         locked = True
         if state is not None and self._initialised:
