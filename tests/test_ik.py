@@ -72,6 +72,33 @@ def test_converged_result_meets_the_configured_tolerance(robot, solver):
     assert pos <= 1e-4 and rot <= 1e-3
 
 
+def test_converged_result_carries_its_ee_position(robot, solver):
+    """The FK the solver already did at the solution, so the velocity gate can skip one."""
+    for q_goal, start in ((robot.q_rest + 0.05, robot.q_rest), (robot.q_rest, robot.q_rest)):
+        result = solver.solve(robot.fk(q_goal), start)
+        assert result.converged
+        np.testing.assert_allclose(result.ee_position_m, robot.fk(result.q).translation,
+                                   atol=1e-12)
+    failed = solver.solve(pin.SE3(np.eye(3), np.array([5.0, 0.0, 0.0])), robot.q_rest)
+    assert not failed.converged and failed.ee_position_m is None
+
+
+def test_velocity_gate_with_known_ee_positions_matches_fk(robot, solver):
+    thr = robot.config.thresholds
+    q_to = solver.solve(pin.SE3(robot.fk(robot.q_rest).rotation,
+                                robot.fk(robot.q_rest).translation + [0.01, 0.0, 0.0]),
+                        robot.q_rest)
+    args = (robot, robot.q_rest, q_to.q, 0.004, thr.ee_speed_max_m_s, thr.joint_speed_max_rad_s)
+    plain = check_velocity(*args)
+    known = check_velocity(*args, ee_from_m=tuple(robot.fk(robot.q_rest).translation),
+                           ee_to_m=q_to.ee_position_m)
+    assert plain.ee_speed_m_s == pytest.approx(known.ee_speed_m_s, abs=1e-9)
+    assert plain.ee_speed_m_s == pytest.approx(2.5, rel=0.01)     # 1 cm in 4 ms
+    assert not plain.ok and not known.ok and plain.reason == known.reason
+    wrong = check_velocity(*args, ee_from_m=(0.0, 0.0, 0.0), ee_to_m=(0.0, 0.0, 0.001))
+    assert wrong.ee_speed_m_s == pytest.approx(0.25)   # it used what it was given
+
+
 def test_already_at_target_takes_no_step(robot, solver):
     result = solver.solve(robot.fk(robot.q_rest), robot.q_rest)
     assert result.converged and result.iterations == 0

@@ -98,6 +98,7 @@ class IkResult(NamedTuple):
     position_error_m: float
     rotation_error_rad: float
     reason: str | None             # None when converged
+    ee_position_m: tuple[float, float, float] | None = None   # FK of q, base frame (converged)
 
 
 class VelocityCheck(NamedTuple):
@@ -225,7 +226,8 @@ class IkSolver:
                 _fk(model, data, q)
             # log6(oMf^-1 target), via the SE(3) Lie group on (xyz, quaternion): one call
             # fewer than SE3.actInv + log6 + Motion.vector, and no SE3/Motion temporaries.
-            err = difference(_to_xyzquat(_place(model, data, fid)), goal)
+            pose = _to_xyzquat(_place(model, data, fid))
+            err = difference(pose, goal)
             v0, v1, v2, w0, w1, w2 = err.tolist()
             sp = v0 * v0 + v1 * v1 + v2 * v2
             sr = w0 * w0 + w1 * w1 + w2 * w2
@@ -233,7 +235,7 @@ class IkSolver:
                 # |log6 linear part| bounds the position error from above (|t| = |V(w) v|
                 # <= |v|) and equals it up to a factor 1 - O(|w|^2) ~ 1e-7 here.
                 return _tuple_new(IkResult, (q if it else q.copy(), True, it, _sqrt(sp),
-                                             _sqrt(sr), None))
+                                             _sqrt(sr), None, tuple(pose[:3].tolist())))
             e2 = sp * ip2 + sr * ir2                 # squared error in units of the tolerance
             if not e2 < _INF:
                 return self._not_finite(q_start, it)
@@ -391,12 +393,15 @@ class IkSolver:
 
 def check_velocity(model: RobotModel, q_from: np.ndarray, q_to: np.ndarray, dt_s: float,
                    ee_speed_max_m_s: float, joint_speed_max_rad_s: float | np.ndarray,
-                   *, data: pin.Data | None = None) -> VelocityCheck:
+                   *, data: pin.Data | None = None,
+                   ee_from_m=None, ee_to_m=None) -> VelocityCheck:
     """Refuse a move from q_from to q_to within one frame of dt_s if it is too fast.
 
     The EE speed is the straight-line distance between the two FK positions over dt_s; joint
     speeds are |dq| / dt_s. Thresholds come from `RobotConfig.thresholds`. `data` lets a caller
-    on another thread use its own `pin.Data` (default: `model.data`).
+    on another thread use its own `pin.Data` (default: `model.data`). A caller that already
+    knows an end point's EE position (the IK result's `ee_position_m`) passes it as
+    `ee_from_m` / `ee_to_m` and saves that FK.
     """
     n = model.nq
     a, al = _joint_floats(q_from, n)
@@ -413,8 +418,8 @@ def check_velocity(model: RobotModel, q_from: np.ndarray, q_to: np.ndarray, dt_s
     limit = ([float(joint_speed_max_rad_s)] * n if isinstance(joint_speed_max_rad_s, (int, float))
              else np.asarray(joint_speed_max_rad_s, dtype=float).tolist())
     speed = [abs(y - x) / dt_s for x, y in zip(al, bl)]
-    fx, fy, fz = model.fk(a, data).translation.tolist()
-    tx, ty, tz = model.fk(b, data).translation.tolist()
+    fx, fy, fz = model.fk(a, data).translation.tolist() if ee_from_m is None else ee_from_m
+    tx, ty, tz = model.fk(b, data).translation.tolist() if ee_to_m is None else ee_to_m
     ee_speed = math.sqrt((tx - fx) ** 2 + (ty - fy) ** 2 + (tz - fz) ** 2) / dt_s
     reasons = []
     if ee_speed > ee_speed_max_m_s:

@@ -129,6 +129,7 @@ class Leader:
         self._comms_latched = False
         self._follower_lost_reason: str | None = None
         self._target_q = self._arm.q      # last accepted IK solution (warm start, velocity ref)
+        self._target_ee: tuple | None = None   # its EE position when known from the IK, m
         self._goal_q = self._arm.q        # where the virtual arm is headed
         self._setpoint_q = self._arm.q    # goal approached at a bounded joint speed
         self._slew_rad_s = SLEW_FRACTION * rc.thresholds.virtual_joint_speed_max_rad_s
@@ -376,7 +377,7 @@ class Leader:
         """leader := follower: the next command equals where the follower is."""
         self._arm.reset(state.q)
         self._arm.set_target(state.q)
-        self._target_q = self._arm.q
+        self._target_q, self._target_ee = self._arm.q, None
         self._goal_q = self._arm.q
         self._setpoint_q = self._arm.q
         self._last_target_t = now
@@ -440,7 +441,7 @@ class Leader:
         out = self._grasp.update(controller, ev.grasp, ee)
         s.pressed = ev.grasp
         if out.state is SphereState.GRASPED and was is not SphereState.GRASPED:
-            self._target_q = self._arm.q
+            self._target_q, self._target_ee = self._arm.q, None
             self._last_target_t = now - self._period
             self._ik_fault = self._velocity_fault = False
         if out.state is SphereState.GRASPED and out.target is not None:
@@ -464,12 +465,14 @@ class Leader:
         dt = min(max(now - self._last_target_t, self._period), MAX_FRAME_PERIOD_S)
         thr = self._thr
         vc = check_velocity(self.robot, self._target_q, result.q, dt, thr.ee_speed_max_m_s,
-                            thr.joint_speed_max_rad_s, data=self._data)
+                            thr.joint_speed_max_rad_s, data=self._data,
+                            ee_from_m=self._target_ee, ee_to_m=result.ee_position_m)
         if not vc.ok:
             self._velocity_fault = True
             self._grasp.fault(f"too fast: {vc.reason}")
             return
         self._target_q = np.asarray(result.q, dtype=float).copy()
+        self._target_ee = result.ee_position_m
         self._goal_q = self._target_q
         self._last_target_t = now
 
