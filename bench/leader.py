@@ -13,8 +13,10 @@ Baseline: the same two hops without the pipeline: a relay session in this proces
 every ping from the operator, and the operator times put -> echo.
 
 Pipeline cost: `Leader.event_tick_us`, the owner-loop ticks that applied at least one event
-(grasp, IK, velocity check, set point, virtual arm step, gate, publish), wall time and the
-owner thread's CPU time (the difference is time other threads held the GIL or the CPU).
+(grasp, IK, velocity check, set point, gate, publish; the virtual arm's 1 kHz substeps are
+time-driven and run between ticks, every 5 ms), wall time and the owner thread's CPU time (the
+difference is time other threads held the GIL or the CPU). The p99 of 500 events moves with
+machine noise: run it a few times and read the spread.
 Targets: pipeline p99 <= 0.5 ms, input -> command p99 <= 3 ms.
 """
 
