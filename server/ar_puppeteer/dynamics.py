@@ -73,31 +73,16 @@ class ArmDynamics:
     def step_pd(self, target, kp, kd, dt_s: float, n: int) -> None:
         """`n` steps under tau = kp (target - q) - kd qdot, recomputed every step.
 
-        The same physics as `step`, with the PD law and the integration fused into one loop
-        over the joints (the leader runs 20 of these per 50 Hz frame).
+        The same physics as `step`; the leader runs 20 of these per 50 Hz frame.
         """
         if n <= 0:
             return
         kpl, kdl, tl = (x if type(x) is list else np.asarray(x, dtype=float).tolist()
                         for x in (kp, kd, target))
-        model, data, buf, qa, va, ta = self.model, self.data, self._buf, self._qa, self._va, self._ta
-        aba, lo, hi, joints = pin.aba, self._lo, self._hi, range(self._n)
-        ql, vl = self.q_list[:], self.qdot_list[:]   # private until published below
-        tau = [p * (t - q) - d * v for p, d, t, q, v in zip(kpl, kdl, tl, ql, vl)]
         for _ in range(n):
-            buf[:] = ql + vl + tau
-            qdd = aba(model, data, qa, va, ta).tolist()
-            for i in joints:
-                v = vl[i] + qdd[i] * dt_s
-                q = ql[i] + v * dt_s
-                if q < lo[i]:
-                    q, v = lo[i], 0.0
-                elif q > hi[i]:
-                    q, v = hi[i], 0.0
-                vl[i] = v
-                ql[i] = q
-                tau[i] = kpl[i] * (tl[i] - q) - kdl[i] * v
-        self._set(ql, vl)
+            ql, vl = self.q_list, self.qdot_list
+            qdd = self._aba([p * (t - q) - d * v for p, d, t, q, v in zip(kpl, kdl, tl, ql, vl)])
+            self._set(*self._integrate(ql, vl, qdd, dt_s))
 
     def _integrate(self, ql: list, vl: list, qdd: list, dt_s: float) -> tuple[list, list]:
         """Semi-implicit Euler on Python floats into new lists; joints stop at their limits."""
