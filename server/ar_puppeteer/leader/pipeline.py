@@ -21,9 +21,9 @@ not a frame wait), and at least every `1 / rate_hz` without input; event-driven 
 closer than `1 / max_tick_rate_hz`. The virtual arm (its 1 kHz substeps) is time-driven, not
 event-driven: the loop advances it every `1 / sim_advance_hz` between ticks, without publishing,
 and a tick integrates only if the last advance is older than that. So an event's tick pays for
-grasp, IK, gate and publish, and the command it sends is the arm as of at most 5 ms ago (the arm
-answers a new set point over ~100 ms anyway). The velocity check uses the time since the previous accepted
-target, clamped to [1 / rate_hz, 0.1 s], as the frame period.
+grasp, IK, gate and publish, and the command it sends is the arm as of at most 5 ms ago (the
+arm answers a new set point over ~100 ms anyway). The velocity check uses the time since the
+previous accepted target, clamped to [1 / rate_hz, 0.1 s], as the frame period.
 """
 
 from __future__ import annotations
