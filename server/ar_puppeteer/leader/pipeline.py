@@ -19,10 +19,12 @@ own position because the virtual arm was just reset to it.
 Timing: a tick runs as soon as events arrive (so input -> command latency is the pipeline cost,
 not a frame wait), and at least every `1 / rate_hz` without input; event-driven ticks are never
 closer than `1 / max_tick_rate_hz`. The virtual arm (its 1 kHz substeps) is time-driven, not
-event-driven: the loop advances it every `1 / sim_advance_hz` between ticks, without publishing,
-and a tick integrates only if the last advance is older than that. So an event's tick pays for
-grasp, IK, gate and publish, and the command it sends is the arm as of at most 5 ms ago (the
-arm answers a new set point over ~100 ms anyway). The velocity check uses the time since the
+event-driven: the loop advances it every `1 / sim_advance_hz` on its own schedule (an advance
+that is due runs before the tick of an event that arrived at the same moment), without
+publishing; `tick` integrates only if the last advance is older than that (a stopped leader
+driven by direct `tick` calls). So an event's tick pays for grasp, IK, gate and publish, and the
+command it sends is the arm as of at most 5 ms ago (the arm answers a new set point over ~100 ms
+anyway). The velocity check uses the time since the
 previous accepted target, clamped to [1 / rate_hz, 0.1 s], as the frame period.
 """
 
@@ -265,9 +267,10 @@ class Leader:
             if self.stop_event.is_set():
                 break
             now = time.monotonic()
+            if now >= self._last_step_t + advance_period:
+                self._advance(now)   # the simulation's own schedule, whether or not input came
             if not events and now < due_tick:
-                self._advance(now)   # simulation only: nothing to publish yet
-                continue
+                continue             # simulation only: nothing to publish yet
             last_tick = now
             if events:
                 last_event_tick = last_tick
