@@ -241,3 +241,44 @@ HI = np.full(N, 1.0)
 ])
 def test_validate_joint_vector(x, kwargs, expected):
     assert validate_joint_vector(x, N, **kwargs) == expected
+
+
+class _FullCheckGate(SafetyGate):
+    _fast = False
+
+
+def test_all_clear_shortcut_decides_exactly_like_the_full_check(thresholds):
+    """The per-frame shortcut may only ever say "nothing wrong" where the full check agrees,
+    at every boundary and for NaN, inf, wrong dtypes and shapes."""
+    rng = np.random.default_rng(3)
+    specials = [0.2, 0.2 + 1e-12, 0.2 - 1e-12, 1.0, 1.0 + 1e-12, np.nan, np.inf, -np.inf, 0.0]
+    fast, full = unlocked_gate(thresholds), _FullCheckGate(thresholds, N, joint_names=NAMES)
+    full.check(0.0, Q, STILL, Q, 0.0)
+    agree = 0
+    for k in range(3000):
+        lq, lqd, fq = Q.copy(), STILL.copy(), Q.copy()
+        pick = rng.integers(0, 6)
+        j = int(rng.integers(0, N))
+        value = specials[int(rng.integers(0, len(specials)))] * rng.choice([-1.0, 1.0])
+        if pick == 0:
+            lq[j] += value
+        elif pick == 1:
+            lqd[j] = value
+        elif pick == 2:
+            fq[j] += value
+        now, stamp = 10.0 + k, 10.0 + k - float(rng.choice([0.0, 0.25, 0.25 + 1e-9, -0.25 - 1e-9]))
+        if pick == 3:
+            stamp = float(rng.choice([np.nan, np.inf]))
+        if pick == 4:
+            lq = lq.astype(np.float32) if rng.random() < 0.5 else lq[:6]
+        for gate in (fast, full):
+            gate.request_realign()     # judge each frame on its own, not on the latch
+        a = fast.check(now, lq, lqd, fq, stamp)
+        b = full.check(now, lq, lqd, fq, stamp)
+        assert a.locked == b.locked and a.reasons == b.reasons, (k, pick, value)
+        if a.divergence_rad is None or b.divergence_rad is None:
+            assert a.divergence_rad is None and b.divergence_rad is None
+        else:
+            np.testing.assert_array_equal(a.divergence_rad, b.divergence_rad)
+        agree += not a.locked
+    assert 300 < agree < 2900      # both kinds of frame were exercised

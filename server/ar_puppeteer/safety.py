@@ -116,7 +116,33 @@ class SafetyGate:
         """
         self._realign_pending = True
 
+    _fast = True   # try the all-clear shortcut first (tests compare it with the full check)
+
+    def _all_clear(self, now_s, leader_q, leader_qdot, follower_q, follower_stamp_s):
+        """The usual frame in one pass on floats: float64 vectors of the right length, a fresh
+        follower stamp, nothing diverged or too fast. Returns the divergence then, else None
+        and the full check says what is wrong (NaN and inf fail every comparison here)."""
+        n, thr = self.n, self.thresholds
+        for x in (leader_q, leader_qdot, follower_q):
+            if type(x) is not np.ndarray or x.shape != (n,) or x.dtype != np.float64:
+                return None
+        if type(now_s) is not float or type(follower_stamp_s) is not float:
+            return None
+        if not abs(now_s - follower_stamp_s) <= thr.follower_timeout_s:
+            return None
+        divergence = tuple(abs(a - b) for a, b in zip(leader_q.tolist(), follower_q.tolist()))
+        limit, speed = thr.divergence_rad, thr.virtual_joint_speed_max_rad_s
+        if not (all(d <= limit for d in divergence)
+                and all(abs(v) <= speed for v in leader_qdot.tolist())):
+            return None
+        return divergence
+
     def _problems(self, now_s, leader_q, leader_qdot, follower_q, follower_stamp_s):
+        if self._fast:
+            divergence = self._all_clear(now_s, leader_q, leader_qdot, follower_q,
+                                         follower_stamp_s)
+            if divergence is not None:
+                return [], divergence
         thr, n, names = self.thresholds, self.n, self.names
         found: list[tuple[str, str]] = []
         now = _finite_float(now_s)
