@@ -10,8 +10,8 @@ operator lets go, so motion resumes only by a deliberate fresh grasp with a fres
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from enum import Enum
+from typing import NamedTuple
 
 import pinocchio as pin
 
@@ -36,8 +36,9 @@ _COLORS = {
 }
 
 
-@dataclass(frozen=True)
-class GraspOutput:
+class GraspOutput(NamedTuple):
+    """Immutable; a NamedTuple because one is built per input event."""
+
     state: SphereState
     target: pin.SE3 | None  # EE target in the base frame; only while GRASPED
     fault_reason: str | None
@@ -85,16 +86,18 @@ class Grasp:
             controller = None
         rising = pressed and not self._was_pressed
         self._was_pressed = pressed
+        state = self._state
+        if state is SphereState.GRASPED and pressed and controller is not None:
+            # Held: the rigid link decides the target; inside/outside is measured again as
+            # soon as the hold ends (every other path below).
+            return GraspOutput(state, controller * self._offset, None)
         if controller is None:
             self._inside = False
         else:
             dist = math.dist(controller.translation.tolist(), ee.translation.tolist())
             self._inside = dist <= self.radius_m
 
-        state = self._state
         if state is SphereState.GRASPED:
-            if pressed and controller is not None:
-                return GraspOutput(state, controller * self._offset, None)
             self._offset = None  # let go, or tracking lost: the link is dropped
             self._state = self._idle_or_hover(pressed)
         elif state is SphereState.FAULT:
