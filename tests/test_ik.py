@@ -77,10 +77,10 @@ def test_converged_result_carries_its_ee_position(robot, solver):
     for q_goal, start in ((robot.q_rest + 0.05, robot.q_rest), (robot.q_rest, robot.q_rest)):
         result = solver.solve(robot.fk(q_goal), start)
         assert result.converged
-        np.testing.assert_allclose(result.ee_position_m, robot.fk(result.q).translation,
-                                   atol=1e-12)
+        fk = robot.fk(result.q)
+        np.testing.assert_allclose(result.ee_xyzquat, pin.SE3ToXYZQUAT(fk), atol=1e-12)
     failed = solver.solve(pin.SE3(np.eye(3), np.array([5.0, 0.0, 0.0])), robot.q_rest)
-    assert not failed.converged and failed.ee_position_m is None
+    assert not failed.converged and failed.ee_xyzquat is None
 
 
 def test_velocity_gate_with_known_ee_positions_matches_fk(robot, solver):
@@ -91,7 +91,7 @@ def test_velocity_gate_with_known_ee_positions_matches_fk(robot, solver):
     args = (robot, robot.q_rest, q_to.q, 0.004, thr.ee_speed_max_m_s, thr.joint_speed_max_rad_s)
     plain = check_velocity(*args)
     known = check_velocity(*args, ee_from_m=tuple(robot.fk(robot.q_rest).translation),
-                           ee_to_m=q_to.ee_position_m)
+                           ee_to_m=q_to.ee_xyzquat[:3].tolist())
     assert plain.ee_speed_m_s == pytest.approx(known.ee_speed_m_s, abs=1e-9)
     assert plain.ee_speed_m_s == pytest.approx(2.5, rel=0.01)     # 1 cm in 4 ms
     assert not plain.ok and not known.ok and plain.reason == known.reason

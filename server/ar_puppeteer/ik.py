@@ -98,7 +98,9 @@ class IkResult(NamedTuple):
     position_error_m: float
     rotation_error_rad: float
     reason: str | None             # None when converged
-    ee_position_m: tuple[float, float, float] | None = None   # FK of q, base frame (converged)
+    # FK of q as (x, y, z, qx, qy, qz, qw) in the base frame, m, when converged: the solver has
+    # it already, so the velocity gate need not redo it
+    ee_xyzquat: np.ndarray | None = None
 
 
 class VelocityCheck(NamedTuple):
@@ -235,7 +237,7 @@ class IkSolver:
                 # |log6 linear part| bounds the position error from above (|t| = |V(w) v|
                 # <= |v|) and equals it up to a factor 1 - O(|w|^2) ~ 1e-7 here.
                 return _tuple_new(IkResult, (q if it else q.copy(), True, it, _sqrt(sp),
-                                             _sqrt(sr), None, tuple(pose[:3].tolist())))
+                                             _sqrt(sr), None, pose))
             e2 = sp * ip2 + sr * ir2                 # squared error in units of the tolerance
             if not e2 < _INF:
                 return self._not_finite(q_start, it)
@@ -400,8 +402,8 @@ def check_velocity(model: RobotModel, q_from: np.ndarray, q_to: np.ndarray, dt_s
     The EE speed is the straight-line distance between the two FK positions over dt_s; joint
     speeds are |dq| / dt_s. Thresholds come from `RobotConfig.thresholds`. `data` lets a caller
     on another thread use its own `pin.Data` (default: `model.data`). A caller that already
-    knows an end point's EE position (the IK result's `ee_position_m`) passes it as
-    `ee_from_m` / `ee_to_m` and saves that FK.
+    knows an end point's EE position (from the IK result's `ee_xyzquat`) passes it as
+    `ee_from_m` / `ee_to_m` (x, y, z) and saves that FK.
     """
     n = model.nq
     a, al = _joint_floats(q_from, n)

@@ -131,7 +131,7 @@ class Leader:
         self._comms_latched = False
         self._follower_lost_reason: str | None = None
         self._target_q = self._arm.q      # last accepted IK solution (warm start, velocity ref)
-        self._target_ee: tuple | None = None   # its EE position when known from the IK, m
+        self._target_ee: list | None = None    # its EE position when known from the IK, m
         self._goal_q = self._arm.q        # where the virtual arm is headed
         self._setpoint_q = self._arm.q    # goal approached at a bounded joint speed
         self._slew_rad_s = SLEW_FRACTION * rc.thresholds.virtual_joint_speed_max_rad_s
@@ -467,15 +467,16 @@ class Leader:
             return
         dt = min(max(now - self._last_target_t, self._period), MAX_FRAME_PERIOD_S)
         thr = self._thr
+        ee = None if result.ee_xyzquat is None else result.ee_xyzquat[:3].tolist()
         vc = check_velocity(self.robot, self._target_q, result.q, dt, thr.ee_speed_max_m_s,
                             thr.joint_speed_max_rad_s, data=self._data,
-                            ee_from_m=self._target_ee, ee_to_m=result.ee_position_m)
+                            ee_from_m=self._target_ee, ee_to_m=ee)
         if not vc.ok:
             self._velocity_fault = True
             self._grasp.fault(f"too fast: {vc.reason}")
             return
         self._target_q = np.asarray(result.q, dtype=float).copy()
-        self._target_ee = result.ee_position_m
+        self._target_ee = ee
         self._goal_q = self._target_q
         self._last_target_t = now
 
