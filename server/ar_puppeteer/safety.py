@@ -43,9 +43,6 @@ def validate_joint_vector(x, n: int, q_min=None, q_max=None, *,
     """
     if x is None:
         return f"missing (expected {n} numbers)"
-    if (q_min is None and q_max is None and type(x) is np.ndarray and x.shape == (n,)
-            and x.dtype == np.float64 and all(map(math.isfinite, x.tolist()))):
-        return None   # the common case, checked on floats (numpy calls cost more at n=7)
     try:
         v = np.asarray(x, dtype=float)
     except (TypeError, ValueError):

@@ -44,7 +44,6 @@ class VirtualArm:
         self.model = model
         self.gains = gains
         self.substep_s = float(substep_s)
-        self._kp, self._kd = kp, kd
         self._kp_list, self._kd_list = kp.tolist(), kd.tolist()
         self._dyn = ArmDynamics(model, arm, gravity_compensated=True)
         q_init = model.q_rest.copy() if q0 is None else self._vector(q0, "q0")
