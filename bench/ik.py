@@ -20,9 +20,8 @@ import time
 
 import numpy as np
 import pinocchio as pin
-
-from ar_puppeteer.ik import IkConfig, IkSolver
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.core.ik import IkConfig, IkSolver
+from ar_puppeteer.core.robot_model import RobotModel
 
 
 def sample_cases(robot: RobotModel, rng: np.random.Generator, count: int,

@@ -37,11 +37,10 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import zenoh
-
-from ar_puppeteer.leader.events import InputEvent, event_to_json
-from ar_puppeteer.leader.pipeline import Leader, LeaderConfig
-from ar_puppeteer.link import LinkConfig, open_session
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.inputs.events import InputEvent, event_to_json
+from ar_puppeteer.leader.loop import Leader, LeaderConfig
+from ar_puppeteer.transport.link import LinkConfig, open_session
 from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.keys import Keys
 

@@ -47,7 +47,6 @@ def _free_port(kind=socket.SOCK_STREAM) -> int:
 # ---------------------------------------------------------------- leader child
 def child(endpoint: str, udp_port: int, seconds: float) -> int:
     import zenoh
-
     from ar_puppeteer.client import FollowerClient
 
     def pace(rate, fn):
@@ -166,11 +165,10 @@ def control_step_cost():
     is timed apart: on a real arm that part is physics, not follower code.
     """
     import pinocchio as pin
-
-    from ar_puppeteer.config import load_robot
+    from ar_puppeteer.core.config import load_robot
+    from ar_puppeteer.core.robot_model import RobotModel
     from ar_puppeteer.follower.controller import Controller
     from ar_puppeteer.follower.sim import SimBackend
-    from ar_puppeteer.robot_model import RobotModel
 
     robot = load_robot("panda")
     model = RobotModel(robot)

@@ -14,18 +14,17 @@ import argparse
 import json
 import os
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
-import tempfile
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from ar_puppeteer.client import FollowerClient  # noqa: E402
 from conftest import FollowerFactory  # noqa: E402
 from test_recorder_support import RecorderFactory, control, wait_recorder  # noqa: E402
-
-from ar_puppeteer.client import FollowerClient  # noqa: E402
 
 TICK = os.sysconf("SC_CLK_TCK")
 

@@ -29,12 +29,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from ar_puppeteer.leader.events import InputEvent
-from ar_puppeteer.leader.pipeline import Leader
-from ar_puppeteer.leader.xr_server import XrServer
-from ar_puppeteer.link import LinkConfig, open_session
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.inputs.events import InputEvent
+from ar_puppeteer.inputs.xr.server import XrServer
+from ar_puppeteer.leader.loop import Leader
+from ar_puppeteer.transport.link import LinkConfig, open_session
 from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.keys import Keys
 

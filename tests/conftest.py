@@ -23,7 +23,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-
 from ar_puppeteer.wire.keys import Keys
 
 

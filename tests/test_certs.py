@@ -6,8 +6,7 @@ import datetime as dt
 import ssl
 
 import pytest
-
-from ar_puppeteer.leader import certs
+from ar_puppeteer.inputs.xr import certs
 
 
 def _now():

@@ -7,10 +7,9 @@ import subprocess
 import sys
 
 import pytest
-
 from ar_puppeteer import client as client_mod
 from ar_puppeteer.client import FollowerClient
-from ar_puppeteer.config import load_robot
+from ar_puppeteer.core.config import load_robot
 from ar_puppeteer.wire.keys import Keys
 
 ROBOT = load_robot("panda")

@@ -6,9 +6,8 @@ import re
 from pathlib import Path
 
 import pytest
-
-from ar_puppeteer.config import available_robots, load_robot, robots_dir
-from ar_puppeteer.errors import ArPuppeteerError, ConfigError
+from ar_puppeteer.core.config import available_robots, load_robot, robots_dir
+from ar_puppeteer.core.errors import ArPuppeteerError, ConfigError
 
 PANDA_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
 

@@ -12,10 +12,18 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
 from ar_puppeteer.recorder.dataset import (
-    DATA_PATH, EPISODES_PATH, STAT_KEYS, DatasetError, DatasetWriter, Feature, read_episode,
-    read_episodes, read_info, read_tasks)
+    DATA_PATH,
+    EPISODES_PATH,
+    STAT_KEYS,
+    DatasetError,
+    DatasetWriter,
+    Feature,
+    read_episode,
+    read_episodes,
+    read_info,
+    read_tasks,
+)
 
 FEATURES = {
     "observation.state": Feature("float32", (3,), ("j1.pos", "j1.vel", "g.pos")),

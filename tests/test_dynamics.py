@@ -2,10 +2,9 @@
 
 import numpy as np
 import pytest
-
-from ar_puppeteer.dynamics import ArmDynamics
-from ar_puppeteer.errors import UnstableGainsError
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.core.dynamics import ArmDynamics
+from ar_puppeteer.core.errors import UnstableGainsError
+from ar_puppeteer.core.robot_model import RobotModel
 
 DT = 1e-3
 

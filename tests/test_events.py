@@ -8,9 +8,13 @@ import math
 import numpy as np
 import pinocchio as pin
 import pytest
-
-from ar_puppeteer.leader import events as ev
-from ar_puppeteer.leader.events import InputEvent, InputEventError, check_event, parse_event
+from ar_puppeteer.inputs import events as ev
+from ar_puppeteer.inputs.events import (
+    InputEvent,
+    InputEventError,
+    check_event,
+    parse_event,
+)
 
 
 def _pose(position=(0.3, 0.0, 0.5), wxyz=(1.0, 0.0, 0.0, 0.0)) -> dict:

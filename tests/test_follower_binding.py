@@ -6,9 +6,8 @@ from __future__ import annotations
 import time
 
 import pytest
-
 from ar_puppeteer.client import FollowerClient
-from ar_puppeteer.config import load_robot
+from ar_puppeteer.core.config import load_robot
 
 ROBOT = load_robot("panda")
 REBIND_S = 0.5

@@ -9,7 +9,7 @@ import sys
 import time
 
 from ar_puppeteer.client import FollowerClient
-from ar_puppeteer.config import load_robot
+from ar_puppeteer.core.config import load_robot
 
 ROBOT = load_robot("panda")
 

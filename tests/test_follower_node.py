@@ -9,9 +9,8 @@ import time
 
 import numpy as np
 import pytest
-
 from ar_puppeteer.client import FollowerClient
-from ar_puppeteer.config import load_robot
+from ar_puppeteer.core.config import load_robot
 from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.attachment import Attachment
 

@@ -10,11 +10,9 @@ import time
 
 import numpy as np
 import pytest
-
 from ar_puppeteer.client import FollowerClient
-from ar_puppeteer.config import load_robot
-from ar_puppeteer.robot_model import RobotModel
-from ar_puppeteer.wire.attachment import Attachment
+from ar_puppeteer.core.config import load_robot
+from ar_puppeteer.core.robot_model import RobotModel
 
 ROBOT = load_robot("panda")
 MODEL = RobotModel(ROBOT)

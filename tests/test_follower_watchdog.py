@@ -11,9 +11,8 @@ import time
 
 import numpy as np
 import pytest
-
 from ar_puppeteer.client import FollowerClient
-from ar_puppeteer.config import load_robot
+from ar_puppeteer.core.config import load_robot
 
 ROBOT = load_robot("panda")
 SPEED = 0.2   # rad/s on joint 1 while streaming

@@ -7,8 +7,7 @@ import math
 import numpy as np
 import pinocchio as pin
 import pytest
-
-from ar_puppeteer.frames import (
+from ar_puppeteer.core.frames import (
     se3_from_pos_wxyz,
     se3_to_pos_wxyz,
     upright,

@@ -3,8 +3,7 @@
 import numpy as np
 import pinocchio as pin
 import pytest
-
-from ar_puppeteer.grasp import Grasp, GraspOutput, SphereState
+from ar_puppeteer.core.grasp import Grasp, GraspOutput, SphereState
 
 R = 0.08
 IDLE, HOVER, GRASPED, FAULT = (SphereState.IDLE, SphereState.HOVER, SphereState.GRASPED,

@@ -7,9 +7,14 @@ import math
 import numpy as np
 import pinocchio as pin
 import pytest
-
-from ar_puppeteer.ik import IkConfig, IkResult, IkSolver, VelocityCheck, check_velocity
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.core.ik import (
+    IkConfig,
+    IkResult,
+    IkSolver,
+    VelocityCheck,
+    check_velocity,
+)
+from ar_puppeteer.core.robot_model import RobotModel
 
 # In-limit seeds: the SRDF rest pose and two others spread over the workspace.
 SEEDS = [

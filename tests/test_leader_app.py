@@ -18,8 +18,7 @@ import time
 
 import pytest
 import zenoh
-
-from ar_puppeteer.link import LinkConfig, open_session
+from ar_puppeteer.transport.link import LinkConfig, open_session
 from ar_puppeteer.wire.keys import Keys
 
 

@@ -13,11 +13,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from ar_puppeteer.leader.pipeline import Leader, LeaderConfig
-from ar_puppeteer.leader.viser_ui import ViserUi
-from ar_puppeteer.link import LinkConfig
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.inputs.viser_ui import ViserUi
+from ar_puppeteer.leader.loop import Leader, LeaderConfig
+from ar_puppeteer.transport.link import LinkConfig
 from waiting import wait_until as _wait
 
 playwright = pytest.importorskip("playwright.sync_api")

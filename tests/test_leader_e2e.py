@@ -17,12 +17,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import zenoh
-
 from ar_puppeteer.client import FollowerClient
-from ar_puppeteer.leader import events as ev
-from ar_puppeteer.leader.pipeline import Leader, LeaderConfig
-from ar_puppeteer.link import LinkConfig, StateSubscriber, open_session
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.inputs import events as ev
+from ar_puppeteer.leader.loop import Leader, LeaderConfig
+from ar_puppeteer.transport.link import LinkConfig, StateSubscriber, open_session
 from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.attachment import Attachment
 from waiting import wait_until

@@ -3,11 +3,10 @@
 import time
 
 import pytest
-
-from ar_puppeteer.errors import ConfigError
-from ar_puppeteer.leader.pipeline import Leader, LeaderConfig
-from ar_puppeteer.link import LinkConfig
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.core.errors import ConfigError
+from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.leader.loop import Leader, LeaderConfig
+from ar_puppeteer.transport.link import LinkConfig
 
 ISOLATED = LinkConfig(mode="peer", listen=(), connect=())   # no follower anywhere
 

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from ar_puppeteer.config import load_robot
-from ar_puppeteer.leader.pipeline import Leader
-from ar_puppeteer.leader.viser_ui import MAX_FACES_PER_MESH, ViserUi, _cfg, load_urdf
-from ar_puppeteer.link import LinkConfig
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.core.config import load_robot
+from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.inputs.viser_ui import MAX_FACES_PER_MESH, ViserUi, _cfg, load_urdf
+from ar_puppeteer.leader.loop import Leader
+from ar_puppeteer.transport.link import LinkConfig
 
 
 def test_load_urdf_decimates_and_keeps_colour():

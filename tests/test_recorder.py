@@ -10,15 +10,14 @@ import time
 
 import numpy as np
 import pinocchio as pin
-
 from ar_puppeteer.client import FollowerClient
-from ar_puppeteer.config import load_robot
-from ar_puppeteer.leader.events import pose_to_json
-from ar_puppeteer.leader.pipeline import Leader
-from ar_puppeteer.link import LinkConfig, open_session
+from ar_puppeteer.core.config import load_robot
+from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.inputs.events import pose_to_json
+from ar_puppeteer.leader.loop import Leader
 from ar_puppeteer.recorder.dataset import read_episode, read_episodes, read_info
 from ar_puppeteer.recorder.recorder import Recorder, RecorderConfig
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.transport.link import LinkConfig, open_session
 from ar_puppeteer.wire.keys import Keys
 from test_dataset import run_lerobot_reader
 from test_recorder_support import control, recorder_status, wait_recorder

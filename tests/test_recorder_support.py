@@ -12,7 +12,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
-
 from ar_puppeteer.wire.keys import Keys
 
 

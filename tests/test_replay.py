@@ -10,13 +10,22 @@ import time
 
 import numpy as np
 import pytest
-
 from ar_puppeteer.client import FollowerClient
-from ar_puppeteer.config import load_robot
+from ar_puppeteer.core.config import load_robot
+from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.recorder.dataset import DatasetWriter, read_episode
-from ar_puppeteer.recorder.recorder import RECORDER_FLAGS, LEADER_FLAGS, dataset_features
-from ar_puppeteer.recorder.replay import ReplayError, ReplaySettings, check_episode, main, replay_episode
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.recorder.recorder import (
+    LEADER_FLAGS,
+    RECORDER_FLAGS,
+    dataset_features,
+)
+from ar_puppeteer.recorder.replay import (
+    ReplayError,
+    ReplaySettings,
+    check_episode,
+    main,
+    replay_episode,
+)
 from test_recorder_support import control, wait_recorder
 
 ROBOT = load_robot("panda")

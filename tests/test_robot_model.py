@@ -5,10 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 import pytest
-
-from ar_puppeteer.config import load_robot, robots_dir
-from ar_puppeteer.errors import ConfigError
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.core.config import load_robot, robots_dir
+from ar_puppeteer.core.errors import ConfigError
+from ar_puppeteer.core.robot_model import RobotModel
 
 
 @pytest.fixture(scope="module")

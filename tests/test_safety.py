@@ -2,10 +2,14 @@
 
 import numpy as np
 import pytest
-
-from ar_puppeteer.config import Thresholds, load_robot
-from ar_puppeteer.safety import (UNTIL_REALIGN, WAITING, GateDecision, SafetyGate,
-                                 validate_joint_vector)
+from ar_puppeteer.core.config import Thresholds, load_robot
+from ar_puppeteer.core.safety import (
+    UNTIL_REALIGN,
+    WAITING,
+    GateDecision,
+    SafetyGate,
+    validate_joint_vector,
+)
 
 N = 7
 NAMES = tuple(f"panda_joint{i}" for i in range(1, 8))

@@ -5,11 +5,10 @@ import sys
 
 import numpy as np
 import pytest
-
-from ar_puppeteer.config import ArmGains
-from ar_puppeteer.errors import ArPuppeteerError, ConfigError, UnstableGainsError
-from ar_puppeteer.robot_model import RobotModel
-from ar_puppeteer.virtual_arm import MAX_ELAPSED_S, VirtualArm
+from ar_puppeteer.core.config import ArmGains
+from ar_puppeteer.core.errors import ArPuppeteerError, ConfigError, UnstableGainsError
+from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.core.virtual_arm import MAX_ELAPSED_S, VirtualArm
 
 FRAME_S = 0.02  # the leader loop runs at 50 Hz
 
@@ -194,7 +193,7 @@ def test_reset_teleports_and_state_is_copied(robot):
 
 
 def test_core_modules_import_neither_viser_nor_zenoh():
-    code = ("import sys, ar_puppeteer.virtual_arm, ar_puppeteer.grasp, ar_puppeteer.safety; "
+    code = ("import sys, ar_puppeteer.core.virtual_arm, ar_puppeteer.core.grasp, ar_puppeteer.core.safety; "
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('viser', 'zenoh')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, check=True)

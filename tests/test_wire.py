@@ -8,17 +8,15 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from pycdr2 import IdlStruct
-from pycdr2.types import float64, int32, sequence, uint32
-
 from ar_puppeteer.client import FollowerClient
-from ar_puppeteer.config import load_robot
-from ar_puppeteer.link import LinkConfig, open_session
+from ar_puppeteer.core.config import load_robot
+from ar_puppeteer.transport.link import LinkConfig, open_session
 from ar_puppeteer.wire import PROTOCOL_VERSION, joint_state
 from ar_puppeteer.wire.attachment import SIZE, Attachment, AttachmentError
 from ar_puppeteer.wire.keys import Keys
-
 from conftest import free_port
+from pycdr2 import IdlStruct
+from pycdr2.types import float64, int32, sequence, uint32
 
 
 # sensor_msgs/msg/JointState written out independently of rosbags, for pycdr2

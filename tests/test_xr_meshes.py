@@ -6,9 +6,8 @@ import io
 
 import numpy as np
 import trimesh
-
-from ar_puppeteer.config import load_robot
-from ar_puppeteer.leader.meshes import load_meshes
+from ar_puppeteer.core.config import load_robot
+from ar_puppeteer.render.assets import load_meshes
 
 
 def test_glb_has_every_visual_link_decimated(tmp_path):

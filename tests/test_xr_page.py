@@ -8,21 +8,18 @@ IWER emulates a Quest 3; controllers are driven with `device.controllers.<hand>.
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from playwright.sync_api import sync_playwright
-
-from ar_puppeteer import frames
-from ar_puppeteer.leader.pipeline import Leader
-from ar_puppeteer.leader.xr_server import XrServer
-from ar_puppeteer.link import LinkConfig, StateSubscriber, open_session
+from ar_puppeteer.core import frames
+from ar_puppeteer.inputs.xr.server import XrServer
+from ar_puppeteer.leader.loop import Leader
+from ar_puppeteer.transport.link import LinkConfig, StateSubscriber, open_session
 from ar_puppeteer.wire import joint_state
-
+from playwright.sync_api import sync_playwright
 from test_xr_server import ensure_page_built, tolerant_model, wait_aligned, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent

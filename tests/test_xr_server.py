@@ -15,17 +15,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from ar_puppeteer.core import frames
+from ar_puppeteer.core.config import load_robot, robots_dir
+from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.inputs.events import InputEvent
+from ar_puppeteer.inputs.xr.server import (
+    CLOSE_BAD_TOKEN,
+    XrMessageError,
+    XrServer,
+    parse_input,
+)
+from ar_puppeteer.leader.loop import Leader
+from ar_puppeteer.transport.link import LinkConfig
+from waiting import wait_until as wait_for
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
-
-from ar_puppeteer import frames
-from ar_puppeteer.config import load_robot, robots_dir
-from ar_puppeteer.leader.events import InputEvent
-from ar_puppeteer.leader.pipeline import Leader
-from ar_puppeteer.leader.xr_server import CLOSE_BAD_TOKEN, XrServer, parse_input, XrMessageError
-from ar_puppeteer.link import LinkConfig
-from ar_puppeteer.robot_model import RobotModel
-from waiting import wait_until as wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 

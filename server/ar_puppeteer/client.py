@@ -26,8 +26,14 @@ from typing import Callable, Sequence
 import numpy as np
 import zenoh
 
-from ar_puppeteer.config import RobotConfig, load_robot
-from ar_puppeteer.link import CommandPublisher, FollowerState, LinkConfig, StateSubscriber, open_session
+from ar_puppeteer.core.config import RobotConfig, load_robot
+from ar_puppeteer.core.state import FollowerState
+from ar_puppeteer.transport.link import (
+    CommandPublisher,
+    LinkConfig,
+    StateSubscriber,
+    open_session,
+)
 from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.attachment import Attachment
 from ar_puppeteer.wire.keys import Keys

@@ -11,10 +11,9 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from typing import Callable, ClassVar, NamedTuple, Sequence
 
-
-from ar_puppeteer.config import RobotConfig
-from ar_puppeteer.errors import ConfigError
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.core.config import RobotConfig
+from ar_puppeteer.core.errors import ConfigError
+from ar_puppeteer.core.robot_model import RobotModel
 
 
 class BackendState(NamedTuple):

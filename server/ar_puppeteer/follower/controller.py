@@ -25,7 +25,7 @@ from typing import Callable
 
 import numpy as np
 
-from ar_puppeteer.config import FollowerConfig
+from ar_puppeteer.core.config import FollowerConfig
 from ar_puppeteer.follower.backend import Backend, BackendState
 
 

@@ -18,12 +18,17 @@ from typing import Callable
 
 import zenoh
 
-from ar_puppeteer.config import RobotConfig, load_robot
+from ar_puppeteer.core.config import RobotConfig, load_robot
+from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.follower.backend import Backend, backend_names, make_backend
 from ar_puppeteer.follower.controller import Controller
-from ar_puppeteer.follower.validation import REASONS, CommandValidator, ValidationConfig, Verdict
-from ar_puppeteer.link import JointStatePublisher, LinkConfig, open_session
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.follower.validation import (
+    REASONS,
+    CommandValidator,
+    ValidationConfig,
+    Verdict,
+)
+from ar_puppeteer.transport.link import JointStatePublisher, LinkConfig, open_session
 from ar_puppeteer.wire import PROTOCOL_VERSION
 from ar_puppeteer.wire.keys import Keys
 
@@ -253,7 +258,7 @@ class FollowerNode:
 def main(argv: list[str] | None = None) -> int:
     import tyro
 
-    from ar_puppeteer.errors import ArPuppeteerError
+    from ar_puppeteer.core.errors import ArPuppeteerError
 
     opts = tyro.cli(FollowerOptions, args=argv, description=__doc__.split("\n\n")[0] +
                     f" Backends: {', '.join(backend_names())}.")

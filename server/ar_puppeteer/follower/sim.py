@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ar_puppeteer.dynamics import ArmDynamics
+from ar_puppeteer.core.dynamics import ArmDynamics
+from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.follower.backend import Backend, BackendState, register_backend
-from ar_puppeteer.robot_model import RobotModel
 
 
 class SimBackend(Backend):

@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ar_puppeteer.config import RobotConfig
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.core.config import RobotConfig
+from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.attachment import Attachment, AttachmentError
 

@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from ar_puppeteer.config import RobotConfig
-from ar_puppeteer.link import StateSubscriber
+from ar_puppeteer.core.config import RobotConfig
 from ar_puppeteer.recorder.dataset import DatasetWriter, Feature
+from ar_puppeteer.transport.link import StateSubscriber
 from ar_puppeteer.wire import PROTOCOL_VERSION, joint_state
 from ar_puppeteer.wire.attachment import Attachment, AttachmentError
 from ar_puppeteer.wire.keys import Keys
@@ -110,7 +110,7 @@ class Recorder:
 
     def __init__(self, session: zenoh.Session, keys: Keys, robot: RobotConfig, cfg: RecorderConfig):
         if cfg.fps <= 0:
-            from ar_puppeteer.errors import ConfigError
+            from ar_puppeteer.core.errors import ConfigError
 
             raise ConfigError(f"--fps must be positive, got {cfg.fps}")
         self.session, self.keys, self.robot, self.cfg = session, keys, robot, cfg

@@ -21,11 +21,12 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+
 import numpy as np
 import tyro
 
-from ar_puppeteer.config import RobotConfig
-from ar_puppeteer.errors import ArPuppeteerError
+from ar_puppeteer.core.config import RobotConfig
+from ar_puppeteer.core.errors import ArPuppeteerError
 
 log = logging.getLogger("ar_puppeteer.replay")
 
@@ -224,9 +225,9 @@ class ReplayOptions:
 
 def main(argv: list[str] | None = None) -> int:
     from ar_puppeteer.client import FollowerClient
-    from ar_puppeteer.config import load_robot
+    from ar_puppeteer.core.config import load_robot
+    from ar_puppeteer.core.robot_model import RobotModel
     from ar_puppeteer.recorder.dataset import read_episode, read_info
-    from ar_puppeteer.robot_model import RobotModel
     from ar_puppeteer.wire.keys import Keys
 
     opts = tyro.cli(ReplayOptions, args=argv,

@@ -16,6 +16,7 @@ import struct
 from dataclasses import dataclass, field
 
 import numpy as np
+
 _EMPTY = np.zeros(0)
 
 

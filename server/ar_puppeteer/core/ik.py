@@ -43,7 +43,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg import blas, lapack
 
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.core.robot_model import RobotModel
 
 _dsyrk = blas.dsyrk
 _dgemv = blas.dgemv

@@ -13,10 +13,10 @@ import math
 
 import numpy as np
 
-from ar_puppeteer.config import ArmGains
-from ar_puppeteer.dynamics import ArmDynamics
-from ar_puppeteer.errors import ConfigError, UnstableGainsError
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.core.config import ArmGains
+from ar_puppeteer.core.dynamics import ArmDynamics
+from ar_puppeteer.core.errors import ConfigError, UnstableGainsError
+from ar_puppeteer.core.robot_model import RobotModel
 
 MAX_ELAPSED_S = 0.1  # a stalled loop integrates at most this much time in one call
 

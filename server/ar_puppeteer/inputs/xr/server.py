@@ -48,14 +48,14 @@ from typing import TextIO
 import numpy as np
 import pinocchio as pin
 
-from ar_puppeteer import frames
-from ar_puppeteer.config import RobotConfig, load_robot
-from ar_puppeteer.errors import ArPuppeteerError
-from ar_puppeteer.leader import certs
-from ar_puppeteer.leader.events import InputEvent
-from ar_puppeteer.leader.meshes import load_meshes
+from ar_puppeteer.core import frames
+from ar_puppeteer.core.config import RobotConfig, load_robot
+from ar_puppeteer.core.errors import ArPuppeteerError
+from ar_puppeteer.inputs.events import InputEvent
+from ar_puppeteer.inputs.xr import certs
+from ar_puppeteer.render.assets import load_meshes
 
-WEB_DIST = Path(__file__).resolve().parent.parent / "web_dist"
+WEB_DIST = Path(__file__).resolve().parents[2] / "web_dist"   # ar_puppeteer/web_dist
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 4096
 POSITION_LIMIT_M = 100.0

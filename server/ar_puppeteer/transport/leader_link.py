@@ -16,8 +16,13 @@ import numpy as np
 import zenoh
 
 from ar_puppeteer.leader.status import LeaderStatus
-from ar_puppeteer.link import (CommandPublisher, FollowerState, LinkConfig, StateSubscriber,
-                               zenoh_config)
+from ar_puppeteer.transport.link import (
+    CommandPublisher,
+    FollowerState,
+    LinkConfig,
+    StateSubscriber,
+    zenoh_config,
+)
 from ar_puppeteer.wire.keys import Keys
 
 MAX_RECORDER_STATUS_BYTES = 8192

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import tyro
 
-from ar_puppeteer.errors import ArPuppeteerError
-from ar_puppeteer.leader.app import LeaderOptions, run_leader
+from ar_puppeteer.apps.leader import LeaderOptions, run_leader
+from ar_puppeteer.core.errors import ArPuppeteerError
 
 log = logging.getLogger("ar_puppeteer.demo")
 

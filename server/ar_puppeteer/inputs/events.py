@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from ar_puppeteer.errors import ArPuppeteerError
+from ar_puppeteer.core.errors import ArPuppeteerError
 
 QUAT_NORM_TOL = 1e-3        # |1 - |q|| above this is "not a unit quaternion"
 POSITION_LIMIT_M = 100.0    # a controller this far from the world origin is a bug, not a pose

@@ -46,10 +46,10 @@ class RecordOptions:
 def main(argv: list[str] | None = None) -> int:
     import tyro
 
-    from ar_puppeteer.config import load_robot
-    from ar_puppeteer.errors import ArPuppeteerError
-    from ar_puppeteer.link import LinkConfig, open_session
+    from ar_puppeteer.core.config import load_robot
+    from ar_puppeteer.core.errors import ArPuppeteerError
     from ar_puppeteer.recorder.recorder import Recorder, RecorderConfig
+    from ar_puppeteer.transport.link import LinkConfig, open_session
     from ar_puppeteer.wire.keys import Keys
 
     opts = tyro.cli(RecordOptions, args=argv, description=__doc__.split("\n\n")[0])

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from ar_puppeteer.errors import UnstableGainsError
-from ar_puppeteer.robot_model import RobotModel
+from ar_puppeteer.core.errors import UnstableGainsError
+from ar_puppeteer.core.robot_model import RobotModel
 
 
 class ArmDynamics:

@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from ar_puppeteer.config import RobotConfig, load_robot
-from ar_puppeteer.errors import ConfigError
+from ar_puppeteer.core.config import RobotConfig, load_robot
+from ar_puppeteer.core.errors import ConfigError
 
 
 class RobotModel:

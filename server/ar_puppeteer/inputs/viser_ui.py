@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from ar_puppeteer.config import RobotConfig
-from ar_puppeteer.leader.events import InputEvent
-from ar_puppeteer.leader.pipeline import Leader
+from ar_puppeteer.core.config import RobotConfig
+from ar_puppeteer.inputs.events import InputEvent
+from ar_puppeteer.leader.loop import Leader
 from ar_puppeteer.leader.status import LeaderStatus
 
 log = logging.getLogger("ar_puppeteer.leader")

@@ -40,18 +40,24 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from ar_puppeteer.errors import ConfigError
-from ar_puppeteer.frames import upright
-from ar_puppeteer.grasp import Grasp, SphereState
-from ar_puppeteer.ik import IkSolver, check_velocity
+from ar_puppeteer.core.errors import ConfigError
+from ar_puppeteer.core.frames import upright
+from ar_puppeteer.core.grasp import Grasp, SphereState
+from ar_puppeteer.core.ik import IkSolver, check_velocity
+from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.core.safety import SafetyGate
+from ar_puppeteer.core.state import FollowerState
+from ar_puppeteer.core.virtual_arm import VirtualArm
+from ar_puppeteer.inputs.events import (
+    QUEUE_FULL,
+    InputEvent,
+    InputEventError,
+    check_event,
+    parse_event,
+)
 from ar_puppeteer.leader import status as st
-from ar_puppeteer.leader.events import (QUEUE_FULL, InputEvent, InputEventError, check_event,
-                                        parse_event)
 from ar_puppeteer.leader.status import LeaderStatus, PoseJ
-from ar_puppeteer.link import FollowerState, LinkConfig
-from ar_puppeteer.robot_model import RobotModel
-from ar_puppeteer.safety import SafetyGate
-from ar_puppeteer.virtual_arm import VirtualArm
+from ar_puppeteer.transport.link import LinkConfig
 from ar_puppeteer.wire.keys import Keys
 
 MAX_FRAME_PERIOD_S = 0.1
@@ -169,7 +175,7 @@ class Leader:
     def start(self, owner_thread: bool = True) -> "Leader":
         """Open the zenoh link and start the owner loop. `owner_thread=False` (bench/) leaves
         the caller to drive `tick()` itself, from one thread."""
-        from ar_puppeteer.leader.zenoh_io import LeaderLink
+        from ar_puppeteer.transport.leader_link import LeaderLink
 
         rc = self.robot.config
         self._io = LeaderLink(self.link_config, self.keys, rc.joint_names, self._n,

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ar_puppeteer.config import Thresholds
+from ar_puppeteer.core.config import Thresholds
 
 WAITING = "waiting for follower state"
 UNTIL_REALIGN = "locked until realign (leader := follower)"

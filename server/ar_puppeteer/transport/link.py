@@ -17,12 +17,13 @@ from __future__ import annotations
 import json
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 import zenoh
 
+from ar_puppeteer.core.state import FollowerState
 from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.attachment import Attachment, AttachmentError, sender_id
 from ar_puppeteer.wire.keys import Keys
@@ -39,7 +40,7 @@ class LinkConfig:
 
 def zenoh_config(cfg: LinkConfig) -> zenoh.Config:
     if cfg.mode not in ("peer", "client", "router"):
-        from ar_puppeteer.errors import ConfigError
+        from ar_puppeteer.core.errors import ConfigError
 
         raise ConfigError(f"zenoh mode '{cfg.mode}' is not one of: peer, client, router")
     conf = zenoh.Config()
@@ -107,17 +108,6 @@ class CommandPublisher(JointStatePublisher):
 
     def send(self, q, gripper_m: float) -> int:
         return self.publish(np.asarray(q, dtype=float).tolist() + [float(gripper_m)])
-
-
-@dataclass(frozen=True)
-class FollowerState:
-    q: np.ndarray          # rad, arm joints
-    qdot: np.ndarray       # rad/s
-    gripper_m: float
-    stamp_ns: int          # follower's source timestamp
-    received_s: float      # time.monotonic() at reception
-    seq: int
-    names: tuple[str, ...] = field(default=())
 
 
 class StateSubscriber:

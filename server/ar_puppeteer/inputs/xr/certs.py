@@ -17,7 +17,7 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
-from ar_puppeteer.errors import ArPuppeteerError
+from ar_puppeteer.core.errors import ArPuppeteerError
 
 VALID_DAYS = 365
 RENEW_BEFORE_DAYS = 30

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ar_puppeteer.config import RobotConfig
-from ar_puppeteer.errors import ArPuppeteerError
+from ar_puppeteer.core.config import RobotConfig
+from ar_puppeteer.core.errors import ArPuppeteerError
 
 _FORMAT_VERSION = 3  # bump when the conversion changes, so old caches are not reused
 

@@ -15,7 +15,7 @@ from typing import Callable
 
 import tyro
 
-from ar_puppeteer.errors import ArPuppeteerError
+from ar_puppeteer.core.errors import ArPuppeteerError
 
 log = logging.getLogger("ar_puppeteer.leader")
 _ALL_INTERFACES = ("0.0.0.0", "::", "")
@@ -67,10 +67,10 @@ def run_leader(opts: LeaderOptions, stop: threading.Event | None = None,
                on_ready: Callable[[object, object], None] | None = None,
                banner: Callable[[str], None] | None = None) -> int:
     """Run until `stop` is set (or SIGINT/SIGTERM in the main thread). Returns an exit code."""
-    from ar_puppeteer.leader.pipeline import Leader, LeaderConfig
-    from ar_puppeteer.leader.viser_ui import ViserUi
-    from ar_puppeteer.link import LinkConfig
-    from ar_puppeteer.robot_model import RobotModel
+    from ar_puppeteer.core.robot_model import RobotModel
+    from ar_puppeteer.inputs.viser_ui import ViserUi
+    from ar_puppeteer.leader.loop import Leader, LeaderConfig
+    from ar_puppeteer.transport.link import LinkConfig
     from ar_puppeteer.wire.keys import Keys
 
     stop = stop or threading.Event()
@@ -106,7 +106,7 @@ def _start_xr(leader, opts: LeaderOptions):
     if opts.xr_port == 0:
         return None
     try:
-        from ar_puppeteer.leader.xr_server import XrServer
+        from ar_puppeteer.inputs.xr.server import XrServer
     except ImportError as exc:
         log.warning("headset server not available (%s); desktop UI only", exc)
         return None

@@ -6,13 +6,14 @@ Code never hard-codes a robot: frames, gains, limits and the rest posture all co
 from __future__ import annotations
 
 import sys
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from ar_puppeteer.errors import ConfigError
+import tomllib
 
-_PACKAGE_DIR = Path(__file__).resolve().parent
+from ar_puppeteer.core.errors import ConfigError
+
+_PACKAGE_DIR = Path(__file__).resolve().parent.parent   # ar_puppeteer/
 
 
 def robots_dir() -> Path:

@@ -1,0 +1,1 @@
+"""The processes behind `ar-puppeteer <command>`: one tyro CLI each."""

@@ -1,0 +1,1 @@
+"""What both UIs draw: robot mesh assets and link poses."""

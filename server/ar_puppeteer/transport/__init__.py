@@ -1,0 +1,1 @@
+"""zenoh: the only package that imports it (sessions, publishers, subscribers, liveliness)."""
