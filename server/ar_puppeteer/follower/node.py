@@ -13,14 +13,15 @@ import logging
 import signal
 import threading
 import time
-from dataclasses import dataclass
-from typing import Callable
+from dataclasses import dataclass, fields, make_dataclass
+from typing import Annotated, Any, Callable
 
 import zenoh
 
 from ar_puppeteer.core.config import RobotConfig, load_robot
 from ar_puppeteer.core.robot_model import RobotModel
-from ar_puppeteer.follower.backend import Backend, backend_names, make_backend
+from ar_puppeteer.core.errors import ArPuppeteerError
+from ar_puppeteer.follower.backend import Backend, backend_names, backend_spec, make_backend
 from ar_puppeteer.follower.controller import Controller
 from ar_puppeteer.follower.validation import (
     REASONS,
@@ -90,12 +91,13 @@ class FollowerNode:
 
     def __init__(self, options: FollowerOptions = FollowerOptions(), robot: RobotConfig | None = None,
                  backend: Backend | None = None,
-                 on_command: Callable[[Verdict, int], None] | None = None):
+                 on_command: Callable[[Verdict, int], None] | None = None,
+                 backend_options: Any = None):
         self.options = options
         self.robot = robot or load_robot(options.robot)
         self.keys = Keys(options.prefix, self.robot.name)
         self.model = RobotModel(self.robot)
-        self.backend = backend or make_backend(options.backend, self.model)
+        self.backend = backend or make_backend(options.backend, self.model, backend_options)
         fcfg = self.robot.follower
         self.controller = Controller(self.backend, fcfg, options.control_rate_hz, options.max_catchup_s)
         rate = options.state_rate_hz or fcfg.state_rate_hz
@@ -108,7 +110,8 @@ class FollowerNode:
         self._lock = threading.Lock()          # validator + counters (zenoh threads)
         self._reject_log = _RateLimitedLog()
         self.commands_accepted = 0
-        self.rejected = {r: 0 for r in REASONS}
+        self.rejected = {r: 0 for r in (*REASONS, "fault")}   # "fault": refused, the arm faulted
+        self._recover_request: _RecoverRequest | None = None
         self.last_reject_reason: str | None = None
         self.last_reject_detail: str | None = None
         self.states_published = 0
@@ -136,6 +139,7 @@ class FollowerNode:
             s.liveliness().declare_subscriber(k.leader_alive_any, self._on_leader_token, history=True),
             s.declare_subscriber(k.command, self._on_command),
             s.declare_queryable(k.follower_status, self._on_status_query),
+            s.declare_queryable(k.follower_recover, self._on_recover_query),
         ]
         self._thread = threading.Thread(target=self._control_thread, name="follower-control", daemon=True)
         self._thread.start()
@@ -183,6 +187,8 @@ class FollowerNode:
             self.stop_event.set()
 
     def _after_tick(self, now_s: float) -> None:
+        if self._recover_request is not None:
+            self._serve_recover()
         if now_s < self._next_state_s:
             return
         self._next_state_s += 1.0 / self.state_rate_hz
@@ -198,6 +204,13 @@ class FollowerNode:
         att = sample.attachment
         raw_att = None if att is None else att.to_bytes()
         payload = sample.payload.to_bytes()
+        fault = self.backend.fault
+        if fault is not None:   # the arm cannot follow: refuse without binding or sequencing
+            with self._lock:
+                self.rejected["fault"] += 1
+                self.last_reject_reason, self.last_reject_detail = "fault", fault
+                self._reject_log.warning("fault", fault, now_s)
+            return
         with self._lock:
             verdict = self.validator.check(payload, raw_att, now_ns, now_s, self.controller.references())
             if verdict.ok:
@@ -221,6 +234,40 @@ class FollowerNode:
     def _on_status_query(self, query: zenoh.Query) -> None:
         query.reply(self.keys.follower_status, json.dumps(self.status()))
 
+    # recover (after a fault of a real arm)
+    def recover(self, timeout_s: float = 15.0) -> dict:
+        """Ask the control thread to clear the backend's fault; returns {"ok", "detail"}. Runs
+        there because the controller must restart from the recovered position, not mid-tick."""
+        req = _RecoverRequest()
+        with self._lock:
+            if self._recover_request is not None:
+                return {"ok": False, "detail": "a recovery is already in progress"}
+            self._recover_request = req
+        if not req.done.wait(timeout_s):
+            return {"ok": False, "detail": f"recovery did not finish within {timeout_s} s"}
+        return req.result
+
+    def _serve_recover(self) -> None:
+        req, self._recover_request = self._recover_request, None
+        c, fault = self.controller, self.backend.fault
+        if fault is None:
+            req.result = {"ok": True, "detail": "no fault"}
+        elif not c.holding:
+            req.result = {"ok": False, "detail": "not holding yet; retry in a moment"}
+        else:
+            try:
+                detail = self.backend.recover()
+                c.start(self.backend.read_state(), time.monotonic())   # hold where it is now
+                req.result = {"ok": True, "detail": detail}
+                log.info("recovered from fault (%s): %s", fault, detail)
+            except ArPuppeteerError as exc:
+                req.result = {"ok": False, "detail": str(exc)}
+                log.warning("recovery failed: %s", exc)
+        req.done.set()
+
+    def _on_recover_query(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.follower_recover, json.dumps(self.recover()))
+
     # status
     def status(self) -> dict:
         c = self.controller
@@ -235,13 +282,16 @@ class FollowerNode:
             rejected = dict(self.rejected)
             accepted = self.commands_accepted
             last_reason, last_detail = self.last_reject_reason, self.last_reject_detail
-        status = "holding" if c.holding else "following"
-        if c.holding and accepted == 0:
+        fault = self.backend.fault
+        status = "holding" if c.holding or fault is not None else "following"
+        if c.holding and accepted == 0 and fault is None:
             status = "waiting"
         last_valid = c.last_valid_s
         return {
             "v": PROTOCOL_VERSION, "t_ns": time.time_ns(), "status": status,
-            "robot": self.robot.name, "backend": self.backend.name, "holding": c.holding,
+            "robot": self.robot.name, "backend": self.backend.name,
+            "holding": c.holding or fault is not None, "fault": fault,
+            "backend_status": self.backend.status(),
             "bound_leader": bound, "commands_accepted": accepted, "rejected": rejected,
             "last_reject_reason": last_reason, "last_reject_detail": last_detail,
             "last_command_age_s": None if last_valid == float("-inf") else round(now - last_valid, 4),
@@ -255,16 +305,50 @@ class FollowerNode:
             self._status_pub.put(json.dumps(self.status()))
 
 
-def main(argv: list[str] | None = None) -> int:
+class _RecoverRequest:
+    def __init__(self):
+        self.done = threading.Event()
+        self.result: dict = {}
+
+
+def parse_cli(argv: list[str] | None) -> tuple[FollowerOptions, Any]:
+    """`FollowerOptions` plus the chosen backend's own options dataclass, as one tyro CLI: the
+    backend is read from `--backend` first, so `--backend NAME --help` lists its options."""
+    import argparse
+    import sys
+
     import tyro
 
-    from ar_puppeteer.core.errors import ArPuppeteerError
+    args = sys.argv[1:] if argv is None else list(argv)
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--backend", default=FollowerOptions.backend)
+    name = pre.parse_known_args(args)[0].backend
+    try:
+        extra = backend_spec(name).options
+    except ArPuppeteerError:
+        extra = None   # unknown backend: parse the rest, FollowerNode says which are valid
+    listing = "; ".join(f"{n}: {backend_spec(n).summary}" if backend_spec(n).summary else n
+                        for n in backend_names())
+    description = (__doc__.split("\n\n")[0] + f" Backends ({listing}). "
+                   "`--backend NAME --help` lists that backend's options.")
+    if extra is None:
+        return tyro.cli(FollowerOptions, args=args, description=description), None
+    clash = {f.name for f in fields(FollowerOptions)} & {f.name for f in fields(extra)}
+    if clash:
+        raise TypeError(f"backend '{name}' options clash with follower options: {sorted(clash)}")
+    omit = tyro.conf.OmitArgPrefixes
+    group = name if name.isidentifier() and name != "follower" else "backend"   # the help's group title
+    cli = make_dataclass("FollowerCli", [("follower", Annotated[FollowerOptions, omit]),
+                                         (group, Annotated[extra, omit])], frozen=True)
+    parsed = tyro.cli(cli, args=args, description=description)
+    return parsed.follower, getattr(parsed, group)
 
-    opts = tyro.cli(FollowerOptions, args=argv, description=__doc__.split("\n\n")[0] +
-                    f" Backends: {', '.join(backend_names())}.")
+
+def main(argv: list[str] | None = None) -> int:
+    opts, backend_options = parse_cli(argv)
     logging.basicConfig(level=opts.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
-        node = FollowerNode(opts)
+        node = FollowerNode(opts, backend_options=backend_options)
     except ArPuppeteerError as exc:
         log.error("%s", exc)
         return 2
@@ -273,6 +357,10 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     try:
         node.start()
+    except ArPuppeteerError as exc:   # e.g. the robot is unreachable: one clear line
+        log.error("follower failed to start: %s", exc)
+        node.stop()
+        return 2
     except Exception as exc:  # e.g. the listen endpoint is taken: say so and exit non-zero
         log.error("follower failed to start: %s", exc)
         node.stop()

@@ -52,4 +52,4 @@ class SimBackend(Backend):
         self.connected = False
 
 
-register_backend("sim", SimBackend)
+register_backend("sim", SimBackend, summary="the Panda simulated in-process (no robot needed)")

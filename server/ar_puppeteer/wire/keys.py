@@ -38,6 +38,11 @@ class Keys:
         return f"{self.root}/follower/status"
 
     @property
+    def follower_recover(self) -> str:
+        """Queryable: clear a real arm's fault (reply JSON {"ok", "detail"})."""
+        return f"{self.root}/follower/recover"
+
+    @property
     def follower_alive(self) -> str:
         return f"{self.root}/alive/follower"
 
