@@ -169,10 +169,12 @@ def describe_error(exc: BaseException | None = None, flags: Iterable[str] = (),
 
 
 def connect_error(ip: str, exc: BaseException) -> ArPuppeteerError:
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    hint = _KIND.get(type(exc).__name__) if type(exc).__name__ != "NetworkException" else None
     return ArPuppeteerError(
-        f"cannot connect to the Franka arm at --robot-ip {ip}: {describe_error(exc)}. Check that "
-        "the arm is powered and unlocked, FCI is activated in Desk, and this PC reaches that "
-        "address (ping it)")
+        f"cannot connect to the Franka arm at --robot-ip {ip}: {text}{f' ({hint})' if hint else ''}. "
+        "Check that the arm is powered and unlocked, FCI is activated in Desk, and this PC "
+        "reaches that address (ping it)")
 
 
 def _import_franky():
@@ -225,8 +227,10 @@ class FrankyBackend(Backend):
                                        "them in Desk, or start with --recover-on-start")
             self._robot.recover_from_errors()
         self._start_tracking()
-        if self._gripper is not None:
+        if self._gripper is not None:   # its first reading is the gripper's hold target: no motion
             self._gripper.start(f, self.options.robot_ip)
+            if not self._gripper.ready.wait(5.0):
+                log.warning("franky: the gripper did not report its width within 5 s")
         return self._read(time.monotonic())
 
     def _open_robot(self) -> None:
@@ -235,7 +239,7 @@ class FrankyBackend(Backend):
         try:
             self._robot = f.Robot(o.robot_ip, default_torque_threshold=o.collision_torque_nm,
                                   default_force_threshold=o.collision_force_n, realtime_config=rt)
-        except f.Exception as exc:
+        except Exception as exc:   # NetworkException, IncompatibleVersionException, ...
             raise connect_error(o.robot_ip, exc) from None
 
     def _start_tracking(self, timeout_s: float = 2.0) -> None:
@@ -251,7 +255,7 @@ class FrankyBackend(Backend):
             if time.monotonic() > end:
                 try:
                     r.join_motion()
-                except f.Exception as exc:
+                except Exception as exc:
                     raise ArPuppeteerError(f"the arm did not accept torque control: {describe_error(exc)}") from None
                 raise ArPuppeteerError(f"the arm did not enter torque control within {timeout_s} s")
             time.sleep(0.005)
@@ -267,7 +271,7 @@ class FrankyBackend(Backend):
                 if r.is_in_control:   # ramp into damping and stop, instead of cutting torque
                     r.move(f.TorqueStopMotion(), asynchronous=True)
                 r.join_motion()
-            except f.Exception as exc:
+            except Exception as exc:
                 log.warning("franky: stopping the arm: %s", describe_error(exc))
         self._robot = self._motion = None
 
@@ -280,22 +284,34 @@ class FrankyBackend(Backend):
 
     def _read(self, now: float) -> BackendState:
         self._next_read_s = now + self.state_period_s
-        r, f = self._robot, self._franky
+        r = self._robot
+        if self._fault is None:
+            try:
+                in_control = r.is_in_control
+            except Exception:   # pybind may surface a dead link as a bare RuntimeError
+                in_control = False
+            if not in_control:
+                self._fault_from_motion()
+        if self._fault_kind == "network":
+            return self._state   # nothing to read from; the last state stands
         try:
-            st = r.state   # a copy made by franky's control loop while it runs
-            self._robot_mode = str(st.robot_mode)
+            st = r.state   # a copy kept by franky's control loop while it runs
+            self._robot_mode = str(st.robot_mode).removeprefix("RobotMode.")
             self._success_rate = float(st.control_command_success_rate)
             self._state = BackendState(list(st.q), list(st.dq), list(st.tau_J), self._gripper_m())
-        except f.Exception as exc:
+        except Exception as exc:
             self._set_fault(exc, "network")
-            return self._state
-        if self._fault is None and not r.is_in_control:
-            try:
-                r.join_motion()   # re-raises what ended the motion
-                self._set_fault(None, "control", extra="the arm left torque control")
-            except f.Exception as exc:
-                self._set_fault(exc, "network" if type(exc).__name__ == "NetworkException" else "control")
         return self._state
+
+    def _fault_from_motion(self) -> None:
+        """The impedance motion ended: `join_motion` re-raises what ended it."""
+        try:
+            self._robot.join_motion()
+        except Exception as exc:
+            kind = "network" if type(exc).__name__ in ("NetworkException", "RuntimeError") else "control"
+            self._set_fault(exc, kind)
+            return
+        self._set_fault(None, "control", extra="the arm left torque control")
 
     def _gripper_m(self) -> float:
         width = self._gripper.width_m if self._gripper is not None else None
@@ -331,13 +347,19 @@ class FrankyBackend(Backend):
     def recover(self) -> str:
         if self._fault is None:
             return "no fault"
-        f = self._franky
         try:
-            if self._fault_kind == "network":
+            if self._fault_kind == "network":   # the old connection is dead: open a new one
                 self._open_robot()
+                if self._gripper is not None:
+                    self._gripper.stop()
+                    self._gripper = _GripperWorker(self.options)
+                    self._gripper.start(self._franky, self.options.robot_ip)
+                    self._gripper.ready.wait(5.0)
             self._robot.recover_from_errors()
             self._start_tracking()
-        except f.Exception as exc:
+        except ArPuppeteerError:
+            raise
+        except Exception as exc:
             raise ArPuppeteerError(f"recovery failed: {describe_error(exc)}") from None
         self._fault = self._fault_kind = None
         self._read(time.monotonic())
@@ -361,6 +383,7 @@ class _GripperWorker:
         self.width_m: float | None = None
         self.error: str | None = None
         self.commands = 0
+        self.ready = threading.Event()   # set once the width was read (or the hand failed)
         self._poll_s, self._read_every_s = poll_s, read_every_s
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -385,6 +408,7 @@ class _GripperWorker:
         except Exception as exc:   # no hand, or it did not answer: the arm still works
             self.error = f"no gripper: {exc}"
             log.warning("franky: %s", self.error)
+            self.ready.set()
             return
         o, running, last, last_read = self.o, None, None, 0.0
         try:
@@ -396,6 +420,7 @@ class _GripperWorker:
                         self.width_m = float(hand.width)
                     except Exception as exc:
                         self.error = f"reading the gripper: {exc}"
+                    self.ready.set()
                 target = self.target_width_m
                 if target is None or self.width_m is None:
                     continue
