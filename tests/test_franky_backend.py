@@ -1,0 +1,204 @@
+"""The `franky` backend. What runs here, and what it proves:
+
+- Command shaping, gripper decisions and error mapping: unit tests, on franky's own types
+  (franky.JointImpedanceTrackingMotion, JointReference, Errors, its exception classes), which
+  the wheel lets us build without a robot.
+- `--robot-ip` with nothing behind it: one clear error from franky's real libfranka.
+- The backend end to end against franky-sim (PyPI): a MuJoCo FR3 that speaks the libfranka
+  network protocol, so franky connects to it as to an arm. franky-sim enforces no limits and
+  raises no reflexes, so reflexes are covered by the unit tests only.
+None of this ran on a Franka arm: see docs/real-robot.md for what has.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from ar_puppeteer.client import FollowerClient
+from ar_puppeteer.core.config import load_robot
+from ar_puppeteer.core.errors import ConfigError
+from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.follower import franky as fb
+from conftest import free_port
+from waiting import wait_until
+
+franky = pytest.importorskip("franky")
+ROBOT = load_robot("panda")
+SIM = Path(__file__).with_name("franky_sim_server.py")
+
+
+def test_speed_cap_and_reference_steps():
+    cap = fb.speed_cap_rad_s(ROBOT.velocity_max_rad_s, 0.1)
+    assert cap == pytest.approx([0.2175] * 4 + [0.261] * 3)
+    for bad in (0.0, -0.1, 1.5, float("nan")):
+        with pytest.raises(ConfigError, match="speed-factor"):
+            fb.speed_cap_rad_s(ROBOT.velocity_max_rad_s, bad)
+    ref, target = [0.0] * 7, [1.0, -1.0, 0.0001, 0.0, 0.0, 0.0, 0.0]
+    out = fb.step_toward(ref, target, cap, 0.001)
+    assert out[0] == pytest.approx(0.0002175) and out[1] == pytest.approx(-0.0002175)
+    assert out[2] == pytest.approx(0.0001) and out[3:] == [0.0] * 4   # within the cap: reached
+    for _ in range(3999):   # 4 s at 1 kHz: joint 1 has travelled cap x 4 s, never more
+        out = fb.step_toward(out, target, cap, 0.001)
+    assert out[0] == pytest.approx(4 * 0.2175)
+    for _ in range(1000):   # then it stops on the target, without overshoot
+        out = fb.step_toward(out, target, cap, 0.001)
+    assert out[0] == 1.0 and out[1] == -1.0
+
+
+def test_reference_and_gains_as_franky_takes_them():
+    """The exact objects the backend builds: the paper's PD is franky's impedance law."""
+    gains = ROBOT.follower.gains
+    m = franky.JointImpedanceTrackingMotion(stiffness=np.array(gains.kp_nm_per_rad),
+                                            damping=np.array(gains.kd_nms_per_rad), max_delta_tau=1.0)
+    got = m.get_gains()
+    assert got.stiffness.tolist() == list(gains.kp_nm_per_rad)
+    assert got.damping.tolist() == list(gains.kd_nms_per_rad)
+    ref = fb.step_toward(list(ROBOT.rest_q_rad), [x + 1.0 for x in ROBOT.rest_q_rad],
+                         fb.speed_cap_rad_s(ROBOT.velocity_max_rad_s, 0.5), 0.002)
+    m.set_reference(franky.JointReference(q=np.array(ref)))
+    r = m.get_reference()
+    assert r.q.tolist() == pytest.approx(ref) and r.dq.tolist() == [0.0] * 7   # qdot damped to 0
+    with pytest.raises(ValueError, match="finite"):   # franky refuses a NaN reference itself
+        m.set_reference(franky.JointReference(q=np.full(7, np.nan)))
+
+
+def test_gripper_decisions():
+    assert fb.gripper_action(0.0, 0.08, 0.005) == ("grasp", 0.0)
+    assert fb.gripper_action(0.08, 0.0, 0.005) == ("move", 0.08)
+    assert fb.gripper_action(0.043, 0.04, 0.005) is None        # within the deadband
+    assert fb.gripper_action(0.5, 0.02, 0.005) == ("move", fb.HAND_MAX_WIDTH_M)   # clamped
+    assert fb.gripper_action(-1.0, 0.02, 0.005) == ("grasp", 0.0)
+
+
+def test_reflexes_and_errors_map_to_one_line_reasons():
+    reflex = franky.ControlException(
+        'libfranka: Move command aborted: motion aborted by reflex! ["cartesian_reflex", '
+        '"joint_velocity_violation"]\ncontrol_command_success_rate: 0.98')
+    text = fb.describe_error(reflex)
+    assert text.startswith("reflex; collision reflex: external force on the end effector")
+    assert "a joint exceeded its velocity limit" in text and "\n" not in text
+    assert fb.error_flags(reflex) == ("cartesian_reflex", "joint_velocity_violation")
+    comm = franky.ControlException('libfranka: Move command aborted: motion aborted by reflex! '
+                                   '["communication_constraints_violation"]')
+    assert "PREEMPT_RT" in fb.describe_error(comm)
+    net = fb.describe_error(franky.NetworkException("libfranka: UDP receive: Timeout"))
+    assert net == "connection to the arm lost; libfranka: UDP receive: Timeout"
+    assert "PREEMPT_RT" in fb.describe_error(franky.RealtimeException("libfranka: unable to set realtime"))
+    assert fb.error_flags(franky.Errors()) == ()   # a healthy arm's error set
+    stopped = fb.describe_error(franky.ControlException("libfranka: Move command aborted"),
+                                robot_mode="UserStopped")
+    assert stopped.startswith("user stop pressed")
+    assert fb.describe_error(flags=["joint_reflex"]) == \
+        "collision reflex: external joint torque above --collision-torque-nm"
+
+
+def test_backend_refuses_bad_options_before_touching_any_robot():
+    model = RobotModel(ROBOT)
+    with pytest.raises(ConfigError, match="speed-factor"):
+        fb.FrankyBackend(model, fb.FrankyOptions(robot_ip="127.0.0.1", speed_factor=2.0))
+    b = fb.FrankyBackend(model, fb.FrankyOptions(robot_ip="127.0.0.1"))
+    assert b.mode == "position" and b.fault is None and b.cap_rad_s[0] == pytest.approx(0.2175)
+
+
+def test_unreachable_robot_ip_is_one_clear_error():
+    """Nothing listens on 127.254.0.1:1337, so libfranka's connect is refused at once."""
+    out = subprocess.run([sys.executable, "-m", "ar_puppeteer.cli", "follower", "--backend", "franky",
+                          "--robot-ip", "127.254.0.1", "--listen", f"tcp/127.0.0.1:{free_port()}"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stderr
+    errors = [line for line in out.stderr.splitlines() if " ERROR " in line]
+    assert len(errors) == 1 and "Traceback" not in out.stderr, out.stderr
+    assert "cannot connect to the Franka arm at --robot-ip 127.254.0.1" in errors[0]
+    assert "FCI is activated in Desk" in errors[0]
+    missing = subprocess.run([sys.executable, "-m", "ar_puppeteer.cli", "follower", "--backend", "franky"],
+                             capture_output=True, text=True, timeout=60)
+    assert missing.returncode == 2 and "--robot-ip" in missing.stderr
+
+
+# --- against franky-sim ---------------------------------------------------------------------
+
+class FrankySim:
+    def __init__(self, tmp: Path, hostname: str | None = None):
+        self.log_path = tmp / f"franky-sim-{time.monotonic_ns()}.log"
+        args = [] if hostname is None else ["--hostname", hostname]
+        with open(self.log_path, "wb") as out:
+            self.proc = subprocess.Popen([sys.executable, str(SIM), *args], stdout=out,
+                                         stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        line = wait_until(lambda: self._ready() or self.proc.poll() is not None, 60.0, "franky-sim")
+        assert self.proc.poll() is None, self.log_path.read_text()
+        self.ip = line.split()[-1]
+
+    def _ready(self):
+        return next((x for x in self.log_path.read_text().splitlines() if "franky-sim ready" in x), None)
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(5.0)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
+def _recover(fc: FollowerClient) -> dict:
+    for reply in fc.session.get(fc.keys.follower_recover, timeout=20.0):
+        return json.loads(reply.ok.payload.to_bytes())
+    raise TimeoutError("no reply from follower/recover")
+
+
+def test_franky_sim_follow_gripper_fault_and_recover(tmp_path, follower_proc):
+    pytest.importorskip("franky_sim")
+    sim = FrankySim(tmp_path)
+    try:
+        fp = follower_proc("--backend", "franky", "--robot-ip", sim.ip, "--realtime", "ignore",
+                           "--speed-factor", "0.2")
+        with FollowerClient(fp.endpoint, fp.keys, ROBOT) as fc:
+            s = fc.wait_for_state(5.0)
+            assert np.max(np.abs(s.q - np.array(ROBOT.rest_q_rad))) < 0.01
+            assert s.gripper_m == pytest.approx(0.02, abs=1e-3)   # the hand's width / 2
+            st = fc.status()
+            assert st["status"] == "waiting" and st["fault"] is None
+            assert st["backend_status"]["robot_mode"] == "Move"   # torque control, holding
+            assert st["backend_status"]["gripper"]["commands"] == 0   # nothing moved at start
+
+            q = s.q.copy()
+            q[3] += 0.1
+            t0 = time.monotonic()
+            fc.stream((q, 0.03), 100.0, 1.5)
+            end = fc.wait_until(lambda x: abs(x.q[3] - q[3]) < 0.01, 3.0)
+            # speed factor 0.2: at most 0.435 rad/s, so 0.1 rad takes >= 0.23 s
+            assert time.monotonic() - t0 > 0.23
+            assert np.max(np.abs(np.delete(end.q - s.q, 3))) < 0.01
+            fc.wait_until(lambda x: abs(x.gripper_m - 0.03) < 2e-3, 5.0)   # opened 4 -> 6 cm
+
+            sim.kill()
+            st = fc.wait_status(lambda x: x["fault"] is not None, 10.0)
+            assert st["holding"] and st["status"] == "holding"
+            assert st["fault"].startswith("connection to the arm lost"), st["fault"]
+            fc.send(end.q, 0.03)
+            st = fc.wait_status(lambda x: x["rejected"]["fault"] >= 1, 3.0)
+            assert st["last_reject_reason"] == "fault"
+            assert not _recover(fc)["ok"]   # nothing to reconnect to
+
+            sim = FrankySim(tmp_path, sim.ip)   # the "arm" comes back (at its start posture)
+            res = _recover(fc)
+            assert res["ok"], res
+            st = fc.wait_status(lambda x: x["backend_status"]["robot_mode"] == "Move", 3.0)
+            assert st["fault"] is None
+            back = fc.wait_for_state(5.0, after_seq=fc.latest_state().seq)
+            assert np.max(np.abs(back.q - np.array(ROBOT.rest_q_rad))) < 0.01   # held where it is
+    finally:
+        sim.close()
