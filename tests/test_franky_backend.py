@@ -12,7 +12,6 @@ None of this ran on a Franka arm: see docs/real-robot.md for what has.
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -118,9 +117,23 @@ def test_unreachable_robot_ip_is_one_clear_error():
     assert len(errors) == 1 and "Traceback" not in out.stderr, out.stderr
     assert "cannot connect to the Franka arm at --robot-ip 127.254.0.1" in errors[0]
     assert "FCI is activated in Desk" in errors[0]
-    missing = subprocess.run([sys.executable, "-m", "ar_puppeteer.cli", "follower", "--backend", "franky"],
-                             capture_output=True, text=True, timeout=60)
-    assert missing.returncode == 2 and "--robot-ip" in missing.stderr
+
+
+def test_robot_ip_is_required_and_every_option_is_documented(capsys):
+    from ar_puppeteer.follower.node import parse_cli
+    with pytest.raises(SystemExit) as exc:
+        parse_cli(["--backend", "franky"])
+    assert exc.value.code == 2 and "--robot-ip" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        parse_cli(["--backend", "franky", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for name, f in fb.FrankyOptions.__dataclass_fields__.items():
+        assert f"--{name.replace('_', '-')}" in text
+    assert "FCI address of the arm" in text and "(default: 0.1)" in text
+    opts, backend = parse_cli(["--backend", "franky", "--robot-ip", "10.0.0.2", "--speed-factor", "0.3",
+                               "--listen", "tcp/127.0.0.1:1"])
+    assert opts.backend == "franky" and opts.listen == ("tcp/127.0.0.1:1",)
+    assert backend == fb.FrankyOptions(robot_ip="10.0.0.2", speed_factor=0.3)
 
 
 # --- against franky-sim ---------------------------------------------------------------------
@@ -151,12 +164,6 @@ class FrankySim:
                 self.proc.wait(5.0)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
-
-
-def _recover(fc: FollowerClient) -> dict:
-    for reply in fc.session.get(fc.keys.follower_recover, timeout=20.0):
-        return json.loads(reply.ok.payload.to_bytes())
-    raise TimeoutError("no reply from follower/recover")
 
 
 def test_franky_sim_follow_gripper_fault_and_recover(tmp_path, follower_proc):
@@ -191,10 +198,13 @@ def test_franky_sim_follow_gripper_fault_and_recover(tmp_path, follower_proc):
             fc.send(end.q, 0.03)
             st = fc.wait_status(lambda x: x["rejected"]["fault"] >= 1, 3.0)
             assert st["last_reject_reason"] == "fault"
-            assert not _recover(fc)["ok"]   # nothing to reconnect to
+            n = fc.states_received
+            time.sleep(0.2)
+            assert fc.states_received == n, "no stale state while the link is down"
+            assert not fc.recover(20.0)["ok"]   # nothing to reconnect to
 
             sim = FrankySim(tmp_path, sim.ip)   # the "arm" comes back (at its start posture)
-            res = _recover(fc)
+            res = fc.recover(20.0)
             assert res["ok"], res
             st = fc.wait_status(lambda x: x["backend_status"]["robot_mode"] == "Move", 3.0)
             assert st["fault"] is None

@@ -79,12 +79,6 @@ def bridge_rig(tmp_path_factory, follower_proc_module):
         st.close()
 
 
-def _recover(fc: FollowerClient) -> dict:
-    for reply in fc.session.get(fc.keys.follower_recover, timeout=10.0):
-        return json.loads(reply.ok.payload.to_bytes())
-    raise TimeoutError("no reply from follower/recover")
-
-
 def test_leader_drives_the_ros2_arm_and_its_ghost_follows(bridge_rig, robot):
     st, fp = bridge_rig
     leader = Leader(robot, LinkConfig(mode="client", connect=(fp.endpoint,)), fp.keys, LeaderConfig())
@@ -136,16 +130,17 @@ def test_lost_joint_states_fault_hold_refuse_and_recover(bridge_rig, robot):
         assert status["status"] == "holding" and status["holding"]
         assert "no valid /joint_states" in status["fault"]
         time.sleep(0.2)
-        n1 = st.status()["commands"]
+        n1, states1 = st.status()["commands"], fc.states_received
         fc.send(s.q, s.gripper_m)
         status = fc.wait_status(lambda x: x["rejected"]["fault"] >= 1, 3.0)
         assert status["last_reject_reason"] == "fault" and status["commands_accepted"] == accepted0
         time.sleep(0.3)
         assert st.status()["commands"] == n1 >= n0, "nothing is published while faulted"
-        res = _recover(fc)
+        assert fc.states_received == states1, "no stale state is published (the leader sees the loss)"
+        res = fc.recover()
         assert not res["ok"] and "still no valid /joint_states" in res["detail"]
         st.mute(False)
-        wait_until(lambda: _recover(fc)["ok"], 5.0, "recovery once states flow again")
+        wait_until(lambda: fc.recover()["ok"], 5.0, "recovery once states flow again")
         status = fc.status()
         assert status["fault"] is None and status["holding"]
         q = fc.wait_for_state().q.copy()

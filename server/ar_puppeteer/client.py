@@ -192,6 +192,14 @@ class FollowerClient:
                 return json.loads(reply.ok.payload.to_bytes())
         raise TimeoutError(f"no reply on {self.keys.follower_status} within {timeout_s} s")
 
+    def recover(self, timeout_s: float = 15.0) -> dict:
+        """Ask the follower to clear its arm's fault (queryable follower/recover); returns
+        {"ok": bool, "detail": str}. The arm then holds where it is."""
+        for reply in self.session.get(self.keys.follower_recover, timeout=timeout_s):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+        raise TimeoutError(f"no reply on {self.keys.follower_recover} within {timeout_s} s")
+
     def wait_status(self, predicate: Callable[[dict], bool], timeout_s: float = 5.0,
                     poll_s: float = 0.05) -> dict:
         end = time.monotonic() + timeout_s
@@ -253,6 +261,11 @@ class Status(_Common):
 
 
 @dataclass(frozen=True)
+class Recover(_Common):
+    """clear a real arm's fault (reflex, lost link): exit 0 if the follower recovered"""
+
+
+@dataclass(frozen=True)
 class Alive(_Common):
     """exit 0 if the follower's liveliness token is present, 1 if not"""
 
@@ -276,6 +289,10 @@ def _probe(cmd: _Common) -> int:
         if isinstance(cmd, Status):
             print(json.dumps(fc.status(cmd.timeout_s), indent=2))
             return 0
+        if isinstance(cmd, Recover):
+            res = fc.recover(max(cmd.timeout_s, 15.0))
+            print(json.dumps(res))
+            return 0 if res["ok"] else 1
         if isinstance(cmd, Alive):
             try:
                 fc.wait_follower_alive(True, min(cmd.timeout_s, 1.0))
@@ -308,7 +325,7 @@ def main(argv: list[str] | None = None) -> int:
     import tyro
 
     cmd = tyro.extras.subcommand_cli_from_dict(
-        {"state": State, "status": Status, "alive": Alive, "step": Step}, args=argv,
+        {"state": State, "status": Status, "alive": Alive, "step": Step, "recover": Recover}, args=argv,
         description="headless follower client")
     try:
         return _probe(cmd)

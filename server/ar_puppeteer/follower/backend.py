@@ -75,6 +75,12 @@ class Backend(ABC):
         node refuses commands and the arm holds (or is stopped by its own safety)."""
         return None
 
+    @property
+    def state_fresh(self) -> bool:
+        """Whether `read_state()` is a current measurement. False (a lost link) stops the node
+        publishing `state`, so consumers time out instead of trusting a frozen arm."""
+        return True
+
     def recover(self) -> str:
         """Clear `fault` so the arm can follow again; returns what was done. Called by the node
         from its control thread while holding; raises ArPuppeteerError if the arm cannot

@@ -344,6 +344,10 @@ class FrankyBackend(Backend):
     def fault(self) -> str | None:
         return self._fault
 
+    @property
+    def state_fresh(self) -> bool:
+        return self._fault_kind != "network"
+
     def recover(self) -> str:
         if self._fault is None:
             return "no fault"

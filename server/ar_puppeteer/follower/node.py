@@ -194,6 +194,8 @@ class FollowerNode:
         self._next_state_s += 1.0 / self.state_rate_hz
         if self._next_state_s < now_s:
             self._next_state_s = now_s + 1.0 / self.state_rate_hz
+        if not self.backend.state_fresh:   # e.g. the link to the arm is gone: publish no stale
+            return                          # state, so leaders see the loss (and lock)
         st = self.controller.state
         self._state_pub.publish([*st.q, st.gripper_m], [*st.qdot, 0.0], [*st.effort, 0.0])
         self.states_published += 1
@@ -266,7 +268,14 @@ class FollowerNode:
         req.done.set()
 
     def _on_recover_query(self, query: zenoh.Query) -> None:
-        query.reply(self.keys.follower_recover, json.dumps(self.recover()))
+        """Answered from a short-lived thread: recovery can take seconds (a reconnect), and
+        zenoh's callback threads also deliver commands and liveliness."""
+        def serve():
+            try:
+                query.reply(self.keys.follower_recover, json.dumps(self.recover()))
+            finally:
+                query.drop()
+        threading.Thread(target=serve, name="follower-recover", daemon=True).start()
 
     # status
     def status(self) -> dict:

@@ -280,6 +280,10 @@ class Ros2Backend(Backend):
     def fault(self) -> str | None:
         return self._fault
 
+    @property
+    def state_fresh(self) -> bool:
+        return time.monotonic() - self._state_rx_s <= self.options.ros2_state_timeout_s
+
     def recover(self) -> str:
         with self._lock:
             age = time.monotonic() - self._state_rx_s
