@@ -12,10 +12,12 @@ None of this ran on a Franka arm: see docs/real-robot.md for what has.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -75,6 +77,16 @@ def test_gripper_decisions():
     assert fb.gripper_action(0.043, 0.04, 0.005) is None        # within the deadband
     assert fb.gripper_action(0.5, 0.02, 0.005) == ("move", fb.HAND_MAX_WIDTH_M)   # clamped
     assert fb.gripper_action(-1.0, 0.02, 0.005) == ("grasp", 0.0)
+    # with a command in flight, closing 0.08 -> 0.02 (the width read before it: 0.08)
+    closing = (0.08, 0.02)
+    assert fb.gripper_decision(0.022, 0.08, closing, 0.005) == "wait"     # its own target
+    assert fb.gripper_decision(0.0, 0.08, closing, 0.005) == "wait"       # further: next command
+    assert fb.gripper_decision(0.08, 0.08, closing, 0.005) == "stop"      # hold: stop where it is
+    assert fb.gripper_decision(0.05, 0.08, closing, 0.005) == "stop"      # part way
+    opening = (0.02, 0.06)
+    assert fb.gripper_decision(0.0, 0.02, opening, 0.005) == "reverse"    # back past the start
+    assert fb.gripper_decision(0.07, 0.02, opening, 0.005) == "wait"
+    assert fb.gripper_decision(0.04, 0.02, None, 0.005) == ("move", 0.04)  # idle: as above
 
 
 def test_reflexes_and_errors_map_to_one_line_reasons():
@@ -166,6 +178,19 @@ class FrankySim:
                 self.proc.kill()
 
 
+@contextlib.contextmanager
+def _streaming(fc: FollowerClient, q, gripper_m: float):
+    """Stream a fixed target at 100 Hz for as long as the block runs (a leader holding still)."""
+    stop = threading.Event()
+    t = threading.Thread(target=fc.stream, args=((q, gripper_m), 100.0), kwargs={"stop": stop}, daemon=True)
+    t.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        t.join(5.0)
+
+
 def test_franky_sim_follow_gripper_fault_and_recover(tmp_path, follower_proc):
     pytest.importorskip("franky_sim")
     sim = FrankySim(tmp_path)
@@ -184,12 +209,16 @@ def test_franky_sim_follow_gripper_fault_and_recover(tmp_path, follower_proc):
             q = s.q.copy()
             q[3] += 0.1
             t0 = time.monotonic()
-            fc.stream((q, 0.03), 100.0, 1.5)
-            end = fc.wait_until(lambda x: abs(x.q[3] - q[3]) < 0.01, 3.0)
-            # speed factor 0.2: at most 0.435 rad/s, so 0.1 rad takes >= 0.23 s
-            assert time.monotonic() - t0 > 0.23
-            assert np.max(np.abs(np.delete(end.q - s.q, 3))) < 0.01
-            fc.wait_until(lambda x: abs(x.gripper_m - 0.03) < 2e-3, 5.0)   # opened 4 -> 6 cm
+            with _streaming(fc, q, 0.03):   # the sim runs slower than real time on a busy machine
+                end = fc.wait_until(lambda x: abs(x.q[3] - q[3]) < 0.01, 10.0)
+                # speed factor 0.2: at most 0.435 rad/s, so 0.1 rad takes >= 0.23 s
+                assert time.monotonic() - t0 > 0.23
+                assert np.max(np.abs(np.delete(end.q - s.q, 3))) < 0.01
+                fc.wait_until(lambda x: abs(x.gripper_m - 0.03) < 2e-3, 10.0)   # opened 4 -> 6 cm (move)
+            with _streaming(fc, q, 0.01):
+                fc.wait_until(lambda x: abs(x.gripper_m - 0.01) < 2e-3, 10.0)   # closed to 2 cm (grasp)
+            assert fc.status()["backend_status"]["gripper"]["commands"] == 2
+            end = fc.wait_for_state()
 
             sim.kill()
             st = fc.wait_status(lambda x: x["fault"] is not None, 10.0)

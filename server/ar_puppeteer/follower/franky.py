@@ -6,9 +6,11 @@ follower is a 1 kHz joint PD, `tau = Kp (q~ - q) - Kd qdot`, on a low-passed tar
 1 kHz with the robot's own gravity compensation (plus Coriolis), while we only stream the
 reference: so the `[follower]` gains of the robot TOML keep their meaning on the real arm, and a
 stalled Python process merely holds the last reference. libfranka's safety stays in force
-underneath: its torque-rate limiter and low-pass on every command, the control box's
-joint/Cartesian limit monitoring and collision reflexes (thresholds `--collision-*`), plus
-franky's per-cycle torque step limit (`--max-delta-tau-nm`). Asynchronous `JointMotion`s
+underneath: its torque-rate limiter (switched on here, 1000 N m/s) and 100 Hz low-pass on every
+command, the control box's joint/Cartesian limit monitoring and collision reflexes (thresholds
+`--collision-*`), plus franky's per-cycle torque step limit (`--max-delta-tau-nm`), whereas a
+torque loop closed in Python (`SimpleTorqueMotion`) would stall with this process (this VM
+preempts processes for 20-100 ms) and trip franky's 50 ms torque watchdog. Asynchronous `JointMotion`s
 would instead replan a Ruckig trajectory to every new target (50-100 per second) inside the
 robot's internal position controller: different dynamics from the paper's, the gains would mean
 nothing, and each preemption adds its own lag.
@@ -100,6 +102,25 @@ def gripper_action(target_width_m: float, width_m: float,
     if w > width_m + deadband_m:
         return ("move", w)
     return None
+
+
+def gripper_decision(target_width_m: float, width_m: float, running: tuple[float, float] | None,
+                     deadband_m: float):
+    """The gripper thread's next step. `running` is (from, to) width of the command in flight.
+    Returns ("grasp"|"move", w) to send, "stop" (halt where it is: the new target lies within
+    the stretch being travelled, e.g. the follower began to hold), "reverse" (halt, then head
+    back past the start), "wait" (let the command finish) or None (nothing to do)."""
+    if running is None:
+        return gripper_action(target_width_m, width_m, deadband_m)
+    w_from, w_to = running
+    t = min(max(target_width_m, 0.0), HAND_MAX_WIDTH_M)
+    if abs(t - w_to) < deadband_m:
+        return "wait"
+    closing = w_to < w_from
+    if (t < w_to) if closing else (t > w_to):
+        return "wait"   # further the same way: finish this one, the next goes on
+    back = t > w_from + deadband_m if closing else t < w_from - deadband_m
+    return "reverse" if back else "stop"
 
 
 # --- errors (pure) ----------------------------------------------------------------------------
@@ -249,7 +270,7 @@ class FrankyBackend(Backend):
         m = f.JointImpedanceTrackingMotion(stiffness=self.kp, damping=self.kd,
                                            max_delta_tau=self.options.max_delta_tau_nm)
         m.set_reference(f.JointReference(q=q))
-        r.move(m, asynchronous=True)
+        r.move(m, asynchronous=True, limit_rate=True)   # libfranka's own torque-rate limiter too
         end = time.monotonic() + timeout_s
         while not r.is_in_control:
             if time.monotonic() > end:
@@ -378,8 +399,9 @@ class FrankyBackend(Backend):
 
 class _GripperWorker:
     """Owns the Franka Hand on its own thread: gripper commands take up to seconds and must
-    never block the control loop. Only the newest target counts; a command runs to its end
-    unless the target reverses direction."""
+    never block the control loop. Only the newest target counts (`gripper_decision`). The width
+    is read only between commands (libfranka's gripper connection is not shared safely with a
+    command in flight), so during a move the state reports the width before it."""
 
     def __init__(self, options: FrankyOptions, poll_s: float = 0.02, read_every_s: float = 0.1):
         self.o = options
@@ -414,12 +436,14 @@ class _GripperWorker:
             log.warning("franky: %s", self.error)
             self.ready.set()
             return
-        o, running, last, last_read = self.o, None, None, 0.0
+        o, running, served, last_read = self.o, None, None, float("-inf")
         try:
             while not self._stop.wait(self._poll_s):
+                if running is not None and running[0].wait(0):
+                    running, last_read = None, float("-inf")   # done: read the width at once
                 now = time.monotonic()
-                if now - last_read >= self._read_every_s:
-                    last_read = now
+                if running is None and now - last_read >= self._read_every_s:
+                    last_read = now   # only between commands: reads race a command in flight
                     try:
                         self.width_m = float(hand.width)
                     except Exception as exc:
@@ -428,27 +452,28 @@ class _GripperWorker:
                 target = self.target_width_m
                 if target is None or self.width_m is None:
                     continue
-                action = gripper_action(target, self.width_m, o.gripper_deadband_m)
-                if action is not None and last is not None and action[0] == last[0] \
-                        and abs(action[1] - last[1]) < o.gripper_deadband_m:
-                    action = None   # already sent (a grasp that stopped on an object stays sent)
-                if running is not None:
-                    future, kind = running
-                    if not future.wait(0):
-                        if action is None or action[0] == kind:
-                            continue
-                        hand.stop()   # direction reversed: abort and send the new one
-                        future.wait(1.0)
-                    running = None
-                if action is None:
+                if running is None and served is not None and abs(target - served) < o.gripper_deadband_m:
+                    continue   # already served (a grasp that stopped on an object stays served)
+                step = gripper_decision(target, self.width_m, None if running is None else running[1:],
+                                        o.gripper_deadband_m)
+                if step == "wait":
                     continue
-                kind, w = action
+                if step in ("stop", "reverse"):
+                    hand.stop()
+                    running[0].wait(1.0)
+                    running, last_read = None, float("-inf")
+                    served = target if step == "stop" else None
+                    continue
+                served = target
+                if step is None:
+                    continue
+                kind, w = step
                 if kind == "grasp":
                     future = hand.grasp_async(w, o.gripper_speed_m_s, o.gripper_force_n,
                                               epsilon_inner=HAND_MAX_WIDTH_M, epsilon_outer=HAND_MAX_WIDTH_M)
                 else:
                     future = hand.move_async(w, o.gripper_speed_m_s)
-                running, last = (future, kind), action
+                running = (future, self.width_m, w)
                 self.commands += 1
         except Exception as exc:
             self.error = f"gripper stopped: {exc}"
