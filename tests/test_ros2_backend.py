@@ -166,8 +166,14 @@ def test_rmw_zenoh_keys_forward_controller_and_gripper(tmp_path, follower_proc, 
             end = fc.wait_until(lambda x: abs(x.q[3] - q[3]) < 0.005 and abs(x.gripper_m - 0.03) < 1e-3, 3.0)
             assert np.max(np.abs(np.delete(end.q - s.q, 3))) < 0.005
             bs = fc.status()["backend_status"]
-        ss = st.status()
-        assert ss["commands"] > 50 and ss["gripper_commands"] > 50 and ss["dropped"] == 0
+            n0, t0 = st.status()["commands"], time.monotonic()
+            time.sleep(1.0)
+            ss = st.status()
+            rate = (ss["commands"] - n0) / (time.monotonic() - t0)
+        # --ros2-rate-hz 100, not the 1 kHz control rate (also while holding); every sample had
+        # rmw_zenoh's attachment (the stand-in drops those without, as rmw_zenoh does)
+        assert 60 < rate < 130, rate
+        assert abs(ss["gripper_commands"] - ss["commands"]) <= 2 and ss["dropped"] == 0
         assert bs["command_key"].startswith("7/forward_position_controller/commands/"
                                             "std_msgs::msg::dds_::Float64MultiArray_/RIHS01_")
     finally:

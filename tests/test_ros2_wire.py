@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from ar_puppeteer.core.errors import ConfigError
-from ar_puppeteer.wire import cdr, joint_state, ros2_command as rc
+from ar_puppeteer.wire import cdr, joint_state
+from ar_puppeteer.wire import ros2_command as rc
 from ar_puppeteer.wire.ros2_keys import (
     TYPE_HASHES,
     TopicMapper,

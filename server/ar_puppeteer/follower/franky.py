@@ -277,7 +277,9 @@ class FrankyBackend(Backend):
                 try:
                     r.join_motion()
                 except Exception as exc:
-                    raise ArPuppeteerError(f"the arm did not accept torque control: {describe_error(exc)}") from None
+                    raise ArPuppeteerError(
+                        f"the arm did not accept torque control: {describe_error(exc)}. Are the joints "
+                        "unlocked, FCI active and the external activation device released?") from None
                 raise ArPuppeteerError(f"the arm did not enter torque control within {timeout_s} s")
             time.sleep(0.005)
         self._motion, self._ref = m, q.tolist()

@@ -19,9 +19,14 @@ from typing import Annotated, Any, Callable
 import zenoh
 
 from ar_puppeteer.core.config import RobotConfig, load_robot
-from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.core.errors import ArPuppeteerError
-from ar_puppeteer.follower.backend import Backend, backend_names, backend_spec, make_backend
+from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.follower.backend import (
+    Backend,
+    backend_names,
+    backend_spec,
+    make_backend,
+)
 from ar_puppeteer.follower.controller import Controller
 from ar_puppeteer.follower.validation import (
     REASONS,

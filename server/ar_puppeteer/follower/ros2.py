@@ -263,7 +263,9 @@ class Ros2Backend(Backend):
         now = time.monotonic()
         if now < self._next_pub_s:
             return
-        self._next_pub_s = max(self._next_pub_s + self._period_s, now)
+        self._next_pub_s += self._period_s
+        if self._next_pub_s < now:   # first call, or after a stall: restart the schedule
+            self._next_pub_s = now + self._period_s
         q = [float(x) for x in q_target_rad]
         if self.options.ros2_command == "trajectory":
             payload = encode_joint_trajectory(JointTrajectoryMsg(
