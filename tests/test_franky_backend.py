@@ -191,53 +191,86 @@ def _streaming(fc: FollowerClient, q, gripper_m: float):
         t.join(5.0)
 
 
-def test_franky_sim_follow_gripper_fault_and_recover(tmp_path, follower_proc):
+@pytest.fixture(scope="module")
+def sims(tmp_path_factory):
+    """The module's franky-sim (a list: a test that kills it puts its replacement there)."""
     pytest.importorskip("franky_sim")
-    sim = FrankySim(tmp_path)
+    running = [FrankySim(tmp_path_factory.mktemp("franky-sim"))]
     try:
-        fp = follower_proc("--backend", "franky", "--robot-ip", sim.ip, "--realtime", "ignore",
-                           "--speed-factor", "0.2")
-        with FollowerClient(fp.endpoint, fp.keys, ROBOT) as fc:
-            s = fc.wait_for_state(5.0)
-            assert np.max(np.abs(s.q - np.array(ROBOT.rest_q_rad))) < 0.01
-            assert s.gripper_m == pytest.approx(0.02, abs=1e-3)   # the hand's width / 2
-            st = fc.status()
-            assert st["status"] == "waiting" and st["fault"] is None
-            assert st["backend_status"]["robot_mode"] == "Move"   # torque control, holding
-            assert st["backend_status"]["gripper"]["commands"] == 0   # nothing moved at start
-
-            q = s.q.copy()
-            q[3] += 0.1
-            t0 = time.monotonic()
-            with _streaming(fc, q, 0.03):   # the sim runs slower than real time on a busy machine
-                end = fc.wait_until(lambda x: abs(x.q[3] - q[3]) < 0.01, 10.0)
-                # speed factor 0.2: at most 0.435 rad/s, so 0.1 rad takes >= 0.23 s
-                assert time.monotonic() - t0 > 0.23
-                assert np.max(np.abs(np.delete(end.q - s.q, 3))) < 0.01
-                fc.wait_until(lambda x: abs(x.gripper_m - 0.03) < 2e-3, 10.0)   # opened 4 -> 6 cm (move)
-            with _streaming(fc, q, 0.01):
-                fc.wait_until(lambda x: abs(x.gripper_m - 0.01) < 2e-3, 10.0)   # closed to 2 cm (grasp)
-            assert fc.status()["backend_status"]["gripper"]["commands"] == 2
-            end = fc.wait_for_state()
-
-            sim.kill()
-            st = fc.wait_status(lambda x: x["fault"] is not None, 10.0)
-            assert st["holding"] and st["status"] == "holding"
-            assert st["fault"].startswith("connection to the arm lost"), st["fault"]
-            fc.send(end.q, 0.03)
-            st = fc.wait_status(lambda x: x["rejected"]["fault"] >= 1, 3.0)
-            assert st["last_reject_reason"] == "fault"
-            n = fc.states_received
-            time.sleep(0.2)
-            assert fc.states_received == n, "no stale state while the link is down"
-            assert not fc.recover(20.0)["ok"]   # nothing to reconnect to
-
-            sim = FrankySim(tmp_path, sim.ip)   # the "arm" comes back (at its start posture)
-            res = fc.recover(20.0)
-            assert res["ok"], res
-            st = fc.wait_status(lambda x: x["backend_status"]["robot_mode"] == "Move", 3.0)
-            assert st["fault"] is None
-            back = fc.wait_for_state(5.0, after_seq=fc.latest_state().seq)
-            assert np.max(np.abs(back.q - np.array(ROBOT.rest_q_rad))) < 0.01   # held where it is
+        yield running
     finally:
-        sim.close()
+        for sim in running:
+            sim.close()
+
+
+def test_franky_sim_preempted_motion_is_a_control_fault_and_recovers(sims):
+    """In-process: stopping franky's motion from outside is a real libfranka ControlException in
+    franky's control thread, the kind a reflex raises; the node must hold, report and recover."""
+    from ar_puppeteer.follower.node import FollowerNode, FollowerOptions
+    node = FollowerNode(FollowerOptions(backend="franky", listen=(f"tcp/127.0.0.1:{free_port()}",)),
+                        backend_options=fb.FrankyOptions(robot_ip=sims[0].ip, realtime="ignore",
+                                                         gripper=False))
+    with node:
+        wait_until(lambda: node.status()["backend_status"]["robot_mode"] == "Move", 5.0, "torque control")
+        q0 = np.array(node.controller.state.q)
+        node.backend._robot.stop()
+        st = wait_until(lambda: (x := node.status())["fault"] and x, 5.0, "the fault")
+        assert st["status"] == "holding" and st["fault"].startswith("control error"), st["fault"]
+        assert "preempted" in st["fault"]
+        assert node.backend.state_fresh   # the link is fine: state keeps flowing
+        res = node.recover(10.0)
+        assert res["ok"] and "recovery done" in res["detail"], res
+        wait_until(lambda: node.status()["backend_status"]["robot_mode"] == "Move", 5.0, "torque control again")
+        assert node.status()["fault"] is None
+        assert np.max(np.abs(np.array(node.controller.q_filt) - q0)) < 0.01   # restarted where it was
+
+
+def test_franky_sim_follow_gripper_fault_and_recover(tmp_path, follower_proc, sims):
+    sim = sims[0]
+    fp = follower_proc("--backend", "franky", "--robot-ip", sim.ip, "--realtime", "ignore",
+                       "--speed-factor", "0.2")
+    with FollowerClient(fp.endpoint, fp.keys, ROBOT) as fc:
+        s = fc.wait_for_state(5.0)
+        assert np.max(np.abs(s.q - np.array(ROBOT.rest_q_rad))) < 0.01
+        assert s.gripper_m == pytest.approx(0.02, abs=1e-3)   # the hand's width / 2
+        st = fc.status()
+        assert st["status"] == "waiting" and st["fault"] is None
+        assert st["backend_status"]["robot_mode"] == "Move"   # torque control, holding
+        assert st["backend_status"]["gripper"]["commands"] == 0   # nothing moved at start
+        time.sleep(0.3)   # no leader has bound: the arm holds what it measured at start
+        still = fc.wait_for_state(2.0, after_seq=fc.latest_state().seq)
+        assert np.max(np.abs(still.q - s.q)) < 2e-3 and still.gripper_m == s.gripper_m
+
+        q = s.q.copy()
+        q[3] += 0.1
+        t0 = time.monotonic()
+        with _streaming(fc, q, 0.03):   # the sim runs slower than real time on a busy machine
+            end = fc.wait_until(lambda x: abs(x.q[3] - q[3]) < 0.01, 10.0)
+            # speed factor 0.2: at most 0.435 rad/s, so 0.1 rad takes >= 0.23 s
+            assert time.monotonic() - t0 > 0.23
+            assert np.max(np.abs(np.delete(end.q - s.q, 3))) < 0.01
+            fc.wait_until(lambda x: abs(x.gripper_m - 0.03) < 2e-3, 10.0)   # opened 4 -> 6 cm (move)
+        with _streaming(fc, q, 0.01):
+            fc.wait_until(lambda x: abs(x.gripper_m - 0.01) < 2e-3, 10.0)   # closed to 2 cm (grasp)
+        assert fc.status()["backend_status"]["gripper"]["commands"] == 2
+        end = fc.wait_for_state()
+
+        sim.kill()
+        st = fc.wait_status(lambda x: x["fault"] is not None, 10.0)
+        assert st["holding"] and st["status"] == "holding"
+        assert st["fault"].startswith("connection to the arm lost"), st["fault"]
+        fc.send(end.q, 0.03)
+        st = fc.wait_status(lambda x: x["rejected"]["fault"] >= 1, 3.0)
+        assert st["last_reject_reason"] == "fault"
+        n = fc.states_received
+        time.sleep(0.2)
+        assert fc.states_received == n, "no stale state while the link is down"
+        assert not fc.recover(20.0)["ok"]   # nothing to reconnect to
+
+        sim = sims[0] = FrankySim(tmp_path, sim.ip)   # the "arm" comes back (at its start posture)
+        res = fc.recover(20.0)
+        assert res["ok"], res
+        st = fc.wait_status(lambda x: x["backend_status"]["robot_mode"] == "Move", 3.0)
+        assert st["fault"] is None
+        back = fc.wait_for_state(5.0, after_seq=fc.latest_state().seq)
+        assert np.max(np.abs(back.q - np.array(ROBOT.rest_q_rad))) < 0.01   # held where it is

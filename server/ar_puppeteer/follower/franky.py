@@ -242,7 +242,7 @@ class FrankyBackend(Backend):
         f = self._franky = _import_franky()
         self._open_robot()
         if self._robot.has_errors:
-            flags = error_flags(self._robot.current_errors)
+            flags = error_flags(self._robot.state.current_errors)
             if not self.options.recover_on_start:
                 raise ArPuppeteerError(f"the arm reports errors ({describe_error(flags=flags)}); clear "
                                        "them in Desk, or start with --recover-on-start")
@@ -345,7 +345,7 @@ class FrankyBackend(Backend):
             return
         flags = ()
         try:
-            flags = error_flags(self._robot.last_motion_errors) if kind == "control" else ()
+            flags = error_flags(self._robot.state.last_motion_errors) if kind == "control" else ()
         except Exception:   # the connection may be gone: the exception text still says why
             pass
         self._fault = describe_error(exc, flags, self._robot_mode) + (f"; {extra}" if extra else "")
