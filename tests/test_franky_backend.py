@@ -239,7 +239,7 @@ def test_franky_sim_follow_gripper_fault_and_recover(tmp_path, follower_proc, si
         assert st["backend_status"]["gripper"]["commands"] == 0   # nothing moved at start
         time.sleep(0.3)   # no leader has bound: the arm holds what it measured at start
         still = fc.wait_for_state(2.0, after_seq=fc.latest_state().seq)
-        assert np.max(np.abs(still.q - s.q)) < 2e-3 and still.gripper_m == s.gripper_m
+        assert np.max(np.abs(still.q - s.q)) < 2e-3 and abs(still.gripper_m - s.gripper_m) < 1e-6
 
         q = s.q.copy()
         q[3] += 0.1
