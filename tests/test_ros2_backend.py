@@ -148,6 +148,9 @@ def test_lost_joint_states_fault_hold_refuse_and_recover(bridge_rig, robot):
         fc.stream((q, s.gripper_m), 100.0, 1.0)
         end = fc.wait_until(lambda x: abs(x.q[0] - q[0]) < 0.005, 3.0)
         assert abs(st.status()["q"][0] - end.q[0]) < 0.01
+    out = subprocess.run([sys.executable, "-m", "ar_puppeteer.cli", "probe", "recover", "--connect", fp.endpoint],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and json.loads(out.stdout) == {"ok": True, "detail": "no fault"}, out
 
 
 def test_rmw_zenoh_keys_forward_controller_and_gripper(tmp_path, follower_proc, robot):
