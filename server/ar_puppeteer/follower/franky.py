@@ -344,10 +344,13 @@ class FrankyBackend(Backend):
         if self._fault is not None:
             return
         flags = ()
-        try:
-            flags = error_flags(self._robot.state.last_motion_errors) if kind == "control" else ()
-        except Exception:   # the connection may be gone: the exception text still says why
-            pass
+        if kind == "control":   # the state now says why: the error flags, and a user stop
+            try:
+                st = self._robot.state
+                self._robot_mode = str(st.robot_mode).removeprefix("RobotMode.")
+                flags = error_flags(st.last_motion_errors)
+            except Exception:   # the connection may be gone: the exception text still says why
+                pass
         self._fault = describe_error(exc, flags, self._robot_mode) + (f"; {extra}" if extra else "")
         self._fault_kind = kind
         log.error("franky fault: %s", self._fault)
