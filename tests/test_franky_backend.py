@@ -128,7 +128,10 @@ def test_unreachable_robot_ip_is_one_clear_error():
     errors = [line for line in out.stderr.splitlines() if " ERROR " in line]
     assert len(errors) == 1 and "Traceback" not in out.stderr, out.stderr
     assert "cannot connect to the Franka arm at --robot-ip 127.254.0.1" in errors[0]
-    assert "FCI is activated in Desk" in errors[0]
+    assert "Connection to FCI refused" in errors[0] and "FCI is activated in Desk" in errors[0]
+    rt = fb.connect_error("10.0.0.2", franky.RealtimeException(
+        "libfranka: Running kernel does not have realtime capabilities."))
+    assert "PREEMPT_RT" in str(rt) and "ping" not in str(rt)   # this PC's set-up, not the link
 
 
 def test_robot_ip_is_required_and_every_option_is_documented(capsys):

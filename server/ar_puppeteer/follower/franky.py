@@ -191,11 +191,13 @@ def describe_error(exc: BaseException | None = None, flags: Iterable[str] = (),
 
 def connect_error(ip: str, exc: BaseException) -> ArPuppeteerError:
     text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-    hint = _KIND.get(type(exc).__name__) if type(exc).__name__ != "NetworkException" else None
-    return ArPuppeteerError(
-        f"cannot connect to the Franka arm at --robot-ip {ip}: {text}{f' ({hint})' if hint else ''}. "
-        "Check that the arm is powered and unlocked, FCI is activated in Desk, and this PC "
-        "reaches that address (ping it)")
+    kind = type(exc).__name__
+    if kind in ("RealtimeException", "IncompatibleVersionException"):
+        hint = _KIND[kind]   # this PC's set-up, not the link
+    else:
+        hint = ("check that the arm is powered and unlocked, FCI is activated in Desk, and this PC "
+                "reaches that address (ping it)")
+    return ArPuppeteerError(f"cannot connect to the Franka arm at --robot-ip {ip}: {text}; {hint}")
 
 
 def _import_franky():
