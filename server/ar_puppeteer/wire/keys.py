@@ -68,3 +68,24 @@ class Keys:
     @property
     def recorder_status(self) -> str:
         return f"{self.root}/recorder/status"
+
+    # cameras (wire/image.py, transport/camera.py): one image stream and one info queryable each
+    def camera_image(self, name: str) -> str:
+        return f"{self.root}/camera/{camera_name(name)}/image"
+
+    def camera_info(self, name: str) -> str:
+        return f"{self.root}/camera/{camera_name(name)}/info"
+
+    @property
+    def camera_info_any(self) -> str:
+        return f"{self.root}/camera/*/info"
+
+
+_CAMERA = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+
+
+def camera_name(name: str) -> str:
+    """A camera name is one key segment (it also names the dataset feature)."""
+    if not isinstance(name, str) or not _CAMERA.match(name):
+        raise ConfigError(f"camera name {name!r} is not valid: use 1-64 letters, digits, '_' or '-'")
+    return name
