@@ -16,6 +16,7 @@ COMMANDS = {
     "probe": ("ar_puppeteer.client", "headless client: stream targets, read states, liveliness"),
     "record": ("ar_puppeteer.apps.record", "record demonstrations to a LeRobot v3 dataset"),
     "replay": ("ar_puppeteer.recorder.replay", "replay a recorded episode on a follower"),
+    "camera": ("ar_puppeteer.apps.camera", "publish a camera (UVC device or FFmpeg input) as JPEG"),
 }
 
 
