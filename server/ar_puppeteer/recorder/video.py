@@ -1,0 +1,464 @@
+"""LeRobot v3 video features: camera frames aligned to the dataset's ticks, encoded to MP4.
+
+Per camera `<name>` a dataset gets the video feature `observation.images.<name>`, stored as
+`videos/observation.images.<name>/chunk-CCC/file-FFF.mp4` (`VIDEO_PATH`). LeRobot decodes frame
+`round((from_timestamp + timestamp) * fps)` of that file for a dataset row, so the file holds
+exactly one frame per tick of the episode, gaps included: a tick the recorder skipped, or one
+with no new camera frame, repeats the previous image. Each episode gets its own file
+(`from_timestamp` 0), like the data files: a finished file is never reopened, so a crash can
+only lose the open episode.
+
+Two pieces, both free of the recorder's own code so it can adopt them with a few calls:
+- `EpisodeVideoWriter`: (JPEG, tick) in, one MP4 out. `add()` only enqueues; a thread of its own
+  decodes, encodes and muxes (PyAV runs FFmpeg without the GIL), so the thread that samples
+  joints is never held up by video. `finish()` returns an `EpisodeVideo`: the per-episode
+  columns for meta/episodes (`videos/<key>/chunk_index`, `file_index`, `from_timestamp`,
+  `to_timestamp`), per-channel image stats as LeRobot computes them (shape (3, 1, 1), on
+  [0, 1]), and the encoding numbers. `commit()` renames the `.tmp` file into place.
+- `CameraTrack`: one subscribed camera per recorder. `sample(tick, wall_ns)` takes the frame
+  nearest the tick (capture stamps), hands it to the writer and returns its age and a stale flag
+  for the frame's `camera.<name>.age_s` / `flags.camera_<name>_stale` columns.
+
+Codecs (`VideoConfig.codec`): "h264" (libx264, the default here) and "av1" (libsvtav1, LeRobot's
+own default), both yuv420p with a keyframe every 2 frames like LeRobot's writer, both read by
+LeRobot's decoders (torchcodec, pyav). Measured on this 2-core VM (bench/camera.py): AV1 through
+PyAV 15's SVT-AV1 costs ~30 ms of CPU per 320x240 frame, so 2 cameras x 30 fps would need ~1.8
+cores; H.264 ~1-2 ms.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+from ar_puppeteer.core.errors import ArPuppeteerError, ConfigError
+from ar_puppeteer.wire.keys import camera_name
+
+log = logging.getLogger("ar_puppeteer.recorder.video")
+
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
+QUANTILE_KEYS = tuple(f"q{int(round(q * 100)):02d}" for q in QUANTILES)
+
+# codec name -> (PyAV encoder, name LeRobot's info.json shows, default options)
+CODECS = {
+    "h264": ("libx264", "h264", {"crf": "23", "preset": "ultrafast"}),
+    "av1": ("libsvtav1", "av1", {"crf": "30", "preset": "12"}),
+}
+
+
+class VideoError(ArPuppeteerError):
+    """An episode's video could not be written."""
+
+
+def image_key(name: str) -> str:
+    return f"observation.images.{camera_name(name)}"
+
+
+@dataclass(frozen=True)
+class VideoConfig:
+    codec: str = "h264"
+    """h264 (libx264) or av1 (libsvtav1, LeRobot's default; much more CPU)"""
+    crf: int | None = None
+    """constant quality (lower is better); default h264 23, av1 30 (LeRobot's)"""
+    gop: int = 2
+    """a keyframe every `gop` frames: LeRobot's 2 keeps random access cheap for training"""
+    preset: str | None = None
+    """encoder speed preset; default h264 ultrafast, av1 12 (LeRobot's)"""
+    threads: int = 1
+    """encoder threads per camera"""
+    max_backlog_mb: float = 256.0
+    """JPEG bytes queued for one encoder beyond which new ticks repeat the last image (counted)"""
+
+    def __post_init__(self):
+        if self.codec not in CODECS:
+            raise ConfigError(f"video codec '{self.codec}' is not one of: {', '.join(CODECS)}")
+        if self.gop < 1 or self.threads < 0 or self.max_backlog_mb <= 0:
+            raise ConfigError("video gop must be >= 1, threads >= 0 and max_backlog_mb > 0")
+
+    @property
+    def encoder(self) -> str:
+        return CODECS[self.codec][0]
+
+    def options(self) -> dict[str, str]:
+        opts = dict(CODECS[self.codec][2])
+        if self.crf is not None:
+            opts["crf"] = str(self.crf)
+        if self.preset is not None:
+            opts["preset"] = str(self.preset)
+        opts["g"] = str(self.gop)
+        if self.codec == "av1" and self.threads:
+            opts["svtav1-params"] = f"lp={self.threads}"
+        return opts
+
+
+def video_feature(width: int, height: int, fps: int, config: VideoConfig = VideoConfig()) -> dict:
+    """The `meta/info.json` features entry LeRobot expects for a video feature."""
+    return {
+        "dtype": "video", "shape": [height, width, 3], "names": ["height", "width", "channels"],
+        "info": {"video.height": height, "video.width": width, "video.codec": CODECS[config.codec][1],
+                 "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": int(fps),
+                 "video.channels": 3, "has_audio": False},
+    }
+
+
+class _ChannelStats:
+    """Per-channel RGB histograms of (downscaled) frames: exact min/max/mean/std/quantiles of the
+    sampled pixels on [0, 1], in LeRobot's image-stats layout."""
+
+    def __init__(self):
+        self.hist = np.zeros((3, 256), dtype=np.int64)
+        self.frames = 0
+
+    def add(self, rgb: np.ndarray) -> None:
+        flat = rgb.reshape(-1, 3)
+        for c in range(3):
+            self.hist[c] += np.bincount(flat[:, c], minlength=256)
+        self.frames += 1
+
+    def result(self) -> dict[str, np.ndarray]:
+        values = np.arange(256) / 255.0
+        out: dict[str, list] = {k: [] for k in ("min", "max", "mean", "std", *QUANTILE_KEYS)}
+        for h in self.hist:
+            n = h.sum()
+            if n == 0:
+                for k in out:
+                    out[k].append(0.0)
+                continue
+            nz = np.flatnonzero(h)
+            mean = float((h * values).sum() / n)
+            out["min"].append(values[nz[0]])
+            out["max"].append(values[nz[-1]])
+            out["mean"].append(mean)
+            out["std"].append(math.sqrt(max(float((h * (values - mean) ** 2).sum() / n), 0.0)))
+            cum = np.cumsum(h)
+            for key, q in zip(QUANTILE_KEYS, QUANTILES):   # np.quantile's linear rule, from counts
+                pos = q * (n - 1)
+                lo, hi = int(math.floor(pos)), int(math.ceil(pos))
+                v_lo = values[np.searchsorted(cum, lo + 1)]
+                v_hi = values[np.searchsorted(cum, hi + 1)]
+                out[key].append(v_lo + (pos - lo) * (v_hi - v_lo))
+        stats = {k: np.asarray(v, dtype=np.float64).reshape(3, 1, 1) for k, v in out.items()}
+        stats["count"] = np.array([self.frames], dtype=np.int64)
+        return stats
+
+
+@dataclass(frozen=True)
+class EpisodeVideo:
+    key: str                      # observation.images.<name>
+    root: Path
+    path: Path                    # relative to root
+    chunk_index: int
+    file_index: int
+    fps: int
+    frames: int                   # one per tick of the episode, gaps filled
+    width: int
+    height: int
+    frames_repeated: int          # ticks that repeated the previous image (no new frame, or a gap)
+    frames_blank: int             # ticks before the camera's first frame (black)
+    frames_undecodable: int       # JPEGs that failed to decode (the previous image was repeated)
+    frames_substituted: int       # ticks repeated because the encoder was too far behind
+    stats: dict[str, np.ndarray] = field(repr=False)
+    encode_ms_mean: float = 0.0   # decode + scale + encode + mux, per frame, on the encoder thread
+    latency_ms_p50: float = 0.0   # capture stamp -> frame muxed into the file
+    latency_ms_p95: float = 0.0
+    from_timestamp: float = 0.0
+
+    @property
+    def to_timestamp(self) -> float:
+        return self.from_timestamp + self.frames / self.fps
+
+    @property
+    def tmp_path(self) -> Path:
+        return self.root / (str(self.path) + ".tmp")
+
+    def episode_columns(self) -> dict:
+        """The meta/episodes columns of this video (LeRobot v3 names), stats included."""
+        k = self.key
+        cols = {f"videos/{k}/chunk_index": self.chunk_index, f"videos/{k}/file_index": self.file_index,
+                f"videos/{k}/from_timestamp": self.from_timestamp, f"videos/{k}/to_timestamp": self.to_timestamp}
+        for name, value in self.stats.items():
+            cols[f"stats/{k}/{name}"] = value.tolist()
+        return cols
+
+    def health(self) -> dict:
+        """Numbers for the episode's health columns (prefix them with the camera)."""
+        return {"frames_repeated": self.frames_repeated, "frames_blank": self.frames_blank,
+                "frames_undecodable": self.frames_undecodable,
+                "frames_substituted": self.frames_substituted,
+                "encode_ms_mean": round(self.encode_ms_mean, 3),
+                "latency_ms_p50": round(self.latency_ms_p50, 2), "latency_ms_p95": round(self.latency_ms_p95, 2)}
+
+    def commit(self) -> Path:
+        """Rename the finished file into place (before the episode's metadata commit)."""
+        final = self.root / self.path
+        os.replace(self.tmp_path, final)
+        fd = os.open(final.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        return final
+
+
+_REPEAT = object()   # add(): this tick shows the same image as the previous one
+_STOP = object()
+
+
+class EpisodeVideoWriter:
+    """One camera, one episode: `add(jpeg, tick)` from the sampling thread, MP4 on its own thread.
+
+    Ticks count from the episode's first frame (0) and must increase; a jump repeats the previous
+    image for the ticks in between, so frame k of the file is always tick k.
+    """
+
+    def __init__(self, root: str | Path, name: str, chunk_index: int, file_index: int, fps: int,
+                 width: int, height: int, config: VideoConfig = VideoConfig()):
+        if width % 2 or height % 2 or width < 16 or height < 16:
+            raise VideoError(f"video size {width}x{height}: yuv420p needs even sizes of at least 16x16")
+        self.key = image_key(name)
+        self.root = Path(root)
+        self.path = Path(VIDEO_PATH.format(video_key=self.key, chunk_index=chunk_index, file_index=file_index))
+        self.chunk_index, self.file_index = chunk_index, file_index
+        self.fps, self.width, self.height, self.config = int(fps), int(width), int(height), config
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._backlog_bytes = 0
+        self._lock = threading.Lock()
+        self._last_tick = -1
+        self._done = False
+        self.substituted = 0
+        self.error: BaseException | None = None
+        self._result: EpisodeVideo | None = None
+        self._black = None
+        tmp = self.root / (str(self.path) + ".tmp")
+        tmp.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = tmp
+        self._thread = threading.Thread(target=self._run, name=f"video-{name}", daemon=True)
+        self._thread.start()
+
+    # ---- sampling thread
+    def add(self, jpeg: bytes | None, tick: int, stamp_ns: int | None = None) -> None:
+        """Queue the image of `tick`: JPEG bytes, or None to repeat the previous image. Never blocks."""
+        if self._done:
+            raise VideoError(f"{self.key}: add() after finish() or abort()")
+        if tick <= self._last_tick:
+            raise VideoError(f"{self.key}: tick {tick} after tick {self._last_tick}; ticks must increase")
+        self._last_tick = tick
+        item = _REPEAT if jpeg is None else jpeg
+        if jpeg is not None:
+            with self._lock:
+                if self._backlog_bytes + len(jpeg) > self.config.max_backlog_mb * 1e6:
+                    item = _REPEAT
+                    self.substituted += 1
+                else:
+                    self._backlog_bytes += len(jpeg)
+        self._queue.put((tick, item, stamp_ns))
+
+    @property
+    def backlog_frames(self) -> int:
+        return self._queue.qsize()
+
+    def finish(self, timeout_s: float = 120.0) -> EpisodeVideo:
+        """Wait for the encoder to drain, close the file (still `.tmp`) and return its metadata."""
+        self._stop(abort=False, timeout_s=timeout_s)
+        if self.error is not None or self._result is None:
+            self._remove_tmp()
+            raise VideoError(f"{self.key}: the video could not be written: {self.error!r}")
+        return self._result
+
+    def abort(self) -> None:
+        """Drop the episode's video (discard, or the episode failed)."""
+        self._stop(abort=True, timeout_s=30.0)
+        self._remove_tmp()
+
+    def _stop(self, abort: bool, timeout_s: float) -> None:
+        if not self._done:
+            self._done = True
+            self._queue.put((None, _STOP, abort))
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            self.error = self.error or TimeoutError(f"encoder still busy after {timeout_s} s")
+
+    def _remove_tmp(self) -> None:
+        try:
+            self._tmp.unlink()
+        except FileNotFoundError:
+            pass
+
+    # ---- encoder thread
+    def _run(self) -> None:
+        import av
+
+        from ar_puppeteer.transport.jpeg import ImageError, JpegDecoder
+
+        out = None
+        if self.config.codec == "av1":
+            os.environ.setdefault("SVT_LOG", "1")   # SVT-AV1 prints its banner to stderr otherwise
+        try:
+            out = av.open(str(self._tmp), "w", format="mp4")
+            stream = out.add_stream(self.config.encoder, rate=self.fps, options=self.config.options())
+            stream.width, stream.height, stream.pix_fmt = self.width, self.height, "yuv420p"
+            stream.codec_context.time_base = Fraction(1, self.fps)
+            if self.config.codec == "h264":
+                stream.codec_context.thread_count = self.config.threads
+            decoder = JpegDecoder()
+            stats = _ChannelStats()
+            previous = None          # the last encoded camera image (yuv420p, output size)
+            stamps: dict[int, int] = {}
+            latencies: list[float] = []
+            counts = {"repeated": 0, "blank": 0, "undecodable": 0}
+            encode_s = 0.0
+            next_index = 0
+
+            time_base = Fraction(1, self.fps)
+
+            def put(frame, index: int) -> None:
+                frame.time_base, frame.pts = time_base, index
+                for packet in stream.encode(frame):
+                    out.mux(packet)
+                    stamp = stamps.pop(packet.pts, None)
+                    if stamp is not None:
+                        latencies.append((time.time_ns() - stamp) / 1e6)
+
+            while True:
+                tick, item, stamp_ns = self._queue.get()
+                if item is _STOP:
+                    if stamp_ns:            # abort: no flush, the file is removed
+                        return
+                    break
+                t0 = time.perf_counter()
+                while next_index < tick:    # ticks the recorder skipped: repeat the last image
+                    frame = previous if previous is not None else self._blank(av)
+                    counts["repeated" if previous is not None else "blank"] += 1
+                    put(frame, next_index)
+                    next_index += 1
+                frame = None
+                if item is not _REPEAT:
+                    with self._lock:
+                        self._backlog_bytes -= len(item)
+                    try:
+                        decoded = decoder.decode(item)
+                    except ImageError:
+                        counts["undecodable"] += 1
+                    else:
+                        frame = decoded.reformat(width=self.width, height=self.height, format="yuv420p",
+                                                 dst_color_range=1)   # MPEG (limited) range
+                        small = decoded.reformat(width=max(2, self.width // 4), height=max(2, self.height // 4),
+                                                 format="rgb24")
+                        stats.add(small.to_ndarray())
+                        if stamp_ns is not None:
+                            stamps[tick] = stamp_ns
+                if frame is None:
+                    if previous is None:
+                        counts["blank"] += 1
+                        frame = self._blank(av)
+                    else:
+                        counts["repeated"] += 1
+                        frame = previous
+                put(frame, tick)
+                if frame is not self._black:
+                    previous = frame
+                next_index = tick + 1
+                encode_s += time.perf_counter() - t0
+            for packet in stream.encode():     # flush what the encoder still holds
+                out.mux(packet)
+                stamp = stamps.pop(packet.pts, None)
+                if stamp is not None:
+                    latencies.append((time.time_ns() - stamp) / 1e6)
+            out.close()
+            out = None
+            with open(self._tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+            if next_index == 0:
+                raise VideoError("the episode has no frames")
+            lat = np.asarray(latencies) if latencies else np.zeros(1)
+            self._result = EpisodeVideo(
+                key=self.key, root=self.root, path=self.path, chunk_index=self.chunk_index,
+                file_index=self.file_index, fps=self.fps, frames=next_index, width=self.width,
+                height=self.height, frames_repeated=counts["repeated"], frames_blank=counts["blank"],
+                frames_undecodable=counts["undecodable"], frames_substituted=self.substituted,
+                stats=stats.result(), encode_ms_mean=encode_s / next_index * 1e3,
+                latency_ms_p50=float(np.percentile(lat, 50)), latency_ms_p95=float(np.percentile(lat, 95)))
+        except BaseException as exc:        # reported by finish(); the thread must not die silently
+            self.error = exc
+            log.error("%s: video encoding failed: %r", self.key, exc)
+        finally:
+            if out is not None:
+                try:
+                    out.close()
+                except Exception:       # closing a broken container: the file is removed anyway
+                    pass
+
+    def _blank(self, av):
+        if self._black is None:
+            self._black = av.VideoFrame.from_ndarray(
+                np.zeros((self.height, self.width, 3), np.uint8), format="rgb24").reformat(
+                format="yuv420p", dst_color_range=1)
+        return self._black
+
+
+class CameraTrack:
+    """One camera in the recorder: the frame nearest each tick goes to the episode's video.
+
+    `subscriber` is a `transport.camera.CameraSubscriber` (anything with `nearest(wall_ns)`).
+    """
+
+    def __init__(self, subscriber, fps: int, width: int, height: int,
+                 config: VideoConfig = VideoConfig(), stale_after_s: float = 0.1):
+        self.subscriber = subscriber
+        self.name = subscriber.name
+        self.key = image_key(self.name)
+        self.fps, self.width, self.height, self.config = fps, width, height, config
+        self.stale_after_s = stale_after_s
+        self._writer: EpisodeVideoWriter | None = None
+        self._last_seq: tuple[str, int] | None = None
+        self.last_frame = None          # the CameraFrame the last sample() used (None: no frame)
+
+    @property
+    def age_column(self) -> str:
+        return f"camera.{self.name}.age_s"
+
+    @property
+    def stale_column(self) -> str:
+        return f"flags.camera_{self.name}_stale"
+
+    def feature(self) -> dict:
+        return video_feature(self.width, self.height, self.fps, self.config)
+
+    def start_episode(self, root: str | Path, chunk_index: int, file_index: int) -> None:
+        if self._writer is not None:
+            self._writer.abort()
+        self._last_seq = None
+        self._writer = EpisodeVideoWriter(root, self.name, chunk_index, file_index, self.fps,
+                                          self.width, self.height, self.config)
+
+    def sample(self, tick: int, wall_ns: int) -> tuple[float, bool]:
+        """Give tick `tick` (from the episode start) the frame nearest `wall_ns`; returns
+        (age_s, stale): age is `wall_ns` minus the frame's capture stamp, -1.0 without any frame."""
+        frame = self.last_frame = self.subscriber.nearest(wall_ns)
+        if frame is None:
+            self._writer.add(None, tick)
+            return -1.0, True
+        ident = (frame.sender_hex, frame.seq)
+        self._writer.add(None if ident == self._last_seq else frame.jpeg, tick, frame.stamp_ns)
+        self._last_seq = ident
+        age = (wall_ns - frame.stamp_ns) / 1e9
+        return age, not (-self.stale_after_s <= age <= self.stale_after_s)
+
+    def finish_episode(self) -> EpisodeVideo:
+        writer, self._writer = self._writer, None
+        return writer.finish()
+
+    def discard_episode(self) -> None:
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            writer.abort()
