@@ -85,7 +85,7 @@ def test_published_image_reaches_a_subscriber_through_the_router_with_its_info(r
     assert rgb[:, 36:].max() < 8                                                  # black elsewhere
     assert got == CameraInfo(**{**info.__dict__, "frame_id": "front_optical_frame"})
     assert sub.nearest(frame.stamp_ns + 1) == frame
-    oldest = min(sub._frames, key=lambda f: f.stamp_ns)
+    oldest = sub.frames()[0]
     assert sub.nearest(0) == oldest and oldest.stamp_ns < frame.stamp_ns
     sub.close()
 
@@ -109,7 +109,7 @@ def test_subscriber_refuses_malformed_samples_and_keeps_running(router):
         wait_until(lambda: sub.counters.received == 2, 10.0, "the next good frame")
         raw.undeclare()
     assert sub.counters.rejected == {"attachment": 1, "payload": 1, "format": 1, "sequence": 2}
-    assert sub.latest().seq == 8 and sub.latest().jpeg == jpeg
+    assert sub.latest().seq == 8 and sub.latest().jpeg == jpeg and sub.senders == 1
     assert sub.query_info(0.3) is None      # nobody answers: None, not an exception
     sub.close()
 
@@ -137,7 +137,7 @@ def test_camera_process_publishes_a_lavfi_test_source_paced_at_its_rate(router, 
         proc.kill()
     assert (info.width, info.height, info.fps, info.intrinsics) == (160, 120, 30.0, (150.0, 150.0, 80.0, 60.0))
     assert info.pose == CameraPose("base", (0.5, 0.0, 0.4), (0.0, 0.0, 1.0, 0.0))
-    frames = sorted(sub._frames, key=lambda f: f.seq)
+    frames = sorted(sub.frames(), key=lambda f: f.seq)
     assert sub.counters.received >= 25 and frames[-1].seq == 30, _log(tmp_path)
     assert JpegDecoder().rgb(frames[-1].jpeg).shape == (120, 160, 3)
     span_s = (frames[-1].stamp_ns - frames[0].stamp_ns) / 1e9
@@ -204,7 +204,7 @@ def test_camera_process_passes_mjpeg_through_and_reencodes_frames_without_tables
     finally:
         proc.kill()
     wait_until(lambda: sub.counters.received == 6, 5.0, "all six frames")
-    frames = sorted(sub._frames, key=lambda f: f.seq)
+    frames = sorted(sub.frames(), key=lambda f: f.seq)
     assert [f.jpeg for f in frames[0::2]] == sent[0::2]              # passed through unchanged
     for f, original in zip(frames[1::2], jpegs[1::2]):
         assert has_huffman_tables(f.jpeg) and f.jpeg != original

@@ -203,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         pub = CameraPublisher(session, keys, info, opts.jpeg_qscale)
         log.info("camera ready: %s, %dx%d at %.3g fps from %s (%s)", pub.key, info.width, info.height,
-                 info.fps, url, "MJPEG passed through" if source.codec == "mjpeg" else f"{source.codec} -> JPEG")
+                 info.fps, url, "MJPEG passed through" if source.codec == "mjpeg" else "decoded and JPEG-encoded")
         try:
             for jpeg, frame, stamp in source.frames(stop):
                 if jpeg is not None:

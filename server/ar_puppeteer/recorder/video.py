@@ -51,7 +51,7 @@ QUANTILE_KEYS = tuple(f"q{int(round(q * 100)):02d}" for q in QUANTILES)
 
 # codec name -> (PyAV encoder, name LeRobot's info.json shows, default options)
 CODECS = {
-    "h264": ("libx264", "h264", {"crf": "23", "preset": "ultrafast"}),
+    "h264": ("libx264", "h264", {"crf": "23", "preset": "ultrafast", "tune": "zerolatency"}),
     "av1": ("libsvtav1", "av1", {"crf": "30", "preset": "12"}),
 }
 

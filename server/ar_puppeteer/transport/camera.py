@@ -231,10 +231,20 @@ class CameraSubscriber:
         with self._lock:
             return self._frames[-1] if self._frames else None
 
+    def frames(self) -> tuple[CameraFrame, ...]:
+        """The kept frames, oldest first."""
+        with self._lock:
+            return tuple(self._frames)
+
+    @property
+    def senders(self) -> int:
+        """How many publishers were heard on this camera's key (more than one is a misconfiguration)."""
+        with self._lock:
+            return len(self._last_seq)
+
     def nearest(self, wall_ns: int) -> CameraFrame | None:
         """The kept frame whose capture stamp is closest to `wall_ns`."""
-        with self._lock:
-            frames = tuple(self._frames)
+        frames = self.frames()
         if not frames:
             return None
         return min(frames, key=lambda f: abs(f.stamp_ns - wall_ns))
