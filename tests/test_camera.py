@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from ar_puppeteer.core.errors import ConfigError
 from ar_puppeteer.transport.camera import CameraInfo, CameraPose, CameraPublisher, CameraSubscriber
-from ar_puppeteer.transport.jpeg import JpegDecoder, JpegEncoder, has_huffman_tables
+from ar_puppeteer.transport.jpeg import ImageError, JpegDecoder, JpegEncoder, has_huffman_tables, jpeg_size
 from ar_puppeteer.transport.link import LinkConfig, open_session
 from ar_puppeteer.wire import image
 from ar_puppeteer.wire.attachment import Attachment
@@ -188,6 +188,30 @@ def test_huffman_table_detection():
     assert not has_huffman_tables(b"") and not has_huffman_tables(b"\xff\xd8\x00\x00garbage")
     # FFmpeg's decoder falls back to the standard tables, which is what the camera process uses
     np.testing.assert_array_equal(JpegDecoder().rgb(stripped), JpegDecoder().rgb(jpeg))
+
+
+def test_jpeg_decoder_refuses_bombs_and_survives_garbage():
+    """Frames come from the network: a header declaring a huge image is refused before any
+    allocation, and corrupt bytes raise ImageError (or decode), never anything else."""
+    jpeg = JpegEncoder(64, 48).encode(_patch_image())
+    assert jpeg_size(jpeg) == (64, 48) and jpeg_size(b"\xff\xd8") is None
+    sof = next(i for i in range(len(jpeg) - 1) if jpeg[i] == 0xFF and jpeg[i + 1] == 0xC0)
+    bomb = bytearray(jpeg)
+    bomb[sof + 5:sof + 9] = b"\xff\xff\xff\xff"               # 65535 x 65535
+    dec = JpegDecoder()
+    with pytest.raises(ImageError, match="over"):
+        dec.decode(bytes(bomb))
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        bad = bytearray(jpeg)
+        for i in rng.integers(0, len(bad), int(rng.integers(1, 8))):
+            bad[i] = int(rng.integers(0, 256))
+        try:
+            frame = dec.decode(bytes(bad))
+        except ImageError:
+            continue
+        assert frame.width * frame.height <= dec.max_pixels
+    assert dec.rgb(jpeg).shape == (48, 64, 3)                   # still works after all that
 
 
 def test_camera_process_passes_mjpeg_through_and_reencodes_frames_without_tables(router, tmp_path):

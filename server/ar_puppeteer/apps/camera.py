@@ -13,6 +13,7 @@ JPEG-encoded. File and lavfi sources are paced to their own frame rate; a device
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import threading
 import time
@@ -104,7 +105,14 @@ class FrameSource:
                 options["input_format"] = input_format
         self._options = options
         self._av = av
-        self._container = self._open()
+        try:
+            self._container = self._open()
+        except ArPuppeteerError as exc:
+            if "input_format" not in options or not os.path.exists(url):
+                raise
+            log.warning("%s; trying again with the pixel format the driver chooses", exc)
+            del options["input_format"]
+            self._container = self._open()
         stream = self._container.streams.video[0]
         self.width = size[0] if size else stream.codec_context.width
         self.height = size[1] if size else stream.codec_context.height

@@ -444,6 +444,8 @@ class CameraTrack:
     def sample(self, tick: int, wall_ns: int) -> tuple[float, bool]:
         """Give tick `tick` (from the episode start) the frame nearest `wall_ns`; returns
         (age_s, stale): age is `wall_ns` minus the frame's capture stamp, -1.0 without any frame."""
+        if self._writer is None:
+            raise VideoError(f"{self.key}: sample() outside an episode; call start_episode() first")
         frame = self.last_frame = self.subscriber.nearest(wall_ns)
         if frame is None:
             self._writer.add(None, tick)

@@ -63,10 +63,16 @@ class JpegEncoder:
         return bytes(packets[0])
 
 
+MAX_PIXELS = 8192 * 8192
+"""A JPEG declaring more pixels than this is refused before decoding (frames come from the
+network: a few bytes can declare a 65535x65535 image and make the decoder allocate gigabytes)."""
+
+
 class JpegDecoder:
     """JPEG bytes -> `av.VideoFrame` (full-range YUV as stored) or an RGB array."""
 
-    def __init__(self):
+    def __init__(self, max_pixels: int = MAX_PIXELS):
+        self.max_pixels = max_pixels
         self._ctx = self._open()
 
     @staticmethod
@@ -78,6 +84,9 @@ class JpegDecoder:
     def decode(self, data: bytes) -> av.VideoFrame:
         if len(data) < 4 or data[:2] != b"\xff\xd8":   # an empty packet would flush the decoder
             raise ImageError(f"not a JPEG ({len(data)} bytes, no start-of-image marker)")
+        size = jpeg_size(data)
+        if size is None or size[0] * size[1] > self.max_pixels or 0 in size:
+            raise ImageError(f"JPEG frame size {size} is missing, empty or over {self.max_pixels} pixels")
         try:
             frames = self._ctx.decode(av.Packet(bytes(data)))
         except (av.FFmpegError, ValueError) as exc:
@@ -92,23 +101,34 @@ class JpegDecoder:
         return self.decode(data).to_ndarray(format="rgb24")
 
 
-def has_huffman_tables(jpeg: bytes) -> bool:
-    """Whether a JPEG defines its Huffman tables (DHT) before the scan. Many UVC cameras send
-    MJPEG frames without them (the decoder is meant to assume the standard tables); such frames
-    are not valid stand-alone JPEG files, so the camera process re-encodes them."""
+def _segments(jpeg: bytes):
+    """(marker, segment start) of each header segment before the scan."""
     at, n = 2, len(jpeg)
     if jpeg[:2] != b"\xff\xd8":
-        return False
+        return
     while at + 4 <= n:
         if jpeg[at] != 0xFF:
-            return False
+            return
         marker = jpeg[at + 1]
         if marker == 0xFF:          # fill byte before a marker
             at += 1
             continue
-        if marker == 0xC4:
-            return True
-        if marker == 0xDA:          # start of scan: no table came before it
-            return False
+        yield marker, at
+        if marker == 0xDA:          # start of scan: the entropy-coded data follows
+            return
         at += 2 + int.from_bytes(jpeg[at + 2:at + 4], "big")
-    return False
+
+
+def jpeg_size(jpeg: bytes) -> tuple[int, int] | None:
+    """(width, height) from the start-of-frame header, without decoding; None if there is none."""
+    for marker, at in _segments(jpeg):
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC) and at + 9 <= len(jpeg):
+            return int.from_bytes(jpeg[at + 7:at + 9], "big"), int.from_bytes(jpeg[at + 5:at + 7], "big")
+    return None
+
+
+def has_huffman_tables(jpeg: bytes) -> bool:
+    """Whether a JPEG defines its Huffman tables (DHT) before the scan. Many UVC cameras send
+    MJPEG frames without them (the decoder is meant to assume the standard tables); such frames
+    are not valid stand-alone JPEG files, so the camera process re-encodes them."""
+    return any(marker == 0xC4 for marker, _ in _segments(jpeg))
