@@ -29,7 +29,8 @@ import av
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from ar_puppeteer.recorder.video import CameraTrack, VideoConfig  # noqa: E402
+from ar_puppeteer.recorder.camera_track import CameraTrack  # noqa: E402
+from ar_puppeteer.recorder.video import VideoConfig  # noqa: E402
 from ar_puppeteer.transport.camera import CameraSubscriber  # noqa: E402
 from ar_puppeteer.transport.jpeg import JpegDecoder, JpegEncoder  # noqa: E402
 from ar_puppeteer.transport.link import LinkConfig, open_session  # noqa: E402

@@ -18,14 +18,14 @@ import pyarrow.parquet as pq
 import pytest
 from ar_puppeteer.core.errors import ConfigError
 from ar_puppeteer.recorder.dataset import EPISODES_PATH, DatasetWriter, Feature
+from ar_puppeteer.recorder.camera_track import CameraTrack
+from ar_puppeteer.recorder.image_stats import ImageStats
 from ar_puppeteer.recorder.video import (
     VIDEO_PATH,
-    CameraTrack,
     EpisodeVideo,
     EpisodeVideoWriter,
     VideoConfig,
     VideoError,
-    _ChannelStats,
     video_feature,
 )
 from ar_puppeteer.transport.camera import CameraSubscriber
@@ -81,7 +81,7 @@ def test_channel_stats_match_numpy_on_the_same_pixels():
     rng = np.random.default_rng(2)
     frames = [rng.integers(0, 256, (12, 10, 3), dtype=np.uint8) for _ in range(4)]
     frames.append(np.full((12, 10, 3), 7, np.uint8))
-    st = _ChannelStats()
+    st = ImageStats()
     for f in frames:
         st.add(f)
     got = st.result()

@@ -9,13 +9,13 @@ with no new camera frame, repeats the previous image. Each episode gets its own 
 only lose the open episode.
 
 Two pieces, both free of the recorder's own code so it can adopt them with a few calls:
-- `EpisodeVideoWriter`: (JPEG, tick) in, one MP4 out. `add()` only enqueues; a thread of its own
+- `EpisodeVideoWriter` (here): (JPEG, tick) in, one MP4 out. `add()` only enqueues; a thread of its own
   decodes, encodes and muxes (PyAV runs FFmpeg without the GIL), so the thread that samples
   joints is never held up by video. `finish()` returns an `EpisodeVideo`: the per-episode
   columns for meta/episodes (`videos/<key>/chunk_index`, `file_index`, `from_timestamp`,
   `to_timestamp`), per-channel image stats as LeRobot computes them (shape (3, 1, 1), on
   [0, 1]), and the encoding numbers. `commit()` renames the `.tmp` file into place.
-- `CameraTrack`: one subscribed camera per recorder. `sample(tick, wall_ns)` takes the frame
+- `CameraTrack` (camera_track.py): one subscribed camera per recorder. `sample(tick, wall_ns)` takes the frame
   nearest the tick (capture stamps), hands it to the writer and returns its age and a stale flag
   for the frame's `camera.<name>.age_s` / `flags.camera_<name>_stale` columns.
 
@@ -29,7 +29,6 @@ cores; H.264 ~1-2 ms.
 from __future__ import annotations
 
 import logging
-import math
 import os
 import queue
 import threading
@@ -41,13 +40,12 @@ from pathlib import Path
 import numpy as np
 
 from ar_puppeteer.core.errors import ArPuppeteerError, ConfigError
+from ar_puppeteer.recorder.image_stats import ImageStats
 from ar_puppeteer.wire.keys import camera_name
 
 log = logging.getLogger("ar_puppeteer.recorder.video")
 
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
-QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
-QUANTILE_KEYS = tuple(f"q{int(round(q * 100)):02d}" for q in QUANTILES)
 
 # codec name -> (PyAV encoder, name LeRobot's info.json shows, default options)
 CODECS = {
@@ -109,47 +107,6 @@ def video_feature(width: int, height: int, fps: int, config: VideoConfig = Video
                  "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": int(fps),
                  "video.channels": 3, "has_audio": False},
     }
-
-
-class _ChannelStats:
-    """Per-channel RGB histograms of (downscaled) frames: exact min/max/mean/std/quantiles of the
-    sampled pixels on [0, 1], in LeRobot's image-stats layout."""
-
-    def __init__(self):
-        self.hist = np.zeros((3, 256), dtype=np.int64)
-        self.frames = 0
-
-    def add(self, rgb: np.ndarray) -> None:
-        flat = rgb.reshape(-1, 3)
-        for c in range(3):
-            self.hist[c] += np.bincount(flat[:, c], minlength=256)
-        self.frames += 1
-
-    def result(self) -> dict[str, np.ndarray]:
-        values = np.arange(256) / 255.0
-        out: dict[str, list] = {k: [] for k in ("min", "max", "mean", "std", *QUANTILE_KEYS)}
-        for h in self.hist:
-            n = h.sum()
-            if n == 0:
-                for k in out:
-                    out[k].append(0.0)
-                continue
-            nz = np.flatnonzero(h)
-            mean = float((h * values).sum() / n)
-            out["min"].append(values[nz[0]])
-            out["max"].append(values[nz[-1]])
-            out["mean"].append(mean)
-            out["std"].append(math.sqrt(max(float((h * (values - mean) ** 2).sum() / n), 0.0)))
-            cum = np.cumsum(h)
-            for key, q in zip(QUANTILE_KEYS, QUANTILES):   # np.quantile's linear rule, from counts
-                pos = q * (n - 1)
-                lo, hi = int(math.floor(pos)), int(math.ceil(pos))
-                v_lo = values[np.searchsorted(cum, lo + 1)]
-                v_hi = values[np.searchsorted(cum, hi + 1)]
-                out[key].append(v_lo + (pos - lo) * (v_hi - v_lo))
-        stats = {k: np.asarray(v, dtype=np.float64).reshape(3, 1, 1) for k, v in out.items()}
-        stats["count"] = np.array([self.frames], dtype=np.int64)
-        return stats
 
 
 @dataclass(frozen=True)
@@ -311,7 +268,7 @@ class EpisodeVideoWriter:
             if self.config.codec == "h264":
                 stream.codec_context.thread_count = self.config.threads
             decoder = JpegDecoder()
-            stats = _ChannelStats()
+            stats = ImageStats()
             previous = None          # the last encoded camera image (yuv420p, output size)
             stamps: dict[int, int] = {}
             latencies: list[float] = []
@@ -404,63 +361,3 @@ class EpisodeVideoWriter:
                 np.zeros((self.height, self.width, 3), np.uint8), format="rgb24").reformat(
                 format="yuv420p", dst_color_range=1)
         return self._black
-
-
-class CameraTrack:
-    """One camera in the recorder: the frame nearest each tick goes to the episode's video.
-
-    `subscriber` is a `transport.camera.CameraSubscriber` (anything with `nearest(wall_ns)`).
-    """
-
-    def __init__(self, subscriber, fps: int, width: int, height: int,
-                 config: VideoConfig = VideoConfig(), stale_after_s: float = 0.1):
-        self.subscriber = subscriber
-        self.name = subscriber.name
-        self.key = image_key(self.name)
-        self.fps, self.width, self.height, self.config = fps, width, height, config
-        self.stale_after_s = stale_after_s
-        self._writer: EpisodeVideoWriter | None = None
-        self._last_seq: tuple[str, int] | None = None
-        self.last_frame = None          # the CameraFrame the last sample() used (None: no frame)
-
-    @property
-    def age_column(self) -> str:
-        return f"camera.{self.name}.age_s"
-
-    @property
-    def stale_column(self) -> str:
-        return f"flags.camera_{self.name}_stale"
-
-    def feature(self) -> dict:
-        return video_feature(self.width, self.height, self.fps, self.config)
-
-    def start_episode(self, root: str | Path, chunk_index: int, file_index: int) -> None:
-        if self._writer is not None:
-            self._writer.abort()
-        self._last_seq = None
-        self._writer = EpisodeVideoWriter(root, self.name, chunk_index, file_index, self.fps,
-                                          self.width, self.height, self.config)
-
-    def sample(self, tick: int, wall_ns: int) -> tuple[float, bool]:
-        """Give tick `tick` (from the episode start) the frame nearest `wall_ns`; returns
-        (age_s, stale): age is `wall_ns` minus the frame's capture stamp, -1.0 without any frame."""
-        if self._writer is None:
-            raise VideoError(f"{self.key}: sample() outside an episode; call start_episode() first")
-        frame = self.last_frame = self.subscriber.nearest(wall_ns)
-        if frame is None:
-            self._writer.add(None, tick)
-            return -1.0, True
-        ident = (frame.sender_hex, frame.seq)
-        self._writer.add(None if ident == self._last_seq else frame.jpeg, tick, frame.stamp_ns)
-        self._last_seq = ident
-        age = (wall_ns - frame.stamp_ns) / 1e9
-        return age, not (-self.stale_after_s <= age <= self.stale_after_s)
-
-    def finish_episode(self) -> EpisodeVideo:
-        writer, self._writer = self._writer, None
-        return writer.finish()
-
-    def discard_episode(self) -> None:
-        writer, self._writer = self._writer, None
-        if writer is not None:
-            writer.abort()
