@@ -120,7 +120,8 @@ class EpisodeVideo:
     frames: int                   # one per tick of the episode, gaps filled
     width: int
     height: int
-    frames_repeated: int          # ticks that repeated the previous image (no new frame, or a gap)
+    frames_repeated: int          # ticks that repeated the previous image (no new frame, a gap,
+                                  # an undecodable or a substituted one)
     frames_blank: int             # ticks before the camera's first frame (black)
     frames_undecodable: int       # JPEGs that failed to decode (the previous image was repeated)
     frames_substituted: int       # ticks repeated because the encoder was too far behind
