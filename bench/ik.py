@@ -1,4 +1,4 @@
-"""IK benchmark: ar_puppeteer's solver vs a naive Algorithm 1 (pinv + clipping), same run.
+"""IK benchmark: ar_puppeteer's solver vs a Python peer (pink) and a naive Algorithm 1, same run.
 
 Cases are reachable by construction: a warm start q0 (random, inside the limits) and a target
 pose that is the FK of a nearby in-limit q, accepted only when the end-effector moves by the
@@ -7,7 +7,14 @@ requested distance and angle:
 - drag: 1-2 cm and 2-5 deg (one viser/XR drag update at ~20-90 Hz)
 - jump: 10-20 cm and 0-20 deg (a re-grasp far from the current pose)
 
-Run: /work/venv/bin/python bench/ik.py [--samples N] [--seed S]
+Peers, timed on the same cases in alternating blocks:
+- pink (`pip install '.[bench]'`: pin-pink + the daqp QP solver): differential IK as a QP on
+  the same Pinocchio model, iterated with dt = 1 until the same tolerance. It is the fastest
+  Python peer measured here (mink is about as fast and needs MuJoCo); target: ours >= 1.5x.
+- naive pinv + clip: Algorithm 1 as usually written (world-aligned J, pinv, np.clip).
+Target for ours: drag median <= 35 us on a quiet 2-core VM.
+
+Run: python bench/ik.py [--samples N] [--seed S]
 """
 
 from __future__ import annotations
@@ -74,6 +81,36 @@ class NaiveIk:
         return q, False, self.config.max_iterations
 
 
+class PinkIk:
+    """pink's differential IK (a QP per step; joint limits as constraints), iterated to the
+    tolerance with full steps (dt = 1), warm-started like ours."""
+
+    def __init__(self, robot: RobotModel, config: IkConfig = IkConfig()):
+        import pink
+        from pink.tasks import FrameTask
+
+        self.pink, self.robot, self.config = pink, robot, config
+        self.data = robot.new_data()
+        self.task = FrameTask(robot.config.ee_frame, position_cost=1.0, orientation_cost=1.0)
+
+    def solve(self, target: pin.SE3, q_start: np.ndarray):
+        r, cfg = self.robot, self.config
+        conf = self.pink.Configuration(r.model, self.data, np.array(q_start, dtype=float),
+                                       copy_data=False)
+        self.task.set_target(target)
+        for it in range(cfg.max_iterations + 1):
+            pose = conf.get_transform_frame_to_world(r.config.ee_frame)
+            err = pin.log6(pose.actInv(target)).vector
+            if np.linalg.norm(err[:3]) <= cfg.tol_position_m and \
+                    np.linalg.norm(err[3:]) <= cfg.tol_rotation_rad:
+                return conf.q, True, it
+            if it == cfg.max_iterations:
+                break
+            v = self.pink.solve_ik(conf, [self.task], 1.0, solver="daqp", damping=cfg.damping)
+            conf.integrate_inplace(v, 1.0)
+        return conf.q, False, cfg.max_iterations
+
+
 def run(solvers: dict, robot: RobotModel, cases, block: int = 100) -> dict:
     """Time each solve. Solvers alternate in blocks of cases, so each runs with warm caches
     and load bursts on this shared VM hit them alike. `solvers` maps a name to (solve, unpack):
@@ -128,9 +165,12 @@ def main() -> int:
     }
     ours = IkSolver(robot)
     naive = NaiveIk(robot)
-
     solvers = {"ar_puppeteer IkSolver": (ours.solve, lambda r: (r.q, r.converged, r.iterations)),
                "naive pinv + clip": (naive.solve, lambda r: r)}
+    try:
+        solvers["pink 4.4 (QP, daqp)"] = (PinkIk(robot).solve, lambda r: r)
+    except ImportError:
+        print("pink not installed (pip install '.[bench]'): no peer baseline in this run")
     run(solvers, robot, next(iter(suites.values()))[:200])   # warm up caches, lazy imports
     print(f"IK benchmark, Panda 7-DoF, {args.samples} samples per suite, seed {args.seed}, "
           f"tol 0.1 mm / 1 mrad, cap {IkConfig().max_iterations} iterations, "
@@ -144,9 +184,11 @@ def main() -> int:
         for name, r in rows.items():
             print(f"{suite:26s} {name:22s} {r['median']:10.1f} {r['p99']:9.1f} "
                   f"{r['iters']:8.2f} {r['success'] * 100:7.1f}%")
-        a, b = rows["ar_puppeteer IkSolver"], rows["naive pinv + clip"]
-        print(f"{suite:26s} {'ratio naive / ours':22s} {b['median'] / a['median']:9.2f}x "
-              f"{b['p99'] / a['p99']:8.2f}x")
+        a = rows["ar_puppeteer IkSolver"]
+        for name, b in rows.items():
+            if b is not a:
+                print(f"{suite:26s} {'ratio ' + name.split()[0] + ' / ours':22s} "
+                      f"{b['median'] / a['median']:9.2f}x {b['p99'] / a['p99']:8.2f}x")
     return 0
 
 

@@ -49,7 +49,7 @@ def test_defaults_and_round_trip():
 
 @pytest.mark.parametrize("raw, code", [
     ("{not json", ev.MALFORMED_JSON),
-    (b"\xff\xfe\x00", ev.MALFORMED_JSON),
+    (b"\xff\xfe\x00", ev.BAD_ENCODING),
     ("[]", ev.NOT_AN_OBJECT),
     ("null", ev.NOT_AN_OBJECT),
     ('"grasp"', ev.NOT_AN_OBJECT),

@@ -262,7 +262,8 @@ def test_bad_input_events_are_counted_and_change_nothing(rig):
     op = rig.op
     before = rig.status()
     bad = {
-        ev.MALFORMED_JSON: ["{not json", b"\xff\xfe"],
+        ev.MALFORMED_JSON: ["{not json", "[1, 2"],
+        ev.BAD_ENCODING: [b"\xff\xfe", b"\xef\xbb\xbf{}", '{"grasp": true}'.encode("utf-16")],
         ev.NOT_AN_OBJECT: ["[1, 2, 3]", "42"],
         ev.UNKNOWN_KEY: ['{"grasp": true, "teleport": 1}',
                          '{"pose": {"position": [0,0,0], "wxyz": [1,0,0,0], "x": 1}}'],
@@ -343,7 +344,7 @@ def test_gripper_recording_and_base_placement(rig):
     wait_until(lambda: len(op.recorder_control) >= 2, 3.0, "recorder control messages")
     assert op.recorder_control[:2] == [{"cmd": "start", "task": "stack the cubes"},
                                        {"cmd": "stop"}]
-    op.publish_recorder_status({"active": True, "task": "stack the cubes", "episode": 3})
+    op.publish_recorder_status({"recording": True, "task": "stack the cubes", "episode": 3})
     rec = wait_until(lambda: rig.status().recording, 3.0, "recorder status in leader status")
     assert rec["active"] is True and rec["episode"] == 3 and rec["task"] == "stack the cubes"
 

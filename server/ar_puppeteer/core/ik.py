@@ -3,34 +3,26 @@
 This is Algorithm 1 of "Puppeteer Your Robot" (iterate from the current joints, 6-D pose error,
 full Gauss-Newton step), written so that it runs at drag rate from Python:
 
-- The error is `log6(oMf^-1 * target)`, a twist in the end-effector (LOCAL) frame, paired with
-  the LOCAL frame Jacobian. It is computed as the SE(3) Lie-group `difference` of the two poses
-  as (xyz, quaternion) vectors: the same twist in one call fewer than `SE3.actInv` + `log6` +
-  `Motion.vector`. FK is `forwardKinematics`, or `computeJointJacobians(q)` (FK and all joint
-  Jacobians in one pass) when the iteration will likely need a fresh J, then an explicit
-  `updateFramePlacement` (the LOCAL variant of `computeFrameJacobian` refreshes neither `oMi`
-  nor `oMf`, see FIELD-NOTES); J is `getFrameJacobian(LOCAL)` on that same pass.
-- The damped step `dq = J^T (J J^T + lambda^2 I)^-1 e` is a 6x6 SPD system solved with three
-  BLAS/LAPACK calls (`dsyrk`, `dposv`, `dgemv`) on Fortran-ordered views: no pinv, no copies;
-  `ddot` gives the step's size bound for the trust region and the limit test below.
+- Each iteration makes one `computeJointJacobians(q)` call (forward kinematics and every joint
+  Jacobian in one pass), then `updateFramePlacement` for the EE frame: Pinocchio's LOCAL variant
+  of `computeFrameJacobian` refreshes neither `oMi` nor `oMf`, so a solver that reads the frame
+  pose after it would silently use the previous q. J is `getFrameJacobian(LOCAL)` on that pass.
+- The error is `log6(oMf^-1 * target)`, a twist in the end-effector (LOCAL) frame, computed as
+  the SE(3) Lie-group `difference` of the two poses as (xyz, quaternion) vectors: the same twist
+  as `SE3.actInv` + `log6` in one call.
+- The damped step `dq = J^T (J J^T + lambda^2 I)^-1 e` is a 6x6 SPD system solved with
+  BLAS/LAPACK (`dsyrk`, `dposv`, `dgemv`) on Fortran-ordered views: no pinv, no copies.
 - Joints that the step would push out of `[q_min, q_max]` are clamped to the limit, frozen
   (their Jacobian columns zeroed) and the step is re-solved for the others, so the result is
-  always inside the limits and a limited joint does not stall the rest (plain clipping does).
-  A start outside the limits is clipped first. The solver keeps a lower bound on the distance
-  to the nearest limit; a step shorter than it cannot leave the box, so only longer steps look
-  at the individual joints.
-- Full steps, except that one step's joint-space 2-norm is capped (`max_step_rad`): near a
-  singularity a tiny-damped step can otherwise fling the arm away; this took 10-20 cm jumps
-  from ~99 % to 100 % convergence (bench/ik.py) and never binds on drag steps.
-- Close to the solution (quadratic regime) the previous Cholesky factor is reused for one more
-  step (a chord step: `dpotrs` only, no new Jacobian); a reuse that fails to contract turns
-  reuse off for the rest of the solve.
-- Python call overhead dominates (each numpy/pinocchio call costs ~1 us, often more on this
-  VM), so the hot path makes as few calls as it can (a 2-iteration drag solve: 27 of them),
-  avoids temporaries and does scalar bookkeeping on Python floats.
+  always inside the limits and a limited joint does not stall the rest (plain clipping stalled
+  on 25-60 % of goals near a limit, tests/test_ik.py). A start outside the limits is clipped.
+- One step's joint-space 2-norm is capped (`max_step_rad`, a trust region): near a singularity
+  a tiny-damped step can otherwise fling the arm away; this took 10-20 cm jumps from ~99 % to
+  100 % convergence (bench/ik.py) and never binds on drag steps.
+- Numpy and Pinocchio calls cost ~1 us each from Python, more than the arithmetic at 7 joints,
+  so per-joint bookkeeping (the limit test) runs on Python floats.
 
-`check_velocity` is the second gate the paper applies to an IK result before it may drive the
-virtual arm: it refuses a frame whose end-effector or joint speed exceeds the thresholds.
+The speed check of an IK result lives with the other safety checks (`core/safety/speeds.py`).
 """
 
 from __future__ import annotations
@@ -45,35 +37,17 @@ from scipy.linalg import blas, lapack
 
 from ar_puppeteer.core.robot_model import RobotModel
 
-_dsyrk = blas.dsyrk
-_dgemv = blas.dgemv
-_dposv = lapack.dposv
-_dpotrs = lapack.dpotrs
-_ddot = blas.ddot
-_fk = pin.forwardKinematics
-_place = pin.updateFramePlacement
-_jacobians = pin.computeJointJacobians
-_frame_jacobian = pin.getFrameJacobian
-_LOCAL = pin.LOCAL
-_to_xyzquat = pin.SE3ToXYZQUAT
-_tuple_new = tuple.__new__
-_sqrt = math.sqrt
-_INF = math.inf
-
-# Reuse a Jacobian only below this weighted squared error (sum of (error / tolerance)^2):
-# ~20x the tolerance, i.e. ~2 mm / 20 mrad with the defaults, where J barely changes per step.
-_CHORD_MAX_E2 = 400.0
-# ... and only when the error shrank to 1/16 of the last (quadratic regime); the bound is
-# e2 * _CHORD_FRACTION, capped at _CHORD_MAX_E2 from _CHORD_FROM_E2 on.
-_CHORD_FRACTION = 1.0 / 16.0
-_CHORD_FROM_E2 = _CHORD_MAX_E2 / _CHORD_FRACTION
-# Above this weighted squared error (~3 cm / 0.3 rad) the next step is nearly always a fresh
-# one (measured on bench/ik.py's jumps): compute its Jacobian together with the FK.
-_FAR_E2 = 1e5
 # Give up when, with joints pinned at limits, the error has not dropped below _PROGRESS x
 # its best for _MAX_IDLE iterations.
 _PROGRESS = 0.98
 _MAX_IDLE = 3
+# Above this squared error in tolerance units (~3 cm / 0.3 rad) the next iteration almost
+# always steps again (measured on bench/ik.py's jumps): take FK and Jacobians in one call.
+_FAR_E2 = 1e5
+# Chord steps (see solve) only below this squared error in tolerance units (~20x the
+# tolerance: ~2 mm / 20 mrad with the defaults) and after the error shrank to 1/16.
+_CHORD_MAX_E2 = 400.0
+_CHORD_FRACTION = 1.0 / 16.0
 # Only a start this far (m) from the target can be beyond the reach bound: test it only then.
 _FAR2 = 0.05 ** 2
 
@@ -89,8 +63,7 @@ class IkConfig:
 
 
 class IkResult(NamedTuple):
-    """Immutable like a frozen dataclass; a NamedTuple because solve() builds one per call and
-    a frozen dataclass's __init__ costs ~1.5 us more."""
+    """Immutable result of one solve."""
 
     q: np.ndarray                  # rad, always within the model's [q_min, q_max]
     converged: bool
@@ -99,32 +72,21 @@ class IkResult(NamedTuple):
     rotation_error_rad: float
     reason: str | None             # None when converged
     # FK of q as (x, y, z, qx, qy, qz, qw) in the base frame, m, when converged: the solver has
-    # it already, so the velocity gate need not redo it
+    # it already, so the speed check need not redo it
     ee_xyzquat: np.ndarray | None = None
-
-
-class VelocityCheck(NamedTuple):
-    """Immutable like a frozen dataclass; a NamedTuple because one is built per leader frame."""
-
-    ok: bool
-    ee_speed_m_s: float
-    joint_speed_rad_s: np.ndarray
-    reason: str | None             # None when ok
 
 
 def _margin(q: list[float], lo: list[float], hi: list[float]) -> float:
     """Distance from q to the nearest joint limit, negative when outside (NaN is ignored).
 
-    A plain loop on Python floats: for 7 joints it is cheaper than min(map(...)) or numpy.
+    Plain comparisons on Python floats: for 7 joints cheaper than min() or numpy.
     """
-    m = _INF
+    m = math.inf
     for qi, low, high in zip(q, lo, hi):
-        d = qi - low
-        if d < m:
-            m = d
-        d = high - qi
-        if d < m:
-            m = d
+        if qi - low < m:
+            m = qi - low
+        if high - qi < m:
+            m = high - qi
     return m
 
 
@@ -153,8 +115,6 @@ class IkSolver:
     Owns a private `pin.Data`, so it never disturbs `model.data`; one solver per thread.
     """
 
-    _reuse_jacobian = True   # chord steps near the solution; False = a fresh J every step
-
     def __init__(self, model: RobotModel, config: IkConfig = IkConfig()):
         if config.max_iterations < 0:
             raise ValueError(f"max_iterations must be >= 0, got {config.max_iterations}")
@@ -170,7 +130,6 @@ class IkSolver:
         self._data = model.model.createData()
         self._fid = model.ee_frame_id
         self._n = model.nq
-        self._shape = (model.nq,)
         self._names = model.config.arm_joints
         self._q_min = model.q_min.copy()
         self._q_max = model.q_max.copy()
@@ -180,15 +139,12 @@ class IkSolver:
         self._rest = self._q_rest.tolist()
         # dsyrk adds J J^T to this (upper triangle); Fortran order so nothing is copied.
         self._lam = np.asfortranarray(config.damping * np.eye(6))
-        self._tp2 = config.tol_position_m ** 2
-        self._tr2 = config.tol_rotation_rad ** 2
+        self._difference = pin.liegroups.SE3().difference
+        self._tol_p2, self._tol_r2 = config.tol_position_m ** 2, config.tol_rotation_rad ** 2
+        self._cap2 = config.max_step_rad ** 2
+        self._pull = config.nullspace_gain != 0.0
         self._reach_m, self._reach_origin = _reach_bound_m(self._model, self._fid)
         self._origin = self._reach_origin.tolist()
-        # What solve() needs every call, unpacked in one go.
-        self._hot = (self._model, self._data, self._fid, self._lam, self._tp2, self._tr2,
-                     1.0 / self._tp2, 1.0 / self._tr2, self._lo, self._hi,
-                     config.nullspace_gain == 0.0, pin.liegroups.SE3().difference,
-                     config.max_iterations, config.max_step_rad ** 2)
 
     # -- public ---------------------------------------------------------------------------
     def solve(self, target: pin.SE3, q_start: np.ndarray) -> IkResult:
@@ -196,52 +152,44 @@ class IkSolver:
         # No copy: q is never written in place (each step makes a new array); a result that is
         # still the start is copied on return, so the caller's array is never handed back.
         q = np.asarray(q_start, dtype=float)
-        if q.shape != self._shape:
+        if q.shape != (self._n,):
             return IkResult(self._q_rest.copy(), False, 0, math.inf, math.inf,
                             f"q_start must have shape ({self._n},), got {q.shape}")
-        (model, data, fid, lam, tp2, tr2, ip2, ir2, lo, hi, plain, difference, max_it,
-         max_step2) = self._hot
-        goal = _to_xyzquat(target)
+        cfg = self.config
+        model, data, fid = self._model, self._data, self._fid
+        tol_p2, tol_r2 = self._tol_p2, self._tol_r2
+        goal = pin.SE3ToXYZQUAT(target)
+        # Distance to the nearest limit, then kept as a lower bound while stepping. A NaN joint
+        # passes here unnoticed but makes the first error NaN: _not_finite then.
         ql = q.tolist()
-        # Distance to the nearest limit, then kept as a lower bound while stepping (see below).
-        # A NaN joint passes here unnoticed but makes the first error NaN: _not_finite then.
-        margin = _margin(ql, lo, hi)
-        if margin < 0.0:                                  # outside the limits, or infinite
+        margin = _margin(ql, self._lo, self._hi)
+        if margin < 0.0:                                   # outside the limits, or infinite
             if not all(map(math.isfinite, ql)):
                 return self._not_finite(q_start, 0)
             q = np.clip(q, self._q_min, self._q_max)
             margin = 0.0
-        chord = self._reuse_jacobian
-        it = 0
-        stuck = None
-        fac = None
-        reuse_below = -1.0   # reuse the last factorization while the error is below this
-        reused = False
-        best_e2, idle = _INF, 0
-        # FK and all joint Jacobians cost one call together, two apart: take them together
-        # when this iteration will likely need a fresh J (the first, and far from the target).
-        with_jacobian = True
-        while True:
-            if with_jacobian:
-                _jacobians(model, data, q)           # forwardKinematics + joint Jacobians
+        difference = self._difference
+        best_e2, idle, stuck = math.inf, 0, None
+        factor, prev_e2, jt = None, math.inf, None
+        far = True   # the first iteration, and any far from the target, will need J
+        for it in range(cfg.max_iterations + 1):
+            if far:
+                pin.computeJointJacobians(model, data, q)  # FK + joint Jacobians, one pass
             else:
-                _fk(model, data, q)
-            # log6(oMf^-1 target), via the SE(3) Lie group on (xyz, quaternion): one call
-            # fewer than SE3.actInv + log6 + Motion.vector, and no SE3/Motion temporaries.
-            pose = _to_xyzquat(_place(model, data, fid))
-            err = difference(pose, goal)
+                pin.forwardKinematics(model, data, q)      # maybe converged: J only on demand
+            pose = pin.SE3ToXYZQUAT(pin.updateFramePlacement(model, data, fid))
+            err = difference(pose, goal)             # log6(oMf^-1 target), LOCAL
             v0, v1, v2, w0, w1, w2 = err.tolist()
-            sp = v0 * v0 + v1 * v1 + v2 * v2
-            sr = w0 * w0 + w1 * w1 + w2 * w2
-            if sp <= tp2 and sr <= tr2:
+            sp, sr = v0 * v0 + v1 * v1 + v2 * v2, w0 * w0 + w1 * w1 + w2 * w2
+            if sp <= tol_p2 and sr <= tol_r2:
                 # |log6 linear part| bounds the position error from above (|t| = |V(w) v|
                 # <= |v|) and equals it up to a factor 1 - O(|w|^2) ~ 1e-7 here.
-                return _tuple_new(IkResult, (q if it else q.copy(), True, it, _sqrt(sp),
-                                             _sqrt(sr), None, pose))
-            e2 = sp * ip2 + sr * ir2                 # squared error in units of the tolerance
-            if not e2 < _INF:
+                return IkResult(q if it else q.copy(), True, it, math.sqrt(sp), math.sqrt(sr),
+                                None, pose)
+            e2 = sp / tol_p2 + sr / tol_r2                 # squared error in tolerance units
+            if not e2 < math.inf:
                 return self._not_finite(q_start, it)
-            if it >= max_it:
+            if it == cfg.max_iterations:
                 break
             if e2 < best_e2 * _PROGRESS:
                 best_e2, idle = e2, 0
@@ -252,57 +200,24 @@ class IkSolver:
                     break
             if it == 0 and sp > _FAR2 and self._beyond_reach(goal):
                 break    # certainly unreachable: do not spend the iterations
-            fresh = e2 > reuse_below
-            if fresh:
-                if reused:
-                    chord = False   # a reused factor that did not converge: never reuse again
-                if not with_jacobian:
-                    _jacobians(model, data)           # on the oMi of _fk above
-                jt = _frame_jacobian(model, data, fid, _LOCAL).T   # 7x6 Fortran view of J
-            reused = not fresh
-            it += 1
-            if plain and margin > 0.0:      # no null-space pull, no joint on a limit
-                if fresh:
-                    fac, x, info = _dposv(_dsyrk(1.0, jt, 1.0, lam, 1), err, 0, 1)
-                else:
-                    # Chord step: near the solution J barely changes, so the previous
-                    # Cholesky factor of J J^T + lambda^2 I still gives a contracting step.
-                    x, info = _dpotrs(fac, err)
-                if info == 0:
-                    # |dq|^2 = x.(J J^T) x <= x.e: cap the step (a trust region) so a
-                    # near-singular J cannot fling the arm across the workspace in one step.
-                    step2 = _ddot(x, err)
-                    if step2 <= max_step2:
-                        cand = _dgemv(1.0, jt, x, 1.0, q)             # q + J^T x
-                        bound = _sqrt(step2) + 1e-9
-                    else:
-                        cand = _dgemv(_sqrt(max_step2 / step2), jt, x, 1.0, q)
-                        bound = _sqrt(max_step2) + 1e-9
-                    # No joint moves by more than |dq| <= bound: a step shorter than the margin
-                    # stays inside without looking at the joints; only a longer one is checked.
-                    if bound < margin:
-                        margin -= bound
-                    else:
-                        margin = _margin(cand.tolist(), lo, hi)
-                    if margin >= 0.0:
-                        q = cand
-                        if chord:
-                            # In the quadratic regime the next error is far smaller: reuse
-                            # J only then, and expect a fresh J only while still far.
-                            reuse_below = (e2 * _CHORD_FRACTION if e2 < _CHORD_FROM_E2
-                                           else _CHORD_MAX_E2)
-                            with_jacobian = e2 > _FAR_E2
-                        else:
-                            reuse_below, with_jacobian = -1.0, True
-                        continue
-            # The step left the box (or cannot be taken plainly): the active set, on this J.
-            if not fresh:
-                if not with_jacobian:
-                    _jacobians(model, data)
-                jt = _frame_jacobian(model, data, fid, _LOCAL).T
+            # Chord step: in the quadratic regime (the error shrank 16x in one step) J barely
+            # changes, so the last J and its Cholesky factor still give a contracting step.
+            chord = factor is not None and e2 < _CHORD_MAX_E2 and e2 < prev_e2 * _CHORD_FRACTION
+            prev_e2 = e2
+            if not chord:
+                if not far:
+                    pin.computeJointJacobians(model, data)  # on the placements FK just made
+                jt = pin.getFrameJacobian(model, data, fid, pin.LOCAL).T   # 7x6 Fortran view
+                factor = None
+            far = e2 > _FAR_E2
+            step = self._free_step(q, jt, err, margin, factor)
+            if step is not None:
+                q, margin, factor = step
+                continue
+            if chord:
+                jt = pin.getFrameJacobian(model, data, fid, pin.LOCAL).T
+            # The step would leave the box (or there is a null-space pull): the active set.
             q, stuck, margin = self._constrained_step(q, jt, err)
-            reuse_below = -1.0
-            with_jacobian = True
             if stuck is not None:
                 break
         return self._failure(q, target, it, stuck)
@@ -321,6 +236,32 @@ class IkSolver:
                             "q_start is not finite")
         return IkResult(np.clip(q, self._q_min, self._q_max), False, it, math.inf, math.inf,
                         "target pose is not finite")
+
+    def _free_step(self, q: np.ndarray, jt: np.ndarray, err: np.ndarray, margin: float,
+                   factor: np.ndarray | None) -> tuple[np.ndarray, float, np.ndarray] | None:
+        """The plain damped step, capped by the trust region, when it stays inside the limits
+        and no null-space pull is asked for: (new q, lower bound of its limit distance, the
+        Cholesky factor used), else None (the caller then takes the active-set step).
+        `factor` reuses a previous factor of J J^T + lambda^2 I (a chord step)."""
+        if self._pull or margin <= 0.0:
+            return None
+        if factor is None:
+            factor, x, info = lapack.dposv(blas.dsyrk(1.0, jt, 1.0, self._lam, 1), err, 0, 1)
+        else:
+            x, info = lapack.dpotrs(factor, err)
+        if info != 0:
+            return None
+        # |dq|^2 = x.(J J^T) x <= x.e: cap the step so that a near-singular J cannot fling the
+        # arm across the workspace in one step.
+        step2 = blas.ddot(x, err)
+        cap2 = self._cap2
+        scale = 1.0 if step2 <= cap2 else math.sqrt(cap2 / step2)
+        cand = blas.dgemv(scale, jt, x, 1.0, q)            # q + scale J^T x, a new array
+        # No joint moves by more than |dq| <= bound: a step shorter than the margin stays
+        # inside without looking at the joints; only a longer one is checked joint by joint.
+        bound = math.sqrt(step2 if step2 <= cap2 else cap2) + 1e-9
+        left = margin - bound if bound < margin else _margin(cand.tolist(), self._lo, self._hi)
+        return (cand, left, factor) if left >= 0.0 else None
 
     def _constrained_step(self, q: np.ndarray, jt: np.ndarray,
                           err: np.ndarray) -> tuple[np.ndarray, str | None, float]:
@@ -346,10 +287,10 @@ class IkSolver:
             base_arr = np.array(base)
             if any(free):
                 rhs = err - jt.T @ base_arr if any(base) else err
-                _, x, info = _dposv(_dsyrk(1.0, jt, 1.0, self._lam, 1), rhs, 0, 1)
+                _, x, info = lapack.dposv(blas.dsyrk(1.0, jt, 1.0, self._lam, 1), rhs, 0, 1)
                 if info != 0:
                     return q, "singular step (zero damping at a singular configuration)", 0.0
-                dq = _dgemv(1.0, jt, x, 1.0, base_arr).tolist()    # base + J^T x
+                dq = blas.dgemv(1.0, jt, x, 1.0, base_arr).tolist()    # base + J^T x
             else:
                 dq = base
             size = math.sqrt(sum(d * d for d in dq))
@@ -391,53 +332,3 @@ class IkSolver:
         if pinned and not (stuck or "").startswith("stuck at joint limits"):
             reason += f"; at limits: {', '.join(pinned)}"
         return IkResult(q.copy(), False, it, pos, rot, reason)   # q may be the caller's
-
-
-def check_velocity(model: RobotModel, q_from: np.ndarray, q_to: np.ndarray, dt_s: float,
-                   ee_speed_max_m_s: float, joint_speed_max_rad_s: float | np.ndarray,
-                   *, data: pin.Data | None = None,
-                   ee_from_m=None, ee_to_m=None) -> VelocityCheck:
-    """Refuse a move from q_from to q_to within one frame of dt_s if it is too fast.
-
-    The EE speed is the straight-line distance between the two FK positions over dt_s; joint
-    speeds are |dq| / dt_s. Thresholds come from `RobotConfig.thresholds`. `data` lets a caller
-    on another thread use its own `pin.Data` (default: `model.data`). A caller that already
-    knows an end point's EE position (from the IK result's `ee_xyzquat`) passes it as
-    `ee_from_m` / `ee_to_m` (x, y, z) and saves that FK.
-    """
-    n = model.nq
-    a, al = _joint_floats(q_from, n)
-    b, bl = _joint_floats(q_to, n)
-    if al is None or bl is None:
-        return VelocityCheck(False, math.nan, np.full(n, np.nan),
-                             f"joint vectors must have shape ({n},), got {a.shape} and {b.shape}")
-    # Python floats: this runs once per leader frame and numpy's per-call cost dominates at n=7.
-    if not all(map(math.isfinite, al + bl)):
-        return VelocityCheck(False, math.nan, np.full(n, np.nan), "joint vectors are not finite")
-    if not (math.isfinite(dt_s) and dt_s > 0.0):
-        return VelocityCheck(False, math.nan, np.full(n, np.nan),
-                             f"frame period must be > 0 s, got {dt_s}")
-    limit = ([float(joint_speed_max_rad_s)] * n if isinstance(joint_speed_max_rad_s, (int, float))
-             else np.asarray(joint_speed_max_rad_s, dtype=float).tolist())
-    speed = [abs(y - x) / dt_s for x, y in zip(al, bl)]
-    fx, fy, fz = model.fk(a, data).translation.tolist() if ee_from_m is None else ee_from_m
-    tx, ty, tz = model.fk(b, data).translation.tolist() if ee_to_m is None else ee_to_m
-    ee_speed = math.sqrt((tx - fx) ** 2 + (ty - fy) ** 2 + (tz - fz) ** 2) / dt_s
-    reasons = []
-    if ee_speed > ee_speed_max_m_s:
-        reasons.append(f"end-effector speed {ee_speed:.2f} m/s > {ee_speed_max_m_s:.2f} m/s")
-    over = [v / lim for v, lim in zip(speed, limit)]
-    if max(over) > 1.0:
-        worst = over.index(max(over))
-        names = model.config.arm_joints
-        count = sum(1 for o in over if o > 1.0)
-        more = f" (and {count - 1} more)" if count > 1 else ""
-        reasons.append(f"joint {names[worst]} speed {speed[worst]:.2f} rad/s > "
-                       f"{limit[worst]:.2f} rad/s{more}")
-    return VelocityCheck(not reasons, ee_speed, np.array(speed), "; ".join(reasons) or None)
-
-
-def _joint_floats(x, n: int) -> tuple[np.ndarray, list | None]:
-    """(array, its floats), or (array, None) when x is not a length-n vector."""
-    v = x if type(x) is np.ndarray and x.dtype == np.float64 else np.asarray(x, dtype=float)
-    return v, (v.tolist() if v.shape == (n,) else None)

@@ -1,7 +1,8 @@
 """The leader's zenoh side: one session, and every key the leader reads or writes.
 
-zenoh callbacks run on zenoh's threads, so they only store the newest value or enqueue an
-input event (`on_input`); the owner loop reads the rest through the small accessors here.
+It implements `leader.link.LeaderLinkApi`, the only network interface the owner loop knows.
+zenoh callbacks run on zenoh's threads, so they only store the newest value or hand an input
+payload to the subscribed input device; the owner loop reads the rest through `follower()`.
 """
 
 from __future__ import annotations
@@ -9,16 +10,15 @@ from __future__ import annotations
 import json
 import logging
 import threading
-import time
 from typing import Callable
 
 import numpy as np
 import zenoh
 
-from ar_puppeteer.leader.status import LeaderStatus
+from ar_puppeteer.leader.link import LeaderLinkApi
+from ar_puppeteer.leader.teleop import FollowerView
 from ar_puppeteer.transport.link import (
     CommandPublisher,
-    FollowerState,
     LinkConfig,
     StateSubscriber,
     zenoh_config,
@@ -39,7 +39,7 @@ def leader_zenoh_config(link: LinkConfig) -> zenoh.Config:
     return conf
 
 
-class LeaderLink:
+class LeaderLink(LeaderLinkApi):
     """Owns the leader's zenoh session and declarations; `close()` undeclares and closes them.
 
     The leader may start before its follower. In client mode (the default: the follower's
@@ -51,8 +51,7 @@ class LeaderLink:
 
     RETRY_S = 0.3
 
-    def __init__(self, link: LinkConfig, keys: Keys, joint_names: tuple[str, ...], n_joints: int,
-                 on_input: Callable[[bytes], None] | None = None):
+    def __init__(self, link: LinkConfig, keys: Keys, joint_names: tuple[str, ...], n_joints: int):
         self.keys = keys
         self.link = link
         self.endpoint = ",".join(link.connect) or ",".join(link.listen) or "(scouting)"
@@ -60,9 +59,8 @@ class LeaderLink:
         self._lock = threading.Lock()
         self._follower_tokens: set[str] = set()
         self._liveliness_seen = False
-        self._follower_changes = 0
         self._recorder_status: dict | None = None
-        self._on_input = on_input
+        self._on_input: Callable[[bytes], None] | None = None
         self._names, self._n = tuple(joint_names), n_joints
         self._ready = threading.Event()
         self._stop = threading.Event()
@@ -126,7 +124,6 @@ class LeaderLink:
                 self._follower_tokens.add(key)
             else:
                 self._follower_tokens.discard(key)
-            self._follower_changes += 1
 
     def _on_recorder(self, sample: zenoh.Sample) -> None:
         raw = sample.payload.to_bytes()
@@ -141,34 +138,39 @@ class LeaderLink:
                 self._recorder_status = obj
 
     def _on_input_sample(self, sample: zenoh.Sample) -> None:
-        if self._on_input is not None:
-            self._on_input(sample.payload.to_bytes())
+        callback = self._on_input
+        if callback is not None:
+            callback(sample.payload.to_bytes())
+
+    def subscribe_input(self, callback: Callable[[bytes], None]) -> Callable[[], None]:
+        """`leader/input` payloads go to `callback` (declared once the session is up)."""
+        self._on_input = callback
+
+        def unsubscribe() -> None:
+            self._on_input = None
+        return unsubscribe
 
     # --- read by the owner loop -------------------------------------------------------------
-    def latest_state(self) -> FollowerState | None:
-        return self.state.latest() if self.ready else None
-
-    def follower_alive(self) -> bool:
-        """True while a follower liveliness token is declared."""
+    def follower(self) -> FollowerView:
+        """Newest state; liveliness None until any follower token was seen (a follower
+        without one is judged by state age alone)."""
+        state = self.state.latest() if self.ready else None
         with self._lock:
-            return bool(self._follower_tokens)
-
-    def follower_liveliness_seen(self) -> bool:
-        """Whether any follower token was ever seen (a follower without one relies on timeouts)."""
-        with self._lock:
-            return self._liveliness_seen
+            alive = bool(self._follower_tokens) if self._liveliness_seen else None
+        return FollowerView(state, alive)
 
     def recorder_status(self) -> dict | None:
         with self._lock:
             return self._recorder_status
 
     # --- written by the owner loop ----------------------------------------------------------
-    def send_command(self, q: np.ndarray, gripper_m: float) -> int:
-        return self.commands.send(q, gripper_m) if self.ready else 0
-
-    def publish_status(self, status: LeaderStatus) -> None:
+    def send_command(self, q: np.ndarray, gripper_m: float) -> None:
         if self.ready:
-            self._status_pub.put(status.to_json())
+            self.commands.send(q, gripper_m)
+
+    def publish_status(self, status_json: str) -> None:
+        if self.ready:
+            self._status_pub.put(status_json)
 
     def send_recorder_control(self, message: dict) -> None:
         if self.ready:
@@ -191,12 +193,3 @@ class LeaderLink:
         self.commands.close()
         self.session.close()
 
-
-def wait_for(predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.01) -> bool:
-    """Poll `predicate` until it holds or `timeout_s` passes (start-up helpers, tests)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(poll_s)
-    return bool(predicate())

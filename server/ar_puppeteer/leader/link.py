@@ -1,0 +1,49 @@
+"""`LeaderLinkApi`: everything the leader's owner loop needs from the network, and nothing more.
+
+`transport/leader_link.py` implements it over zenoh; the owner loop never imports zenoh. Keeping
+the seam this small means a link that must first bind to a (re)started follower, or that runs
+over TLS, changes the transport only: `on_aligned` is where such a link learns that the leader
+has just realigned to the follower (leader := follower) and may now announce itself.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Callable
+
+import numpy as np
+
+from ar_puppeteer.core.state import FollowerState
+from ar_puppeteer.leader.teleop import FollowerView
+
+
+class LeaderLinkApi(ABC):
+    endpoint: str = ""          # where the follower is expected, for the status line
+
+    @abstractmethod
+    def follower(self) -> FollowerView:
+        """The newest follower state and liveliness (cheap: called every tick)."""
+
+    @abstractmethod
+    def send_command(self, q: np.ndarray, gripper_m: float) -> None:
+        """Stream one joint target (dropped while the link is not up)."""
+
+    @abstractmethod
+    def publish_status(self, status_json: str) -> None: ...
+
+    @abstractmethod
+    def send_recorder_control(self, message: dict) -> None: ...
+
+    @abstractmethod
+    def recorder_status(self) -> dict | None:
+        """The newest `recorder/status` object, or None."""
+
+    @abstractmethod
+    def subscribe_input(self, callback: Callable[[bytes], None]) -> Callable[[], None]:
+        """Deliver every `leader/input` payload to `callback`; returns the unsubscribe call."""
+
+    def on_aligned(self, state: FollowerState) -> None:
+        """The leader has just set itself to `state` (start-up or realign)."""
+
+    @abstractmethod
+    def close(self) -> None: ...

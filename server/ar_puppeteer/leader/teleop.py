@@ -1,0 +1,326 @@
+"""The leader's logic as a pure step: input events + what is known of the follower -> commands.
+
+    events -> operator arbitration -> Grasp (controller pose in the robot BASE frame)
+    -> IK (warm start: the previous target) -> speed check over the events' sample times
+    -> set point ramped toward the IK solution -> virtual arm -> SafetyGate -> command
+
+No threads, no clocks of its own (every time is a `now` or an event's `t_s`), no zenoh, no
+viser: `tests/test_teleop.py` drives it with plain values. The owner loop (loop.py) feeds it
+and publishes what it returns; the status snapshot (status.py) reads its state.
+
+Operator arbitration lives here because it is decided per event, in event order, together with
+the grasp it guards: one operator at a time, the source whose press grasped the sphere owns
+the arm until it lets go or disconnects; the others' events are ignored, but their button
+history is kept, so a button held all along is no rising edge when they get their turn.
+
+Speed check: an accepted target is compared with the newest accepted target sampled at least
+`speed_window_s` earlier (or the oldest one of this grasp), over the real interval between the
+two samples, never less than `speed_window_s`. So a slow motion reads slow after a gap or a
+burst of events that arrived together, and a real 2 m/s move still reads 2 m/s. A grasped
+source that was silent for more than `max_input_gap_s` faults on its next pose instead: a
+pose that reappears far away (tracking lost, a stalled link) must not become a move, however
+slowly that distance is covered "on average".
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from ar_puppeteer.core.frames import upright
+from ar_puppeteer.core.grasp import Grasp, SphereState
+from ar_puppeteer.core.ik import IkSolver
+from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.core.safety import GateDecision, SafetyGate, check_velocity
+from ar_puppeteer.core.state import FollowerState
+from ar_puppeteer.core.virtual_arm import VirtualArm
+from ar_puppeteer.inputs.events import InputEvent
+from ar_puppeteer.leader.config import LeaderConfig
+
+MAX_ELAPSED_S = 0.1    # a stalled loop ramps the set point at most this much time at once
+SLEW_FRACTION = 0.7    # set point speed, as a fraction of the virtual joint-speed lock threshold
+NOTICE_S = 3.0         # how long a transient UI line stays
+
+
+@dataclass(frozen=True)
+class FollowerView:
+    """What the leader knows of its follower at one moment."""
+
+    state: FollowerState | None          # newest state, None before the first
+    alive: bool | None = None            # liveliness token present; None = never seen one
+
+
+@dataclass(frozen=True)
+class Command:
+    q: np.ndarray                        # rad, arm joints
+    gripper_m: float
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    command: Command | None              # None while LOCKED (nothing may be streamed)
+    recorder_control: tuple[dict, ...]   # {"cmd": "start", "task": ...} / {"cmd": "stop"}
+    aligned_to: FollowerState | None     # set when this step realigned (leader := follower)
+
+
+@dataclass
+class _Source:
+    pressed: bool = False
+    place: bool = False
+    realign: bool = False
+    last_t: float | None = None          # sample time of its previous event, s
+
+
+class Teleop:
+    """The leader's state and its one entry point, `step` (plus `advance` for simulated time)."""
+
+    def __init__(self, robot: RobotModel, config: LeaderConfig = LeaderConfig(),
+                 base: pin.SE3 | None = None):
+        rc = robot.config
+        self.robot, self.config, self.thresholds = robot, config, rc.thresholds
+        self.arm = VirtualArm.from_config(robot)
+        self.ik = IkSolver(robot)
+        self.gate = SafetyGate(rc.thresholds, rc.n_joints, joint_names=rc.arm_joints)
+        self.grasp = Grasp(rc.sphere_radius_m)
+        self.base = pin.SE3.Identity() if base is None else base.copy()
+        self._data = robot.new_data()
+        self._sources: dict[str, _Source] = {}
+        self._grasp_source: str | None = None
+        self.operator: str | None = None
+        self.initialised = False
+        self.comms_latched = False
+        self.follower_lost_reason: str | None = None
+        self._follower_ok_since: float | None = None
+        self._target_q = self.arm.q        # last accepted IK solution (warm start)
+        self._accepted: collections.deque = collections.deque()   # (t, q, ee) of this grasp
+        self._goal_q = self.arm.q          # where the virtual arm is headed
+        self._setpoint_q = self.arm.q      # goal approached at a bounded joint speed
+        self._slew_rad_s = SLEW_FRACTION * rc.thresholds.virtual_joint_speed_max_rad_s
+        self.last_advance_t: float | None = None
+        self.gripper_m = rc.rest_gripper_m
+        self.ik_fault = self.velocity_fault = False
+        self.decision: GateDecision | None = None
+        self.command_q, self.command_gripper_m = self.arm.q, self.gripper_m
+        self.last_command_t = -1.0
+        self.command_interval_s = 0.0      # smoothed interval between commands
+        self.commands_sent = self.events_applied = self.ignored_other_operator = 0
+        self.ik_us = 0.0
+        self.notice: tuple[str, float] = ("", 0.0)   # a transient UI line and its expiry
+        self._recorder: list[dict] = []
+        self._aligned: FollowerState | None = None
+
+    # --- time -----------------------------------------------------------------------------
+    def advance(self, now: float) -> None:
+        """Ramp the set point and integrate the virtual arm up to `now` (time-driven)."""
+        if self.last_advance_t is not None:
+            elapsed = max(0.0, now - self.last_advance_t)
+            self._slew(elapsed)
+            self.arm.step(elapsed)
+        self.last_advance_t = now
+
+    def _slew(self, elapsed_s: float) -> None:
+        """Move the set point toward the goal at a bounded joint speed: input can come in
+        bursts (a browser on software WebGL sends a drag point every second or two), and a
+        step in the PD set point would make the virtual arm overshoot its speed limit."""
+        goal, setpoint = self._goal_q.tolist(), self._setpoint_q.tolist()
+        if goal == setpoint:
+            return
+        lim = self._slew_rad_s * min(elapsed_s, MAX_ELAPSED_S)
+        self._setpoint_q = np.array([s + min(max(g - s, -lim), lim)
+                                     for g, s in zip(goal, setpoint)])
+        self.arm.set_target(self._setpoint_q)
+
+    # --- the step -------------------------------------------------------------------------
+    def step(self, now: float, events: list[InputEvent], follower: FollowerView) -> StepOutput:
+        """Apply `events` (in order), then decide whether the virtual arm may be streamed."""
+        self._recorder, self._aligned = [], None
+        state = follower.state
+        self._follower_update(now, follower)
+        for ev in events:
+            self._apply(ev, now, follower)
+        self.events_applied += len(events)
+        if self.last_advance_t is None or now - self.last_advance_t >= 1.0 / self.config.sim_advance_hz:
+            self.advance(now)      # else the owner loop advanced the arm moments ago
+        self._maybe_auto_realign(now, follower)
+        command = None
+        if state is not None and self.initialised:
+            q = self.arm.q
+            self.decision = self.gate.check(now, q, self.arm.qdot, state.q, state.received_s)
+            if not (self.decision.locked or self.comms_latched):
+                command = Command(q, self.gripper_m)
+                self.commands_sent += 1
+                self.command_q, self.command_gripper_m = q, self.gripper_m
+                if self.last_command_t > 0:
+                    self.command_interval_s += 0.1 * (now - self.last_command_t
+                                                      - self.command_interval_s)
+                self.last_command_t = now
+        return StepOutput(command, tuple(self._recorder), self._aligned)
+
+    def ee_world(self) -> pin.SE3:
+        """The virtual arm's EE in the world (one FK; the status snapshot calls it)."""
+        return self.base * self.robot.fk(self.arm.q, self._data)
+
+    @property
+    def locked(self) -> bool:
+        d = self.decision
+        return not self.initialised or self.comms_latched or (d is not None and d.locked)
+
+    def follower_ok(self, now: float, follower: FollowerView) -> bool:
+        """A state within the timeout, and no liveliness token seen to go away."""
+        state = follower.state
+        if state is None or now - state.received_s > self.thresholds.follower_timeout_s:
+            return False
+        return follower.alive is not False
+
+    # --- follower -------------------------------------------------------------------------
+    def _follower_update(self, now: float, follower: FollowerView) -> None:
+        """Start-up (leader := follower on the first state) and communication-loss latching."""
+        state = follower.state
+        if state is None:
+            return
+        if not self.initialised:
+            self._align_to(state, now)
+            self.initialised = True
+            return
+        reason = None
+        if follower.alive is False:
+            reason = "follower liveliness token gone"
+        elif now - state.received_s > self.thresholds.follower_timeout_s:
+            reason = (f"no follower state for {now - state.received_s:.2f} s "
+                      f"(> {self.thresholds.follower_timeout_s} s)")
+        if reason is not None and not self.comms_latched:
+            self.comms_latched = True
+            self.follower_lost_reason = reason
+
+    def _maybe_auto_realign(self, now: float, follower: FollowerView) -> None:
+        """Realigning never moves the follower (leader := follower), so it is safe to do it
+        unattended when nobody holds the arm; only the demo enables it (see LeaderConfig)."""
+        if not self.follower_ok(now, follower):
+            self._follower_ok_since = None
+            return
+        if self._follower_ok_since is None:
+            self._follower_ok_since = now
+        after = self.config.auto_realign_after_s
+        if (after is not None and (self.comms_latched or self.gate.locked) and self.initialised
+                and self.operator is None
+                and self.grasp.state not in (SphereState.GRASPED, SphereState.FAULT)
+                and now - self._follower_ok_since >= after):
+            self._realign(now, follower)
+            self.notice = ("realigned automatically after the follower came back", now + NOTICE_S)
+
+    def _align_to(self, state: FollowerState, now: float) -> None:
+        """leader := follower: the next command equals where the follower is."""
+        self.arm.reset(state.q)
+        self.arm.set_target(state.q)
+        self._target_q = self._goal_q = self._setpoint_q = self.arm.q
+        self._accepted.clear()
+        self.gripper_m = float(state.gripper_m)
+        self.gate.request_realign()
+        self._aligned = state
+
+    def _realign(self, now: float, follower: FollowerView) -> None:
+        if not self.follower_ok(now, follower):
+            self.notice = ("realign refused: no live follower state", now + NOTICE_S)
+            return
+        self.grasp.release()
+        self.operator = None
+        self._align_to(follower.state, now)
+        self.initialised = True
+        self.comms_latched = False
+        self.follower_lost_reason = None
+        self.ik_fault = self.velocity_fault = False
+
+    # --- events ---------------------------------------------------------------------------
+    def _apply(self, ev: InputEvent, now: float, follower: FollowerView) -> None:
+        src = ev.source
+        if ev.disconnect:
+            if self.operator == src:
+                self.grasp.release()
+                self.operator = None
+            self._sources.pop(src, None)
+            if self._grasp_source == src:
+                self._grasp_source = None
+            return
+        s = self._sources.setdefault(src, _Source())
+        t = now if ev.t_s is None else ev.t_s
+        gap = 0.0 if s.last_t is None else max(0.0, t - s.last_t)
+        s.last_t = t if s.last_t is None else max(t, s.last_t)
+        rising_place = ev.place and not s.place
+        rising_realign = ev.realign and not s.realign
+        s.place, s.realign = ev.place, ev.realign
+        if self.operator is not None and src != self.operator:
+            s.pressed = ev.grasp        # someone else holds the arm: history only
+            self.ignored_other_operator += ev.grasp
+            return
+        if ev.record is not None:
+            msg = {"cmd": ev.record}
+            if ev.record == "start":
+                msg["task"] = ev.task or ""
+            self._recorder.append(msg)
+        if rising_realign:
+            self._realign(now, follower)
+            s.pressed = ev.grasp
+            return
+        if ev.gripper is not None:
+            rc = self.robot.config
+            self.gripper_m = rc.gripper_open_m + ev.gripper * (rc.gripper_closed_m - rc.gripper_open_m)
+        ee = self.robot.fk(self.arm.q, self._data)
+        if rising_place and ev.pose is not None and self.operator is None:
+            self.base = upright(ev.pose)
+        if self._grasp_source != src:
+            # Another source's button history must not make this press look like a rising edge.
+            self.grasp.update(None, s.pressed, ee)
+            self._grasp_source = src
+        controller = None if ev.pose is None else self.base.actInv(ev.pose)
+        was = self.grasp.state
+        out = self.grasp.update(controller, ev.grasp, ee)
+        s.pressed = ev.grasp
+        if out.state is SphereState.GRASPED:
+            if was is not SphereState.GRASPED:
+                self._target_q = self.arm.q
+                self._accepted.clear()
+                self._accepted.append((t, self._target_q, None))
+                self.ik_fault = self.velocity_fault = False
+            elif gap > self.config.max_input_gap_s:
+                self.velocity_fault = True
+                self.grasp.fault(f"no input for {gap:.2f} s while grasped (> "
+                                 f"{self.config.max_input_gap_s:.2f} s): let go and grasp again")
+            if self.grasp.state is SphereState.GRASPED and out.target is not None:
+                self._solve(out.target, t)
+        held = self.grasp.state in (SphereState.GRASPED, SphereState.FAULT) and ev.grasp
+        self.operator = src if held else None
+        if self.grasp.state is not SphereState.FAULT:
+            self.ik_fault = self.velocity_fault = False
+
+    def _speed_reference(self, t: float):
+        """The newest accepted (t, q, ee) at least `speed_window_s` before t, else the oldest."""
+        window, acc = self.config.speed_window_s, self._accepted
+        while len(acc) > 1 and acc[1][0] <= t - window:
+            acc.popleft()
+        return acc[0]
+
+    def _solve(self, target: pin.SE3, t: float) -> None:
+        t0 = time.perf_counter()
+        result = self.ik.solve(target, self._target_q)
+        self.ik_us = (time.perf_counter() - t0) * 1e6
+        if not result.converged:
+            self.ik_fault = True
+            self.grasp.fault(f"IK: {result.reason or 'did not converge'}")
+            return
+        ref_t, ref_q, ref_ee = self._speed_reference(t)
+        dt = max(t - ref_t, self.config.speed_window_s)
+        thr = self.thresholds
+        ee = result.ee_xyzquat[:3].tolist()
+        vc = check_velocity(self.robot, ref_q, result.q, dt, thr.ee_speed_max_m_s,
+                            thr.joint_speed_max_rad_s, data=self._data,
+                            ee_from_m=ref_ee, ee_to_m=ee)
+        if not vc.ok:
+            self.velocity_fault = True
+            self.grasp.fault(f"too fast: {vc.reason}")
+            return
+        self._target_q = self._goal_q = result.q
+        self._accepted.append((t, result.q, ee))
