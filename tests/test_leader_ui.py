@@ -1,32 +1,30 @@
-"""viser UI pieces without a browser: mesh decimation, the fast URDF poser, status -> scene."""
+"""viser UI pieces without a browser: arms drawn per link through viser's public API, status ->
+scene (sphere colour, ghost tint and visibility, base placement, link poses)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
+import pinocchio as pin
 import pytest
-from ar_puppeteer.core.config import load_robot
 from ar_puppeteer.core.robot_model import RobotModel
-from ar_puppeteer.inputs.viser_ui import MAX_FACES_PER_MESH, ViserUi, _cfg, load_urdf
+from ar_puppeteer.inputs.viser_ui import GHOST_RGB, SPHERE_RGB, ViserUi
 from ar_puppeteer.leader.loop import Leader
+from ar_puppeteer.leader.status import PoseJ
 from ar_puppeteer.transport.link import LinkConfig
 
 
-def test_load_urdf_decimates_and_keeps_colour():
-    urdf = load_urdf(load_robot("panda"))
-    faces = [len(m.faces) for m in urdf.scene.geometry.values()]
-    assert max(faces) <= MAX_FACES_PER_MESH
-    assert 10_000 < sum(faces) < 60_000      # the raw COLLADA meshes total ~135k faces
-    colours = {tuple(np.asarray(m.visual.material.baseColorFactor).tolist())
-               for m in urdf.scene.geometry.values()
-               if getattr(getattr(m.visual, "material", None), "baseColorFactor", None) is not None}
-    assert len(colours) >= 2, "white links and dark joints keep distinct colours"
-
-
 @pytest.fixture(scope="module")
-def ui(free_port_module):
+def ui(tmp_path_factory):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
     robot = RobotModel.load("panda")
     leader = Leader(robot, LinkConfig(mode="peer"))   # not started: no zenoh, no owner thread
-    ui = ViserUi(leader, port=free_port_module)
+    ui = ViserUi(leader, port=port, cache_dir=tmp_path_factory.mktemp("cache"))
     ui.stop_event.set()    # no refresh thread: the test drives apply_status itself
     try:
         yield ui
@@ -34,59 +32,64 @@ def ui(free_port_module):
         ui.close()
 
 
-@pytest.fixture(scope="module")
-def free_port_module():
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def _se3(frame) -> pin.SE3:
+    w, x, y, z = (float(v) for v in frame.wxyz)
+    return pin.SE3(pin.Quaternion(w, x, y, z).normalized().toRotationMatrix(),
+                   np.asarray(frame.position, dtype=float))
 
 
-def _frames(viser_urdf):
-    return [(f.wxyz.copy(), f.position.copy()) for f in viser_urdf._joint_frames]
-
-
-def test_fast_poser_matches_viser_update_cfg(ui):
-    rng = np.random.default_rng(3)
+def test_link_frames_follow_the_status_joints(ui):
+    """Each link's scene frame sits where Pinocchio puts that link (independent FK here)."""
     robot = ui.leader.robot
-    # A fresh arm posed only by the fast poser must equal one posed by ViserUrdf itself.
-    q = robot.q_rest + 0.1
-    ui._posers["aligned"].apply(_cfg(q, 0.01, ui._n_act))
-    fast = _frames(ui.ghosts["aligned"])
-    ui.ghosts["aligned"].update_cfg(_cfg(q, 0.01, ui._n_act))
-    for (wa, pa), (wb, pb) in zip(_frames(ui.ghosts["aligned"]), fast):
-        assert min(np.abs(wa - wb).max(), np.abs(wa + wb).max()) < 1e-9
-        assert np.abs(pa - pb).max() < 1e-9
+    full = pin.buildModelFromUrdf(str(robot.config.urdf_path))
+    data = full.createData()
+    rng = np.random.default_rng(3)
+    s = ui.leader.status()
     for _ in range(3):
         q = robot.q_min + rng.random(robot.nq) * (robot.q_max - robot.q_min)
-        cfg = _cfg(q, 0.031, ui._n_act)
-        ui.robot_urdf.update_cfg(cfg)
-        slow = _frames(ui.robot_urdf)
-        ui._posers["robot"].apply(_cfg(robot.q_rest, 0.0, ui._n_act))
-        ui._posers["robot"].apply(cfg)
-        fast = _frames(ui.robot_urdf)
-        for (wa, pa), (wb, pb) in zip(slow, fast):
-            assert min(np.abs(wa - wb).max(), np.abs(wa + wb).max()) < 1e-9
-            assert np.abs(pa - pb).max() < 1e-9
+        ui.apply_status(replace(s, q=tuple(q), gripper_m=0.031), numbers=False)
+        q_full = pin.neutral(full)
+        for name, value in zip(robot.config.arm_joints, q):
+            q_full[full.joints[full.getJointId(name)].idx_q] = value
+        for name in ("panda_finger_joint1", "panda_finger_joint2"):
+            q_full[full.joints[full.getJointId(name)].idx_q] = 0.031
+        pin.framesForwardKinematics(full, data, q_full)
+        arm = ui.robot_arm
+        for i, link in enumerate(arm.poser.links):
+            got, j = _se3(arm.frames[i]), arm.poser.parents[i]
+            while j is not None:                      # compose down the scene tree
+                got, j = _se3(arm.frames[j]) * got, arm.poser.parents[j]
+            want = data.oMf[full.getFrameId(link)]
+            assert np.abs(got.translation - want.translation).max() < 1e-6, link
+            assert np.abs(got.rotation - want.rotation).max() < 1e-6, link
+    # The EE link sits at the end-effector the core computes.
+    assert arm.poser.parents[arm.poser.links.index("panda_hand")] == \
+        arm.poser.links.index("panda_link7")
+
+
+def test_every_link_has_meshes_with_colours(ui):
+    assert len(ui.robot_arm.frames) == 11
+    colours = {tuple(int(c) for c in m.color) for m in ui.robot_arm.meshes}
+    assert len(colours) >= 2, "white links and dark joints keep distinct colours"
+    assert len(ui.ghost.meshes) == len(ui.robot_arm.meshes)
 
 
 def test_status_drives_sphere_ghost_and_base(ui):
     s = ui.leader.status()
     ui.apply_status(s)
-    assert tuple(ui.sphere.color) == (255, 255, 255)
+    assert tuple(ui.sphere.color) == SPHERE_RGB["IDLE"] == (255, 255, 255)
     assert np.allclose(ui.sphere.position, s.ee.position)
-    assert ui.ghosts["locked"].show_visual and not ui.ghosts["aligned"].show_visual  # waiting
-    from dataclasses import replace
-
-    from ar_puppeteer.leader.status import PoseJ
+    assert s.follower_q is None and not ui.ghost.root.visible        # waiting: no ghost yet
+    assert ui.ghost_state == "locked"
     moved = replace(s, sphere="GRASPED", locked=False,
                     base=PoseJ((0.5, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
                     follower_q=s.q, follower_gripper_m=0.02)
     ui.apply_status(moved)
-    assert tuple(ui.sphere.color) == (40, 200, 60)
-    assert ui.ghosts["aligned"].show_visual and not ui.ghosts["locked"].show_visual
+    assert tuple(ui.sphere.color) == SPHERE_RGB["GRASPED"] == (40, 200, 60)
+    assert ui.ghost.root.visible and ui.ghost_state == "aligned"
+    assert {tuple(int(c) for c in m.color) for m in ui.ghost.meshes} == {GHOST_RGB["aligned"]}
     assert np.allclose(ui.base_frame.position, (0.5, 0.0, 0.0))
     ui.apply_status(replace(moved, sphere="FAULT", locked=True))
-    assert tuple(ui.sphere.color) == (230, 30, 30)
-    assert ui.ghosts["locked"].show_visual
+    assert tuple(ui.sphere.color) == SPHERE_RGB["FAULT"] == (230, 30, 30)
+    assert ui.ghost_state == "locked"
+    assert {tuple(int(c) for c in m.color) for m in ui.ghost.meshes} == {GHOST_RGB["locked"]}

@@ -18,15 +18,12 @@ import pytest
 from ar_puppeteer.core import frames
 from ar_puppeteer.core.config import load_robot, robots_dir
 from ar_puppeteer.core.robot_model import RobotModel
-from ar_puppeteer.inputs.events import InputEvent
-from ar_puppeteer.inputs.xr.server import (
-    CLOSE_BAD_TOKEN,
-    XrMessageError,
-    XrServer,
-    parse_input,
-)
+from ar_puppeteer.inputs import events as ev
+from ar_puppeteer.inputs.events import InputEvent, InputEventError
+from ar_puppeteer.inputs.xr.protocol import CLOSE_BAD_TOKEN, parse_input
+from ar_puppeteer.inputs.xr.server import XrServer
 from ar_puppeteer.leader.loop import Leader
-from ar_puppeteer.transport.link import LinkConfig
+from ar_puppeteer.transport.link import LinkConfig, open_session
 from waiting import wait_until as wait_for
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
@@ -170,37 +167,43 @@ def test_hello_then_status_in_xr_coordinates(rig):
 def test_bad_messages_counted_and_ignored(rig):
     _, xr = rig
     nan = '{"t":"input","seq":1,"ms":1,"right":{"p":[NaN,0,0],"q":[0,0,0,1]},"left":null}'
-    bad = {
-        "malformed_json": "{not json",
-        "not_finite": nan,
-        "bad_type": input_msg(2, right=hand([0, 1, 0], a="yes")),
-        "bad_shape": input_msg(3, right=hand([0, 1])),
-        "non_unit_quaternion": input_msg(4, right=hand([0, 1, 0], q=(0, 0, 0, 3))),
-        "out_of_range": input_msg(5, right=hand([0, 1, 0], trigger=1.5)),
-    }
+    bad = [
+        (ev.MALFORMED_JSON, "{not json"),
+        (ev.NOT_FINITE, nan),
+        (ev.BAD_TYPE, input_msg(2, right=hand([0, 1, 0], a="yes"))),
+        (ev.BAD_TYPE, input_msg(3, right=hand([0, 1]))),
+        (ev.NON_UNIT_QUATERNION, input_msg(4, right=hand([0, 1, 0], q=(0, 0, 0, 3)))),
+        (ev.OUT_OF_RANGE, input_msg(5, right=hand([0, 1, 0], trigger=1.5))),
+        (ev.BAD_ENCODING, "\ufeff" + input_msg(6)),
+        (ev.TOO_DEEP, '{"t": "input", "right": ' + "[" * 50 + "]" * 50 + "}"),
+        (ev.OUT_OF_RANGE, '{"t": "input", "seq": ' + "9" * 400 + "}"),
+        (ev.BINARY, b"\x00binary"),
+    ]
     before = dict(xr.rejected)
     with connect(ws_url(xr), ssl=tls(xr), open_timeout=30) as ws:
         ws.recv(timeout=20)
-        for raw in bad.values():
+        for _, raw in bad:
             ws.send(raw)
-        ws.send(b"\x00binary")
         ws.send(input_msg(9, right=hand([0.1, 1.0, -0.3])))
         source = wait_for(lambda: next(iter(xr.last_input), None), 5, "the valid message")
         assert xr.last_input[source].seq == 9
-    for code in [*bad, "binary"]:
-        assert xr.rejected.get(code, 0) == before.get(code, 0) + 1, code
+    for code in {c for c, _ in bad}:
+        want = before.get(code, 0) + sum(1 for c, _ in bad if c == code)
+        assert xr.rejected.get(code, 0) == want, code
 
 
 def test_parse_input_rules():
     ok = parse_input(input_msg(1, right=hand([0, 1, 0], q=(0, 0, 0, 1.001), trigger=0.5, a=True)))
     assert ok.right.a and ok.right.trigger == 0.5 and abs(ok.right.quat_xyzw[3] - 1) < 1e-9
-    for raw, code in [('[1,2]', "bad_shape"), ('{"t":"other"}', "bad_shape"),
-                      (input_msg(1) + " " * 5000, "too_large"),
-                      (json.dumps({"t": "input", "seq": 1.5}), "bad_type"),
-                      (json.dumps({"t": "input", "extra": 1}), "bad_shape"),
-                      (input_msg(1, left=hand([0, 1, 0], a=True)), "bad_shape"),
-                      (input_msg(1, right=hand([0, 200, 0])), "out_of_range")]:
-        with pytest.raises(XrMessageError) as err:
+    for raw, code in [('[1,2]', ev.NOT_AN_OBJECT), ('{"t":"other"}', ev.BAD_VALUE),
+                      (input_msg(1) + " " * 5000, ev.TOO_LARGE),
+                      (json.dumps({"t": "input", "seq": 1.5}), ev.BAD_TYPE),
+                      (json.dumps({"t": "input", "ms": -1}), ev.OUT_OF_RANGE),
+                      (json.dumps({"t": "input", "extra": 1}), ev.UNKNOWN_KEY),
+                      (input_msg(1, left=hand([0, 1, 0], a=True)), ev.UNKNOWN_KEY),
+                      (input_msg(1, right=hand([0, 200, 0])), ev.OUT_OF_RANGE),
+                      ('{"t": "input", "seq": 1}'.encode("utf-16"), ev.BINARY)]:
+        with pytest.raises(InputEventError) as err:
             parse_input(raw)
         assert err.value.code == code, raw
 
@@ -272,7 +275,7 @@ def test_left_y_toggles_recording_through_recorder_control(rig):
     """Y (left) starts an episode on its rising edge only; holding it sends nothing more."""
     leader, xr = rig
     got: list[dict] = []
-    session = leader._io.session
+    session = open_session(leader.link_config)
     sub = session.declare_subscriber(leader.keys.recorder_control,
                                      lambda s: got.append(json.loads(s.payload.to_bytes())))
     try:
@@ -287,4 +290,5 @@ def test_left_y_toggles_recording_through_recorder_control(rig):
             time.sleep(0.3)
     finally:
         sub.undeclare()
+        session.close()
     assert got == [{"cmd": "start", "task": "headset demonstration"}]

@@ -78,7 +78,7 @@ def world_to_xr_object(pose: pin.SE3) -> tuple[np.ndarray, np.ndarray]:
     return C_WORLD_XR.T @ pose.translation, wxyz_to_xyzw(wxyz)
 
 
-def _quat_xyzw_batch(r: np.ndarray) -> np.ndarray:
+def quat_xyzw_batch(r: np.ndarray) -> np.ndarray:
     """(N, 3, 3) rotations -> (N, 4) unit xyzw quaternions, w >= 0 (Shepperd: stable near 180 deg)."""
     n = r.shape[0]
     tr = r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2]
@@ -115,4 +115,10 @@ def world_to_xr_objects(transforms: np.ndarray) -> np.ndarray:
     t = np.asarray(transforms, dtype=float)
     rot = np.einsum("ij,njk->nik", C_WORLD_XR.T, t[:, :3, :3])
     pos = t[:, :3, 3] @ C_WORLD_XR  # (C^T p)^T = p^T C
-    return np.concatenate([pos, _quat_xyzw_batch(rot)], axis=1)
+    return np.concatenate([pos, quat_xyzw_batch(rot)], axis=1)
+
+
+def transforms_to_pos_wxyz(transforms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 4, 4) transforms -> positions (N, 3) and wxyz quaternions (N, 4), for viser."""
+    t = np.asarray(transforms, dtype=float)
+    return t[:, :3, 3].copy(), quat_xyzw_batch(t[:, :3, :3])[:, [3, 0, 1, 2]]

@@ -1,10 +1,16 @@
 """The desktop UI in viser: the virtual arm, the follower ghost, the grasp sphere and a panel.
 
 Callbacks never touch leader state: each one turns a mouse gesture or a GUI widget into an
-`InputEvent` and calls `Leader.submit`. A separate refresh thread reads `Leader.status()` and
-moves the scene; it is the only writer of scene nodes after start-up. Scene and GUI are global,
-so every connected browser sees the same arm; each browser is its own input source
-(`viser:<client id>`), and the leader lets only one of them hold the grasp at a time.
+`InputEvent` (stamped with its arrival time) and submits it; this is one of the three
+`InputDevice`s. A separate refresh thread reads `Leader.status()` and moves the scene; it is the
+only writer of scene nodes after start-up. Scene and GUI are global, so every connected browser
+sees the same arm; each browser is its own input source (`viser:<client id>`), and the leader
+lets only one of them hold the grasp at a time.
+
+The arms are drawn with viser's public scene API only: one scene frame per URDF link under
+frames this UI owns, one mesh per single-colour part of that link (render/assets.py, the meshes
+the headset gets too), posed from render/link_poses.py. A refresh sets two properties per link
+that moved; the ghost is one set of meshes recoloured by state.
 
 Mouse grasping: dragging the sphere is a grasp (drag start = press, drag end = release). Drag
 points lie on a camera-facing plane, so the controller pose is the sphere centre plus the
@@ -15,141 +21,28 @@ viser reports no pointer-hover events, so the sphere shows HOVER only for XR/zen
 
 from __future__ import annotations
 
-import copy
 import logging
 import math
 import threading
-from pathlib import Path
+import time
 
 import numpy as np
 import pinocchio as pin
 
-from ar_puppeteer.core.config import RobotConfig
+from ar_puppeteer.core import frames
+from ar_puppeteer.inputs.base import InputDevice
 from ar_puppeteer.inputs.events import InputEvent
-from ar_puppeteer.leader.loop import Leader
 from ar_puppeteer.leader.status import LeaderStatus
+from ar_puppeteer.render.assets import load_meshes, mesh_parts
+from ar_puppeteer.render.link_poses import LinkPoser
 
 log = logging.getLogger("ar_puppeteer.leader")
 
 SPHERE_RGB = {"IDLE": (255, 255, 255), "HOVER": (40, 90, 255), "GRASPED": (40, 200, 60),
               "FAULT": (230, 30, 30)}
-GHOST_ALIGNED_RGBA = (0.15, 0.85, 0.25, 0.3)
-GHOST_LOCKED_RGBA = (0.95, 0.1, 0.1, 0.45)
-MAX_FACES_PER_MESH = 1500   # the Panda's COLLADA visuals total ~135k faces; browsers want far fewer
-
-
-def _resolver(config: RobotConfig):
-    """yourdfpy filename handler: `package://` URIs against the config's package roots."""
-    def handle(fname: str) -> str:
-        filename = fname
-        if filename.startswith("package://"):
-            rel = filename[len("package://"):]
-            for root in config.package_dirs:
-                if (Path(root) / rel).is_file():
-                    return str(Path(root) / rel)
-            raise FileNotFoundError(f"{filename} not under {[str(p) for p in config.package_dirs]}")
-        path = Path(filename.removeprefix("file://"))
-        return str(path if path.is_absolute() else config.urdf_path.parent / path)
-    return handle
-
-
-def _main_color(visual) -> np.ndarray:
-    """One RGBA for a mesh: COLLADA meshes come as TextureVisuals with a material colour."""
-    for get in (lambda v: v.main_color, lambda v: v.material.main_color,
-                lambda v: v.material.baseColorFactor):
-        try:
-            c = get(visual)
-        except AttributeError:
-            continue
-        if c is not None:
-            return np.asarray(c, dtype=np.uint8)
-    return np.array([180, 180, 180, 255], dtype=np.uint8)
-
-
-def load_urdf(config: RobotConfig, max_faces: int = MAX_FACES_PER_MESH):
-    """The robot's yourdfpy URDF with visual meshes decimated to `max_faces` each, keeping colour."""
-    import trimesh
-    import yourdfpy
-
-    urdf = yourdfpy.URDF.load(str(config.urdf_path), filename_handler=_resolver(config),
-                              build_scene_graph=True, load_meshes=True)
-    for name, mesh in list(urdf.scene.geometry.items()):
-        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) <= max_faces:
-            continue
-        try:
-            color = _main_color(mesh.visual)
-            welded = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
-            welded.merge_vertices()  # COLLADA triangles share no vertices: decimation needs them
-            small = welded.simplify_quadric_decimation(face_count=min(max_faces, len(welded.faces) - 1))
-        except Exception as exc:  # decimation is cosmetic: keep the full mesh
-            log.warning("could not decimate %s: %s", name, exc)
-            continue
-        small.visual = trimesh.visual.TextureVisuals(material=trimesh.visual.material.PBRMaterial(
-            baseColorFactor=[int(c) for c in color], metallicFactor=0.1, roughnessFactor=0.6,
-            doubleSided=True))
-        urdf.scene.geometry[name] = small
-    return urdf
-
-
-def inflated(urdf, offset_m: float = 0.004):
-    """A copy whose meshes are pushed out along their normals: the ghost is a shell around the
-    arm instead of z-fighting with it where the two coincide (the aligned case)."""
-    import trimesh
-
-    out = copy.deepcopy(urdf)
-    for name, mesh in list(out.scene.geometry.items()):
-        if isinstance(mesh, trimesh.Trimesh) and len(mesh.faces):
-            shell = trimesh.Trimesh(mesh.vertices + offset_m * mesh.vertex_normals, mesh.faces,
-                                    process=False)
-            out.scene.geometry[name] = shell
-    return out
-
-
-class FastPoser:
-    """Poses a ViserUrdf's joint frames from joint values without yourdfpy's scene graph.
-
-    `ViserUrdf.update_cfg` costs ~8 ms per call here (yourdfpy transforms for every frame), which
-    at 30 Hz for two arms holds the GIL long enough to starve the owner loop. Only revolute and
-    prismatic joints move, and each moving frame's pose is origin * joint motion: a few
-    microseconds. Frames are taken from the ViserUrdf in its own joint order.
-    """
-
-    def __init__(self, viser_urdf, joint_names: tuple[str, ...]):
-        import yourdfpy
-
-        urdf = viser_urdf._urdf
-        frames = viser_urdf._joint_frames
-        # One slow pass poses every frame, fixed joints included; later passes touch only
-        # the moving ones.
-        viser_urdf.update_cfg(np.zeros(len(viser_urdf.get_actuated_joint_names())))
-        joints = list(urdf.joint_map.values())
-        index = {name: i for i, name in enumerate(joint_names)}
-        self._moving = []   # (frame, kind, origin 4x4, axis, cfg index, multiplier, offset)
-        for frame, joint in zip(frames, joints):
-            assert isinstance(joint, yourdfpy.Joint)
-            if joint.type not in ("revolute", "continuous", "prismatic"):
-                continue
-            src, mult, off = joint.name, 1.0, 0.0
-            if joint.mimic is not None:
-                src = joint.mimic.joint
-                mult = float(joint.mimic.multiplier if joint.mimic.multiplier is not None else 1.0)
-                off = float(joint.mimic.offset if joint.mimic.offset is not None else 0.0)
-            if src not in index:
-                continue
-            origin = np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=float)
-            axis = np.asarray(joint.axis if joint.axis is not None else (1.0, 0.0, 0.0), float)
-            self._moving.append((frame, joint.type, origin, axis / np.linalg.norm(axis),
-                                 index[src], mult, off))
-
-    def apply(self, values: np.ndarray) -> None:
-        for frame, kind, origin, axis, i, mult, off in self._moving:
-            v = mult * float(values[i]) + off
-            if kind == "prismatic":
-                frame.position = origin[:3, 3] + origin[:3, :3] @ (axis * v)
-            else:
-                rot = origin[:3, :3] @ pin.AngleAxis(v, axis).matrix()
-                quat = pin.Quaternion(rot)
-                frame.wxyz = (quat.w, quat.x, quat.y, quat.z)
+GHOST_RGB = {"aligned": (38, 217, 64), "locked": (242, 26, 26)}
+GHOST_OPACITY = {"aligned": 0.3, "locked": 0.45}
+GHOST_SHELL_M = 0.004      # the ghost is drawn this far outside the arm's surface
 
 
 def _quantised(values, step: float = 1e-4) -> tuple:
@@ -157,26 +50,63 @@ def _quantised(values, step: float = 1e-4) -> tuple:
     return tuple(round(float(v) / step) for v in values)
 
 
-def _cfg(status_q, gripper_m: float | None, n_actuated: int) -> np.ndarray:
-    q = list(status_q)
-    q += [0.0 if gripper_m is None else float(gripper_m)] * (n_actuated - len(q))
-    return np.asarray(q[:n_actuated], dtype=float)
+class _Arm:
+    """One drawn arm: a scene frame per URDF link, nested like the URDF (each posed in its
+    parent link's frame), holding that link's meshes. A revolute joint that moves changes one
+    frame's rotation, so a refresh sends one property per moving joint."""
+
+    MOVED = 1e-7    # relative pose change (m, or quaternion units) worth sending
+
+    def __init__(self, scene, root: str, parts: dict, poser: LinkPoser, *, ghost: bool):
+        self.poser = poser
+        self.root = scene.add_frame(root, show_axes=False)
+        names: list[str] = []
+        for link, parent in zip(poser.links, poser.parents):
+            names.append(f"{root if parent is None else names[parent]}/{link}")
+        self.frames = [scene.add_frame(name, show_axes=False) for name in names]
+        self.meshes = []
+        for link, name in zip(poser.links, names):
+            for i, part in enumerate(parts.get(link, ())):
+                if ghost:
+                    mesh = scene.add_mesh_simple(
+                        f"{name}/mesh{i}", part.inflated(GHOST_SHELL_M), part.faces,
+                        color=GHOST_RGB["locked"], opacity=GHOST_OPACITY["locked"],
+                        cast_shadow=False, receive_shadow=False)
+                else:
+                    mesh = scene.add_mesh_simple(f"{name}/mesh{i}", part.vertices, part.faces,
+                                                 color=part.rgba[:3])
+                self.meshes.append(mesh)
+        n = len(self.frames)
+        self._sent = (np.full((n, 3), np.inf), np.full((n, 4), np.inf))
+
+    def pose(self, q, gripper_m: float) -> None:
+        positions, wxyzs = frames.transforms_to_pos_wxyz(self.poser.relative(q, gripper_m))
+        last_p, last_w = self._sent
+        moved_p = np.flatnonzero(np.abs(positions - last_p).max(axis=1) > self.MOVED).tolist()
+        moved_w = np.flatnonzero(np.abs(wxyzs - last_w).max(axis=1) > self.MOVED).tolist()
+        for i in moved_p:
+            self.frames[i].position = positions[i]
+        for i in moved_w:
+            self.frames[i].wxyz = wxyzs[i]
+        self._sent = (positions, wxyzs)
+
+    def tint(self, rgb: tuple[int, int, int], opacity: float) -> None:
+        for mesh in self.meshes:
+            mesh.color = rgb
+            mesh.opacity = opacity
 
 
-def _se3(position, wxyz) -> pin.SE3:
-    w, x, y, z = wxyz
-    return pin.SE3(pin.Quaternion(w, x, y, z).normalized().toRotationMatrix(),
-                   np.asarray(position, dtype=float))
-
-
-class ViserUi:
+class ViserUi(InputDevice):
     """Owns the viser server, the scene, the GUI and the refresh thread (`close()` stops all)."""
 
-    def __init__(self, leader: Leader, host: str = "127.0.0.1", port: int = 8080,
-                 refresh_hz: float = 30.0, camera_offset=(1.1, -1.0, 0.45)):
-        import viser
-        from viser.extras import ViserUrdf
+    source_prefix = "viser:"
 
+    def __init__(self, leader, host: str = "127.0.0.1", port: int = 8080,
+                 refresh_hz: float = 30.0, camera_offset=(1.1, -1.0, 0.45),
+                 cache_dir=None):
+        import viser
+
+        super().__init__(leader)
         self.leader = leader
         self.refresh_hz = refresh_hz
         self.camera_offset = np.asarray(camera_offset, dtype=float)
@@ -189,26 +119,15 @@ class ViserUi:
         scene.add_grid("/grid", width=4.0, height=4.0, cell_size=0.1, section_size=0.5,
                        position=(0.0, 0.0, 0.0))
         self.base_frame = scene.add_frame("/base", show_axes=False)
-        urdf = load_urdf(cfg)
-        self.robot_urdf = ViserUrdf(self.server, urdf, root_node_name="/base/robot")
-        # Two ghosts, one per colour, toggled: ViserUrdf fixes a mesh colour at creation.
-        self.ghosts = {
-            "aligned": ViserUrdf(self.server, inflated(urdf), root_node_name="/base/ghost_ok",
-                                 mesh_color_override=GHOST_ALIGNED_RGBA),
-            "locked": ViserUrdf(self.server, inflated(urdf),
-                                root_node_name="/base/ghost_locked",
-                                mesh_color_override=GHOST_LOCKED_RGBA),
-        }
-        self.ghosts["locked"].show_visual = False
-        self._act_names = tuple(self.robot_urdf.get_actuated_joint_names())
-        self._n_act = len(self._act_names)
-        try:
-            self._posers = {"robot": FastPoser(self.robot_urdf, self._act_names),
-                            **{k: FastPoser(g, self._act_names) for k, g in self.ghosts.items()}}
-        except (AttributeError, AssertionError) as exc:  # another viser layout: slow but correct
-            log.warning("fast URDF posing unavailable (%s); using ViserUrdf.update_cfg", exc)
-            self._posers = None
+        meshes = load_meshes(cfg, cache_dir)
+        parts = mesh_parts(meshes)
+        poser = LinkPoser(cfg, meshes.links)
+        self.robot_arm = _Arm(scene, "/base/robot", parts, poser, ghost=False)
+        self.ghost = _Arm(scene, "/base/ghost", parts, poser, ghost=True)
+        self.ghost.root.visible = False     # no ghost before a follower state has been seen
+        self.ghost_state = "locked"
         status = leader.status()
+        self.robot_arm.pose(status.q, status.gripper_m)
         self.sphere = scene.add_icosphere("/sphere", radius=status.sphere_radius_m,
                                           color=SPHERE_RGB["IDLE"], opacity=0.35,
                                           subdivisions=3, position=status.ee.position,
@@ -226,6 +145,10 @@ class ViserUi:
                                         daemon=True)
         self._thread.start()
 
+    def start(self) -> None:
+        """The server and its callbacks are live from construction (viser starts serving at
+        once); nothing more to do."""
+
     @property
     def url(self) -> str:
         host = "127.0.0.1" if self.host in ("0.0.0.0", "::", "") else self.host
@@ -233,7 +156,8 @@ class ViserUi:
 
     # --- input: only builds events -----------------------------------------------------------
     def _submit(self, client_id: int, **kw) -> None:
-        self.leader.submit(InputEvent(source=f"viser:{client_id}", **kw))
+        self.emit(InputEvent(source=f"{self.source_prefix}{client_id}", t_s=time.monotonic(),
+                             **kw))
 
     def _wire_scene(self) -> None:
         server = self.server
@@ -260,7 +184,7 @@ class ViserUi:
         @self.gizmo.on_update
         async def _(event) -> None:
             cid = event.client_id if event.client_id is not None else 0
-            pose = _se3(event.target.position, event.target.wxyz)
+            pose = frames.se3_from_pos_wxyz(event.target.position, event.target.wxyz)
             self._gizmo_active = event.phase != "end"
             self._submit(cid, pose=pose, grasp=event.phase != "end")
 
@@ -340,26 +264,21 @@ class ViserUi:
         self._last[key] = value
         return True
 
-    def _pose(self, key: str, viser_urdf, q, gripper_m) -> None:
-        cfg = _cfg(q, gripper_m, self._n_act)
-        if self._posers is None:
-            viser_urdf.update_cfg(cfg)
-        else:
-            self._posers[key].apply(cfg)
-
     def apply_status(self, s: LeaderStatus, numbers: bool = True) -> None:
         if self._changed("base", (s.base.position, s.base.wxyz)):
             self.base_frame.position = s.base.position
             self.base_frame.wxyz = s.base.wxyz
         if self._changed("q", _quantised((*s.q, s.gripper_m))):
-            self._pose("robot", self.robot_urdf, s.q, s.gripper_m)
-        ghost_key = "locked" if s.locked else "aligned"
-        if self._changed("ghost", ghost_key):
-            self.ghosts[ghost_key].show_visual = True
-            self.ghosts["aligned" if s.locked else "locked"].show_visual = False
+            self.robot_arm.pose(s.q, s.gripper_m)
+        ghost_state = "locked" if s.locked else "aligned"
+        if self._changed("ghost", ghost_state):
+            self.ghost.tint(GHOST_RGB[ghost_state], GHOST_OPACITY[ghost_state])
+            self.ghost_state = ghost_state
         if s.follower_q is not None and self._changed(
-                "fq", (ghost_key, _quantised((*s.follower_q, s.follower_gripper_m or 0.0)))):
-            self._pose(ghost_key, self.ghosts[ghost_key], s.follower_q, s.follower_gripper_m)
+                "fq", _quantised((*s.follower_q, s.follower_gripper_m or 0.0))):
+            self.ghost.pose(s.follower_q, s.follower_gripper_m or 0.0)
+        if self._changed("ghost_shown", s.follower_q is not None):
+            self.ghost.root.visible = s.follower_q is not None
         if self._changed("ee", s.ee.position):
             self.sphere.position = s.ee.position
         if self._changed("sphere", s.sphere):
@@ -409,12 +328,10 @@ class ViserUi:
                 log.exception("viser refresh failed")
 
     def close(self) -> None:
+        if self.stop_event.is_set() and self._thread is None:
+            return
         self.stop_event.set()
-        self._thread.join(timeout=5.0)
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
         self.server.stop()
-
-    def __enter__(self) -> "ViserUi":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()

@@ -1,15 +1,18 @@
-"""URDF visual meshes as one small GLB for the headset page, built once and cached on disk.
+"""The robot's visual meshes for both UIs: one URDF resolver, one decimator, one on-disk cache.
 
-The Panda's COLLADA meshes are far too heavy for a phone-class GPU and a Wi-Fi link (link0 alone
-is 1.5 MB as GLB), and browsers cannot read COLLADA anyway. Each link's visuals are flattened
-into its link frame, merged per colour, decimated to a face budget and written as GLB nodes named
-`<link>__<i>`, so the page can group them by link and place each group with the link poses the
-XR server streams (the page does no kinematics).
+The Panda's COLLADA meshes (~135k faces) are far too heavy for a phone-class GPU and a Wi-Fi
+link (link0 alone is 1.5 MB as GLB), and browsers cannot read COLLADA anyway. Each link's visuals
+are flattened into its link frame, merged per colour, decimated to a face budget and written as
+one GLB whose nodes are named `<link>__<i>`. The headset page loads that GLB and places each
+link's group with the poses the XR server streams; the viser UI reads the same parts back
+(`mesh_parts`) and draws one mesh per part under a scene frame per link, posed from
+render/link_poses.py. Neither UI does kinematics of its own.
 """
 
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 from dataclasses import dataclass
@@ -43,15 +46,17 @@ def cache_dir() -> Path:
     return Path(base) / "ar-puppeteer"
 
 
-def _resolve(filename: str, package_dirs: tuple[Path, ...], urdf_dir: Path) -> Path:
+def resolve(filename: str, config: RobotConfig) -> Path:
+    """A URDF mesh reference (`package://...`, `file://...`, relative or absolute) as a path:
+    `package://` against the config's package roots, relative paths next to the URDF."""
     if filename.startswith("package://"):
         rel = filename[len("package://"):]
-        for root in package_dirs:
-            if (root / rel).is_file():
-                return root / rel
-        raise MeshError(f"mesh {filename} not found under {[str(p) for p in package_dirs]}")
+        for root in config.package_dirs:
+            if (Path(root) / rel).is_file():
+                return Path(root) / rel
+        raise MeshError(f"mesh {filename} not found under {[str(p) for p in config.package_dirs]}")
     path = Path(filename.removeprefix("file://"))
-    return path if path.is_absolute() else urdf_dir / path
+    return path if path.is_absolute() else config.urdf_path.parent / path
 
 
 def _visuals(config: RobotConfig):
@@ -69,8 +74,7 @@ def _visuals(config: RobotConfig):
             origin = np.eye(4) if visual.origin is None else np.asarray(visual.origin, dtype=float)
             scale = np.ones(3) if mesh.scale is None else np.broadcast_to(
                 np.asarray(mesh.scale, dtype=float), (3,))
-            out.append((link.name, _resolve(mesh.filename, config.package_dirs,
-                                            config.urdf_path.parent), origin, scale))
+            out.append((link.name, resolve(mesh.filename, config), origin, scale))
     return out
 
 
@@ -173,3 +177,40 @@ def load_meshes(config: RobotConfig, directory: Path | None = None,
     os.replace(tmp, glb_path)
     meta_path.write_text(json.dumps({"links": list(links), "faces": faces, "bytes": len(glb)}))
     return RobotMeshes(glb, links, glb_path, faces)
+
+
+@dataclass(frozen=True)
+class MeshPart:
+    """One single-colour mesh of a link, in that link's frame (m)."""
+
+    link: str
+    vertices: np.ndarray           # (V, 3) float32
+    faces: np.ndarray              # (F, 3) uint32
+    normals: np.ndarray            # (V, 3) float32, unit vertex normals
+    rgba: tuple[int, int, int, int]
+
+    def inflated(self, offset_m: float) -> np.ndarray:
+        """Vertices pushed out along their normals: a ghost drawn as a shell around the arm
+        does not z-fight with it where the two coincide (the aligned case)."""
+        return (self.vertices + offset_m * self.normals).astype(np.float32)
+
+
+def mesh_parts(meshes: RobotMeshes) -> dict[str, list[MeshPart]]:
+    """The GLB's parts grouped by link, in `meshes.links` order."""
+    import trimesh
+
+    scene = trimesh.load(io.BytesIO(meshes.glb), file_type="glb")
+    out: dict[str, list[MeshPart]] = {link: [] for link in meshes.links}
+    for node in sorted(scene.graph.nodes_geometry):
+        transform, geom_name = scene.graph[node]
+        link = node.split("__")[0]
+        if link not in out:
+            continue
+        mesh = scene.geometry[geom_name].copy()
+        mesh.apply_transform(transform)
+        color = getattr(getattr(mesh.visual, "material", None), "baseColorFactor", None)
+        rgba = (200, 200, 200, 255) if color is None else tuple(int(c) for c in color)
+        out[link].append(MeshPart(link, np.asarray(mesh.vertices, np.float32),
+                                  np.asarray(mesh.faces, np.uint32),
+                                  np.asarray(mesh.vertex_normals, np.float32), rgba))
+    return out
