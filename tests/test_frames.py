@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pinocchio as pin
 import pytest
+from ar_puppeteer.core import frames
 from ar_puppeteer.core.frames import (
     se3_from_pos_wxyz,
     se3_to_pos_wxyz,
@@ -124,3 +125,28 @@ def test_upright_does_not_alias_the_input():
     flat = upright(pose)
     flat.translation = np.zeros(3)
     np.testing.assert_allclose(pose.translation, [1.0, 2.0, 3.0])
+
+
+def test_batched_link_transform_matches_single():
+    rng = np.random.default_rng(3)
+    poses = [pin.SE3.Random() for _ in range(50)]
+    for _ in range(20):  # 180-degree turns about random axes: the quaternion sign-sensitive case
+        axis = rng.normal(size=3)
+        poses.append(pin.SE3(pin.exp3(axis / np.linalg.norm(axis) * np.pi), rng.normal(size=3)))
+    batch = frames.world_to_xr_objects(np.stack([p.homogeneous for p in poses]))
+    for pose, row in zip(poses, batch):
+        p, q = frames.world_to_xr_object(pose)
+        assert np.allclose(row[:3], p, atol=1e-12)
+        assert np.allclose(row[3:], q if np.dot(q, row[3:]) >= 0 else -q, atol=1e-12)
+        # Drawn in its own axes: the object's +Z (up in the world) is +Y (up) in XR.
+    up = frames.world_to_xr_objects(np.eye(4)[None])[0]
+    r = pin.Quaternion(up[6], up[3], up[4], up[5]).toRotationMatrix()
+    assert np.allclose(r @ [0, 0, 1], [0, 1, 0], atol=1e-12)
+
+
+def test_transforms_to_pos_wxyz_matches_single():
+    poses = [pin.SE3.Random() for _ in range(20)]
+    pos, wxyz = frames.transforms_to_pos_wxyz(np.stack([p.homogeneous for p in poses]))
+    for pose, p, w in zip(poses, pos, wxyz):
+        back = se3_from_pos_wxyz(p, w)
+        assert np.allclose(back.homogeneous, pose.homogeneous, atol=1e-12)

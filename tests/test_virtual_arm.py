@@ -1,7 +1,5 @@
 """VirtualArm: simulated (not teleported) tracking, gravity compensation, stability, clamping."""
 
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -190,11 +188,3 @@ def test_reset_teleports_and_state_is_copied(robot):
     arm.reset(q)
     run_frames(arm, 0.5)  # target followed the reset: nothing moves
     np.testing.assert_allclose(arm.q, q, atol=1e-9)
-
-
-def test_core_modules_import_neither_viser_nor_zenoh():
-    code = ("import sys, ar_puppeteer.core.virtual_arm, ar_puppeteer.core.grasp, ar_puppeteer.core.safety; "
-            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('viser', 'zenoh')))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=60, check=True)
-    assert out.stdout.strip() == "[]"

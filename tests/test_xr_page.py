@@ -266,7 +266,7 @@ def test_left_x_realigns(rig):
 
 
 def test_page_reconnects_after_dropped_socket(rig):
-    page, xr, leader = rig["page"], rig["xr"], rig["leader"]
+    page, xr = rig["page"], rig["xr"]
     sources_before = set(xr.last_input)
     xr.drop_connections(1012, "test restart")
     wait_for(lambda: page_state(page, "link.reconnects") >= 1 and page_state(page, "connected"),

@@ -19,8 +19,8 @@ from ar_puppeteer.core import frames
 from ar_puppeteer.core.config import load_robot, robots_dir
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.inputs import events as ev
-from ar_puppeteer.inputs.events import InputEvent, InputEventError
-from ar_puppeteer.inputs.xr.protocol import CLOSE_BAD_TOKEN, parse_input
+from ar_puppeteer.inputs.events import InputEvent
+from ar_puppeteer.inputs.xr.protocol import CLOSE_BAD_TOKEN
 from ar_puppeteer.inputs.xr.server import XrServer
 from ar_puppeteer.leader.loop import Leader
 from ar_puppeteer.transport.link import LinkConfig, open_session
@@ -192,22 +192,6 @@ def test_bad_messages_counted_and_ignored(rig):
         assert xr.rejected.get(code, 0) == want, code
 
 
-def test_parse_input_rules():
-    ok = parse_input(input_msg(1, right=hand([0, 1, 0], q=(0, 0, 0, 1.001), trigger=0.5, a=True)))
-    assert ok.right.a and ok.right.trigger == 0.5 and abs(ok.right.quat_xyzw[3] - 1) < 1e-9
-    for raw, code in [('[1,2]', ev.NOT_AN_OBJECT), ('{"t":"other"}', ev.BAD_VALUE),
-                      (input_msg(1) + " " * 5000, ev.TOO_LARGE),
-                      (json.dumps({"t": "input", "seq": 1.5}), ev.BAD_TYPE),
-                      (json.dumps({"t": "input", "ms": -1}), ev.OUT_OF_RANGE),
-                      (json.dumps({"t": "input", "extra": 1}), ev.UNKNOWN_KEY),
-                      (input_msg(1, left=hand([0, 1, 0], a=True)), ev.UNKNOWN_KEY),
-                      (input_msg(1, right=hand([0, 200, 0])), ev.OUT_OF_RANGE),
-                      ('{"t": "input", "seq": 1}'.encode("utf-16"), ev.BINARY)]:
-        with pytest.raises(InputEventError) as err:
-            parse_input(raw)
-        assert err.value.code == code, raw
-
-
 def test_socket_drop_releases_grasp(rig):
     leader, xr = rig
     ee = leader.status().ee
@@ -252,25 +236,6 @@ def test_banner_prints_url_with_token_and_qr(rig, tmp_path):
     assert "\u2588" in text or "\u2580" in text  # the QR code's block characters
 
 
-def test_batched_link_transform_matches_single():
-    import pinocchio as pin
-
-    rng = np.random.default_rng(3)
-    poses = [pin.SE3.Random() for _ in range(50)]
-    for _ in range(20):  # 180-degree turns about random axes: the quaternion sign-sensitive case
-        axis = rng.normal(size=3)
-        poses.append(pin.SE3(pin.exp3(axis / np.linalg.norm(axis) * np.pi), rng.normal(size=3)))
-    batch = frames.world_to_xr_objects(np.stack([p.homogeneous for p in poses]))
-    for pose, row in zip(poses, batch):
-        p, q = frames.world_to_xr_object(pose)
-        assert np.allclose(row[:3], p, atol=1e-12)
-        assert np.allclose(row[3:], q if np.dot(q, row[3:]) >= 0 else -q, atol=1e-12)
-        # Drawn in its own axes: the object's +Z (up in the world) is +Y (up) in XR.
-    up = frames.world_to_xr_objects(np.eye(4)[None])[0]
-    r = pin.Quaternion(up[6], up[3], up[4], up[5]).toRotationMatrix()
-    assert np.allclose(r @ [0, 0, 1], [0, 1, 0], atol=1e-12)
-
-
 def test_left_y_toggles_recording_through_recorder_control(rig):
     """Y (left) starts an episode on its rising edge only; holding it sends nothing more."""
     leader, xr = rig
@@ -292,3 +257,45 @@ def test_left_y_toggles_recording_through_recorder_control(rig):
         sub.undeclare()
         session.close()
     assert got == [{"cmd": "start", "task": "headset demonstration"}]
+
+
+def test_20000_malformed_inputs_over_zenoh_and_websocket_are_counted(rig, capfd, caplog):
+    """10,000 malformed `leader/input` samples and 10,000 malformed headset messages (huge
+    integers, nesting 1000 deep, UTF-16 and BOMs, `v` not the integer 1, `"ho\\n"` sources,
+    and every other reason): each one counted, no traceback, and the leader still works."""
+    import logging
+
+    import zenoh
+    from malformed import headset_messages, leader_inputs
+
+    leader, xr = rig
+    caplog.set_level(logging.WARNING)
+    zenoh_bad, ws_bad = leader_inputs(10_000), headset_messages(10_000)
+    before_leader = sum(leader.status().rejected.values())
+    before_xr = sum(xr.rejected.values())
+    session = open_session(leader.link_config)
+    pub = session.declare_publisher(leader.keys.leader_input,
+                                    congestion_control=zenoh.CongestionControl.BLOCK)
+    try:
+        with connect(ws_url(xr), ssl=tls(xr), open_timeout=30) as ws:
+            ws.recv(timeout=20)
+            for a, b in zip(zenoh_bad, ws_bad):
+                pub.put(a)
+                ws.send(b)
+            wait_for(lambda: sum(xr.rejected.values()) - before_xr >= len(ws_bad), 60,
+                     "every headset message counted")
+        wait_for(lambda: sum(leader.status().rejected.values()) - before_leader
+                 >= len(zenoh_bad), 60, "every leader/input sample counted")
+        assert sum(xr.rejected.values()) - before_xr == len(ws_bad)
+        assert sum(leader.status().rejected.values()) - before_leader == len(zenoh_bad)
+        # Still alive: a valid event is applied and the status keeps being rebuilt.
+        applied, seq = leader.status().events_applied, leader.status().seq
+        pub.put('{"v": 1, "source": "after", "gripper": 0.5}')
+        wait_for(lambda: leader.status().events_applied > applied, 10, "a valid event applied")
+        assert leader.status().seq > seq and leader._thread.is_alive()
+    finally:
+        pub.undeclare()
+        session.close()
+    out, err = capfd.readouterr()
+    assert "Traceback" not in out + err
+    assert not [r for r in caplog.records if r.exc_info], [r.getMessage() for r in caplog.records]

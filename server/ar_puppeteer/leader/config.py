@@ -10,13 +10,13 @@ from ar_puppeteer.core.errors import ConfigError
 
 @dataclass(frozen=True)
 class LeaderConfig:
-    rate_hz: float = 50.0              # command rate without input
+    rate_hz: float = 50.0              # command rate without input; also the shortest
+    # interval the speed check measures over (events that arrive in a burst)
     max_tick_rate_hz: float = 200.0    # event-driven ticks never closer than this
     sim_advance_hz: float = 200.0      # between ticks the virtual arm is advanced this often
     # (no publishing), so an event's tick integrates at most 1 / sim_advance_hz of simulation
     status_rate_hz: float = 30.0       # `leader/status` snapshots (built and published)
     queue_size: int = 1024
-    speed_window_s: float = 0.02       # the speed check measures over at least this long
     max_input_gap_s: float = 1.0       # a grasped source silent longer than this faults on
     # its next pose (it may reappear far away, e.g. after lost tracking or a stalled link)
     auto_realign_after_s: float | None = None  # demo: realign by itself once the follower has

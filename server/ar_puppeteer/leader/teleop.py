@@ -13,18 +13,18 @@ the grasp it guards: one operator at a time, the source whose press grasped the 
 the arm until it lets go or disconnects; the others' events are ignored, but their button
 history is kept, so a button held all along is no rising edge when they get their turn.
 
-Speed check: an accepted target is compared with the newest accepted target sampled at least
-`speed_window_s` earlier (or the oldest one of this grasp), over the real interval between the
-two samples, never less than `speed_window_s`. So a slow motion reads slow after a gap or a
-burst of events that arrived together, and a real 2 m/s move still reads 2 m/s. A grasped
-source that was silent for more than `max_input_gap_s` faults on its next pose instead: a
-pose that reappears far away (tracking lost, a stalled link) must not become a move, however
-slowly that distance is covered "on average".
+Speed check: a new target is compared with the previous accepted one over the real interval
+between the two events' sample times (`InputEvent.t_s`: the headset's frame time, else the
+arrival), never less than one command period (`1 / rate_hz`): events that arrived together in
+a burst are not mistaken for a fast move, a slow motion reads slow after a gap, and a real
+2 m/s move still reads 2 m/s. A grasped source that was silent for more than
+`max_input_gap_s` faults on its next pose instead: a pose that reappears far away (tracking
+lost, a stalled link) must not become a move, however slowly that distance is covered "on
+average". The operator lets go and grasps again, with a fresh offset.
 """
 
 from __future__ import annotations
 
-import collections
 import time
 from dataclasses import dataclass
 
@@ -95,8 +95,9 @@ class Teleop:
         self.comms_latched = False
         self.follower_lost_reason: str | None = None
         self._follower_ok_since: float | None = None
-        self._target_q = self.arm.q        # last accepted IK solution (warm start)
-        self._accepted: collections.deque = collections.deque()   # (t, q, ee) of this grasp
+        self._target_q = self.arm.q        # last accepted IK solution (warm start, speed ref)
+        self._target_t = 0.0               # its sample time, s
+        self._target_ee: list | None = None    # its EE position when known from the IK, m
         self._goal_q = self.arm.q          # where the virtual arm is headed
         self._setpoint_q = self.arm.q      # goal approached at a bounded joint speed
         self._slew_rad_s = SLEW_FRACTION * rc.thresholds.virtual_joint_speed_max_rad_s
@@ -217,7 +218,7 @@ class Teleop:
         self.arm.reset(state.q)
         self.arm.set_target(state.q)
         self._target_q = self._goal_q = self._setpoint_q = self.arm.q
-        self._accepted.clear()
+        self._target_ee = None
         self.gripper_m = float(state.gripper_m)
         self.gate.request_realign()
         self._aligned = state
@@ -281,9 +282,7 @@ class Teleop:
         s.pressed = ev.grasp
         if out.state is SphereState.GRASPED:
             if was is not SphereState.GRASPED:
-                self._target_q = self.arm.q
-                self._accepted.clear()
-                self._accepted.append((t, self._target_q, None))
+                self._target_q, self._target_t, self._target_ee = self.arm.q, t, None
                 self.ik_fault = self.velocity_fault = False
             elif gap > self.config.max_input_gap_s:
                 self.velocity_fault = True
@@ -296,13 +295,6 @@ class Teleop:
         if self.grasp.state is not SphereState.FAULT:
             self.ik_fault = self.velocity_fault = False
 
-    def _speed_reference(self, t: float):
-        """The newest accepted (t, q, ee) at least `speed_window_s` before t, else the oldest."""
-        window, acc = self.config.speed_window_s, self._accepted
-        while len(acc) > 1 and acc[1][0] <= t - window:
-            acc.popleft()
-        return acc[0]
-
     def _solve(self, target: pin.SE3, t: float) -> None:
         t0 = time.perf_counter()
         result = self.ik.solve(target, self._target_q)
@@ -311,16 +303,15 @@ class Teleop:
             self.ik_fault = True
             self.grasp.fault(f"IK: {result.reason or 'did not converge'}")
             return
-        ref_t, ref_q, ref_ee = self._speed_reference(t)
-        dt = max(t - ref_t, self.config.speed_window_s)
+        dt = max(t - self._target_t, 1.0 / self.config.rate_hz)
         thr = self.thresholds
         ee = result.ee_xyzquat[:3].tolist()
-        vc = check_velocity(self.robot, ref_q, result.q, dt, thr.ee_speed_max_m_s,
+        vc = check_velocity(self.robot, self._target_q, result.q, dt, thr.ee_speed_max_m_s,
                             thr.joint_speed_max_rad_s, data=self._data,
-                            ee_from_m=ref_ee, ee_to_m=ee)
+                            ee_from_m=self._target_ee, ee_to_m=ee)
         if not vc.ok:
             self.velocity_fault = True
             self.grasp.fault(f"too fast: {vc.reason}")
             return
         self._target_q = self._goal_q = result.q
-        self._accepted.append((t, result.q, ee))
+        self._target_t, self._target_ee = t, ee
