@@ -105,8 +105,8 @@ def hand(p, q=(0.0, 0.0, 0.0, 1.0), **buttons) -> dict:
     return {"p": list(p), "q": list(q), **buttons}
 
 
-def input_msg(seq: int, right=None, left=None) -> str:
-    return json.dumps({"t": "input", "seq": seq, "ms": 1.0, "right": right, "left": left})
+def input_msg(seq: int, right=None, left=None, ms: float = 1.0) -> str:
+    return json.dumps({"t": "input", "seq": seq, "ms": ms, "right": right, "left": left})
 
 
 def test_page_and_assets_served_with_budget(rig):
@@ -209,6 +209,48 @@ def test_socket_drop_releases_grasp(rig):
         ws.close()
     wait_for(lambda: leader.status().operator is None, 5, "the grasp released on disconnect")
     assert leader.status().sphere != "GRASPED"
+
+
+def test_headset_frame_times_drive_the_speed_check(rig):
+    """Frames held back by a stall and delivered in one burst are judged on the page's frame
+    times: a 0.2 m/s move at 5 Hz with a 0.6 s gap stays grasped, a 2.5 m/s move at 72 Hz
+    faults "too fast". (Judged on arrival, both bursts would read as one fast jump.)"""
+    leader, xr = rig
+    ee = leader.status().ee
+    p0, q = frames.world_to_xr(frames.se3_from_pos_wxyz(ee.position, ee.wxyz))
+    t0 = time.monotonic()
+
+    def page_ms() -> float:            # the page's performance.now(), on its own clock
+        return (time.monotonic() - t0) * 1000.0 + 5000.0
+
+    with connect(ws_url(xr), ssl=tls(xr), open_timeout=30) as ws:
+        ws.recv(timeout=20)
+        ws.send(input_msg(1, right=hand(p0, q, a=False), ms=page_ms()))
+        ws.send(input_msg(2, right=hand(p0, q, a=True), ms=page_ms()))
+        wait_for(lambda: leader.status().sphere == "GRASPED", 5, "GRASPED")
+        applied = leader.status().events_applied
+        start = page_ms()
+        time.sleep(1.8)                                # the frames below happen meanwhile...
+        ms = start
+        for k in range(1, 6):                          # 4 cm per 0.2 s, a 0.6 s gap after 2
+            ms += 200.0 + (600.0 if k == 3 else 0.0)
+            ws.send(input_msg(2 + k, right=hand(p0 + [0.04 * k, 0, 0], q, a=True), ms=ms))
+        wait_for(lambda: leader.status().events_applied >= applied + 5, 5, "the slow burst")
+        st = leader.status()
+        assert st.sphere == "GRASPED", st.fault_reason
+        p1, start = p0 + [0.2, 0, 0], page_ms()
+        time.sleep(0.3)                                # ... and are delivered together
+        for k in range(1, 15):                         # 2.5 m/s, 72 frames per second
+            ms = start + k * 1000.0 / 72
+            ws.send(input_msg(10 + k, right=hand(p1 + [2.5 * k / 72, 0, 0], q, a=True), ms=ms))
+        st = wait_for(lambda: leader.status() if leader.status().sphere == "FAULT" else None, 5,
+                      "FAULT")
+        assert st.fault_reason.startswith("too fast") and st.velocity_fault, st.fault_reason
+        ws.send(input_msg(30, right=hand(p1, q, a=False), ms=page_ms()))
+        wait_for(lambda: leader.status().operator is None, 5, "released")
+    leader.submit(InputEvent(source="test:setup", realign=True))   # back where the follower is
+    leader.submit(InputEvent(source="test:setup"))
+    wait_aligned(leader)
 
 
 def test_server_drop_closes_pages(rig):
