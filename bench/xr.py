@@ -214,7 +214,7 @@ def main() -> int:
             ws, n2 = run_ws(xr, leader, arrivals, opts.messages)
             arrivals.close()
             sizes = xr.asset_bytes()
-            gz = {k: len(v[1]) if v[1] is not None else len(v[0]) for k, v in xr._files.items()}
+            gz = {k: len(a.gzipped if a.gzipped is not None else a.body) for k, a in xr._files.items()}
             page_files = ["/index.html", "/app.js", "/robot.glb"]
             total = sum(sizes[f] for f in page_files)
             total_gz = sum(gz[f] for f in page_files)

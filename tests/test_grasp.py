@@ -87,11 +87,7 @@ def test_transitions(steps, expected):
     assert run(steps) == expected
 
 
-def test_colors():
-    assert IDLE.color == (255, 255, 255)
-    assert HOVER.color == (0, 0, 255)
-    assert GRASPED.color == (0, 255, 0)
-    assert FAULT.color == (255, 0, 0)
+def test_state_names_are_the_wire_values():
     assert [s.value for s in SphereState] == ["IDLE", "HOVER", "GRASPED", "FAULT"]
 
 

@@ -86,7 +86,8 @@ def test_huge_damping_without_armature_is_rejected(robot):
 
 
 def test_libfranka_gains_need_armature(robot):
-    """The usual libfranka set is unstable on bare URDF inertias at 1 ms (FIELD-NOTES)."""
+    """The usual libfranka set is unstable on bare URDF inertias at 1 ms unless joint armature
+    (rotor inertia, ~0.2-0.6 kg m^2) is added."""
     n = robot.nq
     kp = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)
     kd = (50.0, 50.0, 50.0, 50.0, 30.0, 25.0, 15.0)

@@ -17,23 +17,12 @@ import pinocchio as pin
 
 
 class SphereState(Enum):
+    """What the sphere shows; each UI picks its own colours (white, blue, green, red)."""
+
     IDLE = "IDLE"
     HOVER = "HOVER"
     GRASPED = "GRASPED"
     FAULT = "FAULT"
-
-    @property
-    def color(self) -> tuple[int, int, int]:
-        """Sphere colour shown to the operator, RGB 0-255."""
-        return _COLORS[self]
-
-
-_COLORS = {
-    SphereState.IDLE: (255, 255, 255),
-    SphereState.HOVER: (0, 0, 255),
-    SphereState.GRASPED: (0, 255, 0),
-    SphereState.FAULT: (255, 0, 0),
-}
 
 
 class GraspOutput(NamedTuple):

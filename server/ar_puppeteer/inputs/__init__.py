@@ -1,1 +1,2 @@
-"""Operator input: the one event validator and the input paths (viser, WebXR, zenoh) that feed it."""
+"""Operator input: the one event validator (`events.py`), the `InputDevice` interface
+(`base.py`) and its three implementations: `viser_ui.py`, `xr/` (headset), `zenoh_input.py`."""

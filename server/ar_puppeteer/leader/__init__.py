@@ -1,4 +1,6 @@
-"""The leader process: owner loop (`pipeline.Leader`), input events, status, viser UI, zenoh I/O.
+"""The leader: the pure step (`teleop.py`), its owner loop (`loop.Leader`), the status snapshot
+(`status.py`), its config, and the small network interface it needs (`link.py`).
 
-Submodules are imported on use so the XR server or a test can take `events` without viser.
+Nothing here imports viser, zenoh or websockets (tests/test_imports.py): the zenoh side is
+`transport/leader_link.py`, the input devices are under `inputs/`.
 """

@@ -5,8 +5,8 @@ Publishing options are chosen here, once (rationale in docs/protocol.md):
   absolute, so a dropped one is simply superseded by the next; the follower refuses any target
   farther than `max_step_rad` from where it is, so a gap can never become a jump, and stale ones
   are refused by source timestamp. Never blocking keeps the leader loop's timing. Not express:
-  measured (bench/link.py, FIELD-NOTES), express gives every sample its own batch, so after a VM
-  stall the few-batch queue is full and DROP discards hundreds of samples at 500-1000 Hz; batched,
+  express gives every sample its own batch, so after a VM stall the few-batch queue is full and
+  DROP discards hundreds of samples at 500-1000 Hz (469 of 10,000 at 1 kHz, bench/link.py); batched,
   the backlog shares a batch and none is lost, at the same median latency (measured: batching
   only merges what is already queued behind a busy link).
 - `state`: priority INTERACTIVE_HIGH, DROP, express: only the newest state matters.
