@@ -93,3 +93,32 @@ def test_status_drives_sphere_ghost_and_base(ui):
     assert tuple(ui.sphere.color) == SPHERE_RGB["FAULT"] == (230, 30, 30)
     assert ui.ghost_state == "locked"
     assert {tuple(int(c) for c in m.color) for m in ui.ghost.meshes} == {GHOST_RGB["locked"]}
+
+
+def test_a_drag_held_still_keeps_sending_its_pose(ui):
+    """The leader faults a grasp whose source went silent (a pose after silence may be
+    anywhere); a mouse resting mid-drag is not silence, so the UI re-sends the held pose."""
+    import time
+
+    got = []
+
+    class Sink:
+        def submit(self, event):
+            got.append(event)
+            return True
+
+    sink, ui.sink = ui.sink, Sink()
+    try:
+        pose = pin.SE3(np.eye(3), np.array([0.3, 0.0, 0.5]))
+        ui._submit(7, pose=pose, grasp=True)
+        time.sleep(0.3)
+        ui._resend_held()
+        assert len(got) == 2 and got[1].grasp and got[1].t_s > got[0].t_s
+        assert np.allclose(got[1].pose.translation, pose.translation)
+        ui._resend_held()                       # not due again yet
+        ui._submit(7, pose=None, grasp=False)   # drag end: nothing re-sent after it
+        time.sleep(0.3)
+        ui._resend_held()
+        assert [e.grasp for e in got] == [True, True, False]
+    finally:
+        ui.sink = sink

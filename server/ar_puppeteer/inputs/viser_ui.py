@@ -43,6 +43,9 @@ SPHERE_RGB = {"IDLE": (255, 255, 255), "HOVER": (40, 90, 255), "GRASPED": (40, 2
 GHOST_RGB = {"aligned": (38, 217, 64), "locked": (242, 26, 26)}
 GHOST_OPACITY = {"aligned": 0.3, "locked": 0.45}
 GHOST_SHELL_M = 0.004      # the ghost is drawn this far outside the arm's surface
+HOLD_RESEND_S = 0.25       # a held drag re-sends its pose this often while the mouse rests: the
+# leader faults a grasp whose source is silent for LeaderConfig.max_input_gap_s, because a pose
+# after silence may be anywhere; a resting mouse is not silence
 
 
 def _quantised(values, step: float = 1e-4) -> tuple:
@@ -137,6 +140,8 @@ class ViserUi(InputDevice):
                                                   position=status.ee.position, wxyz=status.ee.wxyz)
         self._drag: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # client -> (p0, centre0)
         self._gizmo_active = False
+        self._held_lock = threading.Lock()
+        self._held: dict[int, tuple[pin.SE3, float]] = {}   # client -> (pose, last sent)
         self.drag_events = 0
         self._build_gui()
         self._wire_scene()
@@ -156,8 +161,25 @@ class ViserUi(InputDevice):
 
     # --- input: only builds events -----------------------------------------------------------
     def _submit(self, client_id: int, **kw) -> None:
-        self.emit(InputEvent(source=f"{self.source_prefix}{client_id}", t_s=time.monotonic(),
-                             **kw))
+        now = time.monotonic()
+        event = InputEvent(source=f"{self.source_prefix}{client_id}", t_s=now, **kw)
+        with self._held_lock:
+            if event.grasp and event.pose is not None:
+                self._held[client_id] = (event.pose, now)
+            elif "grasp" in kw or event.disconnect:
+                self._held.pop(client_id, None)
+        self.emit(event)
+
+    def _resend_held(self) -> None:
+        """Re-send the pose of every drag held still for HOLD_RESEND_S (refresh thread). Under
+        the lock, so a release submitted meanwhile is never followed by a stale press."""
+        now = time.monotonic()
+        with self._held_lock:
+            for cid, (pose, t) in list(self._held.items()):
+                if now - t >= HOLD_RESEND_S:
+                    self._held[cid] = (pose, now)
+                    self.emit(InputEvent(source=f"{self.source_prefix}{cid}", pose=pose,
+                                         grasp=True, t_s=now))
 
     def _wire_scene(self) -> None:
         server = self.server
@@ -321,6 +343,7 @@ class ViserUi(InputDevice):
         ticks = 0
         while not self.stop_event.wait(period):
             ticks += 1
+            self._resend_held()
             try:
                 with self.server.atomic():
                     self.apply_status(self.leader.status(), numbers=ticks % 6 == 0)
