@@ -12,6 +12,7 @@ Peers, timed on the same cases in alternating blocks:
   the same Pinocchio model, iterated with dt = 1 until the same tolerance. It is the fastest
   Python peer measured here (mink is about as fast and needs MuJoCo); target: ours >= 1.5x.
 - naive pinv + clip: Algorithm 1 as usually written (world-aligned J, pinv, np.clip).
+- ours without chord steps (a fresh Jacobian every iteration): what that one trick buys.
 Target for ours: drag median <= 35 us on a quiet 2-core VM.
 
 Run: python bench/ik.py [--samples N] [--seed S]
@@ -164,8 +165,12 @@ def main() -> int:
                                                   (0.0, math.radians(20))),
     }
     ours = IkSolver(robot)
+    no_chord = IkSolver(robot)
+    no_chord.chord_max_e2 = 0.0        # what the chord steps buy, in this run
     naive = NaiveIk(robot)
-    solvers = {"ar_puppeteer IkSolver": (ours.solve, lambda r: (r.q, r.converged, r.iterations)),
+    unpack = lambda r: (r.q, r.converged, r.iterations)  # noqa: E731
+    solvers = {"ar_puppeteer IkSolver": (ours.solve, unpack),
+               "ours, no chord steps": (no_chord.solve, unpack),
                "naive pinv + clip": (naive.solve, lambda r: r)}
     try:
         solvers["pink 4.4 (QP, daqp)"] = (PinkIk(robot).solve, lambda r: r)
@@ -187,7 +192,7 @@ def main() -> int:
         a = rows["ar_puppeteer IkSolver"]
         for name, b in rows.items():
             if b is not a:
-                print(f"{suite:26s} {'ratio ' + name.split()[0] + ' / ours':22s} "
+                print(f"{suite:26s} {'ratio ' + name.split()[0].rstrip(',') + ' / ours':22s} "
                       f"{b['median'] / a['median']:9.2f}x {b['p99'] / a['p99']:8.2f}x")
     return 0
 

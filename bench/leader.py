@@ -1,6 +1,6 @@
 """Leader pipeline cost and input -> command latency, against a plain zenoh relay in the same run.
 
-    /work/venv/bin/python bench/leader.py [--events 500] [--rate-hz 50]
+    python bench/leader.py [--events 500] [--rate-hz 50] [--kill-trials 5]
 
 Topology (all on loopback): a sim follower subprocess (its session is the zenoh router), the
 Leader in this process (client of the router), and an operator session (client) that puts JSON
@@ -254,7 +254,8 @@ def main() -> int:
         print(f"{name:<32} {p50:>9.0f} {p99:>9.0f} {target:>11}  {ratio}")
     print(f"samples: baseline {len(floor)}, latency {len(lat)} (lost {lost}), ticks {len(ticks)}; "
           f"leader commands sent {st.commands_sent}, rejected events {sum(st.rejected.values())}, "
-          f"last sphere {st.sphere}")
+          f"last sphere {st.sphere}" + (f" ({st.fault_reason})" if st.fault_reason else "")
+          + (f"; locked: {'; '.join(st.lock_reasons)}" if st.locked else ""))
     k50, kmax, l50 = pct(kill_ms, 50), max(kill_ms, default=math.nan), pct(kill_floor_ms, 50)
     print(f"\nfollower SIGKILLed mid-grasp ({len(kill_ms)}/{args.kill_trials} trials): leader "
           f"locked + comms_lost after p50 {k50:.1f} ms, max {kmax:.1f} ms (target <= 150 ms); "

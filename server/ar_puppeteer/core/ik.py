@@ -16,6 +16,9 @@ full Gauss-Newton step), written so that it runs at drag rate from Python:
   (their Jacobian columns zeroed) and the step is re-solved for the others, so the result is
   always inside the limits and a limited joint does not stall the rest (plain clipping stalled
   on 25-60 % of goals near a limit, tests/test_ik.py). A start outside the limits is clipped.
+- Chord steps: in the quadratic regime (the error shrank 16x in one step, and is within ~20x
+  the tolerance) J barely changes, so the last J and its Cholesky factor still give a
+  contracting step for one `dpotrs` instead of a new J and factorisation.
 - One step's joint-space 2-norm is capped (`max_step_rad`, a trust region): near a singularity
   a tiny-damped step can otherwise fling the arm away; this took 10-20 cm jumps from ~99 % to
   100 % convergence (bench/ik.py) and never binds on drag steps.
@@ -143,6 +146,9 @@ class IkSolver:
         self._tol_p2, self._tol_r2 = config.tol_position_m ** 2, config.tol_rotation_rad ** 2
         self._cap2 = config.max_step_rad ** 2
         self._pull = config.nullspace_gain != 0.0
+        # Chord steps below this error (see solve); bench/ik.py sets 0 on a second solver to
+        # show, in the same run, what they buy (a few us of a ~35 us drag solve).
+        self.chord_max_e2 = _CHORD_MAX_E2
         self._reach_m, self._reach_origin = _reach_bound_m(self._model, self._fid)
         self._origin = self._reach_origin.tolist()
 
@@ -202,7 +208,8 @@ class IkSolver:
                 break    # certainly unreachable: do not spend the iterations
             # Chord step: in the quadratic regime (the error shrank 16x in one step) J barely
             # changes, so the last J and its Cholesky factor still give a contracting step.
-            chord = factor is not None and e2 < _CHORD_MAX_E2 and e2 < prev_e2 * _CHORD_FRACTION
+            chord = (factor is not None and e2 < self.chord_max_e2
+                     and e2 < prev_e2 * _CHORD_FRACTION)
             prev_e2 = e2
             if not chord:
                 if not far:
