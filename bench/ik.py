@@ -20,16 +20,22 @@ Run: python bench/ik.py [--samples N] [--seed S]
 
 from __future__ import annotations
 
-import argparse
-import gc
-import math
 import os
-import time
 
-import numpy as np
-import pinocchio as pin
-from ar_puppeteer.core.ik import IkConfig, IkSolver
-from ar_puppeteer.core.robot_model import RobotModel
+# Every solver runs in one thread, as in the leader: multi-threaded BLAS would only add
+# thread hand-offs to the peers' small matrix calls (and stall them on a loaded machine).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import gc  # noqa: E402
+import math  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pinocchio as pin  # noqa: E402
+from ar_puppeteer.core.ik import IkConfig, IkSolver  # noqa: E402
+from ar_puppeteer.core.robot_model import RobotModel  # noqa: E402
 
 
 def sample_cases(robot: RobotModel, rng: np.random.Generator, count: int,
@@ -190,9 +196,11 @@ def main() -> int:
             print(f"{suite:26s} {name:22s} {r['median']:10.1f} {r['p99']:9.1f} "
                   f"{r['iters']:8.2f} {r['success'] * 100:7.1f}%")
         a = rows["ar_puppeteer IkSolver"]
+        short = {"ours, no chord steps": "no-chord", "naive pinv + clip": "naive",
+                 "pink 4.4 (QP, daqp)": "pink"}
         for name, b in rows.items():
             if b is not a:
-                print(f"{suite:26s} {'ratio ' + name.split()[0].rstrip(',') + ' / ours':22s} "
+                print(f"{suite:26s} {'ratio ' + short[name] + ' / ours':22s} "
                       f"{b['median'] / a['median']:9.2f}x {b['p99'] / a['p99']:8.2f}x")
     return 0
 
