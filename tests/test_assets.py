@@ -44,3 +44,34 @@ def test_cache_reused_and_keyed_on_budget(tmp_path):
     first.path.write_bytes(b"")  # a damaged cache entry is rebuilt, never served
     rebuilt = load_meshes(robot, tmp_path)
     assert rebuilt.glb[:4] == b"glTF" and len(rebuilt.glb) == len(first.glb)
+
+
+def test_mesh_parts_are_the_glb_per_link_in_link_frames(tmp_path):
+    """The viser UI's meshes are the headset's GLB read back: same links, faces and colours."""
+    from ar_puppeteer.render.assets import mesh_parts
+
+    meshes = load_meshes(load_robot("panda"), tmp_path, max_faces_per_link=500)
+    parts = mesh_parts(meshes)
+    assert tuple(parts) == meshes.links and all(parts[link] for link in meshes.links)
+    assert sum(len(p.faces) for ps in parts.values() for p in ps) == meshes.faces
+    base = np.concatenate([p.vertices for p in parts["panda_link0"]])
+    assert abs(base[:, 2].min()) < 0.01 and 0.1 < base[:, 2].max() < 0.2   # link frame kept
+    part = parts["panda_link1"][0]
+    assert np.allclose(np.linalg.norm(part.normals, axis=1), 1.0, atol=1e-3)
+    shell = part.inflated(0.004)
+    assert np.allclose(np.linalg.norm(shell - part.vertices, axis=1), 0.004, atol=1e-5)
+    assert len({p.rgba for ps in parts.values() for p in ps}) >= 2
+
+
+def test_resolve_package_and_relative_paths():
+    from ar_puppeteer.render.assets import MeshError, resolve
+
+    robot = load_robot("panda")
+    path = resolve("package://example-robot-data/robots/panda_description/meshes/visual/link0.dae",
+                   robot)
+    assert path.is_file() and path.name == "link0.dae"
+    assert resolve("meshes/x.stl", robot) == robot.urdf_path.parent / "meshes/x.stl"
+    import pytest
+
+    with pytest.raises(MeshError, match="not found under"):
+        resolve("package://nope/x.dae", robot)
