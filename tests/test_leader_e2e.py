@@ -141,7 +141,9 @@ def test_grasp_move_teleport_fault_and_regrasp(rig):
     pose = rig.move("op", ee0, np.array([0.05, 0.0, 0.0]), 1.0)
     time.sleep(1.5)
     moved = rig.follower_ee() - f0
-    assert moved[0] >= 0.04, f"follower EE moved {moved} (want >= 4 cm along +x)"
+    st = rig.status()
+    assert moved[0] >= 0.04, (f"follower EE moved {moved} (want >= 4 cm along +x); leader: "
+                              f"{st.sphere} {st.fault_reason} locked {st.lock_reasons}")
     assert abs(moved[1]) < 0.015 and abs(moved[2]) < 0.015, moved
 
     # Teleport 1 m: FAULT, and the follower is never sent anything that goes there.
