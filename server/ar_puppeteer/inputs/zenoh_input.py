@@ -7,14 +7,11 @@ the one validator, stamps its arrival as the sample time and submits it.
 
 from __future__ import annotations
 
-import logging
 import time
 from typing import Callable
 
 from ar_puppeteer.inputs.base import EventSink, InputDevice
 from ar_puppeteer.inputs.events import InputEventError, parse_event
-
-log = logging.getLogger("ar_puppeteer.leader")
 
 # subscribe(callback) -> unsubscribe(): how the transport lends its `leader/input` subscription
 Subscribe = Callable[[Callable[[bytes], None]], Callable[[], None]]
