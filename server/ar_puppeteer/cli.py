@@ -17,6 +17,7 @@ COMMANDS = {
     "record": ("ar_puppeteer.apps.record", "record demonstrations to a LeRobot v3 dataset"),
     "replay": ("ar_puppeteer.recorder.replay", "replay a recorded episode on a follower"),
     "camera": ("ar_puppeteer.apps.camera", "publish a camera (UVC device or FFmpeg input) as JPEG"),
+    "dataset": ("ar_puppeteer.recorder.dataset_cli", "check or repair a recorded dataset"),
 }
 
 

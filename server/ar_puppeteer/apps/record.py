@@ -3,17 +3,22 @@
 Episodes start and stop on `<prefix>/<robot>/recorder/control` (JSON {"cmd": "start", "task":
 "..."} / {"cmd": "stop"} / {"cmd": "discard"}), which the leader's GUI and headset forward to;
 `--task` starts one episode right away. SIGINT/SIGTERM save the open episode and exit; a SIGKILL
-loses only the open episode. Layout and health fields: docs/recording.md.
+loses only the open episode. Exit codes: 0 stopped, 2 bad options or unusable dataset (another
+recorder holds it, corrupt, other fps/features, not writable), 3 follower unreachable. Layout,
+flags and health: docs/recording.md.
 """
 
 from __future__ import annotations
 
 import logging
 import signal
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 log = logging.getLogger("ar_puppeteer.recorder")
+
+EXIT_OK, EXIT_USAGE, EXIT_UNREACHABLE = 0, 2, 3
 
 
 @dataclass(frozen=True)
@@ -32,15 +37,42 @@ class RecordOptions:
     """key prefix: keys live under <prefix>/<robot>/"""
     fps: int = 30
     """sampling rate of the recorded frames"""
+    wait: float = 0.0
+    """seconds to keep retrying while the follower is unreachable (0: fail at once, exit 3)"""
     rate_threshold: float = 0.84
     """episodes whose achieved rate is below this fraction of --fps are flagged (health/rate_ok)"""
+    max_bad_share: float = 0.1
+    """episodes with more than this share of missed, late or stale ticks are flagged (health/rate_ok)"""
     command_timeout_s: float = 0.1
     """a latest command older than this marks the frame flags.command_stale"""
     leader_timeout_s: float = 0.5
     """a leader/status older than this marks the frame flags.leader_stale"""
+    state_timeout_s: float | None = None
+    """a follower state older than this marks the frame stale and comms_lost (default: robot TOML thresholds.follower_timeout_s)"""
+    file_size_mb: float = 4.0
+    """data files take episodes until they reach this size, then a new file starts (0: one per episode)"""
+    spill_dir: Path | None = None
+    """where episodes the dataset cannot take yet are kept (default $XDG_STATE_HOME/ar-puppeteer/pending)"""
     task: str | None = None
     """start one episode with this task text at launch (stop it with recorder/control or SIGINT)"""
     log_level: str = "INFO"
+
+
+def connect_with_retry(connect: tuple[str, ...], mode: str, wait_s: float):
+    """Open the zenoh session, retrying for `wait_s`; returns (session, None) or (None, reason)."""
+    import zenoh
+
+    from ar_puppeteer.transport.link import LinkConfig, open_session
+
+    end = time.monotonic() + max(0.0, wait_s)
+    while True:
+        try:
+            return open_session(LinkConfig(mode=mode, connect=tuple(connect))), None
+        except zenoh.ZError as exc:
+            reason = str(exc).split(" at /")[0].strip()
+            if time.monotonic() >= end:
+                return None, reason
+            time.sleep(0.2)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -48,31 +80,39 @@ def main(argv: list[str] | None = None) -> int:
 
     from ar_puppeteer.core.config import load_robot
     from ar_puppeteer.core.errors import ArPuppeteerError
-    from ar_puppeteer.recorder.recorder import Recorder, RecorderConfig
-    from ar_puppeteer.transport.link import LinkConfig, open_session
+    from ar_puppeteer.recorder.recorder import Recorder, RecorderConfig, open_writer
     from ar_puppeteer.wire.keys import Keys
 
     opts = tyro.cli(RecordOptions, args=argv, description=__doc__.split("\n\n")[0])
     logging.basicConfig(level=opts.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    cfg = RecorderConfig(root=opts.root, fps=opts.fps, rate_threshold=opts.rate_threshold,
+                         max_bad_share=opts.max_bad_share, command_timeout_s=opts.command_timeout_s,
+                         leader_timeout_s=opts.leader_timeout_s, state_timeout_s=opts.state_timeout_s,
+                         file_size_mb=opts.file_size_mb, spill_dir=opts.spill_dir)
     try:
         robot = load_robot(opts.robot)
         keys = Keys(opts.prefix, robot.name)
-        session = open_session(LinkConfig(mode=opts.mode, connect=tuple(opts.connect)))
+        writer = open_writer(robot, cfg)       # lock first: a second recorder leaves the root untouched
     except ArPuppeteerError as exc:
         log.error("%s", exc)
-        return 2
+        return EXIT_USAGE
+    session, reason = connect_with_retry(opts.connect, opts.mode, opts.wait)
+    if session is None:
+        writer.close()
+        log.error("follower unreachable at %s: %s (is it running? --wait S retries for S seconds)",
+                  ",".join(opts.connect), reason)
+        return EXIT_UNREACHABLE
     try:
         try:
-            rec = Recorder(session, keys, robot, RecorderConfig(
-                root=opts.root, fps=opts.fps, rate_threshold=opts.rate_threshold,
-                command_timeout_s=opts.command_timeout_s, leader_timeout_s=opts.leader_timeout_s))
+            rec = Recorder(session, keys, robot, cfg, writer=writer)
         except ArPuppeteerError as exc:
+            writer.close()
             log.error("%s", exc)
-            return 2
+            return EXIT_USAGE
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: rec.stop_event.set())
         if opts.task:
-            if not rec.wait_follower(5.0):
+            if not rec.wait_follower(max(5.0, opts.wait)):
                 log.warning("no follower state yet on %s; --task will be refused", keys.state)
             rec.request("start", opts.task)
         log.info("recorder ready: %s at %d fps, %d episodes so far, control on %s",
@@ -82,6 +122,6 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             rec.close()
         log.info("recorder stopped: %d episodes in %s", rec.writer.total_episodes, opts.root)
-        return 0
+        return EXIT_OK
     finally:
         session.close()

@@ -1,27 +1,34 @@
-"""LeRobot v3.0 dataset writer and reader, written with pyarrow only (no torch, no pandas).
+"""LeRobot v3.0 dataset writer: one writer per root, whole episodes, crash-consistent at every step.
 
-Layout (the v3.0 paths, so any v3 reader finds everything where it looks):
+Episodes are aggregated into size-bounded files as LeRobot v3 does: the current data file and
+the current episode-metadata file take episodes until they reach `file_size_mb`, then the next
+file starts (`file_size_mb=0`: one file per episode). Parquet files cannot be appended to, so
+adding an episode rewrites the current file from the copy kept in memory; its cost is bounded by
+the file size limit and does not grow with the dataset (nor do the dataset-wide stats, kept as a
+running aggregate). A LeRobot reader loads a few large files much faster than many small ones.
 
-    meta/info.json                                  codebase_version "v3.0", fps, features, paths
-    meta/stats.json                                 per-feature min/max/mean/std/count/q01..q99
-    meta/tasks.parquet                              task text (pandas index) -> task_index
-    meta/episodes/chunk-CCC/file-FFF.parquet        one row per episode: indices, tasks, stats/*, health/*
-    data/chunk-CCC/file-FFF.parquet                 the frames
+Write order for one episode, each step atomic (a temp file unique to this writer, fsynced, then
+renamed; see files.py), and what a kill after that step leaves:
 
-Unlike LeRobot's own writer, which appends many episodes to one ~100 MB file, every episode gets
-its own data file and its own episode-metadata file (episode e -> chunk e // chunks_size, file
-e % chunks_size). That costs a few more small files but makes each finished episode immutable:
-nothing that is already on disk is ever reopened for appending, so a recorder killed at any moment
-can only lose the episode it had in memory. Every file is written to `<name>.tmp`, fsynced and
-renamed into place; the episode-metadata rename is the commit point. Readers glob `*.parquet`, so
-they never see a `.tmp`. Opening a writer on an existing directory repairs what a crash can leave:
-stray `.tmp` files, a data file whose metadata rename never happened, stale info/stats totals.
+    1 tasks      meta/tasks.parquet with the new task       an unused task (harmless)
+    2 data_tmp   the data file's new version, staged        a temp file (removed on open)
+    3 meta_tmp   the metadata file's new version, staged    temp files
+    4 data_commit    data file renamed into place           frames without metadata (cut on open)
+    5 meta_commit    metadata renamed: THE COMMIT POINT     info/stats totals one episode behind
+    6 stats      meta/stats.json                            info.json one episode behind
+    7 info       meta/info.json                             nothing
+
+After every step a LeRobot reader loads the dataset with every episode committed before it
+(`len(ds)` and the episode table come from info.json and the metadata, so frames of an
+uncommitted episode are not reachable). Opening the root again (`record`, `dataset repair`)
+validates everything and repairs the leftovers; a corrupt root is refused with what is wrong.
+A failed write (disk full, read-only) raises `DatasetWriteError` and changes nothing committed:
+the caller keeps the episode and retries.
 """
 
 from __future__ import annotations
 
-import json
-import os
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -30,56 +37,59 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ar_puppeteer.core.errors import ArPuppeteerError
+from ar_puppeteer.recorder import files
+from ar_puppeteer.recorder.check import (
+    corrupt_message,
+    derived_info,
+    inspect_dataset,
+    repair,
+    stats_json,
+)
+from ar_puppeteer.recorder.files import (
+    DatasetError,
+    DatasetLock,
+    DatasetLockedError,
+    DatasetWriteError,
+    fault_point,
+)
+from ar_puppeteer.recorder.layout import (
+    CODEBASE_VERSION,
+    DATA_PATH,
+    DEFAULT_FEATURES,
+    EPISODES_PATH,
+    FIELD_TYPES,
+    INFO_KEY,
+    INFO_PATH,
+    STATS_PATH,
+    TASKS_PATH,
+    VIDEO_PATH,
+    Feature,
+    caller_columns,
+    data_file,
+    episodes_file,
+    episodes_schema,
+    frames_schema,
+    frames_table,
+    next_location,
+    read_episode,
+    read_episodes,
+    read_info,
+    read_tasks,
+    tasks_table,
+)
+from ar_puppeteer.recorder.stats import STAT_KEYS, RunningStats, columns_stats, episode_stats
 
-CODEBASE_VERSION = "v3.0"
-CHUNK_FILE = "chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-DATA_PATH = "data/" + CHUNK_FILE
-EPISODES_PATH = "meta/episodes/" + CHUNK_FILE
-TASKS_PATH = "meta/tasks.parquet"
-INFO_PATH = "meta/info.json"
-STATS_PATH = "meta/stats.json"
-QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
-QUANTILE_KEYS = tuple(f"q{int(round(q * 100)):02d}" for q in QUANTILES)
-STAT_KEYS = ("min", "max", "mean", "std", "count", *QUANTILE_KEYS)
-_DTYPES = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "bool": pa.bool_()}
+log = logging.getLogger("ar_puppeteer.recorder")
 
+DEFAULT_FILE_SIZE_MB = 4.0
+DEFAULT_META_EPISODES = 100     # episode rows per metadata file (~250 columns each: cost is per row)
+# Data files: one row group per episode (readers can skip episodes), dictionaries only where
+# values repeat (episode/task index): measured 2x faster to write than the defaults, same size.
+_DATA_OPTIONS = {"use_dictionary": ["episode_index", "task_index"]}
 
-class DatasetError(ArPuppeteerError):
-    """The dataset directory is unusable or does not match what the caller asked for."""
-
-
-@dataclass(frozen=True)
-class Feature:
-    dtype: str                          # one of _DTYPES
-    shape: tuple[int, ...]              # (1,) for scalars, (n,) for vectors
-    names: tuple[str, ...] | None = None
-
-    def __post_init__(self):
-        if self.dtype not in _DTYPES:
-            raise DatasetError(f"feature dtype '{self.dtype}' is not one of {sorted(_DTYPES)}")
-        if len(self.shape) != 1 or self.shape[0] < 1:
-            raise DatasetError(f"feature shape {self.shape} is not supported: use (1,) or (n,)")
-        if self.names is not None and len(self.names) != self.shape[0]:
-            raise DatasetError(f"{len(self.names)} names for a feature of shape {self.shape}")
-
-    def to_json(self) -> dict:
-        return {"dtype": self.dtype, "shape": list(self.shape),
-                "names": None if self.names is None else list(self.names)}
-
-    @property
-    def arrow_type(self) -> pa.DataType:
-        base = _DTYPES[self.dtype]
-        return base if self.shape == (1,) else pa.list_(base, self.shape[0])
-
-
-DEFAULT_FEATURES: dict[str, Feature] = {
-    "timestamp": Feature("float32", (1,)),
-    "frame_index": Feature("int64", (1,)),
-    "episode_index": Feature("int64", (1,)),
-    "index": Feature("int64", (1,)),
-    "task_index": Feature("int64", (1,)),
-}
+__all__ = ["DatasetWriter", "DatasetError", "DatasetLockedError", "DatasetWriteError", "Feature",
+           "EpisodeSummary", "DEFAULT_FEATURES", "DATA_PATH", "EPISODES_PATH", "STAT_KEYS",
+           "read_episode", "read_episodes", "read_info", "read_tasks", "episode_stats"]
 
 
 @dataclass(frozen=True)
@@ -91,197 +101,31 @@ class EpisodeSummary:
     dataset_from_index: int
     dataset_to_index: int
     data_file: Path
+    derived_written: bool = True     # False: committed, but info/stats update failed (retried later)
 
 
-# ---------------------------------------------------------------- atomic files
+@dataclass
+class _OpenFile:
+    """The file currently taking episodes: its location, content (kept to rewrite it) and size."""
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    loc: tuple[int, int] | None = None
+    parts: list[pa.Table] | None = None
+    bytes: int = 0
+    episodes: int = 0
 
-
-def _tmp(path: Path) -> Path:
-    return path.with_name(path.name + ".tmp")
-
-
-def _write_tmp_bytes(path: Path, data: bytes) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    return tmp
-
-
-def _write_tmp_parquet(path: Path, table: pa.Table) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    pq.write_table(table, tmp)
-    with open(tmp, "rb+") as fh:
-        os.fsync(fh.fileno())
-    return tmp
-
-
-def _commit(tmp: Path) -> None:
-    final = tmp.with_name(tmp.name[: -len(".tmp")])
-    os.replace(tmp, final)
-    _fsync_dir(final.parent)
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    _commit(_write_tmp_bytes(path, (json.dumps(obj, indent=2) + "\n").encode()))
-
-
-# ---------------------------------------------------------------- stats
-
-def episode_stats(values: np.ndarray) -> dict[str, np.ndarray]:
-    """min/max/mean/std/count and quantiles over frames (axis 0), each of the feature's width."""
-    x = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
-    out = {"min": x.min(axis=0), "max": x.max(axis=0), "mean": x.mean(axis=0),
-           "std": x.std(axis=0), "count": np.array([len(x)], dtype=np.float64)}
-    for key, q in zip(QUANTILE_KEYS, np.quantile(x, QUANTILES, axis=0)):
-        out[key] = q
-    return out
-
-
-def aggregate_stats(per_episode: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
-    """Pooled mean/std (exact), min/max (exact), quantiles as the count-weighted mean (approximate,
-    as LeRobot's own aggregation does)."""
-    counts = np.array([s["count"][0] for s in per_episode])
-    total = counts.sum()
-    w = (counts / total)[:, None]
-    means = np.stack([s["mean"] for s in per_episode])
-    mean = (w * means).sum(axis=0)
-    var = (w * (np.stack([s["std"] for s in per_episode]) ** 2 + (means - mean) ** 2)).sum(axis=0)
-    out = {"min": np.min([s["min"] for s in per_episode], axis=0),
-           "max": np.max([s["max"] for s in per_episode], axis=0),
-           "mean": mean, "std": np.sqrt(var), "count": np.array([total])}
-    for key in QUANTILE_KEYS:
-        out[key] = (w * np.stack([s[key] for s in per_episode])).sum(axis=0)
-    return out
-
-
-def _stats_json(stats: Mapping[str, Mapping[str, np.ndarray]], features: Mapping[str, Feature]) -> dict:
-    out = {}
-    for name, st in stats.items():
-        ints = features[name].dtype == "int64"
-        out[name] = {k: [int(round(v)) if (ints and k in ("min", "max")) or k == "count" else float(v)
-                         for v in np.asarray(st[k]).ravel()] for k in STAT_KEYS}
-    return out
-
-
-# ---------------------------------------------------------------- tables
-
-def _column(feature: Feature, values: np.ndarray) -> pa.Array:
-    base = _DTYPES[feature.dtype]
-    arr = np.asarray(values)
-    n = len(arr)
-    if feature.shape == (1,):
-        return pa.array(arr.reshape(n).astype(base.to_pandas_dtype()), type=base)
-    flat = arr.reshape(n * feature.shape[0]).astype(base.to_pandas_dtype())
-    return pa.FixedSizeListArray.from_arrays(pa.array(flat, type=base), feature.shape[0])
-
-
-def _tasks_table(tasks: list[str]) -> pa.Table:
-    """`task_index` plus the task text as the pandas index, which is how LeRobot reads it
-    (`pd.read_parquet(...).iloc[i].name`); the pandas metadata is written by hand so the
-    writer needs no pandas."""
-    pandas_meta = {
-        "index_columns": ["task"],
-        "column_indexes": [],
-        "columns": [
-            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
-             "numpy_type": "int64", "metadata": None},
-            {"name": "task", "field_name": "task", "pandas_type": "unicode",
-             "numpy_type": "object", "metadata": None},
-        ],
-        "creator": {"library": "pyarrow", "version": pa.__version__},
-        "pandas_version": "2.2.0",
-    }
-    schema = pa.schema([("task_index", pa.int64()), ("task", pa.string())],
-                       metadata={b"pandas": json.dumps(pandas_meta).encode()})
-    return pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()),
-                     "task": pa.array(tasks, pa.string())}, schema=schema)
-
-
-def _location(episode_index: int, chunks_size: int) -> tuple[int, int]:
-    return divmod(episode_index, chunks_size)
-
-
-# ---------------------------------------------------------------- reader
-
-def read_info(root: str | Path) -> dict:
-    path = Path(root) / INFO_PATH
-    if not path.is_file():
-        raise DatasetError(f"{root} is not a LeRobot dataset: {INFO_PATH} is missing")
-    info = json.loads(path.read_text())
-    if info.get("codebase_version") != CODEBASE_VERSION:
-        raise DatasetError(f"{path}: codebase_version {info.get('codebase_version')!r}, "
-                           f"this reader handles {CODEBASE_VERSION!r}")
-    return info
-
-
-def read_tasks(root: str | Path) -> list[str]:
-    path = Path(root) / TASKS_PATH
-    if not path.is_file():
-        return []
-    table = pq.read_table(path)
-    order = np.argsort(table.column("task_index").to_numpy())
-    tasks = table.column("task").to_pylist()
-    return [tasks[i] for i in order]
-
-
-def _episode_meta_paths(root: Path) -> list[Path]:
-    return sorted((root / "meta" / "episodes").glob("*/*.parquet"))
-
-
-def read_episodes(root: str | Path, with_stats: bool = False) -> list[dict]:
-    """Rows of meta/episodes (sorted by episode_index), health columns included."""
-    rows = []
-    for path in _episode_meta_paths(Path(root)):
-        for row in pq.read_table(path).to_pylist():
-            if not with_stats:
-                row = {k: v for k, v in row.items() if not k.startswith("stats/")}
-            rows.append(row)
-    return sorted(rows, key=lambda r: r["episode_index"])
-
-
-def read_episode(root: str | Path, episode_index: int) -> dict[str, np.ndarray]:
-    """All columns of one episode as numpy arrays ((T,) scalars, (T, n) vectors)."""
-    root = Path(root)
-    info = read_info(root)
-    episodes = {r["episode_index"]: r for r in read_episodes(root)}
-    if episode_index not in episodes:
-        raise DatasetError(f"{root}: no episode {episode_index}; episodes: {sorted(episodes)}")
-    ep = episodes[episode_index]
-    path = root / info["data_path"].format(chunk_index=ep["data/chunk_index"],
-                                           file_index=ep["data/file_index"])
-    table = pq.read_table(path, filters=[("episode_index", "=", episode_index)])
-    out = {}
-    for name in table.column_names:
-        col = table.column(name).combine_chunks()
-        if pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type):
-            width = info["features"][name]["shape"][0]
-            out[name] = col.flatten().to_numpy(zero_copy_only=False).reshape(-1, width)
-        else:
-            out[name] = col.to_numpy(zero_copy_only=False)
-    return out
-
-
-# ---------------------------------------------------------------- writer
 
 class DatasetWriter:
-    """Appends whole episodes to a LeRobot v3.0 dataset directory (creating or resuming it).
+    """Appends whole episodes to a LeRobot v3.0 dataset directory, creating or resuming it.
 
-    One process writes a dataset at a time; every call leaves the directory readable.
+    Holds the root's writer lock until `close()`; a second writer on the same root gets
+    `DatasetLockedError` and changes nothing. `episode_fields` declares extra episode-metadata
+    columns (name -> int64 | float64 | bool | string), e.g. {"health/rate_ok": "bool"}.
     """
 
     def __init__(self, root: str | Path, fps: int, features: Mapping[str, Feature],
                  robot_type: str | None = None, chunks_size: int = 1000,
+                 file_size_mb: float = DEFAULT_FILE_SIZE_MB, meta_episodes: int = DEFAULT_META_EPISODES,
+                 episode_fields: Mapping[str, str] | None = None,
                  extra_info: Mapping[str, Any] | None = None):
         self.root = Path(root)
         self.fps = int(fps)
@@ -289,145 +133,265 @@ class DatasetWriter:
         if clash:
             raise DatasetError(f"features {clash} are added by the writer; pass only your own")
         self.features: dict[str, Feature] = {**features, **DEFAULT_FEATURES}
+        self.episode_fields = dict(episode_fields or {})
+        bad = {k: t for k, t in self.episode_fields.items() if t not in FIELD_TYPES}
+        if bad:
+            raise DatasetError(f"episode field types {bad}: use one of {sorted(FIELD_TYPES)}")
         self.robot_type = robot_type
         self.chunks_size = int(chunks_size)
+        self.file_size_bytes = int(file_size_mb * 1e6)
+        self.meta_episodes = max(1, int(meta_episodes))
         self.extra_info = dict(extra_info or {})
+        self._schema = frames_schema(self.features)
+        self._meta_schema = episodes_schema(self.features, self.episode_fields)
         self._tasks: list[str] = []
-        self._episodes: list[dict] = []      # meta rows, stats included
-        self.repaired: list[str] = []        # what opening had to clean up (for logs and tests)
+        self._lengths: list[int] = []
+        self._stats = {k: RunningStats() for k in self.features}   # video: only if stats are given
+        self._data = _OpenFile()
+        self._meta = _OpenFile()
+        self._derived_dirty = False
+        self.repaired: list[str] = []        # what opening had to clean up (logs and tests)
         self.root.mkdir(parents=True, exist_ok=True)
-        if (self.root / INFO_PATH).exists():
-            self._resume()
-        self._write_info_and_stats()
+        try:
+            self._lock = DatasetLock(self.root).acquire()
+        except OSError as exc:
+            raise DatasetWriteError(f"cannot write to {self.root}: {exc.strerror}", exc) from None
+        try:
+            if (self.root / INFO_PATH).exists():
+                self._resume()
+            self._write_derived()
+        except BaseException:
+            self._lock.release()
+            raise
 
     # -- state
     @property
     def total_episodes(self) -> int:
-        return len(self._episodes)
+        return len(self._lengths)
 
     @property
     def total_frames(self) -> int:
-        return int(self._episodes[-1]["dataset_to_index"]) if self._episodes else 0
+        return int(sum(self._lengths)) if self._lengths else 0
 
     @property
     def tasks(self) -> list[str]:
         return list(self._tasks)
 
+    @property
+    def derived_dirty(self) -> bool:
+        """Whether info.json/stats.json lag a committed episode (their last write failed)."""
+        return self._derived_dirty
+
+    def close(self) -> None:
+        """Retry a pending info/stats update once, then release the lock."""
+        if self._lock.held:
+            if self._derived_dirty:
+                try:
+                    self.flush()
+                except DatasetWriteError as exc:
+                    log.warning("%s", exc)
+            self._lock.release()
+
+    def __enter__(self) -> "DatasetWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- opening an existing root
     def _resume(self) -> None:
         info = read_info(self.root)
         if int(info["fps"]) != self.fps:
             raise DatasetError(f"{self.root} was recorded at {info['fps']} fps, not {self.fps}: "
                                "use the same --fps or another --root")
-        have = {k: v for k, v in info["features"].items()}
+        have = dict(info["features"])
         want = {k: f.to_json() for k, f in self.features.items()}
-        if have != want:
-            diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+        if {k: _spec(v) for k, v in have.items()} != {k: _spec(v) for k, v in want.items()}:
+            diff = sorted(k for k in set(have) | set(want) if _spec(have.get(k)) != _spec(want.get(k)))
             raise DatasetError(f"{self.root} has different features ({diff}): use another --root")
+        have_fields = dict(info.get(INFO_KEY, {}).get("episode_fields", {}))
+        if have_fields != self.episode_fields:
+            diff = sorted(k for k in set(have_fields) | set(self.episode_fields)
+                          if have_fields.get(k) != self.episode_fields.get(k))
+            raise DatasetError(f"{self.root} has different episode fields ({diff}): use another --root")
         self.chunks_size = int(info.get("chunks_size", self.chunks_size))
-        for tmp in list(self.root.glob("data/*/*.tmp")) + list(self.root.glob("meta/**/*.tmp")):
-            tmp.unlink()
-            self.repaired.append(f"removed unfinished {tmp.relative_to(self.root)}")
-        self._tasks = read_tasks(self.root)
-        rows = read_episodes(self.root, with_stats=True)
-        kept: list[dict] = []
-        for row in rows:
-            data = self.root / DATA_PATH.format(chunk_index=row["data/chunk_index"],
-                                                file_index=row["data/file_index"])
-            if row["episode_index"] != len(kept) or not data.is_file():
-                raise DatasetError(f"{self.root}: episode metadata is not contiguous at "
-                                   f"episode {row['episode_index']} (data file present: "
-                                   f"{data.is_file()}); refusing to append")
-            kept.append(row)
-        self._episodes = kept
-        known = {self.root / DATA_PATH.format(chunk_index=r["data/chunk_index"],
-                                              file_index=r["data/file_index"]) for r in kept}
-        for path in sorted(self.root.glob("data/*/*.parquet")):
-            if path not in known:
-                path.unlink()
-                self.repaired.append(f"removed uncommitted {path.relative_to(self.root)}")
+        state = inspect_dataset(self.root, deep=True)
+        if state.corrupt:
+            raise DatasetError(corrupt_message(state))
+        if state.problems:
+            self.repaired = repair(state)
+            for line in self.repaired:
+                log.warning("dataset repair: %s", line)
+            state = inspect_dataset(self.root, deep=False)
+            if state.problems:
+                raise DatasetError(f"{self.root}: repair left problems: {[str(p) for p in state.problems]}")
+        self._tasks = list(state.tasks)
+        for row in state.episodes:
+            self._lengths.append(int(row["length"]))
+            for name, agg in self._stats.items():
+                values = [row.get(f"stats/{name}/{k}") for k in STAT_KEYS]
+                if all(v is not None for v in values):
+                    agg.add({k: np.asarray(v, dtype=np.float64) for k, v in zip(STAT_KEYS, values)})
+        if state.episodes:
+            last = state.episodes[-1]
+            dloc = (int(last["data/chunk_index"]), int(last["data/file_index"]))
+            path = data_file(self.root, *dloc)
+            table = pq.read_table(path, schema=self._schema)
+            runs = state.runs[path]
+            self._data = _OpenFile(dloc, [table.slice(r.row, r.rows) for r in runs], path.stat().st_size, len(runs))
+            mloc = (int(last["meta/episodes/chunk_index"]), int(last["meta/episodes/file_index"]))
+            mpath = episodes_file(self.root, *mloc)
+            mtable = pq.read_table(mpath, schema=self._meta_schema)
+            self._meta = _OpenFile(mloc, [mtable], mpath.stat().st_size, mtable.num_rows)
 
+    # -- derived files
     def _info(self) -> dict:
-        n = self.total_episodes
-        return {
+        base = {
             "codebase_version": CODEBASE_VERSION,
             "robot_type": self.robot_type,
-            "total_episodes": n,
-            "total_frames": self.total_frames,
-            "total_tasks": len(self._tasks),
             "chunks_size": self.chunks_size,
-            "data_files_size_in_mb": 100,
+            "data_files_size_in_mb": self.file_size_bytes / 1e6,
             "video_files_size_in_mb": 200,
             "fps": self.fps,
-            "splits": {"train": f"0:{n}"} if n else {},
             "data_path": DATA_PATH,
-            "video_path": None,
+            "video_path": VIDEO_PATH if any(f.dtype == "video" for f in self.features.values()) else None,
             "features": {k: f.to_json() for k, f in self.features.items()},
             **self.extra_info,
         }
+        base[INFO_KEY] = {**self.extra_info.get(INFO_KEY, {}), "episode_fields": self.episode_fields}
+        return derived_info(base, self.total_episodes, self.total_frames, len(self._tasks))
 
-    def _write_info_and_stats(self) -> None:
-        if self._episodes:
-            stats = {}
-            for name in self.features:
-                per = [{k: np.asarray(r[f"stats/{name}/{k}"], dtype=np.float64) for k in STAT_KEYS}
-                       for r in self._episodes]
-                stats[name] = aggregate_stats(per)
-            atomic_write_json(self.root / STATS_PATH, _stats_json(stats, self.features))
-        atomic_write_json(self.root / INFO_PATH, self._info())
+    def _write_derived(self, episode: int | None = None) -> None:
+        stats = {k: s.result() for k, s in self._stats.items() if s.result() is not None}
+        if stats:
+            files.write_json_atomic(self.root / STATS_PATH,
+                                    stats_json(stats, {k: f.to_json() for k, f in self.features.items()}))
+        fault_point("stats", episode)
+        files.write_json_atomic(self.root / INFO_PATH, self._info())
+        fault_point("info", episode)
+        self._derived_dirty = False
+
+    def flush(self) -> None:
+        """Write info.json/stats.json if a failed write left them behind; raises DatasetWriteError."""
+        if self._derived_dirty:
+            try:
+                self._write_derived()
+            except OSError as exc:
+                raise DatasetWriteError(f"updating {INFO_PATH}: {exc}", exc, committed=True) from None
 
     # -- append
     def write_episode(self, frames: Mapping[str, np.ndarray], task: str,
-                      health: Mapping[str, float | int | bool] | None = None) -> EpisodeSummary:
-        """Write one finished episode. `frames` holds every non-default feature plus `timestamp`
-        (seconds from the episode start), each with one row per frame."""
-        want = set(self.features) - {"frame_index", "episode_index", "index", "task_index"}
+                      fields: Mapping[str, Any] | None = None,
+                      stats: Mapping[str, Mapping[str, np.ndarray]] | None = None) -> EpisodeSummary:
+        """Write one finished episode. `frames` holds every caller feature plus `timestamp` (s
+        from the episode start), one row per frame; `fields` the declared episode fields (missing
+        ones are null); `stats` precomputed stats of features stored elsewhere (video).
+        Raises DatasetError for bad input, DatasetWriteError if the disk refused (nothing
+        committed: call again later with the same arguments)."""
+        if not self._lock.held:
+            raise DatasetError(f"writer for {self.root} is closed")
+        cols, length = self._validate(frames, fields)
+        ep, start = self.total_episodes, self.total_frames
+        if self._derived_dirty:
+            self.flush_quietly()
+        new_task = task not in self._tasks
+        tasks = self._tasks + [task] if new_task else self._tasks
+        task_index = tasks.index(task)
+        cols["frame_index"] = np.arange(length, dtype=np.int64)
+        cols["episode_index"] = np.full(length, ep, dtype=np.int64)
+        cols["index"] = np.arange(start, start + length, dtype=np.int64)
+        cols["task_index"] = np.full(length, task_index, dtype=np.int64)
+        table = frames_table(self.features, cols)
+        ep_stats = columns_stats(cols)   # of the stored (cast) values
+        for name, given in (stats or {}).items():
+            if name not in self.features or self.features[name].in_parquet:
+                raise DatasetError(f"stats given for '{name}': only features stored outside parquet take them")
+            ep_stats[name] = {k: np.asarray(given[k], dtype=np.float64) for k in STAT_KEYS}
+        data = (self._data if self._data.loc is not None and self._data.bytes < self.file_size_bytes
+                else _OpenFile(next_location(self._data.loc, self.chunks_size), []))
+        meta = (self._meta if self._meta.loc is not None and self._meta.episodes < self.meta_episodes
+                else _OpenFile(next_location(self._meta.loc, self.chunks_size), []))
+        row: dict[str, Any] = {
+            "episode_index": ep, "tasks": [task], "length": length,
+            "data/chunk_index": data.loc[0], "data/file_index": data.loc[1],
+            "dataset_from_index": start, "dataset_to_index": start + length,
+            "meta/episodes/chunk_index": meta.loc[0], "meta/episodes/file_index": meta.loc[1],
+        }
+        for name in self._meta_schema.names:
+            if name.startswith("stats/"):
+                feat, key = name[len("stats/"):].rsplit("/", 1)
+                src = ep_stats.get(feat)
+                row[name] = None if src is None else [float(v) for v in np.asarray(src[key]).ravel()]
+        row.update(fields or {})
+        meta_row = pa.Table.from_pylist([row], schema=self._meta_schema)
+        data_path, meta_path = data_file(self.root, *data.loc), episodes_file(self.root, *meta.loc)
+        data_tmp = meta_tmp = None
+        try:
+            if new_task:
+                files.commit(files.stage_parquet(self.root / TASKS_PATH, [tasks_table(tasks)],
+                                                 tasks_table(tasks).schema), self.root / TASKS_PATH)
+                self._tasks = tasks
+                fault_point("tasks", ep)
+            data_tmp = files.stage_parquet(data_path, [*data.parts, table], self._schema, **_DATA_OPTIONS)
+            fault_point("data_tmp", ep)
+            meta_table = pa.concat_tables([*meta.parts, meta_row]).combine_chunks()
+            meta_tmp = files.stage_parquet(meta_path, [meta_table], self._meta_schema)
+            fault_point("meta_tmp", ep)
+            files.commit(data_tmp, data_path)
+            data_tmp = None
+            fault_point("data_commit", ep)
+            files.commit(meta_tmp, meta_path)      # the episode exists from here on
+            meta_tmp = None
+            fault_point("meta_commit", ep)
+        except OSError as exc:
+            files.discard(data_tmp, meta_tmp)
+            raise DatasetWriteError(f"writing episode {ep} to {self.root} failed: {exc.strerror or exc}; "
+                                    "nothing was committed", exc) from None
+        self._data = _OpenFile(data.loc, [*data.parts, table], data_path.stat().st_size, data.episodes + 1)
+        self._meta = _OpenFile(meta.loc, [meta_table], meta_path.stat().st_size, meta.episodes + 1)
+        self._lengths.append(length)
+        for name, st in ep_stats.items():
+            self._stats[name].add(st)
+        self._derived_dirty = True
+        written = self.flush_quietly(ep)
+        return EpisodeSummary(index=ep, length=length, task=task, task_index=task_index,
+                              dataset_from_index=start, dataset_to_index=start + length,
+                              data_file=data_path, derived_written=written)
+
+    def flush_quietly(self, episode: int | None = None) -> bool:
+        try:
+            self._write_derived(episode)
+            return True
+        except OSError as exc:
+            self._derived_dirty = True
+            log.warning("episode committed, but updating %s/%s failed (%s); retried on the next write",
+                        STATS_PATH, INFO_PATH, exc.strerror or exc)
+            return False
+
+    def _validate(self, frames: Mapping[str, np.ndarray], fields: Mapping[str, Any] | None):
+        want = caller_columns(self.features)
         missing, extra = sorted(want - set(frames)), sorted(set(frames) - want)
         if missing or extra:
             raise DatasetError(f"episode columns: missing {missing}, unknown {extra}")
         length = len(frames["timestamp"])
         if length == 0:
             raise DatasetError("an episode needs at least one frame")
+        cols = {}
         for name in want:
+            f = self.features[name]
             arr = np.asarray(frames[name])
-            shape = self.features[name].shape
-            if len(arr) != length or arr.reshape(length, -1).shape[1] != shape[0]:
-                raise DatasetError(f"column '{name}': shape {arr.shape}, expected ({length}, {shape[0]})")
-        ep = self.total_episodes
-        start = self.total_frames
-        if task not in self._tasks:
-            self._tasks.append(task)
-            _commit(_write_tmp_parquet(self.root / TASKS_PATH, _tasks_table(self._tasks)))
-        task_index = self._tasks.index(task)
-        cols = dict(frames)
-        cols["frame_index"] = np.arange(length, dtype=np.int64)
-        cols["episode_index"] = np.full(length, ep, dtype=np.int64)
-        cols["index"] = np.arange(start, start + length, dtype=np.int64)
-        cols["task_index"] = np.full(length, task_index, dtype=np.int64)
-        names = list(self.features)
-        cols = {k: np.asarray(cols[k]).astype(_DTYPES[self.features[k].dtype].to_pandas_dtype())
-                for k in names}  # stats describe the stored (cast) values
-        table = pa.Table.from_arrays([_column(self.features[k], cols[k]) for k in names],
-                                     schema=pa.schema([(k, self.features[k].arrow_type) for k in names]))
-        chunk, file = _location(ep, self.chunks_size)
-        row: dict[str, Any] = {
-            "episode_index": ep, "tasks": [task], "length": length,
-            "data/chunk_index": chunk, "data/file_index": file,
-            "dataset_from_index": start, "dataset_to_index": start + length,
-            "meta/episodes/chunk_index": chunk, "meta/episodes/file_index": file,
-        }
-        for name in names:
-            for key, value in episode_stats(cols[name]).items():
-                row[f"stats/{name}/{key}"] = [float(v) for v in value]
-        for key, value in (health or {}).items():
-            row[f"health/{key}"] = value
-        meta = pa.Table.from_pylist([row])
-        data_path = self.root / DATA_PATH.format(chunk_index=chunk, file_index=file)
-        data_tmp = _write_tmp_parquet(data_path, table)
-        meta_tmp = _write_tmp_parquet(self.root / EPISODES_PATH.format(chunk_index=chunk, file_index=file), meta)
-        _commit(data_tmp)
-        _commit(meta_tmp)  # commit point: the episode exists from here on
-        self._episodes.append(row)
-        self._write_info_and_stats()
-        return EpisodeSummary(index=ep, length=length, task=task, task_index=task_index,
-                              dataset_from_index=start, dataset_to_index=start + length,
-                              data_file=data_path)
+            if len(arr) != length or arr.reshape(length, -1).shape[1] != f.shape[0]:
+                raise DatasetError(f"column '{name}': shape {arr.shape}, expected ({length}, {f.shape[0]})")
+            cols[name] = arr.astype(f.numpy_dtype, copy=False)
+        unknown = sorted(set(fields or {}) - set(self.episode_fields))
+        if unknown:
+            raise DatasetError(f"episode fields {unknown} are not declared; declared: {sorted(self.episode_fields)}")
+        return cols, length
+
+
+def _spec(feature: Mapping | None) -> tuple | None:
+    """What must match between a stored and a requested feature (not its free-form info)."""
+    if feature is None:
+        return None
+    names = feature.get("names")
+    return feature.get("dtype"), tuple(feature.get("shape", ())), None if names is None else tuple(names)

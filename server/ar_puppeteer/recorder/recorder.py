@@ -1,11 +1,16 @@
-"""The zenoh-fed recorder: samples follower state, leader command and leader flags at a fixed rate.
+"""The zenoh-fed recorder: samples follower state, command and leader status at a fixed rate.
 
-It only listens (`state`, `command`, `leader/status`, `recorder/control`), so it works with any
-leader, or with a script that drives the follower directly. One thread owns everything that
-changes: the sampler loop. zenoh callbacks only store the newest sample or enqueue a control
-message. Frame `k` of an episode is taken at the tick `t0 + k / fps` (absolute deadlines); a tick
-that is missed entirely (the process was not scheduled) is skipped, not back-filled with copies,
-and counted in the episode's health (`frames_missed`, `largest_gap_s`).
+It only listens (`state`, `command`, `leader/status`, `alive/follower`, `recorder/control`), so
+it works with any leader or with a script that drives the follower directly. Threads: the
+sampler (the owner loop: control messages, frames, status), the saver (saver.py: the dataset
+writer, retries, side files), and zenoh's callbacks, which only store the newest sample or
+enqueue a control message.
+
+Frame k of an episode belongs to the tick `t0 + k / fps` (absolute deadlines). Its `timestamp`
+is that nominal time (LeRobot's contract: k / fps); `sample.time_s` is when it was really
+sampled, on the same origin, and `sample.state_age_s` how old the follower state was then. A tick
+missed entirely (the process was not scheduled) is skipped, not back-filled with copies, and
+counted (`frames_missed`). What each frame can be trusted for is judged here alone: health.py.
 """
 
 from __future__ import annotations
@@ -17,12 +22,19 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import zenoh
 
 from ar_puppeteer.core.config import RobotConfig
-from ar_puppeteer.recorder.dataset import DatasetWriter, Feature
+from ar_puppeteer.core.errors import ConfigError
+from ar_puppeteer.recorder.channels import Channel
+from ar_puppeteer.recorder.dataset import DEFAULT_FILE_SIZE_MB, DatasetWriter, Feature
+from ar_puppeteer.recorder.health import FLAGS, HEALTH_FIELDS, LEADER_FLAGS, RECORDER_FLAGS, Judgement
+from ar_puppeteer.recorder.health import episode_health, frame_flags
+from ar_puppeteer.recorder.saver import EpisodeSaver
+from ar_puppeteer.recorder.spill import FinishedEpisode, SpillDir, default_spill_dir
 from ar_puppeteer.transport.link import StateSubscriber
 from ar_puppeteer.wire import PROTOCOL_VERSION, joint_state
 from ar_puppeteer.wire.attachment import Attachment, AttachmentError
@@ -30,39 +42,70 @@ from ar_puppeteer.wire.keys import Keys
 
 log = logging.getLogger("ar_puppeteer.recorder")
 
-LEADER_FLAGS = ("grasped", "streaming", "locked", "ik_fault", "velocity_fault", "diverged", "comms_lost")
-"""Per-frame booleans copied from `leader/status` (one `flags.<name>` column each)."""
-RECORDER_FLAGS = ("command_stale", "leader_stale", "state_stale")
-"""Per-frame booleans the recorder itself derives from sample ages."""
+__all__ = ["Recorder", "RecorderConfig", "dataset_features", "episode_fields", "open_writer",
+           "LEADER_FLAGS", "RECORDER_FLAGS", "FLAGS"]
 
 
 @dataclass(frozen=True)
 class RecorderConfig:
     root: Path
     fps: int = 30
-    rate_threshold: float = 0.84        # episodes whose achieved rate < this * fps are flagged
+    rate_threshold: float = 0.84        # achieved rate below this x fps: health/rate_ok False
+    max_bad_share: float = 0.1          # missed + late + stale ticks above this share: rate_ok False
     command_timeout_s: float = 0.1      # older latest command -> flags.command_stale
     leader_timeout_s: float = 0.5       # older leader/status -> flags.leader_stale
-    state_timeout_s: float = 0.25       # older follower state -> flags.state_stale
+    state_timeout_s: float | None = None  # older follower state -> stale, comms_lost (default: robot TOML)
     status_rate_hz: float = 5.0         # recorder/status publish rate (also on every change)
+    file_size_mb: float = DEFAULT_FILE_SIZE_MB
+    spill_dir: Path | None = None       # side files (default: $XDG_STATE_HOME/ar-puppeteer/pending)
+    retry_every_s: float = 5.0          # how often a failed episode write is retried
 
 
-def dataset_features(robot: RobotConfig) -> dict[str, Feature]:
+def dataset_features(robot: RobotConfig, channels: Sequence[Channel] = ()) -> dict[str, Feature]:
+    """The recorder's per-frame features: the built-in ones plus every channel's."""
     arm = robot.arm_joints
     state_names = (*(f"{j}.pos" for j in arm), *(f"{j}.vel" for j in arm), f"{robot.gripper_joint}.pos")
     action_names = (*(f"{j}.pos" for j in arm), f"{robot.gripper_joint}.pos")
     feats = {
         "observation.state": Feature("float32", (len(state_names),), state_names),
         "action": Feature("float32", (len(action_names),), action_names),
+        "sample.time_s": Feature("float64", (1,)),
+        "sample.state_age_s": Feature("float32", (1,)),
     }
-    for name in (*LEADER_FLAGS, *RECORDER_FLAGS):
+    for name in FLAGS:
         feats[f"flags.{name}"] = Feature("bool", (1,))
+    for ch in channels:
+        clash = sorted(set(ch.features) & set(feats))
+        if clash:
+            raise ConfigError(f"channel {type(ch).__name__} declares features {clash} that already exist")
+        feats.update(ch.features)
     return feats
+
+
+def episode_fields(channels: Sequence[Channel] = ()) -> dict[str, str]:
+    fields = {f"health/{k}": t for k, t in HEALTH_FIELDS.items()}
+    for ch in channels:
+        clash = sorted(set(ch.episode_fields) & set(fields))
+        if clash:
+            raise ConfigError(f"channel {type(ch).__name__} declares episode fields {clash} that already exist")
+        fields.update(ch.episode_fields)
+    return fields
+
+
+def open_writer(robot: RobotConfig, cfg: RecorderConfig, channels: Sequence[Channel] = ()) -> DatasetWriter:
+    """Lock, validate (repairing crash leftovers) and open `cfg.root` for this recorder."""
+    if cfg.fps <= 0:
+        raise ConfigError(f"--fps must be positive, got {cfg.fps}")
+    return DatasetWriter(cfg.root, cfg.fps, dataset_features(robot, channels), robot_type=robot.name,
+                         file_size_mb=cfg.file_size_mb, episode_fields=episode_fields(channels),
+                         extra_info={"ar_puppeteer": {"joint_names": list(robot.joint_names),
+                                                      "rate_threshold": cfg.rate_threshold,
+                                                      "max_bad_share": cfg.max_bad_share}})
 
 
 @dataclass
 class _Latest:
-    """Newest command / leader status, written by zenoh threads, read by the sampler."""
+    """Newest command / leader status / follower token, written by zenoh threads."""
 
     lock: threading.Lock = field(default_factory=threading.Lock)
     command: tuple[np.ndarray, float] | None = None   # (position n+1, monotonic receive time)
@@ -71,6 +114,7 @@ class _Latest:
     command_senders: set[str] = field(default_factory=set)
     leader: tuple[dict, float] | None = None
     leader_rejected: int = 0
+    follower_token: bool | None = None                 # None: no liveliness seen yet
 
 
 @dataclass
@@ -78,48 +122,31 @@ class _Episode:
     index: int
     task: str
     tick0: int
+    t_nominal0: float                                  # monotonic time of tick0's deadline
+    start_unix_s: float = 0.0
     ticks: list[int] = field(default_factory=list)
-    times: list[float] = field(default_factory=list)      # monotonic sample times
+    times: list[float] = field(default_factory=list)   # monotonic sample times
+    late: list[float] = field(default_factory=list)
+    state_age: list[float] = field(default_factory=list)
     state: list[np.ndarray] = field(default_factory=list)
     action: list[np.ndarray] = field(default_factory=list)
     flags: list[tuple[bool, ...]] = field(default_factory=list)
-
-    def health(self, fps: int, threshold: float) -> dict:
-        n = len(self.times)
-        duration = self.times[-1] - self.times[0] if n > 1 else 0.0
-        achieved = (n - 1) / duration if duration > 0 else 0.0
-        gaps = np.diff(self.times) if n > 1 else np.zeros(1)
-        flags = np.asarray(self.flags, dtype=bool).reshape(n, -1) if n else np.zeros((0, 10), bool)
-        names = (*LEADER_FLAGS, *RECORDER_FLAGS)
-        missed = (self.ticks[-1] - self.ticks[0] + 1 - n) if n else 0
-        return {
-            "frames": n,
-            "duration_s": round(duration, 4),
-            "achieved_hz": round(achieved, 3),
-            "largest_gap_s": round(float(gaps.max()), 4),
-            "frames_missed": int(missed),
-            "frames_locked": int(flags[:, names.index("locked")].sum()) if n else 0,
-            "frames_command_stale": int(flags[:, names.index("command_stale")].sum()) if n else 0,
-            "rate_threshold_hz": round(threshold * fps, 3),
-            "rate_ok": bool(achieved >= threshold * fps),
-        }
+    extra: dict[str, list] = field(default_factory=dict)
 
 
 class Recorder:
-    """Owns the zenoh subscriptions, the sampler loop and the dataset writer."""
+    """Owns the zenoh subscriptions, the sampler loop and the saver (and through it the writer)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, robot: RobotConfig, cfg: RecorderConfig):
-        if cfg.fps <= 0:
-            from ar_puppeteer.core.errors import ConfigError
-
-            raise ConfigError(f"--fps must be positive, got {cfg.fps}")
+    def __init__(self, session: zenoh.Session, keys: Keys, robot: RobotConfig, cfg: RecorderConfig,
+                 writer: DatasetWriter | None = None, channels: Sequence[Channel] = ()):
         self.session, self.keys, self.robot, self.cfg = session, keys, robot, cfg
+        self.channels = list(channels)
         self.n = robot.n_joints
-        self.writer = DatasetWriter(cfg.root, cfg.fps, dataset_features(robot), robot_type=robot.name,
-                                    extra_info={"ar_puppeteer": {
-                                        "layout": "one episode per data file",
-                                        "joint_names": list(robot.joint_names),
-                                        "rate_threshold": cfg.rate_threshold}})
+        self.judge = Judgement(
+            state_timeout_s=cfg.state_timeout_s or robot.thresholds.follower_timeout_s,
+            command_timeout_s=cfg.command_timeout_s, leader_timeout_s=cfg.leader_timeout_s,
+            rate_threshold=cfg.rate_threshold, max_bad_share=cfg.max_bad_share)
+        self.writer = writer or open_writer(robot, cfg, self.channels)
         for line in self.writer.repaired:
             log.warning("dataset repair: %s", line)
         self.stop_event = threading.Event()
@@ -128,19 +155,32 @@ class Recorder:
         self._episode: _Episode | None = None
         self._status_lock = threading.Lock()
         self._status: dict = {}
-        self.last_episode: dict | None = None
+        self._status_dirty = threading.Event()
         self.last_error: str | None = None
         self.frames_total = 0
         self.sample_cpu_s = 0.0            # thread CPU spent sampling frames (benchmark)
         self._thread: threading.Thread | None = None
-        self._states = StateSubscriber(session, keys, self.n)
-        self._subs = [
-            session.declare_subscriber(keys.command, self._on_command),
-            session.declare_subscriber(keys.leader_status, self._on_leader_status),
-            session.declare_subscriber(keys.recorder_control, self._on_control),
-        ]
-        self._status_pub = session.declare_publisher(keys.recorder_status)
-        self._queryable = session.declare_queryable(keys.recorder_status, self._on_status_query)
+        self._leader_ever = False
+        self.saver = EpisodeSaver(self.writer, SpillDir(cfg.spill_dir or default_spill_dir(), cfg.root),
+                                  retry_every_s=cfg.retry_every_s, on_change=self._status_dirty.set)
+        self._entities: list = []
+        try:
+            self._states = StateSubscriber(session, keys, self.n)
+            self._entities += [
+                session.declare_subscriber(keys.command, self._on_command),
+                session.declare_subscriber(keys.leader_status, self._on_leader_status),
+                session.declare_subscriber(keys.recorder_control, self._on_control),
+                session.liveliness().declare_subscriber(keys.follower_alive, self._on_follower_token, history=True),
+            ]
+            self._status_pub = session.declare_publisher(keys.recorder_status)
+            self._entities += [self._status_pub,
+                               session.declare_queryable(keys.recorder_status, self._on_status_query)]
+            for ch in self.channels:
+                ch.open(session, keys)
+        except BaseException:
+            self._undeclare()
+            self.saver.close()
+            raise
         self._refresh_status()
 
     # ---- zenoh callbacks: store or enqueue only
@@ -170,6 +210,11 @@ class Recorder:
                 self._latest.leader_rejected += 1
                 return
             self._latest.leader = (status, now)
+
+    def _on_follower_token(self, sample: zenoh.Sample) -> None:
+        with self._latest.lock:
+            self._latest.follower_token = sample.kind == zenoh.SampleKind.PUT
+        self._status_dirty.set()
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         try:
@@ -202,15 +247,29 @@ class Recorder:
         self._thread.start()
 
     def close(self) -> None:
-        """Stop the loop (saving an open episode) and undeclare everything."""
+        """Stop the loop (saving an open episode), write what is pending, undeclare everything."""
         self.stop_event.set()
         if self._thread is not None:
             self._thread.join(10.0)
         elif self._episode is not None:
             self._finish()
-        for ent in (*self._subs, self._queryable, self._status_pub):
-            ent.undeclare()
-        self._states.close()
+        self.saver.close()
+        self._undeclare()
+
+    def _undeclare(self) -> None:
+        for ch in self.channels:
+            try:
+                ch.close()
+            except Exception:   # a channel's own failure must not keep the rest declared
+                log.exception("closing channel %s", type(ch).__name__)
+        for ent in self._entities:
+            try:
+                ent.undeclare()
+            except zenoh.ZError:
+                pass
+        self._entities.clear()
+        if hasattr(self, "_states"):
+            self._states.close()
 
     # ---- the owner loop
     def run(self) -> None:
@@ -220,13 +279,15 @@ class Recorder:
         next_status = t0
         try:
             while not self.stop_event.is_set():
-                self._handle_control(tick)
+                deadline = t0 + tick * period
+                self._handle_control(tick, deadline)
                 if self._episode is not None:
                     c0 = time.thread_time()
-                    self._sample(tick, time.monotonic())
+                    self._sample(tick, deadline, time.monotonic())
                     self.sample_cpu_s += time.thread_time() - c0
                 now = time.monotonic()
-                if now >= next_status:
+                if now >= next_status or self._status_dirty.is_set():
+                    self._status_dirty.clear()
                     self._publish_status()
                     next_status = now + 1.0 / self.cfg.status_rate_hz
                 tick += 1
@@ -239,7 +300,7 @@ class Recorder:
             if self._episode is not None:
                 self._finish()
 
-    def _handle_control(self, tick: int) -> None:
+    def _handle_control(self, tick: int, deadline: float) -> None:
         while True:
             try:
                 msg = self._control.get_nowait()
@@ -248,7 +309,7 @@ class Recorder:
             cmd = msg.get("cmd")
             if cmd == "start":
                 task = msg.get("task")
-                self._start(tick, task if isinstance(task, str) and task.strip() else "")
+                self._start(tick, deadline, task if isinstance(task, str) and task.strip() else "")
             elif cmd == "stop":
                 if self._episode is None:
                     self._error("stop: no episode is being recorded")
@@ -260,6 +321,8 @@ class Recorder:
                 else:
                     log.info("episode %d discarded (%d frames)", self._episode.index, len(self._episode.times))
                     self._episode = None
+                    for ch in self.channels:
+                        ch.episode_finished(True)
                     self._publish_status()
             else:
                 self._error(f"control message {msg!r}: 'cmd' must be one of start, stop, discard")
@@ -269,7 +332,7 @@ class Recorder:
         self.last_error = text
         self._publish_status()
 
-    def _start(self, tick: int, task: str) -> None:
+    def _start(self, tick: int, deadline: float, task: str) -> None:
         if self._episode is not None:
             self._error(f"start: episode {self._episode.index} is already recording; send stop first")
             return
@@ -277,62 +340,87 @@ class Recorder:
             self._error("start: a non-empty 'task' text is required")
             return
         state = self._states.latest()
-        if state is None or time.monotonic() - state.received_s > self.cfg.state_timeout_s:
+        with self._latest.lock:
+            token = self._latest.follower_token
+        if state is None or time.monotonic() - state.received_s > self.judge.state_timeout_s or token is False:
             self._error(f"start: no recent follower state on {self.keys.state}; is the follower running?")
             return
         self.last_error = None
-        self._episode = _Episode(index=self.writer.total_episodes, task=task, tick0=tick)
-        log.info("episode %d started: %s", self._episode.index, task)
+        index = self.writer.total_episodes + self.saver.pending
+        self._episode = _Episode(index=index, task=task, tick0=tick, t_nominal0=deadline)
+        for ch in self.channels:
+            ch.episode_started(index, task)
+        log.info("episode %d started: %s", index, task)
         self._publish_status()
 
-    def _sample(self, tick: int, now: float) -> None:
+    def _sample(self, tick: int, deadline: float, now: float) -> None:
         ep = self._episode
         n = self.n
         st = self._states.latest()
         with self._latest.lock:
-            cmd = self._latest.command
-            leader = self._latest.leader
+            cmd, leader, token = self._latest.command, self._latest.leader, self._latest.follower_token
+        if leader is not None:
+            self._leader_ever = True
         state = np.empty(2 * n + 1)
         state[:n], state[n:2 * n], state[2 * n] = st.q, st.qdot, st.gripper_m
-        state_stale = now - st.received_s > self.cfg.state_timeout_s
-        if cmd is not None:
-            action = cmd[0]
-            command_stale = now - cmd[1] > self.cfg.command_timeout_s
-        else:
-            action = np.append(st.q, st.gripper_m)    # nothing commanded yet: "hold where it is"
-            command_stale = True
-        if leader is not None:
-            ls, leader_stale = leader[0], now - leader[1] > self.cfg.leader_timeout_s
-            leader_flags = tuple(bool(ls.get(name, False)) for name in LEADER_FLAGS)
-        else:
-            leader_stale, leader_flags = True, (False,) * len(LEADER_FLAGS)
+        state_age = now - st.received_s
+        action = cmd[0] if cmd is not None else np.append(st.q, st.gripper_m)  # nothing commanded: hold
+        flags = frame_flags(self.judge, now - deadline, 1.0 / self.cfg.fps, state_age, token,
+                            None if cmd is None else now - cmd[1],
+                            None if leader is None else now - leader[1],
+                            None if leader is None else leader[0], self._leader_ever)
+        if not ep.times:
+            ep.start_unix_s = time.time() - (time.monotonic() - now)
         ep.ticks.append(tick)
         ep.times.append(now)
+        ep.late.append(max(0.0, now - deadline))
+        ep.state_age.append(state_age)
         ep.state.append(state)
         ep.action.append(action)
-        ep.flags.append((*leader_flags, command_stale, leader_stale, state_stale))
+        ep.flags.append(flags)
+        for ch in self.channels:
+            for name, value in ch.sample(now).items():
+                ep.extra.setdefault(name, []).append(value)
+
+    def _health(self, ep: _Episode) -> dict:
+        return episode_health(self.judge, self.cfg.fps, np.asarray(ep.ticks), np.asarray(ep.times),
+                              np.asarray(ep.late), np.asarray(ep.flags, dtype=bool), ep.start_unix_s)
 
     def _finish(self) -> None:
         ep, self._episode = self._episode, None
+        ch_fields, ch_stats = {}, {}
+        for ch in self.channels:
+            f, s = ch.episode_finished(False)
+            ch_fields.update(f)
+            ch_stats.update(s)
         if not ep.times:
             self._error(f"episode {ep.index} had no frames; nothing written")
             return
-        health = ep.health(self.cfg.fps, self.cfg.rate_threshold)
+        health = self._health(ep)
         flags = np.asarray(ep.flags, dtype=bool)
+        period = 1.0 / self.cfg.fps
         frames = {
-            "timestamp": (np.asarray(ep.ticks) - ep.ticks[0]) / self.cfg.fps,
+            "timestamp": (np.asarray(ep.ticks) - ep.tick0) * period,
+            "sample.time_s": np.asarray(ep.times) - ep.t_nominal0,
+            "sample.state_age_s": np.asarray(ep.state_age),
             "observation.state": np.asarray(ep.state),
             "action": np.asarray(ep.action),
         }
-        for i, name in enumerate((*LEADER_FLAGS, *RECORDER_FLAGS)):
+        for i, name in enumerate(FLAGS):
             frames[f"flags.{name}"] = flags[:, i]
-        summary = self.writer.write_episode(frames, ep.task, health)
-        self.frames_total += summary.length
-        self.last_episode = {"episode": summary.index, "task": ep.task, **health}
+        for name, values in ep.extra.items():
+            frames[name] = np.asarray(values)
+        fields = {f"health/{k}": v for k, v in health.items()}
+        fields.update(ch_fields)
+        self.frames_total += len(ep.times)
+        self.saver.submit(FinishedEpisode(frames=frames, task=ep.task, fields=fields,
+                                          start_unix_s=ep.start_unix_s, stats=ch_stats or None))
         (log.info if health["rate_ok"] else log.warning)(
-            "episode %d saved: %d frames, %.1f Hz (threshold %.1f)%s, largest gap %.3f s, %d locked",
-            summary.index, summary.length, health["achieved_hz"], health["rate_threshold_hz"],
-            "" if health["rate_ok"] else " LOW RATE", health["largest_gap_s"], health["frames_locked"])
+            "episode %d done: %d frames, %.1f Hz (threshold %.1f), %d late, %d stale, %d missed%s, "
+            "largest gap %.3f s, %d locked", ep.index, health["frames"], health["achieved_hz"],
+            health["rate_threshold_hz"], health["frames_late"], health["frames_stale"],
+            health["frames_missed"], "" if health["rate_ok"] else " RATE NOT OK",
+            health["largest_gap_s"], health["frames_locked"])
         self._publish_status()
 
     # ---- status
@@ -341,10 +429,10 @@ class Recorder:
         with self._latest.lock:
             commands, rejected = self._latest.commands, self._latest.commands_rejected
             senders = len(self._latest.command_senders)
+            token = self._latest.follower_token
         st = self._states.latest()
-        live = None
-        if ep is not None and ep.times:
-            live = ep.health(self.cfg.fps, self.cfg.rate_threshold)
+        live = self._health(ep) if ep is not None and ep.times else None
+        saver = self.saver.status()
         status = {
             "v": PROTOCOL_VERSION, "t_ns": time.time_ns(),
             "recording": ep is not None,
@@ -353,9 +441,13 @@ class Recorder:
             "frames": 0 if ep is None else len(ep.times),
             "live": live,
             "fps": self.cfg.fps, "root": str(self.cfg.root),
-            "total_episodes": self.writer.total_episodes, "total_frames": self.writer.total_frames,
-            "last_episode": self.last_episode, "error": self.last_error,
-            "follower_present": st is not None and time.monotonic() - st.received_s < self.cfg.state_timeout_s,
+            "total_episodes": saver["total_episodes"], "total_frames": saver["total_frames"],
+            "last_episode": saver["last_saved"], "error": self.last_error,
+            "write_error": saver["write_error"], "pending_episodes": saver["pending_episodes"],
+            "pending_in_memory": saver["pending_in_memory"], "pending_files": saver["pending_files"],
+            "follower_present": (st is not None and token is not False
+                                 and time.monotonic() - st.received_s < self.judge.state_timeout_s),
+            "follower_token": token,
             "commands_received": commands, "commands_rejected": rejected, "command_senders": senders,
         }
         with self._status_lock:
@@ -363,4 +455,7 @@ class Recorder:
         return status
 
     def _publish_status(self) -> None:
-        self._status_pub.put(json.dumps(self._refresh_status()))
+        try:
+            self._status_pub.put(json.dumps(self._refresh_status()))
+        except zenoh.ZError as exc:      # no router right now: the status is still queryable later
+            log.debug("recorder/status not published: %s", exc)
