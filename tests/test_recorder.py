@@ -1,11 +1,14 @@
 """Recorder end to end: real sim follower and recorder subprocesses, the real Leader driven by
-headless JSON input over zenoh, and the dataset checked with pyarrow and an independent v3 reader."""
+headless JSON input over zenoh, and the datasets read back with pyarrow and the LeRobot reader."""
 
 from __future__ import annotations
 
 import json
 import os
 import signal
+import subprocess
+import sys
+import threading
 import time
 
 import numpy as np
@@ -15,11 +18,14 @@ from ar_puppeteer.core.config import load_robot
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.inputs.events import pose_to_json
 from ar_puppeteer.leader.loop import Leader
+from ar_puppeteer.recorder.channels import ConstantChannel
+from ar_puppeteer.recorder.check import inspect_dataset
 from ar_puppeteer.recorder.dataset import read_episode, read_episodes, read_info
+from ar_puppeteer.recorder.files import FAULT_ENV
 from ar_puppeteer.recorder.recorder import Recorder, RecorderConfig
 from ar_puppeteer.transport.link import LinkConfig, open_session
 from ar_puppeteer.wire.keys import Keys
-from test_dataset import run_lerobot_reader
+from test_dataset import _snapshot, run_lerobot_reader, run_lerobot_reader_many
 from test_recorder_support import control, recorder_status, wait_recorder
 from waiting import wait_until as _wait
 
@@ -86,8 +92,12 @@ def test_scripted_episode_with_real_leader(tmp_path, follower_proc, recorders):
     # start/stop travel through the leader and the router, against the script's wall clock
     assert abs(n + health["frames_missed"] - (health["duration_s"] * FPS + 1)) <= 1, health
     assert (duration - 0.2) * FPS <= n + health["frames_missed"] <= (duration + 1.0) * FPS, (health, duration)
-    assert health["frames_missed"] <= 0.2 * n
-    assert health["rate_ok"] is True
+    # nominal timestamps (k / fps, LeRobot's contract); the real sample time in its own column
+    ticks = np.round(ep["timestamp"] * FPS).astype(int)
+    assert np.all(np.diff(ticks) >= 1) and ticks[0] == 0
+    late = ep["sample.time_s"] - ticks / FPS
+    assert np.all(late > -1e-3) and np.array_equal(ep["flags.late"], late > 0.5 / FPS)
+    assert health["frames_late"] == int(ep["flags.late"].sum())
     assert read_episodes(root)[0]["tasks"] == ["drag the hand sideways"]
     # motion: the commanded and the measured joints moved and agree
     moved = np.abs(ep["action"][:, :7] - ep["action"][0, :7]).max()
@@ -96,17 +106,22 @@ def test_scripted_episode_with_real_leader(tmp_path, follower_proc, recorders):
     grasped = ep["flags.grasped"]
     g_runs = _runs(grasped)
     assert len(g_runs) == 1 and 0.8 * FPS <= g_runs[0][1] - g_runs[0][0] <= 1.6 * FPS, g_runs
-    # the lock: one contiguous window after the grasp, with comms_lost, ended by the realign
+    # the stall: the recorder's own view marks it stale (it judges state age itself) ...
+    stale = ep["flags.state_stale"]
+    s_runs = _runs(stale)
+    assert s_runs and s_runs[0][0] > g_runs[0][1], (s_runs, g_runs)
+    assert ep["flags.comms_lost"][stale].all() and ep["flags.locked"][stale].all()
+    # ... and the leader's lock follows: one window after the grasp, ended by the realign
     locked = ep["flags.locked"]
-    l_runs = _runs(locked & ~ep["flags.leader_stale"])
+    l_runs = _runs(locked)
     assert len(l_runs) == 1, l_runs
     a, b = l_runs[0]
     assert a > g_runs[0][1] and b < n - 5, (l_runs, n)
     assert ep["flags.comms_lost"][a:b].all()
     assert 0.3 * FPS <= b - a <= 2.5 * FPS, (a, b)
-    assert not locked[b + 2:].any() and not locked[: g_runs[0][1]].any()
     assert health["frames_locked"] == int(locked.sum())
-    assert ep["flags.state_stale"][a - 25: b].any()         # the stall itself shows as stale state
+    assert health["frames_stale"] == int((stale | ep["flags.comms_lost"]).sum())
+    assert health["rate_ok"] == (health["bad_share"] <= 0.1)
     assert ep["flags.streaming"][: g_runs[0][1]].mean() > 0.8
     # the independent LeRobot v3 reader sees the same episode
     got = run_lerobot_reader(root, tmp_path)
@@ -120,39 +135,101 @@ def _stream(fc: FollowerClient, q0: np.ndarray, duration_s: float) -> None:
               rate_hz=100, duration_s=duration_s)
 
 
-def test_sigkill_mid_episode_keeps_finished_episodes(tmp_path, follower_proc, recorders):
+def test_one_writer_and_kills_keep_finished_episodes(tmp_path, follower_proc, recorders):
+    """A recorder killed by an injected fault between the data and the metadata commit loses
+    only that episode, and the next recorder repairs the root; a second recorder on a root in use
+    exits 2, changes nothing, and the first one's episodes stay intact; SIGKILL mid-episode
+    loses only the open episode."""
     f = follower_proc()
     root = tmp_path / "ds"
-    rec = recorders(root, f.endpoint)
+    rec = recorders(root, f.endpoint, env={FAULT_ENV: "data_commit:1"})
     with FollowerClient(f.endpoint, f.keys) as fc:
         q0 = fc.wait_for_state().q.copy()
         wait_recorder(fc.session, f.keys, lambda st: st["follower_present"])
-        control(fc.session, f.keys, "start", "first")
-        _stream(fc, q0, 1.0)
-        control(fc.session, f.keys, "stop")
-        wait_recorder(fc.session, f.keys, lambda st: st["total_episodes"] == 1)
-        control(fc.session, f.keys, "start", "second, killed")
-        wait_recorder(fc.session, f.keys, lambda st: st["recording"] and st["frames"] > 10)
-        _stream(fc, q0, 0.5)
-        rec.proc.send_signal(signal.SIGKILL)
-        rec.proc.wait(5)
-        info = read_info(root)
-        assert (info["total_episodes"], info["total_tasks"]) == (1, 1)
-        assert [r["tasks"] for r in read_episodes(root)] == [["first"]]
-        assert not list(root.rglob("*.tmp"))
-        got = run_lerobot_reader(root, tmp_path)
-        assert got["episodes"] == 1 and got["len"] == info["total_frames"]
-        # a new recorder appends after the survivors
-        recorders(root, f.endpoint)
+        for task in ("first", "second, killed while writing"):
+            control(fc.session, f.keys, "start", task)
+            _stream(fc, q0, 0.6)
+            control(fc.session, f.keys, "stop")
+        assert rec.proc.wait(15) == -signal.SIGKILL
+        killed = tmp_path / "as-killed"
+        subprocess.run(["cp", "-a", str(root), str(killed)], check=True)
+        assert inspect_dataset(root).repairable and read_info(root)["total_episodes"] == 1
+
+        rec2 = recorders(root, f.endpoint)
+        assert "dataset repair: cut uncommitted frames" in rec2.log()
         wait_recorder(fc.session, f.keys, lambda st: st["follower_present"] and st["total_episodes"] == 1)
+        before = _snapshot(root)
+        third = recorders(root, f.endpoint, wait_ready=False)
+        assert third.proc.wait(30) == 2
+        assert f"being written by pid {rec2.proc.pid}" in third.log()
+        assert _snapshot(root) == before
         control(fc.session, f.keys, "start", "third")
         _stream(fc, q0, 0.5)
         control(fc.session, f.keys, "stop")
         wait_recorder(fc.session, f.keys, lambda st: st["total_episodes"] == 2)
+        control(fc.session, f.keys, "start", "fourth, killed while recording")
+        wait_recorder(fc.session, f.keys, lambda st: st["recording"] and st["frames"] > 10)
+        rec2.proc.send_signal(signal.SIGKILL)
+        rec2.proc.wait(5)
+    assert inspect_dataset(root).problems == []
     eps = read_episodes(root)
     assert [(r["episode_index"], r["tasks"]) for r in eps] == [(0, ["first"]), (1, ["third"])]
     assert eps[1]["dataset_from_index"] == eps[0]["dataset_to_index"]
     assert read_episode(root, 1)["index"][0] == eps[0]["dataset_to_index"]
+    got = run_lerobot_reader_many([killed, root], tmp_path)
+    assert (got[str(killed)]["episodes"], got[str(killed)]["len"]) == (1, eps[0]["length"])
+    assert (got[str(root)]["episodes"], got[str(root)]["len"]) == (2, eps[1]["dataset_to_index"])
+    assert got[str(root)]["index"] == list(range(eps[1]["dataset_to_index"]))
+
+
+def test_follower_killed_mid_episode_is_flagged_within_a_quarter_second(tmp_path, follower_proc, recorders):
+    """The follower (the router) dies; nobody reports it, and the last leader status still says
+    all is well. Every frame from 0.25 s after the kill carries comms_lost (and locked, not
+    streaming); frames before it do not; the episode's health counts them and fails rate_ok."""
+    f = follower_proc()
+    root = tmp_path / "ds"
+    rec = recorders(root, f.endpoint)
+    stop = threading.Event()
+    with FollowerClient(f.endpoint, f.keys) as fc:
+        q0 = fc.wait_for_state().q.copy()
+        pub = fc.session.declare_publisher(f.keys.leader_status)
+
+        def leader():               # a stand-in leader that never notices anything
+            while not stop.is_set():
+                try:
+                    pub.put(json.dumps({"grasped": True, "streaming": True, "locked": False}))
+                except Exception:   # no router any more
+                    pass
+                time.sleep(1 / 30)
+
+        t = threading.Thread(target=leader)
+        t.start()
+        try:
+            wait_recorder(fc.session, f.keys, lambda st: st["follower_present"])
+            control(fc.session, f.keys, "start", "outage")
+            wait_recorder(fc.session, f.keys, lambda st: st["recording"])
+            _stream(fc, q0, 1.0)
+            t_kill = time.time()
+            f.proc.kill()
+            time.sleep(1.2)
+        finally:
+            stop.set()
+            t.join()
+    assert rec.stop() == 0                          # SIGTERM: the open episode is saved
+    ep = read_episode(root, 0)
+    h = read_episodes(root)[0]
+    unix = h["health/start_unix_s"] + ep["sample.time_s"] - ep["sample.time_s"][0]
+    before, after = unix < t_kill - 0.05, unix >= t_kill + 0.25
+    assert before.sum() > 20 and after.sum() > 20, (before.sum(), after.sum())
+    assert not ep["flags.comms_lost"][before].any()
+    assert ep["flags.comms_lost"][after].all(), ep["flags.comms_lost"][after].astype(int)
+    assert ep["flags.locked"][after].all() and not ep["flags.streaming"][after].any()
+    assert ep["flags.state_stale"][unix >= t_kill + 0.3].all()
+    assert ep["flags.grasped"][unix >= t_kill + 0.6].sum() == 0      # a stale leader status proves nothing
+    assert ep["flags.leader_stale"][unix >= t_kill + 0.6].all()
+    assert h["health/frames_comms_lost"] >= after.sum() and h["health/frames_stale"] >= after.sum() - 8
+    assert h["health/rate_ok"] is False and h["health/bad_share"] > 0.1
+    assert "episode 0 done" in rec.log()
 
 
 def test_control_errors_stale_command_and_low_rate_flag(tmp_path, follower_proc, recorders):
@@ -182,10 +259,39 @@ def test_control_errors_stale_command_and_low_rate_flag(tmp_path, follower_proc,
     assert h["rate_ok"] is False and h["rate_threshold_hz"] == 45.0
     ep = read_episode(root, 0)
     assert ep["flags.command_stale"].all() and ep["flags.leader_stale"].all()
+    assert not ep["flags.locked"].any()              # no leader was ever heard: nothing to say it locked
     assert h["frames_command_stale"] == len(ep["timestamp"])
     np.testing.assert_allclose(ep["action"][:, :7], ep["observation.state"][:, :7], atol=1e-6)
     np.testing.assert_allclose(ep["action"][-1, :7], q_follower, atol=1e-3)
     assert read_episodes(root)[0]["health/rate_ok"] is False
+
+
+def test_channels_add_declared_features_and_episode_fields(tmp_path, follower_proc):
+    """A configured channel's feature and episode field end up in the dataset; refused start
+    without a follower on the network says why."""
+    f = follower_proc()
+    robot = load_robot("panda")
+    ch = ConstantChannel("observation.environment_state", [0.1, 0.2, 0.3], ("x", "y", "z"), field="env_frames")
+    with _session(f.endpoint) as s:
+        rec = Recorder(s, f.keys, robot, RecorderConfig(root=tmp_path / "ds", spill_dir=tmp_path / "spill"),
+                       channels=[ch])
+        rec.start()
+        try:
+            assert rec.wait_follower(10)
+            _wait(lambda: rec.status()["follower_present"], 10, "follower state")
+            rec.request("start", "with a channel")
+            _wait(lambda: rec.status()["frames"] > 5, 10, "frames")
+            rec.request("stop")
+            _wait(lambda: rec.status()["total_episodes"] == 1, 10, "episode written")
+        finally:
+            rec.close()
+    assert ch.opened and ch.closed
+    info = read_info(tmp_path / "ds")
+    assert info["features"]["observation.environment_state"]["names"] == ["x", "y", "z"]
+    ep = read_episode(tmp_path / "ds", 0)
+    np.testing.assert_allclose(ep["observation.environment_state"], np.tile([0.1, 0.2, 0.3], (len(ep["index"]), 1)),
+                               rtol=1e-6)
+    assert read_episodes(tmp_path / "ds")[0]["env_frames"] == len(ep["index"])
 
 
 def test_start_refused_without_follower_state(tmp_path, free_port):
@@ -194,7 +300,7 @@ def test_start_refused_without_follower_state(tmp_path, free_port):
     robot = load_robot("panda")
     keys = Keys("puppeteer", "panda")
     with open_session(LinkConfig(mode="router", listen=(endpoint,))) as router, _session(endpoint) as s:
-        rec = Recorder(s, keys, robot, RecorderConfig(root=tmp_path / "ds"))
+        rec = Recorder(s, keys, robot, RecorderConfig(root=tmp_path / "ds", spill_dir=tmp_path / "spill"))
         rec.start()
         try:
             control(router, keys, "start", "nothing there")
@@ -204,3 +310,18 @@ def test_start_refused_without_follower_state(tmp_path, free_port):
         finally:
             rec.close()
     assert read_info(tmp_path / "ds")["total_episodes"] == 0
+
+
+def test_follower_unreachable_is_one_line_and_exit_3(tmp_path, free_port):
+    """No router at --connect: one clear line, exit 3, after retrying for --wait seconds."""
+    t0 = time.monotonic()
+    out = subprocess.run([sys.executable, "-m", "ar_puppeteer.cli", "record", "--root", str(tmp_path / "ds"),
+                          "--connect", f"tcp/127.0.0.1:{free_port}", "--wait", "1.0",
+                          "--spill-dir", str(tmp_path / "spill")],
+                         capture_output=True, text=True, timeout=60)
+    took = time.monotonic() - t0
+    assert out.returncode == 3, out.stderr
+    lines = [ln for ln in (out.stdout + out.stderr).splitlines() if ln.strip()]
+    assert len(lines) == 1 and "follower unreachable at tcp/127.0.0.1:" in lines[0], lines
+    assert "--wait S" in lines[0] and "Traceback" not in out.stderr
+    assert took >= 1.0

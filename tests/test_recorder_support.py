@@ -41,15 +41,21 @@ class RecorderFactory:
         self.tmp_dir = tmp_dir
         self.started: list[RecorderProcess] = []
 
-    def __call__(self, root: Path, endpoint: str, *args: str, ready_timeout_s: float = 30.0) -> RecorderProcess:
+    def __call__(self, root: Path, endpoint: str, *args: str, ready_timeout_s: float = 30.0,
+                 env: dict | None = None, wait_ready: bool = True) -> RecorderProcess:
+        """Start `ar-puppeteer record` (side files under the test's tmp dir unless --spill-dir is
+        given); wait for "recorder ready" unless `wait_ready` is False."""
         log_path = self.tmp_dir / f"recorder-{len(self.started)}.log"
+        spill = () if "--spill-dir" in args else ("--spill-dir", str(self.tmp_dir / "spill"))
         cmd = [sys.executable, "-m", "ar_puppeteer.cli", "record", "--root", str(root),
-               "--connect", endpoint, *args]
+               "--connect", endpoint, *spill, *args]
         with open(log_path, "wb") as out:
             proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
-                                    env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                    env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
         rp = RecorderProcess(proc, root, log_path)
         self.started.append(rp)
+        if not wait_ready:
+            return rp
         end = time.monotonic() + ready_timeout_s
         while time.monotonic() < end and proc.poll() is None:
             if "recorder ready" in rp.log():

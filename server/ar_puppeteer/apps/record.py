@@ -53,6 +53,8 @@ class RecordOptions:
     """data files take episodes until they reach this size, then a new file starts (0: one per episode)"""
     spill_dir: Path | None = None
     """where episodes the dataset cannot take yet are kept (default $XDG_STATE_HOME/ar-puppeteer/pending)"""
+    retry_s: float = 5.0
+    """how often an episode the dataset could not take (disk full, read-only) is retried"""
     task: str | None = None
     """start one episode with this task text at launch (stop it with recorder/control or SIGINT)"""
     log_level: str = "INFO"
@@ -88,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = RecorderConfig(root=opts.root, fps=opts.fps, rate_threshold=opts.rate_threshold,
                          max_bad_share=opts.max_bad_share, command_timeout_s=opts.command_timeout_s,
                          leader_timeout_s=opts.leader_timeout_s, state_timeout_s=opts.state_timeout_s,
-                         file_size_mb=opts.file_size_mb, spill_dir=opts.spill_dir)
+                         file_size_mb=opts.file_size_mb, spill_dir=opts.spill_dir, retry_every_s=opts.retry_s)
     try:
         robot = load_robot(opts.robot)
         keys = Keys(opts.prefix, robot.name)

@@ -146,9 +146,7 @@ class Recorder:
             state_timeout_s=cfg.state_timeout_s or robot.thresholds.follower_timeout_s,
             command_timeout_s=cfg.command_timeout_s, leader_timeout_s=cfg.leader_timeout_s,
             rate_threshold=cfg.rate_threshold, max_bad_share=cfg.max_bad_share)
-        self.writer = writer or open_writer(robot, cfg, self.channels)
-        for line in self.writer.repaired:
-            log.warning("dataset repair: %s", line)
+        self.writer = writer or open_writer(robot, cfg, self.channels)   # logs any repair it made
         self.stop_event = threading.Event()
         self._latest = _Latest()
         self._control: queue.Queue[dict] = queue.Queue()
