@@ -131,8 +131,8 @@ class EpisodeSaver:
                 self.write_error = str(exc)
             if ep.attempts == 1:
                 log.error("%s; the episode stays in memory and is retried", exc)
-            if ep.attempts > len(self.retry_delays_s) and ep.side_file is None:
-                self._spill_all()
+            if ep.attempts > len(self.retry_delays_s):
+                self._spill_all()          # the head and whatever queued up behind it
             return False
         except DatasetError as exc:   # malformed episode: retrying cannot help; keep it aside
             log.error("episode (task %r) refused by the writer: %s", ep.task, exc)
