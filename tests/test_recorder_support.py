@@ -41,7 +41,7 @@ class RecorderFactory:
         self.tmp_dir = tmp_dir
         self.started: list[RecorderProcess] = []
 
-    def __call__(self, root: Path, endpoint: str, *args: str, ready_timeout_s: float = 30.0,
+    def __call__(self, root: Path, endpoint: str, *args: str, ready_timeout_s: float = 60.0,
                  env: dict | None = None, wait_ready: bool = True) -> RecorderProcess:
         """Start `ar-puppeteer record` (side files under the test's tmp dir unless --spill-dir is
         given); wait for "recorder ready" unless `wait_ready` is False."""

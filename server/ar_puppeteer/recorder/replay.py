@@ -1,16 +1,24 @@
 """`ar-puppeteer replay DATASET --episode N`: stream a recorded episode's actions to a follower.
 
 The actions go out as ordinary commands, so the follower applies its own validation (step size,
-limits, staleness, sender binding). Replay adds its own rules on top, because a recording may be
-started anywhere:
+limits, staleness, sender binding). Replay adds its own rules on top, and says what really
+happened rather than what it sent:
 - the episode is checked first (finite, inside the joint limits, no step between frames larger
   than the follower's `max_step_rad`); a bad episode is refused before anything is sent;
-- it starts aligned: nothing is sent until the follower is within `thresholds.divergence_rad` of
-  the first action (the operator moves it there), or, with `--approach`, a slow ramp with bounded
-  joint speed brings it there first;
-- it stops sending (the follower's watchdog then holds) if the follower's state goes stale or
-  the tracking error exceeds `--abort-error-rad`.
-At the end it reports the tracking error per joint (max and mean of |replayed - recorded| state).
+- a follower bound to another leader that is alive refuses every command we would send: replay
+  says so and sends nothing;
+- it starts aligned with the recorded first frame: without `--approach` it waits until the
+  follower is within `thresholds.divergence_rad` of it (the operator moves it there) and sends
+  nothing until then; with `--approach` it ramps there with bounded joint speed and holds until
+  within `--settle-rad` (0.02), and does not start the episode otherwise;
+- during the replay it watches the follower's `follower/status`: commands refused (counters that
+  do not follow what we sent, e.g. `sender`) or a follower that holds (its watchdog) abort it with
+  the reason, as do a stale follower state or a tracking error above `--abort-error-rad`;
+- at the end it reports the tracking error per joint against the recorded state, after time
+  alignment (tracking.py), next to the unaligned one.
+
+Exit codes: 0 replayed, 1 aborted during the episode, 2 bad arguments or dataset, 3 follower
+unreachable (after --wait), 4 could not start (refused, not aligned, did not settle).
 """
 
 from __future__ import annotations
@@ -18,6 +26,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -27,12 +36,19 @@ import tyro
 
 from ar_puppeteer.core.config import RobotConfig
 from ar_puppeteer.core.errors import ArPuppeteerError
+from ar_puppeteer.recorder.tracking import align
 
 log = logging.getLogger("ar_puppeteer.replay")
 
+EXIT_OK, EXIT_ABORTED, EXIT_USAGE, EXIT_UNREACHABLE, EXIT_NOT_STARTED = 0, 1, 2, 3, 4
+
 
 class ReplayError(ArPuppeteerError):
-    """The episode cannot be replayed safely (bad data, follower missing or not aligned)."""
+    """The episode cannot be replayed safely (bad data, follower not aligned or refusing)."""
+
+
+class ReplayRefused(ReplayError):
+    """The follower refuses our commands (bound to another leader, or counting rejections)."""
 
 
 @dataclass(frozen=True)
@@ -40,11 +56,14 @@ class ReplaySettings:
     approach: bool = False
     approach_speed_rad_s: float = 0.25      # per joint, during --approach
     approach_gripper_m_s: float = 0.02
-    align_timeout_s: float = 10.0           # how long to wait for alignment before giving up
-    settle_rad: float = 0.02                # after the ramp, wait until this close (or settle_s)
-    settle_s: float = 3.0
+    align_timeout_s: float = 10.0           # without --approach: wait this long for alignment
+    settle_rad: float = 0.02                # --approach: start only once this close to frame 0
+    settle_timeout_s: float = 15.0          # ... or give up
     abort_error_rad: float | None = None    # default: 2 x thresholds.divergence_rad
     state_timeout_s: float | None = None    # default: thresholds.follower_timeout_s
+    status_poll_s: float = 0.25             # how often follower/status is checked while sending
+    refusal_window_s: float = 0.5           # accepted < half of sent over this long: refused
+    max_time_shift_s: float = 0.5           # time alignment search range
 
 
 @dataclass
@@ -54,21 +73,36 @@ class ReplayReport:
     frames_sent: int = 0
     approached: bool = False
     approach_s: float = 0.0
-    start_error_rad: float = 0.0
+    initial_offset_rad: float = 0.0         # follower vs recorded frame 0, before any motion
+    start_error_rad: float = 0.0            # same, when the episode proper started
     duration_s: float = 0.0
     aborted: str | None = None
+    commands_sent: int = 0                  # including the approach
+    commands_accepted: int | None = None    # what the follower accepted meanwhile (from any sender)
+    rejected: dict = field(default_factory=dict)
+    holds: int = 0                          # status polls that found the follower holding
+    time_shift_s: float = 0.0
     joint_names: list[str] = field(default_factory=list)
-    max_error_rad: list[float] = field(default_factory=list)
+    max_error_rad: list[float] = field(default_factory=list)       # after time alignment
     mean_error_rad: list[float] = field(default_factory=list)
+    max_error_unaligned_rad: list[float] = field(default_factory=list)
     gripper_max_error_m: float = 0.0
 
     def table(self) -> str:
-        rows = [f"episode {self.episode}: {self.frames_sent}/{self.frames} frames in {self.duration_s:.2f} s"
-                + (f", approach {self.approach_s:.2f} s" if self.approached else "")
-                + (f", ABORTED: {self.aborted}" if self.aborted else ""),
-                f"{'joint':<16}{'max err rad':>12}{'mean err rad':>14}"]
-        for name, mx, mean in zip(self.joint_names, self.max_error_rad, self.mean_error_rad):
-            rows.append(f"{name:<16}{mx:>12.4f}{mean:>14.4f}")
+        head = (f"episode {self.episode}: {self.frames_sent}/{self.frames} frames sent in {self.duration_s:.2f} s"
+                + (f" after a {self.approach_s:.2f} s approach" if self.approached else "")
+                + f"; start {self.start_error_rad:.4f} rad from frame 0")
+        acc = ("" if self.commands_accepted is None else
+               f"sent {self.commands_sent} commands; the follower accepted {self.commands_accepted}"
+               + (f", refused {self.rejected}" if self.rejected else ""))
+        rows = [head, acc] if acc else [head]
+        if self.aborted:
+            rows.append(f"ABORTED: {self.aborted}")
+        rows.append(f"{'joint':<16}{'max err rad':>12}{'mean err rad':>14}{'unaligned max':>15}"
+                    f"   (time shift {self.time_shift_s * 1e3:+.0f} ms)")
+        for name, mx, mean, raw in zip(self.joint_names, self.max_error_rad, self.mean_error_rad,
+                                       self.max_error_unaligned_rad):
+            rows.append(f"{name:<16}{mx:>12.4f}{mean:>14.4f}{raw:>15.4f}")
         rows.append(f"{'gripper (m)':<16}{self.gripper_max_error_m:>12.4f}")
         return "\n".join(rows)
 
@@ -98,99 +132,245 @@ def _max_dev(q: np.ndarray, target: np.ndarray) -> float:
     return float(np.max(np.abs(q - target)))
 
 
+class _StatusWatch:
+    """Polls follower/status on its own thread (a query can take a while; sending must not wait)
+    and judges whether our commands are being applied."""
+
+    def __init__(self, client, settings: ReplaySettings):
+        self.client, self.settings = client, settings
+        self.base = client.status()
+        self._lock = threading.Lock()
+        self.latest = self.base
+        self.holds = 0
+        self._consecutive_holds = 0
+        self.sent_marks: list[tuple[float, int]] = []      # (monotonic, commands sent so far)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="replay-status", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.settings.status_poll_s):
+            try:
+                st = self.client.status(timeout_s=1.0)
+            except TimeoutError:
+                continue
+            with self._lock:
+                self.latest = st
+                self._consecutive_holds = self._consecutive_holds + 1 if st.get("holding") else 0
+                self.holds += bool(st.get("holding"))
+
+    def accepted(self, st: dict | None = None) -> int:
+        st = st or self.latest
+        return int(st["commands_accepted"]) - int(self.base["commands_accepted"])
+
+    def rejected(self, st: dict | None = None) -> dict:
+        st = st or self.latest
+        return {k: v - self.base["rejected"].get(k, 0) for k, v in st["rejected"].items()
+                if v - self.base["rejected"].get(k, 0) > 0}
+
+    def refused(self, sent: int, since_s: float, st: dict | None = None) -> str | None:
+        """Why our commands are not applied, judged from a status (default: the latest), or None.
+        The follower applies only its bound leader's commands, so `bound_leader` tells whether
+        ours count; rejections for reasons other than 'sender' are ours once we are bound (the
+        counters are per follower, not per sender, so another sender's 'sender' refusals are
+        not held against us)."""
+        with self._lock:
+            latest, holds = self.latest, self._consecutive_holds
+        st = st or latest
+        if time.monotonic() - since_s < self.settings.refusal_window_s or sent < 5:
+            return None
+        last = f"last refusal '{st.get('last_reject_reason')}': {st.get('last_reject_detail')}"
+        if st.get("bound_leader") != self.client.sender_hex:
+            return (f"the follower refused our commands: it is bound to leader {st.get('bound_leader')} "
+                    f"({last})")
+        ours = sum(v for k, v in self.rejected(st).items() if k != "sender")
+        if ours > 0.5 * sent:
+            return f"the follower refused {ours} of our {sent} commands ({last})"
+        if holds >= 3:       # three polls in a row (>= 0.5 s): not a scheduling hiccup
+            return "the follower is holding (its watchdog saw no valid command); commands are not reaching it"
+        return None
+
+
+def _leader_alive(client, sender_hex: str, timeout_s: float = 1.0) -> bool:
+    for reply in client.session.liveliness().get(client.keys.leader_alive(sender_hex), timeout=timeout_s):
+        if reply.ok is not None:
+            return True
+    return False
+
+
 def replay_episode(client, episode: dict[str, np.ndarray], episode_index: int, fps: float,
                    robot: RobotConfig, q_min: np.ndarray, q_max: np.ndarray,
                    settings: ReplaySettings = ReplaySettings()) -> ReplayReport:
     """Replay on `client` (an `ar_puppeteer.client.FollowerClient`). Raises ReplayError when it
-    cannot start; returns a report (with `aborted` set if it had to stop early)."""
+    cannot start (nothing of the episode sent); returns a report (`aborted` set if it stopped)."""
     n = robot.n_joints
     actions = np.asarray(episode["action"], dtype=float)
-    recorded_q = np.asarray(episode["observation.state"], dtype=float)[:, :n]
-    ts = np.asarray(episode["timestamp"], dtype=float)
     check_episode(actions, robot, q_min, q_max)
+    recorded = np.asarray(episode["observation.state"], dtype=float)
+    recorded_q, recorded_g = recorded[:, :n], recorded[:, 2 * n]
+    ts = np.asarray(episode["timestamp"], dtype=float)
+    t_rec = (np.asarray(episode["sample.time_s"], dtype=float) - np.asarray(episode.get("sample.state_age_s", 0.0))
+             if "sample.time_s" in episode else ts)
     thr = robot.thresholds
-    bound = thr.divergence_rad
-    abort_rad = settings.abort_error_rad if settings.abort_error_rad is not None else 2 * bound
+    abort_rad = settings.abort_error_rad if settings.abort_error_rad is not None else 2 * thr.divergence_rad
     stale_s = settings.state_timeout_s if settings.state_timeout_s is not None else thr.follower_timeout_s
     report = ReplayReport(episode=episode_index, frames=len(actions), joint_names=list(robot.arm_joints))
     try:
         state = client.wait_for_state(5.0)
     except TimeoutError as exc:
         raise ReplayError(f"no follower state: {exc}") from None
-    first = actions[0]
-    report.start_error_rad = _max_dev(state.q, first[:n])
-    period = 1.0 / fps
-    if report.start_error_rad > bound:
-        if not settings.approach:
-            log.warning("follower is %.3f rad from the episode start (bound %.3f): move it there, or "
-                        "use --approach; waiting up to %.0f s", report.start_error_rad, bound,
-                        settings.align_timeout_s)
+    watch = _StatusWatch(client, settings)
+    bound = watch.base.get("bound_leader")
+    if bound not in (None, client.sender_hex) and _leader_alive(client, bound):
+        raise ReplayRefused(f"the follower is bound to leader {bound}, which is alive: it refuses every "
+                            "other sender ('sender'). Stop that leader (or its demo) first; nothing was sent")
+    target = recorded_q[0]
+    report.initial_offset_rad = _max_dev(state.q, target)
+    watch.start()
+    trace = None
+    try:
+        if settings.approach:
+            state = _approach(client, watch, state, target, float(actions[0, n]), fps, settings, report)
+        elif report.initial_offset_rad > thr.divergence_rad:
+            log.warning("follower is %.3f rad from the episode's first frame (bound %.3f): move it there, "
+                        "or use --approach; waiting up to %.0f s", report.initial_offset_rad,
+                        thr.divergence_rad, settings.align_timeout_s)
             try:
-                state = client.wait_until(lambda s: _max_dev(s.q, first[:n]) <= bound, settings.align_timeout_s)
+                state = client.wait_until(lambda s: _max_dev(s.q, target) <= thr.divergence_rad,
+                                          settings.align_timeout_s)
             except TimeoutError:
                 s = client.latest_state()
-                raise ReplayError(f"follower not within {bound} rad of the episode's first action after "
-                                  f"{settings.align_timeout_s} s (off by {_max_dev(s.q, first[:n]):.3f} rad); "
+                raise ReplayError(f"follower not within {thr.divergence_rad} rad of the episode's first frame "
+                                  f"after {settings.align_timeout_s} s (off by {_max_dev(s.q, target):.3f} rad); "
                                   "nothing was sent. Use --approach for a slow ramp.") from None
-        else:
-            state = _approach(client, state, first, n, period, settings, report)
-    # the replay proper
-    errors = np.full((len(actions), n), np.nan)
-    grip_err = np.zeros(len(actions))
+        report.start_error_rad = _max_dev(client.latest_state().q, target)
+        trace = _run_episode(client, watch, actions, ts, recorded_q, recorded_g, n, abort_rad, stale_s,
+                             robot, report)
+    finally:
+        watch.stop()
+    time.sleep(min(0.3, 3 * settings.status_poll_s))      # let the last commands land, then count
+    try:
+        final = client.status()
+        report.commands_accepted = watch.accepted(final)
+        report.rejected = watch.rejected(final)
+        if report.aborted is None:
+            why = watch.refused(report.commands_sent, float("-inf"), final)
+            if why and "holding" not in why:
+                report.aborted = why
+    except TimeoutError:
+        pass
+    report.holds = watch.holds
+    if trace is not None:
+        _score(report, t_rec, recorded_q, settings, *trace)
+    return report
+
+
+def _run_episode(client, watch, actions, ts, recorded_q, recorded_g, n, abort_rad, stale_s, robot, report):
+    """Send the actions at their recorded times; returns what was observed (for `_score`)."""
+    raw = np.full((len(actions), n), np.nan)
+    grip = np.zeros(len(actions))
+    log_t, log_q, seen = [], [], set()
     t0 = time.monotonic()
     for k, action in enumerate(actions):
         deadline = t0 + (ts[k] - ts[0])
         time.sleep(max(0.0, deadline - time.monotonic()))
         s = client.latest_state()
-        age = time.monotonic() - s.received_s
-        if age > stale_s:
-            report.aborted = f"follower state is {age:.3f} s old at frame {k} (limit {stale_s} s)"
+        now = time.monotonic()
+        if now - s.received_s > stale_s:
+            report.aborted = f"follower state is {now - s.received_s:.3f} s old at frame {k} (limit {stale_s} s)"
             break
         err = np.abs(s.q - recorded_q[k])
         if k > 0 and err.max() > abort_rad:
             report.aborted = (f"tracking error {err.max():.3f} rad at frame {k} exceeds {abort_rad:.3f} rad "
                               f"({robot.arm_joints[int(np.argmax(err))]})")
             break
+        why = watch.refused(report.commands_sent, t0)
+        if why:
+            report.aborted = f"{why} (at frame {k})"
+            break
         client.send(action[:n], float(action[n]))
         report.frames_sent += 1
-        errors[k] = err
-        grip_err[k] = abs(s.gripper_m - float(episode["observation.state"][k][2 * n]))
+        report.commands_sent += 1
+        raw[k] = err
+        grip[k] = abs(s.gripper_m - recorded_g[k])
+        if s.seq not in seen:
+            seen.add(s.seq)
+            log_t.append(s.received_s - t0)
+            log_q.append(s.q.copy())
+    # keep reading states for a moment: the last commands' effect belongs to the comparison
+    end = time.monotonic() + 0.3
+    while time.monotonic() < end and report.aborted is None:
+        s = client.latest_state()
+        if s.seq not in seen:
+            seen.add(s.seq)
+            log_t.append(s.received_s - t0)
+            log_q.append(s.q.copy())
+        time.sleep(0.01)
     report.duration_s = time.monotonic() - t0
-    done = ~np.isnan(errors[:, 0])
-    if done.any():
-        report.max_error_rad = [float(v) for v in errors[done].max(axis=0)]
-        report.mean_error_rad = [float(v) for v in errors[done].mean(axis=0)]
-        report.gripper_max_error_m = float(grip_err[done].max())
-    return report
+    return np.asarray(log_t), np.asarray(log_q), raw, grip
 
 
-def _approach(client, state, first: np.ndarray, n: int, period: float, settings: ReplaySettings,
-              report: ReplayReport):
-    """Ramp from where the follower is to the first action, each joint at most
-    `approach_speed_rad_s`, then hold the first action until the follower settles."""
+def _score(report: ReplayReport, t_rec: np.ndarray, recorded_q: np.ndarray, settings: ReplaySettings,
+           log_t: np.ndarray, log_q: np.ndarray, raw: np.ndarray, grip: np.ndarray) -> None:
+    done = ~np.isnan(raw[:, 0])
+    if not done.any():
+        return
+    report.max_error_unaligned_rad = [float(v) for v in raw[done].max(axis=0)]
+    report.gripper_max_error_m = float(grip[done].max())
+    k_last = int(np.flatnonzero(done)[-1]) + 1
+    try:
+        a = align(t_rec[:k_last] - t_rec[0], recorded_q[:k_last], log_t, log_q, settings.max_time_shift_s)
+    except ValueError:        # too short to align (aborted early): report the unaligned errors
+        report.max_error_rad = list(report.max_error_unaligned_rad)
+        report.mean_error_rad = [float(v) for v in raw[done].mean(axis=0)]
+        return
+    report.time_shift_s = a.shift_s
+    report.max_error_rad = [float(v) for v in a.max_error]
+    report.mean_error_rad = [float(v) for v in a.mean_error]
+
+
+def _approach(client, watch, state, target_q: np.ndarray, target_g: float, fps: float,
+              settings: ReplaySettings, report: ReplayReport):
+    """Ramp from where the follower is to the recorded first frame, each joint at most
+    `approach_speed_rad_s`, then hold there until within `settle_rad` (or give up)."""
     log.info("approaching the episode start: %.3f rad away, %.2f rad/s per joint",
-             report.start_error_rad, settings.approach_speed_rad_s)
+             report.initial_offset_rad, settings.approach_speed_rad_s)
     report.approached = True
+    period = 1.0 / fps
     t_start = time.monotonic()
     q_cmd = state.q.copy()
     g_cmd = float(state.gripper_m)
     dq = settings.approach_speed_rad_s * period
     dg = settings.approach_gripper_m_s * period
     deadline = time.monotonic()
+    settle_end = None
     while True:
-        q_cmd = q_cmd + np.clip(first[:n] - q_cmd, -dq, dq)
-        g_cmd = g_cmd + float(np.clip(first[n] - g_cmd, -dg, dg))
+        q_cmd = q_cmd + np.clip(target_q - q_cmd, -dq, dq)
+        g_cmd = g_cmd + float(np.clip(target_g - g_cmd, -dg, dg))
         client.send(q_cmd, g_cmd)
-        if np.allclose(q_cmd, first[:n]) and abs(g_cmd - first[n]) < 1e-9:
-            break
-        deadline += period
-        time.sleep(max(0.0, deadline - time.monotonic()))
-    settle_end = time.monotonic() + settings.settle_s
-    while True:
+        report.commands_sent += 1
+        why = watch.refused(report.commands_sent, t_start)
+        if why:
+            raise ReplayRefused(f"{why}; the episode was not started")
         s = client.latest_state()
-        if _max_dev(s.q, first[:n]) <= settings.settle_rad or time.monotonic() > settle_end:
-            break
-        client.send(first[:n], float(first[n]))
+        ramp_done = np.allclose(q_cmd, target_q) and abs(g_cmd - target_g) < 1e-9
+        if ramp_done:
+            settle_end = settle_end or time.monotonic() + settings.settle_timeout_s
+            if _max_dev(s.q, target_q) <= settings.settle_rad:
+                break
+            if time.monotonic() > settle_end:
+                err = np.abs(s.q - target_q)
+                raise ReplayError(f"--approach: the follower did not settle within {settings.settle_rad} rad "
+                                  f"of the first frame in {settings.settle_timeout_s} s (off by "
+                                  f"{err.max():.3f} rad at joint {int(np.argmax(err)) + 1}); the episode was not started")
         deadline += period
         time.sleep(max(0.0, deadline - time.monotonic()))
     report.approach_s = time.monotonic() - t_start
@@ -210,10 +390,14 @@ class ReplayOptions:
     robot: str = "panda"
     """robot name (urdf/<robot>.toml) or path to a robot TOML"""
     prefix: str = "puppeteer"
+    wait: float = 0.0
+    """seconds to keep retrying while the follower is unreachable (0: fail at once, exit 3)"""
     approach: bool = False
-    """if the follower is not at the episode start, ramp it there slowly instead of waiting"""
+    """if the follower is not at the episode's first frame, ramp it there slowly instead of waiting"""
     approach_speed_rad_s: float = 0.25
     """joint speed bound of the --approach ramp"""
+    settle_rad: float = 0.02
+    """--approach: the episode starts only once the follower is this close to its first frame"""
     align_timeout_s: float = 10.0
     """without --approach: how long to wait for the follower to be brought to the start"""
     abort_error_rad: float | None = None
@@ -224,33 +408,53 @@ class ReplayOptions:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import zenoh
+
     from ar_puppeteer.client import FollowerClient
     from ar_puppeteer.core.config import load_robot
     from ar_puppeteer.core.robot_model import RobotModel
     from ar_puppeteer.recorder.dataset import read_episode, read_info
     from ar_puppeteer.wire.keys import Keys
 
-    opts = tyro.cli(ReplayOptions, args=argv,
-                    description=__doc__.split("\n\n")[0])
+    opts = tyro.cli(ReplayOptions, args=argv, description=__doc__.split("\n\n")[0])
     logging.basicConfig(level=opts.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         robot = load_robot(opts.robot)
         model = RobotModel(robot)
         info = read_info(opts.dataset)
         episode = read_episode(opts.dataset, opts.episode)
+        check_episode(np.asarray(episode["action"], dtype=float), robot, model.q_min, model.q_max)
     except ArPuppeteerError as exc:
         log.error("%s", exc)
-        return 2
+        return EXIT_USAGE
     settings = ReplaySettings(approach=opts.approach, approach_speed_rad_s=opts.approach_speed_rad_s,
-                              align_timeout_s=opts.align_timeout_s, abort_error_rad=opts.abort_error_rad)
-    with FollowerClient(tuple(opts.connect), Keys(opts.prefix, robot.name), robot) as fc:
+                              settle_rad=opts.settle_rad, align_timeout_s=opts.align_timeout_s,
+                              abort_error_rad=opts.abort_error_rad)
+    endpoints = ",".join(opts.connect)
+    try:
+        fc = FollowerClient(tuple(opts.connect), Keys(opts.prefix, robot.name), robot,
+                            connect_timeout_s=opts.wait)
+    except zenoh.ZError as exc:
+        log.error("follower unreachable at %s: %s (is it running? --wait S retries for S seconds)",
+                  endpoints, str(exc).split(" at /")[0].strip())
+        return EXIT_UNREACHABLE
+    with fc:
+        try:
+            fc.wait_for_state(max(2.0, opts.wait))
+        except TimeoutError:
+            log.error("follower unreachable: a router answers at %s but no follower state arrives on %s "
+                      "(wrong --prefix/--robot?)", endpoints, fc.keys.state)
+            return EXIT_UNREACHABLE
         try:
             report = replay_episode(fc, episode, opts.episode, float(info["fps"]), robot,
                                     model.q_min, model.q_max, settings)
         except ArPuppeteerError as exc:
             log.error("%s", exc)
-            return 3
+            return EXIT_NOT_STARTED
     sys.stdout.write(report.table() + "\n")
     if opts.json_out is not None:
         opts.json_out.write_text(json.dumps(asdict(report), indent=2))
-    return 1 if report.aborted else 0
+    if report.aborted:
+        log.error("replay aborted: %s", report.aborted)
+        return EXIT_ABORTED
+    return EXIT_OK
