@@ -83,9 +83,7 @@ def test_layout_matches_lerobot_v3_schema(tmp_path):
     files = sorted(p.relative_to(root).as_posix() for p in root.rglob("*.parquet"))
     assert files == ["data/chunk-000/file-000.parquet", "meta/episodes/chunk-000/file-000.parquet",
                      "meta/tasks.parquet"]
-    data = pq.ParquetFile(root / "data/chunk-000/file-000.parquet")
-    assert data.num_row_groups == 3                    # one row group per episode
-    table = data.read()
+    table = pq.read_table(root / "data/chunk-000/file-000.parquet")
     assert set(table.column_names) == set(info["features"])
     assert table.column("index").to_pylist() == list(range(29))
     assert table.column("frame_index").to_pylist() == list(range(10)) + list(range(12)) + list(range(7))
@@ -173,7 +171,7 @@ def test_resume_appends_and_refuses_mismatch(tmp_path):
         s = w.write_episode(_frames(5, 9), "stack", {"success": True})
         assert (s.index, s.dataset_from_index, s.task_index) == (3, 29, 2)
     assert read_info(root)["total_episodes"] == 4
-    assert pq.ParquetFile(root / "data/chunk-000/file-000.parquet").num_row_groups == 4
+    assert len(pq.read_table(root / "data/chunk-000/file-000.parquet")) == 34      # appended to the same file
     assert read_episodes(root)[3]["success"] is True
     with pytest.raises(DatasetError, match="recorded at 30 fps, not 50"):
         DatasetWriter(root, 50, FEATURES, episode_fields=FIELDS)

@@ -323,6 +323,9 @@ class ViserUi(InputDevice):
         rec_md = ("recorder: no status" if rec is None else
                   f"recorder: **{'recording' if rec.get('active') else 'idle'}**"
                   f" · episode {rec.get('episode')} · task {rec.get('task')!r}")
+        if rec is not None and rec.get("pending_episodes"):   # episodes the disk refused so far
+            rec_md += (f"  \n**{rec['pending_episodes']} episode(s) not saved yet**, retrying: "
+                       f"{rec.get('write_error')}")
         if self._changed("rec", rec_md):
             self.md_record.content = rec_md
         if numbers:

@@ -83,9 +83,10 @@ log = logging.getLogger("ar_puppeteer.recorder")
 
 DEFAULT_FILE_SIZE_MB = 4.0
 DEFAULT_META_EPISODES = 100     # episode rows per metadata file (~250 columns each: cost is per row)
-# Data files: one row group per episode (readers can skip episodes), dictionaries only where
-# values repeat (episode/task index): measured 2x faster to write than the defaults, same size.
-_DATA_OPTIONS = {"use_dictionary": ["episode_index", "task_index"]}
+# Data files are written as one row group (a row group per episode cost 2.6x the CPU: per-column
+# overhead) with dictionaries only where values repeat (episode/task index; 1.5x faster than
+# the defaults, same size). Measured with bench-like episodes, 1.5 MB file: 28 vs 75 vs 115 ms.
+_DATA_OPTIONS = {"use_dictionary": ["episode_index", "task_index"], "row_group_size": 1 << 22}
 
 __all__ = ["DatasetWriter", "DatasetError", "DatasetLockedError", "DatasetWriteError", "Feature",
            "EpisodeSummary", "DEFAULT_FEATURES", "DATA_PATH", "EPISODES_PATH", "STAT_KEYS",
@@ -237,8 +238,7 @@ class DatasetWriter:
             dloc = (int(last["data/chunk_index"]), int(last["data/file_index"]))
             path = data_file(self.root, *dloc)
             table = pq.read_table(path, schema=self._schema)
-            runs = state.runs[path]
-            self._data = _OpenFile(dloc, [table.slice(r.row, r.rows) for r in runs], path.stat().st_size, len(runs))
+            self._data = _OpenFile(dloc, [table], path.stat().st_size, len(state.runs[path]))
             mloc = (int(last["meta/episodes/chunk_index"]), int(last["meta/episodes/file_index"]))
             mpath = episodes_file(self.root, *mloc)
             mtable = pq.read_table(mpath, schema=self._meta_schema)
@@ -262,7 +262,7 @@ class DatasetWriter:
         return derived_info(base, self.total_episodes, self.total_frames, len(self._tasks))
 
     def _write_derived(self, episode: int | None = None) -> None:
-        stats = {k: s.result() for k, s in self._stats.items() if s.result() is not None}
+        stats = {k: r for k, r in ((k, s.result()) for k, s in self._stats.items()) if r is not None}
         if stats:
             files.write_json_atomic(self.root / STATS_PATH,
                                     stats_json(stats, {k: f.to_json() for k, f in self.features.items()}))
@@ -332,7 +332,8 @@ class DatasetWriter:
                                                  tasks_table(tasks).schema), self.root / TASKS_PATH)
                 self._tasks = tasks
                 fault_point("tasks", ep)
-            data_tmp = files.stage_parquet(data_path, [*data.parts, table], self._schema, **_DATA_OPTIONS)
+            data_tmp = files.stage_parquet(data_path, [pa.concat_tables([*data.parts, table])], self._schema,
+                                           **_DATA_OPTIONS)
             fault_point("data_tmp", ep)
             meta_table = pa.concat_tables([*meta.parts, meta_row]).combine_chunks()
             meta_tmp = files.stage_parquet(meta_path, [meta_table], self._meta_schema)

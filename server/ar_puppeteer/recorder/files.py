@@ -115,14 +115,15 @@ def stage_bytes(final: Path, data: bytes) -> Path:
     return tmp
 
 
-def stage_parquet(final: Path, tables: list[pa.Table], schema: pa.Schema, **options) -> Path:
-    """Write `tables` (one row group each) as one parquet file at a temp name, fsynced."""
+def stage_parquet(final: Path, tables: list[pa.Table], schema: pa.Schema, row_group_size: int | None = None,
+                  **options) -> Path:
+    """Write `tables` (at least one row group each) as one parquet file at a temp name, fsynced."""
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = tmp_path(final)
     try:
         with pq.ParquetWriter(tmp, schema, **options) as writer:
             for table in tables:
-                writer.write_table(table)
+                writer.write_table(table, row_group_size=row_group_size)
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
     except BaseException:
@@ -148,8 +149,24 @@ def discard(*paths: Path | None) -> None:
             _discard(p)
 
 
+def pretty_json(obj) -> str:
+    """Two levels of keys on their own lines, values below compact. Python's indenting encoder is
+    pure Python: measured 50 ms for a recorder's stats.json and 14 ms for its info.json, per
+    episode; this costs ~1 ms and reads the same for a person skimming the file."""
+    if not isinstance(obj, dict):
+        return json.dumps(obj)
+    lines = []
+    for k, v in obj.items():
+        if isinstance(v, dict) and v:
+            inner = ",\n".join(f"    {json.dumps(ik)}: {json.dumps(iv)}" for ik, iv in v.items())
+            lines.append(f"  {json.dumps(k)}: {{\n{inner}\n  }}")
+        else:
+            lines.append(f"  {json.dumps(k)}: {json.dumps(v)}")
+    return "{\n" + ",\n".join(lines) + "\n}"
+
+
 def write_json_atomic(final: Path, obj) -> None:
-    commit(stage_bytes(final, (json.dumps(obj, indent=2) + "\n").encode()), final)
+    commit(stage_bytes(final, (pretty_json(obj) + "\n").encode()), final)
 
 
 def stray_tmp_files(root: Path) -> list[Path]:

@@ -40,6 +40,7 @@ class EpisodeSaver:
         self.last_saved: dict | None = None
         self.write_error: str | None = None
         self.dropped: list[str] = []      # episodes refused as malformed (a bug, never a disk error)
+        self._totals = (writer.total_episodes, writer.total_frames)   # changes with last_saved, atomically
         recovered, skipped = spill.load(writer.fps)
         for line in skipped:
             log.warning("side file skipped: %s", line)
@@ -60,10 +61,10 @@ class EpisodeSaver:
         with self._lock:
             pending = list(self._pending)
             return {
-                "saved": self.saved, "total_episodes": self.writer.total_episodes,
-                "total_frames": self.writer.total_frames,
+                "saved": self.saved, "total_episodes": self._totals[0], "total_frames": self._totals[1],
                 "pending_episodes": len(pending),
-                "pending_files": [str(p.side_file) for p in pending if p.side_file is not None],
+                # at most 5 paths: recorder/status stays small (the leader drops statuses > 8 kB)
+                "pending_files": [str(p.side_file) for p in pending if p.side_file is not None][:5],
                 "pending_in_memory": sum(1 for p in pending if p.side_file is None),
                 "write_error": self.write_error, "last_saved": self.last_saved,
             }
@@ -143,6 +144,7 @@ class EpisodeSaver:
         self.spill.remove(ep)
         with self._lock:
             self.saved += 1
+            self._totals = (self.writer.total_episodes, self.writer.total_frames)
             self.write_error = None if not self.writer.derived_dirty else self.write_error
             self.last_saved = {"episode": summary.index, "task": ep.task, "frames": summary.length,
                                **{k[len("health/"):]: v for k, v in ep.fields.items() if k.startswith("health/")}}
