@@ -202,6 +202,11 @@ def test_bad_episode_input_is_refused_without_writing(tmp_path):
         DatasetWriter(tmp_path / "x", 30, {"index": Feature("int64", (1,))})
     with pytest.raises(DatasetError, match="episode field types"):
         DatasetWriter(tmp_path / "y", 30, FEATURES, episode_fields={"a": "complex"})
+    (tmp_path / "home").mkdir()
+    (tmp_path / "home" / "notes.txt").write_text("mine")
+    with pytest.raises(DatasetError, match=r"is not empty and holds no dataset .*notes.txt"):
+        DatasetWriter(tmp_path / "home", 30, FEATURES)
+    assert sorted(p.name for p in (tmp_path / "home").iterdir()) == ["notes.txt"]
     assert read_info(root)["total_episodes"] == 0
     assert not list(root.rglob("*.parquet"))
 

@@ -153,6 +153,12 @@ class DatasetWriter:
         self._derived_dirty = False
         self.repaired: list[str] = []        # what opening had to clean up (logs and tests)
         self.root.mkdir(parents=True, exist_ok=True)
+        if not (self.root / INFO_PATH).exists():
+            other = [p for p in self.root.rglob("*") if p.is_file() and p.name != files.LOCK_NAME
+                     and not p.name.endswith(files.TMP_SUFFIX)]
+            if other:
+                raise DatasetError(f"{self.root} is not empty and holds no dataset ({INFO_PATH} is missing, "
+                                   f"found e.g. {other[0].relative_to(self.root)}): use a new or empty directory")
         try:
             self._lock = DatasetLock(self.root).acquire()
         except OSError as exc:

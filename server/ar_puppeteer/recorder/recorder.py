@@ -21,17 +21,16 @@ import queue
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 import zenoh
 
 from ar_puppeteer.core.config import RobotConfig
-from ar_puppeteer.core.errors import ConfigError
 from ar_puppeteer.recorder.channels import Channel
-from ar_puppeteer.recorder.dataset import DEFAULT_FILE_SIZE_MB, DatasetWriter, Feature
-from ar_puppeteer.recorder.health import FLAGS, HEALTH_FIELDS, LEADER_FLAGS, RECORDER_FLAGS, Judgement
+from ar_puppeteer.recorder.config import RecorderConfig, dataset_features, episode_fields, open_writer
+from ar_puppeteer.recorder.dataset import DatasetWriter
+from ar_puppeteer.recorder.health import FLAGS, LEADER_FLAGS, RECORDER_FLAGS, Judgement
 from ar_puppeteer.recorder.health import episode_health, frame_flags
 from ar_puppeteer.recorder.saver import EpisodeSaver
 from ar_puppeteer.recorder.spill import FinishedEpisode, SpillDir, default_spill_dir
@@ -44,63 +43,6 @@ log = logging.getLogger("ar_puppeteer.recorder")
 
 __all__ = ["Recorder", "RecorderConfig", "dataset_features", "episode_fields", "open_writer",
            "LEADER_FLAGS", "RECORDER_FLAGS", "FLAGS"]
-
-
-@dataclass(frozen=True)
-class RecorderConfig:
-    root: Path
-    fps: int = 30
-    rate_threshold: float = 0.84        # achieved rate below this x fps: health/rate_ok False
-    max_bad_share: float = 0.1          # missed + late + stale ticks above this share: rate_ok False
-    command_timeout_s: float = 0.1      # older latest command -> flags.command_stale
-    leader_timeout_s: float = 0.5       # older leader/status -> flags.leader_stale
-    state_timeout_s: float | None = None  # older follower state -> stale, comms_lost (default: robot TOML)
-    status_rate_hz: float = 5.0         # recorder/status publish rate (also on every change)
-    file_size_mb: float = DEFAULT_FILE_SIZE_MB
-    spill_dir: Path | None = None       # side files (default: $XDG_STATE_HOME/ar-puppeteer/pending)
-    retry_every_s: float = 5.0          # how often a failed episode write is retried
-
-
-def dataset_features(robot: RobotConfig, channels: Sequence[Channel] = ()) -> dict[str, Feature]:
-    """The recorder's per-frame features: the built-in ones plus every channel's."""
-    arm = robot.arm_joints
-    state_names = (*(f"{j}.pos" for j in arm), *(f"{j}.vel" for j in arm), f"{robot.gripper_joint}.pos")
-    action_names = (*(f"{j}.pos" for j in arm), f"{robot.gripper_joint}.pos")
-    feats = {
-        "observation.state": Feature("float32", (len(state_names),), state_names),
-        "action": Feature("float32", (len(action_names),), action_names),
-        "sample.time_s": Feature("float64", (1,)),
-        "sample.state_age_s": Feature("float32", (1,)),
-    }
-    for name in FLAGS:
-        feats[f"flags.{name}"] = Feature("bool", (1,))
-    for ch in channels:
-        clash = sorted(set(ch.features) & set(feats))
-        if clash:
-            raise ConfigError(f"channel {type(ch).__name__} declares features {clash} that already exist")
-        feats.update(ch.features)
-    return feats
-
-
-def episode_fields(channels: Sequence[Channel] = ()) -> dict[str, str]:
-    fields = {f"health/{k}": t for k, t in HEALTH_FIELDS.items()}
-    for ch in channels:
-        clash = sorted(set(ch.episode_fields) & set(fields))
-        if clash:
-            raise ConfigError(f"channel {type(ch).__name__} declares episode fields {clash} that already exist")
-        fields.update(ch.episode_fields)
-    return fields
-
-
-def open_writer(robot: RobotConfig, cfg: RecorderConfig, channels: Sequence[Channel] = ()) -> DatasetWriter:
-    """Lock, validate (repairing crash leftovers) and open `cfg.root` for this recorder."""
-    if cfg.fps <= 0:
-        raise ConfigError(f"--fps must be positive, got {cfg.fps}")
-    return DatasetWriter(cfg.root, cfg.fps, dataset_features(robot, channels), robot_type=robot.name,
-                         file_size_mb=cfg.file_size_mb, episode_fields=episode_fields(channels),
-                         extra_info={"ar_puppeteer": {"joint_names": list(robot.joint_names),
-                                                      "rate_threshold": cfg.rate_threshold,
-                                                      "max_bad_share": cfg.max_bad_share}})
 
 
 @dataclass

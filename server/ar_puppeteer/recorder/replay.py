@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import logging
 import sys
-import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -36,6 +35,7 @@ import tyro
 
 from ar_puppeteer.core.config import RobotConfig
 from ar_puppeteer.core.errors import ArPuppeteerError
+from ar_puppeteer.recorder.follower_watch import StatusWatch, leader_alive
 from ar_puppeteer.recorder.tracking import align
 
 log = logging.getLogger("ar_puppeteer.replay")
@@ -81,6 +81,8 @@ class ReplayReport:
     commands_accepted: int | None = None    # what the follower accepted meanwhile (from any sender)
     rejected: dict = field(default_factory=dict)
     holds: int = 0                          # status polls that found the follower holding
+    frames_late: int = 0                    # sent more than half a period after their time
+    max_late_s: float = 0.0
     time_shift_s: float = 0.0
     joint_names: list[str] = field(default_factory=list)
     max_error_rad: list[float] = field(default_factory=list)       # after time alignment
@@ -132,80 +134,6 @@ def _max_dev(q: np.ndarray, target: np.ndarray) -> float:
     return float(np.max(np.abs(q - target)))
 
 
-class _StatusWatch:
-    """Polls follower/status on its own thread (a query can take a while; sending must not wait)
-    and judges whether our commands are being applied."""
-
-    def __init__(self, client, settings: ReplaySettings):
-        self.client, self.settings = client, settings
-        self.base = client.status()
-        self._lock = threading.Lock()
-        self.latest = self.base
-        self.holds = 0
-        self._consecutive_holds = 0
-        self.sent_marks: list[tuple[float, int]] = []      # (monotonic, commands sent so far)
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def start(self) -> None:
-        self._thread = threading.Thread(target=self._run, name="replay-status", daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(5.0)
-
-    def _run(self) -> None:
-        while not self._stop.wait(self.settings.status_poll_s):
-            try:
-                st = self.client.status(timeout_s=1.0)
-            except TimeoutError:
-                continue
-            with self._lock:
-                self.latest = st
-                self._consecutive_holds = self._consecutive_holds + 1 if st.get("holding") else 0
-                self.holds += bool(st.get("holding"))
-
-    def accepted(self, st: dict | None = None) -> int:
-        st = st or self.latest
-        return int(st["commands_accepted"]) - int(self.base["commands_accepted"])
-
-    def rejected(self, st: dict | None = None) -> dict:
-        st = st or self.latest
-        return {k: v - self.base["rejected"].get(k, 0) for k, v in st["rejected"].items()
-                if v - self.base["rejected"].get(k, 0) > 0}
-
-    def refused(self, sent: int, since_s: float, st: dict | None = None) -> str | None:
-        """Why our commands are not applied, judged from a status (default: the latest), or None.
-        The follower applies only its bound leader's commands, so `bound_leader` tells whether
-        ours count; rejections for reasons other than 'sender' are ours once we are bound (the
-        counters are per follower, not per sender, so another sender's 'sender' refusals are
-        not held against us)."""
-        with self._lock:
-            latest, holds = self.latest, self._consecutive_holds
-        st = st or latest
-        if time.monotonic() - since_s < self.settings.refusal_window_s or sent < 5:
-            return None
-        last = f"last refusal '{st.get('last_reject_reason')}': {st.get('last_reject_detail')}"
-        if st.get("bound_leader") != self.client.sender_hex:
-            return (f"the follower refused our commands: it is bound to leader {st.get('bound_leader')} "
-                    f"({last})")
-        ours = sum(v for k, v in self.rejected(st).items() if k != "sender")
-        if ours > 0.5 * sent:
-            return f"the follower refused {ours} of our {sent} commands ({last})"
-        if holds >= 3:       # three polls in a row (>= 0.5 s): not a scheduling hiccup
-            return "the follower is holding (its watchdog saw no valid command); commands are not reaching it"
-        return None
-
-
-def _leader_alive(client, sender_hex: str, timeout_s: float = 1.0) -> bool:
-    for reply in client.session.liveliness().get(client.keys.leader_alive(sender_hex), timeout=timeout_s):
-        if reply.ok is not None:
-            return True
-    return False
-
-
 def replay_episode(client, episode: dict[str, np.ndarray], episode_index: int, fps: float,
                    robot: RobotConfig, q_min: np.ndarray, q_max: np.ndarray,
                    settings: ReplaySettings = ReplaySettings()) -> ReplayReport:
@@ -227,9 +155,9 @@ def replay_episode(client, episode: dict[str, np.ndarray], episode_index: int, f
         state = client.wait_for_state(5.0)
     except TimeoutError as exc:
         raise ReplayError(f"no follower state: {exc}") from None
-    watch = _StatusWatch(client, settings)
+    watch = StatusWatch(client, settings.status_poll_s, settings.refusal_window_s)
     bound = watch.base.get("bound_leader")
-    if bound not in (None, client.sender_hex) and _leader_alive(client, bound):
+    if bound not in (None, client.sender_hex) and leader_alive(client, bound):
         raise ReplayRefused(f"the follower is bound to leader {bound}, which is alive: it refuses every "
                             "other sender ('sender'). Stop that leader (or its demo) first; nothing was sent")
     target = recorded_q[0]
@@ -279,11 +207,15 @@ def _run_episode(client, watch, actions, ts, recorded_q, recorded_g, n, abort_ra
     grip = np.zeros(len(actions))
     log_t, log_q, seen = [], [], set()
     t0 = time.monotonic()
+    period = float(np.median(np.diff(ts))) if len(ts) > 1 else 1.0
     for k, action in enumerate(actions):
         deadline = t0 + (ts[k] - ts[0])
         time.sleep(max(0.0, deadline - time.monotonic()))
         s = client.latest_state()
         now = time.monotonic()
+        late = now - deadline
+        report.max_late_s = max(report.max_late_s, float(late))
+        report.frames_late += int(late > 0.5 * period)
         if now - s.received_s > stale_s:
             report.aborted = f"follower state is {now - s.received_s:.3f} s old at frame {k} (limit {stale_s} s)"
             break
