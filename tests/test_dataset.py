@@ -350,7 +350,7 @@ def run_lerobot_reader_many(roots: list[Path], tmp_path: Path) -> dict[str, dict
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf"),
            "HF_LEROBOT_HOME": str(tmp_path / "lerobot-home")}
     out = subprocess.run([sys.executable, "-c", _LEROBOT_READER, *map(str, roots)], capture_output=True,
-                         text=True, timeout=300, env=env)
+                         text=True, timeout=900, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
 

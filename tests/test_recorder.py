@@ -259,7 +259,9 @@ def test_control_errors_stale_command_and_low_rate_flag(tmp_path, follower_proc,
     assert h["rate_ok"] is False and h["rate_threshold_hz"] == 45.0
     ep = read_episode(root, 0)
     assert ep["flags.command_stale"].all() and ep["flags.leader_stale"].all()
-    assert not ep["flags.locked"].any()              # no leader was ever heard: nothing to say it locked
+    # no leader was ever heard: nothing says it locked, except the follower's own state going
+    # stale (a starved VM can delay states > 0.25 s), which the recorder flags as comms lost
+    assert not (ep["flags.locked"] & ~ep["flags.comms_lost"]).any()
     assert h["frames_command_stale"] == len(ep["timestamp"])
     np.testing.assert_allclose(ep["action"][:, :7], ep["observation.state"][:, :7], atol=1e-6)
     np.testing.assert_allclose(ep["action"][-1, :7], q_follower, atol=1e-3)

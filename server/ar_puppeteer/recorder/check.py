@@ -248,15 +248,21 @@ def _inspect_stats(st: DatasetState, pfeat: list[str]) -> None:
         for run in runs:
             row = st.episodes[run.episode]
             cols = table_to_numpy(table.slice(run.row, run.rows), st.info["features"])
-            for name, got in columns_stats(cols).items():
-                have = {k: row.get(f"stats/{name}/{k}") for k in STAT_KEYS}
-                if any(v is None for v in have.values()):
-                    st.problems.append(Problem(f"episode {run.episode}: no stats for '{name}'", False))
-                    continue
-                diff = stats_close(got, have, keys=STAT_KEYS)
-                if diff:
-                    st.problems.append(Problem(f"episode {run.episode}: stats of '{name}' ({', '.join(diff)}) "
-                                               "do not match its frames", False))
+            computed = columns_stats(cols)
+            have = {name: {k: row.get(f"stats/{name}/{k}") for k in STAT_KEYS} for name in computed}
+            missing = [name for name, h in have.items() if any(v is None for v in h.values())]
+            for name in missing:
+                st.problems.append(Problem(f"episode {run.episode}: no stats for '{name}'", False))
+            names = [name for name in computed if name not in missing]
+            # one comparison per stat over all features side by side; per feature only on a mismatch
+            whole_got = {k: np.concatenate([np.ravel(computed[n][k]) for n in names]) for k in STAT_KEYS}
+            whole_have = {k: np.concatenate([np.ravel(have[n][k]) for n in names]) for k in STAT_KEYS}
+            if names and stats_close(whole_got, whole_have, keys=STAT_KEYS):
+                for name in names:
+                    diff = stats_close(computed[name], have[name], keys=STAT_KEYS)
+                    if diff:
+                        st.problems.append(Problem(f"episode {run.episode}: stats of '{name}' "
+                                                   f"({', '.join(diff)}) do not match its frames", False))
 
 
 def aggregate_stats(st: DatasetState, names: list[str]) -> dict[str, dict[str, np.ndarray]]:
