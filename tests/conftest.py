@@ -33,6 +33,22 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.fixture(autouse=True)
+def _runner_keeps_normal_scheduling():
+    """A test must not leave the test runner real-time: every follower, browser and thread started
+    later would inherit SCHED_FIFO and starve the others on a small machine (libfranka raises the
+    thread that starts a motion to FIFO 99). Put it back and fail the test that did it."""
+    getter = getattr(os, "sched_getscheduler", None)
+    before = getter(0) if getter else None
+    yield
+    if getter is None or getter(0) == before:
+        return
+    leaked = (getter(0), os.sched_getparam(0).sched_priority)
+    os.sched_setscheduler(0, before, os.sched_param(0))
+    pytest.fail(f"the test left the runner's main thread at scheduling policy {leaked[0]} "
+                f"priority {leaked[1]}")
+
+
 @dataclass
 class FollowerProcess:
     proc: subprocess.Popen

@@ -22,7 +22,10 @@ decisions, error descriptions); tests/test_franky_backend.py runs them on franky
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import logging
+import os
 import re
 import threading
 import time
@@ -189,6 +192,27 @@ def describe_error(exc: BaseException | None = None, flags: Iterable[str] = (),
     return "; ".join(parts) or "unknown fault"
 
 
+def _keeps_caller_scheduling(method):
+    """libfranka raises the *calling* thread to SCHED_FIFO 99 when it starts a motion (its control
+    thread then inherits that). Left in place, every thread and process started later from the
+    caller inherits it too: zenoh's threads, the process's children, a test runner's browsers, all
+    run-to-block at the top priority on a two-core PC and starve each other. So the caller's own
+    policy is put back after each call; libfranka's control thread keeps its priority."""
+    @functools.wraps(method)
+    def wrapper(*args, **kwargs):
+        getter = getattr(os, "sched_getscheduler", None)
+        if getter is None:
+            return method(*args, **kwargs)
+        policy, param = getter(0), os.sched_getparam(0)
+        try:
+            return method(*args, **kwargs)
+        finally:
+            if os.sched_getscheduler(0) != policy or os.sched_getparam(0) != param:
+                with contextlib.suppress(OSError):
+                    os.sched_setscheduler(0, policy, param)
+    return wrapper
+
+
 def connect_error(ip: str, exc: BaseException) -> ArPuppeteerError:
     text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
     kind = type(exc).__name__
@@ -256,6 +280,7 @@ class FrankyBackend(Backend):
                 log.warning("franky: the gripper did not report its width within 5 s")
         return self._read(time.monotonic())
 
+    @_keeps_caller_scheduling
     def _open_robot(self) -> None:
         f, o = self._franky, self.options
         rt = f.RealtimeConfig.Enforce if o.realtime == "enforce" else f.RealtimeConfig.Ignore
@@ -265,6 +290,7 @@ class FrankyBackend(Backend):
         except Exception as exc:   # NetworkException, IncompatibleVersionException, ...
             raise connect_error(o.robot_ip, exc) from None
 
+    @_keeps_caller_scheduling
     def _start_tracking(self, timeout_s: float = 2.0) -> None:
         """Start the impedance law holding the measured position (no jump), and wait for it."""
         f, r = self._franky, self._robot
@@ -287,6 +313,7 @@ class FrankyBackend(Backend):
         self._motion, self._ref = m, q.tolist()
         self._next_read_s = 0.0
 
+    @_keeps_caller_scheduling
     def disconnect(self) -> None:
         if self._gripper is not None:
             self._gripper.stop()
