@@ -6,7 +6,13 @@ import re
 from pathlib import Path
 
 import pytest
-from ar_puppeteer.core.config import available_robots, load_robot, robots_dir
+from ar_puppeteer.core.config import (
+    available_robots,
+    gain_set,
+    load_robot,
+    robots_dir,
+    with_follower,
+)
 from ar_puppeteer.core.errors import ArPuppeteerError, ConfigError
 
 PANDA_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
@@ -28,7 +34,7 @@ def replace_line(text: str, key: str, new_line: str | None, section: str | None 
     lines = text.splitlines()
     current = None
     for i, line in enumerate(lines):
-        header = re.match(r"\[(\w+)\]", line.strip())
+        header = re.match(r"\[([\w.]+)\]", line.strip())
         if header:
             current = header.group(1)
             continue
@@ -54,10 +60,22 @@ def test_panda_values():
     assert cfg.urdf_path.is_file() and cfg.urdf_path.name == "panda.urdf"
     assert cfg.gripper_open_m == 0.04 and cfg.gripper_closed_m == 0.0
     assert cfg.rest_q_rad == pytest.approx((0.0, -0.785398, 0.0, -2.35619, 0.0, 1.5707, 0.785398))
-    # Follower: the paper's gains and low-pass.
-    assert cfg.follower.gains.kp_nm_per_rad == (600.0, 600.0, 600.0, 250.0, 150.0, 50.0, 1.0)
-    assert cfg.follower.gains.kd_nms_per_rad == (50.0, 50.0, 20.0, 20.0, 20.0, 10.0, 1.0)
-    assert cfg.follower.lowpass_alpha == 0.02
+    # Follower: the paper's gains and low-pass stay selectable; the defaults are derived gains
+    # and One Euro + ruckig.
+    paper = gain_set(cfg.follower.gain_sets, "paper")
+    assert paper.kp_nm_per_rad == (600.0, 600.0, 600.0, 250.0, 150.0, 50.0, 1.0)
+    assert paper.kd_nms_per_rad == (50.0, 50.0, 20.0, 20.0, 20.0, 10.0, 1.0)
+    assert cfg.follower.gain_set == "derived" and cfg.follower.smoothing == "oneeuro_ruckig"
+    as_paper = with_follower(cfg, smoothing="lowpass", gain_set_name="paper").follower
+    assert as_paper.gains.kp_nm_per_rad == paper.kp_nm_per_rad
+    assert as_paper.gains.kd_nms_per_rad == paper.kd_nms_per_rad
+    assert as_paper.smoothing == "lowpass" and as_paper.lowpass_alpha == 0.02
+    lim = cfg.limits
+    assert lim.velocity_max_rad_s == cfg.velocity_max_rad_s == (2.175,) * 4 + (2.61,) * 3
+    assert lim.acceleration_max_rad_s2 == (15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0)
+    assert lim.jerk_max_rad_s3 == (7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0)
+    assert lim.torque_max_nm == (87.0,) * 4 + (12.0,) * 3
+    assert lim.torque_rate_max_nm_s == (1000.0,) * 7
     assert cfg.follower.control_rate_hz == 1000.0
     thr = cfg.thresholds
     assert thr.ee_speed_max_m_s == 2.0
@@ -110,8 +128,11 @@ def test_bad_toml(tmp_path, panda_text):
     ("arm_joints", "model"),
     ("rest_q_rad", "posture"),
     ("follower_timeout_s", "thresholds"),
-    ("kd_nms_per_rad", "follower"),
+    ("kd_nms_per_rad", "follower.gain_sets.paper"),
     ("lowpass_alpha", "follower"),
+    ("jerk_max_rad_s3", "limits"),
+    ("smoothing", "follower"),
+    ("damping_ratio", "follower.gain_sets.derived"),
 ])
 def test_missing_key_is_named(tmp_path, panda_text, key, section):
     path = write(tmp_path, replace_line(panda_text, key, None, section))
@@ -128,7 +149,9 @@ def test_missing_table_is_named(tmp_path, panda_text):
 
 
 @pytest.mark.parametrize("key, section, line", [
-    ("kp_nm_per_rad", "follower", "kp_nm_per_rad = [600.0, 600.0, 600.0, 250.0, 150.0, 50.0]"),
+    ("kp_nm_per_rad", "follower.gain_sets.paper",
+     "kp_nm_per_rad = [600.0, 600.0, 600.0, 250.0, 150.0, 50.0]"),
+    ("torque_max_nm", "limits", "torque_max_nm = [87.0, 87.0]"),
     ("rest_q_rad", "posture", "rest_q_rad = [0.0, 0.0]"),
     ("velocity_max_rad_s", "limits", "velocity_max_rad_s = [1, 2, 3, 4, 5, 6, 7, 8]"),
 ])
@@ -141,7 +164,7 @@ def test_wrong_list_length(tmp_path, panda_text, key, section, line):
 
 def test_non_numeric_list(tmp_path, panda_text):
     line = 'kd_nms_per_rad = [50.0, "fifty", 20.0, 20.0, 20.0, 10.0, 1.0]'
-    path = write(tmp_path, replace_line(panda_text, "kd_nms_per_rad", line, "follower"))
+    path = write(tmp_path, replace_line(panda_text, "kd_nms_per_rad", line, "follower.gain_sets.paper"))
     with pytest.raises(ConfigError, match="kd_nms_per_rad: expected a list of numbers"):
         load_robot(path)
 
@@ -158,3 +181,26 @@ def test_missing_urdf(tmp_path, panda_text):
     path = write(tmp_path, replace_line(panda_text, "urdf", line, "model"))
     with pytest.raises(ConfigError, match="URDF not found"):
         load_robot(path)
+
+
+@pytest.mark.parametrize("key, section, line, message", [
+    ("smoothing", "follower", 'smoothing = "kalman"', "unknown smoother 'kalman'; valid: lowpass"),
+    ("gain_set", "follower", 'gain_set = "mine"', "unknown gain set 'mine'; valid: paper, derived"),
+    ("gain_set", "virtual_arm", 'gain_set = "x"', "unknown gain set 'x'; valid: derived, hand_tuned"),
+    ("torque_rate_max_nm_s", "limits", "torque_rate_max_nm_s = [1000, 1000, 1000, 0, 1, 1, 1]",
+     "every value must be finite and > 0"),
+    ("bandwidth_rad_s", "follower.gain_sets.derived", "bandwidth_rad_s = -3.0", "must be > 0"),
+])
+def test_bad_follower_choice_names_the_field(tmp_path, panda_text, key, section, line, message):
+    path = write(tmp_path, replace_line(panda_text, key, line, section))
+    with pytest.raises(ConfigError) as exc:
+        load_robot(path)
+    assert message in str(exc.value) and key.split("_")[0] in str(exc.value)
+
+
+def test_override_names_valid_choices():
+    cfg = load_robot("panda")
+    with pytest.raises(ConfigError, match="unknown smoothing 'fast'; valid: lowpass, oneeuro_ruckig"):
+        with_follower(cfg, smoothing="fast")
+    with pytest.raises(ConfigError, match="unknown gain set 'x'; valid: paper, derived"):
+        with_follower(cfg, gain_set_name="x")

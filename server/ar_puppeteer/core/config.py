@@ -5,8 +5,9 @@ Code never hard-codes a robot: frames, gains, limits and the rest posture all co
 
 from __future__ import annotations
 
+import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import tomllib
@@ -48,7 +49,8 @@ class Thresholds:
 
 @dataclass(frozen=True)
 class ArmGains:
-    """Joint-space PD gains of a simulated arm (leader's virtual arm or the sim follower)."""
+    """Joint-space PD gains of a simulated arm (leader's virtual arm or the sim follower), with
+    the rotor inertia (armature) the simulated plant adds to the URDF's link inertias."""
 
     kp_nm_per_rad: tuple[float, ...]
     kd_nms_per_rad: tuple[float, ...]
@@ -56,9 +58,54 @@ class ArmGains:
 
 
 @dataclass(frozen=True)
+class GainSet:
+    """One named gain set of a robot TOML: explicit numbers (`kp_nm_per_rad`, `kd_nms_per_rad`)
+    or derived at load from the model's inertia (`bandwidth_rad_s`, `damping_ratio`; see
+    `core/tuning.py`)."""
+
+    name: str
+    kp_nm_per_rad: tuple[float, ...] | None = None
+    kd_nms_per_rad: tuple[float, ...] | None = None
+    bandwidth_rad_s: float | None = None
+    damping_ratio: float | None = None
+
+    @property
+    def derived(self) -> bool:
+        return self.bandwidth_rad_s is not None
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """What the arm can do (datasheet), enforced by the follower whatever the leader sends."""
+
+    velocity_max_rad_s: tuple[float, ...]
+    acceleration_max_rad_s2: tuple[float, ...]
+    jerk_max_rad_s3: tuple[float, ...]
+    torque_max_nm: tuple[float, ...]
+    torque_rate_max_nm_s: tuple[float, ...]
+
+
+SMOOTHERS = ("lowpass", "oneeuro_ruckig", "oneeuro", "ruckig", "none")
+"""Follower target smoothing choices (`follower/smoothing.py`); `lowpass` is the paper's."""
+
+
+@dataclass(frozen=True)
+class OneEuroConfig:
+    """One Euro filter (Casiez et al., CHI 2012): cutoff = min_cutoff + beta * |speed|."""
+
+    min_cutoff_hz: float
+    beta_s_per_rad: float      # Hz of extra cutoff per rad/s of filtered speed
+    d_cutoff_hz: float         # cutoff of the speed estimate
+
+
+@dataclass(frozen=True)
 class FollowerConfig:
-    gains: ArmGains
-    lowpass_alpha: float  # per control tick
+    gains: ArmGains            # the selected gain set, resolved (derived sets computed at load)
+    gain_set: str
+    gain_sets: tuple[GainSet, ...]
+    smoothing: str             # one of SMOOTHERS
+    lowpass_alpha: float       # per control tick (the paper's filter)
+    oneeuro: OneEuroConfig
     control_rate_hz: float
     state_rate_hz: float
     max_step_rad: float
@@ -81,10 +128,13 @@ class RobotConfig:
     rest_q_rad: tuple[float, ...]
     rest_gripper_m: float
     position_margin_rad: float
-    velocity_max_rad_s: tuple[float, ...]
+    velocity_max_rad_s: tuple[float, ...]   # = limits.velocity_max_rad_s
+    limits: JointLimits
     sphere_radius_m: float
     thresholds: Thresholds
-    virtual_arm: ArmGains
+    virtual_arm: ArmGains      # the selected gain set, resolved
+    virtual_arm_gain_set: str
+    virtual_arm_gain_sets: tuple[GainSet, ...]
     virtual_arm_substep_s: float
     follower: FollowerConfig
 
@@ -137,12 +187,68 @@ def _resolve_urdf(spec: str, toml_path: Path) -> tuple[Path, tuple[Path, ...]]:
     return path, dirs
 
 
-def _gains(table: dict, where: str, n: int) -> ArmGains:
-    return ArmGains(
-        kp_nm_per_rad=_floats(table, "kp_nm_per_rad", where, n),
-        kd_nms_per_rad=_floats(table, "kd_nms_per_rad", where, n),
-        armature_kgm2=_floats(table, "armature_kgm2", where, n),
-    )
+def _gain_sets(section: dict, where: str, n: int) -> tuple[str, tuple[GainSet, ...]]:
+    """`gain_set = "NAME"` and its `[...gain_sets.NAME]` tables (explicit or derived)."""
+    tables = _get(section, "gain_sets", where)
+    if not isinstance(tables, dict) or not tables:
+        raise ConfigError(f"{where}.gain_sets: expected one or more [gain_sets.NAME] tables")
+    sets = []
+    for name, table in tables.items():
+        w = f"{where[:-1]}.gain_sets.{name}]"   # robot.toml[follower.gain_sets.NAME]
+        if not isinstance(table, dict):
+            raise ConfigError(f"{w}: expected a table")
+        if "bandwidth_rad_s" in table or "damping_ratio" in table:
+            gs = GainSet(name, bandwidth_rad_s=_float(table, "bandwidth_rad_s", w),
+                         damping_ratio=_float(table, "damping_ratio", w))
+            if not (gs.bandwidth_rad_s > 0 and gs.damping_ratio > 0):
+                raise ConfigError(f"{w}: bandwidth_rad_s and damping_ratio must be > 0")
+        else:
+            gs = GainSet(name, kp_nm_per_rad=_floats(table, "kp_nm_per_rad", w, n),
+                         kd_nms_per_rad=_floats(table, "kd_nms_per_rad", w, n))
+        sets.append(gs)
+    chosen = str(_get(section, "gain_set", where))
+    gain_set(tuple(sets), chosen, f"{where}.gain_set")
+    return chosen, tuple(sets)
+
+
+def gain_set(sets: tuple[GainSet, ...], name: str, where: str = "gain_set") -> GainSet:
+    """The set called `name`; ConfigError listing the valid names otherwise."""
+    for gs in sets:
+        if gs.name == name:
+            return gs
+    raise ConfigError(f"{where}: unknown gain set '{name}'; valid: {', '.join(g.name for g in sets)}")
+
+
+def with_follower(cfg: RobotConfig, smoothing: str | None = None,
+                  gain_set_name: str | None = None) -> RobotConfig:
+    """The same robot with another follower smoothing and/or gain set (CLI overrides)."""
+    fol = cfg.follower
+    if smoothing is not None and smoothing not in SMOOTHERS:
+        raise ConfigError(f"unknown smoothing '{smoothing}'; valid: {', '.join(SMOOTHERS)}")
+    if gain_set_name is not None:
+        gain_set(fol.gain_sets, gain_set_name, "follower gain set")
+    fol = replace(fol, smoothing=smoothing or fol.smoothing, gain_set=gain_set_name or fol.gain_set)
+    return _resolve_gains(replace(cfg, follower=fol))
+
+
+def _resolve_gains(cfg: RobotConfig) -> RobotConfig:
+    """Fill in the selected gain sets; a derived one needs the model's inertia (core/tuning.py)."""
+    fol = cfg.follower
+    f_set = gain_set(fol.gain_sets, fol.gain_set, "follower gain set")
+    v_set = gain_set(cfg.virtual_arm_gain_sets, cfg.virtual_arm_gain_set, "virtual arm gain set")
+    f_arm, v_arm = fol.gains.armature_kgm2, cfg.virtual_arm.armature_kgm2
+    f_gains = None if f_set.derived else ArmGains(f_set.kp_nm_per_rad, f_set.kd_nms_per_rad, f_arm)
+    v_gains = None if v_set.derived else ArmGains(v_set.kp_nm_per_rad, v_set.kd_nms_per_rad, v_arm)
+    if f_gains is None or v_gains is None:
+        from ar_puppeteer.core.robot_model import RobotModel   # pinocchio, only when needed
+        from ar_puppeteer.core.tuning import derive_gains
+
+        model = RobotModel(cfg)   # reads the URDF, joints and limits, not the gains
+        if f_gains is None:
+            f_gains = derive_gains(model, f_set.bandwidth_rad_s, f_set.damping_ratio, f_arm)
+        if v_gains is None:
+            v_gains = derive_gains(model, v_set.bandwidth_rad_s, v_set.damping_ratio, v_arm)
+    return replace(cfg, virtual_arm=v_gains, follower=replace(fol, gains=f_gains))
 
 
 def load_robot(name_or_path: str | Path = "panda") -> RobotConfig:
@@ -168,7 +274,20 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotConfig:
     thr = _get(raw, "thresholds", where)
     varm = _get(raw, "virtual_arm", where)
     fol = _get(raw, "follower", where)
-    return RobotConfig(
+    w_lim, w_va, w_fol = f"{where}[limits]", f"{where}[virtual_arm]", f"{where}[follower]"
+    joint_limits = JointLimits(**{k: _floats(limits, k, w_lim, n)
+                                  for k in JointLimits.__dataclass_fields__})
+    for k in JointLimits.__dataclass_fields__:
+        if not all(math.isfinite(x) and x > 0 for x in getattr(joint_limits, k)):
+            raise ConfigError(f"{w_lim}.{k}: every value must be finite and > 0")
+    va_set, va_sets = _gain_sets(varm, w_va, n)
+    f_set, f_sets = _gain_sets(fol, w_fol, n)
+    smoothing = str(_get(fol, "smoothing", w_fol))
+    if smoothing not in SMOOTHERS:
+        raise ConfigError(f"{w_fol}.smoothing: unknown smoother '{smoothing}'; "
+                          f"valid: {', '.join(SMOOTHERS)}")
+    unresolved = (0.0,) * n   # kp/kd placeholders until _resolve_gains
+    cfg = RobotConfig(
         name=str(raw.get("name", path.stem)),
         toml_path=path,
         urdf_path=urdf_path,
@@ -181,17 +300,27 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotConfig:
         base_frame=str(_get(model, "base_frame", f"{where}[model]")),
         rest_q_rad=_floats(posture, "rest_q_rad", f"{where}[posture]", n),
         rest_gripper_m=_float(posture, "rest_gripper_m", f"{where}[posture]"),
-        position_margin_rad=_float(limits, "position_margin_rad", f"{where}[limits]"),
-        velocity_max_rad_s=_floats(limits, "velocity_max_rad_s", f"{where}[limits]", n),
+        position_margin_rad=_float(limits, "position_margin_rad", w_lim),
+        velocity_max_rad_s=joint_limits.velocity_max_rad_s,
+        limits=joint_limits,
         sphere_radius_m=_float(_get(raw, "grasp", where), "sphere_radius_m", f"{where}[grasp]"),
         thresholds=Thresholds(**{k: _float(thr, k, f"{where}[thresholds]")
                                  for k in Thresholds.__dataclass_fields__}),
-        virtual_arm=_gains(varm, f"{where}[virtual_arm]", n),
-        virtual_arm_substep_s=_float(varm, "substep_s", f"{where}[virtual_arm]"),
+        virtual_arm=ArmGains(unresolved, unresolved, _floats(varm, "armature_kgm2", w_va, n)),
+        virtual_arm_gain_set=va_set,
+        virtual_arm_gain_sets=va_sets,
+        virtual_arm_substep_s=_float(varm, "substep_s", w_va),
         follower=FollowerConfig(
-            gains=_gains(fol, f"{where}[follower]", n),
-            **{k: _float(fol, k, f"{where}[follower]")
+            gains=ArmGains(unresolved, unresolved, _floats(fol, "armature_kgm2", w_fol, n)),
+            gain_set=f_set,
+            gain_sets=f_sets,
+            smoothing=smoothing,
+            oneeuro=OneEuroConfig(min_cutoff_hz=_float(fol, "oneeuro_min_cutoff_hz", w_fol),
+                                  beta_s_per_rad=_float(fol, "oneeuro_beta_s_per_rad", w_fol),
+                                  d_cutoff_hz=_float(fol, "oneeuro_d_cutoff_hz", w_fol)),
+            **{k: _float(fol, k, w_fol)
                for k in ("lowpass_alpha", "control_rate_hz", "state_rate_hz", "max_step_rad",
                          "watchdog_s", "max_command_age_s")},
         ),
     )
+    return _resolve_gains(cfg)

@@ -1,4 +1,10 @@
-"""The follower's control loop: low-pass the received target, PD torques, watchdog, pacing.
+"""The follower's control loop: smooth the received target, enforce the arm's limits, PD
+torques, watchdog, pacing.
+
+Per sub-step: smoother (follower/smoothing.py, `[follower] smoothing`) -> target limiter
+(velocity/acceleration, follower/limits.py) -> PD on the limited target -> torque limiter
+(value and rate) -> backend. A torque-mode backend gets the limited torque, a position-mode
+backend the limited target: the limits hold whatever the backend and whatever the leader sends.
 
 One thread owns the loop. Other threads only swap in a new target (`set_target`, a reference
 swap, atomic under the GIL) and read snapshots; nothing here takes a lock per tick.
@@ -9,10 +15,12 @@ an on-time tick that woke 0.1 ms late stays one step; the sim checks it is stabl
 up to `max_catchup_s`; anything longer is dropped (the sim slows down rather than blowing up).
 A tick that came more than 1.5 periods after the previous one counts as an overrun.
 
-Hold: with no valid command for `watchdog_s` the filtered target freezes where it is (it moved
-continuously, so there is no jump) and the PD keeps the arm there, its D term damping what motion
-is left; the gripper target freezes at the measured opening. The arm settles on the frozen target
-a little beyond where it was (the filter's and the PD's lag), never away from it.
+Hold: with no valid command for `watchdog_s` the filtered target stops where it is (a filter
+freezes; ruckig brakes within the limits; either way continuously, so there is no jump) and the
+PD keeps the arm there, its D term damping what motion is left; the gripper target freezes at the
+measured opening. The arm settles on the held target a little beyond where it was (the
+smoother's and the PD's lag), never away from it. The next command restarts the filter from the
+held target.
 """
 
 from __future__ import annotations
@@ -25,8 +33,10 @@ from typing import Callable
 
 import numpy as np
 
-from ar_puppeteer.core.config import FollowerConfig
+from ar_puppeteer.core.config import FollowerConfig, JointLimits
 from ar_puppeteer.follower.backend import Backend, BackendState
+from ar_puppeteer.follower.limits import TargetLimiter, TorqueLimiter
+from ar_puppeteer.follower.smoothing import make_smoother
 
 
 def reduce_timer_slack() -> None:
@@ -40,8 +50,10 @@ def reduce_timer_slack() -> None:
 
 class Controller:
     def __init__(self, backend: Backend, config: FollowerConfig, control_rate_hz: float | None = None,
-                 max_catchup_s: float = 0.05, max_substep_periods: float = 1.5):
+                 max_catchup_s: float = 0.05, max_substep_periods: float = 1.5,
+                 limits: JointLimits | None = None):
         self.backend = backend
+        self.limits = limits or backend.config.limits
         self.rate_hz = float(control_rate_hz or config.control_rate_hz)
         self.period_s = 1.0 / self.rate_hz
         self.watchdog_s = config.watchdog_s
@@ -50,7 +62,10 @@ class Controller:
         check = getattr(backend, "check_stable", None)
         if check is not None:   # a simulation: refuse gains that blow up at the longest sub-step
             check(config.gains.kd_nms_per_rad, self.max_substep_s)
-        self._one_minus_a = 1.0 - config.lowpass_alpha   # alpha is per tick at control_rate_hz
+        self.smoother = make_smoother(config.smoothing, config, self.limits, self.rate_hz)
+        self.target_limiter = TargetLimiter(self.limits)
+        self.torque_limiter = TorqueLimiter(self.limits)
+        self.peak_qdot = [0.0] * len(self.limits.velocity_max_rad_s)   # measured, rad/s
         # Python floats: at 7 joints a list comprehension beats a numpy ufunc call here.
         self._kp = [float(x) for x in config.gains.kp_nm_per_rad]
         self._kd = [float(x) for x in config.gains.kd_nms_per_rad]
@@ -58,7 +73,7 @@ class Controller:
         self._last_valid_s = float("-inf")
         self.holding = True
         self.hold_since_s: float | None = None   # monotonic time the current hold began
-        self._qf: list[float] | None = None       # filtered target, rad (a new list per tick)
+        self._qf: list[float] | None = None       # limited target the PD tracks, rad (new per tick)
         self.state: BackendState | None = None    # measured at the start of the last tick
         self._gripper_cmd = 0.0
         self._last_tick_s: float | None = None
@@ -72,6 +87,9 @@ class Controller:
         """Begin holding the measured position."""
         self.state = state
         self._qf = [float(x) for x in state.q]
+        self.smoother.reset(self._qf)
+        self.target_limiter.reset(self._qf)
+        self.torque_limiter.reset(state.effort if len(state.effort) == len(self._qf) else None)
         self._gripper_cmd = state.gripper_m
         self._last_tick_s = now_s
         self.hold_since_s = now_s
@@ -88,7 +106,7 @@ class Controller:
 
     @property
     def q_filt(self) -> np.ndarray | None:
-        """The low-passed target the PD tracks, rad (a copy)."""
+        """The smoothed, limited target the PD tracks, rad (a copy)."""
         qf = self._qf
         return None if qf is None else np.array(qf)
 
@@ -119,18 +137,28 @@ class Controller:
             if hold:
                 self.hold_since_s = now_s
                 self._gripper_cmd = self.backend.read_state().gripper_m
+            else:
+                self.smoother.resume()
+        goal = None
         if not hold:
             self._gripper_cmd = target[1]
             goal = target[0]
-            a = 1.0 - self._one_minus_a ** (dt * self.rate_hz)
         backend, kp, kd, grip = self.backend, self._kp, self._kd, self._gripper_cmd
+        smooth, limiter, tlim = self.smoother.step, self.target_limiter, self.torque_limiter.limit
+        ff, peak = self.smoother.feedforward, self.peak_qdot
         qf = self._qf
         for _ in range(n):
             st = backend.read_state()
-            if not hold:
-                qf = [f + a * (g - f) for f, g in zip(qf, goal)]
-            backend.apply_command([p * (f - x) - d * v for p, d, f, x, v in
-                                   zip(kp, kd, qf, st.q, st.qdot)], qf, grip, dt)
+            qf = limiter.step(smooth(goal, dt), dt)
+            if ff:
+                tau = [p * (f - x) + d * (w - v) for p, d, f, x, w, v in
+                       zip(kp, kd, qf, st.q, limiter.v, st.qdot)]
+            else:   # the paper's PD: damping on the measured velocity alone
+                tau = [p * (f - x) - d * v for p, d, f, x, v in zip(kp, kd, qf, st.q, st.qdot)]
+            backend.apply_command(tlim(tau, dt), qf, grip, dt)
+            for i, v in enumerate(st.qdot):
+                if v > peak[i] or -v > peak[i]:
+                    peak[i] = abs(v)
         self._qf = qf
         self.state = st
         self.ticks += 1

@@ -1,0 +1,134 @@
+"""The arm's own limits, enforced by the follower whatever the leader sends and whatever smoother
+runs: the tracked target never moves a joint faster than `velocity_max_rad_s` or accelerates it
+beyond `acceleration_max_rad_s2`, and the PD torque is clamped to `torque_max_nm` and its change
+to `torque_rate_max_nm_s` per second (what libfranka's `limitRate` does to a torque command).
+
+Both limiters are no-ops on a signal already within the limits (a smoother's output normally
+is), so they cost nothing in behaviour when nothing is wrong; they count the control steps they
+had to clamp and keep the peaks they saw (`follower/status` reports them).
+
+Per-joint loops on Python floats: at 7 joints they beat numpy calls.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+from ar_puppeteer.core.config import JointLimits
+
+
+class TargetLimiter:
+    """Velocity and acceleration guard on the target the PD tracks.
+
+    The output z follows the input y exactly while y's own motion is within the limits. When y
+    runs away (a step, a ramp faster than the arm), z chases it at most at v_max, accelerating
+    and braking at most at a_max: braking starts when the gap left could no longer be closed,
+    `|v - w| <= sqrt(2 a_max |gap|)` relative to y's speed w, so z lands on a step without
+    overshoot (to within a_max dt^2) and reaches it exactly. The braking rule assumes y keeps
+    its speed; a target that brakes harder than a_max is followed at a_max (the arm cannot do
+    better).
+    """
+
+    def __init__(self, limits: JointLimits):
+        self.v_max = [float(x) for x in limits.velocity_max_rad_s]
+        self.a_max = [float(x) for x in limits.acceleration_max_rad_s2]
+        self.n = len(self.v_max)
+        self.reset([0.0] * self.n)
+
+    def reset(self, q: Sequence[float]) -> None:
+        """At rest at `q` (start-up)."""
+        self.z = [float(x) for x in q]       # limited target, rad (a new list per step)
+        self.v = [0.0] * self.n              # its velocity, rad/s
+        self._a = [0.0] * self.n
+        self._y = list(self.z)               # previous input
+        self.clamped_steps = 0
+        self.peak_v = [0.0] * self.n         # rad/s
+        self.peak_a = [0.0] * self.n         # rad/s^2
+        self.peak_jerk = [0.0] * self.n      # rad/s^3 (finite differences of accelerations)
+
+    def step(self, y: Sequence[float], dt: float) -> list[float]:
+        """The limited target after `dt` s, given the input target `y` now."""
+        z, v, a_prev, y_prev = self.z, self.v, self._a, self._y
+        zn, vn, an = [0.0] * self.n, [0.0] * self.n, [0.0] * self.n
+        clamped = False
+        inv_dt = 1.0 / dt
+        for i in range(self.n):
+            yi = y[i]
+            w = (yi - y_prev[i]) * inv_dt
+            gap = y_prev[i] - z[i]            # left over after moving with y for this step
+            amax = self.a_max[i]
+            ag = gap if gap >= 0.0 else -gap
+            if ag <= 2.0 * amax * dt * dt:
+                vc = w + gap * inv_dt        # lands on y this step
+            else:
+                vc = w + math.copysign(math.sqrt(2.0 * amax * ag), gap)
+            vi = v[i]
+            lo, hi = vi - amax * dt, vi + amax * dt
+            vm = self.v_max[i]
+            if lo < -vm:
+                lo = -vm
+            if hi > vm:
+                hi = vm
+            if vc < lo:
+                vc, clamped = lo, True
+            elif vc > hi:
+                vc, clamped = hi, True
+            zn[i] = z[i] + vc * dt
+            acc = (vc - vi) * inv_dt
+            an[i] = acc
+            jerk = abs(acc - a_prev[i]) * inv_dt
+            if abs(vc) > self.peak_v[i]:
+                self.peak_v[i] = abs(vc)
+            if abs(acc) > self.peak_a[i]:
+                self.peak_a[i] = abs(acc)
+            if jerk > self.peak_jerk[i]:
+                self.peak_jerk[i] = jerk
+            vn[i] = vc
+        self.z, self.v, self._a, self._y = zn, vn, an, list(y)
+        if clamped:
+            self.clamped_steps += 1
+        return zn
+
+
+class TorqueLimiter:
+    """|tau| <= tau_max and |tau - tau_prev| <= rate_max * dt, per joint (rate first, then the
+    value: the result satisfies both because tau_prev is itself within the value limit)."""
+
+    def __init__(self, limits: JointLimits):
+        self.tau_max = [float(x) for x in limits.torque_max_nm]
+        self.rate_max = [float(x) for x in limits.torque_rate_max_nm_s]
+        self.n = len(self.tau_max)
+        self.reset()
+
+    def reset(self, tau: Sequence[float] | None = None) -> None:
+        self.tau = [0.0] * self.n if tau is None else [float(x) for x in tau]
+        self.clamped_steps = 0
+        self.peak_rate = [0.0] * self.n       # N m/s, of the torque applied
+        self.peak_tau = [0.0] * self.n        # N m
+
+    def limit(self, tau: Sequence[float], dt: float) -> list[float]:
+        prev, out = self.tau, [0.0] * self.n
+        clamped = False
+        for i in range(self.n):
+            t, p = tau[i], prev[i]
+            step = self.rate_max[i] * dt
+            if t > p + step:
+                t, clamped = p + step, True
+            elif t < p - step:
+                t, clamped = p - step, True
+            m = self.tau_max[i]
+            if t > m:
+                t, clamped = m, True
+            elif t < -m:
+                t, clamped = -m, True
+            rate = abs(t - p) / dt
+            if rate > self.peak_rate[i]:
+                self.peak_rate[i] = rate
+            if abs(t) > self.peak_tau[i]:
+                self.peak_tau[i] = abs(t)
+            out[i] = t
+        self.tau = out
+        if clamped:
+            self.clamped_steps += 1
+        return out

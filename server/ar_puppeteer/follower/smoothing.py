@@ -1,0 +1,197 @@
+"""Target smoothing for the follower: what turns a ~50 Hz stream of joint targets into the 1 kHz
+target its PD tracks. `[follower] smoothing` picks one (`--smoothing` overrides it):
+
+- `lowpass`: the paper's filter, q~ = (1 - a) q~ + a q per 1 kHz tick (a = 0.02: a ~50 ms time
+  constant, ~10 mrad behind a 0.2 rad/s drag). The PD is the paper's tau = kp (q~ - q) - kd qdot.
+- `oneeuro_ruckig` (default): a One Euro filter (Casiez et al., CHI 2012) removes the
+  operator's stationary jitter with little lag while moving (its cutoff rises with speed), then
+  ruckig (PyPI, MIT) plans a time-optimal, jerk-limited path to the filtered target at the arm's
+  velocity/acceleration/jerk limits, re-planned from its own state every tick. The PD adds the
+  planned velocity (tau = kp (q* - q) + kd (qdot* - qdot)), so it does not lag a drag by kd/kp.
+- `oneeuro`, `ruckig`: either part alone. `none`: the raw command (the limiter still applies).
+
+Every smoother runs every control sub-step with the measured dt. Hold (watchdog): the filter
+freezes where it is; ruckig brakes to a stop within its limits (no velocity jump) and stays
+there. Resume: the filter restarts from the current target, so the first command after a hold
+is tracked from where the target is, never from a stale filter state.
+
+The follower applies `limits.TargetLimiter` after any of these (a no-op when the output is within
+limits, which ruckig's always is).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+from ruckig import ControlInterface, InputParameter, Result, Ruckig, Synchronization, Trajectory
+
+from ar_puppeteer.core.config import SMOOTHERS, FollowerConfig, JointLimits, OneEuroConfig
+from ar_puppeteer.core.errors import ConfigError
+
+
+class LowPass:
+    """The paper's first-order filter; `alpha` is per tick at `rate_hz`, rescaled for other dt."""
+
+    def __init__(self, alpha: float, rate_hz: float):
+        if not 0.0 < alpha <= 1.0:
+            raise ConfigError(f"lowpass_alpha must be in (0, 1], got {alpha!r}")
+        self._log_keep = math.log1p(-alpha) if alpha < 1.0 else -math.inf
+        self.rate_hz = rate_hz
+        self.y: list[float] = []
+
+    def reset(self, q: Sequence[float]) -> None:
+        self.y = [float(x) for x in q]
+
+    def step(self, goal: Sequence[float], dt: float) -> list[float]:
+        a = 1.0 - math.exp(self._log_keep * dt * self.rate_hz)
+        self.y = [f + a * (g - f) for f, g in zip(self.y, goal)]
+        return self.y
+
+
+class OneEuro:
+    """One Euro filter per joint: cutoff = min_cutoff + beta |speed|, speed low-passed at
+    d_cutoff. It runs every tick on the held command, so the speed is taken from the raw
+    input's own differences (they add up to the command's true speed); the reference form's
+    (x - x_filtered) / dt would read the whole remaining gap as speed on every tick."""
+
+    def __init__(self, cfg: OneEuroConfig):
+        if not (cfg.min_cutoff_hz > 0 and cfg.beta_s_per_rad >= 0 and cfg.d_cutoff_hz > 0):
+            raise ConfigError(f"One Euro: min_cutoff_hz and d_cutoff_hz must be > 0 and beta >= 0, "
+                              f"got {cfg}")
+        self.cfg = cfg
+        self.y: list[float] = []
+        self._dx: list[float] = []
+        self._x: list[float] = []
+
+    def reset(self, q: Sequence[float]) -> None:
+        self.y = [float(x) for x in q]
+        self._x = list(self.y)
+        self._dx = [0.0] * len(self.y)
+
+    @staticmethod
+    def _alpha(cutoff_hz: float, dt: float) -> float:
+        return 1.0 / (1.0 + 1.0 / (2.0 * math.pi * cutoff_hz * dt))
+
+    def step(self, goal: Sequence[float], dt: float) -> list[float]:
+        c = self.cfg
+        a_d = self._alpha(c.d_cutoff_hz, dt)
+        inv_dt = 1.0 / dt
+        y, dxs, xs = self.y, self._dx, self._x
+        out, dxn = [0.0] * len(y), [0.0] * len(y)
+        for i, g in enumerate(goal):
+            dx = dxs[i] + a_d * ((g - xs[i]) * inv_dt - dxs[i])
+            a = self._alpha(c.min_cutoff_hz + c.beta_s_per_rad * abs(dx), dt)
+            out[i] = y[i] + a * (g - y[i])
+            dxn[i] = dx
+        self.y, self._dx, self._x = out, dxn, list(goal)
+        return out
+
+
+class RuckigTracker:
+    """Jerk-limited online trajectory to the (moving) goal, re-planned from its own state.
+
+    Each joint is planned on its own (no synchronisation: a joint that needs to move little is
+    not slowed to the slowest one). The goal is reached at rest (target velocity 0), so the path
+    never overshoots a goal that stops; while the goal moves the tracker trails it by about its
+    braking distance (~1.5 mrad at 0.2 rad/s on the Panda). A goal that did not change reuses
+    the planned trajectory instead of planning again.
+    """
+
+    def __init__(self, limits: JointLimits):
+        n = len(limits.velocity_max_rad_s)
+        self.n = n
+        self._otg = Ruckig(n)
+        self._traj = Trajectory(n)
+        self._inp = inp = InputParameter(n)
+        inp.max_velocity = list(limits.velocity_max_rad_s)
+        inp.max_acceleration = list(limits.acceleration_max_rad_s2)
+        inp.max_jerk = list(limits.jerk_max_rad_s3)
+        inp.synchronization = Synchronization.No
+        self.failures = 0
+        self.reset([0.0] * n)
+
+    def reset(self, q: Sequence[float]) -> None:
+        self.p = [float(x) for x in q]
+        self.v = [0.0] * self.n
+        self.a = [0.0] * self.n
+        self._goal: object = None      # goal of the planned trajectory, or "brake"
+        self._t = 0.0
+
+    def _plan(self, goal) -> bool:
+        inp = self._inp
+        inp.current_position, inp.current_velocity, inp.current_acceleration = self.p, self.v, self.a
+        if goal is None:
+            inp.control_interface = ControlInterface.Velocity
+            inp.target_velocity = [0.0] * self.n
+        else:
+            inp.control_interface = ControlInterface.Position
+            inp.target_position = goal
+            inp.target_velocity = [0.0] * self.n
+        inp.target_acceleration = [0.0] * self.n
+        try:
+            ok = self._otg.calculate(inp, self._traj) in (Result.Working, Result.Finished)
+        except RuntimeError:   # ruckig raises on inputs it cannot plan (never seen here)
+            ok = False
+        if not ok:
+            self.failures += 1
+            return False
+        self._goal = "brake" if goal is None else list(goal)
+        self._t = 0.0
+        return True
+
+    def step(self, goal: Sequence[float] | None, dt: float) -> list[float]:
+        """Advance `dt` s towards `goal`; `None` brakes to a stop (hold)."""
+        key = "brake" if goal is None else goal
+        if key != self._goal and not self._plan(goal):
+            return self.p          # unplannable: stay (the limiter brakes what motion is left)
+        self._t += dt
+        p, v, a = self._traj.at_time(self._t)
+        self.p, self.v, self.a = p, v, a
+        return p
+
+
+class Smoother:
+    """An optional filter followed by an optional ruckig tracker (see the module docstring)."""
+
+    def __init__(self, name: str, prefilter: LowPass | OneEuro | None, tracker: RuckigTracker | None):
+        self.name = name
+        self.prefilter = prefilter
+        self.tracker = tracker
+        self.feedforward = tracker is not None   # the PD adds the planned velocity
+        self.output: list[float] = []
+
+    def reset(self, q: Sequence[float]) -> None:
+        """At rest at `q` (start-up)."""
+        for part in (self.prefilter, self.tracker):
+            if part is not None:
+                part.reset(q)
+        self.output = [float(x) for x in q]
+
+    def resume(self) -> None:
+        """A command after a hold: the filter restarts from the current target (the tracker
+        keeps its state: it is continuous already)."""
+        if self.prefilter is not None:
+            self.prefilter.reset(self.output)
+
+    def step(self, goal: Sequence[float] | None, dt: float) -> list[float]:
+        """The smoothed target after `dt` s; `goal=None` holds."""
+        pre, tracker = self.prefilter, self.tracker
+        if goal is None:
+            y = None if tracker is not None else self.output   # frozen filter
+        else:
+            y = pre.step(goal, dt) if pre is not None else goal
+        if tracker is not None:
+            y = tracker.step(y, dt)
+        self.output = list(y)
+        return self.output
+
+
+def make_smoother(name: str, cfg: FollowerConfig, limits: JointLimits, rate_hz: float) -> Smoother:
+    if name not in SMOOTHERS:
+        raise ConfigError(f"unknown smoothing '{name}'; valid: {', '.join(SMOOTHERS)}")
+    pre = {"lowpass": lambda: LowPass(cfg.lowpass_alpha, rate_hz),
+           "oneeuro": lambda: OneEuro(cfg.oneeuro),
+           "oneeuro_ruckig": lambda: OneEuro(cfg.oneeuro)}.get(name)
+    tracker = RuckigTracker(limits) if name in ("ruckig", "oneeuro_ruckig") else None
+    return Smoother(name, pre() if pre else None, tracker)
