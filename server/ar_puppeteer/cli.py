@@ -18,6 +18,7 @@ COMMANDS = {
     "replay": ("ar_puppeteer.recorder.replay", "replay a recorded episode on a follower"),
     "camera": ("ar_puppeteer.apps.camera", "publish a camera (UVC device or FFmpeg input) as JPEG"),
     "dataset": ("ar_puppeteer.recorder.dataset_cli", "check or repair a recorded dataset"),
+    "tune": ("ar_puppeteer.apps.tune", "PD gains from the robot model's inertia, stability check"),
 }
 
 

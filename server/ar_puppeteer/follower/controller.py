@@ -166,9 +166,12 @@ class Controller:
         self.busy_s += time.perf_counter() - t0
         return n
 
-    def run(self, stop: threading.Event, on_tick: Callable[[float], None] | None = None) -> None:
+    def run(self, stop: threading.Event, on_tick: Callable[[float], None] | None = None,
+            min_sleep_s: float = 1e-4) -> None:
         """Paced loop until `stop` is set: absolute deadlines, so a late wake-up does not shift
-        the schedule; after a stall longer than a period the schedule restarts from now."""
+        the schedule; after a stall longer than a period the schedule restarts from now. Every
+        iteration sleeps at least `min_sleep_s`, even when late: under SCHED_FIFO a loop that
+        never sleeps would own a core (the sub-steps catch the time up instead)."""
         reduce_timer_slack()
         period = self.period_s
         clock = time.monotonic
@@ -184,5 +187,16 @@ class Controller:
             if deadline < now - period:
                 deadline = now
             delay = deadline - now
-            if delay > 0:
-                time.sleep(delay)
+            time.sleep(delay if delay > min_sleep_s else min_sleep_s)
+
+    def limit_status(self) -> dict:
+        """What the limits did since start: clamped steps, peaks (per joint)."""
+        tl, ql = self.torque_limiter, self.target_limiter
+        r = lambda xs, d=3: [round(x, d) for x in xs]   # noqa: E731
+        return {
+            "target_clamped_steps": ql.clamped_steps, "torque_clamped_steps": tl.clamped_steps,
+            "peak_qdot_rad_s": r(self.peak_qdot), "peak_target_velocity_rad_s": r(ql.peak_v),
+            "peak_target_acceleration_rad_s2": r(ql.peak_a, 2),
+            "peak_target_jerk_rad_s3": r(ql.peak_jerk, 0),
+            "peak_torque_nm": r(tl.peak_tau, 2), "peak_torque_rate_nm_s": r(tl.peak_rate, 1),
+        }

@@ -1,9 +1,11 @@
 """`ar-puppeteer follower`: the follower process.
 
 Owns one zenoh session in router mode (leaders, viewers and recorders connect to it; no zenohd),
-the backend, and three kinds of threads: the 1 kHz control thread (controller + state publisher),
-zenoh's callback threads (command validation, liveliness, status queries) and the main thread
-(status publisher, signal handling). Protocol: docs/protocol.md.
+the backend, and four kinds of threads: the 1 kHz control thread (controller), the state
+publisher thread (its own schedule, so a control tick that catches up a stall never delays a
+state sample; both ask for SCHED_FIFO, follower/realtime.py), zenoh's callback threads (command
+validation, liveliness, status queries) and the main thread (status publisher, signal
+handling). Protocol: docs/protocol.md.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import json
 import logging
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass, fields, make_dataclass
@@ -18,7 +21,7 @@ from typing import Annotated, Any, Callable
 
 import zenoh
 
-from ar_puppeteer.core.config import RobotConfig, load_robot
+from ar_puppeteer.core.config import RobotConfig, load_robot, with_follower
 from ar_puppeteer.core.errors import ArPuppeteerError
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.follower.backend import (
@@ -28,6 +31,7 @@ from ar_puppeteer.follower.backend import (
     make_backend,
 )
 from ar_puppeteer.follower.controller import Controller
+from ar_puppeteer.follower.realtime import DEFAULT_PRIORITY, request_fifo
 from ar_puppeteer.follower.validation import (
     REASONS,
     CommandValidator,
@@ -67,6 +71,16 @@ class FollowerOptions:
     """accept command stamps at most this far in the future (clock skew between hosts)"""
     max_catchup_s: float = 0.05
     """longest stall the control loop integrates through in sub-steps; beyond, time is dropped"""
+    smoothing: str | None = None
+    """target smoothing (default: robot TOML [follower] smoothing): lowpass (the paper's),
+    oneeuro_ruckig, oneeuro, ruckig, none"""
+    gain_set: str | None = None
+    """PD gain set (default: robot TOML [follower] gain_set), e.g. paper or derived"""
+    rt_priority: int = DEFAULT_PRIORITY
+    """SCHED_FIFO priority of the control thread (the state publisher runs one below); refused
+    without CAP_SYS_NICE / rtprio (one warning line, then normal scheduling); 0 = do not ask"""
+    publish_target: bool = False
+    """also publish the smoothed, limited target on follower/target at the state rate (benchmarks)"""
     log_level: str = "INFO"
 
 
@@ -99,7 +113,8 @@ class FollowerNode:
                  on_command: Callable[[Verdict, int], None] | None = None,
                  backend_options: Any = None):
         self.options = options
-        self.robot = robot or load_robot(options.robot)
+        self.robot = with_follower(robot or load_robot(options.robot), options.smoothing,
+                                   options.gain_set)
         self.keys = Keys(options.prefix, self.robot.name)
         self.model = RobotModel(self.robot)
         self.backend = backend or make_backend(options.backend, self.model, backend_options)
@@ -126,8 +141,11 @@ class FollowerNode:
         self._thread: threading.Thread | None = None
         self._entities: list = []
         self._state_pub: JointStatePublisher | None = None
+        self._target_pub: JointStatePublisher | None = None
+        self._state_thread: threading.Thread | None = None
         self._status_pub = None
-        self._next_state_s = 0.0
+        self.realtime: dict[str, str] = {}      # thread -> scheduling note
+        self.state_gap_max_s = 0.0              # longest interval between two state samples
 
     # lifecycle
     def start(self) -> "FollowerNode":
@@ -139,6 +157,9 @@ class FollowerNode:
         s, k = self._session, self.keys
         self._state_pub = JointStatePublisher(s, k.state, self.robot.joint_names,
                                               priority=zenoh.Priority.INTERACTIVE_HIGH)
+        if o.publish_target:
+            self._target_pub = JointStatePublisher(s, k.follower_target, self.robot.joint_names,
+                                                   priority=zenoh.Priority.INTERACTIVE_LOW)
         self._status_pub = s.declare_publisher(k.follower_status, congestion_control=zenoh.CongestionControl.DROP)
         self._entities += [
             s.liveliness().declare_subscriber(k.leader_alive_any, self._on_leader_token, history=True),
@@ -148,17 +169,23 @@ class FollowerNode:
         ]
         self._thread = threading.Thread(target=self._control_thread, name="follower-control", daemon=True)
         self._thread.start()
+        self._state_thread = threading.Thread(target=self._state_loop, name="follower-state",
+                                              daemon=True)
+        self._state_thread.start()
         self._entities.append(s.liveliness().declare_token(k.follower_alive))
-        log.info("follower ready: robot=%s backend=%s listen=%s keys=%s/ control=%.0f Hz state=%.0f Hz",
-                 self.robot.name, self.backend.name, ",".join(o.listen), k.root,
-                 self.controller.rate_hz, self.state_rate_hz)
+        fol = self.robot.follower
+        log.info("follower ready: robot=%s backend=%s listen=%s keys=%s/ control=%.0f Hz state=%.0f Hz "
+                 "smoothing=%s gains=%s", self.robot.name, self.backend.name, ",".join(o.listen),
+                 k.root, self.controller.rate_hz, self.state_rate_hz, fol.smoothing, fol.gain_set)
         return self
 
     def stop(self) -> None:
         self.stop_event.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
+        for attr in ("_thread", "_state_thread"):
+            thread = getattr(self, attr)
+            if thread is not None:
+                thread.join(timeout=2.0)
+                setattr(self, attr, None)
         if self._session is not None:
             for ent in reversed(self._entities):
                 try:
@@ -184,7 +211,7 @@ class FollowerNode:
 
     # control thread
     def _control_thread(self) -> None:
-        self._next_state_s = time.monotonic()
+        self.realtime["control"] = request_fifo(self.options.rt_priority, "follower control thread")
         try:
             self.controller.run(self.stop_event, self._after_tick)
         except Exception:
@@ -192,18 +219,46 @@ class FollowerNode:
             self.stop_event.set()
 
     def _after_tick(self, now_s: float) -> None:
+        """Control-thread hook: a pending `recover` runs here, between ticks, never concurrently
+        with a backend call."""
         if self._recover_request is not None:
             self._serve_recover()
-        if now_s < self._next_state_s:
-            return
-        self._next_state_s += 1.0 / self.state_rate_hz
-        if self._next_state_s < now_s:
-            self._next_state_s = now_s + 1.0 / self.state_rate_hz
-        if not self.backend.state_fresh:   # e.g. the link to the arm is gone: publish no stale
-            return                          # state, so leaders see the loss (and lock)
-        st = self.controller.state
-        self._state_pub.publish([*st.q, st.gripper_m], [*st.qdot, 0.0], [*st.effort, 0.0])
-        self.states_published += 1
+
+    # state publisher thread
+    def _state_loop(self) -> None:
+        """Publish the newest measured state every 1/state_rate_hz on absolute deadlines. The
+        controller replaces `state` (a NamedTuple of lists) atomically, so reading it needs no
+        lock; a stall of the control loop never delays this thread, and this thread's work
+        never delays a control tick (each sample is ~30 us of zenoh put)."""
+        prio = self.options.rt_priority
+        self.realtime["state"] = request_fifo(prio - 1 if prio > 1 else 0, "follower state thread")
+        period = 1.0 / self.state_rate_hz
+        clock = time.monotonic
+        deadline = last = clock()
+        try:
+            while not self.stop_event.is_set():
+                st = self.controller.state
+                # No stale state while the link to the arm is down (Backend.state_fresh): leaders
+                # see the loss and lock.
+                if st is not None and self.backend.state_fresh:
+                    self._state_pub.publish([*st.q, st.gripper_m], [*st.qdot, 0.0], [*st.effort, 0.0])
+                    self.states_published += 1
+                    if self._target_pub is not None:
+                        c = self.controller
+                        self._target_pub.publish([*c.target_limiter.z, c._gripper_cmd],
+                                                 [*c.target_limiter.v, 0.0])
+                now = clock()
+                if now - last > self.state_gap_max_s:
+                    self.state_gap_max_s = now - last
+                last = now
+                deadline += period
+                if deadline < now - period:
+                    deadline = now
+                delay = deadline - now
+                time.sleep(delay if delay > 1e-4 else 1e-4)   # never spin (SCHED_FIFO)
+        except Exception:
+            log.exception("state publisher failed; stopping the follower")
+            self.stop_event.set()
 
     # zenoh callbacks
     def _on_command(self, sample: zenoh.Sample) -> None:
@@ -312,6 +367,9 @@ class FollowerNode:
             "control_rate_hz": c.rate_hz, "control_rate_hz_measured": round(self._rates[0], 1),
             "overruns": c.overruns, "ticks": c.ticks, "dropped_s": round(c.dropped_s, 4),
             "state_rate_hz": self.state_rate_hz, "state_rate_hz_measured": round(self._rates[1], 1),
+            "state_gap_max_s": round(self.state_gap_max_s, 4),
+            "smoothing": self.robot.follower.smoothing, "gain_set": self.robot.follower.gain_set,
+            "realtime": dict(self.realtime), "limits": c.limit_status(),
         }
 
     def _publish_status(self) -> None:
@@ -361,6 +419,9 @@ def parse_cli(argv: list[str] | None) -> tuple[FollowerOptions, Any]:
 def main(argv: list[str] | None = None) -> int:
     opts, backend_options = parse_cli(argv)
     logging.basicConfig(level=opts.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    # A thread waiting for the GIL gets it after at most this long (default 5 ms): the 1 kHz
+    # loop must not wait a whole default interval behind a zenoh callback.
+    sys.setswitchinterval(5e-4)
     try:
         node = FollowerNode(opts, backend_options=backend_options)
     except ArPuppeteerError as exc:

@@ -43,6 +43,11 @@ class Keys:
         return f"{self.root}/follower/recover"
 
     @property
+    def follower_target(self) -> str:
+        """The follower's smoothed, limited target (only with `follower --publish-target`)."""
+        return f"{self.root}/follower/target"
+
+    @property
     def follower_alive(self) -> str:
         return f"{self.root}/alive/follower"
 
