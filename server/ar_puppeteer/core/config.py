@@ -105,6 +105,7 @@ class FollowerConfig:
     gain_sets: tuple[GainSet, ...]
     smoothing: str             # one of SMOOTHERS
     lowpass_alpha: float       # per control tick (the paper's filter)
+    target_velocity_fraction: float   # the tracked target moves at most this x velocity_max
     oneeuro: OneEuroConfig
     control_rate_hz: float
     state_rate_hz: float
@@ -319,8 +320,11 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotConfig:
                                   beta_s_per_rad=_float(fol, "oneeuro_beta_s_per_rad", w_fol),
                                   d_cutoff_hz=_float(fol, "oneeuro_d_cutoff_hz", w_fol)),
             **{k: _float(fol, k, w_fol)
-               for k in ("lowpass_alpha", "control_rate_hz", "state_rate_hz", "max_step_rad",
-                         "watchdog_s", "max_command_age_s")},
+               for k in ("lowpass_alpha", "target_velocity_fraction", "control_rate_hz",
+                         "state_rate_hz", "max_step_rad", "watchdog_s", "max_command_age_s")},
         ),
     )
+    if not 0.0 < cfg.follower.target_velocity_fraction <= 1.0:
+        raise ConfigError(f"{w_fol}.target_velocity_fraction: must be in (0, 1], "
+                          f"got {cfg.follower.target_velocity_fraction}")
     return _resolve_gains(cfg)

@@ -29,6 +29,7 @@ import ctypes
 import math
 import threading
 import time
+from dataclasses import replace
 from typing import Callable
 
 import numpy as np
@@ -54,6 +55,9 @@ class Controller:
                  limits: JointLimits | None = None):
         self.backend = backend
         self.limits = limits or backend.config.limits
+        frac = config.target_velocity_fraction
+        target_limits = replace(self.limits, velocity_max_rad_s=tuple(
+            frac * v for v in self.limits.velocity_max_rad_s))
         self.rate_hz = float(control_rate_hz or config.control_rate_hz)
         self.period_s = 1.0 / self.rate_hz
         self.watchdog_s = config.watchdog_s
@@ -62,8 +66,8 @@ class Controller:
         check = getattr(backend, "check_stable", None)
         if check is not None:   # a simulation: refuse gains that blow up at the longest sub-step
             check(config.gains.kd_nms_per_rad, self.max_substep_s)
-        self.smoother = make_smoother(config.smoothing, config, self.limits, self.rate_hz)
-        self.target_limiter = TargetLimiter(self.limits)
+        self.smoother = make_smoother(config.smoothing, config, target_limits, self.rate_hz)
+        self.target_limiter = TargetLimiter(target_limits)
         self.torque_limiter = TorqueLimiter(self.limits)
         self.peak_qdot = [0.0] * len(self.limits.velocity_max_rad_s)   # measured, rad/s
         # Python floats: at 7 joints a list comprehension beats a numpy ufunc call here.
@@ -149,7 +153,7 @@ class Controller:
         qf = self._qf
         for _ in range(n):
             st = backend.read_state()
-            qf = limiter.step(smooth(goal, dt), dt)
+            qf = limiter.step(smooth(goal, dt), dt, goal)
             if ff:
                 tau = [p * (f - x) + d * (w - v) for p, d, f, x, w, v in
                        zip(kp, kd, qf, st.q, limiter.v, st.qdot)]

@@ -18,16 +18,22 @@ from typing import Sequence
 from ar_puppeteer.core.config import JointLimits
 
 
+def _brake_speed(distance: float, a_max: float, dt: float) -> float:
+    """Highest speed from which a_max, applied one dt step at a time, stops within `distance`
+    (v^2 / 2a + v dt / 2 = distance: the discrete form, so the last steps do not overshoot)."""
+    return a_max * (math.sqrt(0.25 * dt * dt + 2.0 * distance / a_max) - 0.5 * dt)
+
+
 class TargetLimiter:
     """Velocity and acceleration guard on the target the PD tracks.
 
     The output z follows the input y exactly while y's own motion is within the limits. When y
     runs away (a step, a ramp faster than the arm), z chases it at most at v_max, accelerating
-    and braking at most at a_max: braking starts when the gap left could no longer be closed,
-    `|v - w| <= sqrt(2 a_max |gap|)` relative to y's speed w, so z lands on a step without
-    overshoot (to within a_max dt^2) and reaches it exactly. The braking rule assumes y keeps
-    its speed; a target that brakes harder than a_max is followed at a_max (the arm cannot do
-    better).
+    and braking at most at a_max. Braking starts when the gap could no longer be closed relative
+    to y's current speed w, and, when the caller says where y will come to rest (`rest`: the
+    raw command a filter converges to), when z could no longer stop there: so z lands on a step
+    without overshoot and reaches it exactly. A target that stops harder than a_max is followed
+    at a_max (the arm cannot do better).
     """
 
     def __init__(self, limits: JointLimits):
@@ -47,8 +53,9 @@ class TargetLimiter:
         self.peak_a = [0.0] * self.n         # rad/s^2
         self.peak_jerk = [0.0] * self.n      # rad/s^3 (finite differences of accelerations)
 
-    def step(self, y: Sequence[float], dt: float) -> list[float]:
-        """The limited target after `dt` s, given the input target `y` now."""
+    def step(self, y: Sequence[float], dt: float, rest: Sequence[float] | None = None) -> list[float]:
+        """The limited target after `dt` s, given the input target `y` now (and optionally the
+        point `rest` where y will settle)."""
         z, v, a_prev, y_prev = self.z, self.v, self._a, self._y
         zn, vn, an = [0.0] * self.n, [0.0] * self.n, [0.0] * self.n
         clamped = False
@@ -59,10 +66,19 @@ class TargetLimiter:
             gap = y_prev[i] - z[i]            # left over after moving with y for this step
             amax = self.a_max[i]
             ag = gap if gap >= 0.0 else -gap
-            if ag <= 2.0 * amax * dt * dt:
+            if ag <= amax * dt * dt:
                 vc = w + gap * inv_dt        # lands on y this step
             else:
-                vc = w + math.copysign(math.sqrt(2.0 * amax * ag), gap)
+                vc = w + math.copysign(_brake_speed(ag, amax, dt), gap)
+            if rest is not None:             # never run past where y will stop
+                d = rest[i] - z[i]
+                if d * vc > 0.0:
+                    ad = d if d >= 0.0 else -d
+                    vb = ad * inv_dt if ad <= amax * dt * dt else _brake_speed(ad, amax, dt)
+                    if vc > vb:
+                        vc = vb
+                    elif vc < -vb:
+                        vc = -vb
             vi = v[i]
             lo, hi = vi - amax * dt, vi + amax * dt
             vm = self.v_max[i]
