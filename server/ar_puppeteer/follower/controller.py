@@ -105,6 +105,10 @@ class Controller:
         self._last_valid_s = now_s
 
     @property
+    def gripper_target_m(self) -> float:
+        return self._gripper_cmd
+
+    @property
     def last_valid_s(self) -> float:
         return self._last_valid_s
 

@@ -48,6 +48,7 @@ class TargetLimiter:
         self.v = [0.0] * self.n              # its velocity, rad/s
         self._a = [0.0] * self.n
         self._y = list(self.z)               # previous input
+        self._dt = None                      # previous step length, s
         self.clamped_steps = 0
         self.peak_v = [0.0] * self.n         # rad/s
         self.peak_a = [0.0] * self.n         # rad/s^2
@@ -60,6 +61,12 @@ class TargetLimiter:
         zn, vn, an = [0.0] * self.n, [0.0] * self.n, [0.0] * self.n
         clamped = False
         inv_dt = 1.0 / dt
+        # v is the mean velocity over a step: two of them are half a step each from the boundary
+        # between them, so acceleration = their difference over the mean of both step lengths
+        # (the control loop's sub-steps vary: 1 ms, then 1.4 ms after a late wake-up).
+        h = dt if self._dt is None else 0.5 * (dt + self._dt)
+        inv_h = 1.0 / h
+        self._dt = dt
         for i in range(self.n):
             yi = y[i]
             w = (yi - y_prev[i]) * inv_dt
@@ -80,7 +87,7 @@ class TargetLimiter:
                     elif vc < -vb:
                         vc = -vb
             vi = v[i]
-            lo, hi = vi - amax * dt, vi + amax * dt
+            lo, hi = vi - amax * h, vi + amax * h
             vm = self.v_max[i]
             if lo < -vm:
                 lo = -vm
@@ -91,7 +98,7 @@ class TargetLimiter:
             elif vc > hi:
                 vc, clamped = hi, True
             zn[i] = z[i] + vc * dt
-            acc = (vc - vi) * inv_dt
+            acc = (vc - vi) * inv_h
             an[i] = acc
             jerk = abs(acc - a_prev[i]) * inv_dt
             if abs(vc) > self.peak_v[i]:

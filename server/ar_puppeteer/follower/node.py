@@ -235,22 +235,26 @@ class FollowerNode:
         period = 1.0 / self.state_rate_hz
         clock = time.monotonic
         deadline = last = clock()
+        c, last_tick = self.controller, -1
         try:
             while not self.stop_event.is_set():
-                st = self.controller.state
-                # No stale state while the link to the arm is down (Backend.state_fresh): leaders
-                # see the loss and lock.
-                if st is not None and self.backend.state_fresh:
+                st = c.state
+                # Only a state the controller measured since the last sample (a hung control
+                # loop must show as a silent follower, never as a fresh copy of an old state),
+                # and none while the link to the arm is down (Backend.state_fresh): leaders see
+                # the loss and lock.
+                if st is not None and c.ticks != last_tick and self.backend.state_fresh:
+                    last_tick = c.ticks
                     self._state_pub.publish([*st.q, st.gripper_m], [*st.qdot, 0.0], [*st.effort, 0.0])
                     self.states_published += 1
                     if self._target_pub is not None:
-                        c = self.controller
-                        self._target_pub.publish([*c.target_limiter.z, c._gripper_cmd],
+                        self._target_pub.publish([*c.target_limiter.z, c.gripper_target_m],
                                                  [*c.target_limiter.v, 0.0])
+                    now = clock()
+                    if now - last > self.state_gap_max_s:
+                        self.state_gap_max_s = now - last
+                    last = now
                 now = clock()
-                if now - last > self.state_gap_max_s:
-                    self.state_gap_max_s = now - last
-                last = now
                 deadline += period
                 if deadline < now - period:
                     deadline = now
