@@ -84,6 +84,7 @@ class Controller:
         self.ticks = 0
         self.substeps = 0
         self.overruns = 0
+        self.tick_gap_max_s = 0.0   # longest interval between two ticks (a reader may reset it)
         self.dropped_s = 0.0        # time lost to stalls longer than max_catchup_s
         self.busy_s = 0.0           # time spent inside step() (the bench reads it)
 
@@ -133,6 +134,8 @@ class Controller:
         self._last_tick_s = now_s
         if elapsed > 1.5 * self.period_s:
             self.overruns += 1
+            if elapsed > self.tick_gap_max_s:
+                self.tick_gap_max_s = elapsed
         if elapsed > self.max_catchup_s:
             self.dropped_s += elapsed - self.max_catchup_s
             elapsed = self.max_catchup_s

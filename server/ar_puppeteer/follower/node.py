@@ -31,7 +31,7 @@ from ar_puppeteer.follower.backend import (
     make_backend,
 )
 from ar_puppeteer.follower.controller import Controller
-from ar_puppeteer.follower.realtime import DEFAULT_PRIORITY, request_fifo
+from ar_puppeteer.follower.realtime import DEFAULT_PRIORITY, raise_nice, request_fifo
 from ar_puppeteer.follower.validation import (
     REASONS,
     CommandValidator,
@@ -77,8 +77,9 @@ class FollowerOptions:
     gain_set: str | None = None
     """PD gain set (default: robot TOML [follower] gain_set), e.g. paper or derived"""
     rt_priority: int = DEFAULT_PRIORITY
-    """SCHED_FIFO priority of the control thread (the state publisher runs one below); refused
-    without CAP_SYS_NICE / rtprio (one warning line, then normal scheduling); 0 = do not ask"""
+    """SCHED_FIFO priority of the control thread (the state publisher runs one below; the other
+    threads get nice -10); refused without CAP_SYS_NICE / rtprio (one warning line, then normal
+    scheduling); 0 = do not ask"""
     publish_target: bool = False
     """also publish the smoothed, limited target on follower/target at the state rate (benchmarks)"""
     log_level: str = "INFO"
@@ -146,12 +147,15 @@ class FollowerNode:
         self._status_pub = None
         self.realtime: dict[str, str] = {}      # thread -> scheduling note
         self.state_gap_max_s = 0.0              # longest interval between two state samples
+        self._gap_window = 0.0                  # the same since the last published status
 
     # lifecycle
     def start(self) -> "FollowerNode":
         o = self.options
         first = self.backend.connect()
         self.controller.start(first, time.monotonic())
+        if o.rt_priority > 0:   # before the session: zenoh's threads inherit it
+            self.realtime["other"] = raise_nice(-10, "follower zenoh and main threads")
         self._session = open_session(LinkConfig(mode="router", listen=tuple(o.listen),
                                                 multicast_scouting=o.multicast))
         s, k = self._session, self.keys
@@ -234,7 +238,8 @@ class FollowerNode:
         self.realtime["state"] = request_fifo(prio - 1 if prio > 1 else 0, "follower state thread")
         period = 1.0 / self.state_rate_hz
         clock = time.monotonic
-        deadline = last = clock()
+        deadline = clock()
+        last = None
         c, last_tick = self.controller, -1
         try:
             while not self.stop_event.is_set():
@@ -251,8 +256,12 @@ class FollowerNode:
                         self._target_pub.publish([*c.target_limiter.z, c.gripper_target_m],
                                                  [*c.target_limiter.v, 0.0])
                     now = clock()
-                    if now - last > self.state_gap_max_s:
-                        self.state_gap_max_s = now - last
+                    if last is not None:
+                        gap = now - last
+                        if gap > self._gap_window:
+                            self._gap_window = gap
+                        if gap > self.state_gap_max_s:
+                            self.state_gap_max_s = gap
                     last = now
                 now = clock()
                 deadline += period
@@ -378,7 +387,13 @@ class FollowerNode:
 
     def _publish_status(self) -> None:
         if self._status_pub is not None:
-            self._status_pub.put(json.dumps(self.status()))
+            st = self.status()
+            c = self.controller
+            st["state_gap_max_recent_s"] = round(self._gap_window, 4)
+            st["tick_gap_max_recent_s"] = round(c.tick_gap_max_s, 4)
+            self._gap_window = 0.0
+            c.tick_gap_max_s = 0.0
+            self._status_pub.put(json.dumps(st))
 
 
 class _RecoverRequest:

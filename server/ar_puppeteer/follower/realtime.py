@@ -6,6 +6,13 @@ control thread and the state publisher ask for SCHED_FIFO (the state publisher o
 below the control loop); a refusal (no CAP_SYS_NICE, RLIMIT_RTPRIO 0, not Linux) is logged once
 in one line and the thread runs as before.
 
+The follower's other threads (zenoh's runtime and callback threads, the main thread) cannot be
+FIFO safely (zenoh's threads are not ours to audit for spinning), but they hold the GIL the FIFO
+threads need: a callback preempted by a CPU hog while holding it stalled the FIFO state thread
+for 170 ms under 4 hogs (bench/load.py). So the process also asks for a raised nice value
+(`raise_nice`, -10: ~10x the CPU share of a nice-0 hog, and wake-up preemption) before it opens
+its zenoh session, which every thread created afterwards inherits.
+
 A FIFO thread that never sleeps would own a core (Linux throttles real-time tasks only at 95 %
 of the CPU time), so both loops sleep on every iteration, however late they are
 (`Controller.run` keeps a minimum sleep): they can be late, never spin.
@@ -52,3 +59,20 @@ def current_policy() -> str:
         return "other"
     policy = getter(0)
     return {getattr(os, "SCHED_FIFO", -1): "fifo", getattr(os, "SCHED_RR", -2): "rr"}.get(policy, "other")
+
+
+def raise_nice(nice: int, what: str) -> str:
+    """Set the calling thread's nice value (Linux: per thread, inherited by threads it creates
+    later); returns a one-line note (WARNING when refused)."""
+    setter = getattr(os, "setpriority", None)
+    if setter is None or nice >= 0:
+        return f"{what}: default nice"
+    try:
+        setter(os.PRIO_PROCESS, 0, nice)
+    except OSError as exc:
+        note = f"{what}: nice {nice} refused ({exc.strerror}); default nice"
+        log.warning("%s", note)
+        return note
+    note = f"{what}: nice {nice}"
+    log.info("%s", note)
+    return note
