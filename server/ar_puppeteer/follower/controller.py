@@ -167,7 +167,7 @@ class Controller:
             else:   # the paper's PD: damping on the measured velocity alone
                 tau = [p * (f - x) - d * v for p, d, f, x, v in zip(kp, kd, qf, st.q, st.qdot)]
             backend.apply_command(tlim(tau, dt), qf, grip, dt)
-            for i, v in enumerate(st.qdot):
+            for i, v in enumerate(st.qdot):   # measured peak speed
                 if v > peak[i] or -v > peak[i]:
                     peak[i] = abs(v)
         self._qf = qf

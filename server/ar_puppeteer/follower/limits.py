@@ -40,6 +40,7 @@ class TargetLimiter:
         self.v_max = [float(x) for x in limits.velocity_max_rad_s]
         self.a_max = [float(x) for x in limits.acceleration_max_rad_s2]
         self.n = len(self.v_max)
+        self._no_rest = (None,) * self.n
         self.reset([0.0] * self.n)
 
     def reset(self, q: Sequence[float]) -> None:
@@ -57,9 +58,6 @@ class TargetLimiter:
     def step(self, y: Sequence[float], dt: float, rest: Sequence[float] | None = None) -> list[float]:
         """The limited target after `dt` s, given the input target `y` now (and optionally the
         point `rest` where y will settle)."""
-        z, v, a_prev, y_prev = self.z, self.v, self._a, self._y
-        zn, vn, an = [0.0] * self.n, [0.0] * self.n, [0.0] * self.n
-        clamped = False
         inv_dt = 1.0 / dt
         # v is the mean velocity over a step: two of them are half a step each from the boundary
         # between them, so acceleration = their difference over the mean of both step lengths
@@ -67,28 +65,32 @@ class TargetLimiter:
         h = dt if self._dt is None else 0.5 * (dt + self._dt)
         inv_h = 1.0 / h
         self._dt = dt
-        for i in range(self.n):
-            yi = y[i]
-            w = (yi - y_prev[i]) * inv_dt
-            gap = y_prev[i] - z[i]            # left over after moving with y for this step
-            amax = self.a_max[i]
-            ag = gap if gap >= 0.0 else -gap
-            if ag <= amax * dt * dt:
-                vc = w + gap * inv_dt        # lands on y this step
+        dt2 = dt * dt
+        zn, vn, an = [], [], []
+        clamped = False
+        pv, pa, pj = self.peak_v, self.peak_a, self.peak_jerk
+        i = 0
+        for yi, ypi, zi, vi, api, amax, vm, ri in zip(y, self._y, self.z, self.v, self._a,
+                                                      self.a_max, self.v_max,
+                                                      self._no_rest if rest is None else rest):
+            w = (yi - ypi) * inv_dt
+            gap = ypi - zi                    # left over after moving with y for this step
+            if gap == 0.0:                    # the usual case: z is tracking y exactly
+                vc = w
             else:
-                vc = w + math.copysign(_brake_speed(ag, amax, dt), gap)
-            if rest is not None:             # never run past where y will stop
-                d = rest[i] - z[i]
+                ag = gap if gap > 0.0 else -gap
+                if ag <= amax * dt2:
+                    vc = w + gap * inv_dt     # lands on y this step
+                else:
+                    vc = w + math.copysign(_brake_speed(ag, amax, dt), gap)
+            if ri is not None:                # never run past where y will stop
+                d = ri - zi
                 if d * vc > 0.0:
-                    ad = d if d >= 0.0 else -d
-                    vb = ad * inv_dt if ad <= amax * dt * dt else _brake_speed(ad, amax, dt)
-                    if vc > vb:
-                        vc = vb
-                    elif vc < -vb:
-                        vc = -vb
-            vi = v[i]
+                    ad, av = (d, vc) if d > 0.0 else (-d, -vc)
+                    if av * av + av * amax * dt > 2.0 * amax * ad:   # i.e. av > _brake_speed(ad)
+                        vb = ad * inv_dt if ad <= amax * dt2 else _brake_speed(ad, amax, dt)
+                        vc = vb if vc > 0.0 else -vb
             lo, hi = vi - amax * h, vi + amax * h
-            vm = self.v_max[i]
             if lo < -vm:
                 lo = -vm
             if hi > vm:
@@ -97,17 +99,18 @@ class TargetLimiter:
                 vc, clamped = lo, True
             elif vc > hi:
                 vc, clamped = hi, True
-            zn[i] = z[i] + vc * dt
+            zn.append(zi + vc * dt)
+            vn.append(vc)
             acc = (vc - vi) * inv_h
-            an[i] = acc
-            jerk = abs(acc - a_prev[i]) * inv_dt
-            if abs(vc) > self.peak_v[i]:
-                self.peak_v[i] = abs(vc)
-            if abs(acc) > self.peak_a[i]:
-                self.peak_a[i] = abs(acc)
-            if jerk > self.peak_jerk[i]:
-                self.peak_jerk[i] = jerk
-            vn[i] = vc
+            an.append(acc)
+            if vc > pv[i] or -vc > pv[i]:
+                pv[i] = abs(vc)
+            if acc > pa[i] or -acc > pa[i]:
+                pa[i] = abs(acc)
+            jerk = (acc - api) * inv_dt
+            if jerk > pj[i] or -jerk > pj[i]:
+                pj[i] = abs(jerk)
+            i += 1
         self.z, self.v, self._a, self._y = zn, vn, an, list(y)
         if clamped:
             self.clamped_steps += 1
@@ -131,26 +134,28 @@ class TorqueLimiter:
         self.peak_tau = [0.0] * self.n        # N m
 
     def limit(self, tau: Sequence[float], dt: float) -> list[float]:
-        prev, out = self.tau, [0.0] * self.n
+        out = []
         clamped = False
-        for i in range(self.n):
-            t, p = tau[i], prev[i]
-            step = self.rate_max[i] * dt
+        inv_dt = 1.0 / dt
+        pr, pt = self.peak_rate, self.peak_tau
+        i = 0
+        for t, p, r, m in zip(tau, self.tau, self.rate_max, self.tau_max):
+            step = r * dt
             if t > p + step:
                 t, clamped = p + step, True
             elif t < p - step:
                 t, clamped = p - step, True
-            m = self.tau_max[i]
             if t > m:
                 t, clamped = m, True
             elif t < -m:
                 t, clamped = -m, True
-            rate = abs(t - p) / dt
-            if rate > self.peak_rate[i]:
-                self.peak_rate[i] = rate
-            if abs(t) > self.peak_tau[i]:
-                self.peak_tau[i] = abs(t)
-            out[i] = t
+            rate = (t - p) * inv_dt
+            if rate > pr[i] or -rate > pr[i]:
+                pr[i] = abs(rate)
+            if t > pt[i] or -t > pt[i]:
+                pt[i] = abs(t)
+            out.append(t)
+            i += 1
         self.tau = out
         if clamped:
             self.clamped_steps += 1

@@ -69,21 +69,19 @@ class OneEuro:
         self._x = list(self.y)
         self._dx = [0.0] * len(self.y)
 
-    @staticmethod
-    def _alpha(cutoff_hz: float, dt: float) -> float:
-        return 1.0 / (1.0 + 1.0 / (2.0 * math.pi * cutoff_hz * dt))
-
     def step(self, goal: Sequence[float], dt: float) -> list[float]:
         c = self.cfg
-        a_d = self._alpha(c.d_cutoff_hz, dt)
         inv_dt = 1.0 / dt
-        y, dxs, xs = self.y, self._dx, self._x
-        out, dxn = [0.0] * len(y), [0.0] * len(y)
-        for i, g in enumerate(goal):
-            dx = dxs[i] + a_d * ((g - xs[i]) * inv_dt - dxs[i])
-            a = self._alpha(c.min_cutoff_hz + c.beta_s_per_rad * abs(dx), dt)
-            out[i] = y[i] + a * (g - y[i])
-            dxn[i] = dx
+        w = 2.0 * math.pi * dt      # alpha(fc) = 1 / (1 + 1 / (2 pi fc dt)) = fc w / (1 + fc w)
+        fd = c.d_cutoff_hz * w
+        a_d = fd / (1.0 + fd)
+        mc, beta = c.min_cutoff_hz, c.beta_s_per_rad
+        out, dxn = [], []
+        for g, yi, dxi, xi in zip(goal, self.y, self._dx, self._x):
+            dx = dxi + a_d * ((g - xi) * inv_dt - dxi)
+            f = (mc + beta * (dx if dx > 0.0 else -dx)) * w
+            out.append(yi + f / (1.0 + f) * (g - yi))
+            dxn.append(dx)
         self.y, self._dx, self._x = out, dxn, list(goal)
         return out
 
