@@ -1,5 +1,5 @@
-"""Every follower smoother, followed by the target limiter exactly as the controller runs them
-(1 ms sub-steps, commands held between 50 Hz arrivals): stable, within the velocity and
+"""Every follower smoother, followed by the target limiter, as the controller runs them
+(`TargetShaper`; 1 ms sub-steps, commands held between 50 Hz arrivals): stable, within the velocity and
 acceleration limits (and jerk, where ruckig plans), holds a noisy stationary target within
 jitter bounds, converges to a step exactly, and holds / resumes without a jump."""
 
@@ -8,8 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from ar_puppeteer.core.config import SMOOTHERS, load_robot
-from ar_puppeteer.follower.limits import TargetLimiter
-from ar_puppeteer.follower.smoothing import make_smoother
+from ar_puppeteer.follower.smoothing import TargetShaper
 
 ROBOT = load_robot("panda")
 LIM = ROBOT.limits
@@ -22,10 +21,8 @@ CMD_EVERY = 20   # ticks: 50 Hz commands
 
 def run(name: str, command, seconds: float, hold_after_s: float | None = None):
     """Target positions, one row per 1 ms tick; `command(t)` gives the goal (or None = hold)."""
-    sm = make_smoother(name, ROBOT.follower, LIM, 1000.0)
-    lim = TargetLimiter(LIM)
-    sm.reset(Q0)
-    lim.reset(Q0)
+    shaper = TargetShaper(name, ROBOT.follower, LIM, 1000.0)
+    shaper.reset(Q0)
     out, goal, holding = [], Q0.tolist(), False
     for k in range(int(round(seconds / DT))):
         t = k * DT
@@ -34,9 +31,9 @@ def run(name: str, command, seconds: float, hold_after_s: float | None = None):
             goal = None if g is None else np.asarray(g, float).tolist()
         hold = goal is None or (hold_after_s is not None and t >= hold_after_s)
         if holding and not hold:
-            sm.resume()
+            shaper.resume()
         holding = hold
-        out.append(lim.step(sm.step(None if hold else goal, DT), DT, None if hold else goal))
+        out.append(shaper.step(None if hold else goal, DT))
     return np.array(out)
 
 

@@ -36,8 +36,8 @@ import numpy as np
 
 from ar_puppeteer.core.config import FollowerConfig, JointLimits
 from ar_puppeteer.follower.backend import Backend, BackendState
-from ar_puppeteer.follower.limits import TargetLimiter, TorqueLimiter
-from ar_puppeteer.follower.smoothing import make_smoother
+from ar_puppeteer.follower.limits import TorqueLimiter
+from ar_puppeteer.follower.smoothing import TargetShaper
 
 
 def reduce_timer_slack() -> None:
@@ -66,8 +66,8 @@ class Controller:
         check = getattr(backend, "check_stable", None)
         if check is not None:   # a simulation: refuse gains that blow up at the longest sub-step
             check(config.gains.kd_nms_per_rad, self.max_substep_s)
-        self.smoother = make_smoother(config.smoothing, config, target_limits, self.rate_hz)
-        self.target_limiter = TargetLimiter(target_limits)
+        self.shaper = TargetShaper(config.smoothing, config, target_limits, self.rate_hz)
+        self.target_limiter = self.shaper.limiter
         self.torque_limiter = TorqueLimiter(self.limits)
         self.peak_qdot = [0.0] * len(self.limits.velocity_max_rad_s)   # measured, rad/s
         # Python floats: at 7 joints a list comprehension beats a numpy ufunc call here.
@@ -92,8 +92,7 @@ class Controller:
         """Begin holding the measured position."""
         self.state = state
         self._qf = [float(x) for x in state.q]
-        self.smoother.reset(self._qf)
-        self.target_limiter.reset(self._qf)
+        self.shaper.reset(self._qf)
         self.torque_limiter.reset(state.effort if len(state.effort) == len(self._qf) else None)
         self._gripper_cmd = state.gripper_m
         self._last_tick_s = now_s
@@ -149,18 +148,19 @@ class Controller:
                 self.hold_since_s = now_s
                 self._gripper_cmd = self.backend.read_state().gripper_m
             else:
-                self.smoother.resume()
+                self.shaper.resume()
         goal = None
         if not hold:
             self._gripper_cmd = target[1]
             goal = target[0]
         backend, kp, kd, grip = self.backend, self._kp, self._kd, self._gripper_cmd
-        smooth, limiter, tlim = self.smoother.step, self.target_limiter, self.torque_limiter.limit
-        ff, peak = self.smoother.feedforward, self.peak_qdot
+        shaper, tlim = self.shaper, self.torque_limiter.limit
+        limiter = shaper.limiter
+        ff, peak = shaper.feedforward, self.peak_qdot
         qf = self._qf
         for _ in range(n):
             st = backend.read_state()
-            qf = limiter.step(smooth(goal, dt), dt, goal)
+            qf = shaper.step(goal, dt)
             if ff:
                 tau = [p * (f - x) + d * (w - v) for p, d, f, x, w, v in
                        zip(kp, kd, qf, st.q, limiter.v, st.qdot)]

@@ -18,6 +18,9 @@ from typing import Sequence
 from ar_puppeteer.core.config import JointLimits
 
 
+_EPS_RAD_S = 1e-9   # a signal exactly at a limit (ruckig's) is not clamped for rounding errors
+
+
 def _brake_speed(distance: float, a_max: float, dt: float) -> float:
     """Highest speed from which a_max, applied one dt step at a time, stops within `distance`
     (v^2 / 2a + v dt / 2 = distance: the discrete form, so the last steps do not overshoot)."""
@@ -54,6 +57,11 @@ class TargetLimiter:
         self.peak_v = [0.0] * self.n         # rad/s
         self.peak_a = [0.0] * self.n         # rad/s^2
         self.peak_jerk = [0.0] * self.n      # rad/s^3 (finite differences of accelerations)
+
+    @property
+    def accel(self) -> list[float]:
+        """The output's acceleration over the last step, rad/s^2."""
+        return self._a
 
     def step(self, y: Sequence[float], dt: float, rest: Sequence[float] | None = None) -> list[float]:
         """The limited target after `dt` s, given the input target `y` now (and optionally the
@@ -95,9 +103,9 @@ class TargetLimiter:
                 lo = -vm
             if hi > vm:
                 hi = vm
-            if vc < lo:
+            if vc < lo - _EPS_RAD_S:
                 vc, clamped = lo, True
-            elif vc > hi:
+            elif vc > hi + _EPS_RAD_S:
                 vc, clamped = hi, True
             zn.append(zi + vc * dt)
             vn.append(vc)

@@ -15,8 +15,9 @@ freezes where it is; ruckig brakes to a stop within its limits (no velocity jump
 there. Resume: the filter restarts from the current target, so the first command after a hold
 is tracked from where the target is, never from a stale filter state.
 
-The follower applies `limits.TargetLimiter` after any of these (a no-op when the output is within
-limits, which ruckig's always is).
+`TargetShaper` is what the controller runs: the smoother, then `limits.TargetLimiter` (a no-op
+when the output is within limits, which ruckig's always is; when it clamps, the tracker re-plans
+from what was applied).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from ruckig import ControlInterface, InputParameter, Result, Ruckig, Synchroniza
 
 from ar_puppeteer.core.config import SMOOTHERS, FollowerConfig, JointLimits, OneEuroConfig
 from ar_puppeteer.core.errors import ConfigError
+from ar_puppeteer.follower.limits import TargetLimiter
 
 
 class LowPass:
@@ -166,11 +168,17 @@ class Smoother:
                 part.reset(q)
         self.output = [float(x) for x in q]
 
-    def resume(self) -> None:
-        """A command after a hold: the filter restarts from the current target (the tracker
-        keeps its state: it is continuous already)."""
+    def resume(self, target: Sequence[float]) -> None:
+        """A command after a hold: the filter restarts from the target the PD tracks (the
+        tracker keeps its state: it is continuous already)."""
         if self.prefilter is not None:
-            self.prefilter.reset(self.output)
+            self.prefilter.reset(target)
+
+    def sync(self, p: Sequence[float], v: Sequence[float], a: Sequence[float]) -> None:
+        """The limiter clamped the output: the tracker plans on from what was applied."""
+        if self.tracker is not None:
+            self.tracker.p, self.tracker.v, self.tracker.a = list(p), list(v), list(a)
+            self.tracker._goal = None      # re-plan from this state
 
     def step(self, goal: Sequence[float] | None, dt: float) -> list[float]:
         """The smoothed target after `dt` s; `goal=None` holds."""
@@ -193,3 +201,37 @@ def make_smoother(name: str, cfg: FollowerConfig, limits: JointLimits, rate_hz: 
            "oneeuro_ruckig": lambda: OneEuro(cfg.oneeuro)}.get(name)
     tracker = RuckigTracker(limits) if name in ("ruckig", "oneeuro_ruckig") else None
     return Smoother(name, pre() if pre else None, tracker)
+
+
+class TargetShaper:
+    """Command -> the target the PD tracks: the named smoother, then the target limiter."""
+
+    def __init__(self, name: str, cfg: FollowerConfig, limits: JointLimits, rate_hz: float):
+        self.smoother = make_smoother(name, cfg, limits, rate_hz)
+        self.limiter = TargetLimiter(limits)
+        self.feedforward = self.smoother.feedforward   # the PD adds `velocity`
+
+    def reset(self, q: Sequence[float]) -> None:
+        self.smoother.reset(q)
+        self.limiter.reset(q)
+
+    def resume(self) -> None:
+        """The first command after a hold: the filter restarts from the held target."""
+        self.smoother.resume(self.limiter.z)
+
+    @property
+    def target(self) -> list[float]:
+        return self.limiter.z
+
+    @property
+    def velocity(self) -> list[float]:
+        return self.limiter.v
+
+    def step(self, goal: Sequence[float] | None, dt: float) -> list[float]:
+        """The limited target after `dt` s; `goal=None` holds."""
+        lim = self.limiter
+        clamped = lim.clamped_steps
+        z = lim.step(self.smoother.step(goal, dt), dt, goal)
+        if lim.clamped_steps != clamped:
+            self.smoother.sync(z, lim.v, lim.accel)
+        return z
