@@ -349,9 +349,10 @@ def fmt(x, w=6, d=0) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--configs", default="lowpass:paper,lowpass:derived,oneeuro_ruckig:paper,"
-                                         "oneeuro_ruckig:derived,ruckig:derived",
-                    help="smoothing:gain_set pairs; the first is the baseline")
+    ap.add_argument("--configs", default="lowpass:paper,lowpass:derived,ruckig:derived,"
+                                         "oneeuro_ruckig:paper,oneeuro_ruckig:derived",
+                    help="smoothing:gain_set pairs; the first is the baseline, the last is split "
+                         "by stage next to it")
     ap.add_argument("--drag-s", type=float, default=2.5)
     ap.add_argument("--leader-child", help=argparse.SUPPRESS)
     args = ap.parse_args()

@@ -208,6 +208,6 @@ class Controller:
             "target_clamped_steps": ql.clamped_steps, "torque_clamped_steps": tl.clamped_steps,
             "peak_qdot_rad_s": r(self.peak_qdot), "peak_target_velocity_rad_s": r(ql.peak_v),
             "peak_target_acceleration_rad_s2": r(ql.peak_a, 2),
-            "peak_target_jerk_rad_s3": r(ql.peak_jerk, 0),
+            "peak_target_jerk_rad_s3": r(self.shaper.peak_jerk, 0),
             "peak_torque_nm": r(tl.peak_tau, 2), "peak_torque_rate_nm_s": r(tl.peak_rate, 1),
         }

@@ -56,7 +56,6 @@ class TargetLimiter:
         self.clamped_steps = 0
         self.peak_v = [0.0] * self.n         # rad/s
         self.peak_a = [0.0] * self.n         # rad/s^2
-        self.peak_jerk = [0.0] * self.n      # rad/s^3 (finite differences of accelerations)
 
     @property
     def accel(self) -> list[float]:
@@ -76,11 +75,10 @@ class TargetLimiter:
         dt2 = dt * dt
         zn, vn, an = [], [], []
         clamped = False
-        pv, pa, pj = self.peak_v, self.peak_a, self.peak_jerk
+        pv, pa = self.peak_v, self.peak_a
         i = 0
-        for yi, ypi, zi, vi, api, amax, vm, ri in zip(y, self._y, self.z, self.v, self._a,
-                                                      self.a_max, self.v_max,
-                                                      self._no_rest if rest is None else rest):
+        for yi, ypi, zi, vi, amax, vm, ri in zip(y, self._y, self.z, self.v, self.a_max, self.v_max,
+                                                 self._no_rest if rest is None else rest):
             w = (yi - ypi) * inv_dt
             gap = ypi - zi                    # left over after moving with y for this step
             if gap == 0.0:                    # the usual case: z is tracking y exactly
@@ -115,9 +113,6 @@ class TargetLimiter:
                 pv[i] = abs(vc)
             if acc > pa[i] or -acc > pa[i]:
                 pa[i] = abs(acc)
-            jerk = (acc - api) * inv_dt
-            if jerk > pj[i] or -jerk > pj[i]:
-                pj[i] = abs(jerk)
             i += 1
         self.z, self.v, self._a, self._y = zn, vn, an, list(y)
         if clamped:

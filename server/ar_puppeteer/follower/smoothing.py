@@ -214,6 +214,9 @@ class TargetShaper:
     def reset(self, q: Sequence[float]) -> None:
         self.smoother.reset(q)
         self.limiter.reset(q)
+        n = len(self.limiter.z)
+        self.peak_jerk = [0.0] * n       # rad/s^3 of the target
+        self._a = [0.0] * n
 
     def resume(self) -> None:
         """The first command after a hold: the filter restarts from the held target."""
@@ -229,9 +232,20 @@ class TargetShaper:
 
     def step(self, goal: Sequence[float] | None, dt: float) -> list[float]:
         """The limited target after `dt` s; `goal=None` holds."""
-        lim = self.limiter
+        lim, tracker = self.limiter, self.smoother.tracker
         clamped = lim.clamped_steps
         z = lim.step(self.smoother.step(goal, dt), dt, goal)
         if lim.clamped_steps != clamped:
             self.smoother.sync(z, lim.v, lim.accel)
+            acc = lim.accel
+        else:
+            # ruckig's own acceleration when it planned the target (exact: the limiter's finite
+            # differences of mean velocities over uneven sub-steps overstate jerk ~2x)
+            acc = tracker.a if tracker is not None else lim.accel
+        pj, inv_dt = self.peak_jerk, 1.0 / dt
+        for i, (a, a0) in enumerate(zip(acc, self._a)):
+            j = (a - a0) * inv_dt
+            if j > pj[i] or -j > pj[i]:
+                pj[i] = abs(j)
+        self._a = acc
         return z
