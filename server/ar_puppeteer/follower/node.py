@@ -78,7 +78,7 @@ class FollowerOptions:
     """PD gain set (default: robot TOML [follower] gain_set), e.g. paper or derived"""
     rt_priority: int = DEFAULT_PRIORITY
     """SCHED_FIFO priority of the control thread (the state publisher runs one below; the other
-    threads get nice -10); refused without CAP_SYS_NICE / rtprio (one warning line, then normal
+    threads of the process get nice -10); refused without CAP_SYS_NICE / rtprio (one warning line, then normal
     scheduling); 0 = do not ask"""
     publish_target: bool = False
     """also publish the smoothed, limited target on follower/target at the state rate (benchmarks)"""
@@ -154,8 +154,6 @@ class FollowerNode:
         o = self.options
         first = self.backend.connect()
         self.controller.start(first, time.monotonic())
-        if o.rt_priority > 0:   # before the session: zenoh's threads inherit it
-            self.realtime["other"] = raise_nice(-10, "follower zenoh and main threads")
         self._session = open_session(LinkConfig(mode="router", listen=tuple(o.listen),
                                                 multicast_scouting=o.multicast))
         s, k = self._session, self.keys
@@ -441,11 +439,17 @@ def main(argv: list[str] | None = None) -> int:
     # A thread waiting for the GIL gets it after at most this long (default 5 ms): the 1 kHz
     # loop must not wait a whole default interval behind a zenoh callback.
     sys.setswitchinterval(5e-4)
+    # Before the session exists: every thread created from here on (zenoh's) inherits it. Only
+    # in the process, never for an in-process FollowerNode (it would renice its caller).
+    nice_note = (raise_nice(-10, "follower zenoh and main threads") if opts.rt_priority > 0
+                 else None)
     try:
         node = FollowerNode(opts, backend_options=backend_options)
     except ArPuppeteerError as exc:
         log.error("%s", exc)
         return 2
+    if nice_note is not None:
+        node.realtime["other"] = nice_note
     stop = node.stop_event
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
