@@ -157,8 +157,12 @@ class FollowerNode:
         self._session = open_session(LinkConfig(mode="router", listen=tuple(o.listen),
                                                 multicast_scouting=o.multicast))
         s, k = self._session, self.keys
+        # Batched, not express: with the state thread at SCHED_FIFO and zenoh's own threads not,
+        # express samples overflowed the transmit queue whenever the machine was busy (65-96 of
+        # 100 samples/s reached a client at load average 10-15; batched: all of them).
         self._state_pub = JointStatePublisher(s, k.state, self.robot.joint_names,
-                                              priority=zenoh.Priority.INTERACTIVE_HIGH)
+                                              priority=zenoh.Priority.INTERACTIVE_HIGH,
+                                              express=False)
         if o.publish_target:
             self._target_pub = JointStatePublisher(s, k.follower_target, self.robot.joint_names,
                                                    priority=zenoh.Priority.INTERACTIVE_LOW)
