@@ -115,8 +115,8 @@ class Rig:
 
 
 @pytest.fixture
-def rig(follower_proc, robot):
-    fp = follower_proc()
+def rig(request, follower_proc, robot):
+    fp = follower_proc(*getattr(request, "param", ()))   # follower options, via indirect params
     op = Operator(fp.endpoint, fp.keys, robot.config.n_joints)
     leader = Leader(robot, LinkConfig(mode="client", connect=(fp.endpoint,)), fp.keys,
                     LeaderConfig(rate_hz=50.0))
@@ -173,9 +173,10 @@ def test_grasp_move_teleport_fault_and_regrasp(rig):
     assert not rig.status().ik_fault and not rig.status().velocity_fault
 
 
+@pytest.mark.parametrize("rig", [("--gain-set", "paper", "--smoothing", "lowpass")], indirect=True)
 def test_divergence_locks_and_realign_unlocks(rig):
-    """Joint 7 of the sim follower is slow (paper gains, ~1 s time constant): spinning the hand
-    at 0.5 rad/s leaves it behind by more than the 0.2 rad divergence threshold."""
+    """Joint 7 of the sim follower with the paper's gains is slow (~1 s time constant): spinning
+    the hand at 0.5 rad/s leaves it behind by more than the 0.2 rad divergence threshold."""
     op = rig.op
     ee0 = rig.ee_world()
     op.send("op", ee0, grasp=True)

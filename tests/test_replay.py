@@ -131,7 +131,8 @@ def test_approach_ramps_with_bounded_speed_and_starts_aligned(tmp_path, follower
     assert report.approached and report.aborted is None
     assert report.initial_offset_rad == pytest.approx(0.4, abs=0.01)
     assert report.start_error_rad <= 0.02                  # not "up to 0.2 rad off"
-    assert report.approach_s >= 0.4 / 0.4                 # 0.4 rad at <= 0.4 rad/s takes >= 1 s
+    # 0.4 rad at <= 0.4 rad/s: 30 ramp commands at 30 fps, the last one 29 periods after the first
+    assert report.approach_s >= 0.4 / 0.4 - 1.5 / 30
     assert max(speeds) < 0.4 * 1.5, max(speeds)           # the follower never moved fast
     assert report.frames_sent == 30 and max(report.max_error_rad) < 0.05
     assert np.abs(end - ep["action"][-1, :7]).max() < 0.05

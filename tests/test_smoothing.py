@@ -113,3 +113,19 @@ def test_hold_never_jumps_and_resume_starts_from_the_held_target(name):
     assert np.all(held[0] <= Q0 + speed * 0.5 + 1e-6)   # stopped short of the last command
     resumed = z[1000:1020]
     assert np.abs(resumed[0] - held[-1]).max() <= V_MAX.max() * DT * 1.01
+
+
+@pytest.mark.parametrize("name", ["ruckig", "oneeuro_ruckig"])
+def test_a_sparse_command_ramp_is_tracked_without_stop_and_go(name):
+    """A 0.4 rad/s ramp commanded at 30 Hz (a replay's rate): ruckig tracks the interpolated
+    commands, so the target's speed stays near the ramp's instead of pulsing to ~2x."""
+    global CMD_EVERY
+    every, CMD_EVERY = CMD_EVERY, 33
+    try:
+        z = run(name, lambda t: Q0 + 0.4 * t, 1.5)
+    finally:
+        CMD_EVERY = every
+    v, _, _ = derivatives(z)
+    steady = np.abs(v[300:])
+    assert steady.max() < 0.4 * 1.2, steady.max(axis=0).round(3)
+    assert np.abs(z[-1] - (Q0 + 0.4 * 1.5)).max() < 0.04   # and it keeps up (lag < 0.1 s)

@@ -9,6 +9,7 @@ target its PD tracks. `[follower] smoothing` picks one (`--smoothing` overrides 
   velocity/acceleration/jerk limits, re-planned from its own state every tick. The PD adds the
   planned velocity (tau = kp (q* - q) + kd (qdot* - qdot)), so it does not lag a drag by kd/kp.
 - `oneeuro`, `ruckig`: either part alone. `none`: the raw command (the limiter still applies).
+  Before ruckig, the held command is first interpolated into a ramp (`CommandInterpolator`).
 
 Every smoother runs every control sub-step with the measured dt. Hold (watchdog): the filter
 freezes where it is; ruckig brakes to a stop within its limits (no velocity jump) and stays
@@ -88,6 +89,46 @@ class OneEuro:
         return out
 
 
+class CommandInterpolator:
+    """Turns the held command (a staircase at the leader's rate) into a continuous ramp: each new
+    command is reached linearly from where the goal is, over the measured interval since the
+    previous command (at most 0.1 s; 20 ms for the first one after a start or a hold).
+
+    Before ruckig: on a staircase, a tracker that plans to stop at every step goes stop-and-go,
+    its speed pulsing to ~2x the command's (30 Hz replay at 0.4 rad/s peaked at 0.9 rad/s). The
+    ramp is never outside the segment between two commands, so it never runs past the newest one;
+    the price is half a command period of lag (10 ms at 50 Hz)."""
+
+    FIRST_S = 0.02
+    MAX_S = 0.1
+
+    def __init__(self):
+        self.reset([])
+
+    def reset(self, q: Sequence[float]) -> None:
+        self.pos = [float(x) for x in q]
+        self._start = self._end = self.pos
+        self._t = self._t_seg = 0.0
+        self._t_cmd = -math.inf
+        self._span = self.FIRST_S
+        self._cmd: object = None
+
+    def step(self, cmd: Sequence[float], dt: float) -> list[float]:
+        t0 = self._t
+        self._t = t = t0 + dt
+        if cmd is not self._cmd:      # a new command (the controller hands each one as a new list)
+            interval = t - self._t_cmd
+            self._span = interval if interval <= self.MAX_S else self.FIRST_S
+            self._start, self._end, self._t_seg = self.pos, list(cmd), t0
+            self._t_cmd, self._cmd = t, cmd
+        u = (t - self._t_seg) / self._span
+        if u >= 1.0:
+            self.pos = self._end
+        else:
+            self.pos = [a + u * (b - a) for a, b in zip(self._start, self._end)]
+        return self.pos
+
+
 class RuckigTracker:
     """Jerk-limited online trajectory to the (moving) goal, re-planned from its own state.
 
@@ -152,18 +193,20 @@ class RuckigTracker:
 
 
 class Smoother:
-    """An optional filter followed by an optional ruckig tracker (see the module docstring)."""
+    """An optional filter followed by an optional ruckig tracker (see the module docstring); a
+    tracker gets the commands interpolated (`CommandInterpolator`) before the filter."""
 
     def __init__(self, name: str, prefilter: LowPass | OneEuro | None, tracker: RuckigTracker | None):
         self.name = name
         self.prefilter = prefilter
         self.tracker = tracker
+        self.interpolator = CommandInterpolator() if tracker is not None else None
         self.feedforward = tracker is not None   # the PD adds the planned velocity
         self.output: list[float] = []
 
     def reset(self, q: Sequence[float]) -> None:
         """At rest at `q` (start-up)."""
-        for part in (self.prefilter, self.tracker):
+        for part in (self.interpolator, self.prefilter, self.tracker):
             if part is not None:
                 part.reset(q)
         self.output = [float(x) for x in q]
@@ -171,8 +214,9 @@ class Smoother:
     def resume(self, target: Sequence[float]) -> None:
         """A command after a hold: the filter restarts from the target the PD tracks (the
         tracker keeps its state: it is continuous already)."""
-        if self.prefilter is not None:
-            self.prefilter.reset(target)
+        for part in (self.interpolator, self.prefilter):
+            if part is not None:
+                part.reset(target)
 
     def sync(self, p: Sequence[float], v: Sequence[float], a: Sequence[float]) -> None:
         """The limiter clamped the output: the tracker plans on from what was applied."""
@@ -186,6 +230,8 @@ class Smoother:
         if goal is None:
             y = None if tracker is not None else self.output   # frozen filter
         else:
+            if self.interpolator is not None:
+                goal = self.interpolator.step(goal, dt)
             y = pre.step(goal, dt) if pre is not None else goal
         if tracker is not None:
             y = tracker.step(y, dt)
