@@ -122,7 +122,12 @@ class TargetLimiter:
 
 class TorqueLimiter:
     """|tau| <= tau_max and |tau - tau_prev| <= rate_max * dt, per joint (rate first, then the
-    value: the result satisfies both because tau_prev is itself within the value limit)."""
+    value: the result satisfies both because tau_prev is itself within the value limit).
+
+    Measured with the sim arm: ruckig plans at the datasheet jerk (7500 rad/s^3 on joint 1), and
+    following that takes ~M_11 * 7500 = 6000 N m/s of torque rate, so on a step the first ~10 ms
+    are shaped by this limiter (a drag never is). Planning at jerk = rate_max / M_ii instead
+    would avoid it for +5 ms of drag lag; the limiter makes it safe either way."""
 
     def __init__(self, limits: JointLimits):
         self.tau_max = [float(x) for x in limits.torque_max_nm]
