@@ -46,4 +46,4 @@ def test_unknown_backend_lists_valid_ones():
     out = subprocess.run([sys.executable, "-m", "ar_puppeteer.cli", "follower", "--backend", "franka",
                           "--listen", "tcp/127.0.0.1:1"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
-    assert "unknown follower backend 'franka'" in out.stderr and "valid: franky, ros2, sim" in out.stderr
+    assert "unknown follower backend 'franka'" in out.stderr and "valid: franky, mujoco, ros2, sim" in out.stderr

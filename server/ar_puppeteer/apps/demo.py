@@ -55,6 +55,12 @@ class DemoOptions:
     (a loaded machine stalls the sim follower now and then); 0 or negative = never"""
     max_restarts: int = 5
     """follower deaths within 60 s after which the supervisor gives up"""
+    backend: str = "sim"
+    """simulated follower: `sim` (the arm alone) or `mujoco` (the arm in a world with contact)"""
+    scene: str | None = None
+    """with `--backend mujoco`: urdf/scenes/<name>.toml (e.g. `stack`), default an empty table"""
+    seed: int | None = None
+    """with `--scene`: seed of the objects' random start poses"""
     log_level: str = "INFO"
 
 
@@ -68,10 +74,12 @@ class FollowerSupervisor:
     """Starts the sim follower process, restarts it when it dies, stops it on `close()`."""
 
     def __init__(self, robot: str, prefix: str, port: int, log_dir: Path,
-                 max_restarts: int = 5, window_s: float = 60.0):
+                 max_restarts: int = 5, window_s: float = 60.0, backend: str = "sim",
+                 backend_args: tuple[str, ...] = ()):
         self.endpoint = f"tcp/127.0.0.1:{port}"
         self.cmd = [sys.executable, "-m", "ar_puppeteer.cli", "follower", "--robot", robot,
-                    "--prefix", prefix, "--backend", "sim", "--listen", self.endpoint]
+                    "--prefix", prefix, "--backend", backend, "--listen", self.endpoint,
+                    *backend_args]
         self.log_path = log_dir / f"follower-{port}.log"
         self.max_restarts = max_restarts
         self.window_s = window_s
@@ -145,7 +153,10 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     port = opts.follower_port or free_port()
     log_dir = Path(tempfile.mkdtemp(prefix="ar-puppeteer-demo-"))
-    supervisor = FollowerSupervisor(opts.robot, opts.prefix, port, log_dir, opts.max_restarts)
+    world = [arg for key in ("scene", "seed") if getattr(opts, key) is not None
+             for arg in (f"--{key}", str(getattr(opts, key)))]
+    supervisor = FollowerSupervisor(opts.robot, opts.prefix, port, log_dir, opts.max_restarts,
+                                    backend=opts.backend, backend_args=tuple(world))
     try:
         return run_leader(LeaderOptions(robot=opts.robot, follower=(supervisor.endpoint,),
                                         prefix=opts.prefix, host=opts.host, port=opts.port,

@@ -114,7 +114,8 @@ class BackendSpec:
 
 
 _REGISTRY: dict[str, BackendSpec] = {}
-_BUILTIN = ("sim", "franky", "ros2")   # modules in ar_puppeteer.follower that register a backend
+# modules (or packages) in ar_puppeteer.follower that register a backend
+_BUILTIN = ("sim", "franky", "ros2", "mujoco")
 _loaded = False
 
 

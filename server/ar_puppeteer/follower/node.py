@@ -32,6 +32,7 @@ from ar_puppeteer.follower.backend import (
 )
 from ar_puppeteer.follower.controller import Controller
 from ar_puppeteer.follower.realtime import DEFAULT_PRIORITY, raise_nice, request_fifo
+from ar_puppeteer.follower.scene_publisher import ScenePublisher, has_world
 from ar_puppeteer.follower.validation import (
     REASONS,
     CommandValidator,
@@ -82,6 +83,8 @@ class FollowerOptions:
     scheduling); 0 = do not ask"""
     publish_target: bool = False
     """also publish the smoothed, limited target on follower/target at the state rate (benchmarks)"""
+    scene_rate_hz: float = 60.0
+    """publish rate of scene/poses (object poses), when the backend has a world (`mujoco`)"""
     log_level: str = "INFO"
 
 
@@ -141,6 +144,7 @@ class FollowerNode:
         self._session: zenoh.Session | None = None
         self._thread: threading.Thread | None = None
         self._entities: list = []
+        self._scene: ScenePublisher | None = None
         self._state_pub: JointStatePublisher | None = None
         self._target_pub: JointStatePublisher | None = None
         self._state_thread: threading.Thread | None = None
@@ -173,6 +177,9 @@ class FollowerNode:
             s.declare_queryable(k.follower_status, self._on_status_query),
             s.declare_queryable(k.follower_recover, self._on_recover_query),
         ]
+        if has_world(self.backend):
+            self._scene = ScenePublisher(s, k, self.backend, self.robot.base_frame, o.scene_rate_hz)
+            self._entities.append(self._scene)
         self._thread = threading.Thread(target=self._control_thread, name="follower-control", daemon=True)
         self._thread.start()
         self._state_thread = threading.Thread(target=self._state_loop, name="follower-state",
@@ -229,6 +236,8 @@ class FollowerNode:
         with a backend call."""
         if self._recover_request is not None:
             self._serve_recover()
+        if self._scene is not None:
+            self._scene.on_tick(now_s)
 
     # state publisher thread
     def _state_loop(self) -> None:

@@ -85,6 +85,17 @@ class Keys:
     def camera_info_any(self) -> str:
         return f"{self.root}/camera/*/info"
 
+    # scene (follower/scene_publisher.py): object poses and the scene description
+    @property
+    def scene_poses(self) -> str:
+        """Object poses of a simulated (or tracked) scene: CDR tf2_msgs/msg/TFMessage."""
+        return f"{self.root}/scene/poses"
+
+    @property
+    def scene_description(self) -> str:
+        """The scene's bodies (shapes, sizes, colours): JSON, published and a queryable."""
+        return f"{self.root}/scene/description"
+
 
 _CAMERA = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 

@@ -1,0 +1,187 @@
+"""Benchmark of the MuJoCo follower against the sim follower, in the same run.
+
+    python bench/mujoco_follower.py [--seconds 10] [--ticks 5000]
+
+(Not `bench/mujoco.py`: a script of that name would shadow the `mujoco` package.)
+
+1. Step cost, in this process: the follower's own `Controller` ticking a backend on simulated
+   1 ms time as fast as it can (no pacing, no zenoh), per tick p50/p99 in microseconds:
+   `sim` (Pinocchio ABA), `mujoco` with the empty scene, with `stack` (three cubes resting on
+   the table: 12+ contacts), and with a cube held in the fingers (the heaviest contact case).
+   The bare `mj_step` of the stack model is the floor. Ratios are against `sim`.
+2. The 1 kHz loop, as a process: a real `ar-puppeteer follower` per backend (one after the
+   other), a client streaming valid commands at 50 Hz for `--seconds`, and the follower's
+   `follower/status` before/after: ticks, overruns (> 1.5 periods), dropped stall time, the
+   measured rate and the process's CPU share. Ratios are against `sim`.
+
+On a shared VM the loop numbers depend on the load (stalls are the VM's, not the backend's:
+compare the two columns of the same run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _stats(us: list[float]) -> tuple[float, float]:
+    a = np.asarray(us)
+    return float(np.percentile(a, 50)), float(np.percentile(a, 99))
+
+
+def step_costs(ticks: int, cache: Path) -> list[tuple[str, float, float]]:
+    import mujoco
+    import pinocchio as pin
+    from ar_puppeteer.core.ik import IkSolver
+    from ar_puppeteer.core.robot_model import RobotModel
+    from ar_puppeteer.follower.controller import Controller
+    from ar_puppeteer.follower.mujoco.backend import MujocoBackend
+    from ar_puppeteer.follower.sim import SimBackend
+
+    robot = RobotModel.load("panda")
+    rows = []
+
+    def timed(backend, prepare=None, label=""):
+        c = Controller(backend, robot.config.follower)
+        t = 0.0
+        c.start(backend.connect(), t)
+        q, g = robot.q_rest.copy(), robot.config.rest_gripper_m
+        if prepare is not None:
+            q, g, t = prepare(c, t)
+        out = []
+        for _ in range(ticks):
+            t += 0.001
+            c.set_target(q, g, t)
+            t0 = time.perf_counter()
+            c.step(t)
+            out.append((time.perf_counter() - t0) * 1e6)
+        rows.append((label, *_stats(out)))
+
+    timed(SimBackend(robot), label="sim (Pinocchio ABA)")
+    timed(MujocoBackend(robot, scene="empty", cache_dir=cache), label="mujoco, empty table")
+    stack = MujocoBackend(robot, scene="stack", seed=5, cache_dir=cache)
+    timed(stack, label="mujoco, stack: 3 cubes resting")
+
+    def grasp(c, t):
+        """Drive the hand onto the first cube and close the fingers on it (simulated time)."""
+        ik = IkSolver(robot)
+        x, y, _, qx, qy, qz, qw = stack.object_poses()[0]
+        down = robot.fk(robot.q_rest).rotation
+        turn = (2 * math.atan2(qz, qw) + math.pi / 4) % (math.pi / 2) - math.pi / 4
+        rot = pin.utils.rpyToMatrix(0, 0, turn) @ down
+        q = robot.q_rest.copy()
+        for z, g, seconds in ((0.10, 0.04, 3.0), (0.02, 0.04, 2.0), (0.02, 0.0, 1.0), (0.12, 0.0, 1.5)):
+            start = robot.fk(q).translation
+            n = round(seconds / 0.02)
+            for k in range(1, n + 1):
+                q = ik.solve(pin.SE3(rot, start + (np.array([x, y, z]) - start) * k / n), q).q
+                for _ in range(20):
+                    t += 0.001
+                    c.set_target(q, g, t)
+                    c.step(t)
+        return q, 0.0, t
+
+    timed(stack, grasp, label="mujoco, stack: a cube in the fingers")
+    m, d = stack.model, stack.data
+    out = []
+    for _ in range(ticks):
+        t0 = time.perf_counter()
+        mujoco.mj_step(m, d)
+        out.append((time.perf_counter() - t0) * 1e6)
+    rows.append(("  floor: bare mj_step (cube held)", *_stats(out)))
+    return rows
+
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def loop_run(args: list[str], seconds: float, log_dir: Path, env: dict) -> dict:
+    from ar_puppeteer.apps.demo import free_port
+    from ar_puppeteer.client import FollowerClient
+    from ar_puppeteer.core.robot_model import RobotModel
+    from ar_puppeteer.wire.keys import Keys
+
+    robot = RobotModel.load("panda")
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    log = log_dir / f"follower-{port}.log"
+    with open(log, "wb") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "ar_puppeteer.cli", "follower",
+                                 "--listen", endpoint, *args], stdout=out,
+                                stderr=subprocess.STDOUT, env=env)
+    try:
+        deadline = time.monotonic() + 120
+        while "follower ready" not in log.read_text(errors="replace"):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"follower did not start:\n{log.read_text(errors='replace')}")
+            time.sleep(0.1)
+        with FollowerClient(endpoint, Keys()) as fc:
+            fc.wait_for_state(10.0)
+            time.sleep(1.0)   # past start-up
+            a, cpu0, t0 = fc.status(), _cpu_s(proc.pid), time.monotonic()
+            amp = np.array([0.05, 0.05, 0.0, 0.05, 0.0, 0.05, 0.0])
+            fc.stream(lambda t: (robot.q_rest + amp * math.sin(2 * math.pi * 0.2 * t), 0.02),
+                      rate_hz=50.0, duration_s=seconds)
+            b, cpu1, t1 = fc.status(), _cpu_s(proc.pid), time.monotonic()
+        ticks = b["ticks"] - a["ticks"]
+        return {"ticks": ticks, "overrun_pct": 100.0 * (b["overruns"] - a["overruns"]) / max(ticks, 1),
+                "rate_hz": ticks / (t1 - t0), "dropped_s": b["dropped_s"] - a["dropped_s"],
+                "cpu_pct": 100.0 * (cpu1 - cpu0) / (t1 - t0),
+                "accepted": b["commands_accepted"] - a["commands_accepted"]}
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seconds", type=float, default=10.0, help="1 kHz loop run per backend")
+    ap.add_argument("--ticks", type=int, default=5000, help="ticks per step-cost case")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory(prefix="bench-mujoco-") as tmp:
+        tmp = Path(tmp)
+        env = {**os.environ, "XDG_CACHE_HOME": str(tmp), "PYTHONUNBUFFERED": "1"}
+        cache = tmp / "ar-puppeteer"
+        rows = step_costs(args.ticks, cache)
+        base = rows[0][1]
+        print(f"\n1) follower control step, {args.ticks} ticks of 1 ms simulated time, this process")
+        print(f"{'case':42s} {'p50 us':>8s} {'p99 us':>8s} {'p50 / sim':>10s}")
+        for label, p50, p99 in rows:
+            print(f"{label:42s} {p50:8.1f} {p99:8.1f} {p50 / base:10.2f}")
+
+        cases = [("sim", ["--backend", "sim"]),
+                 ("mujoco --scene stack", ["--backend", "mujoco", "--scene", "stack"])]
+        results = [(name, loop_run(a, args.seconds, tmp, env)) for name, a in cases]
+        s = results[0][1]
+        print(f"\n2) 1 kHz follower process, {args.seconds:.0f} s streaming 50 Hz commands")
+        print(f"{'backend':24s} {'rate Hz':>8s} {'overruns %':>11s} {'dropped s':>10s} "
+              f"{'CPU %':>7s} {'commands':>9s} {'overruns / sim':>15s} {'CPU / sim':>10s}")
+        for name, r in results:
+            print(f"{name:24s} {r['rate_hz']:8.1f} {r['overrun_pct']:11.2f} {r['dropped_s']:10.3f} "
+                  f"{r['cpu_pct']:7.1f} {r['accepted']:9d} "
+                  f"{r['overrun_pct'] / max(s['overrun_pct'], 1e-9):15.2f} "
+                  f"{r['cpu_pct'] / max(s['cpu_pct'], 1e-9):10.2f}")
+        load = os.getloadavg()
+        print(f"\nload average during the run: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
+              f"on {os.cpu_count()} cores")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

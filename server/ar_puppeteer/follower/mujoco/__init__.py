@@ -1,0 +1,34 @@
+"""The `mujoco` follower backend: the robot's URDF and a scene (urdf/scenes/) simulated by MuJoCo,
+with contact. `scene.py` reads scenes (no MuJoCo import), `meshes.py` converts and caches the
+visual meshes, `model.py` builds the MuJoCo model, `backend.py` is the Backend. docs/simulation.md.
+
+Importing this package registers the backend without importing MuJoCo (the follower's registry
+imports every built-in backend to list them); `backend.py` is imported when `mujoco` is chosen.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ar_puppeteer.follower.backend import Backend, register_backend
+
+
+@dataclass(frozen=True)
+class MujocoOptions:
+    """Options of `--backend mujoco`."""
+
+    scene: str = "empty"
+    """world around the arm: a scene in urdf/scenes/ (`empty`: a table; `stack`: three cubes to
+    stack) or a path to a scene TOML"""
+    seed: int = 0
+    """seed of the scene objects' random start poses (the same seed, the same poses)"""
+
+
+def _make(robot, options: MujocoOptions) -> Backend:
+    from ar_puppeteer.follower.mujoco.backend import MujocoBackend
+
+    return MujocoBackend(robot, scene=options.scene, seed=options.seed)
+
+
+register_backend("mujoco", _make, MujocoOptions,
+                 summary="the Panda and a scene with contact (table, cubes) in MuJoCo")

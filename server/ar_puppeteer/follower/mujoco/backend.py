@@ -1,0 +1,237 @@
+"""`mujoco` backend: the arm and a scene (table, cubes) simulated by MuJoCo, with contact.
+
+The controller is the same as for every backend (filter, PD law, limits, watchdog, validation
+upstream in the node); this backend only turns its torques into MuJoCo motor controls, its
+gripper target into the finger actuator's setpoint, and lets MuJoCo integrate one step of the
+controller's measured `dt_s`.
+
+The gripper behaves like the Franka Hand: once it closes on something it keeps squeezing until
+told to open. So a target within `GRASP_BAND_M` of the measured opening while the fingers are
+squeezing (what the controller sends when it starts holding: "stay where you are") keeps the
+squeeze instead of relaxing it to zero force, which would drop a carried cube.
+
+Only the control thread touches `MjData`: other threads ask for a scene reset (`request_reset`,
+a reference swap) and read the description, an immutable snapshot.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from ar_puppeteer.core.errors import ArPuppeteerError, UnstableGainsError
+from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.follower.backend import Backend, BackendState
+from ar_puppeteer.follower.mujoco.model import build_model
+from ar_puppeteer.follower.mujoco.scene import load_scene
+
+log = logging.getLogger("ar_puppeteer.follower.mujoco")
+# MuJoCo's warnings (e.g. an unstable state) go to the follower's log, not to a MUJOCO_LOG.TXT
+# file in whatever directory the process runs in.
+mujoco.set_mju_user_warning(lambda message: log.warning("MuJoCo: %s", message))
+
+_mj_step = mujoco.mj_step
+MAX_STEP_S = 0.005   # longest single MuJoCo step; the controller's sub-steps are 1.5 ms at most
+GRASP_BAND_M = 0.002  # a gripper target this close to the opening, while squeezing, keeps the grasp
+
+
+class SimulationError(ArPuppeteerError):
+    """MuJoCo found the simulation numerically unstable; the follower stops instead of jumping."""
+
+
+def _span(addresses: tuple[int, ...]):
+    """A slice when the addresses are contiguous (cheaper to read than an index array)."""
+    lo = addresses[0]
+    if addresses == tuple(range(lo, lo + len(addresses))):
+        return slice(lo, lo + len(addresses))
+    return np.asarray(addresses)
+
+
+class MujocoBackend(Backend):
+    name = "mujoco"
+    mode = "torque"
+
+    def __init__(self, robot: RobotModel, scene: str | Path | None = None, seed: int = 0,
+                 q0: np.ndarray | None = None, cache_dir: Path | None = None):
+        super().__init__(robot)
+        self.scene = load_scene(scene or "empty")
+        self.built = build_model(robot.config, self.scene, cache_dir)
+        self.model = self.built.model
+        self.data = mujoco.MjData(self.model)
+        b = self.built
+        self._q_at, self._v_at = _span(b.arm_qpos), _span(b.arm_dof)
+        self._u_at = _span(b.arm_actuators)
+        self._finger_qpos = list(b.finger_qpos)
+        self._q0 = robot.q_rest.copy() if q0 is None else np.asarray(q0, dtype=float).copy()
+        cfg = robot.config
+        self._g_lo = min(cfg.gripper_closed_m, cfg.gripper_open_m)
+        self._g_hi = max(cfg.gripper_closed_m, cfg.gripper_open_m)
+        self.object_names = tuple(o.name for o in self.scene.objects)
+        self._obj_at = [b.object_qpos[n] for n in self.object_names]
+        self._obj_dof = [b.object_dof[n] for n in self.object_names]
+        self.seed = int(seed)
+        self.generation = 0              # +1 per scene reset (viewers re-read the description)
+        self._pending_reset: tuple[int, dict] | None = None   # (seed, poses) to apply
+        self._description: dict = {}
+        self._tau = [0.0] * robot.nq
+        self._grip_ctrl, self._squeezing = 0.0, False
+        self.sim_time_s = 0.0
+        self.connected = False
+        self._state: BackendState | None = None
+        self._lock = threading.Lock()    # only for the description swap, never per tick
+        # Views of MjData's arrays, taken once: every `data.qpos` access builds a new one (~1 us).
+        self._qpos, self._qvel, self._ctrl = self.data.qpos, self.data.qvel, self.data.ctrl
+        self._grip_at, self._gq_at = b.gripper_actuator, b.gripper_qpos
+        self._dt = float(self.model.opt.timestep)
+        self._last_time_s = 0.0
+        self._place_objects(self.seed)   # the description exists before connect()
+
+    # the Backend interface
+    def check_stable(self, kd_nms_per_rad, dt_s: float, limit: float = 1.0) -> float:
+        """dt * max eig(M^-1 Kd) on MuJoCo's own inertia at the start pose (explicit damping of
+        the PD's D term is stable below 2; keep < 1), as the sim backend checks it."""
+        d = mujoco.MjData(self.model)
+        d.qpos[self._q_at] = self._q0
+        mujoco.mj_forward(self.model, d)
+        full = np.zeros((self.model.nv, self.model.nv))
+        mujoco.mj_fullM(self.model, d, full)
+        dof = np.asarray(self.built.arm_dof)
+        minv = np.linalg.inv(full)[np.ix_(dof, dof)]
+        margin = float(dt_s * np.max(np.linalg.eigvals(minv @ np.diag(kd_nms_per_rad)).real))
+        if margin >= limit:
+            raise UnstableGainsError(
+                f"mujoco follower: dt * max eig(M^-1 Kd) = {margin:.2f} at dt={dt_s * 1e3:.2f} ms "
+                f"must be < {limit}: lower kd_nms_per_rad or add armature_kgm2")
+        return margin
+
+    def connect(self) -> BackendState:
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        d.qpos[self._q_at] = self._q0
+        g = min(max(self.config.rest_gripper_m, self._g_lo), self._g_hi)
+        d.qpos[self._finger_qpos] = g
+        d.ctrl[self.built.gripper_actuator] = g
+        self._grip_ctrl, self._squeezing = g, False
+        self._place_objects(self.seed)
+        mujoco.mj_forward(m, d)
+        self._last_time_s = float(d.time)
+        self._tau = [0.0] * self.robot.nq
+        self.sim_time_s = 0.0
+        self._snapshot()
+        self.connected = True
+        return self._state
+
+    def read_state(self) -> BackendState:
+        return self._state
+
+    def apply_command(self, tau_nm, q_target_rad, gripper_target_m, dt_s) -> None:
+        if self._pending_reset is not None:
+            self._apply_reset()
+        if dt_s <= 0.0:
+            return
+        ctrl = self._ctrl
+        ctrl[self._u_at] = tau_nm
+        ctrl[self._grip_at] = self._gripper_ctrl(gripper_target_m)
+        dt = dt_s if dt_s < MAX_STEP_S else MAX_STEP_S
+        if dt != self._dt:                 # a pybind property write: only when it changes
+            self.model.opt.timestep = self._dt = dt
+        _mj_step(self.model, self.data)
+        t = self.data.time
+        if t < self._last_time_s + 0.5 * dt:   # MuJoCo reset the state (its answer to a blow-up)
+            self._unstable()
+        self._last_time_s = t
+        self.sim_time_s += dt
+        self._tau = tau_nm
+        self._snapshot()
+
+    def disconnect(self) -> None:
+        self.connected = False
+
+    def status(self) -> dict:
+        """`backend_status` of follower/status: which scene, seed and generation."""
+        return {"scene": self.scene.name, "seed": self.seed, "generation": self.generation,
+                "sim_time_s": round(self.sim_time_s, 3)}
+
+    def _gripper_ctrl(self, target_m: float) -> float:
+        target = min(max(target_m, self._g_lo), self._g_hi)
+        opening = self._state.gripper_m
+        if self._squeezing and abs(target - opening) < GRASP_BAND_M:
+            return self._grip_ctrl          # "hold here" while grasping: keep the grasp force
+        self._squeezing = target < opening - GRASP_BAND_M
+        self._grip_ctrl = target
+        return target
+
+    def _unstable(self) -> None:
+        names = ("BADQACC", "BADQPOS", "BADQVEL", "BADCTRL")
+        seen = [n for n in names
+                if self.data.warning[int(getattr(mujoco.mjtWarning, f"mjWARN_{n}"))].number]
+        raise SimulationError(
+            f"MuJoCo found the simulation unstable ({', '.join(seen) or 'state reset'}) at "
+            f"t={self.sim_time_s:.3f} s and reset it; stopping rather than let the arm jump. "
+            "Check the [follower] gains (armature_kgm2, kd_nms_per_rad) and the scene's [contact]")
+
+    def _snapshot(self) -> None:
+        qpos = self._qpos
+        self._state = BackendState(qpos[self._q_at].tolist(), self._qvel[self._v_at].tolist(),
+                                   self._tau, float(qpos[self._gq_at]))
+
+    # the world: objects, description, reset
+    def object_poses(self) -> list[tuple[float, ...]]:
+        """(x, y, z, qx, qy, qz, qw) per object, in `object_names` order; control thread only."""
+        qpos = self._qpos
+        out = []
+        for at in self._obj_at:
+            x, y, z, w, qx, qy, qz = qpos[at:at + 7].tolist()
+            out.append((x, y, z, qx, qy, qz, w))
+        return out
+
+    def description(self) -> dict:
+        """The scene as JSON-ready data (any thread): shapes, sizes, colours, fixed poses, the
+        objects' start poses, seed and generation. A new dict after each reset."""
+        with self._lock:
+            return self._description
+
+    def request_reset(self, seed: int) -> None:
+        """Any thread: re-place the objects from `seed` at the next control step (the arm does
+        not move; the operator moves it). The poses are drawn here, so a seed the spawn region
+        cannot satisfy raises ConfigError to the caller, never in the control loop."""
+        seed = int(seed)
+        self._pending_reset = (seed, self.scene.sample_poses(seed))
+
+    def _apply_reset(self) -> None:
+        (seed, poses), self._pending_reset = self._pending_reset, None
+        self.seed = seed
+        self.generation += 1
+        self._place_objects(seed, poses)
+        mujoco.mj_forward(self.model, self.data)
+
+    def _place_objects(self, seed: int, poses: dict | None = None) -> None:
+        d = self.data
+        poses = self.scene.sample_poses(seed) if poses is None else poses
+        for name, at, dof in zip(self.object_names, self._obj_at, self._obj_dof):
+            pos, wxyz = poses[name]
+            d.qpos[at:at + 7] = (*pos, *wxyz)
+            d.qvel[dof:dof + 6] = 0.0
+        fixed = [_describe(b, b.position_m, (math.cos(b.yaw_rad / 2), 0.0, 0.0,
+                                             math.sin(b.yaw_rad / 2)), True)
+                 for b in self.scene.fixed]
+        objects = [_describe(b, *poses[b.name], False) for b in self.scene.objects]
+        with self._lock:
+            self._description = {
+                "scene": self.scene.name, "description": self.scene.description,
+                "seed": seed, "generation": self.generation,
+                "frame_id": self.config.base_frame, "bodies": fixed + objects}
+
+
+def _describe(body, position, wxyz, fixed: bool) -> dict:
+    out = {"name": body.name, "shape": body.shape, "size_m": list(body.size_m),
+           "rgba": list(body.rgba), "fixed": fixed,
+           "pose": {"position": [round(v, 6) for v in position], "wxyz": [round(v, 9) for v in wxyz]}}
+    if not fixed:
+        out["mass_kg"] = body.mass_kg
+    return out

@@ -1,0 +1,245 @@
+"""Scenes: the world around a simulated arm, read from `urdf/scenes/<name>.toml` (config, not code).
+
+A scene holds fixed bodies (a table, a floor), free objects (cubes) that the spawn region places
+at seeded random poses, and the physics options that make contact behave (docs/simulation.md
+says why each one is set). Everything is in the robot's base frame: +Z up, metres, yaw in rad.
+Nothing here imports MuJoCo: `model.py` turns a `Scene` into bodies of the MuJoCo model.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import tomllib
+
+from ar_puppeteer.core.config import robots_dir
+from ar_puppeteer.core.errors import ConfigError
+
+SHAPES = ("box", "sphere", "cylinder", "plane")
+_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,63}$")   # a ROS frame id and a MuJoCo name
+
+
+def scenes_dir() -> Path:
+    """`scenes/` next to the robot TOMLs (shipped in the wheel like them)."""
+    return robots_dir() / "scenes"
+
+
+def available_scenes() -> list[str]:
+    return sorted(p.stem for p in scenes_dir().glob("*.toml"))
+
+
+@dataclass(frozen=True)
+class Physics:
+    """MuJoCo solver options (mjOption); the timestep is the controller's measured dt."""
+
+    integrator: str
+    cone: str
+    impratio: float
+    solver: str
+    iterations: int
+    ls_iterations: int
+    noslip_iterations: int
+
+
+@dataclass(frozen=True)
+class Contact:
+    """Contact parameters of every scene body and of the robot's fingers."""
+
+    friction: tuple[float, float, float]   # sliding (-), torsional (m), rolling (m)
+    condim: int
+    solref: tuple[float, float]             # time constant s, damping ratio
+    solimp: tuple[float, ...]               # dmin, dmax, width m (, midpoint, power)
+
+
+@dataclass(frozen=True)
+class Body:
+    """A fixed body or a free object. `size_m`: box full extents (x, y, z); sphere (diameter,);
+    cylinder (diameter, height); plane (x, y) extents, 0 = infinite."""
+
+    name: str
+    shape: str
+    size_m: tuple[float, ...]
+    rgba: tuple[float, float, float, float]
+    mass_kg: float = 0.0                    # free objects only
+    position_m: tuple[float, float, float] | None = None   # fixed bodies (objects: from spawn)
+    yaw_rad: float = 0.0
+
+    @property
+    def half_height_m(self) -> float:
+        """Half its extent along +Z when upright (what it rests on)."""
+        return {"box": lambda s: s[2] / 2, "sphere": lambda s: s[0] / 2,
+                "cylinder": lambda s: s[1] / 2, "plane": lambda s: 0.0}[self.shape](self.size_m)
+
+
+@dataclass(frozen=True)
+class Spawn:
+    """Where free objects start: uniform in x/y on a surface, random yaw, apart from each other."""
+
+    x_m: tuple[float, float]
+    y_m: tuple[float, float]
+    surface_z_m: float
+    yaw_rad: tuple[float, float]
+    min_separation_m: float
+
+
+@dataclass(frozen=True)
+class Scene:
+    name: str
+    path: Path
+    description: str
+    physics: Physics
+    contact: Contact
+    fixed: tuple[Body, ...]
+    objects: tuple[Body, ...]
+    spawn: Spawn | None
+
+    def sample_poses(self, seed: int) -> dict[str, tuple[tuple[float, ...], tuple[float, ...]]]:
+        """name -> (position xyz m, quaternion wxyz) for every free object, the same for a seed."""
+        if not self.objects:
+            return {}
+        sp = self.spawn
+        rng = np.random.default_rng(seed)
+        placed: list[tuple[float, float]] = []
+        out = {}
+        for obj in self.objects:
+            for _ in range(2000):
+                x, y = float(rng.uniform(*sp.x_m)), float(rng.uniform(*sp.y_m))
+                if all(math.hypot(x - px, y - py) >= sp.min_separation_m for px, py in placed):
+                    break
+            else:
+                raise ConfigError(f"{self.path.name}: cannot place {len(self.objects)} objects "
+                                  f"{sp.min_separation_m} m apart in the spawn region; widen "
+                                  "[spawn] x_m/y_m or lower min_separation_m")
+            placed.append((x, y))
+            yaw = float(rng.uniform(*sp.yaw_rad))
+            out[obj.name] = ((x, y, sp.surface_z_m + obj.half_height_m),
+                             (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)))
+        return out
+
+
+def _get(table: dict, key: str, where: str):
+    if key not in table:
+        raise ConfigError(f"{where}: missing key '{key}' (present: {sorted(table) or 'none'})")
+    return table[key]
+
+
+def _num(value, where: str, positive: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise ConfigError(f"{where}: must be > 0, got {value!r}")
+    return float(value)
+
+
+def _nums(value, where: str, n: int | tuple[int, ...]) -> tuple[float, ...]:
+    counts = (n,) if isinstance(n, int) else n
+    if not isinstance(value, list) or len(value) not in counts:
+        raise ConfigError(f"{where}: expected a list of {' or '.join(map(str, counts))} numbers, "
+                          f"got {value!r}")
+    return tuple(_num(v, where) for v in value)
+
+
+def _range(table: dict, key: str, where: str) -> tuple[float, float]:
+    lo, hi = _nums(_get(table, key, where), f"{where}.{key}", 2)
+    if lo > hi:
+        raise ConfigError(f"{where}.{key}: [{lo}, {hi}] is not an interval (low > high)")
+    return lo, hi
+
+
+def _body(raw: dict, where: str, free: bool) -> Body:
+    name = str(_get(raw, "name", where))
+    if not _NAME.match(name):
+        raise ConfigError(f"{where}: name {name!r} must be a letter then letters, digits or '_' "
+                          "(it becomes a ROS frame id)")
+    where = f"{where} '{name}'"
+    shape = str(_get(raw, "shape", where))
+    if shape not in SHAPES or (free and shape == "plane"):
+        valid = [s for s in SHAPES if not (free and s == "plane")]
+        raise ConfigError(f"{where}: shape '{shape}' is not one of {valid}")
+    n = {"box": 3, "sphere": 1, "cylinder": 2, "plane": 2}[shape]
+    size = _nums(_get(raw, "size_m", where), f"{where}.size_m", n)
+    if any(s < 0 or (s == 0 and shape != "plane") for s in size):
+        raise ConfigError(f"{where}.size_m: sizes must be > 0 (a plane's 0 means infinite), got {size}")
+    rgba = _nums(_get(raw, "rgba", where), f"{where}.rgba", 4)
+    if any(c < 0 or c > 1 for c in rgba):
+        raise ConfigError(f"{where}.rgba: components must be in [0, 1], got {rgba}")
+    known = {"name", "shape", "size_m", "rgba", "yaw_rad"} | ({"mass_kg"} if free else {"position_m"})
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise ConfigError(f"{where}: unknown keys {unknown}; valid: {sorted(known)}")
+    return Body(name=name, shape=shape, size_m=size, rgba=rgba,
+                mass_kg=_num(_get(raw, "mass_kg", where), f"{where}.mass_kg", True) if free else 0.0,
+                position_m=None if free else _nums(_get(raw, "position_m", where),
+                                                   f"{where}.position_m", 3),
+                yaw_rad=_num(raw.get("yaw_rad", 0.0), f"{where}.yaw_rad"))
+
+
+_CHOICES = {"integrator": ("euler", "implicit", "implicitfast", "rk4"),
+            "cone": ("pyramidal", "elliptic"), "solver": ("pgs", "cg", "newton")}
+
+
+def _physics(raw: dict, where: str) -> Physics:
+    out = {}
+    for key, choices in _CHOICES.items():
+        value = str(_get(raw, key, where))
+        if value not in choices:
+            raise ConfigError(f"{where}.{key}: '{value}' is not one of {list(choices)}")
+        out[key] = value
+    out["impratio"] = _num(_get(raw, "impratio", where), f"{where}.impratio", True)
+    for key in ("iterations", "ls_iterations", "noslip_iterations"):
+        value = _get(raw, key, where)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ConfigError(f"{where}.{key}: expected an integer >= 0, got {value!r}")
+        out[key] = value
+    return Physics(**out)
+
+
+def _contact(raw: dict, where: str) -> Contact:
+    condim = _get(raw, "condim", where)
+    if condim not in (1, 3, 4, 6):
+        raise ConfigError(f"{where}.condim: {condim!r} is not one of [1, 3, 4, 6]")
+    friction = _nums(_get(raw, "friction", where), f"{where}.friction", 3)
+    solref = _nums(_get(raw, "solref", where), f"{where}.solref", 2)
+    solimp = _nums(_get(raw, "solimp", where), f"{where}.solimp", (3, 5))
+    if any(f < 0 for f in friction) or solref[0] <= 0 or solref[1] <= 0:
+        raise ConfigError(f"{where}: friction must be >= 0 and solref > 0")
+    return Contact(friction=friction, condim=int(condim), solref=solref, solimp=solimp)
+
+
+def load_scene(name_or_path: str | Path) -> Scene:
+    """A scene by name (`urdf/scenes/<name>.toml`) or by path to a TOML file."""
+    path = Path(name_or_path)
+    if path.suffix != ".toml":
+        path = scenes_dir() / f"{name_or_path}.toml"
+        if not path.is_file():
+            raise ConfigError(f"unknown scene '{name_or_path}'; available: {available_scenes()}")
+    if not path.is_file():
+        raise ConfigError(f"scene file {path} does not exist; available: {available_scenes()}")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path.name}: not valid TOML: {exc}") from None
+    where = path.name
+    fixed = tuple(_body(b, f"{where}[[fixed]]", free=False) for b in raw.get("fixed", []))
+    objects = tuple(_body(b, f"{where}[[objects]]", free=True) for b in raw.get("objects", []))
+    names = [b.name for b in (*fixed, *objects)]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise ConfigError(f"{where}: body names must be unique, repeated: {dupes}")
+    spawn = None
+    if objects:
+        s = _get(raw, "spawn", where)
+        w = f"{where}[spawn]"
+        spawn = Spawn(x_m=_range(s, "x_m", w), y_m=_range(s, "y_m", w),
+                      surface_z_m=_num(_get(s, "surface_z_m", w), f"{w}.surface_z_m"),
+                      yaw_rad=_range(s, "yaw_rad", w),
+                      min_separation_m=_num(_get(s, "min_separation_m", w), f"{w}.min_separation_m"))
+    return Scene(name=str(raw.get("name", path.stem)), path=path,
+                 description=str(raw.get("description", "")),
+                 physics=_physics(_get(raw, "physics", where), f"{where}[physics]"),
+                 contact=_contact(_get(raw, "contact", where), f"{where}[contact]"),
+                 fixed=fixed, objects=objects, spawn=spawn)
