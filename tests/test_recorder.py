@@ -64,11 +64,13 @@ def test_scripted_episode_with_real_leader(tmp_path, follower_proc, recorders):
         p0 = np.array(ee.position)
         rot = pin.Quaternion(*ee.wxyz).toRotationMatrix()
         period = 0.02
+        t_grasp = time.monotonic()
         for k in range(60):                         # 1.2 s: 6 cm along world y while grasped
             pose = pin.SE3(rot, p0 + np.array([0.0, 0.05 * min(1.0, k / 50), 0.0]))
             send(grasp=True, pose=pose_to_json(pose))
             time.sleep(period)
         send(grasp=False, pose=pose_to_json(pose))
+        grasp_s = time.monotonic() - t_grasp      # 1.2 s, longer when the machine is busy
         time.sleep(0.5)
         os.kill(f.proc.pid, signal.SIGSTOP)         # follower (and its router) stall
         time.sleep(0.5)
@@ -105,7 +107,8 @@ def test_scripted_episode_with_real_leader(tmp_path, follower_proc, recorders):
     assert np.abs(ep["observation.state"][:, :7] - ep["action"][:, :7]).max() < 0.2
     grasped = ep["flags.grasped"]
     g_runs = _runs(grasped)
-    assert len(g_runs) == 1 and 0.8 * FPS <= g_runs[0][1] - g_runs[0][0] <= 1.6 * FPS, g_runs
+    assert len(g_runs) == 1 and 0.8 * FPS <= g_runs[0][1] - g_runs[0][0] <= (grasp_s + 0.4) * FPS, \
+        (g_runs, grasp_s)
     # the stall: the recorder's own view marks it stale (it judges state age itself) ...
     stale = ep["flags.state_stale"]
     s_runs = _runs(stale)
