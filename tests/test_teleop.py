@@ -172,11 +172,17 @@ def test_follower_loss_latches_until_realign(robot):
     rig = Rig(robot)
     out = rig.step([], follower=follower_at(rig.teleop.arm.q, rig.t, alive=False))
     assert out.command is None and rig.teleop.comms_latched
-    assert rig.teleop.follower_lost_reason == "follower liveliness token gone"
+    assert rig.teleop.follower_lost_reason.startswith("follower lost: its liveliness token")
+    assert ("lock", "LOCKED: " + rig.teleop.follower_lost_reason) in out.log
     out = rig.step([])                               # back, fresh: still latched
     assert out.command is None and rig.teleop.locked
+    assert rig.teleop.presence.word == "connected"
+    assert rig.teleop.lock_reasons() == [rig.teleop.follower_lost_reason]   # once, as latched
     out = rig.step([rig.ev("op", None, False, realign=True)])
     assert out.aligned_to is not None and not rig.teleop.comms_latched
+    assert ("realign", "realigned (by op): leader := follower") in out.log
+    assert rig.teleop.notice[0] == "realigned (by op): leader := follower"   # the UI's ack
+    assert any(kind == "unlock" for kind, _ in out.log)
     out = rig.step([rig.ev("op", None, False)])
     assert out.command is not None and not rig.teleop.locked
 
@@ -186,7 +192,25 @@ def test_stale_follower_state_latches(robot):
     old = follower_at(rig.teleop.arm.q, rig.t - 0.3)     # > follower_timeout_s (0.25 s)
     out = rig.step([], follower=old)
     assert out.command is None
-    assert rig.teleop.follower_lost_reason.startswith("no follower state for 0.3")
+    assert rig.teleop.follower_lost_reason.startswith(
+        "follower not answering: no state for 0.30 s of leader time (> 0.25 s; its liveliness "
+        "token is still there")
+    # Older still: the one reason stays as latched (no second, differently worded staleness).
+    rig.step([], follower=follower_at(rig.teleop.arm.q, rig.t - 0.6))
+    assert rig.teleop.lock_reasons() == [rig.teleop.follower_lost_reason]
+
+
+def test_a_late_state_is_shown_not_locked_and_its_age_can_be_the_leaders_awake_time(robot):
+    rig = Rig(robot)
+    late = follower_at(rig.teleop.arm.q, rig.t - 0.15)   # > 0.4 x timeout, < timeout
+    out = rig.step([], follower=late)
+    assert out.command is not None and rig.teleop.presence.word == "late"
+    assert ("follower", "follower late (newest state 155 ms old)") in out.log
+    # 0.6 s old on the wall clock, but the loop says 0.02 s of that was leader time: no lock.
+    state = follower_at(rig.teleop.arm.q, rig.t - 0.6).state
+    out = rig.step([], follower=FollowerView(state, True, age_s=0.02))
+    assert out.command is not None and not rig.teleop.comms_latched
+    assert rig.teleop.presence.word == "connected"
 
 
 def test_realign_refused_without_a_live_follower(robot):
@@ -195,4 +219,26 @@ def test_realign_refused_without_a_live_follower(robot):
     out = rig.step([rig.ev("op", None, False, realign=True)],
                    follower=follower_at(rig.teleop.arm.q, rig.t, alive=False))
     assert out.aligned_to is None and rig.teleop.comms_latched
-    assert rig.teleop.notice[0] == "realign refused: no live follower state"
+    assert rig.teleop.notice[0].startswith("realign refused: no live follower state (follower "
+                                           "lost: its liveliness token is gone")
+    assert out.log[-1][0] == "realign" and "refused" in out.log[-1][1]
+
+
+def test_before_any_state_it_says_where_it_waits_and_streams_nothing(robot):
+    teleop = Teleop(robot)
+    out = teleop.step(1.0, [], FollowerView(None))
+    assert out.command is None and teleop.locked
+    assert teleop.lock_reasons("tcp/127.0.0.1:7447") == ["no follower yet at tcp/127.0.0.1:7447"]
+
+
+def test_fault_and_operator_changes_are_logged(robot):
+    rig = Rig(robot)
+    ee = rig.ee()
+    out = rig.step([rig.ev("op", ee, True)])
+    assert ("operator", "operator: op holds the arm") in out.log
+    out = rig.step([rig.ev("op", pin.SE3(ee.rotation, ee.translation + [3.0, 0, 0]), True)],
+                   dt=2.0)
+    kinds = dict(out.log)
+    assert kinds["fault"].startswith("FAULT (op): ")
+    out = rig.step([rig.ev("op", None, False)])
+    assert ("operator", "operator: op let go") in out.log

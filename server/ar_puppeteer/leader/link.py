@@ -38,6 +38,10 @@ class LeaderLinkApi(ABC):
     def recorder_status(self) -> dict | None:
         """The newest `recorder/status` object, or None."""
 
+    def recorder_age_s(self) -> float | None:
+        """Seconds since the newest `recorder/status` arrived, or None if none did."""
+        return None
+
     @abstractmethod
     def subscribe_input(self, callback: Callable[[bytes], None]) -> Callable[[], None]:
         """Deliver every `leader/input` payload to `callback`; returns the unsubscribe call."""

@@ -11,12 +11,20 @@ the loop advances it every `1 / sim_advance_hz` on its own schedule (an advance 
 before the tick of an event that arrived at the same moment), without publishing, so an event's
 tick pays for grasp, IK, gate and publish only, and the command it sends is the arm as of at
 most 5 ms ago (the arm answers a new set point over ~100 ms anyway). The status snapshot is
-built on its own schedule too, at `status_rate_hz` (the rate UIs read it), not per tick.
+built on its own schedule too, at `status_rate_hz` (the rate UIs read it), not per tick, and
+at once when a tick locks, unlocks, faults or realigns (a UI never shows the old state for a
+whole refresh after such a change).
+
+Every pass also ticks the `health.AwakeClock`: the follower's state age is counted in the time
+this loop itself ran (a starved leader does not blame its follower), and the leader's own
+stalls are counted and shown. What changes (`StepOutput.log`) is printed on the terminal,
+rate-limited per kind (`metrics.RateLimitedLog`).
 """
 
 from __future__ import annotations
 
 import collections
+import logging
 import queue
 import threading
 import time
@@ -28,8 +36,10 @@ from ar_puppeteer.core.frames import se3_from_pos_wxyz
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.inputs.events import QUEUE_FULL, InputEvent, InputEventError, check_event
 from ar_puppeteer.inputs.zenoh_input import ZenohInput
+from ar_puppeteer.leader import health
 from ar_puppeteer.leader.config import LeaderConfig
 from ar_puppeteer.leader.link import LeaderLinkApi
+from ar_puppeteer.leader.metrics import LagMeter, RateLimitedLog
 from ar_puppeteer.leader.status import LeaderStatus, build_status
 from ar_puppeteer.leader.teleop import FollowerView, Teleop
 from ar_puppeteer.wire.keys import Keys
@@ -37,6 +47,12 @@ from ar_puppeteer.wire.keys import Keys
 __all__ = ["Leader", "LeaderConfig"]
 
 _NO_FOLLOWER = FollowerView(None)
+log = logging.getLogger("ar_puppeteer.leader")
+AWAKE_GAP_S = 0.05        # owner-loop passes further apart than this were a stall of the leader
+STALL_LOGGED_S = 0.2      # a stall this long is printed (rate-limited)
+WAITING_REPEAT_S = 10.0   # "still waiting for follower" this often while none answers
+RECORDER_TIMEOUT_S = 2.0  # no recorder/status this long (it publishes at 5 Hz): no recorder
+URGENT = frozenset({"lock", "unlock", "fault", "realign"})   # publish the status at once
 
 
 class Leader:
@@ -71,6 +87,11 @@ class Leader:
         # Wall and thread-CPU time of ticks that applied events (bench/ reads them).
         self.event_tick_us: collections.deque = collections.deque(maxlen=20000)
         self.event_tick_cpu_us: collections.deque = collections.deque(maxlen=20000)
+        self.clock = health.AwakeClock(AWAKE_GAP_S)
+        self._age = health.StateAge(self.clock)
+        self.lag = LagMeter()
+        self.log = RateLimitedLog(log)
+        self._waiting_logged = -1.0
         self._status: LeaderStatus = self._build_status(time.monotonic(), _NO_FOLLOWER)
 
     # --- lifecycle ---------------------------------------------------------------------------
@@ -85,7 +106,8 @@ class Leader:
             rc = self.robot.config
             self._link = LeaderLink(self.link_config, self.keys, rc.joint_names, rc.n_joints)
         self.zenoh_input.start()
-        self._publish_status(time.monotonic(), self._link.follower())
+        now = time.monotonic()
+        self._publish_status(now, self._follower(now))
         if owner_thread:
             self._thread = threading.Thread(target=self._run, name="leader-owner", daemon=True)
             self._thread.start()
@@ -155,6 +177,7 @@ class Leader:
         teleop.advance(last_tick)    # simulated time starts now
         while not self.stop_event.is_set():
             now = time.monotonic()
+            self._pass(now)
             due_tick = last_tick + period
             due = min(due_tick, teleop.last_advance_t + advance_period,
                       self._last_status_t + status_period)
@@ -177,6 +200,7 @@ class Leader:
             if self.stop_event.is_set():
                 break
             now = time.monotonic()
+            self._pass(now)
             if now >= teleop.last_advance_t + advance_period:
                 teleop.advance(now)   # the simulation's own schedule, input or not
             if events or now >= due_tick:
@@ -185,23 +209,44 @@ class Leader:
                     last_event_tick = now
                 self.tick(now, events)
             elif now >= self._last_status_t + status_period:
-                self._publish_status(now, self._follower())
+                self._publish_status(now, self._follower(now))
 
-    def _follower(self) -> FollowerView:
-        return self._link.follower() if self._link is not None else _NO_FOLLOWER
+    def _pass(self, now: float) -> None:
+        """Book-keeping of every owner-loop pass: the awake clock and what to say about it."""
+        stall = self.clock.tick(now)
+        if stall >= STALL_LOGGED_S:
+            self.log("stall", f"leader stalled {stall:.2f} s (machine busy?): the follower's "
+                     "state age does not count it", logging.WARNING)
+        if not self.teleop.initialised and now - self._waiting_logged >= WAITING_REPEAT_S:
+            first = self._waiting_logged < 0
+            self._waiting_logged = now
+            where = getattr(self._link, "endpoint", "") or "(no endpoint)"
+            self.log("waiting", f"{'waiting' if first else 'still waiting'} for follower at "
+                     f"{where} (nothing is sent until it answers)")
+
+    def _follower(self, now: float | None = None) -> FollowerView:
+        if self._link is None:
+            return _NO_FOLLOWER
+        view = self._link.follower()
+        if view.state is None:
+            return view
+        now = time.monotonic() if now is None else now
+        return replace(view, age_s=self._age.age(view.state, now))
 
     def tick(self, now: float, events: list[InputEvent]) -> None:
         """One pass of the pure step and its publishing (the owner thread calls this; so does
         bench/ on a leader started with `owner_thread=False`)."""
         t0, c0 = time.perf_counter(), time.thread_time()
         link = self._link
-        follower = self._follower()
+        self.clock.tick(now)
+        follower = self._follower(now)
         out = self.teleop.step(now, events, follower)
         if link is not None:
             if out.aligned_to is not None:
                 link.on_aligned(out.aligned_to)
             if out.command is not None:
                 link.send_command(out.command.q, out.command.gripper_m)
+                self.lag.command(now, out.command.q)
             for message in out.recorder_control:
                 link.send_recorder_control(message)
         self.ticks += 1
@@ -209,7 +254,11 @@ class Leader:
         if events:
             self.event_tick_us.append(self._tick_us)
             self.event_tick_cpu_us.append((time.thread_time() - c0) * 1e6)
-        if now >= self._last_status_t + 1.0 / self.config.status_rate_hz:
+        urgent = False
+        for kind, line in out.log:
+            urgent |= kind in URGENT
+            self.log(kind, line, logging.WARNING if kind in ("lock", "fault") else logging.INFO)
+        if urgent or now >= self._last_status_t + 1.0 / self.config.status_rate_hz:
             self._publish_status(now, follower)
 
     # --- status ------------------------------------------------------------------------------
@@ -223,10 +272,13 @@ class Leader:
                    if x is not None)[1]
         link = self._link
         self._status_seq += 1
+        rec_age = link.recorder_age_s() if link is not None else None
         return build_status(self.teleop, follower, now, self._status_seq,
                             endpoint=getattr(link, "endpoint", "") if link is not None else "",
                             recording=link.recorder_status() if link is not None else None,
-                            rejected=rejected, last_rejection=last, tick_us=self._tick_us)
+                            rejected=rejected, last_rejection=last, tick_us=self._tick_us,
+                            clock=self.clock, lag_s=self.lag.update(follower.state),
+                            recorder_present=rec_age is not None and rec_age < RECORDER_TIMEOUT_S)
 
     def _publish_status(self, now: float, follower: FollowerView) -> None:
         status = self._build_status(now, follower)

@@ -15,12 +15,11 @@ import time
 from dataclasses import dataclass, field
 
 from ar_puppeteer.core.frames import se3_to_pos_wxyz
+from ar_puppeteer.leader import health
+from ar_puppeteer.leader.health import CONNECTED, LATE, LOST, NO_FOLLOWER, NOT_ANSWERING  # noqa: F401
 
 STATUS_VERSION = 1
-
-WAITING = "waiting for follower state"
-CONNECTED = "connected"
-FOLLOWER_LOST = "follower lost"
+STALL_SHOWN_S = 5.0       # a stall of the leader itself is shown this long after it ended
 
 
 def _vec(x) -> list[float] | None:
@@ -44,7 +43,8 @@ class LeaderStatus:
     seq: int                               # +1 per snapshot
     robot: str
     follower_endpoint: str
-    connection: str                        # WAITING | CONNECTED | FOLLOWER_LOST
+    connection: str                        # health.Presence word: "no follower yet" |
+    # "connected" | "late" | "not answering" | "lost" (the follower now, not the latch)
     q: tuple[float, ...]                   # virtual arm, rad
     qdot: tuple[float, ...]                # rad/s
     gripper_m: float                       # leader gripper target, m
@@ -80,6 +80,18 @@ class LeaderStatus:
     ik_us: float = 0.0                     # last IK solve
     tick_us: float = 0.0                   # last owner-loop tick (drain..publish)
     follower_latency_ms: float | None = None   # follower state stamp -> leader reception
+    connection_line: str = ""              # presence, state age and token, for a UI
+    follower_age_ms: float | None = None   # newest state's age in leader awake time
+    follower_alive: bool | None = None     # liveliness token present (None: none seen yet)
+    leader_stall_ms: float = 0.0           # the leader's own newest stall, shown 5 s after
+    leader_stalls: int = 0                 # owner-loop gaps over AwakeClock.max_gap_s
+    notice: str = ""                       # a transient acknowledgement (realign, refusal)
+    realigns: int = 0
+    lock_events: int = 0                   # unlocked -> locked transitions
+    recorder_present: bool = False         # a recorder/status arrived recently
+    input_latency_ms: float | None = None  # newest input event -> the command it produced
+    latency_ms: float | None = None        # input -> command + link one way (state stamp)
+    lag_ms: float | None = None            # follower's measured joints behind the commands
 
     def to_dict(self) -> dict:
         return {
@@ -103,6 +115,13 @@ class LeaderStatus:
             "message": self.message, "command_rate_hz": self.command_rate_hz,
             "ik_us": self.ik_us, "tick_us": self.tick_us,
             "follower_latency_ms": self.follower_latency_ms,
+            "connection_line": self.connection_line, "follower_age_ms": self.follower_age_ms,
+            "follower_alive": self.follower_alive, "leader_stall_ms": self.leader_stall_ms,
+            "leader_stalls": self.leader_stalls, "notice": self.notice,
+            "realigns": self.realigns, "lock_events": self.lock_events,
+            "recorder_present": self.recorder_present,
+            "input_latency_ms": self.input_latency_ms, "latency_ms": self.latency_ms,
+            "lag_ms": self.lag_ms,
         }
 
     def to_json(self) -> str:
@@ -131,14 +150,16 @@ def recording_view(raw: dict | None) -> dict | None:
             **{k: v for k, v in raw.items() if k not in ("recording", "active", "task", "episode")}}
 
 
-def _message(teleop, now: float, locked: bool, reasons: list[str]) -> str:
-    text, until = teleop.notice
-    if text and now < until:
-        return text
+def _message(teleop, presence, locked: bool, reasons: list[str], endpoint: str) -> str:
+    """The current state in one line (a notice is a separate field: it never hides a lock)."""
     if not teleop.initialised:
-        return WAITING
+        if presence.reason:
+            return f"LOCKED: {presence.reason}"
+        return f"no follower yet at {endpoint or '(no endpoint)'}: waiting for it to answer"
     if teleop.comms_latched:
-        return "LOCKED: follower lost; press Realign once it is back"
+        then = ("the follower is back: press Realign" if presence.fresh
+                else "press Realign once it is back")
+        return "LOCKED: " + "; ".join(reasons) + "; " + then
     if locked:
         return "LOCKED: " + "; ".join(reasons) + "; press Realign"
     sphere = teleop.grasp.state.value
@@ -151,46 +172,46 @@ def _message(teleop, now: float, locked: bool, reasons: list[str]) -> str:
 
 def build_status(teleop, follower, now: float, seq: int, *, endpoint: str = "",
                  recording: dict | None = None, rejected: dict | None = None,
-                 last_rejection: str | None = None, tick_us: float = 0.0) -> LeaderStatus:
-    """One snapshot of `teleop` (a leader.teleop.Teleop) and `follower` (a FollowerView)."""
+                 last_rejection: str | None = None, tick_us: float = 0.0, clock=None,
+                 recorder_present: bool = False, lag_s: float | None = None) -> LeaderStatus:
+    """One snapshot of `teleop` (a leader.teleop.Teleop) and `follower` (a FollowerView);
+    `clock` is the owner loop's health.AwakeClock (its stalls are shown), `lag_s` the
+    metrics.LagMeter estimate."""
     decision = teleop.decision
     state = follower.state
     arm = teleop.arm
     q, qdot = arm.q, arm.qdot
-    lock_reasons: list[str] = []
-    if not teleop.initialised:
-        lock_reasons.append(WAITING)
-    else:
-        if teleop.comms_latched and teleop.follower_lost_reason:
-            lock_reasons.append(teleop.follower_lost_reason)
-        if decision is not None and decision.locked:
-            lock_reasons.extend(r for r in decision.reasons if r not in lock_reasons)
+    presence = teleop.judge(now, follower)     # now, not as of the last step
+    lock_reasons = teleop.lock_reasons(endpoint)
     locked = teleop.locked
-    div = None if decision is None or decision.divergence_rad is None else _t(
-        decision.divergence_rad)
+    div = None if decision is None or decision.divergence_rad is None or teleop.comms_latched \
+        else _t(decision.divergence_rad)
     diverged = div is not None and max(div) > teleop.thresholds.divergence_rad
-    present = teleop.follower_ok(now, follower)
-    if not teleop.initialised:
-        connection = WAITING
-    elif teleop.comms_latched or not present:
-        connection = FOLLOWER_LOST
-    else:
-        connection = CONNECTED
+    present = presence.fresh
     sphere = teleop.grasp.state
     latency = None
     if state is not None:
         wall_rx_ns = time.time_ns() - (time.monotonic() - state.received_s) * 1e9
         latency = (wall_rx_ns - state.stamp_ns) / 1e6
     period = 1.0 / teleop.config.rate_hz
+    streaming = teleop.last_command_t > 0 and now - teleop.last_command_t <= \
+        STREAMING_PERIODS * period
+    text, until = teleop.notice
+    stall_ms, stalls = 0.0, 0
+    if clock is not None:
+        stalls = clock.stalls
+        if clock.last_stall_end is not None and now - clock.last_stall_end < STALL_SHOWN_S:
+            stall_ms = clock.last_stall_s * 1e3
+    in_ms = None if teleop.input_latency_s is None else teleop.input_latency_s * 1e3
+    e2e = None if in_ms is None or latency is None else in_ms + max(0.0, latency)
     interval = teleop.command_interval_s
     return LeaderStatus(
         t_ns=time.time_ns(), seq=seq, robot=teleop.robot.config.name, follower_endpoint=endpoint,
-        connection=connection, q=_t(q), qdot=_t(qdot), gripper_m=float(teleop.gripper_m),
+        connection=presence.word, q=_t(q), qdot=_t(qdot), gripper_m=float(teleop.gripper_m),
         command_q=_t(teleop.command_q), command_gripper_m=float(teleop.command_gripper_m),
         sphere=sphere.value, sphere_radius_m=teleop.grasp.radius_m,
         fault_reason=teleop.grasp.fault_reason, grasped=sphere.value == "GRASPED",
-        streaming=(teleop.last_command_t > 0
-                   and now - teleop.last_command_t <= STREAMING_PERIODS * period),
+        streaming=streaming,
         locked=locked, lock_reasons=tuple(lock_reasons), ik_fault=teleop.ik_fault,
         velocity_fault=teleop.velocity_fault, diverged=bool(diverged),
         comms_lost=teleop.comms_latched, follower_present=present,
@@ -201,6 +222,14 @@ def build_status(teleop, follower, now: float, seq: int, *, endpoint: str = "",
         operator=teleop.operator, recording=recording_view(recording),
         commands_sent=teleop.commands_sent, events_applied=teleop.events_applied,
         ignored_other_operator=teleop.ignored_other_operator, rejected=dict(rejected or {}),
-        last_rejection=last_rejection, message=_message(teleop, now, locked, lock_reasons),
-        command_rate_hz=1.0 / interval if interval > 0 else 0.0, ik_us=teleop.ik_us,
-        tick_us=tick_us, follower_latency_ms=latency)
+        last_rejection=last_rejection,
+        message=_message(teleop, presence, locked, lock_reasons, endpoint),
+        command_rate_hz=1.0 / interval if interval > 0 and streaming else 0.0,
+        ik_us=teleop.ik_us,
+        tick_us=tick_us, follower_latency_ms=latency,
+        connection_line=health.describe(presence, endpoint),
+        follower_age_ms=None if presence.age_s is None else presence.age_s * 1e3,
+        follower_alive=presence.alive, leader_stall_ms=stall_ms, leader_stalls=stalls,
+        notice=text if text and now < until else "", realigns=teleop.realigns,
+        lock_events=teleop.lock_events, recorder_present=recorder_present,
+        input_latency_ms=in_ms, latency_ms=e2e, lag_ms=None if lag_s is None else lag_s * 1e3)

@@ -21,6 +21,12 @@ a burst are not mistaken for a fast move, a slow motion reads slow after a gap, 
 `max_input_gap_s` faults on its next pose instead: a pose that reappears far away (tracking
 lost, a stalled link) must not become a move, however slowly that distance is covered "on
 average". The operator lets go and grasps again, with a fresh offset.
+
+Follower health is judged once, here, by `health.judge` (state age in the leader's awake time,
+liveliness): a loss latches with that one reason; the safety gate gets the same age, so it
+never finds a second, differently worded staleness. Every change an operator should know of
+(lock, unlock, fault, realign, operator, follower presence) is returned in `StepOutput.log` for
+the owner loop to print.
 """
 
 from __future__ import annotations
@@ -39,11 +45,13 @@ from ar_puppeteer.core.safety import GateDecision, SafetyGate, check_velocity
 from ar_puppeteer.core.state import FollowerState
 from ar_puppeteer.core.virtual_arm import VirtualArm
 from ar_puppeteer.inputs.events import InputEvent
+from ar_puppeteer.leader import health
 from ar_puppeteer.leader.config import LeaderConfig
 
 MAX_ELAPSED_S = 0.1    # a stalled loop ramps the set point at most this much time at once
 SLEW_FRACTION = 0.7    # set point speed, as a fraction of the virtual joint-speed lock threshold
 NOTICE_S = 3.0         # how long a transient UI line stays
+LATE_FRACTION = 0.4    # a state older than this fraction of follower_timeout_s is shown "late"
 
 
 @dataclass(frozen=True)
@@ -52,6 +60,8 @@ class FollowerView:
 
     state: FollowerState | None          # newest state, None before the first
     alive: bool | None = None            # liveliness token present; None = never seen one
+    age_s: float | None = None           # its age in leader awake time (health.StateAge);
+    # None = plain `now - state.received_s` (tests of the pure step)
 
 
 @dataclass(frozen=True)
@@ -65,6 +75,8 @@ class StepOutput:
     command: Command | None              # None while LOCKED (nothing may be streamed)
     recorder_control: tuple[dict, ...]   # {"cmd": "start", "task": ...} / {"cmd": "stop"}
     aligned_to: FollowerState | None     # set when this step realigned (leader := follower)
+    log: tuple[tuple[str, str], ...] = ()   # (kind, line): lock, unlock, fault, realign,
+    # operator, follower: what changed in this step, for the terminal
 
 
 @dataclass
@@ -110,9 +122,18 @@ class Teleop:
         self.command_interval_s = 0.0      # smoothed interval between commands
         self.commands_sent = self.events_applied = self.ignored_other_operator = 0
         self.ik_us = 0.0
+        self.input_latency_s: float | None = None   # newest event -> the command it produced
         self.notice: tuple[str, float] = ("", 0.0)   # a transient UI line and its expiry
         self._recorder: list[dict] = []
         self._aligned: FollowerState | None = None
+        self.presence = health.Presence(health.NO_FOLLOWER, None, None, None)
+        self._late_s = LATE_FRACTION * rc.thresholds.follower_timeout_s
+        self._log: list[tuple[str, str]] = []
+        self._was_locked = True
+        self._was_fault: str | None = None
+        self._was_operator: str | None = None
+        self.realigns = 0
+        self.lock_events = 0
 
     # --- time -----------------------------------------------------------------------------
     def advance(self, now: float) -> None:
@@ -138,20 +159,26 @@ class Teleop:
     # --- the step -------------------------------------------------------------------------
     def step(self, now: float, events: list[InputEvent], follower: FollowerView) -> StepOutput:
         """Apply `events` (in order), then decide whether the virtual arm may be streamed."""
-        self._recorder, self._aligned = [], None
+        self._recorder, self._aligned, self._log = [], None, []
         state = follower.state
         self._follower_update(now, follower)
+        newest_input = None
         for ev in events:
             self._apply(ev, now, follower)
+            if ev.pose is not None and ev.t_s is not None:
+                newest_input = ev.t_s if newest_input is None else max(newest_input, ev.t_s)
         self.events_applied += len(events)
         if self.last_advance_t is None or now - self.last_advance_t >= 1.0 / self.config.sim_advance_hz:
             self.advance(now)      # else the owner loop advanced the arm moments ago
         self._maybe_auto_realign(now, follower)
         command = None
-        if state is not None and self.initialised:
+        if state is not None and self.initialised and not self.comms_latched:
             q = self.arm.q
-            self.decision = self.gate.check(now, q, self.arm.qdot, state.q, state.received_s)
-            if not (self.decision.locked or self.comms_latched):
+            # The gate's staleness check sees the same age the loss latch judged (it cannot
+            # fire first: the latch above uses the same timeout), so a loss has one reason.
+            self.decision = self.gate.check(now, q, self.arm.qdot, state.q,
+                                            now - self._age(now, follower))
+            if not self.decision.locked:
                 command = Command(q, self.gripper_m)
                 self.commands_sent += 1
                 self.command_q, self.command_gripper_m = q, self.gripper_m
@@ -159,7 +186,53 @@ class Teleop:
                     self.command_interval_s += 0.1 * (now - self.last_command_t
                                                       - self.command_interval_s)
                 self.last_command_t = now
-        return StepOutput(command, tuple(self._recorder), self._aligned)
+                if newest_input is not None:
+                    self.input_latency_s = max(0.0, now - newest_input)
+        self._note_changes()
+        return StepOutput(command, tuple(self._recorder), self._aligned, tuple(self._log))
+
+    # --- what changed, for the terminal ----------------------------------------------------
+    def lock_reasons(self, endpoint: str = "") -> list[str]:
+        """Why it is locked, each reason once (empty when streaming)."""
+        if not self.initialised:
+            where = f" at {endpoint}" if endpoint else ""
+            return [self.presence.reason or f"{health.NO_FOLLOWER}{where}"]
+        reasons: list[str] = []
+        if self.comms_latched and self.follower_lost_reason:
+            reasons.append(self.follower_lost_reason)
+        d = self.decision
+        if not self.comms_latched and d is not None and d.locked:
+            reasons.extend(r for r in d.reasons if r not in reasons)
+        return reasons
+
+    def _note_changes(self) -> None:
+        locked = self.locked
+        if locked != self._was_locked:
+            self._was_locked = locked
+            if locked:
+                self.lock_events += 1
+                self._log.append(("lock", "LOCKED: " + "; ".join(self.lock_reasons())))
+            else:
+                self._log.append(("unlock", "aligned: streaming to the follower"))
+        fault = self.grasp.fault_reason if self.grasp.state is SphereState.FAULT else None
+        if fault != self._was_fault:
+            if fault is not None:
+                self._log.append(("fault", f"FAULT ({self.operator or 'no operator'}): {fault}"))
+            self._was_fault = fault
+        if self.operator != self._was_operator:
+            self._log.append(("operator", f"operator: {self.operator} holds the arm"
+                              if self.operator else f"operator: {self._was_operator} let go"))
+            self._was_operator = self.operator
+
+    def _age(self, now: float, follower: FollowerView) -> float:
+        if follower.age_s is not None:
+            return follower.age_s
+        return max(0.0, now - follower.state.received_s)
+
+    def judge(self, now: float, follower: FollowerView) -> health.Presence:
+        state = follower.state
+        return health.judge(state, None if state is None else self._age(now, follower),
+                            follower.alive, self.thresholds.follower_timeout_s, self._late_s)
 
     def ee_world(self) -> pin.SE3:
         """The virtual arm's EE in the world (one FK; the status snapshot calls it)."""
@@ -172,30 +245,28 @@ class Teleop:
 
     def follower_ok(self, now: float, follower: FollowerView) -> bool:
         """A state within the timeout, and no liveliness token seen to go away."""
-        state = follower.state
-        if state is None or now - state.received_s > self.thresholds.follower_timeout_s:
-            return False
-        return follower.alive is not False
+        return self.judge(now, follower).fresh
 
     # --- follower -------------------------------------------------------------------------
     def _follower_update(self, now: float, follower: FollowerView) -> None:
         """Start-up (leader := follower on the first state) and communication-loss latching."""
         state = follower.state
+        before, p = self.presence, self.judge(now, follower)
+        self.presence = p
+        if p.word != before.word:
+            age = "" if p.age_s is None else f" (newest state {p.age_s * 1e3:.0f} ms old)"
+            self._log.append(("follower", f"follower {p.word}{age}"))
         if state is None:
             return
         if not self.initialised:
-            self._align_to(state, now)
-            self.initialised = True
+            if p.fresh:
+                self._align_to(state, now)
+                self.initialised = True
+                self._log.append(("realign", "first follower state: leader := follower"))
             return
-        reason = None
-        if follower.alive is False:
-            reason = "follower liveliness token gone"
-        elif now - state.received_s > self.thresholds.follower_timeout_s:
-            reason = (f"no follower state for {now - state.received_s:.2f} s "
-                      f"(> {self.thresholds.follower_timeout_s} s)")
-        if reason is not None and not self.comms_latched:
+        if p.locking and not self.comms_latched:
             self.comms_latched = True
-            self.follower_lost_reason = reason
+            self.follower_lost_reason = p.reason
 
     def _maybe_auto_realign(self, now: float, follower: FollowerView) -> None:
         """Realigning never moves the follower (leader := follower), so it is safe to do it
@@ -210,8 +281,7 @@ class Teleop:
                 and self.operator is None
                 and self.grasp.state not in (SphereState.GRASPED, SphereState.FAULT)
                 and now - self._follower_ok_since >= after):
-            self._realign(now, follower)
-            self.notice = ("realigned automatically after the follower came back", now + NOTICE_S)
+            self._realign(now, follower, "automatically, the follower is back")
 
     def _align_to(self, state: FollowerState, now: float) -> None:
         """leader := follower: the next command equals where the follower is."""
@@ -223,9 +293,12 @@ class Teleop:
         self.gate.request_realign()
         self._aligned = state
 
-    def _realign(self, now: float, follower: FollowerView) -> None:
-        if not self.follower_ok(now, follower):
-            self.notice = ("realign refused: no live follower state", now + NOTICE_S)
+    def _realign(self, now: float, follower: FollowerView, by: str) -> None:
+        p = self.judge(now, follower)
+        if not p.fresh:
+            why = p.reason or f"follower {p.word}"
+            self.notice = (f"realign refused: no live follower state ({why})", now + NOTICE_S)
+            self._log.append(("realign", f"realign ({by}) refused: {why}"))
             return
         self.grasp.release()
         self.operator = None
@@ -234,6 +307,9 @@ class Teleop:
         self.comms_latched = False
         self.follower_lost_reason = None
         self.ik_fault = self.velocity_fault = False
+        self.realigns += 1
+        self.notice = (f"realigned ({by}): leader := follower", now + NOTICE_S)
+        self._log.append(("realign", f"realigned ({by}): leader := follower"))
 
     # --- events ---------------------------------------------------------------------------
     def _apply(self, ev: InputEvent, now: float, follower: FollowerView) -> None:
@@ -263,7 +339,7 @@ class Teleop:
                 msg["task"] = ev.task or ""
             self._recorder.append(msg)
         if rising_realign:
-            self._realign(now, follower)
+            self._realign(now, follower, f"by {src}")
             s.pressed = ev.grasp
             return
         if ev.gripper is not None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
+import time
 from typing import Callable
 
 import numpy as np
@@ -60,6 +61,7 @@ class LeaderLink(LeaderLinkApi):
         self._follower_tokens: set[str] = set()
         self._liveliness_seen = False
         self._recorder_status: dict | None = None
+        self._recorder_t: float | None = None
         self._on_input: Callable[[bytes], None] | None = None
         self._names, self._n = tuple(joint_names), n_joints
         self._ready = threading.Event()
@@ -136,6 +138,7 @@ class LeaderLink(LeaderLinkApi):
         if isinstance(obj, dict):
             with self._lock:
                 self._recorder_status = obj
+                self._recorder_t = time.monotonic()
 
     def _on_input_sample(self, sample: zenoh.Sample) -> None:
         callback = self._on_input
@@ -162,6 +165,11 @@ class LeaderLink(LeaderLinkApi):
     def recorder_status(self) -> dict | None:
         with self._lock:
             return self._recorder_status
+
+    def recorder_age_s(self) -> float | None:
+        with self._lock:
+            t = self._recorder_t
+        return None if t is None else time.monotonic() - t
 
     # --- written by the owner loop ----------------------------------------------------------
     def send_command(self, q: np.ndarray, gripper_m: float) -> None:
