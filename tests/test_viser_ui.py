@@ -77,22 +77,50 @@ def test_every_link_has_meshes_with_colours(ui):
 def test_status_drives_sphere_ghost_and_base(ui):
     s = ui.leader.status()
     ui.apply_status(s)
-    assert tuple(ui.sphere.color) == SPHERE_RGB["IDLE"] == (255, 255, 255)
+    assert tuple(ui.sphere.color) == SPHERE_RGB["IDLE"] == (255, 150, 0)
     assert np.allclose(ui.sphere.position, s.ee.position)
     assert s.follower_q is None and not ui.ghost.root.visible        # waiting: no ghost yet
-    assert ui.ghost_state == "locked"
     moved = replace(s, sphere="GRASPED", locked=False,
                     base=PoseJ((0.5, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
                     follower_q=s.q, follower_gripper_m=0.02)
     ui.apply_status(moved)
-    assert tuple(ui.sphere.color) == SPHERE_RGB["GRASPED"] == (40, 200, 60)
+    assert tuple(ui.sphere.color) == SPHERE_RGB["GRASPED"]
     assert ui.ghost.root.visible and ui.ghost_state == "aligned"
     assert {tuple(int(c) for c in m.color) for m in ui.ghost.meshes} == {GHOST_RGB["aligned"]}
     assert np.allclose(ui.base_frame.position, (0.5, 0.0, 0.0))
     ui.apply_status(replace(moved, sphere="FAULT", locked=True))
-    assert tuple(ui.sphere.color) == SPHERE_RGB["FAULT"] == (230, 30, 30)
+    assert tuple(ui.sphere.color) == SPHERE_RGB["FAULT"]
     assert ui.ghost_state == "locked"
     assert {tuple(int(c) for c in m.color) for m in ui.ghost.meshes} == {GHOST_RGB["locked"]}
+
+
+def test_one_colour_one_meaning():
+    """Red is a sphere FAULT only; a locked ghost has its own colour; the idle sphere is no
+    white on a white page; the leader arm keeps the robot's materials, never a ghost tint."""
+    assert GHOST_RGB["locked"] != SPHERE_RGB["FAULT"]
+    assert len(set(SPHERE_RGB.values()) | set(GHOST_RGB.values())) == 6
+    r, g, b = SPHERE_RGB["IDLE"]
+    assert max(r, g, b) - min(r, g, b) > 150, "the idle sphere is a saturated colour"
+
+
+def test_panel_lines_are_the_current_state_and_recording_waits_for_a_recorder(ui):
+    s = ui.leader.status()
+    ui.apply_status(replace(s, follower_endpoint="tcp/127.0.0.1:7447", recorder_present=False))
+    assert all(button.disabled for button in ui.rec_buttons)
+    assert "ar-puppeteer record --robot panda --connect tcp/127.0.0.1:7447" in \
+        ui.md_record.content
+    assert "no follower yet at" in ui.md_connection.content
+    ui.apply_status(replace(s, recorder_present=True, connection_line="connected · x",
+                            recording={"active": True, "episode": 3, "task": "cube"},
+                            notice="realigned (by viser:1): leader := follower"))
+    assert not any(button.disabled for button in ui.rec_buttons)
+    assert "recording" in ui.md_record.content and "episode 3" in ui.md_record.content
+    assert "connected · x" in ui.md_connection.content
+    assert "realigned (by viser:1)" in ui.md_stream.content
+    locked = replace(s, locked=True, lock_reasons=("follower lost: x",),
+                     message="LOCKED: follower lost: x; press Realign")
+    ui.apply_status(locked)
+    assert ui.md_stream.content.count("follower lost: x") == 1, ui.md_stream.content
 
 
 def test_a_drag_held_still_keeps_sending_its_pose(ui):

@@ -91,6 +91,9 @@ def run_leader(opts: LeaderOptions, stop: threading.Event | None = None,
             try:
                 banner(f"leader ready: open {ui.url}  (robot {robot.config.name}, follower "
                        f"{', '.join(opts.follower)}, keys {keys.root}/...)")
+                if not leader.status().follower_present:
+                    banner(f"waiting for follower at {', '.join(opts.follower)} (the arm stays "
+                           "locked until it answers)")
                 if on_ready is not None:
                     on_ready(leader, ui)
                 while not stop.wait(0.2):

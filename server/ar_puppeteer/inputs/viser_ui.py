@@ -17,6 +17,13 @@ points lie on a camera-facing plane, so the controller pose is the sphere centre
 pointer's displacement since the drag started, with a fixed orientation: the EE translates and
 keeps its orientation. "Rotate gizmo" shows transform controls at the EE for orientation.
 viser reports no pointer-hover events, so the sphere shows HOVER only for XR/zenoh sources.
+
+Colours say one thing each: the leader (virtual) arm keeps the robot's own materials, solid;
+the ghost (the real arm) is a translucent shell, teal while aligned and violet while LOCKED;
+the sphere is a saturated, half-opaque ball (amber idle, blue hover, green grasped) that stands
+out against the light floor and sky, and only a FAULT is red. The panel's Recording controls are
+disabled, with the command to run, while no recorder answers; the live plots are
+inputs/viser_plots.py.
 """
 
 from __future__ import annotations
@@ -32,16 +39,19 @@ import pinocchio as pin
 from ar_puppeteer.core import frames
 from ar_puppeteer.inputs.base import InputDevice
 from ar_puppeteer.inputs.events import InputEvent
+from ar_puppeteer.inputs.viser_plots import LivePlots
 from ar_puppeteer.leader.status import LeaderStatus
 from ar_puppeteer.render.assets import load_meshes, mesh_parts
 from ar_puppeteer.render.link_poses import LinkPoser
 
 log = logging.getLogger("ar_puppeteer.leader")
 
-SPHERE_RGB = {"IDLE": (255, 255, 255), "HOVER": (40, 90, 255), "GRASPED": (40, 200, 60),
-              "FAULT": (230, 30, 30)}
-GHOST_RGB = {"aligned": (38, 217, 64), "locked": (242, 26, 26)}
-GHOST_OPACITY = {"aligned": 0.3, "locked": 0.45}
+SPHERE_RGB = {"IDLE": (255, 150, 0), "HOVER": (40, 100, 255), "GRASPED": (20, 190, 60),
+              "FAULT": (230, 20, 20)}
+SPHERE_OPACITY = {"IDLE": 0.6, "HOVER": 0.65, "GRASPED": 0.65, "FAULT": 0.8}
+GHOST_RGB = {"aligned": (0, 175, 190), "locked": (150, 50, 230)}
+GHOST_OPACITY = {"aligned": 0.3, "locked": 0.5}
+RECORD_HINT = "ar-puppeteer record --robot {robot} --connect {endpoint}"
 GHOST_SHELL_M = 0.004      # the ghost is drawn this far outside the arm's surface
 HOLD_RESEND_S = 0.25       # a held drag re-sends its pose this often while the mouse rests: the
 # leader faults a grasp whose source is silent for LeaderConfig.max_input_gap_s, because a pose
@@ -132,7 +142,8 @@ class ViserUi(InputDevice):
         status = leader.status()
         self.robot_arm.pose(status.q, status.gripper_m)
         self.sphere = scene.add_icosphere("/sphere", radius=status.sphere_radius_m,
-                                          color=SPHERE_RGB["IDLE"], opacity=0.35,
+                                          color=SPHERE_RGB["IDLE"],
+                                          opacity=SPHERE_OPACITY["IDLE"],
                                           subdivisions=3, position=status.ee.position,
                                           cast_shadow=False, receive_shadow=False)
         self.gizmo = scene.add_transform_controls("/gizmo", scale=0.18, depth_test=False,
@@ -240,9 +251,12 @@ class ViserUi(InputDevice):
             place = gui.add_button("Place base")
         with gui.add_folder("Recording", expand_by_default=False):
             self.task = gui.add_text("Task", initial_value="")
-            rec_start = gui.add_button("Start episode")
-            rec_stop = gui.add_button("Stop episode")
-            self.md_record = gui.add_markdown("recorder: no status")
+            rec_start = gui.add_button("Start episode", disabled=True)
+            rec_stop = gui.add_button("Stop episode", disabled=True)
+            self.rec_buttons = (rec_start, rec_stop)
+            self.md_record = gui.add_markdown("")
+        with gui.add_folder("Live plots", expand_by_default=True):
+            self.plots = LivePlots(gui, cfg.arm_joints)
         with gui.add_folder("Live numbers", expand_by_default=False):
             self.md_numbers = gui.add_markdown("")
         self._robot_line = f"robot `{cfg.name}`"
@@ -292,7 +306,7 @@ class ViserUi(InputDevice):
             self.base_frame.wxyz = s.base.wxyz
         if self._changed("q", _quantised((*s.q, s.gripper_m))):
             self.robot_arm.pose(s.q, s.gripper_m)
-        ghost_state = "locked" if s.locked else "aligned"
+        ghost_state = "locked" if s.locked and s.follower_q is not None else "aligned"
         if self._changed("ghost", ghost_state):
             self.ghost.tint(GHOST_RGB[ghost_state], GHOST_OPACITY[ghost_state])
             self.ghost_state = ghost_state
@@ -305,41 +319,62 @@ class ViserUi(InputDevice):
             self.sphere.position = s.ee.position
         if self._changed("sphere", s.sphere):
             self.sphere.color = SPHERE_RGB.get(s.sphere, SPHERE_RGB["IDLE"])
+            self.sphere.opacity = SPHERE_OPACITY.get(s.sphere, SPHERE_OPACITY["IDLE"])
         if not self._gizmo_active and self._changed("gizmo", (s.ee.position, s.ee.wxyz)):
             self.gizmo.position = s.ee.position
             self.gizmo.wxyz = s.ee.wxyz
-        conn = (f"{self._robot_line} · follower `{s.follower_endpoint}`  \n"
-                f"**{s.connection}**")
-        if self._changed("conn", conn):
-            self.md_connection.content = conn
-        state = "LOCKED" if s.locked else ("streaming" if s.streaming else "idle")
-        reasons = "".join(f"\n- {r}" for r in s.lock_reasons)
-        stream = (f"**{state}** · sphere **{s.sphere}**"
-                  + (f" · operator `{s.operator}`" if s.operator else "")
-                  + f"  \n{s.message}{reasons}")
-        if self._changed("stream", stream):
-            self.md_stream.content = stream
-        rec = s.recording
-        rec_md = ("recorder: no status" if rec is None else
-                  f"recorder: **{'recording' if rec.get('active') else 'idle'}**"
-                  f" · episode {rec.get('episode')} · task {rec.get('task')!r}")
-        if rec is not None and rec.get("pending_episodes"):   # episodes the disk refused so far
-            rec_md += (f"  \n**{rec['pending_episodes']} episode(s) not saved yet**, retrying: "
-                       f"{rec.get('write_error')}")
-        if self._changed("rec", rec_md):
-            self.md_record.content = rec_md
+        self._status_lines(s)
         if numbers:
             div = ("n/a" if s.divergence_rad is None else
                    " ".join(f"{abs(v):.3f}" for v in s.divergence_rad))
             lat = "n/a" if s.follower_latency_ms is None else f"{s.follower_latency_ms:.1f} ms"
+            e2e = "n/a" if s.latency_ms is None else f"{s.latency_ms:.1f} ms"
+            lag = "n/a" if s.lag_ms is None else f"{s.lag_ms:.0f} ms"
+            age = "n/a" if s.follower_age_ms is None else f"{s.follower_age_ms:.0f} ms"
             md = (f"| | |\n|---|---|\n| command rate | {s.command_rate_hz:.1f} Hz |\n"
                   f"| IK | {s.ik_us:.0f} us |\n| tick | {s.tick_us:.0f} us |\n"
+                  f"| latency (input -> command + link) | {e2e} |\n| lag | {lag} |\n"
+                  f"| follower state age | {age} |\n"
                   f"| follower latency | {lat} |\n| divergence (rad) | {div} |\n"
+                  f"| leader stalls | {s.leader_stalls} |\n"
                   f"| commands sent | {s.commands_sent} |\n"
                   f"| rejected events | {sum(s.rejected.values())} |\n"
                   f"| ignored (other operator) | {s.ignored_other_operator} |")
             if self._changed("numbers", md):
                 self.md_numbers.content = md
+
+    def _status_lines(self, s: LeaderStatus) -> None:
+        """The panel's words, each from the snapshot being drawn (never an older one)."""
+        stall = (f"  \nleader itself stalled {s.leader_stall_ms / 1e3:.2f} s (machine busy)"
+                 if s.leader_stall_ms else "")
+        conn = (f"{self._robot_line} · follower `{s.follower_endpoint}`  \n"
+                f"**{s.connection_line or s.connection}**{stall}")
+        if self._changed("conn", conn):
+            self.md_connection.content = conn
+        state = "LOCKED" if s.locked else ("streaming" if s.streaming else "idle")
+        stream = (f"**{state}** · sphere **{s.sphere}**"
+                  + (f" · operator `{s.operator}`" if s.operator else "")
+                  + f"  \n{s.message}" + (f"  \n*{s.notice}*" if s.notice else ""))
+        if self._changed("stream", stream):
+            self.md_stream.content = stream
+        rec = s.recording
+        if not s.recorder_present:
+            rec_md = ("**no recorder answers**: start one in another terminal:  \n`"
+                      + RECORD_HINT.format(robot=self.leader.robot.config.name,
+                                           endpoint=s.follower_endpoint or "tcp/HOST:7447")
+                      + "`")
+        else:
+            rec = rec or {}
+            rec_md = (f"recorder: **{'recording' if rec.get('active') else 'idle'}**"
+                      f" · episode {rec.get('episode')} · task {rec.get('task')!r}")
+            if rec.get("pending_episodes"):   # episodes the disk refused so far
+                rec_md += (f"  \n**{rec['pending_episodes']} episode(s) not saved yet**, "
+                           f"retrying: {rec.get('write_error')}")
+        if self._changed("rec", rec_md):
+            self.md_record.content = rec_md
+        if self._changed("rec_on", s.recorder_present):
+            for button in self.rec_buttons:
+                button.disabled = not s.recorder_present
 
     def _refresh_loop(self) -> None:
         period = 1.0 / self.refresh_hz
@@ -348,8 +383,10 @@ class ViserUi(InputDevice):
             ticks += 1
             self._resend_held()
             try:
+                status = self.leader.status()
                 with self.server.atomic():
-                    self.apply_status(self.leader.status(), numbers=ticks % 6 == 0)
+                    self.apply_status(status, numbers=ticks % 6 == 0)
+                self.plots.sample(status)
             except Exception:  # a UI hiccup must not stop the refresh thread
                 log.exception("viser refresh failed")
 

@@ -217,12 +217,13 @@ class Leader:
         if stall >= STALL_LOGGED_S:
             self.log("stall", f"leader stalled {stall:.2f} s (machine busy?): the follower's "
                      "state age does not count it", logging.WARNING)
+        if self._waiting_logged < 0:
+            self._waiting_logged = now   # the process prints the first line with its banner
         if not self.teleop.initialised and now - self._waiting_logged >= WAITING_REPEAT_S:
-            first = self._waiting_logged < 0
             self._waiting_logged = now
             where = getattr(self._link, "endpoint", "") or "(no endpoint)"
-            self.log("waiting", f"{'waiting' if first else 'still waiting'} for follower at "
-                     f"{where} (nothing is sent until it answers)")
+            self.log("waiting", f"still waiting for follower at {where} (nothing is sent "
+                     "until it answers)")
 
     def _follower(self, now: float | None = None) -> FollowerView:
         if self._link is None:

@@ -1,0 +1,76 @@
+"""Live plots in the desktop GUI (viser's uPlot charts): the last 10 s of what the operator feels.
+
+- tracking error: |leader - follower| per joint (rad), the status' `divergence_rad`;
+- command rate (Hz) actually streamed (0 while locked);
+- latency (input event -> command + the link one way, ms) and lag (how far in time the
+  follower's measured joints trail the commands, ms; leader/metrics.py), when defined.
+
+`LivePlots.sample(status)` is called by the UI's refresh thread for every snapshot it draws;
+the charts are re-sent at `send_hz` (a chart update carries the whole window, so 30 Hz would
+be wasted on the wire). x is seconds relative to now (-10 .. 0).
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import time
+
+import numpy as np
+
+WINDOW_S = 10.0
+JOINT_COLOURS = ("#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4", "#f032e6")
+
+
+def _nan(x) -> float:
+    return math.nan if x is None else float(x)
+
+
+class LivePlots:
+    def __init__(self, gui, joint_names, send_hz: float = 5.0, clock=time.monotonic):
+        self.clock = clock
+        self.send_period = 1.0 / send_hz
+        self._last_send = -math.inf
+        self._last_seq = None
+        self.n = len(joint_names)
+        self._rows: collections.deque = collections.deque()   # (t, err[n], rate, latency, lag)
+        self.updates = 0
+        x_time = {"x": {"time": False}}
+        empty = np.zeros(1)
+        short = [name.replace("panda_", "") for name in joint_names]
+        self.error = gui.add_uplot(
+            (empty,) + (empty,) * self.n,
+            ({"label": "s"},) + tuple({"label": s, "stroke": JOINT_COLOURS[i % 7], "width": 1.5}
+                                      for i, s in enumerate(short)),
+            title="Tracking error leader vs follower (rad)", scales=x_time, aspect=1.6)
+        self.rate = gui.add_uplot(
+            (empty, empty), ({"label": "s"}, {"label": "Hz", "stroke": "#2f7de1", "width": 1.5}),
+            title="Command rate (Hz)", scales=x_time, aspect=2.2)
+        self.timing = gui.add_uplot(
+            (empty, empty, empty),
+            ({"label": "s"}, {"label": "latency ms", "stroke": "#f58231", "width": 1.5},
+             {"label": "lag ms", "stroke": "#911eb4", "width": 1.5}),
+            title="Latency and lag (ms)", scales=x_time, aspect=1.8)
+
+    def sample(self, s) -> bool:
+        """Record one status snapshot; re-send the charts when due. True if they were sent."""
+        now = self.clock()
+        if s.seq != self._last_seq:
+            self._last_seq = s.seq
+            err = (s.divergence_rad if s.divergence_rad is not None
+                   else (math.nan,) * self.n)
+            self._rows.append((now, tuple(err), float(s.command_rate_hz) if s.streaming else 0.0,
+                               _nan(s.latency_ms), _nan(s.lag_ms)))
+        while self._rows and self._rows[0][0] < now - WINDOW_S:
+            self._rows.popleft()
+        if now - self._last_send < self.send_period or len(self._rows) < 2:
+            return False
+        self._last_send = now
+        t = np.array([r[0] - now for r in self._rows])
+        err = np.array([r[1] for r in self._rows], dtype=float).reshape(len(t), self.n)
+        cols = np.array([r[2:] for r in self._rows], dtype=float)
+        self.error.data = (t,) + tuple(err[:, j] for j in range(self.n))
+        self.rate.data = (t, cols[:, 0])
+        self.timing.data = (t, cols[:, 1], cols[:, 2])
+        self.updates += 1
+        return True
