@@ -17,7 +17,7 @@ def test_sans_hold_hostname_localhost_and_ips(tmp_path):
     info = certs.ensure_cert(directory=tmp_path, ips=["192.168.7.20", "10.1.2.3"], hostname="rig")
     assert info.generated
     assert set(info.hostnames) == {"rig", "localhost"}
-    assert set(info.ips) == {"127.0.0.1", "192.168.7.20", "10.1.2.3"}
+    assert set(info.ips) == {"127.0.0.1", "::1", "192.168.7.20", "10.1.2.3"}
     assert info.cert_path.parent == tmp_path
     assert (info.key_path.stat().st_mode & 0o777) == 0o600
     days = (info.not_after - _now()).days
@@ -28,9 +28,25 @@ def test_sans_hold_hostname_localhost_and_ips(tmp_path):
 
 def test_default_ips_are_this_machines(tmp_path):
     info = certs.ensure_cert(directory=tmp_path)
-    assert "127.0.0.1" in info.ips
+    assert "127.0.0.1" in info.ips and "::1" in info.ips
     assert set(certs.lan_ips()) <= set(info.ips)
     assert "localhost" in info.hostnames
+
+
+def test_ipv6_lan_addresses_are_in_the_sans(tmp_path):
+    """Every global or unique-local IPv6 address of an interface (from the kernel's own list),
+    never a link-local one (a URL cannot carry its zone id)."""
+    table = tmp_path / "if_inet6"
+    table.write_text("fd000000000000000000000000000002 04 40 00 82     eth0\n"
+                     "fe8000000000000000fc00fffe000001 04 40 20 80     eth0\n"
+                     "00000000000000000000000000000001 01 80 10 80       lo\n")
+    assert certs._interface_ips6(str(table)) == {"fd00::2", "fe80::fc:ff:fe00:1", "::1"}
+    real = {ip for ip in certs._interface_ips6() if not ip.startswith("fe80") and ip != "::1"}
+    assert real <= set(certs.lan_ips())
+    assert not any(ip.startswith("fe80") for ip in certs.lan_ips())
+    info = certs.ensure_cert(directory=tmp_path / "c", ips=["192.168.7.20", "fd00::2"],
+                             hostname="rig")
+    assert {"fd00::2", "::1"} <= set(info.ips)
 
 
 def test_cache_reused_when_nothing_changed(tmp_path):

@@ -150,3 +150,31 @@ def test_transforms_to_pos_wxyz_matches_single():
     for pose, p, w in zip(poses, pos, wxyz):
         back = se3_from_pos_wxyz(p, w)
         assert np.allclose(back.homogeneous, pose.homogeneous, atol=1e-12)
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 35.0, 90.0, -120.0, 180.0])
+@pytest.mark.parametrize("pitch_deg", [0.0, -40.0])
+def test_b_places_the_robot_x_along_the_controllers_forward(yaw_deg, pitch_deg):
+    """A controller turned yaw about XR +Y (and tilted) points along its -Z: the robot's +X
+    must be that direction projected on the floor."""
+    yaw, pitch = math.radians(yaw_deg), math.radians(pitch_deg)
+    r_xr = pin.utils.rpyToMatrix(0.0, yaw, 0.0) @ pin.utils.rpyToMatrix(pitch, 0.0, 0.0)
+    q = pin.Quaternion(r_xr)
+    pose = frames.xr_to_world([0.2, 0.9, -0.5], [q.x, q.y, q.z, q.w])
+    forward_xr = r_xr @ np.array([0.0, 0.0, -1.0])
+    forward_world = frames.C_WORLD_XR @ forward_xr
+    want = forward_world[:2] / np.linalg.norm(forward_world[:2])
+    base = frames.controller_heading(pose)
+    assert np.allclose(base.rotation[:2, 0], want, atol=1e-9)
+    assert np.allclose(base.rotation[:, 2], [0, 0, 1])
+    assert np.allclose(base.translation, pose.translation)
+
+
+def test_a_controller_pointing_down_takes_its_heading_from_its_top():
+    r_xr = pin.utils.rpyToMatrix(0.0, math.radians(30.0), 0.0) @ \
+        pin.utils.rpyToMatrix(-math.pi / 2, 0.0, 0.0)       # pointing at the floor
+    q = pin.Quaternion(r_xr)
+    base = frames.controller_heading(frames.xr_to_world([0, 1, 0], [q.x, q.y, q.z, q.w]))
+    top_world = frames.C_WORLD_XR @ (r_xr @ np.array([0.0, 1.0, 0.0]))
+    want = top_world[:2] / np.linalg.norm(top_world[:2])
+    assert np.allclose(base.rotation[:2, 0], want, atol=1e-9)

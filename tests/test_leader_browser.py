@@ -8,6 +8,9 @@ Screenshots land in artifacts/ for a human to look at.
 
 from __future__ import annotations
 
+import json
+import os
+import signal
 import time
 from pathlib import Path
 
@@ -17,6 +20,7 @@ from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.inputs.viser_ui import ViserUi
 from ar_puppeteer.leader.loop import Leader, LeaderConfig
 from ar_puppeteer.transport.link import LinkConfig
+import pixels
 from waiting import wait_until as _wait
 
 playwright = pytest.importorskip("playwright.sync_api")
@@ -49,6 +53,7 @@ def ui_rig(follower_proc, free_port):
     ui = None
     try:
         ui = ViserUi(leader, host="127.0.0.1", port=free_port)
+        ui.follower_pid = fp.proc.pid
         _wait(lambda: not leader.status().locked, 15.0, "leader aligned with the follower")
         yield leader, ui, robot
     finally:
@@ -117,12 +122,82 @@ def test_browser_renders_scene_and_mouse_drag_moves_follower(ui_rig):
                                        f"{ui.drag_events}, status {leader.status().message})")
             assert ui.drag_events >= 3
             page.screenshot(path=str(ARTIFACTS / "leader_browser_after_drag.png"))
+            _plots_update(page, ui)
+            _colours_say_one_thing_each(page, leader, ui)
         finally:
             browser.close()
     st = leader.status()
     assert st.sphere in ("IDLE", "HOVER"), "drag end released the grasp"
     ee1 = np.array(st.ee.position)
     assert np.dot(ee1 - ee0, right) > 0.02, (ee0, ee1)
+
+
+SCENE = (slice(H // 2 - 200, H // 2 + 200), slice(60, 600))   # the arm, left of the GUI panel
+
+
+def _plots_update(page, ui) -> None:
+    """The three uPlot charts are in the panel, and what they draw changes as time passes."""
+    charts = page.locator(".uplot")
+    _wait(lambda: charts.count() == 3 or None, 30.0, "three uPlot charts in the panel")
+    for title in ("Tracking error leader vs follower (rad)", "Command rate (Hz)",
+                  "Latency and lag (ms)"):
+        assert page.get_by_text(title).count() >= 1, title
+    rate = charts.nth(1)
+    rate.scroll_into_view_if_needed()
+    first = rate.screenshot()
+    updates = ui.plots.updates
+    _wait(lambda: ui.plots.updates >= updates + 3 or None, 20.0, "chart updates sent")
+    _wait(lambda: rate.screenshot() != first or None, 30.0, "the command-rate chart to redraw",
+          1.0)
+
+
+def _scene_counts(page, name: str) -> dict:
+    png = page.screenshot(timeout=60_000)
+    (ARTIFACTS / f"leader_browser_{name}.png").write_bytes(png)
+    return pixels.counts(png, SCENE)
+
+
+def _colours_say_one_thing_each(page, leader, ui) -> None:
+    """Aligned: grey arm, amber sphere, teal ghost. A FAULT makes the sphere red (the ghost
+    stays teal); a stopped follower LOCKS: the ghost turns violet, nothing turns red."""
+    page.mouse.move(5, H - 5)
+    _wait(lambda: (not leader.status().locked and leader.status().sphere == "IDLE") or None,
+          20.0, "aligned and idle")
+    seen = []
+
+    def aligned():
+        c = _scene_counts(page, "aligned")
+        seen.append(c)
+        return c if c["amber"] > 200 and c["teal"] > 500 and c["grey"] > 2000 else None
+
+    try:
+        c = _wait(aligned, 30.0, "grey arm, amber sphere, teal ghost", 1.0)
+    except AssertionError:
+        raise AssertionError(f"colour counts: {seen[-3:]}") from None
+    assert c["red"] < 50 and c["violet"] < 50, c
+    ee = leader.status().ee
+    grab = {"source": "test:colours", "grasp": True,
+            "pose": {"position": list(ee.position), "wxyz": list(ee.wxyz)}}
+    leader.submit_json(json.dumps(grab))
+    _wait(lambda: leader.status().sphere == "GRASPED" or None, 10.0, "grasped")
+    far = dict(grab, pose={"position": [ee.position[0] + 1.0, *ee.position[1:]],
+                           "wxyz": list(ee.wxyz)})
+    leader.submit_json(json.dumps(far))
+    _wait(lambda: leader.status().sphere == "FAULT" or None, 10.0, "FAULT")
+    c = _wait(lambda: (lambda c: c if c["red"] > 200 else None)(_scene_counts(page, "fault")),
+              30.0, "a red sphere", 1.0)
+    assert c["violet"] < 50, "a FAULT does not lock"
+    leader.submit_json('{"source": "test:colours", "grasp": false}')
+    fp_pid = ui.follower_pid
+    os.kill(fp_pid, signal.SIGSTOP)
+    try:
+        _wait(lambda: leader.status().locked or None, 10.0, "LOCKED (follower stopped)")
+        c = _wait(lambda: (lambda c: c if c["violet"] > 500 else None)(
+            _scene_counts(page, "locked")), 30.0, "a violet ghost", 1.0)
+    finally:
+        os.kill(fp_pid, signal.SIGCONT)
+    assert c["red"] < 50 and c["teal"] < 200, c
+    assert c["amber"] > 200, "the idle sphere keeps its colour while locked"
 
 
 def _follower_moved(leader, robot, fq0, right) -> float | None:

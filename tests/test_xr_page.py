@@ -8,18 +8,23 @@ IWER emulates a Quest 3; controllers are driven with `device.controllers.<hand>.
 
 from __future__ import annotations
 
+import os
+import signal
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
+import pinocchio as pin
 import pytest
 from ar_puppeteer.core import frames
+from ar_puppeteer.inputs.events import InputEvent
 from ar_puppeteer.inputs.xr.server import XrServer
 from ar_puppeteer.leader.loop import Leader
 from ar_puppeteer.transport.link import LinkConfig, StateSubscriber, open_session
 from ar_puppeteer.wire import joint_state
 from playwright.sync_api import sync_playwright
+import pixels
 from test_xr_server import ensure_page_built, tolerant_model, wait_aligned, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -28,7 +33,8 @@ IWER = ROOT / "web" / "node_modules" / "iwer" / "build" / "iwer.min.js"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
                  "--ignore-certificate-errors"]
-BLUE, GREEN, RED = 0x2F6FFF, 0x22CC55, 0xFF3030
+BLUE, GREEN, RED = 0x2F6FFF, 0x22CC55, 0xFF2020
+GHOST_OK, GHOST_LOCKED = 0x00AFBE, 0x9632E6
 DEVICE = """
 window.__xrDevice = new IWER.XRDevice(IWER.metaQuest3);
 window.__xrDevice.installRuntime({forceInstall: true});
@@ -82,18 +88,20 @@ def rig(follower_proc_module, tmp_path_factory):
         page = context.new_page()
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))
+        page.on("console", lambda m: errors.append(m.text)
+                if "Content Security Policy" in m.text else None)   # the CSP allows the page
         page.add_init_script(path=str(IWER))
         page.add_init_script(script=DEVICE)
         page.goto(xr.url)
         page.wait_for_function("window.arpState && window.arpState.firstRenderMs !== null",
                                timeout=30000)
         assert page.inner_text("#st-server") == "Server: connected"
-        assert page.inner_text("#st-follower") == "Follower: present"
+        assert page.inner_text("#st-follower").startswith("Follower: connected · newest state")
         page.screenshot(path=str(ARTIFACTS / "xr_connect.png"))
         page.click("#enter")
         page.wait_for_function("window.arpState.mode !== null", timeout=15000)
         yield {"leader": leader, "xr": xr, "page": page, "state": state, "commands": commands,
-               "model": model, "browser": browser, "errors": errors}
+               "model": model, "browser": browser, "errors": errors, "follower": f}
     finally:
         if browser is not None:
             browser.close()
@@ -164,13 +172,43 @@ def test_enter_ar_and_place_base_with_b(rig):
     wait_for(lambda: np.linalg.norm(leader.status().base.position) > 0.5, 5, "base placed")
     button(page, "right", "b-button", 0.0)
     msg = next(m for m in xr.last_input.values() if m.right is not None)
-    want = frames.upright(frames.xr_to_world(msg.right.position, msg.right.quat_xyzw))
+    want = frames.controller_heading(frames.xr_to_world(msg.right.position, msg.right.quat_xyzw))
     assert np.allclose(leader.status().base.position, want.translation, atol=2e-3)
     b = leader.status().base
     assert b.position[2] == pytest.approx(want.translation[2], abs=2e-3)  # XR y -> world z
     # The page draws the base marker where the leader put it (in XR coordinates).
     marker = page.evaluate("(() => { const s = window.arpState.status; return s.base_xr.p; })()")
     assert np.allclose(marker, msg.right.position, atol=5e-3)
+
+
+def test_b_heading_robot_x_along_the_controller_forward(rig):
+    """IWER controller yawed 60 degrees (about XR +Y, tilted 20 degrees down): B places the
+    robot with +X along the controller's forward, projected on the floor, as docs/headset.md
+    says. Put back where it was afterwards (the later tests expect the base at the origin)."""
+    page, leader = rig["page"], rig["leader"]
+    base0 = leader.status().base
+    yaw, pitch = np.radians(60.0), np.radians(-20.0)
+    r = pin.utils.rpyToMatrix(0.0, yaw, 0.0) @ pin.utils.rpyToMatrix(pitch, 0.0, 0.0)
+    q = pin.Quaternion(r)
+    page.evaluate("([x, y, z, w]) => window.__xrDevice.controllers.right.quaternion.set(x, y, z, w)",
+                  [q.x, q.y, q.z, q.w])
+    set_controller(page, "right", [0.1, 0.9, -0.6])
+    time.sleep(0.3)
+    button(page, "right", "b-button", 1.0)
+    wait_for(lambda: leader.status().base != base0, 5, "base placed")
+    button(page, "right", "b-button", 0.0)
+    b = leader.status().base
+    x_axis = frames.se3_from_pos_wxyz(b.position, b.wxyz).rotation[:, 0]
+    forward_world = frames.C_WORLD_XR @ (r @ np.array([0.0, 0.0, -1.0]))
+    want = forward_world[:2] / np.linalg.norm(forward_world[:2])
+    angle = np.degrees(np.arccos(np.clip(np.dot(x_axis[:2], want), -1, 1)))
+    assert angle < 3.0, f"robot +x is {angle:.1f} deg off the controller's forward"
+    assert abs(x_axis[2]) < 1e-9
+    page.evaluate("window.__xrDevice.controllers.right.quaternion.set(0, 0, 0, 1)")
+    leader.submit(InputEvent(source="test:base", pose=frames.se3_from_pos_wxyz(
+        base0.position, base0.wxyz), place=True))
+    leader.submit(InputEvent(source="test:base", place=False))
+    wait_for(lambda: leader.status().base == base0, 5, "base back at the origin")
 
 
 def test_grasp_move_fault_and_regrasp(rig):
@@ -220,7 +258,10 @@ def test_grasp_move_fault_and_regrasp(rig):
     drift = max(float(np.max(np.abs(c[:7] - held))) for c in after)
     assert drift < 2e-3, f"a new target reached the follower after the fault ({drift:.4f} rad)"
     assert np.linalg.norm(follower_ee_world(rig) - before_fault) < 0.01
-    page.screenshot(path=str(ARTIFACTS / "xr_fault.png"))
+    shot = pixels.counts(page.screenshot(path=str(ARTIFACTS / "xr_fault.png")))
+    assert shot["red"] > 100, shot                  # a FAULT is red, and only the sphere
+    assert shot["violet"] < 30, "a fault does not lock the ghost"
+    assert any(h["why"] == "fault" for h in page_state(page, "haptics")), "a fault vibration"
     # Release A, come back into the sphere, press again: grasped (green) again.
     button(page, "right", "a-button", 0.0)
     wait_for(lambda: page_state(page, "status.sphere") in ("IDLE", "HOVER"), 5, "fault cleared")
@@ -263,6 +304,39 @@ def test_left_x_realigns(rig):
     button(page, "right", "a-button", 0.0)
     time.sleep(0.3)
     assert leader.status().sphere != "GRASPED"
+
+
+def test_colours_and_vibration_say_fault_and_lock_apart(rig):
+    """In the headset's view: the leader arm in its own greys, the idle sphere amber, the
+    aligned ghost teal; a stopped follower locks the leader: the ghost turns violet (never the
+    FAULT red), and the controllers get a 'lock' pulse through WebXR's hapticActuators."""
+    page, leader = rig["page"], rig["leader"]
+    wait_aligned(leader)
+    wait_for(lambda: page_state(page, "status.locked") is False and
+             page_state(page, "status.sphere") == "IDLE", 10, "aligned and idle on the page")
+    time.sleep(0.5)
+    aligned = pixels.counts(page.screenshot(path=str(ARTIFACTS / "xr_aligned.png")))
+    assert aligned["amber"] > 150, aligned          # the idle sphere
+    assert aligned["teal"] > 500, aligned           # the aligned ghost
+    assert aligned["grey"] > 2000, aligned          # the leader arm's own materials
+    assert aligned["red"] < 30 and aligned["violet"] < 30, aligned
+    assert page_state(page, "ghostColor") == GHOST_OK
+    pulses = len(page_state(page, "haptics"))
+    proc = rig["follower"].proc
+    os.kill(proc.pid, signal.SIGSTOP)
+    try:
+        wait_for(lambda: page_state(page, "status.locked") and
+                 page_state(page, "ghostColor") == GHOST_LOCKED, 10, "violet ghost (LOCKED)")
+        wait_for(lambda: any(h["why"] == "lock" for h in page_state(page, "haptics")[pulses:]),
+                 5, "a lock vibration")
+        time.sleep(0.3)
+        locked = pixels.counts(page.screenshot(path=str(ARTIFACTS / "xr_locked.png")))
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+    assert locked["violet"] > 500 and locked["teal"] < 100, locked
+    assert locked["red"] < 30, "a lock is not drawn in the fault colour"
+    assert locked["amber"] > 150, "the sphere keeps its own colour while locked"
+    wait_aligned(leader)
 
 
 def test_page_reconnects_after_dropped_socket(rig):

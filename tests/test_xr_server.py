@@ -137,6 +137,45 @@ def test_page_without_or_with_wrong_token_is_refused(rig):
         assert "token" in err.value.read().decode()
 
 
+def test_every_answer_carries_the_security_headers(rig):
+    _, xr = rig
+    ctx = tls(xr)
+    answers = []
+    with urllib.request.urlopen(xr.url, context=ctx, timeout=5) as r:
+        answers.append(r.headers)
+    with urllib.request.urlopen(f"https://127.0.0.1:{xr.port}/app.js", context=ctx,
+                                timeout=5) as r:
+        answers.append(r.headers)
+    for path in ("/", "/missing.js"):
+        with pytest.raises(urllib.error.HTTPError) as err:
+            urllib.request.urlopen(f"https://127.0.0.1:{xr.port}{path}", context=ctx, timeout=5)
+        answers.append(err.value.headers)
+    for h in answers:
+        csp = h["Content-Security-Policy"]
+        assert "frame-ancestors 'none'" in csp and "script-src 'self';" in csp
+        assert "default-src 'none'" in csp and f"wss://127.0.0.1:{xr.port}" in csp
+        assert "'unsafe-inline'" not in csp and "'sha256-" in csp   # the page's style by hash
+        assert h["X-Content-Type-Options"] == "nosniff"
+        assert h["X-Frame-Options"] == "DENY" and h["Referrer-Policy"] == "no-referrer"
+
+
+def test_websocket_from_a_foreign_origin_is_refused(rig):
+    leader, xr = rig
+    from websockets.exceptions import InvalidStatus
+
+    refused = xr.refused
+    with pytest.raises(InvalidStatus) as err:
+        with connect(ws_url(xr), ssl=tls(xr), open_timeout=30,
+                     origin="https://evil.example"):
+            pass
+    assert err.value.response.status_code == 403
+    assert xr.refused == refused + 1
+    # The page's own origin is accepted (a browser on the leader's page sends exactly this).
+    with connect(ws_url(xr), ssl=tls(xr), open_timeout=30,
+                 origin=f"https://127.0.0.1:{xr.port}") as ws:
+        assert json.loads(ws.recv(timeout=10))["t"] == "hello"
+
+
 def test_websocket_wrong_token_closed_with_reason(rig):
     _, xr = rig
     for token in ("wrong", ""):

@@ -8,6 +8,7 @@ import { Robot, loadRobot, makeSphere, makeBaseMarker, makeController } from './
 const state = {
   connected: false, hello: null, status: null, statusCount: 0, sent: 0, mode: null,
   firstRenderMs: null, meshesLoaded: false, rttMs: null, refused: null, error: null,
+  haptics: [],  // [{why, hand}] per controller pulse sent
 };
 window.arpState = state;  // read by the tests and the benchmark; the page itself never needs it
 
@@ -101,9 +102,31 @@ function applyStatus(s) {
   }
 }
 
+// A short vibration when the sphere turns red (FAULT) or the ghost locks, on the controllers
+// that have an actuator (WebXR gamepad.hapticActuators; nothing happens where there is none).
+let lastSphere = null;
+let lastLocked = null;
+let xrSession = null;
+function buzz(why, intensity, ms) {
+  if (!xrSession) return;
+  for (const src of xrSession.inputSources) {
+    const act = src.gamepad && src.gamepad.hapticActuators && src.gamepad.hapticActuators[0];
+    if (!act || typeof act.pulse !== 'function') continue;
+    act.pulse(intensity, ms).then(() => state.haptics.push({ why, hand: src.handedness }))
+      .catch(() => {});
+  }
+}
+function hapticCues(s) {
+  if (s.sphere === 'FAULT' && lastSphere !== null && lastSphere !== 'FAULT') buzz('fault', 0.8, 120);
+  if (s.locked && lastLocked === false) buzz('lock', 1.0, 200);
+  lastSphere = s.sphere;
+  lastLocked = s.locked;
+}
+
 function onStatus(s) {
   state.status = s;
   state.statusCount += 1;
+  hapticCues(s);
   if (s.echo) state.rttMs = performance.now() - s.echo.ms;
   applyStatus(s);
   updateConnectScreen();
@@ -119,7 +142,7 @@ function onLinkState(text, cls) {
 function updateConnectScreen() {
   const s = state.status;
   if (s) {
-    setLine('st-follower', s.follower_present ? 'Follower: present' : `Follower: ${s.connection}`,
+    setLine('st-follower', `Follower: ${s.connection_line || s.connection}`,
             s.follower_present ? 'ok' : 'wait');
     const lock = s.locked ? `Leader: locked (${(s.lock_reasons || []).join(', ') || s.message})`
                           : (s.streaming ? 'Leader: streaming' : 'Leader: ready');
@@ -133,16 +156,21 @@ function panelLines() {
   if (!state.connected) return [[state.refused ? 'REFUSED' : 'NO SERVER', '#ff6060', 34],
                                 [state.refused || 'reconnecting…', '#dddddd', 28]];
   if (!s) return [['WAITING', '#e8b93c', 34], ['waiting for leader status', '#dddddd', 28]];
-  const head = s.locked ? ['LOCKED', '#ff6060', 40]
-                        : (s.streaming ? ['STREAMING', '#3ccf6e', 40] : ['READY', '#8fb8ff', 40]);
-  const why = s.locked ? (s.lock_reasons || []).join(', ') || s.message
-                       : `sphere ${s.sphere}${s.fault_reason ? ': ' + s.fault_reason : ''}`;
-  const lat = state.rttMs == null ? '–' : `${state.rttMs.toFixed(0)} ms`;
+  // LOCKED is violet like the locked ghost; red is kept for a FAULT.
+  const head = s.locked ? ['LOCKED', '#b27bff', 40]
+    : s.sphere === 'FAULT' ? ['FAULT', '#ff5050', 40]
+      : (s.streaming ? ['STREAMING', '#3ccf6e', 40] : ['READY', '#8fb8ff', 40]);
+  const why = s.notice ? s.notice
+    : s.locked ? (s.lock_reasons || []).join(', ') || s.message
+      : `sphere ${s.sphere}${s.fault_reason ? ': ' + s.fault_reason : ''}`;
+  const ms = (v) => (v == null ? '–' : `${v.toFixed(0)} ms`);
   const rec = s.recording;
-  const recLine = !rec ? ['Y: record (no recorder running)', '#7d8590', 26]
-    : rec.active ? [`REC ● ${rec.task || ''} ep ${rec.episode ?? ''}`, '#ff5050', 26]
+  const recLine = !s.recorder_present ? ['Y: no recorder (run ar-puppeteer record)', '#7d8590', 24]
+    : rec && rec.active ? [`REC ● ${rec.task || ''} ep ${rec.episode ?? ''}`, '#ff5050', 26]
       : ['Y: start recording', '#aab3bf', 26];
-  return [head, [why, '#dddddd', 28], [`rtt ${lat}  follower ${s.follower_present ? 'ok' : 'missing'}`, '#aab3bf', 28], recLine];
+  return [head, [why, '#dddddd', 26],
+    [`latency ${ms(s.latency_ms)}  lag ${ms(s.lag_ms)}`, '#dddddd', 26],
+    [`follower ${s.connection}  rtt ${ms(state.rttMs)}`, '#aab3bf', 24], recLine];
 }
 
 const link = new Link(wsUrl, { onHello, onStatus, onState: onLinkState });
@@ -175,6 +203,8 @@ async function enterXr() {
     $('connect').style.display = '';
     updateConnectScreen();
   });
+  xrSession = session;
+  session.addEventListener('end', () => { xrSession = null; });
   await renderer.xr.setSession(session);
   panel.mesh.visible = true;
   $('connect').style.display = 'none';

@@ -3,9 +3,14 @@
 import * as THREE from 'three';
 import { GLTFLoader } from 'three/examples/jsm/loaders/GLTFLoader.js';
 
-export const SPHERE_COLORS = { IDLE: 0xffffff, HOVER: 0x2f6fff, GRASPED: 0x22cc55, FAULT: 0xff3030 };
-const GHOST_OK = 0x33dd66;
-const GHOST_BAD = 0xff3b3b;
+// One colour, one meaning (the desktop UI uses the same): the sphere is amber idle, blue with
+// the controller inside, green grasped, red on a FAULT only; the ghost (the real arm) is a
+// translucent teal shell while aligned and violet while LOCKED; the leader arm keeps the
+// robot's own materials, solid.
+export const SPHERE_COLORS = { IDLE: 0xff9600, HOVER: 0x2f6fff, GRASPED: 0x22cc55, FAULT: 0xff2020 };
+const SPHERE_OPACITY = { IDLE: 0.6, HOVER: 0.65, GRASPED: 0.65, FAULT: 0.8 };
+export const GHOST_OK = 0x00afbe;
+export const GHOST_LOCKED = 0x9632e6;
 
 export class Robot {
   // Link groups for one arm; `ghost` draws every mesh with one shared transparent material.
@@ -20,7 +25,8 @@ export class Robot {
     });
     this.material = ghost
       ? new THREE.MeshStandardMaterial({ color: GHOST_OK, transparent: true, opacity: 0.3,
-                                        depthWrite: false, roughness: 0.7 })
+                                        depthWrite: false, roughness: 0.7,
+                                        emissive: GHOST_OK, emissiveIntensity: 0.25 })
       : null;
     const index = new Map(links.map((n, i) => [n, i]));
     const meshes = [];
@@ -56,7 +62,11 @@ export class Robot {
   }
 
   setGhostOk(ok) {
-    if (this.material) this.material.color.setHex(ok ? GHOST_OK : GHOST_BAD);
+    if (!this.material) return;
+    const c = ok ? GHOST_OK : GHOST_LOCKED;
+    this.material.color.setHex(c);
+    this.material.emissive.setHex(c);
+    this.material.opacity = ok ? 0.3 : 0.5;
   }
 }
 
@@ -65,17 +75,21 @@ export function loadRobot(url) {
 }
 
 export function makeSphere(radius) {
+  // Half-opaque and self-lit, so it reads against a white floor, a dark room and passthrough.
   const mat = new THREE.MeshStandardMaterial({ color: SPHERE_COLORS.IDLE, transparent: true,
-                                              opacity: 0.35, depthWrite: false });
+                                              opacity: SPHERE_OPACITY.IDLE, depthWrite: false,
+                                              emissive: SPHERE_COLORS.IDLE, emissiveIntensity: 0.35 });
   const mesh = new THREE.Mesh(new THREE.SphereGeometry(radius, 32, 16), mat);
   mesh.renderOrder = 3;
-  const ring = new THREE.Mesh(new THREE.TorusGeometry(radius, radius * 0.04, 8, 48),
-                              new THREE.MeshBasicMaterial({ color: 0xffffff }));
+  // A dark equator ring outlines the sphere on light backgrounds.
+  const ring = new THREE.Mesh(new THREE.TorusGeometry(radius, radius * 0.05, 8, 48),
+                              new THREE.MeshBasicMaterial({ color: 0x202020 }));
   mesh.add(ring);
   mesh.userData.setState = (state) => {
     const c = SPHERE_COLORS[state] ?? SPHERE_COLORS.IDLE;
     mat.color.setHex(c);
-    ring.material.color.setHex(c);
+    mat.emissive.setHex(c);
+    mat.opacity = SPHERE_OPACITY[state] ?? SPHERE_OPACITY.IDLE;
   };
   return mesh;
 }

@@ -67,6 +67,24 @@ def upright(pose: pin.SE3) -> pin.SE3:
     return pin.SE3(pin.utils.rpyToMatrix(0.0, 0.0, yaw), pose.translation.copy())
 
 
+def controller_heading(pose: pin.SE3) -> pin.SE3:
+    """Where B places the robot: at a WebXR controller's world pose (from `xr_to_world`),
+    upright, with the robot's +X along the controller's forward projected on the floor.
+
+    A controller points along its -Z (WebXR); `xr_to_world` conjugates the rotation, so that
+    direction is the world rotation's +Y column (R C (0, 0, -1) = R (0, 1, 0)), not its +X.
+    Pointing straight down (or up), the forward has no heading: the controller's top (+Y in
+    WebXR, the rotation's +Z column) then faces away from (toward) the user, and gives it.
+    """
+    r = pose.rotation
+    forward, top = r[:, 1], r[:, 2]
+    h = forward[:2]
+    if np.hypot(h[0], h[1]) < 0.2:
+        h = (top[:2] if forward[2] < 0 else -top[:2])
+    yaw = math.atan2(h[1], h[0]) if np.hypot(h[0], h[1]) > 1e-9 else 0.0
+    return pin.SE3(pin.utils.rpyToMatrix(0.0, 0.0, yaw), pose.translation.copy())
+
+
 def world_to_xr_object(pose: pin.SE3) -> tuple[np.ndarray, np.ndarray]:
     """The WebXR transform (position, xyzw) that draws a world-placed object in its own axes.
 

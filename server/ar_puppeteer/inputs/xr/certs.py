@@ -2,7 +2,8 @@
 
 WebXR off localhost needs a secure context, and the Quest browser checks the address it dialled
 against the certificate's subjectAltName. So the SANs carry the hostname, `localhost`,
-`127.0.0.1` and every LAN IP of this machine; the certificate is regenerated when that set of IPs
+`127.0.0.1`, `::1` and every LAN IP of this machine, IPv4 and IPv6 (global and unique-local;
+link-local `fe80::` addresses need a zone id no browser URL carries); the certificate is regenerated when that set of IPs
 changes (a new Wi-Fi) or when it nears expiry, so the one-time "proceed" on the headset is needed
 only again after such a change. A user's own `--cert/--key` pair is checked and used as is.
 """
@@ -65,12 +66,28 @@ def _interface_ips() -> set[str]:
     return ips
 
 
-def lan_ips() -> list[str]:
-    """This machine's non-loopback IPv4 addresses, sorted (what a headset on the LAN can dial)."""
-    found = _interface_ips()
+def _interface_ips6(path: str = "/proc/net/if_inet6") -> set[str]:
+    """IPv6 addresses of the local interfaces (Linux: one hex address per line)."""
+    ips: set[str] = set()
     try:
-        for info in socket.getaddrinfo(socket.gethostname(), None, socket.AF_INET):
-            found.add(info[4][0])
+        with open(path) as f:
+            for line in f:
+                hexaddr = line.split()[0] if line.strip() else ""
+                if len(hexaddr) == 32:
+                    ips.add(str(ipaddress.IPv6Address(bytes.fromhex(hexaddr))))
+    except (OSError, ValueError):
+        pass
+    return ips
+
+
+def lan_ips() -> list[str]:
+    """This machine's non-loopback IPv4 and IPv6 addresses (IPv4 first, each sorted): what a
+    headset on the LAN can dial."""
+    found = _interface_ips() | _interface_ips6()
+    try:
+        for info in socket.getaddrinfo(socket.gethostname(), None):
+            if info[0] in (socket.AF_INET, socket.AF_INET6):
+                found.add(info[4][0].split("%")[0])
     except OSError:
         pass
     out = []
@@ -81,7 +98,7 @@ def lan_ips() -> list[str]:
             continue
         if not (addr.is_loopback or addr.is_unspecified or addr.is_link_local):
             out.append(str(addr))
-    return sorted(out, key=lambda s: ipaddress.ip_address(s))
+    return sorted(set(out), key=lambda s: (ipaddress.ip_address(s).version, ipaddress.ip_address(s)))
 
 
 def _load(cert_path: Path, key_path: Path):
@@ -156,7 +173,7 @@ def ensure_cert(cert: str | Path | None = None, key: str | Path | None = None,
                 hostname: str | None = None, now: dt.datetime | None = None) -> CertInfo:
     """The certificate to serve with: the user's pair, else the cached one, else a new one.
 
-    The cached pair is reused while its IP SANs equal `127.0.0.1` + the current LAN IPs, its DNS
+    The cached pair is reused while its IP SANs equal the loopbacks + the current LAN IPs, its DNS
     SANs hold the hostname, and it is valid for more than RENEW_BEFORE_DAYS.
     """
     if (cert is None) != (key is None):
@@ -167,7 +184,8 @@ def ensure_cert(cert: str | Path | None = None, key: str | Path | None = None,
     now = now or dt.datetime.now(dt.timezone.utc)
     host = hostname or socket.gethostname() or "localhost"
     want_dns = [host] + (["localhost"] if host != "localhost" else [])
-    want_ips = ["127.0.0.1"] + [i for i in (lan_ips() if ips is None else ips) if i != "127.0.0.1"]
+    loop = ["127.0.0.1", "::1"]
+    want_ips = loop + [i for i in (lan_ips() if ips is None else ips) if i not in loop]
     root = Path(directory) if directory is not None else config_dir()
     cert_path, key_path = root / "cert.pem", root / "key.pem"
     if cert_path.is_file() and key_path.is_file():

@@ -3,12 +3,23 @@
 Files are read and compressed once at start (the page is ~1 MB of JavaScript, the GLB ~1 MB),
 so a request costs a dictionary lookup. The page itself needs the leader's token; its assets
 (script, GLB) do not, they hold nothing that moves the robot.
+
+Every answer (page, asset, 403, 404) carries the same security headers (`security_headers`):
+a Content-Security-Policy that allows only this origin's script, the page's own inline style
+(by hash), images from data:/blob: (the GLB's textures) and connections to this server, and no
+framing (`frame-ancestors 'none'`, X-Frame-Options); `X-Content-Type-Options: nosniff`; no
+Referer (the page URL carries the token). The WebSocket handshake must come from a page of this
+server: a browser always sends `Origin`, and one naming another site is refused (403), so a
+foreign page cannot drive the arm through a user's browser even with a leaked token.
 """
 
 from __future__ import annotations
 
+import base64
 import gzip
+import hashlib
 import hmac
+import re
 import mimetypes
 import urllib.parse
 from dataclasses import dataclass
@@ -24,6 +35,36 @@ class Asset:
     body: bytes
     gzipped: bytes | None      # None when too small to be worth it
     content_type: str
+
+
+_STYLE = re.compile(rb"<style>(.*?)</style>", re.S)
+
+
+def style_hashes(html: bytes) -> list[str]:
+    """CSP source expressions for the page's inline <style> blocks."""
+    return ["'sha256-" + base64.b64encode(hashlib.sha256(m).digest()).decode() + "'"
+            for m in _STYLE.findall(html)]
+
+
+def security_headers(host: str, styles: list[str]) -> list[tuple[str, str]]:
+    """The headers every answer carries; `host` is the request's Host (for connect-src)."""
+    connect = "'self'" + (f" wss://{host}" if host else "")
+    csp = ("default-src 'none'; script-src 'self'; style-src 'self' " + " ".join(styles) + "; "
+           "img-src 'self' data: blob:; connect-src " + connect + "; "
+           "base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
+    return [("Content-Security-Policy", csp), ("X-Content-Type-Options", "nosniff"),
+            ("X-Frame-Options", "DENY"), ("Referrer-Policy", "no-referrer"),
+            ("Cross-Origin-Opener-Policy", "same-origin"),
+            ("Cross-Origin-Resource-Policy", "same-origin")]
+
+
+def origin_ok(request) -> bool:
+    """A WebSocket handshake without Origin (not a browser) or from this server's own page."""
+    origin = request.headers.get("Origin")
+    if origin is None:
+        return True
+    host = request.headers.get("Host", "")
+    return bool(host) and hmac.compare_digest(origin.lower(), f"https://{host}".lower())
 
 
 def load_assets(web_dir: Path, glb: bytes) -> dict[str, Asset]:
@@ -57,20 +98,32 @@ def respond(connection, request, files: dict[str, Asset], token: str):
     from websockets.http11 import Response
 
     path = urllib.parse.urlsplit(request.path).path
+    page = files.get("/index.html")
+    secure = security_headers(request.headers.get("Host", ""),
+                              style_hashes(page.body) if page is not None else [])
+
+    def refuse(code: int, text: str):
+        response = connection.respond(code, text)
+        for name, value in secure:
+            response.headers[name] = value
+        return response
+
     if path == WS_PATH:
+        if not origin_ok(request):
+            return refuse(403, "403 Forbidden: WebSocket from a foreign Origin "
+                               f"({request.headers.get('Origin')})\n"), True
         return None, False
     if path in ("/", "/index.html"):
         if not token_ok(request.path, token):
-            return connection.respond(403, (
+            return refuse(403, (
                 "403 Forbidden: this page needs the leader's token. Open the URL the leader "
                 "printed at start (https://<host>:<port>/?token=...).\n")), True
         path = "/index.html"
     asset = files.get(path)
     if asset is None:
-        return connection.respond(404, f"404 Not Found: {path}\n"), False
+        return refuse(404, f"404 Not Found: {path}\n"), False
     headers = Headers([("Content-Type", asset.content_type), ("Connection", "close"),
-                       ("Cache-Control", "no-cache"),
-                       ("Cross-Origin-Opener-Policy", "same-origin")])
+                       ("Cache-Control", "no-cache"), *secure])
     body = asset.body
     if asset.gzipped is not None and "gzip" in request.headers.get("Accept-Encoding", ""):
         body = asset.gzipped

@@ -10,7 +10,8 @@ Poses are the controllers' grip poses in the page's XR reference space (`local-f
 metres, xyzw); `ms` is the page's frame time (`performance.now()`). Parsing uses the one input
 validator (inputs/events.py): the same limits, the same reason codes, never another exception.
 `event_from_input` turns a message into the `InputEvent` the desktop path would make: pose via
-`frames.xr_to_world` (the one conversion place), grasp = right A, place = B rising edge,
+`frames.xr_to_world` (the one conversion place), grasp = right A, place = B rising edge (its
+pose is `frames.controller_heading`: robot +X along the controller's forward),
 realign = left X rising edge, record toggle = left Y rising edge, gripper = right trigger.
 
 Server -> page: `{"t": "hello", ...}` once, then `{"t": "status", ...}` (`status_message`): the
@@ -54,7 +55,9 @@ _KEYS = ("t", "seq", "ms", "right", "left")
 _STATUS_KEYS = ("seq", "t_ns", "connection", "message", "sphere", "sphere_radius_m",
                 "fault_reason", "grasped", "streaming", "locked", "lock_reasons", "diverged",
                 "comms_lost", "follower_present", "operator", "gripper_m", "command_gripper_m",
-                "commands_sent", "follower_latency_ms", "recording")
+                "commands_sent", "follower_latency_ms", "recording", "connection_line",
+                "notice", "follower_age_ms", "recorder_present", "latency_ms", "lag_ms",
+                "input_latency_ms")
 
 
 @dataclass(frozen=True)
@@ -151,6 +154,10 @@ def event_from_input(source: str, msg: XrInput, buttons: Buttons, t_s: float,
     place, realign, record = b and not buttons.b, x and not buttons.x, y and not buttons.y
     buttons.b, buttons.x, buttons.y = b, x, y
     pose = frames.xr_to_world(right.position, right.quat_xyzw) if right is not None else None
+    if place and pose is not None:
+        # B places the robot facing the controller's forward (the one event that does), so
+        # the pose it carries is that heading; the leader keeps it upright.
+        pose = frames.controller_heading(pose)
     toggle = {}
     if record:
         rec = recording or {}
@@ -183,7 +190,7 @@ def status_message(status, poser: LinkPoser) -> dict:
     fq, fg = d.get("follower_q"), d.get("follower_gripper_m")
     msg["ghost"] = (None if fq is None else
                     _links_xr(poser, fq, d["gripper_m"] if fg is None else fg, base))
-    msg["ghost_ok"] = bool(fq is not None and not d.get("diverged") and not d.get("comms_lost"))
+    msg["ghost_ok"] = bool(fq is not None and not d.get("locked"))   # teal aligned, violet locked
     msg["base_xr"] = _pose_xr(d["base"])
     msg["sphere_xr"] = _pose_xr(d["ee"])
     return msg

@@ -165,7 +165,10 @@ class XrServer(InputDevice):
 
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
-        async with serve(self._handle, self.host, self.port, ssl=self._ssl,
+        # "::" or "" listens on every address of both families (asyncio's host=None);
+        # "0.0.0.0" on every IPv4 address only.
+        bind = None if self.host in ("::", "") else self.host
+        async with serve(self._handle, bind, self.port, ssl=self._ssl,
                          process_request=self._process_request, max_size=MAX_MESSAGE_BYTES * 4,
                          compression=None, ping_interval=5, ping_timeout=10,
                          server_header="ar-puppeteer") as server:
@@ -192,11 +195,15 @@ class XrServer(InputDevice):
     def urls(self) -> list[str]:
         """Page URLs with the token: LAN addresses first, then localhost (adb reverse)."""
         if self.host in ("0.0.0.0", "", "::"):
-            hosts = certs.lan_ips() + ["localhost"]
+            ips = certs.lan_ips()
+            if self.host == "0.0.0.0":
+                ips = [ip for ip in ips if ":" not in ip]
+            hosts = [f"[{ip}]" if ":" in ip else ip for ip in ips] + ["localhost"]
         elif self.host.startswith("127.") or self.host in ("localhost", "::1"):
-            hosts = [self.host, "localhost"] if self.host != "localhost" else ["localhost"]
+            own = f"[{self.host}]" if ":" in self.host else self.host
+            hosts = [own, "localhost"] if self.host != "localhost" else ["localhost"]
         else:
-            hosts = [self.host]
+            hosts = [f"[{self.host}]" if ":" in self.host else self.host]
         return [f"https://{h}:{self.port}/?token={self.token}" for h in hosts]
 
     @property
