@@ -176,8 +176,12 @@ def first_render_ms(url: str) -> float | None:
             page = browser.new_context(ignore_https_errors=True,
                                        viewport={"width": 960, "height": 640}).new_page()
             page.goto(url)
-            page.wait_for_function("window.arpState && window.arpState.firstRenderMs !== null",
-                                   timeout=60000)
+            deadline = time.monotonic() + 60.0   # polled: the page's CSP forbids eval
+            while not page.evaluate("!!(window.arpState && window.arpState.firstRenderMs "
+                                    "!== null)"):
+                if time.monotonic() > deadline:
+                    raise RuntimeError("the page never rendered")
+                time.sleep(0.1)
             return float(page.evaluate("window.arpState.firstRenderMs"))
         finally:
             browser.close()

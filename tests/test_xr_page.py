@@ -93,13 +93,15 @@ def rig(follower_proc_module, tmp_path_factory):
         page.add_init_script(path=str(IWER))
         page.add_init_script(script=DEVICE)
         page.goto(xr.url)
-        page.wait_for_function("window.arpState && window.arpState.firstRenderMs !== null",
-                               timeout=30000)
+        # Polled with evaluate (the DevTools protocol): the page's CSP forbids the string
+        # evaluation wait_for_function uses, as it should.
+        wait_for(lambda: page.evaluate("!!(window.arpState && window.arpState.firstRenderMs "
+                                       "!== null)"), 30, "the page's first render", 0.1)
         assert page.inner_text("#st-server") == "Server: connected"
         assert page.inner_text("#st-follower").startswith("Follower: connected · newest state")
         page.screenshot(path=str(ARTIFACTS / "xr_connect.png"))
         page.click("#enter")
-        page.wait_for_function("window.arpState.mode !== null", timeout=15000)
+        wait_for(lambda: page.evaluate("window.arpState.mode !== null"), 15, "an XR session", 0.1)
         yield {"leader": leader, "xr": xr, "page": page, "state": state, "commands": commands,
                "model": model, "browser": browser, "errors": errors, "follower": f}
     finally:
