@@ -201,11 +201,20 @@ def test_b_heading_robot_x_along_the_controller_forward(rig):
     button(page, "right", "b-button", 0.0)
     b = leader.status().base
     x_axis = frames.se3_from_pos_wxyz(b.position, b.wxyz).rotation[:, 0]
-    forward_world = frames.C_WORLD_XR @ (r @ np.array([0.0, 0.0, -1.0]))
-    want = forward_world[:2] / np.linalg.norm(forward_world[:2])
-    angle = np.degrees(np.arccos(np.clip(np.dot(x_axis[:2], want), -1, 1)))
-    assert angle < 3.0, f"robot +x is {angle:.1f} deg off the controller's forward"
     assert abs(x_axis[2]) < 1e-9
+
+    def off_deg(r_xr) -> float:
+        forward_world = frames.C_WORLD_XR @ (r_xr @ np.array([0.0, 0.0, -1.0]))
+        want = forward_world[:2] / np.linalg.norm(forward_world[:2])
+        return float(np.degrees(np.arccos(np.clip(np.dot(x_axis[:2], want), -1, 1))))
+
+    # Exactly the forward (-Z) of the grip pose the page sent, projected on the floor ...
+    msg = next(m for m in rig["xr"].last_input.values() if m.right is not None)
+    x, y, z, w = msg.right.quat_xyzw
+    grip = pin.Quaternion(w, x, y, z).toRotationMatrix()
+    assert off_deg(grip) < 0.5, f"robot +x is {off_deg(grip):.2f} deg off the grip's forward"
+    # ... which is where the controller points, up to IWER's grip offset (a few degrees).
+    assert off_deg(r) < 10.0, f"robot +x is {off_deg(r):.1f} deg off the pointing direction"
     page.evaluate("window.__xrDevice.controllers.right.quaternion.set(0, 0, 0, 1)")
     leader.submit(InputEvent(source="test:base", pose=frames.se3_from_pos_wxyz(
         base0.position, base0.wxyz), place=True))
@@ -312,7 +321,15 @@ def test_colours_and_vibration_say_fault_and_lock_apart(rig):
     """In the headset's view: the leader arm in its own greys, the idle sphere amber, the
     aligned ghost teal; a stopped follower locks the leader: the ghost turns violet (never the
     FAULT red), and the controllers get a 'lock' pulse through WebXR's hapticActuators."""
-    page, leader = rig["page"], rig["leader"]
+    page, leader, xr = rig["page"], rig["leader"], rig["xr"]
+    button(page, "right", "a-button", 0.0)
+    # The robot 0.9 m ahead, right of the head-locked panel, on a 0.8 m table, facing the
+    # headset (large in view); the controller out of the sphere.
+    ahead = pin.SE3(pin.utils.rpyToMatrix(0.0, 0.0, -np.pi / 2), np.array([0.4, 0.9, 0.8]))
+    leader.submit(InputEvent(source="test:base", pose=ahead, place=True))
+    leader.submit(InputEvent(source="test:base", place=False))
+    wait_for(lambda: np.allclose(leader.status().base.position, ahead.translation), 5, "placed")
+    set_controller(page, "right", sphere_xr(xr) + np.array([0.35, 0.35, 0.0]))
     wait_aligned(leader)
     wait_for(lambda: page_state(page, "status.locked") is False and
              page_state(page, "status.sphere") == "IDLE", 10, "aligned and idle on the page")
