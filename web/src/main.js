@@ -52,7 +52,8 @@ scene.add(base);
 let sphere = null;
 let arm = null;
 let ghost = null;
-const controllers = { right: makeController(0x2f7de1), left: makeController(0xe8b93c) };
+// Neutral controller rings: the UI's colours (sphere, ghost) each keep one meaning.
+const controllers = { right: makeController(0xf2f2f2), left: makeController(0x8c96a3) };
 scene.add(controllers.right, controllers.left);
 
 window.addEventListener('resize', () => {
@@ -165,7 +166,7 @@ function panelLines() {
       : `sphere ${s.sphere}${s.fault_reason ? ': ' + s.fault_reason : ''}`;
   const ms = (v) => (v == null ? '–' : `${v.toFixed(0)} ms`);
   const rec = s.recording;
-  const recLine = !s.recorder_present ? ['Y: no recorder (run ar-puppeteer record)', '#7d8590', 24]
+  const recLine = !s.recorder_present ? ['Y: no recorder (ar-puppeteer record)', '#7d8590', 24]
     : rec && rec.active ? [`REC ● ${rec.task || ''} ep ${rec.episode ?? ''}`, '#ff5050', 26]
       : ['Y: start recording', '#aab3bf', 26];
   return [head, [why, '#dddddd', 26],
