@@ -72,7 +72,7 @@ def test_browser_renders_scene_and_mouse_drag_moves_follower(ui_rig):
         try:
             page = browser.new_page(viewport={"width": W, "height": H})
             page.goto(ui.url, timeout=60_000)
-            page.wait_for_selector("canvas", timeout=60_000)
+            page.wait_for_selector("canvas:visible", timeout=60_000)   # (uPlot has canvases too)
 
             counts = []
 

@@ -220,9 +220,10 @@ def test_startup_waits_for_follower_then_starts_where_it_is(follower_proc, robot
         t_end = time.monotonic() + 1.0
         while time.monotonic() < t_end:
             st = leader.status()
-            assert st.connection == "waiting for follower state" and st.locked, st
+            assert st.connection == "no follower yet" and st.locked, st
             assert st.commands_sent == 0 and not st.streaming
-            assert "waiting for follower state" in st.lock_reasons
+            assert st.lock_reasons == (f"no follower yet at {fp.endpoint}",)
+            assert st.follower_q is None      # nothing to draw a ghost from
             time.sleep(0.05)
         os.kill(fp.proc.pid, signal.SIGCONT)
         wait_until(lambda: leader.status().commands_sent > 0, 10.0, "first command")
@@ -254,7 +255,7 @@ def test_follower_killed_mid_grasp_locks_with_comms_lost(rig):
     rig.follower.proc.kill()
     st = wait_until(lambda: rig.status() if rig.status().comms_lost else None, 2.0, "comms_lost")
     assert time.monotonic() - t0 < 2.0
-    assert st.locked and st.connection == "follower lost" and not st.follower_present
+    assert st.locked and st.connection == "lost" and not st.follower_present
     assert any("follower" in r for r in st.lock_reasons), st.lock_reasons
     sent = st.commands_sent
     time.sleep(0.3)
