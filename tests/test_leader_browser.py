@@ -72,7 +72,9 @@ def test_browser_renders_scene_and_mouse_drag_moves_follower(ui_rig):
         try:
             page = browser.new_page(viewport={"width": W, "height": H})
             page.goto(ui.url, timeout=60_000)
-            page.wait_for_selector("canvas:visible", timeout=60_000)   # (uPlot has canvases too)
+            # The scene's canvas (viser also has a 0x0 one, and uPlot draws small ones).
+            page.wait_for_function("[...document.querySelectorAll('canvas')].some("
+                                   "(c) => c.width >= 400 && c.height >= 300)", timeout=60_000)
 
             counts = []
 

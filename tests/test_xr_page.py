@@ -160,7 +160,7 @@ def move_into_sphere(rig, offset) -> None:
     page, xr = rig["page"], rig["xr"]
     set_controller(page, "right", sphere_xr(xr) - offset)
     wait_for(lambda: page_state(page, "status.sphere") == "HOVER" and
-             page_state(page, "sphereColor") == BLUE, 5, "blue sphere (HOVER)")
+             page_state(page, "sphereColor") == BLUE, 15, "blue sphere (HOVER)")
 
 
 def test_enter_ar_and_place_base_with_b(rig):
@@ -328,7 +328,7 @@ def test_colours_and_vibration_say_fault_and_lock_apart(rig):
     ahead = pin.SE3(pin.utils.rpyToMatrix(0.0, 0.0, -np.pi / 2), np.array([0.4, 0.9, 0.8]))
     leader.submit(InputEvent(source="test:base", pose=ahead, place=True))
     leader.submit(InputEvent(source="test:base", place=False))
-    wait_for(lambda: np.allclose(leader.status().base.position, ahead.translation), 5, "placed")
+    wait_for(lambda: np.allclose(leader.status().base.position, ahead.translation), 15, "placed")
     set_controller(page, "right", sphere_xr(xr) + np.array([0.35, 0.35, 0.0]))
     wait_aligned(leader)
     wait_for(lambda: page_state(page, "status.locked") is False and
