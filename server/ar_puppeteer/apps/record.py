@@ -57,6 +57,15 @@ class RecordOptions:
     """how often an episode the dataset could not take (disk full, read-only) is retried"""
     task: str | None = None
     """start one episode with this task text at launch (stop it with recorder/control or SIGINT)"""
+    camera: tuple[str, ...] = ()
+    """record this camera (repeat for more): NAME, or NAME:WIDTHxHEIGHT; as LeRobot video
+    observation.images.NAME with per-frame camera.NAME.age_s and flags.camera_NAME_stale"""
+    camera_size: str = "320x240"
+    """size cameras are recorded at unless NAME:WxH says otherwise (other sizes are scaled)"""
+    video_codec: str = "h264"
+    """h264 (libx264, light) or av1 (libsvtav1, LeRobot's default, ~30x the CPU)"""
+    camera_stale_s: float = 0.1
+    """a camera frame further than this from its tick marks the frame flags.camera_NAME_stale"""
     log_level: str = "INFO"
 
 
@@ -77,6 +86,21 @@ def connect_with_retry(connect: tuple[str, ...], mode: str, wait_s: float):
             time.sleep(0.2)
 
 
+def camera_channels(opts: RecordOptions) -> list:
+    """One recorder channel per --camera (recorder/camera_channel.py)."""
+    from ar_puppeteer.core.errors import ConfigError
+    from ar_puppeteer.recorder.camera_channel import CameraChannel, parse_camera, parse_size
+    from ar_puppeteer.recorder.video import VideoConfig
+
+    default = parse_size(opts.camera_size)
+    video = VideoConfig(codec=opts.video_codec)
+    cams = [parse_camera(spec, default) for spec in opts.camera]
+    names = [n for n, _ in cams]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"--camera names must differ, got {names}")
+    return [CameraChannel(name, opts.root, opts.fps, w, h, video, opts.camera_stale_s) for name, (w, h) in cams]
+
+
 def main(argv: list[str] | None = None) -> int:
     import tyro
 
@@ -94,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         robot = load_robot(opts.robot)
         keys = Keys(opts.prefix, robot.name)
-        writer = open_writer(robot, cfg)       # lock first: a second recorder leaves the root untouched
+        channels = camera_channels(opts)
+        writer = open_writer(robot, cfg, channels)   # lock first: a second recorder leaves the root untouched
     except ArPuppeteerError as exc:
         log.error("%s", exc)
         return EXIT_USAGE
@@ -106,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_UNREACHABLE
     try:
         try:
-            rec = Recorder(session, keys, robot, cfg, writer=writer)
+            rec = Recorder(session, keys, robot, cfg, writer=writer, channels=channels)
         except ArPuppeteerError as exc:
             writer.close()
             log.error("%s", exc)

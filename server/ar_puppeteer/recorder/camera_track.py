@@ -20,6 +20,14 @@ from ar_puppeteer.recorder.video import (
 )
 
 
+def age_column(name: str) -> str:
+    return f"camera.{name}.age_s"
+
+
+def stale_column(name: str) -> str:
+    return f"flags.camera_{name}_stale"
+
+
 class CameraTrack:
     """One camera in the recorder: the frame nearest each tick goes to the episode's video.
 
@@ -39,11 +47,11 @@ class CameraTrack:
 
     @property
     def age_column(self) -> str:
-        return f"camera.{self.name}.age_s"
+        return age_column(self.name)
 
     @property
     def stale_column(self) -> str:
-        return f"flags.camera_{self.name}_stale"
+        return stale_column(self.name)
 
     def feature(self) -> dict:
         return video_feature(self.width, self.height, self.fps, self.config)
@@ -69,6 +77,12 @@ class CameraTrack:
         self._last_seq = ident
         age = (wall_ns - frame.stamp_ns) / 1e9
         return age, not (-self.stale_after_s <= age <= self.stale_after_s)
+
+    def hand_over(self) -> EpisodeVideoWriter | None:
+        """End the episode without waiting for its encoder: the caller finishes (or aborts) the
+        returned writer on a thread of its own."""
+        writer, self._writer = self._writer, None
+        return writer
 
     def finish_episode(self) -> EpisodeVideo:
         writer, self._writer = self._writer, None

@@ -39,6 +39,9 @@ from ar_puppeteer.recorder.layout import (
     read_info,
     read_tasks,
     table_to_numpy,
+    video_columns,
+    video_features,
+    video_file,
 )
 from ar_puppeteer.recorder.stats import STAT_KEYS, RunningStats, columns_stats, stats_close, stats_to_json
 
@@ -49,7 +52,7 @@ _INDEX_COLUMNS = ["episode_index", "index", "frame_index", "task_index"]
 class Problem:
     text: str
     repairable: bool
-    kind: str = ""                  # tmp | trim | derived (repairable ones)
+    kind: str = ""                  # tmp | trim | orphan | derived (repairable ones)
     path: Path | None = None
     keep_rows: int = 0              # trim: rows of `path` to keep (0: delete the file)
 
@@ -118,6 +121,7 @@ def inspect_dataset(root: str | Path, deep: bool = True) -> DatasetState:
         st.problems.append(Problem(f"{TASKS_PATH} lists a task twice", False))
     _inspect_episodes(st)
     _inspect_data(st, pfeat)
+    _inspect_videos(st, deep)
     if deep and not st.corrupt:
         _inspect_stats(st, pfeat)
     _inspect_derived(st, pfeat)
@@ -237,6 +241,49 @@ def _inspect_data(st: DatasetState, pfeat: list[str]) -> None:
             st.problems.append(Problem(f"episode {e}: {b}", False))
 
 
+def _video_frames(path: Path) -> int | None:
+    """Frames the MP4 declares (its index; nothing decoded), None if it does not open."""
+    import av
+
+    try:
+        with av.open(str(path)) as c:
+            return int(c.streams.video[0].frames)
+    except (av.FFmpegError, IndexError, OSError):
+        return None
+
+
+def _inspect_videos(st: DatasetState, deep: bool) -> None:
+    """Every committed episode's video files exist (and, deep, open with enough frames); MP4s no
+    committed episode references (a writer killed between a video's commit and the metadata's)
+    are removable leftovers."""
+    root = st.root
+    for key in video_features(st.info.get("features", {})):
+        referenced = set()
+        chunk_c, file_c, from_c, to_c = video_columns(key)
+        for row in st.episodes:
+            e = row["episode_index"]
+            if row.get(chunk_c) is None or row.get(file_c) is None:
+                st.problems.append(Problem(f"episode {e}: no {key} video in its metadata", False))
+                continue
+            path = video_file(root, key, int(row[chunk_c]), int(row[file_c]))
+            referenced.add(path)
+            if not path.is_file():
+                st.problems.append(Problem(f"episode {e}: its video {_rel(root, path)} is missing", False))
+                continue
+            if deep:
+                fps = float(st.info.get("fps", 0))
+                need = int(round((row[to_c] - row[from_c]) * fps)) if row.get(to_c) is not None else row["length"]
+                have = _video_frames(path)
+                if have is None or have < min(need, row["length"]):
+                    st.problems.append(Problem(f"episode {e}: video {_rel(root, path)} "
+                                               f"{'does not open' if have is None else f'has {have} frames'}"
+                                               f", the episode needs {need}", False))
+        for path in sorted((root / "videos" / key).glob("chunk-*/file-*.mp4")):
+            if path not in referenced:
+                st.problems.append(Problem(f"video {_rel(root, path)} belongs to no committed episode",
+                                           True, "orphan", path))
+
+
 def _inspect_stats(st: DatasetState, pfeat: list[str]) -> None:
     """Recompute every committed episode's stats from its frames and compare with its row."""
     committed = len(st.episodes)
@@ -285,7 +332,11 @@ def derived_info(info: dict, total_episodes: int, total_frames: int, total_tasks
 
 
 def stats_json(stats: dict[str, dict[str, np.ndarray]], features: dict) -> dict:
-    return {name: stats_to_json(s, features[name]["dtype"] == "int64") for name, s in stats.items()}
+    out = {name: stats_to_json(s, features[name]["dtype"] == "int64") for name, s in stats.items()}
+    for name in video_features(features):      # images: per channel, (3, 1, 1) as LeRobot's stats
+        if name in out:
+            out[name] = {k: v if k == "count" else [[[x]] for x in v] for k, v in out[name].items()}
+    return out
 
 
 def _inspect_derived(st: DatasetState, pfeat: list[str]) -> None:
@@ -322,7 +373,10 @@ def repair(st: DatasetState) -> list[str]:
     done = []
     root = st.root
     for p in st.repairable:
-        if p.kind == "tmp":
+        if p.kind == "orphan":
+            p.path.unlink(missing_ok=True)
+            done.append(f"removed {_rel(root, p.path)} (no committed episode uses it)")
+        elif p.kind == "tmp":
             p.path.unlink(missing_ok=True)
             done.append(f"removed {_rel(root, p.path)}")
         elif p.kind == "trim":

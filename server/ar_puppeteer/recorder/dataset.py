@@ -31,7 +31,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -76,6 +76,8 @@ from ar_puppeteer.recorder.layout import (
     read_info,
     read_tasks,
     tasks_table,
+    video_columns,
+    video_features,
 )
 from ar_puppeteer.recorder.stats import STAT_KEYS, RunningStats, columns_stats, episode_stats
 
@@ -288,15 +290,25 @@ class DatasetWriter:
     # -- append
     def write_episode(self, frames: Mapping[str, np.ndarray], task: str,
                       fields: Mapping[str, Any] | None = None,
-                      stats: Mapping[str, Mapping[str, np.ndarray]] | None = None) -> EpisodeSummary:
+                      stats: Mapping[str, Mapping[str, np.ndarray]] | None = None,
+                      videos: Sequence[Any] = ()) -> EpisodeSummary:
         """Write one finished episode. `frames` holds every caller feature plus `timestamp` (s
         from the episode start), one row per frame; `fields` the declared episode fields (missing
-        ones are null); `stats` precomputed stats of features stored elsewhere (video).
+        ones are null); `stats` precomputed stats of features stored elsewhere; `videos` one
+        finished `recorder.video.EpisodeVideo` per video feature (its file is committed after the
+        data file and before the metadata, its columns and stats go into the episode's row).
         Raises DatasetError for bad input, DatasetWriteError if the disk refused (nothing
         committed: call again later with the same arguments)."""
         if not self._lock.held:
             raise DatasetError(f"writer for {self.root} is closed")
         cols, length = self._validate(frames, fields)
+        videos = self._validate_videos(videos, length)
+        if videos:
+            stats = dict(stats or {})
+            fields = dict(fields or {})
+            for v in videos:
+                stats[v.key] = v.stats
+                fields.update({k: val for k, val in v.episode_columns().items() if not k.startswith("stats/")})
         ep, start = self.total_episodes, self.total_frames
         if self._derived_dirty:
             self.flush_quietly()
@@ -347,6 +359,10 @@ class DatasetWriter:
             files.commit(data_tmp, data_path)
             data_tmp = None
             fault_point("data_commit", ep)
+            for v in videos:                       # videos before the metadata that points at them
+                v.commit()
+            if videos:
+                fault_point("video_commit", ep)
             files.commit(meta_tmp, meta_path)      # the episode exists from here on
             meta_tmp = None
             fault_point("meta_commit", ep)
@@ -375,6 +391,24 @@ class DatasetWriter:
                         STATS_PATH, INFO_PATH, exc.strerror or exc)
             return False
 
+    @property
+    def _video_columns(self) -> set[str]:
+        return {c for k in video_features(self.features) for c in video_columns(k)}
+
+    def _validate_videos(self, videos: Sequence[Any], length: int) -> list:
+        """One finished video per video feature, each at least as long as the episode."""
+        want = video_features(self.features)
+        by_key = {v.key: v for v in videos}
+        if sorted(by_key) != sorted(want) or len(videos) != len(by_key):
+            raise DatasetError(f"episode videos: got {sorted(v.key for v in videos)}, the dataset's video "
+                               f"features are {sorted(want)}")
+        for v in videos:
+            if v.frames < length:
+                raise DatasetError(f"{v.key}: the video has {v.frames} frames, the episode {length}")
+            if Path(v.root).resolve() != self.root.resolve():
+                raise DatasetError(f"{v.key}: the video was written under {v.root}, not {self.root}")
+        return [by_key[k] for k in want]
+
     def _validate(self, frames: Mapping[str, np.ndarray], fields: Mapping[str, Any] | None):
         want = caller_columns(self.features)
         missing, extra = sorted(want - set(frames)), sorted(set(frames) - want)
@@ -390,7 +424,7 @@ class DatasetWriter:
             if len(arr) != length or arr.reshape(length, -1).shape[1] != f.shape[0]:
                 raise DatasetError(f"column '{name}': shape {arr.shape}, expected ({length}, {f.shape[0]})")
             cols[name] = arr.astype(f.numpy_dtype, copy=False)
-        unknown = sorted(set(fields or {}) - set(self.episode_fields))
+        unknown = sorted(set(fields or {}) - set(self.episode_fields) - self._video_columns)
         if unknown:
             raise DatasetError(f"episode fields {unknown} are not declared; declared: {sorted(self.episode_fields)}")
         return cols, length

@@ -124,10 +124,28 @@ def episodes_schema(features: Mapping[str, Feature], episode_fields: Mapping[str
             ("data/chunk_index", pa.int64()), ("data/file_index", pa.int64()),
             ("dataset_from_index", pa.int64()), ("dataset_to_index", pa.int64()),
             ("meta/episodes/chunk_index", pa.int64()), ("meta/episodes/file_index", pa.int64())]
+    for name, f in features.items():
+        if f.dtype == "video":   # where the episode's frames are: LeRobot v3's column names
+            cols += [(c, pa.int64() if c.endswith("_index") else pa.float64()) for c in video_columns(name)]
     for name in features:
         cols += [(f"stats/{name}/{k}", pa.list_(pa.float64())) for k in STAT_KEYS]
     cols += [(k, FIELD_TYPES[t]) for k, t in episode_fields.items()]
     return pa.schema(cols)
+
+
+def video_columns(key: str) -> tuple[str, ...]:
+    """The meta/episodes columns that locate one episode's frames of video feature `key`."""
+    return tuple(f"videos/{key}/{c}" for c in ("chunk_index", "file_index", "from_timestamp", "to_timestamp"))
+
+
+def video_features(features: Mapping[str, Any]) -> list[str]:
+    """Names of the video features (Feature objects or info.json dicts)."""
+    return [k for k, f in features.items()
+            if (f.dtype if isinstance(f, Feature) else f.get("dtype")) == "video"]
+
+
+def video_file(root: Path, key: str, chunk: int, file: int) -> Path:
+    return Path(root) / VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
 
 
 def tasks_table(tasks: list[str]) -> pa.Table:

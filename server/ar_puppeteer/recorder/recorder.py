@@ -319,7 +319,9 @@ class Recorder:
         ep.action.append(action)
         ep.flags.append(flags)
         for ch in self.channels:
-            for name, value in ch.sample(now).items():
+            sample_tick = getattr(ch, "sample_tick", None)    # channels that need the tick (video)
+            values = sample_tick(tick - ep.tick0, now) if sample_tick else ch.sample(now)
+            for name, value in values.items():
                 ep.extra.setdefault(name, []).append(value)
 
     def _health(self, ep: _Episode) -> dict:
@@ -328,12 +330,16 @@ class Recorder:
 
     def _finish(self) -> None:
         ep, self._episode = self._episode, None
-        ch_fields, ch_stats = {}, {}
+        ch_fields, ch_stats, videos = {}, {}, []
         for ch in self.channels:
             f, s = ch.episode_finished(False)
             ch_fields.update(f)
             ch_stats.update(s)
+            take = getattr(ch, "take_videos", None)          # camera channels: writers still encoding
+            videos += take() if take else []
         if not ep.times:
+            for v in videos:
+                v.abort()
             self._error(f"episode {ep.index} had no frames; nothing written")
             return
         health = self._health(ep)
@@ -354,7 +360,8 @@ class Recorder:
         fields.update(ch_fields)
         self.frames_total += len(ep.times)
         self.saver.submit(FinishedEpisode(frames=frames, task=ep.task, fields=fields,
-                                          start_unix_s=ep.start_unix_s, stats=ch_stats or None))
+                                          start_unix_s=ep.start_unix_s, stats=ch_stats or None,
+                                          videos=videos))
         (log.info if health["rate_ok"] else log.warning)(
             "episode %d done: %d frames, %.1f Hz (threshold %.1f), %d late, %d stale, %d missed%s, "
             "largest gap %.3f s, %d locked", ep.index, health["frames"], health["achieved_hz"],

@@ -122,9 +122,26 @@ class EpisodeSaver:
                         return        # close() spills what is left
             self._on_change()
 
+    def _finish_videos(self, ep: FinishedEpisode) -> None:
+        """Drain each camera's encoder and close its file (here, never on the sampling thread);
+        its health joins the episode's fields. Raises DatasetError if a video failed."""
+        from ar_puppeteer.recorder.video import EpisodeVideoWriter, VideoError
+
+        for i, v in enumerate(ep.videos):
+            if isinstance(v, EpisodeVideoWriter):
+                try:
+                    ep.videos[i] = v = v.finish()
+                except VideoError as exc:
+                    ep.videos[i] = None
+                    raise DatasetError(str(exc)) from None
+                ep.fields.update(v.health_fields())
+            elif v is None:
+                raise DatasetError("a video of this episode could not be written")
+
     def _write(self, ep: FinishedEpisode) -> bool:
         try:
-            summary = self.writer.write_episode(ep.frames, ep.task, ep.fields, ep.stats)
+            self._finish_videos(ep)
+            summary = self.writer.write_episode(ep.frames, ep.task, ep.fields, ep.stats, ep.videos)
         except DatasetWriteError as exc:
             ep.attempts += 1
             ep.last_error = str(exc)

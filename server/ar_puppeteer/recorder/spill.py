@@ -43,6 +43,10 @@ class FinishedEpisode:
     attempts: int = 0
     last_error: str | None = None
     stats: Mapping[str, Mapping[str, np.ndarray]] | None = field(default=None, repr=False)
+    videos: list = field(default_factory=list, repr=False)
+    """One per camera: its `EpisodeVideoWriter` (still encoding) until the saver finishes it,
+    then the `EpisodeVideo`. A side file does not carry them: an episode reloaded from one
+    without its videos is refused by a dataset that has video features (kept aside)."""
 
     @property
     def length(self) -> int:

@@ -41,11 +41,15 @@ import numpy as np
 
 from ar_puppeteer.core.errors import ArPuppeteerError, ConfigError
 from ar_puppeteer.recorder.image_stats import ImageStats
+from ar_puppeteer.recorder.layout import VIDEO_PATH
 from ar_puppeteer.wire.keys import camera_name
 
 log = logging.getLogger("ar_puppeteer.recorder.video")
 
-VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+# per-camera episode health (`health/camera_<name>/<field>` in meta/episodes)
+VIDEO_HEALTH_FIELDS = {"frames_repeated": "int64", "frames_blank": "int64", "frames_undecodable": "int64",
+                       "frames_substituted": "int64", "encode_ms_mean": "float64",
+                       "latency_ms_p50": "float64", "latency_ms_p95": "float64"}
 
 # codec name -> (PyAV encoder, name LeRobot's info.json shows, default options)
 CODECS = {
@@ -156,9 +160,20 @@ class EpisodeVideo:
                 "encode_ms_mean": round(self.encode_ms_mean, 3),
                 "latency_ms_p50": round(self.latency_ms_p50, 2), "latency_ms_p95": round(self.latency_ms_p95, 2)}
 
+    @property
+    def name(self) -> str:
+        return self.key.rsplit(".", 1)[-1]
+
+    def health_fields(self) -> dict:
+        """`health()` under the episode-table names `health/camera_<name>/<field>`."""
+        return {f"health/camera_{self.name}/{k}": v for k, v in self.health().items()}
+
     def commit(self) -> Path:
-        """Rename the finished file into place (before the episode's metadata commit)."""
+        """Rename the finished file into place (before the episode's metadata commit). Calling
+        it again after it succeeded (a retried episode write) is a no-op."""
         final = self.root / self.path
+        if not self.tmp_path.exists() and final.is_file():
+            return final
         os.replace(self.tmp_path, final)
         fd = os.open(final.parent, os.O_RDONLY)
         try:

@@ -1,0 +1,189 @@
+"""Cameras in the recorder: `ar-puppeteer record --camera` with real camera, follower and
+recorder processes, read back by the independent LeRobot reader; the writer's video commit
+order, refusals and repair."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from ar_puppeteer.recorder.check import inspect_dataset, repair
+from ar_puppeteer.recorder.dataset import DatasetError, DatasetWriter, read_episode, read_episodes, read_info
+from ar_puppeteer.recorder.camera_channel import CameraChannel, parse_camera
+from ar_puppeteer.recorder.files import FAULT_ENV
+from ar_puppeteer.recorder.video import EpisodeVideoWriter
+from ar_puppeteer.transport.camera import CameraSubscriber
+from ar_puppeteer.transport.jpeg import JpegDecoder, JpegEncoder
+from ar_puppeteer.transport.link import LinkConfig, open_session
+from test_recorder_support import control, wait_recorder
+from test_video import _READER, COLOUR_SOURCE
+from waiting import wait_until
+
+
+def test_recorded_camera_episode_reads_back_frame_for_frame(tmp_path, follower_proc, recorders):
+    """Camera process (lavfi: each frame one colour naming it) + sim follower + recorder process
+    with --camera: LeRobot's `ds[i]["observation.images.front"]` is (3, 120, 160) and equals the
+    JPEG the camera published whose capture stamp the row's `camera.front.age_s` points at; a
+    discarded episode leaves no video behind."""
+    pytest.importorskip("ledataset", reason="lerobot-dataset not installed (pip install -e '.[test]')")
+    pytest.importorskip("torchcodec", reason="torchcodec not installed (pip install -e '.[test]')")
+    f = follower_proc()
+    root = tmp_path / "ds"
+    log = open(tmp_path / "camera.log", "wb")
+    cam = subprocess.Popen([sys.executable, "-m", "ar_puppeteer", "camera", "--connect", f.endpoint,
+                            "--name", "front", "--source", COLOUR_SOURCE, "--source-format", "lavfi",
+                            "--max-frames", "3000"], stdout=log, stderr=subprocess.STDOUT)
+    try:
+        with open_session(LinkConfig(mode="client", connect=(f.endpoint,))) as s:
+            seen = CameraSubscriber(s, f.keys, "front", keep=4096)     # every published frame
+            wait_until(seen.latest, 30.0, "the first camera frame")
+            recorders(root, f.endpoint, "--camera", "front:160x120", "--fps", "30")
+            wait_recorder(s, f.keys, lambda st: st["follower_present"], 15)
+            control(s, f.keys, "start", "watch the pattern")
+            wait_recorder(s, f.keys, lambda st: st["frames"] >= 45, 20)
+            control(s, f.keys, "stop")
+            wait_recorder(s, f.keys, lambda st: st["total_episodes"] == 1 and not st["recording"], 30)
+            control(s, f.keys, "start", "to be discarded")
+            wait_recorder(s, f.keys, lambda st: st["frames"] >= 5, 20)
+            control(s, f.keys, "discard")
+            wait_recorder(s, f.keys, lambda st: not st["recording"], 10)
+            frames = {fr.stamp_ns: fr for fr in seen.frames()}
+            seen.close()
+    finally:
+        cam.kill()
+        cam.wait(10)
+    for rp in recorders.started:
+        assert rp.stop() == 0, rp.log()
+
+    assert sorted(p.relative_to(root).as_posix() for p in root.rglob("*.mp4*")) == [
+        "videos/observation.images.front/chunk-000/file-000.mp4"]     # the discarded one is gone
+    info = read_info(root)
+    assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    feat = info["features"]["observation.images.front"]
+    assert feat["dtype"] == "video" and feat["shape"] == [120, 160, 3]
+    assert feat["info"]["video.codec"] == "h264" and feat["info"]["video.pix_fmt"] == "yuv420p"
+    stats = json.loads((root / "meta/stats.json").read_text())["observation.images.front"]
+    assert np.asarray(stats["mean"]).shape == (3, 1, 1)
+    row = read_episodes(root)[0]
+    assert row["videos/observation.images.front/from_timestamp"] == 0.0
+    assert row["health/camera_front/frames_undecodable"] == 0
+    assert not inspect_dataset(root).problems
+
+    ep = read_episode(root, 0)
+    n = len(ep["timestamp"])
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf"),
+           "HF_LEROBOT_HOME": str(tmp_path / "lerobot-home")}
+    out = subprocess.run([sys.executable, "-c", _READER, str(root), str(tmp_path / "img.npy")],
+                         capture_output=True, text=True, timeout=240, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["len"] == n and got["shape"] == [3, 120, 160] and got["dtype"] == "torch.float32"
+    assert got["stale"] == ep["flags.camera_front_stale"].tolist()
+    images = np.load(tmp_path / "img.npy").astype(float)
+
+    # which published frame each row should show: its capture stamp is (sample wall time - age)
+    wall0 = row["health/start_unix_s"] * 1e9
+    stamps = np.array(sorted(frames))
+    decoder = JpegDecoder()
+    shown = []
+    for i in range(n):
+        age = float(ep["camera.front.age_s"][i])
+        assert age >= 0.0, f"row {i}: no frame yet"
+        want_stamp = wall0 + (ep["sample.time_s"][i] - ep["sample.time_s"][0]) * 1e9 - age * 1e9
+        k = int(np.argmin(np.abs(stamps - want_stamp)))
+        assert abs(stamps[k] - want_stamp) < 8e6, f"row {i}: no published frame within 8 ms of its age"
+        want = decoder.rgb(frames[stamps[k]].jpeg)
+        want = want.astype(float)
+        have = images[i].transpose(1, 2, 0)
+        assert np.abs(have.reshape(-1, 3).mean(0) - want.reshape(-1, 3).mean(0)).max() < 6, f"row {i}"
+        psnr = 10 * np.log10(255**2 / max(np.mean((have - want) ** 2), 1e-9))
+        assert psnr > 30, f"row {i}: PSNR {psnr:.1f} dB against the published JPEG"
+        shown.append(k)
+    assert len(set(shown)) >= 20 and shown == sorted(shown)    # distinct colours, in order
+
+
+def _video(root, name, frames, chunk=0, file=0, rgb=(30, 140, 220)):
+    w = EpisodeVideoWriter(root, name, chunk, file, 30, 32, 32)
+    jpeg = JpegEncoder(32, 32).encode(np.full((32, 32, 3), rgb, np.uint8))
+    for t in range(frames):
+        w.add(jpeg if t == 0 else None, t, time.time_ns())
+    return w.finish()
+
+
+def _writer(root):
+    ch = CameraChannel("front", root, 30, 32, 32)
+    return DatasetWriter(root, 30, {"observation.state": _state_feature(), **ch.features},
+                         episode_fields=ch.episode_fields)
+
+
+def _state_feature():
+    from ar_puppeteer.recorder.layout import Feature
+    return Feature("float32", (1,))
+
+
+def _frames(n):
+    return {"timestamp": np.arange(n) / 30, "observation.state": np.zeros(n),
+            "camera.front.age_s": np.zeros(n), "flags.camera_front_stale": np.zeros(n, bool)}
+
+
+def test_writer_commits_video_with_the_episode_and_refuses_a_missing_one(tmp_path):
+    root = tmp_path / "ds"
+    with _writer(root) as w:
+        with pytest.raises(DatasetError, match="video features are"):
+            w.write_episode(_frames(4), "t")                        # no video given
+        short = _video(root, "front", 3)
+        with pytest.raises(DatasetError, match="3 frames, the episode 4"):
+            w.write_episode(_frames(4), "t", videos=[short])
+        ev = _video(root, "front", 5, file=1)
+        w.write_episode(_frames(4), "t", fields=ev.health_fields(), videos=[ev])
+    assert (root / ev.path).is_file() and not ev.tmp_path.exists()
+    row = read_episodes(root)[0]
+    assert row["videos/observation.images.front/file_index"] == 1
+    assert row["videos/observation.images.front/to_timestamp"] == pytest.approx(5 / 30)
+    assert row["health/camera_front/frames_repeated"] == 4
+    st = inspect_dataset(root)
+    assert [p.kind for p in st.problems] == ["tmp"]               # the refused short video's temp file
+    (root / ev.path).unlink()
+    assert any("video" in p.text and "missing" in p.text for p in inspect_dataset(root).corrupt)
+
+
+def test_kill_after_video_commit_leaves_an_orphan_that_reopening_removes(tmp_path):
+    """SIGKILL between the video's commit and the metadata's: the episode does not exist, its
+    MP4 is a leftover; reopening removes it and the dataset is clean."""
+    root = tmp_path / "ds"
+    script = (
+        "import sys; sys.path.insert(0, %r)\n"
+        "from test_record_video import _writer, _video, _frames\n"
+        "from pathlib import Path\n"
+        "root = Path(%r)\n"
+        "w = _writer(root)\n"
+        "ev = _video(root, 'front', 4)\n"
+        "w.write_episode(_frames(4), 't', videos=[ev])\n") % (os.path.dirname(__file__), str(root))
+    proc = subprocess.run([sys.executable, "-c", script], env={**os.environ, FAULT_ENV: "video_commit"},
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == -9, proc.stderr[-2000:]
+    orphan = root / "videos/observation.images.front/chunk-000/file-000.mp4"
+    assert orphan.is_file()
+    st = inspect_dataset(root)
+    assert "orphan" in [p.kind for p in st.problems] and not st.corrupt
+    repair(st)
+    assert not orphan.exists() and not inspect_dataset(root).problems
+    with _writer(root) as w:
+        assert w.total_episodes == 0
+
+
+def test_camera_specs():
+    assert parse_camera("wrist") == ("wrist", (320, 240))
+    assert parse_camera("front:640x480") == ("front", (640, 480))
+    with pytest.raises(Exception, match="even"):
+        parse_camera("front:641x480")
+    with pytest.raises(Exception, match="WIDTHxHEIGHT"):
+        parse_camera("front:big")
+    ch = CameraChannel("front", "/tmp/x", 30, 160, 120)
+    assert sorted(ch.features) == ["camera.front.age_s", "flags.camera_front_stale", "observation.images.front"]
+    assert ch.features["observation.images.front"].shape == (120, 160, 3)
