@@ -89,7 +89,8 @@ def connect_with_retry(connect: tuple[str, ...], mode: str, wait_s: float):
 def camera_channels(opts: RecordOptions) -> list:
     """One recorder channel per --camera (recorder/camera_channel.py)."""
     from ar_puppeteer.core.errors import ConfigError
-    from ar_puppeteer.recorder.camera_channel import CameraChannel, parse_camera, parse_size
+    from ar_puppeteer.recorder.camera_channel import CameraChannel, parse_camera
+    from ar_puppeteer.transport.camera import parse_size
     from ar_puppeteer.recorder.video import VideoConfig
 
     default = parse_size(opts.camera_size)

@@ -180,6 +180,10 @@ class FollowerNode:
         if has_world(self.backend):
             self._scene = ScenePublisher(s, k, self.backend, self.robot.base_frame, o.scene_rate_hz)
             self._entities.append(self._scene)
+        start_cameras = getattr(self.backend, "start_cameras", None)   # simulated cameras (mujoco)
+        cameras = start_cameras(s, k) if start_cameras is not None else None
+        if cameras is not None:
+            self._entities.append(cameras)
         self._thread = threading.Thread(target=self._control_thread, name="follower-control", daemon=True)
         self._thread.start()
         self._state_thread = threading.Thread(target=self._state_loop, name="follower-state",

@@ -20,9 +20,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ar_puppeteer.core.errors import ConfigError
 from ar_puppeteer.recorder.camera_track import CameraTrack, age_column, stale_column
 from ar_puppeteer.recorder.layout import Feature, next_location, video_file
+from ar_puppeteer.transport.camera import parse_size
 from ar_puppeteer.recorder.video import (
     VIDEO_HEALTH_FIELDS,
     EpisodeVideoWriter,
@@ -34,17 +34,6 @@ from ar_puppeteer.recorder.video import (
 log = logging.getLogger("ar_puppeteer.recorder")
 
 DEFAULT_SIZE = (320, 240)
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """'320x240' -> (320, 240); even sizes of at least 16 (yuv420p)."""
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise ConfigError(f"camera size {text!r}: use WIDTHxHEIGHT, e.g. 320x240") from None
-    if w % 2 or h % 2 or w < 16 or h < 16:
-        raise ConfigError(f"camera size {text!r}: width and height must be even and at least 16")
-    return w, h
 
 
 def parse_camera(spec: str, default_size: tuple[int, int] = DEFAULT_SIZE) -> tuple[str, tuple[int, int]]:

@@ -33,6 +33,17 @@ from ar_puppeteer.wire.keys import Keys, camera_name
 IMAGE_PRIORITY = zenoh.Priority.DATA
 
 
+def parse_size(text: str) -> tuple[int, int]:
+    """'320x240' -> (320, 240): even sizes of at least 16 (what yuv420p video needs)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"camera size {text!r}: use WIDTHxHEIGHT, e.g. 320x240") from None
+    if w % 2 or h % 2 or w < 16 or h < 16:
+        raise ConfigError(f"camera size {text!r}: width and height must be even and at least 16")
+    return w, h
+
+
 @dataclass(frozen=True)
 class CameraPose:
     """Where the camera's optical frame is (x right, y down, z forward, as ROS optical frames)."""

@@ -22,12 +22,25 @@ class MujocoOptions:
     stack) or a path to a scene TOML"""
     seed: int = 0
     """seed of the scene objects' random start poses (the same seed, the same poses)"""
+    cameras: tuple[str, ...] = ()
+    """simulated cameras to render and publish on camera/<name>/image: front, wrist (none by
+    default: rendering costs CPU; needs OpenGL offscreen, MUJOCO_GL=egl with Mesa)"""
+    camera_size: str = "320x240"
+    """WIDTHxHEIGHT of the simulated cameras"""
+    camera_fps: float = 30.0
+    """frame rate of the simulated cameras (rendered on a thread of their own, off the control loop)"""
 
 
 def _make(robot, options: MujocoOptions) -> Backend:
-    from ar_puppeteer.follower.mujoco.backend import MujocoBackend
+    import os
 
-    return MujocoBackend(robot, scene=options.scene, seed=options.seed)
+    if options.cameras:
+        os.environ.setdefault("MUJOCO_GL", "egl")     # read when mujoco is first imported
+    from ar_puppeteer.follower.mujoco.backend import MujocoBackend
+    from ar_puppeteer.transport.camera import parse_size
+
+    return MujocoBackend(robot, scene=options.scene, seed=options.seed, cameras=tuple(options.cameras),
+                         camera_size=parse_size(options.camera_size), camera_fps=options.camera_fps)
 
 
 register_backend("mujoco", _make, MujocoOptions,

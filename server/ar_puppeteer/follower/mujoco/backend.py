@@ -57,7 +57,9 @@ class MujocoBackend(Backend):
     mode = "torque"
 
     def __init__(self, robot: RobotModel, scene: str | Path | None = None, seed: int = 0,
-                 q0: np.ndarray | None = None, cache_dir: Path | None = None):
+                 q0: np.ndarray | None = None, cache_dir: Path | None = None,
+                 cameras: tuple[str, ...] = (), camera_size: tuple[int, int] = (320, 240),
+                 camera_fps: float = 30.0):
         super().__init__(robot)
         self.scene = load_scene(scene or "empty")
         self.built = build_model(robot.config, self.scene, cache_dir)
@@ -89,6 +91,10 @@ class MujocoBackend(Backend):
         self._grip_at, self._gq_at = b.gripper_actuator, b.gripper_qpos
         self._dt = float(self.model.opt.timestep)
         self._last_time_s = 0.0
+        self._qpos_wanted = False        # a render thread asked for a copy of qpos (request_qpos)
+        self._qpos_copy: np.ndarray | None = None
+        self._qpos_ready = threading.Event()
+        self.camera_options = (tuple(cameras), tuple(camera_size), float(camera_fps))
         self._place_objects(self.seed)   # the description exists before connect()
 
     # the Backend interface
@@ -148,6 +154,27 @@ class MujocoBackend(Backend):
         self.sim_time_s += dt
         self._tau = tau_nm
         self._snapshot()
+        if self._qpos_wanted:            # a render thread waits: copy, never render, here
+            self._qpos_copy = self._qpos.copy()
+            self._qpos_wanted = False
+            self._qpos_ready.set()
+
+    def request_qpos(self, timeout_s: float) -> np.ndarray | None:
+        """Any thread: a copy of `qpos` taken by the control thread after its next step (None if
+        no step came within `timeout_s`)."""
+        self._qpos_ready.clear()
+        self._qpos_wanted = True
+        return self._qpos_copy if self._qpos_ready.wait(timeout_s) else None
+
+    def start_cameras(self, session, keys):
+        """The follower node's hook: start the simulated cameras asked for (`--backend-cameras`);
+        returns their owner (with `undeclare()`), or None."""
+        if not self.camera_options[0]:
+            return None
+        from ar_puppeteer.follower.mujoco.cameras import SimCameras
+
+        names, (w, h), fps = self.camera_options
+        return SimCameras(self, session, keys, names, w, h, fps)
 
     def disconnect(self) -> None:
         self.connected = False

@@ -123,6 +123,25 @@ def _contact(geom, scene: Scene) -> None:
     geom.solref, geom.solimp = list(c.solref), list(c.solimp) + [0.5, 2.0][len(c.solimp) - 3:]
 
 
+def _look_at(pos, target) -> list[float]:
+    """MuJoCo `xyaxes` of a camera at `pos` looking at `target` (world +Z up)."""
+    f = np.asarray(target, float) - np.asarray(pos, float)
+    f /= np.linalg.norm(f)
+    right = np.cross(f, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    return [*right, *np.cross(right, f)]
+
+
+def _add_cameras(spec: mujoco.MjSpec, config: RobotConfig) -> None:
+    """The simulated cameras (follower/mujoco/cameras.py): `front` facing the arm over the table,
+    `wrist` on the hand near the flange (10 cm behind the TCP, 5 cm beside its axis), looking
+    along the fingers (the hand's +z)."""
+    pos, target = [1.35, 0.0, 0.75], [0.4, 0.0, 0.1]
+    spec.worldbody.add_camera(name="front", pos=pos, xyaxes=_look_at(pos, target), fovy=50.0)
+    spec.body(config.ee_frame).add_camera(name="wrist", pos=[0.05, 0.0, -0.1],
+                                          xyaxes=[0.0, -1.0, 0.0, -1.0, 0.0, 0.0], fovy=75.0)
+
+
 def build_spec(config: RobotConfig, scene: Scene, cache_dir: Path | None = None) -> mujoco.MjSpec:
     mjc = load_mujoco_config(config)
     spec = mujoco.MjSpec.from_string(_urdf_xml(config))
@@ -164,6 +183,7 @@ def build_spec(config: RobotConfig, scene: Scene, cache_dir: Path | None = None)
     if ee is None:
         raise ConfigError(f"{config.toml_path.name}: ee_frame '{config.ee_frame}' is not a URDF link")
     ee.add_site(name="ee", size=[0.005, 0, 0], group=VISUAL_GROUP)
+    _add_cameras(spec, config)
 
     for name in config.arm_joints:
         act = spec.add_actuator(name=f"motor_{name}", target=name,
