@@ -12,7 +12,10 @@
 2. The 1 kHz loop, as a process: a real `ar-puppeteer follower` per backend (one after the
    other), a client streaming valid commands at 50 Hz for `--seconds`, and the follower's
    `follower/status` before/after: ticks, overruns (> 1.5 periods), dropped stall time, the
-   measured rate and the process's CPU share. Ratios are against `sim`.
+   measured rate and the process's CPU share. Ratios are against `sim`; the run with the two
+   simulated cameras (front + wrist, 320x240 at 30 Hz, rendered on their own thread) is also
+   given against the same scene without cameras.
+3. Simulated camera cost: render and JPEG ms per 320x240 frame, per camera (EGL, llvmpipe).
 
 On a shared VM the loop numbers depend on the load (stalls are the VM's, not the backend's:
 compare the two columns of the same run).
@@ -102,6 +105,43 @@ def step_costs(ticks: int, cache: Path) -> list[tuple[str, float, float]]:
     return rows
 
 
+RENDER_FRAMES = 60
+
+
+def render_costs(cache: Path) -> dict[str, tuple[float, float, float]]:
+    """Per camera: render ms p50/p99 and JPEG-encode ms p50 (the render thread's work per frame)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import mujoco
+
+    from ar_puppeteer.core.config import load_robot
+    from ar_puppeteer.core.robot_model import RobotModel
+    from ar_puppeteer.follower.mujoco.backend import MujocoBackend
+    from ar_puppeteer.transport.jpeg import JpegEncoder
+
+    b = MujocoBackend(RobotModel(load_robot("panda")), scene="stack", cache_dir=cache)
+    b.connect()
+    renderer = mujoco.Renderer(b.model, 240, 320)
+    enc = JpegEncoder(320, 240)
+    out = {}
+    for cam in ("front", "wrist"):
+        renderer.update_scene(b.data, camera=cam)
+        renderer.render()                      # the first frame compiles shaders
+        r_ms, j_ms = [], []
+        for _ in range(RENDER_FRAMES):
+            t0 = time.perf_counter()
+            renderer.update_scene(b.data, camera=cam)
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False     # as the follower renders
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+            img = renderer.render()
+            t1 = time.perf_counter()
+            enc.encode(img)
+            r_ms.append((t1 - t0) * 1e3)
+            j_ms.append((time.perf_counter() - t1) * 1e3)
+        out[cam] = (*_stats(r_ms), float(np.median(j_ms)))
+    renderer.close()
+    return out
+
+
 def _cpu_s(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
@@ -154,6 +194,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=10.0, help="1 kHz loop run per backend")
     ap.add_argument("--ticks", type=int, default=5000, help="ticks per step-cost case")
     args = ap.parse_args()
+    os.environ.setdefault("MUJOCO_GL", "egl")    # before mujoco is imported: offscreen cameras
     with tempfile.TemporaryDirectory(prefix="bench-mujoco-") as tmp:
         tmp = Path(tmp)
         env = {**os.environ, "XDG_CACHE_HOME": str(tmp), "PYTHONUNBUFFERED": "1"}
@@ -165,8 +206,15 @@ def main() -> int:
         for label, p50, p99 in rows:
             print(f"{label:42s} {p50:8.1f} {p99:8.1f} {p50 / base:10.2f}")
 
+        print(f"\n3) simulated camera render (EGL, llvmpipe), 320x240, {RENDER_FRAMES} frames each, this process")
+        print(f"{'camera':10s} {'render ms p50':>14s} {'p99':>8s} {'JPEG ms p50':>12s} {'/ 33.3 ms frame':>16s}")
+        for cam, (rp50, rp99, jp50) in render_costs(cache).items():
+            print(f"{cam:10s} {rp50:14.2f} {rp99:8.2f} {jp50:12.2f} {(rp50 + jp50) / (1e3 / 30):16.2f}")
+
         cases = [("sim", ["--backend", "sim"]),
-                 ("mujoco --scene stack", ["--backend", "mujoco", "--scene", "stack"])]
+                 ("mujoco --scene stack", ["--backend", "mujoco", "--scene", "stack"]),
+                 ("mujoco stack + 2 cameras", ["--backend", "mujoco", "--scene", "stack",
+                                               "--cameras", "front", "wrist"])]
         results = [(name, loop_run(a, args.seconds, tmp, env)) for name, a in cases]
         s = results[0][1]
         print(f"\n2) 1 kHz follower process, {args.seconds:.0f} s streaming 50 Hz commands")
@@ -177,6 +225,10 @@ def main() -> int:
                   f"{r['cpu_pct']:7.1f} {r['accepted']:9d} "
                   f"{r['overrun_pct'] / max(s['overrun_pct'], 1e-9):15.2f} "
                   f"{r['cpu_pct'] / max(s['cpu_pct'], 1e-9):10.2f}")
+        none, cams = results[1][1], results[2][1]
+        print(f"overruns with 2 cameras rendering 30 Hz / without, same scene: "
+              f"{cams['overrun_pct']:.2f} % / {none['overrun_pct']:.2f} % = "
+              f"{cams['overrun_pct'] / max(none['overrun_pct'], 1e-9):.2f}x")
         load = os.getloadavg()
         print(f"\nload average during the run: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
               f"on {os.cpu_count()} cores")

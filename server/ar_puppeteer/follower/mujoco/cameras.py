@@ -31,6 +31,9 @@ log = logging.getLogger("ar_puppeteer.follower.mujoco")
 CAMERAS = ("front", "wrist")
 DEFAULT_SIZE = (320, 240)
 DEFAULT_FPS = 30.0
+# Shadows and reflections are off: on llvmpipe they cost ~6x the rest of a frame (measured here:
+# ~1.3 s vs ~0.2 s per 320x240 front frame on a loaded 2-core VM).
+_SHADOW, _REFLECTION = mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION
 
 
 def optical_wxyz(mj_quat) -> tuple[float, ...]:
@@ -107,6 +110,7 @@ class SimCameras:
                     mujoco.mj_camlight(m, data)
                     for name, pub in zip(self.names, self.publishers):
                         renderer.update_scene(data, camera=name)
+                        renderer.scene.flags[_SHADOW] = renderer.scene.flags[_REFLECTION] = False
                         pub.publish_image(renderer.render(), stamp)
                     self.render_s += time.perf_counter() - c0
                     self.frames += 1
