@@ -26,7 +26,7 @@ mujoco = pytest.importorskip("mujoco")
 
 def _red(rgb: np.ndarray) -> int:
     r, g, b = (rgb[..., i].astype(int) for i in range(3))
-    return int(((r > 100) & (r > 2 * g) & (r > 2 * b)).sum())
+    return int(((r > 100) & (r > g + 60) & (r > b + 60)).sum())     # red-dominant pixels
 
 
 def test_wrist_camera_sees_the_cube_under_the_gripper():
