@@ -27,6 +27,7 @@ from ar_puppeteer.leader.loop import Leader, LeaderConfig
 from ar_puppeteer.transport.link import LinkConfig, open_session
 from ar_puppeteer.wire import tf_message
 from mujoco_support import cache_home
+from test_trial import run_scene_reader
 from waiting import wait_until
 
 SEED = 48      # cubes that need little wrist turning: ~10 s of paced drags (seed 3: ~37 s)
@@ -87,6 +88,10 @@ class Operator:
         if gripper is not None:
             event["gripper"] = gripper
         self._pub.put(json.dumps(event))
+
+    def event(self, **fields) -> None:
+        """A button-only event (recording start/stop) from the operator: it also lets go."""
+        self._pub.put(json.dumps({"v": 1, "source": "tester", "grasp": False, **fields}))
 
     def close(self) -> None:
         for ent in (*self._subs, self._pub):
@@ -208,10 +213,12 @@ class Hand:
                 return g
 
 
-def test_pick_lift_and_stack_a_cube_through_leader_input(follower_proc):
+def test_pick_lift_and_stack_a_cube_through_leader_input(follower_proc, recorders, tmp_path):
     robot = RobotModel.load("panda")
     fp = follower_proc("--backend", "mujoco", "--scene", "stack", "--seed", str(SEED),
                        ready_timeout_s=120.0)
+    root = tmp_path / "ds"
+    recorders(root, fp.endpoint, "--scene", "stack", "--fps", "10")
     op = Operator(fp.endpoint, fp.keys)
     leader = Leader(robot, LinkConfig(mode="client", connect=(fp.endpoint,)), fp.keys,
                     LeaderConfig(rate_hz=50.0))
@@ -224,6 +231,10 @@ def test_pick_lift_and_stack_a_cube_through_leader_input(follower_proc):
     try:
         wait_until(lambda: op.status().get("streaming") and len(op.poses()) == 3, 20.0,
                    "leader streaming and three cube poses")
+        wait_until(lambda: (op.status().get("recording") or {}).get("active") is False, 20.0,
+                   "the recorder's status at the leader")
+        op.event(record="start", task="stack a cube on another")
+        wait_until(lambda: op.status()["recording"]["active"], 10.0, "recording")
         cubes = op.poses()
         hand = Hand(op, robot, describe)
         top_down = hand.pose.rotation      # the rest pose holds the hand vertical
@@ -270,6 +281,20 @@ def test_pick_lift_and_stack_a_cube_through_leader_input(follower_proc):
         up = pin.Quaternion(qw, qx, qy, qz).toRotationMatrix()[2]   # world +Z in the cube frame
         tilt = math.acos(min(1.0, float(np.max(np.abs(up)))))        # a face points up: 0
         assert tilt < 0.05, f"the top cube is tilted {tilt:.3f} rad"
+        trial = op.status()["trial"]
+        op.event(record="stop")
+        wait_until(lambda: (op.status().get("recording") or {}).get("total_episodes", 0) >= 1,
+                   20.0, "the episode saved")
+        # The recording: the LeRobot reader loads the episode with the object poses, and its
+        # metadata says what the trial said (two cubes stacked: not yet the three-cube tower).
+        got = run_scene_reader(root, tmp_path)
+        assert got["episodes"] == 1 and got["env_shape"] == [21]
+        assert got["ep_seed"] == [SEED] and got["ep_success"] == [trial["success"]] == [False]
+        env = np.array(got["env"])
+        k = {"cube_red": 0, "cube_green": 1, "cube_blue": 2}[pick]
+        assert env[:, 7 * k + 2].max() - z0 >= 0.075, "the lift is in environment_state"
+        assert abs(env[-1, 7 * k + 2] - (CUBE_M / 2 + CUBE_M)) < 3e-3, "and the stacked end"
+        assert got["done"][-1] and not any(got["success"])
         print(f"pick-and-place: lifted {lifted:.3f} m, stacked offset "
               f"{np.linalg.norm(top[:2] - bottom[:2]) * 1e3:.1f} mm, {hand.recoveries} re-grasps")
     finally:

@@ -4,6 +4,7 @@ import * as THREE from 'three';
 import { Link } from './net.js';
 import { Panel } from './panel.js';
 import { Robot, loadRobot, makeSphere, makeBaseMarker, makeController } from './scene.js';
+import { SceneObjects } from './objects.js';
 
 const state = {
   connected: false, hello: null, status: null, statusCount: 0, sent: 0, mode: null,
@@ -47,6 +48,8 @@ panel.mesh.rotation.x = -0.25;
 camera.add(panel.mesh);
 panel.mesh.visible = false;  // in view only inside XR; the connection screen shows it on desktop
 
+const objects = new SceneObjects(scene);
+state.objects = objects;  // tests read objects.positions()
 const base = makeBaseMarker();
 scene.add(base);
 let sphere = null;
@@ -97,6 +100,7 @@ function applyStatus(s) {
     state.sphereColor = sphere.material.color.getHex();
   }
   if (ghost) state.ghostColor = ghost.material.color.getHex();
+  objects.setPoses(s.objects);
   if (s.base_xr) {
     base.position.fromArray(s.base_xr.p);
     base.quaternion.fromArray(s.base_xr.q);
@@ -169,12 +173,28 @@ function panelLines() {
   const recLine = !s.recorder_present ? ['Y: no recorder (ar-puppeteer record)', '#7d8590', 24]
     : rec && rec.active ? [`REC ● ${rec.task || ''} ep ${rec.episode ?? ''}`, '#ff5050', 26]
       : ['Y: start recording', '#aab3bf', 26];
-  return [head, [why, '#dddddd', 26],
+  const lines = [head, [why, '#dddddd', 26],
     [`latency ${ms(s.latency_ms)}  lag ${ms(s.lag_ms)}`, '#dddddd', 26],
     [`follower ${s.connection}  rtt ${ms(state.rttMs)}`, '#aab3bf', 24], recLine];
+  if (s.trial) lines.push(trialLine(s.trial));
+  return lines;
 }
 
-const link = new Link(wsUrl, { onHello, onStatus, onState: onLinkState });
+function trialLine(t) {
+  const secs = Math.max(0, Math.ceil(t.remaining_s));
+  const clock = `${Math.floor(secs / 60)}:${String(secs % 60).padStart(2, '0')}`;
+  if (t.state === 'success') return [`SUCCESS ${t.elapsed_s.toFixed(1)} s · L-trig: new`, '#3ccf6e', 26];
+  if (t.state === 'timeout') return ['TIME UP · L-trigger: new trial', '#ff6060', 26];
+  return [`task ${clock} left · L-trigger: reset`, '#e8b93c', 26];
+}
+
+function onScene(msg) {
+  state.sceneMsg = msg;
+  objects.setBodies(msg);
+  if (state.status) objects.setPoses(state.status.objects);
+}
+
+const link = new Link(wsUrl, { onHello, onStatus, onScene, onState: onLinkState });
 state.link = link;
 
 // ---------------------------------------------------------------- XR session

@@ -28,6 +28,7 @@ export class Link {
       try { msg = JSON.parse(ev.data); } catch { return; }
       if (msg.t === 'hello') this.handlers.onHello(msg);
       else if (msg.t === 'status') this.handlers.onStatus(msg);
+      else if (msg.t === 'scene' && this.handlers.onScene) this.handlers.onScene(msg);
     };
     ws.onclose = (ev) => {
       this.open = false;

@@ -66,6 +66,10 @@ class RecordOptions:
     """h264 (libx264, light) or av1 (libsvtav1, LeRobot's default, ~30x the CPU)"""
     camera_stale_s: float = 0.1
     """a camera frame further than this from its tick marks the frame flags.camera_NAME_stale"""
+    scene: str | None = None
+    """a simulated scene with objects (urdf/scenes/<name>.toml, e.g. `stack`): also record its
+    object poses (observation.environment_state), the trial's next.success / next.done and the
+    episode's success, duration_s and seed"""
     log_level: str = "INFO"
 
 
@@ -108,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     from ar_puppeteer.core.config import load_robot
     from ar_puppeteer.core.errors import ArPuppeteerError
     from ar_puppeteer.recorder.recorder import Recorder, RecorderConfig, open_writer
+    from ar_puppeteer.recorder.scene_channel import SceneChannel
     from ar_puppeteer.wire.keys import Keys
 
     opts = tyro.cli(RecordOptions, args=argv, description=__doc__.split("\n\n")[0])
@@ -120,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
         robot = load_robot(opts.robot)
         keys = Keys(opts.prefix, robot.name)
         channels = camera_channels(opts)
+        if opts.scene:
+            channels.append(SceneChannel.for_scene(opts.scene))
         writer = open_writer(robot, cfg, channels)   # lock first: a second recorder leaves the root untouched
     except ArPuppeteerError as exc:
         log.error("%s", exc)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import secrets
 import signal
 import sys
 import threading
@@ -136,6 +137,7 @@ class FollowerNode:
         self.commands_accepted = 0
         self.rejected = {r: 0 for r in (*REASONS, "fault")}   # "fault": refused, the arm faulted
         self._recover_request: _RecoverRequest | None = None
+        self._reset_request: tuple[int, _RecoverRequest] | None = None
         self.last_reject_reason: str | None = None
         self.last_reject_detail: str | None = None
         self.states_published = 0
@@ -177,6 +179,8 @@ class FollowerNode:
             s.declare_queryable(k.follower_status, self._on_status_query),
             s.declare_queryable(k.follower_recover, self._on_recover_query),
         ]
+        if callable(getattr(self.backend, "reset_objects", None)):
+            self._entities.append(s.declare_queryable(k.follower_reset_scene, self._on_reset_query))
         if has_world(self.backend):
             self._scene = ScenePublisher(s, k, self.backend, self.robot.base_frame, o.scene_rate_hz)
             self._entities.append(self._scene)
@@ -240,6 +244,8 @@ class FollowerNode:
         with a backend call."""
         if self._recover_request is not None:
             self._serve_recover()
+        if self._reset_request is not None:
+            self._serve_reset()
         if self._scene is not None:
             self._scene.on_tick(now_s)
 
@@ -365,6 +371,44 @@ class FollowerNode:
                 query.drop()
         threading.Thread(target=serve, name="follower-recover", daemon=True).start()
 
+    # reset_scene (a simulated world: new object poses, the arm stays)
+    def reset_scene(self, seed: int | None = None, timeout_s: float = 5.0) -> dict:
+        """Re-place the scene's objects from `seed` (None: a fresh random one) on the control
+        thread, between ticks, so MuJoCo is never touched concurrently; {"ok", "seed", ...}."""
+        if seed is None:
+            seed = secrets.randbelow(MAX_SEED + 1)
+        req = _RecoverRequest()
+        with self._lock:
+            if self._reset_request is not None:
+                return {"ok": False, "detail": "a scene reset is already in progress"}
+            self._reset_request = (int(seed), req)
+        if not req.done.wait(timeout_s):
+            return {"ok": False, "detail": f"scene reset did not finish within {timeout_s} s"}
+        return req.result
+
+    def _serve_reset(self) -> None:
+        (seed, req), self._reset_request = self._reset_request, None
+        try:
+            req.result = self.backend.reset_objects(seed)
+        except ArPuppeteerError as exc:
+            req.result = {"ok": False, "detail": str(exc)}
+        if req.result.get("ok"):
+            log.info("scene reset: %s", req.result["detail"])
+        req.done.set()
+
+    def _on_reset_query(self, query: zenoh.Query) -> None:
+        """Served from a short-lived thread that waits for the control thread (like recover)."""
+        raw = b"" if query.payload is None else query.payload.to_bytes()
+        seed, error = parse_reset_request(raw)
+
+        def serve():
+            try:
+                result = {"ok": False, "detail": error} if error else self.reset_scene(seed)
+                query.reply(self.keys.follower_reset_scene, json.dumps(result))
+            finally:
+                query.drop()
+        threading.Thread(target=serve, name="follower-reset-scene", daemon=True).start()
+
     # status
     def status(self) -> dict:
         c = self.controller
@@ -409,6 +453,29 @@ class FollowerNode:
             self._gap_window = 0.0
             c.tick_gap_max_s = 0.0
             self._status_pub.put(json.dumps(st))
+
+
+MAX_SEED = 2**31 - 1
+
+
+def parse_reset_request(raw: bytes) -> tuple[int | None, str | None]:
+    """(seed or None for a fresh one, error) of an untrusted `reset_scene` query payload."""
+    if not raw.strip():
+        return None, None
+    if len(raw) > 256:
+        return None, "reset_scene payload longer than 256 bytes"
+    try:
+        obj = json.loads(raw)
+    except (ValueError, UnicodeDecodeError):
+        return None, 'reset_scene payload is not JSON; send {"seed": <0..2^31-1>} or nothing'
+    if not isinstance(obj, dict) or set(obj) - {"seed"}:
+        return None, 'reset_scene payload must be {"seed": <int>} (or empty)'
+    seed = obj.get("seed")
+    if seed is None:
+        return None, None
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        return None, f"seed must be an integer in [0, {MAX_SEED}], got {seed!r}"
+    return seed, None
 
 
 class _RecoverRequest:

@@ -9,7 +9,10 @@ JSON form (on `<prefix>/<robot>/leader/input`, see docs/protocol.md), every key 
 
     {"v": 1, "source": "alice", "pose": {"position": [x, y, z], "wxyz": [w, x, y, z]} | null,
      "grasp": false, "place": false, "realign": false, "gripper": 0.0..1.0 | null,
-     "record": "start" | "stop" | null, "task": "text" | null, "disconnect": false}
+     "record": "start" | "stop" | null, "task": "text" | null, "disconnect": false,
+     "reset_scene": false}
+
+`reset_scene: true` asks a simulated follower for a new placement of its objects (a new trial).
 
 The pose is the controller (or drag point) in the leader WORLD frame (+Z up, metres, wxyz).
 """
@@ -35,8 +38,9 @@ MAX_JSON_DEPTH = 8          # valid messages nest 3 deep; deeper ones are refuse
 MAX_INT_DIGITS = 16         # integers beyond 10^16 are no counter, coordinate or flag of ours
 _SOURCE = re.compile(r"[A-Za-z0-9_.:\-]{1,64}")    # always used with fullmatch
 _RECORD = ("start", "stop")
-_BOOL_KEYS = ("grasp", "place", "realign", "disconnect")
-KEYS = ("v", "source", "pose", "grasp", "place", "realign", "gripper", "record", "task", "disconnect")
+_BOOL_KEYS = ("grasp", "place", "realign", "disconnect", "reset_scene")
+KEYS = ("v", "source", "pose", "grasp", "place", "realign", "gripper", "record", "task", "disconnect",
+        "reset_scene")
 _POSE_KEYS = ("position", "wxyz")
 
 # Reason codes (the status `rejected` counters use these names), for every input path.
@@ -78,6 +82,7 @@ class InputEvent:
     record: str | None = None       # "start" | "stop"
     task: str | None = None         # task text for "start"
     disconnect: bool = False        # the source is gone: release its grasp
+    reset_scene: bool = False       # new object placement (trial) from a simulated follower
     t_s: float | None = None        # when the pose was sampled, time.monotonic() s (the leader's
     # clock); None = at submission. The speed check measures over these times.
 
@@ -308,7 +313,8 @@ def parse_event(raw: bytes | str, source_prefix: str = "zenoh:",
                        grasp=obj.get("grasp", False), place=obj.get("place", False),
                        realign=obj.get("realign", False), gripper=gripper,
                        record=obj.get("record"), task=obj.get("task"),
-                       disconnect=obj.get("disconnect", False), t_s=t_s)
+                       disconnect=obj.get("disconnect", False),
+                       reset_scene=obj.get("reset_scene", False), t_s=t_s)
     err = check_event(event, pose_checked=True)
     if err is not None:
         raise err
@@ -321,7 +327,7 @@ def event_to_json(event: InputEvent, name: str | None = None) -> str:
                  "grasp": event.grasp}
     if event.pose is not None:
         obj["pose"] = pose_to_json(event.pose)
-    for key in ("place", "realign", "disconnect"):
+    for key in ("place", "realign", "disconnect", "reset_scene"):
         if getattr(event, key):
             obj[key] = True
     for key in ("gripper", "record", "task"):

@@ -40,6 +40,7 @@ from ar_puppeteer.core import frames
 from ar_puppeteer.inputs.base import InputDevice
 from ar_puppeteer.inputs.events import InputEvent
 from ar_puppeteer.inputs.viser_plots import LivePlots
+from ar_puppeteer.inputs.viser_scene import ViserScene, trial_markdown
 from ar_puppeteer.leader.status import LeaderStatus
 from ar_puppeteer.render.assets import load_meshes, mesh_parts
 from ar_puppeteer.render.link_poses import LinkPoser
@@ -132,6 +133,7 @@ class ViserUi(InputDevice):
         scene.add_grid("/grid", width=4.0, height=4.0, cell_size=0.1, section_size=0.5,
                        position=(0.0, 0.0, 0.0))
         self.base_frame = scene.add_frame("/base", show_axes=False)
+        self.world = ViserScene(scene)      # the follower's table and cubes (inputs/viser_scene.py)
         meshes = load_meshes(cfg, cache_dir)
         parts = mesh_parts(meshes)
         poser = LinkPoser(cfg, meshes.links)
@@ -249,6 +251,9 @@ class ViserUi(InputDevice):
             self.base_yaw = gui.add_slider("Base yaw (deg)", min=-180, max=180, step=1,
                                            initial_value=0)
             place = gui.add_button("Place base")
+        with gui.add_folder("Task"):
+            self.md_trial = gui.add_markdown("no scene")
+            reset = gui.add_button("Reset scene (new seed)")
         with gui.add_folder("Recording", expand_by_default=False):
             self.task = gui.add_text("Task", initial_value="")
             rec_start = gui.add_button("Start episode", disabled=True)
@@ -260,6 +265,10 @@ class ViserUi(InputDevice):
         with gui.add_folder("Live numbers", expand_by_default=False):
             self.md_numbers = gui.add_markdown("")
         self._robot_line = f"robot `{cfg.name}`"
+
+        @reset.on_click
+        async def _(event) -> None:
+            self._submit(event.client.client_id, reset_scene=True)
 
         @realign.on_click
         async def _(event) -> None:
@@ -324,6 +333,10 @@ class ViserUi(InputDevice):
             self.gizmo.position = s.ee.position
             self.gizmo.wxyz = s.ee.wxyz
         self._status_lines(s)
+        self.world.apply(self.leader.scene_description(), s.scene)
+        trial_md = trial_markdown(s.trial, s.scene)
+        if self._changed("trial", trial_md):
+            self.md_trial.content = trial_md
         if numbers:
             div = ("n/a" if s.divergence_rad is None else
                    " ".join(f"{abs(v):.3f}" for v in s.divergence_rad))

@@ -14,6 +14,8 @@ from typing import Callable
 import numpy as np
 
 from ar_puppeteer.core.state import FollowerState
+from ar_puppeteer.leader.scene import EMPTY as EMPTY_SCENE
+from ar_puppeteer.leader.scene import SceneSnapshot
 from ar_puppeteer.leader.teleop import FollowerView
 
 
@@ -45,6 +47,14 @@ class LeaderLinkApi(ABC):
     @abstractmethod
     def subscribe_input(self, callback: Callable[[bytes], None]) -> Callable[[], None]:
         """Deliver every `leader/input` payload to `callback`; returns the unsubscribe call."""
+
+    def scene(self) -> SceneSnapshot:
+        """The follower's world (description, object poses, last reset reply); empty when the
+        follower has none (sim, franky)."""
+        return EMPTY_SCENE
+
+    def reset_scene(self, seed: int | None = None) -> None:
+        """Ask the follower to re-place its objects (`None`: a fresh seed); never blocks."""
 
     def on_aligned(self, state: FollowerState) -> None:
         """The leader has just set itself to `state` (start-up or realign)."""

@@ -40,6 +40,7 @@ from ar_puppeteer.leader import health
 from ar_puppeteer.leader.config import LeaderConfig
 from ar_puppeteer.leader.link import LeaderLinkApi
 from ar_puppeteer.leader.metrics import LagMeter, RateLimitedLog
+from ar_puppeteer.leader.scene import SceneTracker
 from ar_puppeteer.leader.status import LeaderStatus, build_status
 from ar_puppeteer.leader.teleop import FollowerView, Teleop
 from ar_puppeteer.wire.keys import Keys
@@ -72,6 +73,7 @@ class Leader:
         self.link_config = link
         self.stop_event = threading.Event()
         self.teleop = Teleop(robot, config, base)
+        self.scene = SceneTracker()        # owner-thread state: the follower's world and trial
         self._queue: queue.Queue = queue.Queue(maxsize=config.queue_size)
         self._link: LeaderLinkApi | None = None
         self.zenoh_input = ZenohInput(self, lambda callback: self._link.subscribe_input(callback))
@@ -163,6 +165,11 @@ class Leader:
         with self._status_lock:
             return self._status
 
+    def scene_description(self) -> dict | None:
+        """The follower's scene description (shapes, sizes, colours), for the views; None
+        without a world. Any thread: the snapshot is replaced whole, never changed."""
+        return self.scene.snapshot.description
+
     def base_pose(self) -> pin.SE3:
         b = self.status().base
         return se3_from_pos_wxyz(b.position, b.wxyz)
@@ -243,6 +250,9 @@ class Leader:
         follower = self._follower(now)
         out = self.teleop.step(now, events, follower)
         if link is not None:
+            if any(ev.reset_scene for ev in events):
+                link.reset_scene(None)
+            self.scene.update(now, link.scene())
             if out.aligned_to is not None:
                 link.on_aligned(out.aligned_to)
             if out.command is not None:
@@ -279,7 +289,8 @@ class Leader:
                             recording=link.recorder_status() if link is not None else None,
                             rejected=rejected, last_rejection=last, tick_us=self._tick_us,
                             clock=self.clock, lag_s=self.lag.update(follower.state),
-                            recorder_present=rec_age is not None and rec_age < RECORDER_TIMEOUT_S)
+                            recorder_present=rec_age is not None and rec_age < RECORDER_TIMEOUT_S,
+                            scene=self.scene.scene_status(now), trial=self.scene.trial_status(now))
 
     def _publish_status(self, now: float, follower: FollowerView) -> None:
         status = self._build_status(now, follower)

@@ -92,6 +92,8 @@ class LeaderStatus:
     input_latency_ms: float | None = None  # newest input event -> the command it produced
     latency_ms: float | None = None        # input -> command + link one way (state stamp)
     lag_ms: float | None = None            # follower's measured joints behind the commands
+    scene: dict | None = None              # leader/scene.py: placement + object poses (base frame)
+    trial: dict | None = None              # leader/trial.py: state, elapsed/remaining s, seed
 
     def to_dict(self) -> dict:
         return {
@@ -122,6 +124,7 @@ class LeaderStatus:
             "recorder_present": self.recorder_present,
             "input_latency_ms": self.input_latency_ms, "latency_ms": self.latency_ms,
             "lag_ms": self.lag_ms,
+            "scene": self.scene, "trial": self.trial,
         }
 
     def to_json(self) -> str:
@@ -173,7 +176,8 @@ def _message(teleop, presence, locked: bool, reasons: list[str], endpoint: str) 
 def build_status(teleop, follower, now: float, seq: int, *, endpoint: str = "",
                  recording: dict | None = None, rejected: dict | None = None,
                  last_rejection: str | None = None, tick_us: float = 0.0, clock=None,
-                 recorder_present: bool = False, lag_s: float | None = None) -> LeaderStatus:
+                 recorder_present: bool = False, lag_s: float | None = None,
+                 scene: dict | None = None, trial: dict | None = None) -> LeaderStatus:
     """One snapshot of `teleop` (a leader.teleop.Teleop) and `follower` (a FollowerView);
     `clock` is the owner loop's health.AwakeClock (its stalls are shown), `lag_s` the
     metrics.LagMeter estimate."""
@@ -232,4 +236,5 @@ def build_status(teleop, follower, now: float, seq: int, *, endpoint: str = "",
         follower_alive=presence.alive, leader_stall_ms=stall_ms, leader_stalls=stalls,
         notice=text if text and now < until else "", realigns=teleop.realigns,
         lock_events=teleop.lock_events, recorder_present=recorder_present,
-        input_latency_ms=in_ms, latency_ms=e2e, lag_ms=None if lag_s is None else lag_s * 1e3)
+        input_latency_ms=in_ms, latency_ms=e2e, lag_ms=None if lag_s is None else lag_s * 1e3,
+        scene=scene, trial=trial)

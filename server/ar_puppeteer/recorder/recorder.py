@@ -354,6 +354,10 @@ class Recorder:
         }
         for i, name in enumerate(FLAGS):
             frames[f"flags.{name}"] = flags[:, i]
+        for ch in self.channels:   # optional: a channel may amend its columns (e.g. next.done)
+            amend = getattr(ch, "finish_frames", None)
+            if amend is not None:
+                amend(ep.extra)
         for name, values in ep.extra.items():
             frames[name] = np.asarray(values)
         fields = {f"health/{k}": v for k, v in health.items()}

@@ -17,6 +17,8 @@ import numpy as np
 import zenoh
 
 from ar_puppeteer.leader.link import LeaderLinkApi
+from ar_puppeteer.leader.scene import EMPTY as EMPTY_SCENE
+from ar_puppeteer.leader.scene import SceneSnapshot
 from ar_puppeteer.leader.teleop import FollowerView
 from ar_puppeteer.transport.link import (
     CommandPublisher,
@@ -24,6 +26,7 @@ from ar_puppeteer.transport.link import (
     StateSubscriber,
     zenoh_config,
 )
+from ar_puppeteer.transport.scene_link import SceneLink
 from ar_puppeteer.wire.keys import Keys
 
 MAX_RECORDER_STATUS_BYTES = 8192
@@ -117,6 +120,7 @@ class LeaderLink(LeaderLinkApi):
             keys.follower_alive, self._on_alive, history=True)
         self._recorder_sub = self.session.declare_subscriber(keys.recorder_status, self._on_recorder)
         self._input_sub = self.session.declare_subscriber(keys.leader_input, self._on_input_sample)
+        self._scene = SceneLink(self.session, keys)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -126,6 +130,9 @@ class LeaderLink(LeaderLinkApi):
                 self._follower_tokens.add(key)
             else:
                 self._follower_tokens.discard(key)
+        scene = getattr(self, "_scene", None)   # the token may arrive before it is declared
+        if scene is not None:
+            scene.on_follower_token(sample.kind == zenoh.SampleKind.PUT)
 
     def _on_recorder(self, sample: zenoh.Sample) -> None:
         raw = sample.payload.to_bytes()
@@ -170,6 +177,12 @@ class LeaderLink(LeaderLinkApi):
         with self._lock:
             t = self._recorder_t
         return None if t is None else time.monotonic() - t
+    def scene(self) -> SceneSnapshot:
+        return self._scene.snapshot() if self.ready else EMPTY_SCENE
+
+    def reset_scene(self, seed: int | None = None) -> None:
+        if self.ready:
+            self._scene.request_reset(seed)
 
     # --- written by the owner loop ----------------------------------------------------------
     def send_command(self, q: np.ndarray, gripper_m: float) -> None:
@@ -191,6 +204,7 @@ class LeaderLink(LeaderLinkApi):
         self._thread.join(timeout=10.0)
         if not self._ready.is_set():
             return
+        self._scene.close()
         for thing in (self._input_sub, self._recorder_sub, self._alive_sub, self._token,
                       self._recorder_pub, self._status_pub):
             try:

@@ -43,6 +43,12 @@ class Keys:
         return f"{self.root}/follower/recover"
 
     @property
+    def follower_reset_scene(self) -> str:
+        """Queryable, leader only: re-place a simulated scene's objects (payload JSON {"seed": n}
+        or empty for a fresh seed; reply JSON {"ok", "seed", "generation", "detail"})."""
+        return f"{self.root}/follower/reset_scene"
+
+    @property
     def follower_target(self) -> str:
         """The follower's smoothed, limited target (only with `follower --publish-target`)."""
         return f"{self.root}/follower/target"

@@ -230,6 +230,28 @@ class MujocoBackend(Backend):
         seed = int(seed)
         self._pending_reset = (seed, self.scene.sample_poses(seed))
 
+    def reset_objects(self, seed: int, tries: int = 50) -> dict:
+        """Control thread only, between steps: re-place the objects from `seed` now. The arm
+        stays where it is; a seed that would put an object under a low gripper (within
+        `[spawn] gripper_clearance_m` in xy while the TCP is less than 15 cm above the surface)
+        is skipped for the next one, so the answer says which seed was used."""
+        sp = self.scene.spawn
+        if sp is None:
+            return {"ok": False, "detail": f"scene '{self.scene.name}' has no objects to reset"}
+        tcp = self.data.site_xpos[self.built.ee_site]
+        low = tcp[2] - sp.surface_z_m < 0.15
+        for k in range(tries):
+            poses = self.scene.sample_poses(seed + k)
+            if not low or all(math.hypot(p[0] - tcp[0], p[1] - tcp[1]) >= sp.gripper_clearance_m
+                              for p, _ in poses.values()):
+                self._pending_reset = (seed + k, poses)
+                self._apply_reset()
+                return {"ok": True, "seed": self.seed, "generation": self.generation,
+                        "detail": f"objects re-placed from seed {self.seed}"
+                                  + (f" ({k} seed(s) skipped: gripper in the way)" if k else "")}
+        return {"ok": False, "detail": f"no seed from {seed} to {seed + tries - 1} keeps the "
+                "objects clear of the gripper; lift the arm and reset again"}
+
     def _apply_reset(self) -> None:
         (seed, poses), self._pending_reset = self._pending_reset, None
         self.seed = seed
@@ -252,7 +274,9 @@ class MujocoBackend(Backend):
             self._description = {
                 "scene": self.scene.name, "description": self.scene.description,
                 "seed": seed, "generation": self.generation,
-                "frame_id": self.config.base_frame, "bodies": fixed + objects}
+                "frame_id": self.config.base_frame, "bodies": fixed + objects,
+                "trial": None if self.scene.trial is None else self.scene.trial.to_dict(),
+                "surface_z_m": None if self.scene.spawn is None else self.scene.spawn.surface_z_m}
 
 
 def _describe(body, position, wxyz, fixed: bool) -> dict:

@@ -84,6 +84,30 @@ class Spawn:
     surface_z_m: float
     yaw_rad: tuple[float, float]
     min_separation_m: float
+    gripper_clearance_m: float = 0.12   # a reset puts no object this close (xy) to a low gripper
+
+
+@dataclass(frozen=True)
+class Trial:
+    """A scored practice trial (`[trial]`): success when the objects stand on each other, each
+    centred on the one below within `xy_tolerance_m` and resting on it within `z_tolerance_m`
+    (from the scene's sizes), the bottom one on the surface, and none moves more than
+    `still_m` for `hold_s`. The trial ends at success or after `time_limit_s`."""
+
+    kind: str                 # "stack": every object on top of another, one tower
+    time_limit_s: float
+    hold_s: float
+    xy_tolerance_m: float
+    z_tolerance_m: float
+    still_m: float
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind, "time_limit_s": self.time_limit_s, "hold_s": self.hold_s,
+                "xy_tolerance_m": self.xy_tolerance_m, "z_tolerance_m": self.z_tolerance_m,
+                "still_m": self.still_m}
+
+
+TRIAL_KINDS = ("stack",)
 
 
 @dataclass(frozen=True)
@@ -96,6 +120,7 @@ class Scene:
     fixed: tuple[Body, ...]
     objects: tuple[Body, ...]
     spawn: Spawn | None
+    trial: Trial | None = None
 
     def sample_poses(self, seed: int) -> dict[str, tuple[tuple[float, ...], tuple[float, ...]]]:
         """name -> (position xyz m, quaternion wxyz) for every free object, the same for a seed."""
@@ -210,6 +235,18 @@ def _contact(raw: dict, where: str) -> Contact:
     return Contact(friction=friction, condim=int(condim), solref=solref, solimp=solimp)
 
 
+def _trial(raw: dict, where: str) -> Trial:
+    kind = str(_get(raw, "kind", where))
+    if kind not in TRIAL_KINDS:
+        raise ConfigError(f"{where}.kind: '{kind}' is not one of {list(TRIAL_KINDS)}")
+    known = {"kind", "time_limit_s", "hold_s", "xy_tolerance_m", "z_tolerance_m", "still_m"}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise ConfigError(f"{where}: unknown keys {unknown}; valid: {sorted(known)}")
+    return Trial(kind=kind, **{k: _num(_get(raw, k, where), f"{where}.{k}", True)
+                               for k in sorted(known - {"kind"})})
+
+
 def load_scene(name_or_path: str | Path) -> Scene:
     """A scene by name (`urdf/scenes/<name>.toml`) or by path to a TOML file."""
     path = Path(name_or_path)
@@ -237,9 +274,12 @@ def load_scene(name_or_path: str | Path) -> Scene:
         spawn = Spawn(x_m=_range(s, "x_m", w), y_m=_range(s, "y_m", w),
                       surface_z_m=_num(_get(s, "surface_z_m", w), f"{w}.surface_z_m"),
                       yaw_rad=_range(s, "yaw_rad", w),
-                      min_separation_m=_num(_get(s, "min_separation_m", w), f"{w}.min_separation_m"))
+                      min_separation_m=_num(_get(s, "min_separation_m", w), f"{w}.min_separation_m"),
+                      gripper_clearance_m=_num(s.get("gripper_clearance_m", 0.12),
+                                               f"{w}.gripper_clearance_m"))
     return Scene(name=str(raw.get("name", path.stem)), path=path,
                  description=str(raw.get("description", "")),
                  physics=_physics(_get(raw, "physics", where), f"{where}[physics]"),
                  contact=_contact(_get(raw, "contact", where), f"{where}[contact]"),
-                 fixed=fixed, objects=objects, spawn=spawn)
+                 fixed=fixed, objects=objects, spawn=spawn,
+                 trial=_trial(raw["trial"], f"{where}[trial]") if "trial" in raw else None)

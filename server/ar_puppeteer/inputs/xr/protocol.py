@@ -17,6 +17,11 @@ realign = left X rising edge, record toggle = left Y rising edge, gripper = righ
 Server -> page: `{"t": "hello", ...}` once, then `{"t": "status", ...}` (`status_message`): the
 leader status fields the page shows, plus the arm's and the ghost's link poses and the sphere
 and base already in XR coordinates, so the page does no kinematics and no frame conversion.
+A simulated follower's world: `{"t": "scene", ...}` (`scene_message`, the bodies' shapes) on
+connect and on every new placement, and each status's `objects` (`objects_xr`, their poses).
+
+The left trigger pulled past `RESET_TRIGGER` (rising edge) asks for a scene reset (a new trial):
+every other button is taken (docs/headset.md).
 """
 
 from __future__ import annotations
@@ -49,6 +54,7 @@ PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 4096
 CLOSE_BAD_TOKEN = 4403
 WS_PATH = "/ws"
+RESET_TRIGGER = 0.9     # left trigger past this (rising edge): reset the scene
 HEADSET_TASK = "headset demonstration"  # task text when Y starts the first episode
 _HAND_KEYS = {"right": ("p", "q", "trigger", "a", "b"), "left": ("p", "q", "trigger", "x", "y")}
 _KEYS = ("t", "seq", "ms", "right", "left")
@@ -57,7 +63,7 @@ _STATUS_KEYS = ("seq", "t_ns", "connection", "message", "sphere", "sphere_radius
                 "comms_lost", "follower_present", "operator", "gripper_m", "command_gripper_m",
                 "commands_sent", "follower_latency_ms", "recording", "connection_line",
                 "notice", "follower_age_ms", "recorder_present", "latency_ms", "lag_ms",
-                "input_latency_ms")
+                "input_latency_ms", "trial")
 
 
 @dataclass(frozen=True)
@@ -143,6 +149,7 @@ class Buttons:
     b: bool = False
     x: bool = False
     y: bool = False
+    reset: bool = False
 
 
 def event_from_input(source: str, msg: XrInput, buttons: Buttons, t_s: float,
@@ -151,8 +158,10 @@ def event_from_input(source: str, msg: XrInput, buttons: Buttons, t_s: float,
     (left Y starts an episode, with the last task or HEADSET_TASK, or stops the running one)."""
     right, left = msg.right, msg.left
     b, x, y = bool(right and right.b), bool(left and left.a), bool(left and left.b)
+    reset = bool(left and left.trigger >= RESET_TRIGGER)
     place, realign, record = b and not buttons.b, x and not buttons.x, y and not buttons.y
-    buttons.b, buttons.x, buttons.y = b, x, y
+    reset_scene = reset and not buttons.reset
+    buttons.b, buttons.x, buttons.y, buttons.reset = b, x, y, reset
     pose = frames.xr_to_world(right.position, right.quat_xyzw) if right is not None else None
     if place and pose is not None:
         # B places the robot facing the controller's forward (the one event that does), so
@@ -165,7 +174,8 @@ def event_from_input(source: str, msg: XrInput, buttons: Buttons, t_s: float,
                   {"record": "start", "task": rec.get("task") or HEADSET_TASK})
     return InputEvent(source=source, pose=pose, grasp=bool(right and right.a),
                       place=place and pose is not None, realign=realign,
-                      gripper=right.trigger if right is not None else None, t_s=t_s, **toggle)
+                      gripper=right.trigger if right is not None else None, t_s=t_s,
+                      reset_scene=reset_scene, **toggle)
 
 
 def _pose_xr(pose_j: dict) -> dict:
@@ -194,3 +204,49 @@ def status_message(status, poser: LinkPoser) -> dict:
     msg["base_xr"] = _pose_xr(d["base"])
     msg["sphere_xr"] = _pose_xr(d["ee"])
     return msg
+
+
+def scene_message(description: dict | None) -> dict:
+    """`{"t": "scene", ...}`: what the follower's bodies are, sent when a connection opens and
+    whenever the placement changes. `bodies`: name, shape, size_m (Z-up object frame, like the
+    scene TOML), rgba; `null` bodies = no world (nothing drawn)."""
+    if description is None:
+        return {"t": "scene", "key": None, "bodies": None, "trial": None}
+    bodies = [{k: b.get(k) for k in ("name", "shape", "size_m", "rgba", "fixed")}
+              for b in description.get("bodies", ()) if isinstance(b, dict)]
+    return {"t": "scene", "key": scene_key(description), "scene": description.get("scene"),
+            "seed": description.get("seed"), "bodies": bodies,
+            "trial": description.get("trial")}
+
+
+def scene_key(description: dict | None) -> str | None:
+    if description is None:
+        return None
+    return ":".join(str(description.get(k)) for k in ("boot", "scene", "generation", "seed"))
+
+
+def objects_xr(status_d: dict, description: dict | None) -> list | None:
+    """[[name, px, py, pz, qx, qy, qz, qw], ...] of every body in XR coordinates: the base frame
+    pose (the newest `scene/poses` for free bodies, the description's for fixed ones) composed
+    with the leader's T_world_base, converted once here like the arm's links."""
+    if description is None:
+        return None
+    live = (status_d.get("scene") or {}).get("poses") or {}
+    base = frames.se3_from_pos_wxyz(status_d["base"]["position"], status_d["base"]["wxyz"])
+    names, mats = [], []
+    for b in description.get("bodies", ()):
+        try:
+            name = str(b["name"])
+            if name in live:
+                x, y, z, qx, qy, qz, qw = live[name]
+                pose = frames.se3_from_pos_wxyz((x, y, z), (qw, qx, qy, qz))
+            else:
+                pose = frames.se3_from_pos_wxyz(b["pose"]["position"], b["pose"]["wxyz"])
+        except (KeyError, TypeError, ValueError):
+            continue
+        names.append(name)
+        mats.append((base * pose).homogeneous)
+    if not names:
+        return []
+    xr = np.round(frames.world_to_xr_objects(np.stack(mats)), 5).tolist()
+    return [[n, *row] for n, row in zip(names, xr)]

@@ -40,7 +40,10 @@ from ar_puppeteer.inputs.xr.protocol import (
     PageClock,
     XrInput,
     event_from_input,
+    objects_xr,
     parse_input,
+    scene_key,
+    scene_message,
     status_message,
 )
 from ar_puppeteer.render.assets import load_meshes
@@ -62,6 +65,8 @@ class _Connection:
     clock: PageClock = field(default_factory=PageClock)
     buttons: Buttons = field(default_factory=Buttons)
     echo: tuple[int, float] | None = None      # (seq, ms) of the newest valid message
+    scene_key: str | None = None               # the placement whose bodies this page has
+    # (None: no world; a page never hears of scenes unless its follower has one)
 
 
 class XrServer(InputDevice):
@@ -284,6 +289,10 @@ class XrServer(InputDevice):
         return self.emit(event_from_input(conn.source, msg, conn.buttons, t_s,
                                           self.leader.status().recording))
 
+    def _scene_description(self) -> dict | None:
+        get = getattr(self.leader, "scene_description", None)
+        return get() if callable(get) else None
+
     def status_message(self) -> dict:
         """The leader status as the page gets it (cached per leader snapshot)."""
         st = self.leader.status()
@@ -291,6 +300,7 @@ class XrServer(InputDevice):
         if cached is not None and cached[0] == st.seq:
             return cached[1]
         msg = status_message(st, self._poser)
+        msg["objects"] = objects_xr(st.to_dict(), self._scene_description())
         self._status_cache = (st.seq, msg)
         return msg
 
@@ -300,6 +310,10 @@ class XrServer(InputDevice):
         try:
             while True:
                 t0 = time.monotonic()
+                desc = self._scene_description()
+                if scene_key(desc) != conn.scene_key:     # a new placement: its bodies first
+                    conn.scene_key = scene_key(desc)
+                    await ws.send(json.dumps(scene_message(desc), separators=(",", ":")))
                 msg = dict(self.status_message())
                 echo = conn.echo
                 key = (msg["seq"], echo)
