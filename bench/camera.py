@@ -33,9 +33,10 @@ from ar_puppeteer.recorder.camera_track import CameraTrack  # noqa: E402
 from ar_puppeteer.recorder.video import VideoConfig  # noqa: E402
 from ar_puppeteer.transport.camera import CameraSubscriber  # noqa: E402
 from ar_puppeteer.transport.jpeg import JpegDecoder, JpegEncoder  # noqa: E402
-from ar_puppeteer.transport.link import LinkConfig, open_session  # noqa: E402
+from ar_puppeteer.transport.link import open_session  # noqa: E402
 from ar_puppeteer.wire.keys import Keys  # noqa: E402
-from conftest import free_port  # noqa: E402
+from ar_puppeteer.security import pki  # noqa: E402
+from conftest import router_link  # noqa: E402
 
 TICK = os.sysconf("SC_CLK_TCK")
 PERIOD_MS = 1000 / 30
@@ -99,10 +100,10 @@ def per_frame_costs(width: int, height: int, n: int = 90) -> list[tuple]:
 
 def pipeline(seconds: float, width: int, height: int, codec: str | None, tmp: Path) -> dict:
     """Two camera processes -> router -> two CameraTracks sampled at 30 Hz (codec None: no video)."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys()
+    link, endpoint = router_link(keys)   # the follower's TLS and access control (role camera)
     names = ("front", "wrist")
-    with open_session(LinkConfig(mode="router", listen=(endpoint,))) as session:
+    with open_session(link) as session:
         subs = [CameraSubscriber(session, keys, n) for n in names]
         procs = [subprocess.Popen(
             [sys.executable, "-m", "ar_puppeteer", "camera", "--connect", endpoint, "--name", n,
@@ -177,6 +178,7 @@ def main() -> int:
     ap.add_argument("--size", default="320x240")
     args = ap.parse_args()
     os.environ.setdefault("SVT_LOG", "1")
+    pki.use_temporary_pki()   # the router's mutual TLS, without the user's own files
     width, height = (int(v) for v in args.size.split("x"))
     rows = [_row(m, v, b, n) for m, v, b, n in per_frame_costs(width, height)]
     tmp = Path(tempfile.mkdtemp(prefix="bench-camera-"))

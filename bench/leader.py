@@ -40,6 +40,7 @@ import zenoh
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.inputs.events import InputEvent, event_to_json
 from ar_puppeteer.leader.loop import Leader, LeaderConfig
+from ar_puppeteer.security import pki
 from ar_puppeteer.transport.link import LinkConfig, open_session
 from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.keys import Keys
@@ -53,7 +54,7 @@ def free_port() -> int:
 
 def start_follower(port: int, log: Path) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "ar_puppeteer.cli", "follower", "--listen",
-           f"tcp/127.0.0.1:{port}"]
+           f"tls/127.0.0.1:{port}"]
     with open(log, "wb") as out:
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
                                 env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -97,12 +98,15 @@ class Waiter:
             return self.seen[key]
 
 
-def run_floor(op, relay, n: int, period_s: float) -> list[float]:
+def run_floor(op, relay, keys: Keys, n: int, period_s: float) -> list[float]:
+    # Two keys a leader may publish on the follower's router (its access control denies the
+    # rest); nothing listens to them before the leader starts.
+    ping_key, pong_key = keys.leader_input, keys.recorder_control
     waiter = Waiter()
-    sub = relay.declare_subscriber("bench/ping", lambda s: relay_pub.put(s.payload.to_bytes()))
-    relay_pub = relay.declare_publisher("bench/pong")
-    back = op.declare_subscriber("bench/pong", lambda s: waiter.mark(s.payload.to_bytes()))
-    ping = op.declare_publisher("bench/ping")
+    sub = relay.declare_subscriber(ping_key, lambda s: relay_pub.put(s.payload.to_bytes()))
+    relay_pub = relay.declare_publisher(pong_key)
+    back = op.declare_subscriber(pong_key, lambda s: waiter.mark(s.payload.to_bytes()))
+    ping = op.declare_publisher(ping_key)
     time.sleep(0.5)
     out = []
     for i in range(n):
@@ -161,7 +165,7 @@ def run_kill_reaction(robot: RobotModel, keys: Keys, trials: int) -> tuple[list[
     leader_ms, floor_ms = [], []
     for _ in range(trials):
         port = free_port()
-        endpoint = f"tcp/127.0.0.1:{port}"
+        endpoint = f"tls/127.0.0.1:{port}"
         log = Path(tempfile.mkdtemp(prefix="bench-leader-kill-")) / "follower.log"
         follower = start_follower(port, log)
         client = LinkConfig(mode="client", connect=(endpoint,))
@@ -205,17 +209,18 @@ def main() -> int:
     ap.add_argument("--rate-hz", type=float, default=50.0)
     ap.add_argument("--kill-trials", type=int, default=5)
     args = ap.parse_args()
+    pki.use_temporary_pki()   # the follower's mutual TLS, without the user's own files
     period = 1.0 / args.rate_hz
     robot = RobotModel.load("panda")
     keys = Keys(robot=robot.config.name)
     port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tls/127.0.0.1:{port}"
     log = Path(tempfile.mkdtemp(prefix="bench-leader-")) / "follower.log"
     follower = start_follower(port, log)
     try:
         client = LinkConfig(mode="client", connect=(endpoint,))
         with open_session(client) as op, open_session(client) as relay:
-            floor = run_floor(op, relay, args.events, period)
+            floor = run_floor(op, relay, keys, args.events, period)
             leader = Leader(robot, client, keys,
                             LeaderConfig(rate_hz=50.0, auto_realign_after_s=0.5)).start()
             try:

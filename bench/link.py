@@ -2,16 +2,19 @@
 
     /work/venv/bin/python bench/link.py [--seconds 4]
 
-The follower node runs in this process (the real `FollowerNode`, its zenoh router, its 1 kHz
-loop), so its command callback gives the reception time. A child process plays the leader: it
-connects in client mode and streams valid commands at 50, 100 and 500 Hz, then the same rates as
-plain UDP datagrams to a socket in this process (the floor, same machine, same run). One-way
-latency = reception `time.time_ns()` - the sender's stamp (one clock). The leader stamps before
-CDR-encoding, as `CommandPublisher.send` does, so the zenoh figures include the encode.
+Two follower nodes run in this process (the real `FollowerNode`: its zenoh router, its 1 kHz
+loop), one listening with mutual TLS and access control (the default, certificates from a
+throwaway `pair` in a temp directory), one on plain TCP (`--insecure`), so each command callback
+gives the reception time. A child process plays the leader: it connects to both in client mode
+and streams valid commands at 50, 100 and 500 Hz, alternating TLS and TCP at each rate (a stall
+of the loaded machine hits both alike), then the same rates as plain UDP datagrams to a socket in
+this process (the floor, same machine, same run). One-way latency = reception `time.time_ns()` -
+the sender's stamp (one clock). The leader stamps before CDR-encoding, as
+`CommandPublisher.send` does, so the zenoh figures include the encode.
 
-Also: command QoS variants at 500 Hz, the control step's cost against its floor (one ABA call),
-the 1 kHz overrun rate, watchdog reaction (last command -> holding) and liveliness loss after
-SIGKILL of a follower subprocess and of the leader child.
+Also, on the TLS link: command QoS variants at 500 Hz, the control step's cost against its floor
+(one ABA call), the 1 kHz overrun rate, watchdog reaction (last command -> holding) and
+liveliness loss after SIGKILL of a follower subprocess and of the leader child.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import socket
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 
@@ -31,6 +35,7 @@ import numpy as np
 
 UDP_FMT = struct.Struct("<IQq")   # phase index, seq, stamp_ns
 RATES = (50, 100, 500)
+LINKS = ("tls", "tcp")
 QOS = {  # name -> (congestion control, express)
     "drop+express": ("DROP", True),
     "block+express": ("BLOCK", True),
@@ -45,7 +50,7 @@ def _free_port(kind=socket.SOCK_STREAM) -> int:
 
 
 # ---------------------------------------------------------------- leader child
-def child(endpoint: str, udp_port: int, seconds: float) -> int:
+def child(endpoints: dict[str, str], udp_port: int, seconds: float, pki_dir: str) -> int:
     import zenoh
     from ar_puppeteer.client import FollowerClient
 
@@ -59,57 +64,64 @@ def child(endpoint: str, udp_port: int, seconds: float) -> int:
             time.sleep(max(0.0, deadline - time.monotonic()))
         return n
 
-    with FollowerClient(endpoint) as fc:
-        s = fc.wait_for_state(10.0)
-        q, g = s.q.copy(), s.gripper_m
-        for _ in range(20):          # let the subscription settle before measuring
+    clients = {kind: FollowerClient(ep, pki=pki_dir) for kind, ep in endpoints.items()}
+    fc = clients["tls"]
+    targets = {}
+    for kind, c in clients.items():
+        s = c.wait_for_state(10.0)
+        targets[kind] = (s.q.copy(), s.gripper_m)
+        for _ in range(20):          # bind, and let the subscription settle before measuring
+            c.send(*targets[kind])
+            time.sleep(0.01)
+    q, g = targets["tls"]
+    print(json.dumps({"ready": True, "sender": fc.sender_hex}), flush=True)
+    time.sleep(0.3)
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    for i, rate in enumerate(RATES):
+        for kind, c in clients.items():
+            first = c.last_seq + 1
+            n = pace(rate, lambda c=c, kind=kind: c.send(*targets[kind]))
+            print(json.dumps({"phase": f"{kind} {rate}", "first": first, "last": c.last_seq,
+                              "sent": n}), flush=True)
+            time.sleep(0.4)
+        seq = [0]
+
+        def send_udp(i=i):
+            seq[0] += 1
+            udp.sendto(UDP_FMT.pack(i, seq[0], time.time_ns()), ("127.0.0.1", udp_port))
+        n = pace(rate, send_udp)
+        print(json.dumps({"phase": f"udp {rate}", "index": i, "sent": n}), flush=True)
+        time.sleep(0.2)
+    clients["tcp"].close()
+    pubs = {name: fc.session.declare_publisher(
+        fc.keys.command, priority=zenoh.Priority.REAL_TIME,
+        congestion_control=getattr(zenoh.CongestionControl, cc), express=express)
+        for name, (cc, express) in QOS.items()}
+    slices = {name: [] for name in QOS}
+    whole = seconds
+    seconds = whole / 4
+    for _round in range(4):      # interleaved slices, so a stall does not hit one variant only
+        for name, pub in pubs.items():
+            first = fc.last_seq + 1
+
+            def send_variant(pub=pub):
+                t = time.time_ns()
+                pub.put(fc.encode_command(q, g, stamp_ns=t), attachment=fc.make_attachment(stamp_ns=t))
+            n = pace(500, send_variant)
+            slices[name].append((first, fc.last_seq, n))
+            time.sleep(0.05)
+    seconds = whole
+    for name, pub in pubs.items():
+        pub.undeclare()
+        print(json.dumps({"phase": f"qos {name}", "slices": slices[name]}), flush=True)
+    time.sleep(0.4)
+    for _ in range(5):           # bursts: each end is a watchdog sample
+        for _ in range(20):
             fc.send(q, g)
             time.sleep(0.01)
-        print(json.dumps({"ready": True, "sender": fc.sender_hex}), flush=True)
-        time.sleep(0.3)
-        udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        for i, rate in enumerate(RATES):
-            first = fc.last_seq + 1
-            n = pace(rate, lambda: fc.send(q, g))
-            print(json.dumps({"phase": f"zenoh {rate}", "first": first, "last": fc.last_seq, "sent": n}), flush=True)
-            time.sleep(0.4)
-            seq = [0]
-
-            def send_udp(i=i):
-                seq[0] += 1
-                udp.sendto(UDP_FMT.pack(i, seq[0], time.time_ns()), ("127.0.0.1", udp_port))
-            n = pace(rate, send_udp)
-            print(json.dumps({"phase": f"udp {rate}", "index": i, "sent": n}), flush=True)
-            time.sleep(0.2)
-        pubs = {name: fc.session.declare_publisher(
-            fc.keys.command, priority=zenoh.Priority.REAL_TIME,
-            congestion_control=getattr(zenoh.CongestionControl, cc), express=express)
-            for name, (cc, express) in QOS.items()}
-        slices = {name: [] for name in QOS}
-        whole = seconds
-        seconds = whole / 4
-        for _round in range(4):      # interleaved slices, so a stall does not hit one variant only
-            for name, pub in pubs.items():
-                first = fc.last_seq + 1
-
-                def send_variant(pub=pub):
-                    t = time.time_ns()
-                    pub.put(fc.encode_command(q, g, stamp_ns=t), attachment=fc.make_attachment(stamp_ns=t))
-                n = pace(500, send_variant)
-                slices[name].append((first, fc.last_seq, n))
-                time.sleep(0.05)
-        seconds = whole
-        for name, pub in pubs.items():
-            pub.undeclare()
-            print(json.dumps({"phase": f"qos {name}", "slices": slices[name]}), flush=True)
-        time.sleep(0.4)
-        for _ in range(5):           # bursts: each end is a watchdog sample
-            for _ in range(20):
-                fc.send(q, g)
-                time.sleep(0.01)
-            time.sleep(0.35)
-        print(json.dumps({"phase": "done"}), flush=True)
-        time.sleep(60)               # wait to be SIGKILLed (liveliness loss of a leader)
+        time.sleep(0.35)
+    print(json.dumps({"phase": "done"}), flush=True)
+    time.sleep(60)               # wait to be SIGKILLed (liveliness loss of a leader)
     return 0
 
 
@@ -195,24 +207,35 @@ def control_step_cost():
     return step_us, plant_us, dyn_us, aba_us
 
 
+def _lat(arr, first, last):
+    sel = arr[(arr[:, 0] >= first) & (arr[:, 0] <= last)]
+    return (sel[:, 2] - sel[:, 1]) / 1e3, len(np.unique(sel[:, 0]))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--seconds", type=float, default=4.0, help="per rate and per QoS variant")
-    ap.add_argument("--child", nargs=2, metavar=("ENDPOINT", "UDP_PORT"), help=argparse.SUPPRESS)
+    ap.add_argument("--seconds", type=float, default=4.0, help="per rate, link and QoS variant")
+    ap.add_argument("--child", nargs=4, metavar=("TLS", "TCP", "UDP_PORT", "PKI"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        return child(args.child[0], int(args.child[1]), args.seconds)
+        tls, tcp, udp_port, pki_dir = args.child
+        return child({"tls": tls, "tcp": tcp}, int(udp_port), args.seconds, pki_dir)
 
     from ar_puppeteer.client import FollowerClient
     from ar_puppeteer.follower.node import FollowerNode, FollowerOptions
+    from ar_puppeteer.security import pki
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    recv: list[tuple[int, int, int, bool]] = []   # seq, stamp_ns, recv_ns, accepted
+    pki_dir = tempfile.mkdtemp(prefix="bench-link-pki-")
+    pki.pair(pki_dir, include_local=False, hosts=["127.0.0.1"])
+    endpoints = {kind: f"{kind}/127.0.0.1:{_free_port()}" for kind in LINKS}
+    recv: dict[str, list] = {kind: [] for kind in LINKS}   # seq, stamp_ns, recv_ns, accepted
 
-    def on_command(verdict, recv_ns):
-        a = verdict.attachment
-        if a is not None:
-            recv.append((a.seq, a.stamp_ns, recv_ns, verdict.ok))
+    def on_command(kind):
+        def record(verdict, recv_ns):
+            a = verdict.attachment
+            if a is not None:
+                recv[kind].append((a.seq, a.stamp_ns, recv_ns, verdict.ok))
+        return record
 
     udp_recv: list[tuple[int, int, int, int]] = []
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -231,8 +254,11 @@ def main() -> int:
             udp_recv.append((i, seq, stamp, now))
 
     holds: list[float] = []
-    node = FollowerNode(FollowerOptions(listen=(endpoint,)), on_command=on_command)
-    node.start()
+    nodes = {kind: FollowerNode(FollowerOptions(listen=(ep,), insecure=kind == "tcp", pki=pki_dir),
+                                on_command=on_command(kind)) for kind, ep in endpoints.items()}
+    for n in nodes.values():
+        n.start()
+    node = nodes["tls"]
     threading.Thread(target=udp_loop, daemon=True).start()
 
     def watch_holds():
@@ -247,7 +273,8 @@ def main() -> int:
 
     phases = {}
     leader = subprocess.Popen([sys.executable, __file__, "--seconds", str(args.seconds), "--child",
-                               endpoint, str(udp.getsockname()[1])], stdout=subprocess.PIPE, text=True)
+                               endpoints["tls"], endpoints["tcp"], str(udp.getsockname()[1]), pki_dir],
+                              stdout=subprocess.PIPE, text=True)
     ticks0 = overruns0 = busy0 = 0
     sender = None
     try:
@@ -279,34 +306,48 @@ def main() -> int:
             leader.kill()
         leader.wait(5)
         stop.set()
-        node.stop()
+        for n in nodes.values():
+            n.stop()
 
     table = Table()
-    arr = np.array(recv, dtype=np.int64) if recv else np.zeros((0, 4), np.int64)   # all received
-    rejected = sum(1 for r in recv if not r[3])
-    reasons = {k: v for k, v in node.rejected.items() if v}
+    arrs = {kind: np.array(r, dtype=np.int64) if r else np.zeros((0, 4), np.int64)
+            for kind, r in recv.items()}
     for i, rate in enumerate(RATES):
-        ph = phases[f"zenoh {rate}"]
-        sel = arr[(arr[:, 0] >= ph["first"]) & (arr[:, 0] <= ph["last"])]
-        lat_us = (sel[:, 2] - sel[:, 1]) / 1e3
+        lat = {}
+        for kind in LINKS:
+            ph = phases[f"{kind} {rate}"]
+            lat[kind], got = _lat(arrs[kind], ph["first"], ph["last"])
+            lat[kind + " lost"] = ph["sent"] - got
+            lat[kind + " sent"] = ph["sent"]
         u = np.array([r for r in udp_recv if r[0] == i], dtype=np.int64)
         ulat_us = (u[:, 3] - u[:, 2]) / 1e3 if len(u) else np.zeros(0)
         usent = phases[f"udp {rate}"]["sent"]
-        p50, p99, fp50, fp99 = pct(lat_us, 50), pct(lat_us, 99), pct(ulat_us, 50), pct(ulat_us, 99)
-        table.add(f"command latency p50 @ {rate} Hz", p50, fp50, "<= 500 us", p50 <= 500, "us")
-        table.add(f"command latency p99 @ {rate} Hz", p99, fp99, "<= 3000 us", p99 <= 3000, "us")
-        lost = ph["sent"] - len(np.unique(sel[:, 0]))
-        table.add(f"lost @ {rate} Hz (of {ph['sent']})", lost, None, "0 @ 500 Hz" if rate == 500 else "",
-                  lost == 0 if rate == 500 else None)
-        table.add(f"  udp floor lost @ {rate} Hz (of {usent})", usent - len(u))
+        tls50, tls99 = pct(lat["tls"], 50), pct(lat["tls"], 99)
+        tcp50, tcp99 = pct(lat["tcp"], 50), pct(lat["tcp"], 99)
+        table.add(f"command latency p50 @ {rate} Hz, mTLS (floor: tcp)", tls50, tcp50, "<= 500 us",
+                  tls50 <= 500, "us")
+        table.add(f"command latency p99 @ {rate} Hz, mTLS (floor: tcp)", tls99, tcp99, "<= 3000 us",
+                  tls99 <= 3000, "us")
+        table.add(f"  plain tcp p50 / p99 @ {rate} Hz (floor: udp)", tcp50, pct(ulat_us, 50), "", None, "us")
+        table.add(f"  plain tcp p99 @ {rate} Hz (floor: udp)", tcp99, pct(ulat_us, 99), "", None, "us")
+        lost = lat["tls lost"]
+        table.add(f"lost @ {rate} Hz, mTLS (of {lat['tls sent']})", lost, None,
+                  "0 @ 500 Hz" if rate == 500 else "", lost == 0 if rate == 500 else None)
+        table.add(f"  lost plain tcp / udp floor @ {rate} Hz (of {lat['tcp sent']} / {usent})",
+                  f"{lat['tcp lost']} / {usent - len(u)}")
+    arr = arrs["tls"]
     for name in QOS:
         lat_us, lost = [], 0
         for first, last, sent in phases[f"qos {name}"]["slices"]:
-            sel = arr[(arr[:, 0] >= first) & (arr[:, 0] <= last)]
-            lat_us.extend((sel[:, 2] - sel[:, 1]) / 1e3)
-            lost += sent - len(np.unique(sel[:, 0]))
-        table.add(f"qos {name} @ 500 Hz p50/p99/lost", f"{pct(lat_us, 50):.0f}/{pct(lat_us, 99):.0f} us/{lost}")
-    table.add("commands rejected (VM stalls -> stale)", f"{rejected} {reasons or ''}".strip())
+            sel_lat, got = _lat(arr, first, last)
+            lat_us.extend(sel_lat)
+            lost += sent - got
+        table.add(f"qos {name} @ 500 Hz p50/p99/lost (mTLS)",
+                  f"{pct(lat_us, 50):.0f}/{pct(lat_us, 99):.0f} us/{lost}")
+    for kind in LINKS:
+        rejected = sum(1 for r in recv[kind] if not r[3])
+        reasons = {k: v for k, v in nodes[kind].rejected.items() if v}
+        table.add(f"commands rejected, {kind} (VM stalls -> stale)", f"{rejected} {reasons or ''}".strip())
 
     step_us, plant_us, dyn_us, aba_us = control_step_cost()
     table.add("control step (isolated, best of 5)", step_us, aba_us, "<= 10 us", step_us <= 10, "us")
@@ -330,12 +371,14 @@ def main() -> int:
 
     # follower token loss after SIGKILL of a follower subprocess
     losses = []
+    env = {**os.environ, "XDG_CONFIG_HOME": tempfile.mkdtemp(prefix="bench-link-cfg-")}
     for _ in range(3):
-        ep = f"tcp/127.0.0.1:{_free_port()}"
-        proc = subprocess.Popen([sys.executable, "-m", "ar_puppeteer.cli", "follower", "--listen", ep],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        ep = f"tls/127.0.0.1:{_free_port()}"
+        proc = subprocess.Popen([sys.executable, "-m", "ar_puppeteer.cli", "follower", "--listen", ep,
+                                 "--pki", pki_dir], stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL, env=env)
         try:
-            with FollowerClient(ep, leader_token=False, connect_timeout_s=30.0) as fc:
+            with FollowerClient(ep, leader_token=False, connect_timeout_s=30.0, pki=pki_dir) as fc:
                 fc.wait_follower_alive(True, 30.0)
                 time.sleep(0.2)
                 t0 = time.monotonic()

@@ -111,6 +111,9 @@ def live_part(seconds: float) -> list[dict]:
     from conftest import FollowerFactory
     from test_recorder_support import RecorderFactory, control, wait_recorder
 
+    from ar_puppeteer.security import pki
+
+    pki.use_temporary_pki()   # the follower's mutual TLS, without the user's own files
     tmp = Path(tempfile.mkdtemp(prefix="bench-record-"))
     followers, recorders = FollowerFactory(tmp), RecorderFactory(tmp)
     rows = []

@@ -48,7 +48,7 @@ def free_port() -> int:
 
 def start_follower(tmp: Path) -> tuple[subprocess.Popen, str]:
     port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tls/127.0.0.1:{port}"
     log = tmp / "follower.log"
     out = open(log, "wb")
     proc = subprocess.Popen([sys.executable, "-m", "ar_puppeteer.cli", "follower", "--listen",
@@ -200,6 +200,9 @@ def main() -> int:
     ap.add_argument("--no-browser", action="store_true")
     ap.add_argument("--status-hz", type=float, default=60.0, help="XR status rate to the client")
     opts = ap.parse_args()
+    from ar_puppeteer.security import pki
+
+    pki.use_temporary_pki()   # the follower's mutual TLS, without the user's own files
     tmp = Path(tempfile.mkdtemp(prefix="bench-xr-"))
     proc, endpoint = start_follower(tmp)
     try:

@@ -1,4 +1,8 @@
-"""Shared fixtures: free ports and real follower subprocesses.
+"""Shared fixtures: a throwaway PKI, free ports and real follower subprocesses.
+
+The whole test session runs with `XDG_CONFIG_HOME` pointing at a temporary directory holding a
+fresh `ar-puppeteer pair` PKI (every role's certificate), so every session in the tests, and in
+the processes they start, uses mutual TLS exactly as a user's would (the default path).
 
 `follower_proc` (one per test) and `follower_proc_module` (shared by a module) are factories:
 
@@ -6,14 +10,16 @@
         f = follower_proc("--state-rate-hz", "200")
         with FollowerClient(f.endpoint, f.keys) as fc: ...
 
-Each call starts `python -m ar_puppeteer.cli follower --listen tcp/127.0.0.1:<free port> ...`,
-waits for its "follower ready" log line and returns a `FollowerProcess`; teardown kills every
-follower the factory started (SIGTERM, then SIGKILL), even when the test failed.
+Each call starts `python -m ar_puppeteer.cli follower --listen tls/127.0.0.1:<free port> ...`
+(`insecure=True`: plain tcp/ with --insecure; `port=`: a given port, e.g. to restart a follower
+where it was), waits for its "follower ready" log line and returns a `FollowerProcess`; teardown
+kills every follower the factory started (SIGTERM, then SIGKILL), even when the test failed.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -25,12 +31,47 @@ from pathlib import Path
 import pytest
 from ar_puppeteer.wire.keys import Keys
 
+_CONFIG_HOME: str | None = None
+
+
+def pytest_configure(config):
+    """One PKI for the whole run, in a temporary config home inherited by every subprocess."""
+    global _CONFIG_HOME
+    from ar_puppeteer.security import pki
+
+    _CONFIG_HOME = str(pki.use_temporary_pki("ar-puppeteer-test-config-").parent.parent)
+
+
+def pytest_unconfigure(config):
+    if _CONFIG_HOME is not None:
+        shutil.rmtree(_CONFIG_HOME, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def pki_dir() -> Path:
+    """The test run's PKI directory (every role: follower, leader, recorder, viewer, camera)."""
+    from ar_puppeteer.security import pki
+
+    return pki.default_dir()
+
 
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that was free a moment ago (bind to port 0)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def router_link(keys: Keys | None = None, port: int | None = None, acl: bool = True):
+    """(LinkConfig, endpoint) of an in-process router that stands in for the follower's: it
+    listens on tls/127.0.0.1 with the `follower` certificate and, with `acl`, enforces the
+    access-control table for `keys` (default puppeteer/panda), as a follower does. Clients then
+    connect with `LinkConfig(mode="client", connect=(endpoint,), role=...)`."""
+    from ar_puppeteer.transport.link import LinkConfig
+
+    endpoint = f"tls/127.0.0.1:{port or free_port()}"
+    return LinkConfig(mode="router", listen=(endpoint,), role="follower",
+                      acl=(keys or Keys()) if acl else None), endpoint
 
 
 @pytest.fixture(autouse=True)
@@ -85,18 +126,20 @@ class FollowerFactory:
         self.started: list[FollowerProcess] = []
 
     def __call__(self, *args: str, robot: str = "panda", prefix: str = "puppeteer",
-                 ready_timeout_s: float = 30.0) -> FollowerProcess:
+                 ready_timeout_s: float = 120.0, port: int | None = None,
+                 insecure: bool = False) -> FollowerProcess:
         last_log = ""
         for _attempt in range(3):  # a free port can be taken between probe and bind: retry
-            port = free_port()
-            endpoint = f"tcp/127.0.0.1:{port}"
-            log_path = self.tmp_dir / f"follower-{port}.log"
+            use_port = port or free_port()
+            endpoint = f"{'tcp' if insecure else 'tls'}/127.0.0.1:{use_port}"
+            log_path = self.tmp_dir / f"follower-{use_port}-{len(self.started)}.log"
             cmd = [sys.executable, "-m", "ar_puppeteer.cli", "follower", "--robot", robot,
-                   "--prefix", prefix, "--listen", endpoint, *args]
+                   "--prefix", prefix, "--listen", endpoint, *(["--insecure"] if insecure else []),
+                   *args]
             with open(log_path, "wb") as out:
                 proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
                                         env={**os.environ, "PYTHONUNBUFFERED": "1"})
-            fp = FollowerProcess(proc, endpoint, port, Keys(prefix, robot), log_path)
+            fp = FollowerProcess(proc, endpoint, use_port, Keys(prefix, robot), log_path)
             self.started.append(fp)
             end = time.monotonic() + ready_timeout_s
             while time.monotonic() < end and proc.poll() is None:

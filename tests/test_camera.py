@@ -21,7 +21,7 @@ from ar_puppeteer.transport.link import LinkConfig, open_session
 from ar_puppeteer.wire import image
 from ar_puppeteer.wire.attachment import Attachment
 from ar_puppeteer.wire.keys import Keys
-from conftest import free_port
+from conftest import router_link
 from waiting import wait_until
 
 KEYS = Keys()
@@ -29,8 +29,8 @@ KEYS = Keys()
 
 @pytest.fixture
 def router():
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with open_session(LinkConfig(mode="router", listen=(endpoint,))) as session:
+    link, endpoint = router_link(KEYS)   # TLS and the follower's access control
+    with open_session(link) as session:
         yield session, endpoint
 
 
@@ -64,7 +64,7 @@ def test_published_image_reaches_a_subscriber_through_the_router_with_its_info(r
     session, endpoint = router
     sub = CameraSubscriber(session, KEYS, "front")
     info = CameraInfo("front", 64, 48, 15.0, intrinsics=(60.0, 60.0, 32.0, 24.0))
-    with open_session(LinkConfig(mode="client", connect=(endpoint,))) as client:
+    with open_session(LinkConfig(mode="client", connect=(endpoint,), role="camera")) as client:
         pub = CameraPublisher(client, KEYS, info)
         try:
             stamps = []
@@ -94,7 +94,7 @@ def test_subscriber_refuses_malformed_samples_and_keeps_running(router):
     session, endpoint = router
     sub = CameraSubscriber(session, KEYS, "front")
     jpeg = JpegEncoder(64, 48).encode(_patch_image())
-    with open_session(LinkConfig(mode="client", connect=(endpoint,))) as client:
+    with open_session(LinkConfig(mode="client", connect=(endpoint,), role="camera")) as client:
         raw = client.declare_publisher(KEYS.camera_image("front"))
         sender = bytes(range(16))
         good = image.encode_fields(jpeg, 5)

@@ -44,6 +44,6 @@ def test_killed_follower_token_disappears(follower_proc):
 
 def test_unknown_backend_lists_valid_ones():
     out = subprocess.run([sys.executable, "-m", "ar_puppeteer.cli", "follower", "--backend", "franka",
-                          "--listen", "tcp/127.0.0.1:1"], capture_output=True, text=True, timeout=60)
+                          "--listen", "tls/127.0.0.1:1"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert "unknown follower backend 'franka'" in out.stderr and "valid: franky, mujoco, ros2, sim" in out.stderr

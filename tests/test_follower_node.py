@@ -4,11 +4,13 @@ bytes are CDR JointState, status is published and answered."""
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 
 import numpy as np
 import pytest
+import zenoh
 from ar_puppeteer.client import FollowerClient
 from ar_puppeteer.core.config import load_robot
 from ar_puppeteer.wire import joint_state
@@ -102,3 +104,40 @@ def test_status_is_published_and_answered(client, follower):
 def test_client_sees_follower_token(client):
     client.wait_follower_alive(True, 3.0)
     assert client.follower_alive()
+
+
+def _rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
+def test_memory_stays_bounded_under_oversized_commands(follower_proc):
+    """Large payloads on `command` (a command is ~270 bytes): beyond --max-message-bytes the
+    router drops them on receipt (nothing reaches the follower's code), below it they are
+    refused as `payload` without being copied; the follower's memory stays bounded."""
+    f = follower_proc("--max-message-bytes", str(256 * 1024))
+    rng = np.random.default_rng(3)
+    blobs = [rng.bytes(int(n)) for n in rng.integers(64 * 1024, 1024 * 1024, 16)]
+    with FollowerClient(f.endpoint, f.keys, ROBOT) as fc:
+        fc.bind()
+        pub = fc.session.declare_publisher(f.keys.command,
+                                           congestion_control=zenoh.CongestionControl.BLOCK)
+        att = fc.make_attachment()
+        pub.put(blobs[0][:100_000], attachment=att)
+        st = fc.wait_status(lambda st: st["rejected"]["payload"] == 1, 5.0)
+        assert "100000 bytes" in st["last_reject_detail"]
+        rss0 = _rss_mb(f.proc.pid)
+        for i in range(400):
+            pub.put(blobs[i % len(blobs)], attachment=att)
+        time.sleep(1.0)
+        st = fc.status()
+        small = sum(1 for i in range(400) if len(blobs[i % len(blobs)]) <= 256 * 1024 - 1024)
+        assert st["rejected"]["payload"] <= 1 + 400 and st["rejected"]["payload"] >= 1 + small * 0.9
+        assert st["commands_accepted"] == 0
+        grew = _rss_mb(f.proc.pid) - rss0
+        assert grew < 40.0, f"follower RSS grew {grew:.0f} MB"
+        pub.undeclare()
+        s = fc.wait_for_state()
+        fc.send(s.q, s.gripper_m)    # and it still takes valid commands
+        fc.wait_status(lambda st: st["commands_accepted"] == 1, 3.0)
+    assert f.alive()

@@ -160,3 +160,36 @@ def test_valid_command_is_accepted_and_moves(leader):
     assert leader.status()["commands_accepted"] > before
     moved = leader.wait_until(lambda st: st.q[0] - s.q[0] > OFFSET / 2, timeout_s=3.0)
     assert moved.q[0] > s.q[0]
+
+
+def test_bind_requests_are_parsed_strictly_and_never_raise():
+    """Pure: the bind request parser refuses anything but the exact object, counting it as
+    `malformed`; it binds only this follower's boot id and moves sequences forward only."""
+    import json
+
+    from ar_puppeteer.follower.validation import CommandValidator, ValidationConfig
+
+    boot, a, b = "b" * 32, "a" * 32, "c" * 32
+    v = CommandValidator(ROBOT, MODEL, ValidationConfig(max_step_rad=0.25, max_command_age_s=0.2),
+                         boot_id=boot)
+    good = {"v": 1, "boot_id": boot, "sender": a, "seq": 5}
+    bad = [b"", b"\xff\xfe{", b"[]", b"1" * 600, b"[" * 400 + b"]" * 400, json.dumps("x").encode(),
+           *(json.dumps({**good, **change}).encode() for change in (
+               {"v": True}, {"v": 1.0}, {"v": 2}, {"seq": -1}, {"seq": 2**64}, {"seq": 1.5},
+               {"seq": True}, {"sender": a.upper()}, {"sender": a + "\n"}, {"boot_id": 7},
+               {"extra": 1})),
+           json.dumps({k: good[k] for k in ("v", "boot_id", "sender")}).encode()]
+    rng = np.random.default_rng(1)
+    bad += [bytes(rng.integers(0, 256, int(rng.integers(1, 80)), dtype=np.uint8)) for _ in range(300)]
+    for raw in bad:
+        verdict = v.bind(raw, 0.0)
+        assert not verdict.ok and verdict.reason == "malformed", raw
+    assert v.bound_leader is None
+    assert v.bind(json.dumps({**good, "boot_id": "d" * 32}).encode(), 0.0).reason == "boot_id"
+    assert v.bind(json.dumps(good).encode(), 0.0).ok and v.bound_leader == a
+    assert v.bind(json.dumps({**good, "seq": 4}).encode(), 0.0).reason == "sequence"   # backwards
+    assert v.bind(json.dumps({**good, "seq": 5 + 1001}).encode(), 0.0).reason == "sequence"
+    v.leader_token(a, True)
+    assert v.bind(json.dumps({**good, "sender": b}).encode(), 100.0).reason == "bound"
+    v.leader_token(a, False)
+    assert v.bind(json.dumps({**good, "sender": b}).encode(), 100.0).ok and v.bound_leader == b

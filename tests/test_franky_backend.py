@@ -122,7 +122,7 @@ def test_backend_refuses_bad_options_before_touching_any_robot():
 def test_unreachable_robot_ip_is_one_clear_error():
     """Nothing listens on 127.254.0.1:1337, so libfranka's connect is refused at once."""
     out = subprocess.run([sys.executable, "-m", "ar_puppeteer.cli", "follower", "--backend", "franky",
-                          "--robot-ip", "127.254.0.1", "--listen", f"tcp/127.0.0.1:{free_port()}"],
+                          "--robot-ip", "127.254.0.1", "--listen", f"tls/127.0.0.1:{free_port()}"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2, out.stderr
     errors = [line for line in out.stderr.splitlines() if " ERROR " in line]
@@ -210,7 +210,7 @@ def test_franky_sim_preempted_motion_is_a_control_fault_and_recovers(sims):
     """In-process: stopping franky's motion from outside is a real libfranka ControlException in
     franky's control thread, the kind a reflex raises; the node must hold, report and recover."""
     from ar_puppeteer.follower.node import FollowerNode, FollowerOptions
-    node = FollowerNode(FollowerOptions(backend="franky", listen=(f"tcp/127.0.0.1:{free_port()}",)),
+    node = FollowerNode(FollowerOptions(backend="franky", listen=(f"tls/127.0.0.1:{free_port()}",)),
                         backend_options=fb.FrankyOptions(robot_ip=sims[0].ip, realtime="ignore",
                                                          gripper=False))
     with node:

@@ -96,7 +96,7 @@ def _leader_status(endpoint: str, keys: Keys, predicate, timeout_s: float) -> di
     deadline = time.monotonic() + timeout_s
     while True:  # a just-restarted follower's router may not listen yet
         try:
-            session = open_session(LinkConfig(mode="client", connect=(endpoint,)))
+            session = open_session(LinkConfig(mode="client", connect=(endpoint,), role="viewer"))
             break
         except zenoh.ZError:
             if time.monotonic() > deadline:
@@ -129,7 +129,7 @@ def test_demo_supervises_the_follower_and_cleans_up(free_port, tmp_path, monkeyp
     demo = Proc("demo", "--port", str(free_port), "--xr-port", str(xr_port))
     pids: list[int] = []
     try:
-        m = demo.wait_for(r"simulated follower pid (\d+) on (tcp/127\.0\.0\.1:\d+)", 60.0)
+        m = demo.wait_for(r"simulated follower pid (\d+) on (tls/127\.0\.0\.1:\d+)", 60.0)
         pids.append(int(m.group(1)))
         endpoint = m.group(2)
         demo.wait_for(rf"leader ready: open http://127\.0\.0\.1:{free_port}", 60.0)
@@ -149,15 +149,69 @@ def test_demo_supervises_the_follower_and_cleans_up(free_port, tmp_path, monkeyp
         st = _leader_status(endpoint, keys, _aligned, 40.0)
         assert st["commands_sent"] > 0
     finally:
+        t0 = time.monotonic()
         code = demo.stop()
+        took = time.monotonic() - t0
     assert code == 0, demo.text()
+    assert took < 3.0, f"the demo took {took:.1f} s to stop (2 s promised)"
     time.sleep(0.5)
     assert not any(_pid_alive(p) for p in pids), "the demo left a follower running"
 
 
+def test_second_demo_and_strange_leaders_never_reach_the_demos_follower(free_port, tmp_path,
+                                                                        monkeypatch):
+    """A second demo asked for the first one's follower port fails at once naming it; a leader
+    expecting another follower id never binds it (nor sends it anything); SIGKILL of the demo
+    takes its follower with it within 2 s."""
+    from ar_puppeteer.client import FollowerClient
+    from ar_puppeteer.core.robot_model import RobotModel
+    from ar_puppeteer.leader.loop import Leader
+
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "config"))  # first run: the demo pairs
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    demo = Proc("demo", "--port", str(free_port), "--xr-port", "0")
+    try:
+        m = demo.wait_for(r"simulated follower pid (\d+) on tls/127\.0\.0\.1:(\d+)", 60.0)
+        follower_pid, port = int(m.group(1)), m.group(2)
+        endpoint = f"tls/127.0.0.1:{port}"
+        assert "made certificates in" in demo.text()
+        _leader_status(endpoint, Keys(), _aligned, 60.0)
+        with FollowerClient(endpoint, role="viewer") as viewer:
+            first = viewer.status()
+            assert first["follower_id"].startswith("demo-") and first["secure"]
+            second = subprocess.run([sys.executable, "-m", "ar_puppeteer.cli", "demo", "--port",
+                                     str(free_port), "--xr-port", "0", "--follower-port", port],
+                                    capture_output=True, text=True, timeout=60)
+            assert second.returncode == 2
+            assert second.stderr.strip().splitlines() == [
+                f"ar-puppeteer demo: --follower-port {port} is in use on 127.0.0.1 (another demo or "
+                "follower?); use another port, or 0 for a free one"]
+            assert "streaming" not in second.stdout and "leader ready" not in second.stdout
+            robot = RobotModel.load("panda")
+            link = LinkConfig(mode="client", connect=(endpoint,), follower_id="not-this-one")
+            with Leader(robot, link, Keys()) as stranger:
+                time.sleep(3.0)
+                st = stranger.status()
+                assert stranger._link.bind_problem and "not the expected 'not-this-one'" in stranger._link.bind_problem
+                assert not st.streaming and st.commands_sent == 0
+            later = viewer.status()   # (the demo's own leader may have re-bound after a stall)
+            assert later["bound_leader"] == first["bound_leader"]
+            assert later["binds"]["refused"] == first["binds"]["refused"]
+            assert later["rejected"]["sender"] == 0
+        demo.proc.kill()
+        t0 = time.monotonic()
+        while _pid_alive(follower_pid) and time.monotonic() - t0 < 5.0:
+            time.sleep(0.02)
+        assert not _pid_alive(follower_pid), "the SIGKILLed demo left its follower running"
+        assert time.monotonic() - t0 < 3.0   # 2 s promised, plus scheduling on a loaded machine
+    finally:
+        demo.stop()
+        demo.proc.wait(5.0)
+
+
 def test_leader_warns_when_listening_on_all_interfaces(free_port):
     leader = Proc("leader", "--host", "0.0.0.0", "--port", str(free_port),
-                  "--follower", "tcp/127.0.0.1:1", "--xr-port", "0")
+                  "--follower", "tls/127.0.0.1:1", "--xr-port", "0")
     try:
         leader.wait_for(r"leader ready: open http://127\.0\.0\.1:\d+", 60.0)
         assert "WARNING: the leader UI listens on all interfaces" in leader.text()
@@ -168,7 +222,7 @@ def test_leader_warns_when_listening_on_all_interfaces(free_port):
 
 def test_leader_rejects_bad_options():
     out = subprocess.run([sys.executable, "-m", "ar_puppeteer.cli", "leader", "--robot", "nope",
-                          "--follower", "tcp/127.0.0.1:1"], capture_output=True, text=True,
+                          "--follower", "tls/127.0.0.1:1"], capture_output=True, text=True,
                          timeout=60)
     assert out.returncode == 2
     assert "unknown robot 'nope'" in out.stderr and "panda" in out.stderr

@@ -45,7 +45,9 @@ class Operator:
         self._pub = self.session.declare_publisher(keys.leader_input)
         self._cmd_sub = self.session.declare_subscriber(keys.command, self._on_command)
         self._rec_sub = self.session.declare_subscriber(keys.recorder_control, self._on_rec)
-        self._rec_pub = self.session.declare_publisher(keys.recorder_status)
+        # only a recorder's certificate may publish recorder/status (security/acl.py)
+        self.recorder = open_session(LinkConfig(mode="client", connect=(endpoint,), role="recorder"))
+        self._rec_pub = self.recorder.declare_publisher(keys.recorder_status)
         self.states = StateSubscriber(self.session, keys, n)
 
     def _on_command(self, sample: zenoh.Sample) -> None:
@@ -80,6 +82,7 @@ class Operator:
         self.states.close()
         for ent in (self._pub, self._cmd_sub, self._rec_sub, self._rec_pub):
             ent.undeclare()
+        self.recorder.close()
         self.session.close()
 
 

@@ -25,6 +25,7 @@ from ar_puppeteer.recorder.files import FAULT_ENV
 from ar_puppeteer.recorder.recorder import Recorder, RecorderConfig
 from ar_puppeteer.transport.link import LinkConfig, open_session
 from ar_puppeteer.wire.keys import Keys
+from conftest import router_link
 from test_dataset import _snapshot, run_lerobot_reader, run_lerobot_reader_many
 from test_recorder_support import control, recorder_status, wait_recorder
 from waiting import wait_until as _wait
@@ -32,8 +33,8 @@ from waiting import wait_until as _wait
 FPS = 30
 
 
-def _session(endpoint: str):
-    return open_session(LinkConfig(mode="client", connect=(endpoint,)))
+def _session(endpoint: str, role: str = "leader"):
+    return open_session(LinkConfig(mode="client", connect=(endpoint,), role=role))
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -277,7 +278,7 @@ def test_channels_add_declared_features_and_episode_fields(tmp_path, follower_pr
     f = follower_proc()
     robot = load_robot("panda")
     ch = ConstantChannel("observation.environment_state", [0.1, 0.2, 0.3], ("x", "y", "z"), field="env_frames")
-    with _session(f.endpoint) as s:
+    with _session(f.endpoint, "recorder") as s:
         rec = Recorder(s, f.keys, robot, RecorderConfig(root=tmp_path / "ds", spill_dir=tmp_path / "spill"),
                        channels=[ch])
         rec.start()
@@ -301,10 +302,10 @@ def test_channels_add_declared_features_and_episode_fields(tmp_path, follower_pr
 
 def test_start_refused_without_follower_state(tmp_path, free_port):
     """No follower on the network: a start is refused (nothing recorded) and says why."""
-    endpoint = f"tcp/127.0.0.1:{free_port}"
     robot = load_robot("panda")
     keys = Keys("puppeteer", "panda")
-    with open_session(LinkConfig(mode="router", listen=(endpoint,))) as router, _session(endpoint) as s:
+    link, endpoint = router_link(keys)
+    with open_session(link) as router, _session(endpoint, "recorder") as s:
         rec = Recorder(s, keys, robot, RecorderConfig(root=tmp_path / "ds", spill_dir=tmp_path / "spill"))
         rec.start()
         try:
@@ -321,12 +322,12 @@ def test_follower_unreachable_is_one_line_and_exit_3(tmp_path, free_port):
     """No router at --connect: one clear line, exit 3, after retrying for --wait seconds."""
     t0 = time.monotonic()
     out = subprocess.run([sys.executable, "-m", "ar_puppeteer.cli", "record", "--root", str(tmp_path / "ds"),
-                          "--connect", f"tcp/127.0.0.1:{free_port}", "--wait", "1.0",
+                          "--connect", f"tls/127.0.0.1:{free_port}", "--wait", "1.0",
                           "--spill-dir", str(tmp_path / "spill")],
                          capture_output=True, text=True, timeout=60)
     took = time.monotonic() - t0
     assert out.returncode == 3, out.stderr
     lines = [ln for ln in (out.stdout + out.stderr).splitlines() if ln.strip()]
-    assert len(lines) == 1 and "follower unreachable at tcp/127.0.0.1:" in lines[0], lines
+    assert len(lines) == 1 and "follower unreachable at tls/127.0.0.1:" in lines[0], lines
     assert "--wait S" in lines[0] and "Traceback" not in out.stderr
     assert took >= 1.0

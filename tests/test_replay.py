@@ -175,11 +175,11 @@ def test_follower_unreachable_is_one_line_and_exit_3(tmp_path, free_port):
     _synthetic_episode(tmp_path / "ds", np.zeros(7))
     t0 = time.monotonic()
     proc = subprocess.run([sys.executable, "-m", "ar_puppeteer.cli", "replay", str(tmp_path / "ds"),
-                           "--connect", f"tcp/127.0.0.1:{free_port}", "--wait", "1"],
+                           "--connect", f"tls/127.0.0.1:{free_port}", "--wait", "1"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 3, proc.stderr
     lines = [ln for ln in (proc.stdout + proc.stderr).splitlines() if ln.strip()]
-    assert len(lines) == 1 and "follower unreachable at tcp/127.0.0.1:" in lines[0], lines
+    assert len(lines) == 1 and "follower unreachable at tls/127.0.0.1:" in lines[0], lines
     assert time.monotonic() - t0 >= 1.0
 
 

@@ -185,7 +185,7 @@ def test_rmw_zenoh_keys_forward_controller_and_gripper(tmp_path, follower_proc, 
 
 def test_ros2_side_missing_or_silent_fails_start_with_one_clear_error(tmp_path):
     base = [sys.executable, "-m", "ar_puppeteer.cli", "follower", "--backend", "ros2",
-            "--listen", f"tcp/127.0.0.1:{free_port()}", "--ros2-connect-timeout-s", "1"]
+            "--listen", f"tls/127.0.0.1:{free_port()}", "--ros2-connect-timeout-s", "1"]
     out = subprocess.run([*base, "--ros2-connect", f"tcp/127.0.0.1:{free_port()}"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2, out.stderr

@@ -84,6 +84,23 @@ def test_start_up_waits_then_starts_where_the_follower_is(robot):
     assert out.command.gripper_m == pytest.approx(0.02)
 
 
+def test_no_command_for_a_follower_that_has_not_accepted_this_leader(robot):
+    """Binding: aligned to a (re)started follower that has not bound this leader yet, the step
+    emits nothing and counts nothing (the status says so instead of "streaming")."""
+    from ar_puppeteer.leader.status import build_status
+
+    teleop = Teleop(robot)
+    f = follower_at(robot.q_rest, 1.0)
+    unbound = FollowerView(f.state, True, bound=False, bind_problem="no answer")
+    out = teleop.step(1.0, [], unbound)
+    assert out.aligned_to is not None and out.command is None and teleop.commands_sent == 0
+    st = build_status(teleop, unbound, 1.0, 1)
+    assert not st.locked and not st.streaming and "waiting for the follower to accept" in st.message
+    assert "no answer" in st.message
+    out = teleop.step(1.01, [], follower_at(robot.q_rest, 1.01))   # it accepted
+    assert out.command is not None and teleop.commands_sent == 1
+
+
 def test_one_operator_at_a_time_with_button_history(robot):
     rig = Rig(robot)
     ee = rig.ee()

@@ -32,7 +32,7 @@ from ar_puppeteer.transport.camera import CameraSubscriber
 from ar_puppeteer.transport.jpeg import JpegDecoder, JpegEncoder
 from ar_puppeteer.transport.link import LinkConfig, open_session
 from ar_puppeteer.wire.keys import Keys
-from conftest import free_port
+from conftest import free_port, router_link
 from waiting import wait_until
 
 KEYS = Keys()
@@ -194,9 +194,9 @@ def test_lerobot_reads_a_recorded_camera_episode_frame_for_frame(tmp_path):
     nearest that tick (colour and PSNR), its shape is (3, H, W) float in [0, 1]."""
     pytest.importorskip("ledataset", reason="lerobot-dataset not installed (pip install -e '.[test]')")
     pytest.importorskip("torchcodec", reason="torchcodec not installed (pip install -e '.[test]')")
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    link, endpoint = router_link(KEYS)   # TLS and the follower's access control: role camera
     log = open(tmp_path / "camera.log", "wb")
-    with open_session(LinkConfig(mode="router", listen=(endpoint,))) as session:
+    with open_session(link) as session:
         sub = CameraSubscriber(session, KEYS, "front")
         proc = subprocess.Popen(
             [sys.executable, "-m", "ar_puppeteer", "camera", "--connect", endpoint, "--name", "front",

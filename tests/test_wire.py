@@ -152,6 +152,33 @@ def test_decoder_refuses_every_truncation_and_survives_garbage():
         joint_state.decode(bytes(huge))
 
 
+def test_trailing_bytes_and_unterminated_strings_are_refused_as_rosbags_does():
+    from rosbags.serde import SerdeError
+    from rosbags.typesys import Stores, get_typestore
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    raw = joint_state.encode(_msg())
+    for pad in (b"\0", b"\0\0\0"):              # alignment padding: both accept it
+        assert joint_state.decode(raw + pad).names == ROBOT.joint_names
+        store.deserialize_cdr(raw + pad, "sensor_msgs/msg/JointState")
+    for extra in (b"\0" * 4, b"\0" * 64):          # a longer tail: both refuse
+        with pytest.raises(joint_state.DecodeError, match="after the message"):
+            joint_state.decode(raw + extra)
+        with pytest.raises(SerdeError):
+            store.deserialize_cdr(raw + extra, "sensor_msgs/msg/JointState")
+    with pytest.raises(joint_state.DecodeError, match="after the message"):
+        joint_state.decode(raw + b"x")             # padding must be zeros
+    # first name "panda_joint1": length at 24, text at 28, its NUL at 28 + 12
+    assert raw[24:28] == (13).to_bytes(4, "little") and raw[40] == 0
+    unterminated = bytearray(raw)
+    unterminated[40] = ord("x")
+    with pytest.raises(joint_state.DecodeError, match="NUL"):
+        joint_state.decode(bytes(unterminated))
+    empty = bytearray(raw)
+    empty[12:16] = (0).to_bytes(4, "little")       # frame_id of length 0: no terminator at all
+    with pytest.raises(joint_state.DecodeError):
+        joint_state.decode(bytes(empty))
+
+
 def test_truncated_payload_is_a_decode_error():
     raw = joint_state.encode(_msg())
     with pytest.raises(joint_state.DecodeError):
@@ -232,8 +259,22 @@ def test_command_sample_on_zenoh_has_cdr_payload_and_attachment():
 
 @pytest.mark.parametrize("zid", ["4edf327a9adbe3bac74cf965294cbc20", "edf327a9adbe3bac74cf965294cbc20", "a1"])
 def test_sender_id_from_any_zid_string(zid):
-    """zenoh prints a session id without its leading zero nibble: odd-length hex must work too."""
+    """zenoh prints a session id without its leading zeros: the sender id is the same 128-bit
+    number, big-endian, so its hex is the printed id left-padded to 32 digits."""
     from ar_puppeteer.wire.attachment import sender_id
 
     sid = sender_id(zid)
-    assert len(sid) == 16 and sid.hex().rstrip("0").lstrip("0") == zid.rstrip("0").lstrip("0")
+    assert len(sid) == 16 and sid.hex() == zid.rjust(32, "0")
+
+
+def test_sender_id_byte_order_of_a_real_session():
+    """`bytes(zid)` is the same id little-endian; the attachment carries it big-endian."""
+    from ar_puppeteer.transport.link import session_sender
+    from ar_puppeteer.wire.attachment import sender_id
+
+    with open_session(LinkConfig(mode="peer")) as s:
+        zid = s.info.zid()
+        assert session_sender(s) == sender_id(zid) == bytes(zid)[::-1]
+        assert session_sender(s).hex() == str(zid).rjust(32, "0")
+    with pytest.raises(ValueError):
+        sender_id("0")

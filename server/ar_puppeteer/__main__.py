@@ -1,5 +1,5 @@
 """`python -m ar_puppeteer <command>`: the same dispatcher as the `ar-puppeteer` script."""
 
-from ar_puppeteer.cli import main
+from ar_puppeteer.cli import run
 
-raise SystemExit(main())
+run()

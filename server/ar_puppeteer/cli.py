@@ -19,6 +19,7 @@ COMMANDS = {
     "camera": ("ar_puppeteer.apps.camera", "publish a camera (UVC device or FFmpeg input) as JPEG"),
     "dataset": ("ar_puppeteer.recorder.dataset_cli", "check or repair a recorded dataset"),
     "tune": ("ar_puppeteer.apps.tune", "PD gains from the robot model's inertia, stability check"),
+    "pair": ("ar_puppeteer.apps.pair", "make the certificates every session uses (mutual TLS)"),
 }
 
 
@@ -28,10 +29,14 @@ def _usage() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Exit codes: 0 done, 1 failed while running, 2 bad usage or options (nothing started)."""
     argv = sys.argv[1:] if argv is None else argv
-    if not argv or argv[0] in ("-h", "--help"):
+    if argv and argv[0] in ("-h", "--help"):
         sys.stdout.write(_usage())
         return 0
+    if not argv:
+        sys.stderr.write(f"ar-puppeteer: which command?\n\n{_usage()}")
+        return 2
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
         sys.stderr.write(f"unknown command '{name}'; valid: {', '.join(COMMANDS)}\n\n{_usage()}")
@@ -40,5 +45,27 @@ def main(argv: list[str] | None = None) -> int:
     return int(module.main(rest) or 0)
 
 
+def run() -> None:
+    """The `ar-puppeteer` script and `python -m ar_puppeteer`: `main`, then exit at once.
+
+    Every command has closed its sessions, threads and files when it returns; what is left is
+    the interpreter's own teardown of viser, Pinocchio and zenoh, which takes seconds on a
+    loaded machine and would make a Ctrl-C feel ignored. So flush and leave."""
+    import logging
+    import os
+
+    try:
+        code = main()
+    except KeyboardInterrupt:
+        code = 130
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run()

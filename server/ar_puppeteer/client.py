@@ -2,65 +2,94 @@
 
 ```python
 from ar_puppeteer.client import FollowerClient
-with FollowerClient("tcp/127.0.0.1:7447") as fc:
+with FollowerClient("tls/127.0.0.1:7447") as fc:
     s = fc.wait_for_state()
     q = s.q.copy(); q[3] += 0.1
     fc.stream(lambda t: (q, s.gripper_m), rate_hz=100, duration_s=3)
     print(fc.status()["status"], fc.latest_state().q[3])
 ```
 
-The client connects to the follower's router endpoint (client mode, scouting off) and, by
-default, acts as a well-behaved leader: it declares `alive/leader/<sender_hex>` so the follower
-can tell when it is gone and bind a new leader.
+The client connects to the follower's router endpoint (client mode, scouting off) over mutual
+TLS with its role's certificate from `ar-puppeteer pair` (`role="leader"` by default; a `viewer`
+can only read), and, by default, acts as a well-behaved leader: it declares
+`alive/leader/<sender_hex>` so the follower can tell when it is gone, and before its first
+command it binds to the follower it has seen (`bind()`, naming the boot id of the follower's
+state). A follower that restarts refuses this client's commands until it calls `bind()` again
+(after looking at the new follower's state).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import sys
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 import zenoh
 
+from ar_puppeteer.apps.options import ConnectOptions, RobotOptions, SecurityOptions
 from ar_puppeteer.core.config import RobotConfig, load_robot
+from ar_puppeteer.core.errors import ArPuppeteerError
 from ar_puppeteer.core.state import FollowerState
+from ar_puppeteer.security.endpoints import parse as parse_endpoint
+from ar_puppeteer.security.pki import Credentials
 from ar_puppeteer.transport.link import (
     CommandPublisher,
     LinkConfig,
     StateSubscriber,
     open_session,
 )
+from ar_puppeteer.transport.binding import request_bind
+from ar_puppeteer.transport.liveliness import TokenWatcher
 from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.attachment import Attachment
 from ar_puppeteer.wire.keys import Keys
 
 Target = tuple[np.ndarray, float]   # (arm joints rad, gripper m)
+log = logging.getLogger("ar_puppeteer.client")
+
+
+class BindError(ArPuppeteerError):
+    """The follower refused to bind this client (another leader is bound, or it restarted)."""
 
 
 class FollowerClient:
     """A session connected to a follower: send targets, read states, status and liveliness."""
 
-    def __init__(self, connect: str | Sequence[str] = "tcp/127.0.0.1:7447", keys: Keys | None = None,
+    def __init__(self, connect: str | Sequence[str] = "tls/127.0.0.1:7447", keys: Keys | None = None,
                  robot: str | RobotConfig = "panda", mode: str = "client", leader_token: bool = True,
-                 connect_timeout_s: float = 0.0):
+                 connect_timeout_s: float = 0.0, role: str = "leader", pki: Path | None = None,
+                 credentials: Credentials | None = None, auto_bind: bool | None = None):
         """`connect_timeout_s` > 0 retries while the follower is not up yet (client mode
-        fails at once when no router answers)."""
+        fails at once when no router answers). A bare `HOST:PORT` endpoint means tls/.
+        `auto_bind`: bind before the first command (default: for the leader role; else call
+        `bind()` yourself)."""
         self.robot = robot if isinstance(robot, RobotConfig) else load_robot(robot)
         self.keys = keys or Keys(robot=self.robot.name)
-        endpoints = (connect,) if isinstance(connect, str) else tuple(connect)
+        endpoints = tuple(str(parse_endpoint(e)) for e in ((connect,) if isinstance(connect, str)
+                                                           else connect))
+        self.link = LinkConfig(mode=mode, connect=endpoints, role=role, pki=pki,
+                               credentials=credentials)
+        self.link.tls_credentials()   # missing or mismatched certificates: fail now, not per retry
         end = time.monotonic() + connect_timeout_s
         while True:
             try:
-                self.session = open_session(LinkConfig(mode=mode, connect=endpoints))
+                self.session = open_session(self.link)
                 break
             except zenoh.ZError:
                 if time.monotonic() >= end:
                     raise
                 time.sleep(0.1)
+        self.role = role
+        self.auto_bind = role == "leader" if auto_bind is None else auto_bind
+        self.bound_boot_id: str | None = None   # the follower instance this client is bound to
+        self.bind_error: str | None = None      # why the last bind was refused
+        self._last_bind_try_s = float("-inf")
         try:
             self._cmd = CommandPublisher(self.session, self.keys, self.robot.joint_names)
             self.sender = self._cmd.sender
@@ -68,10 +97,8 @@ class FollowerClient:
             self._states = StateSubscriber(self.session, self.keys, self.robot.n_joints,
                                            on_state=self._on_state)
             self._cond = threading.Condition()
-            self._alive = threading.Event()
-            self.follower_alive_changed_s: float | None = None   # monotonic, last token change
-            self._alive_sub = self.session.liveliness().declare_subscriber(
-                self.keys.follower_alive, self._on_follower_token, history=True)
+            self._follower = TokenWatcher(self.session, self.keys.follower_alive,
+                                          lambda *_: self._notify())
             self._token = (self.session.liveliness().declare_token(self.keys.leader_alive(self.sender_hex))
                            if leader_token else None)
         except Exception:
@@ -82,9 +109,9 @@ class FollowerClient:
     def close(self) -> None:
         if self.session.is_closed():
             return
-        for ent in (self._token, self._alive_sub):
-            if ent is not None:
-                ent.undeclare()
+        if self._token is not None:
+            self._token.undeclare()
+        self._follower.close()
         self._states.close()
         self._cmd.close()
         self.session.close()
@@ -101,9 +128,48 @@ class FollowerClient:
             self._token.undeclare()
             self._token = None
 
+    # binding
+    @property
+    def boot_id(self) -> str:
+        """The boot id of the follower whose state this client saw last ("" before any)."""
+        return self._states.latest_with_sender()[1]
+
+    def bind(self, timeout_s: float = 3.0) -> dict:
+        """Ask the follower to bind this client: the follower whose newest state this client
+        has (waits for one). Returns the follower's answer; BindError if it refused."""
+        self.wait_for_state(timeout_s)
+        boot = self.boot_id
+        answer = request_bind(self.session, self.keys, boot, self.sender_hex, self._cmd.seq, timeout_s)
+        if answer is None:
+            self.bind_error = f"no answer on {self.keys.follower_bind} within {timeout_s} s" + (
+                "" if self.role == "leader" else f" (only a leader may bind, this is a {self.role})")
+            raise BindError(self.bind_error)
+        if not answer.get("ok"):
+            self.bind_error = f"{answer.get('reason')}: {answer.get('detail')}"
+            raise BindError(f"bind refused ({self.bind_error})")
+        self.bound_boot_id, self.bind_error = boot, None
+        return answer
+
+    def _ensure_bound(self) -> None:
+        """Until this client has been bound once, try to bind before sending (at most every
+        0.5 s); a refusal is logged and the commands still go out (the follower refuses them
+        as `sender`). Never again after a success: a restarted follower needs an explicit
+        `bind()`, after the caller has looked at its state."""
+        if not self.auto_bind or self.bound_boot_id is not None:
+            return
+        now = time.monotonic()
+        if now - self._last_bind_try_s < 0.5:
+            return
+        self._last_bind_try_s = now
+        try:
+            self.bind()
+        except (BindError, TimeoutError) as exc:
+            log.warning("%s", exc)
+
     # commands
     def send(self, q, gripper_m: float) -> int:
         """One target (7 joints rad, gripper m); returns its sequence number."""
+        self._ensure_bound()
         return self._cmd.send(np.asarray(q, dtype=float), gripper_m)
 
     @property
@@ -127,6 +193,7 @@ class FollowerClient:
                           self.sender if sender is None else sender).encode()
 
     def send_raw(self, payload: bytes, attachment: bytes | None) -> None:
+        self._ensure_bound()
         self._cmd.put_raw(payload, attachment)
 
     def stream(self, target: Target | Callable[[float], Target], rate_hz: float = 100.0,
@@ -215,62 +282,56 @@ class FollowerClient:
                 raise TimeoutError(f"status condition not met within {timeout_s} s; last: {st}")
             time.sleep(poll_s)
 
-    def _on_follower_token(self, sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.PUT:
-            self._alive.set()
-        else:
-            self._alive.clear()
-        self.follower_alive_changed_s = time.monotonic()
+    def _notify(self) -> None:
         with self._cond:
             self._cond.notify_all()
 
+    @property
+    def follower_alive_changed_s(self) -> float | None:
+        """monotonic time of the last change of the follower's token"""
+        return self._follower.changed_s
+
     def follower_alive(self) -> bool:
         """Whether the follower's liveliness token (alive/follower) is currently present."""
-        return self._alive.is_set()
+        return self._follower.any()
 
     def wait_follower_alive(self, alive: bool = True, timeout_s: float = 5.0) -> None:
         """Wait until the follower's token is present (`alive=True`) or gone; raises TimeoutError."""
-        end = time.monotonic() + timeout_s
-        with self._cond:
-            while self._alive.is_set() != alive:
-                left = end - time.monotonic()
-                if left <= 0:
-                    raise TimeoutError(f"follower token {'never appeared' if alive else 'still present'} "
-                                       f"after {timeout_s} s")
-                self._cond.wait(left)
+        if not self._follower.wait(alive, timeout_s):
+            raise TimeoutError(f"follower token {'never appeared' if alive else 'still present'} "
+                               f"after {timeout_s} s")
 
 
 # `ar-puppeteer probe`
-@dataclass(frozen=True)
-class _Common:
-    connect: str = "tcp/127.0.0.1:7447"
-    """follower router endpoint"""
-    prefix: str = "puppeteer"
-    robot: str = "panda"
+@dataclass(frozen=True, kw_only=True)
+class _Common(SecurityOptions, ConnectOptions, RobotOptions):
+    role: str | None = None
+    """certificate to present (default viewer, read-only; step: leader; on the robot PC: follower)"""
     timeout_s: float = 5.0
+    """how long to wait for the follower"""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class State(_Common):
     """print the newest follower state as JSON"""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Status(_Common):
     """query and print follower/status"""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Recover(_Common):
     """clear a real arm's fault (reflex, lost link): exit 0 if the follower recovered"""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Alive(_Common):
     """exit 0 if the follower's liveliness token is present, 1 if not"""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Step(_Common):
     """stream the current position with one joint offset, then report where the follower got"""
 
@@ -283,9 +344,20 @@ class Step(_Common):
 
 
 def _probe(cmd: _Common) -> int:
-    robot = load_robot(cmd.robot)
-    with FollowerClient(cmd.connect, Keys(cmd.prefix, robot.name), robot,
-                        leader_token=isinstance(cmd, Step)) as fc:
+    from ar_puppeteer.apps.options import check_positive
+    from ar_puppeteer.core.errors import ConfigError
+
+    robot, keys = cmd.check_robot()
+    check_positive("--timeout-s", cmd.timeout_s)
+    if isinstance(cmd, Step):
+        if not 1 <= cmd.joint <= robot.n_joints:
+            raise ConfigError(f"--joint {cmd.joint} must be 1..{robot.n_joints}")
+        check_positive("--rate-hz", cmd.rate_hz, 1000)
+        check_positive("--duration-s", cmd.duration_s)
+    role = cmd.role or ("leader" if isinstance(cmd, (Step, Recover)) else "viewer")
+    sec = cmd.check_security(role, cmd.connect)
+    with FollowerClient(sec.endpoints, keys, robot, leader_token=isinstance(cmd, Step),
+                        role=role, pki=sec.pki, credentials=sec.credentials) as fc:
         if isinstance(cmd, Status):
             print(json.dumps(fc.status(cmd.timeout_s), indent=2))
             return 0
@@ -304,14 +376,13 @@ def _probe(cmd: _Common) -> int:
         s = fc.wait_for_state(cmd.timeout_s)
         if isinstance(cmd, State):
             print(json.dumps({"seq": s.seq, "stamp_ns": s.stamp_ns, "names": list(s.names),
-                              "q": s.q.tolist(), "qdot": s.qdot.tolist(), "gripper_m": s.gripper_m}))
+                              "q": s.q.tolist(), "qdot": s.qdot.tolist(), "gripper_m": s.gripper_m,
+                              "boot_id": fc.boot_id}))
             return 0
-        if not 1 <= cmd.joint <= robot.n_joints:
-            print(f"--joint must be 1..{robot.n_joints}", file=sys.stderr)
-            return 2
         j = cmd.joint - 1
         q = s.q.copy()
         q[j] += cmd.delta
+        fc.bind(cmd.timeout_s)
         fc.stream((q, s.gripper_m), cmd.rate_hz, cmd.duration_s)
         end = fc.wait_for_state(cmd.timeout_s)
         st = fc.status(cmd.timeout_s)
@@ -322,13 +393,22 @@ def _probe(cmd: _Common) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Probe runs briefly and owns nothing to save: SIGINT/SIGTERM end it at once."""
     import tyro
 
-    cmd = tyro.extras.subcommand_cli_from_dict(
-        {"state": State, "status": Status, "alive": Alive, "step": Step, "recover": Recover}, args=argv,
-        description="headless follower client")
-    try:
-        return _probe(cmd)
-    except TimeoutError as exc:
-        print(f"probe: {exc}", file=sys.stderr)
-        return 1
+    from ar_puppeteer.apps.options import fail
+    from ar_puppeteer.apps.process import StopSignals
+
+    prog = "ar-puppeteer probe"
+    with StopSignals():
+        cmd = tyro.extras.subcommand_cli_from_dict(
+            {"state": State, "status": Status, "alive": Alive, "step": Step, "recover": Recover},
+            args=argv,
+            prog=prog, description="headless follower client")
+        try:
+            return _probe(cmd)
+        except (TimeoutError, zenoh.ZError, BindError) as exc:
+            print(f"probe: {exc}", file=sys.stderr)
+            return 1
+        except ArPuppeteerError as exc:
+            return fail(prog, exc)

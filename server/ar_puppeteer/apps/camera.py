@@ -14,20 +14,21 @@ from __future__ import annotations
 
 import logging
 import os
-import signal
 import threading
 import time
 from dataclasses import dataclass
 
+from ar_puppeteer.apps.options import ConnectOptions, LogOptions, RobotOptions, SecurityOptions
 from ar_puppeteer.core.errors import ArPuppeteerError, ConfigError
 
 log = logging.getLogger("ar_puppeteer.camera")
 _DEVICE_FORMATS = ("v4l2", "video4linux2", "avfoundation", "dshow")
 
 
-@dataclass(frozen=True)
-class CameraOptions:
-    """Camera process options (`ar-puppeteer camera --help`)."""
+@dataclass(frozen=True, kw_only=True)
+class CameraOptions(LogOptions, SecurityOptions, ConnectOptions, RobotOptions):
+    """Camera process options (`ar-puppeteer camera --help`); the session presents the `camera`
+    certificate (docs/protocol.md, Security)."""
 
     name: str = "front"
     """camera name: the key segment and the dataset feature observation.images.<name>"""
@@ -59,15 +60,8 @@ class CameraOptions:
     """frame the --pose is given in: base (the robot base) or a link name (e.g. a wrist camera's link)"""
     pose: tuple[float, float, float, float, float, float, float] | None = None
     """camera optical frame pose in --pose-parent: x y z (m) qw qx qy qz"""
-    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
-    """zenoh endpoints to connect to (the follower's router)"""
     mode: str = "client"
     """zenoh mode: client | peer"""
-    robot: str = "panda"
-    """robot name (urdf/<robot>.toml) or path to a robot TOML"""
-    prefix: str = "puppeteer"
-    """key prefix: keys live under <prefix>/<robot>/"""
-    log_level: str = "INFO"
 
 
 def _parse_size(text: str | None) -> tuple[int, int] | None:
@@ -180,55 +174,65 @@ class FrameSource:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import tyro
+    """Exit codes: 0 stopped, 2 bad options or source, 3 the follower's router unreachable."""
+    import zenoh
 
-    from ar_puppeteer.core.config import load_robot
+    from ar_puppeteer.apps.options import check_positive, cli, fail
+    from ar_puppeteer.apps.process import StopSignals
     from ar_puppeteer.transport.camera import CameraInfo, CameraPose, CameraPublisher
-    from ar_puppeteer.transport.link import LinkConfig, open_session
-    from ar_puppeteer.wire.keys import Keys
+    from ar_puppeteer.transport.link import open_session
 
-    opts = tyro.cli(CameraOptions, args=argv, description=__doc__.split("\n\n")[0])
-    logging.basicConfig(level=opts.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    try:
-        if (opts.device is None) == (opts.source is None):
-            raise ConfigError("give exactly one of --device /dev/videoN or --source <FFmpeg input>")
-        robot = load_robot(opts.robot)
-        keys = Keys(opts.prefix, robot.name)
-        url = opts.device or opts.source
-        fmt = "v4l2" if opts.device else opts.source_format
-        source = FrameSource(url, fmt, _parse_size(opts.size), opts.fps, opts.input_format or None, opts.loop)
+    prog = "ar-puppeteer camera"
+    with StopSignals() as stopper:
+        opts = cli(CameraOptions, argv, prog, __doc__.split("\n\n")[0])
+        try:
+            opts.setup_logging()
+            if (opts.device is None) == (opts.source is None):
+                raise ConfigError("give exactly one of --device /dev/videoN or --source <FFmpeg input>")
+            if opts.mode not in ("client", "peer"):
+                raise ConfigError(f"--mode {opts.mode!r} is not one of client, peer")
+            check_positive("--fps", opts.fps, 1000)
+            robot, keys = opts.check_robot()
+            link = opts.check_security("camera", opts.connect).link(opts.mode)
+            url = opts.device or opts.source
+            fmt = "v4l2" if opts.device else opts.source_format
+            source = FrameSource(url, fmt, _parse_size(opts.size), opts.fps, opts.input_format or None,
+                                 opts.loop)
+        except ArPuppeteerError as exc:
+            return fail(prog, exc)
         pose = None if opts.pose is None else CameraPose(opts.pose_parent, opts.pose[:3], opts.pose[3:])
         info = CameraInfo(opts.name, source.width, source.height, source.fps, opts.frame_id,
                           opts.intrinsics, tuple(opts.distortion or ()), pose, url)
-        session = open_session(LinkConfig(mode=opts.mode, connect=tuple(opts.connect)))
-    except ArPuppeteerError as exc:
-        log.error("%s", exc)
-        return 2
-    published = 0
-    try:
-        pub = CameraPublisher(session, keys, info, opts.jpeg_qscale)
-        log.info("camera ready: %s, %dx%d at %.3g fps from %s (%s)", pub.key, info.width, info.height,
-                 info.fps, url, "MJPEG passed through" if source.codec == "mjpeg" else "decoded and JPEG-encoded")
         try:
-            for jpeg, frame, stamp in source.frames(stop):
-                if jpeg is not None:
-                    pub.publish_jpeg(jpeg, stamp)
-                else:
-                    pub.publish_image(frame, stamp)
-                published += 1
-                if opts.max_frames and published >= opts.max_frames:
-                    break
-        finally:
-            pub.close()
+            session = open_session(link)
+        except zenoh.ZError as exc:
             source.close()
-    except ArPuppeteerError as exc:
-        log.error("%s", exc)
-        return 2
-    finally:
-        session.close()
-    log.info("camera stopped: %d frames published (%d passed through, %d encoded)",
-             published, source.passed_through, source.encoded)
-    return 0
+            log.error("follower unreachable at %s: %s", ",".join(link.connect),
+                      str(exc).split(" at /")[0].strip())
+            return 3
+        stop = stopper.running()
+        published = 0
+        try:
+            pub = CameraPublisher(session, keys, info, opts.jpeg_qscale)
+            log.info("camera ready: %s, %dx%d at %.3g fps from %s (%s)", pub.key, info.width,
+                     info.height, info.fps, url,
+                     "MJPEG passed through" if source.codec == "mjpeg" else "decoded and JPEG-encoded")
+            try:
+                for jpeg, frame, stamp in source.frames(stop):
+                    if jpeg is not None:
+                        pub.publish_jpeg(jpeg, stamp)
+                    else:
+                        pub.publish_image(frame, stamp)
+                    published += 1
+                    if opts.max_frames and published >= opts.max_frames:
+                        break
+            finally:
+                pub.close()
+                source.close()
+        except ArPuppeteerError as exc:
+            return fail(prog, exc)
+        finally:
+            session.close()
+        log.info("camera stopped: %d frames published (%d passed through, %d encoded)",
+                 published, source.passed_through, source.encoded)
+        return 0

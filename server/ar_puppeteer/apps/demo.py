@@ -2,15 +2,22 @@
 
 The follower is a real separate process (`python -m ar_puppeteer.cli follower --backend sim`)
 on a free loopback port, exactly what a real robot PC would run, so the demo exercises the
-whole wire path. A supervisor thread restarts it if it dies (the leader then shows the link as
-lost until the operator presses Realign), gives up after `max_restarts` quick deaths and says
-so, and stops it when the leader exits.
+whole wire path, security included: mutual TLS and the follower's access control, with
+certificates made on the first run (`ar-puppeteer pair`, in the user's config directory).
+
+A supervisor thread restarts the follower if it dies (the leader then shows the link as lost
+until it realigns), gives up after `max_restarts` quick deaths and says so, and stops it when
+the leader exits. The follower also stops by itself when the demo dies, even by SIGKILL (it
+holds the read end of a pipe whose only writer is the demo). The demo talks only to the
+follower it started: the follower carries a random `--follower-id` and the leader binds only a
+follower reporting it; an explicit `--follower-port` that is taken fails at once.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -21,38 +28,32 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import tyro
-
-from ar_puppeteer.apps.leader import LeaderOptions, run_leader
-from ar_puppeteer.core.errors import ArPuppeteerError
+from ar_puppeteer.apps.leader import LeaderOptions, UiOptions, run_leader
+from ar_puppeteer.apps.options import (
+    LogOptions,
+    PkiOptions,
+    RobotOptions,
+    check_port,
+    cli,
+    fail,
+    port_taken,
+)
+from ar_puppeteer.apps.process import StopSignals, lifeline_pipe
+from ar_puppeteer.core.errors import ArPuppeteerError, ConfigError
 
 log = logging.getLogger("ar_puppeteer.demo")
 
 
-@dataclass(frozen=True)
-class DemoOptions:
+@dataclass(frozen=True, kw_only=True)
+class DemoOptions(LogOptions, PkiOptions, UiOptions, RobotOptions):
     """Demo options (`ar-puppeteer demo --help`)."""
 
-    robot: str = "panda"
-    """robot name (urdf/<robot>.toml) or path to a robot TOML"""
-    prefix: str = "puppeteer"
-    """key prefix: keys live under <prefix>/<robot>/"""
-    host: str = "127.0.0.1"
-    """viser UI listen address (0.0.0.0 exposes it to the network: prints a warning)"""
-    port: int = 8080
-    """viser UI port (viser moves to the next free port if it is taken)"""
-    rate_hz: float = 50.0
-    """command rate without input"""
     follower_port: int = 0
     """loopback port of the simulated follower's router; 0 = pick a free one"""
-    xr_port: int = 8443
-    """headset HTTPS/WSS port; 0 = desktop only"""
     xr_host: str = "127.0.0.1"
-    """headset server listen address: 127.0.0.1 works over USB (`adb reverse`); 0.0.0.0 serves
-    the Quest over Wi-Fi (prints a warning)"""
+    """headset server address: 127.0.0.1 works over USB (`adb reverse`); 0.0.0.0 serves the Quest over Wi-Fi (warns)"""
     auto_realign_s: float | None = 1.0
-    """realign by itself once the follower has been back this long and nobody holds the arm
-    (a loaded machine stalls the sim follower now and then); 0 or negative = never"""
+    """realign by itself once the follower has been back this long and nobody holds the arm (a loaded machine stalls the sim follower now and then); 0 = never"""
     max_restarts: int = 5
     """follower deaths within 60 s after which the supervisor gives up"""
     backend: str = "sim"
@@ -61,7 +62,9 @@ class DemoOptions:
     """with `--backend mujoco`: urdf/scenes/<name>.toml (e.g. `stack`), default an empty table"""
     seed: int | None = None
     """with `--scene`: seed of the objects' random start poses"""
-    log_level: str = "INFO"
+
+
+SIM_BACKENDS = ("sim", "mujoco")
 
 
 def free_port() -> int:
@@ -70,16 +73,42 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def ensure_pki(pki_dir: Path | None) -> None:
+    """Certificates for the follower and the leader, made on the first run (existing files
+    are reused; files that exist but do not work are an error, never overwritten here)."""
+    from ar_puppeteer.security import pki
+
+    roles = ("follower", "leader")
+    creds = [pki.role_credentials(r, pki_dir) for r in roles]
+    if not all(p.is_file() for c in creds for p in (c.ca, c.cert, c.key)):
+        report = pki.pair(pki_dir)
+        if report.made:
+            print(f"made certificates in {report.directory} (first run; `ar-puppeteer pair` "
+                  "manages them)", flush=True)
+    for role in roles:
+        try:
+            pki.find_credentials(role, pki_dir)
+        except pki.CredentialsError as exc:
+            raise ConfigError(f"{exc} (or run the demo with --insecure)") from None
+
+
 class FollowerSupervisor:
     """Starts the sim follower process, restarts it when it dies, stops it on `close()`."""
 
     def __init__(self, robot: str, prefix: str, port: int, log_dir: Path,
-                 max_restarts: int = 5, window_s: float = 60.0, backend: str = "sim",
+                 max_restarts: int = 5, window_s: float = 60.0, insecure: bool = False,
+                 pki_dir: Path | None = None, follower_id: str = "", backend: str = "sim",
                  backend_args: tuple[str, ...] = ()):
-        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.endpoint = f"{'tcp' if insecure else 'tls'}/127.0.0.1:{port}"
+        self._lifeline_r, self._lifeline_w = lifeline_pipe()
         self.cmd = [sys.executable, "-m", "ar_puppeteer.cli", "follower", "--robot", robot,
                     "--prefix", prefix, "--backend", backend, "--listen", self.endpoint,
+                    "--follower-id", follower_id, "--lifeline-fd", str(self._lifeline_r),
                     *backend_args]
+        if insecure:
+            self.cmd.append("--insecure")
+        if pki_dir is not None:
+            self.cmd += ["--pki", str(pki_dir)]
         self.log_path = log_dir / f"follower-{port}.log"
         self.max_restarts = max_restarts
         self.window_s = window_s
@@ -102,6 +131,7 @@ class FollowerSupervisor:
     def _spawn(self) -> None:
         with open(self.log_path, "ab") as out:
             proc = subprocess.Popen(self.cmd, stdout=out, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, pass_fds=(self._lifeline_r,),
                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
         with self._lock:
             self.proc = proc
@@ -145,31 +175,56 @@ class FollowerSupervisor:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait(5.0)
+        for fd in (self._lifeline_r, self._lifeline_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
 
 
 def main(argv: list[str] | None = None) -> int:
-    opts = tyro.cli(DemoOptions, args=argv, prog="ar-puppeteer demo")
-    logging.basicConfig(level=opts.log_level.upper(),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    port = opts.follower_port or free_port()
-    log_dir = Path(tempfile.mkdtemp(prefix="ar-puppeteer-demo-"))
-    world = [arg for key in ("scene", "seed") if getattr(opts, key) is not None
-             for arg in (f"--{key}", str(getattr(opts, key)))]
-    supervisor = FollowerSupervisor(opts.robot, opts.prefix, port, log_dir, opts.max_restarts,
-                                    backend=opts.backend, backend_args=tuple(world))
-    try:
-        return run_leader(LeaderOptions(robot=opts.robot, follower=(supervisor.endpoint,),
-                                        prefix=opts.prefix, host=opts.host, port=opts.port,
-                                        rate_hz=opts.rate_hz, xr_port=opts.xr_port,
-                                        xr_host=opts.xr_host,
-                                        auto_realign_s=(opts.auto_realign_s if opts.auto_realign_s
-                                                        and opts.auto_realign_s > 0 else None),
-                                        log_level=opts.log_level))
-    except ArPuppeteerError as exc:
-        print(f"demo failed to start: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        supervisor.close()
+    prog = "ar-puppeteer demo"
+    with StopSignals() as signals:
+        opts = cli(DemoOptions, argv, prog)
+        try:
+            opts.setup_logging()
+            opts.check_robot()
+            opts.check_ui()
+            check_port("--follower-port", opts.follower_port)
+            if opts.backend not in SIM_BACKENDS:
+                raise ConfigError(f"--backend {opts.backend!r} is not one of {', '.join(SIM_BACKENDS)}")
+            if opts.backend != "mujoco" and (opts.scene is not None or opts.seed is not None):
+                raise ConfigError("--scene and --seed need --backend mujoco")
+            if opts.follower_port and port_taken("127.0.0.1", opts.follower_port):
+                raise ConfigError(f"--follower-port {opts.follower_port} is in use on 127.0.0.1 "
+                                  "(another demo or follower?); use another port, or 0 for a free one")
+            if not opts.insecure:
+                ensure_pki(opts.pki)
+            port = opts.follower_port or free_port()
+            follower_id = f"demo-{secrets.token_hex(4)}"
+            endpoint = f"{'tcp' if opts.insecure else 'tls'}/127.0.0.1:{port}"
+            leader_opts = LeaderOptions(
+                robot=opts.robot, connect=(endpoint,), prefix=opts.prefix, host=opts.host,
+                port=opts.port, rate_hz=opts.rate_hz, xr_port=opts.xr_port, xr_host=opts.xr_host,
+                insecure=opts.insecure, pki=opts.pki,
+                auto_realign_s=opts.auto_realign_s if opts.auto_realign_s and opts.auto_realign_s > 0
+                else None, expect_follower_id=follower_id, log_level=opts.log_level)
+            leader_opts.check()   # the headset port, the leader's certificate: before any start
+        except ArPuppeteerError as exc:
+            return fail(prog, exc)
+        log_dir = Path(tempfile.mkdtemp(prefix="ar-puppeteer-demo-"))
+        world = [arg for key in ("scene", "seed") if getattr(opts, key) is not None
+                 for arg in (f"--{key}", str(getattr(opts, key)))]
+        supervisor = FollowerSupervisor(opts.robot, opts.prefix, port, log_dir, opts.max_restarts,
+                                        insecure=opts.insecure, pki_dir=opts.pki,
+                                        follower_id=follower_id, backend=opts.backend,
+                                        backend_args=tuple(world))
+        try:
+            return run_leader(leader_opts, signals=signals)
+        except ArPuppeteerError as exc:
+            return fail(prog, exc)
+        finally:
+            supervisor.close()
 
 
 if __name__ == "__main__":

@@ -11,30 +11,25 @@ flags and health: docs/recording.md.
 from __future__ import annotations
 
 import logging
-import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+from ar_puppeteer.apps.options import ConnectOptions, LogOptions, RobotOptions, SecurityOptions
 
 log = logging.getLogger("ar_puppeteer.recorder")
 
 EXIT_OK, EXIT_USAGE, EXIT_UNREACHABLE = 0, 2, 3
 
 
-@dataclass(frozen=True)
-class RecordOptions:
+@dataclass(frozen=True, kw_only=True)
+class RecordOptions(LogOptions, SecurityOptions, ConnectOptions, RobotOptions):
     """Recorder process options (`ar-puppeteer record --help`)."""
 
     root: Path
     """dataset directory (created, or appended to if it already holds a dataset)"""
-    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
-    """zenoh endpoints to connect to (the follower's router)"""
     mode: str = "client"
     """zenoh mode: client | peer"""
-    robot: str = "panda"
-    """robot name (urdf/<robot>.toml) or path to a robot TOML"""
-    prefix: str = "puppeteer"
-    """key prefix: keys live under <prefix>/<robot>/"""
     fps: int = 30
     """sampling rate of the recorded frames"""
     wait: float = 0.0
@@ -70,19 +65,19 @@ class RecordOptions:
     """a simulated scene with objects (urdf/scenes/<name>.toml, e.g. `stack`): also record its
     object poses (observation.environment_state), the trial's next.success / next.done and the
     episode's success, duration_s and seed"""
-    log_level: str = "INFO"
 
 
-def connect_with_retry(connect: tuple[str, ...], mode: str, wait_s: float):
-    """Open the zenoh session, retrying for `wait_s`; returns (session, None) or (None, reason)."""
+def connect_with_retry(link, wait_s: float):
+    """Open the zenoh session of `link` (a LinkConfig), retrying for `wait_s`; returns
+    (session, None) or (None, reason)."""
     import zenoh
 
-    from ar_puppeteer.transport.link import LinkConfig, open_session
+    from ar_puppeteer.transport.link import open_session
 
     end = time.monotonic() + max(0.0, wait_s)
     while True:
         try:
-            return open_session(LinkConfig(mode=mode, connect=tuple(connect))), None
+            return open_session(link), None
         except zenoh.ZError as exc:
             reason = str(exc).split(" at /")[0].strip()
             if time.monotonic() >= end:
@@ -107,56 +102,63 @@ def camera_channels(opts: RecordOptions) -> list:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import tyro
-
-    from ar_puppeteer.core.config import load_robot
-    from ar_puppeteer.core.errors import ArPuppeteerError
+    from ar_puppeteer.apps.options import check_positive, cli, fail
+    from ar_puppeteer.apps.process import StopSignals
+    from ar_puppeteer.core.errors import ArPuppeteerError, ConfigError
     from ar_puppeteer.recorder.recorder import Recorder, RecorderConfig, open_writer
-    from ar_puppeteer.recorder.scene_channel import SceneChannel
-    from ar_puppeteer.wire.keys import Keys
 
-    opts = tyro.cli(RecordOptions, args=argv, description=__doc__.split("\n\n")[0])
-    logging.basicConfig(level=opts.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    cfg = RecorderConfig(root=opts.root, fps=opts.fps, rate_threshold=opts.rate_threshold,
-                         max_bad_share=opts.max_bad_share, command_timeout_s=opts.command_timeout_s,
-                         leader_timeout_s=opts.leader_timeout_s, state_timeout_s=opts.state_timeout_s,
-                         file_size_mb=opts.file_size_mb, spill_dir=opts.spill_dir, retry_every_s=opts.retry_s)
-    try:
-        robot = load_robot(opts.robot)
-        keys = Keys(opts.prefix, robot.name)
-        channels = camera_channels(opts)
-        if opts.scene:
-            channels.append(SceneChannel.for_scene(opts.scene))
-        writer = open_writer(robot, cfg, channels)   # lock first: a second recorder leaves the root untouched
-    except ArPuppeteerError as exc:
-        log.error("%s", exc)
-        return EXIT_USAGE
-    session, reason = connect_with_retry(opts.connect, opts.mode, opts.wait)
-    if session is None:
-        writer.close()
-        log.error("follower unreachable at %s: %s (is it running? --wait S retries for S seconds)",
-                  ",".join(opts.connect), reason)
-        return EXIT_UNREACHABLE
-    try:
+    prog = "ar-puppeteer record"
+    # Saving the open episode on SIGINT/SIGTERM may take longer than a leader's shutdown.
+    with StopSignals(grace_s=5.0) as stopper:
+        opts = cli(RecordOptions, argv, prog, __doc__.split("\n\n")[0])
         try:
-            rec = Recorder(session, keys, robot, cfg, writer=writer, channels=channels)
+            opts.setup_logging()
+            robot, keys = opts.check_robot()
+            if opts.mode not in ("client", "peer"):
+                raise ConfigError(f"--mode {opts.mode!r} is not one of client, peer")
+            check_positive("--fps", opts.fps, 1000)
+            if opts.wait < 0:
+                raise ConfigError(f"--wait {opts.wait} must be >= 0")
+            sec = opts.check_security("recorder", opts.connect)
+            link = sec.link(opts.mode)
+            cfg = RecorderConfig(root=opts.root, fps=opts.fps, rate_threshold=opts.rate_threshold,
+                                 max_bad_share=opts.max_bad_share,
+                                 command_timeout_s=opts.command_timeout_s,
+                                 leader_timeout_s=opts.leader_timeout_s,
+                                 state_timeout_s=opts.state_timeout_s,
+                                 file_size_mb=opts.file_size_mb, spill_dir=opts.spill_dir,
+                                 retry_every_s=opts.retry_s)
+            channels = camera_channels(opts)
+            if opts.scene:
+                from ar_puppeteer.recorder.scene_channel import SceneChannel
+                channels.append(SceneChannel.for_scene(opts.scene))
+            writer = open_writer(robot, cfg, channels)   # lock first: a second recorder leaves the root untouched
         except ArPuppeteerError as exc:
+            return fail(prog, exc)
+        session, reason = connect_with_retry(link, opts.wait)
+        if session is None:
             writer.close()
-            log.error("%s", exc)
-            return EXIT_USAGE
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: rec.stop_event.set())
-        if opts.task:
-            if not rec.wait_follower(max(5.0, opts.wait)):
-                log.warning("no follower state yet on %s; --task will be refused", keys.state)
-            rec.request("start", opts.task)
-        log.info("recorder ready: %s at %d fps, %d episodes so far, control on %s",
-                 opts.root, opts.fps, rec.writer.total_episodes, keys.recorder_control)
+            log.error("follower unreachable at %s: %s (is it running? --wait S retries for S seconds)",
+                      ",".join(link.connect), reason)
+            return EXIT_UNREACHABLE
         try:
-            rec.run()
+            try:
+                rec = Recorder(session, keys, robot, cfg, writer=writer, channels=channels)
+            except ArPuppeteerError as exc:
+                writer.close()
+                return fail(prog, exc)
+            stopper.running(rec.stop_event)
+            if opts.task:
+                if not rec.wait_follower(max(5.0, opts.wait)):
+                    log.warning("no follower state yet on %s; --task will be refused", keys.state)
+                rec.request("start", opts.task)
+            log.info("recorder ready: %s at %d fps, %d episodes so far, control on %s",
+                     opts.root, opts.fps, rec.writer.total_episodes, keys.recorder_control)
+            try:
+                rec.run()
+            finally:
+                rec.close()
+            log.info("recorder stopped: %d episodes in %s", rec.writer.total_episodes, opts.root)
+            return EXIT_OK
         finally:
-            rec.close()
-        log.info("recorder stopped: %d episodes in %s", rec.writer.total_episodes, opts.root)
-        return EXIT_OK
-    finally:
-        session.close()
+            session.close()

@@ -4,8 +4,13 @@ Owns one zenoh session in router mode (leaders, viewers and recorders connect to
 the backend, and four kinds of threads: the 1 kHz control thread (controller), the state
 publisher thread (its own schedule, so a control tick that catches up a stall never delays a
 state sample; both ask for SCHED_FIFO, follower/realtime.py), zenoh's callback threads (command
-validation, liveliness, status queries) and the main thread (status publisher, signal
+validation, binding, liveliness, status queries) and the main thread (status publisher, signal
 handling). Protocol: docs/protocol.md.
+
+Its router is where security is enforced: it listens on tls/ with mutual TLS and applies the
+access-control table (`security/acl.py`) by certificate role; it accepts messages up to
+`--max-message-bytes`; it binds only a leader that names its boot id (the session id, new at
+every start) in a bind request (`follower/validation.py`).
 """
 
 from __future__ import annotations
@@ -13,7 +18,6 @@ from __future__ import annotations
 import json
 import logging
 import secrets
-import signal
 import sys
 import threading
 import time
@@ -22,8 +26,9 @@ from typing import Annotated, Any, Callable
 
 import zenoh
 
+from ar_puppeteer.apps.options import LogOptions, RobotOptions, Secured, SecurityOptions
 from ar_puppeteer.core.config import RobotConfig, load_robot, with_follower
-from ar_puppeteer.core.errors import ArPuppeteerError
+from ar_puppeteer.core.errors import ArPuppeteerError, ConfigError
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.follower.backend import (
     Backend,
@@ -35,30 +40,34 @@ from ar_puppeteer.follower.controller import Controller
 from ar_puppeteer.follower.realtime import DEFAULT_PRIORITY, raise_nice, request_fifo
 from ar_puppeteer.follower.scene_publisher import ScenePublisher, has_world
 from ar_puppeteer.follower.validation import (
+    BIND_REASONS,
+    MAX_BIND_BYTES,
     REASONS,
+    BindVerdict,
     CommandValidator,
     ValidationConfig,
     Verdict,
 )
-from ar_puppeteer.transport.link import JointStatePublisher, LinkConfig, open_session
+from ar_puppeteer.transport.link import JointStatePublisher, open_session, session_sender
+from ar_puppeteer.transport.liveliness import TokenWatcher
 from ar_puppeteer.wire import PROTOCOL_VERSION
 from ar_puppeteer.wire.keys import Keys
 
 log = logging.getLogger("ar_puppeteer.follower")
+MAX_COMMAND_BYTES = 4096
+"""A command is ~270 bytes; a larger payload is refused (`payload`) before it is even copied."""
 
 
-@dataclass(frozen=True)
-class FollowerOptions:
+@dataclass(frozen=True, kw_only=True)
+class FollowerOptions(LogOptions, SecurityOptions, RobotOptions):
     """Follower process options (`ar-puppeteer follower --help`)."""
 
-    robot: str = "panda"
-    """robot name (urdf/<robot>.toml) or path to a robot TOML"""
     backend: str = "sim"
     """arm backend; `sim` simulates the arm"""
-    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
-    """zenoh endpoints this follower's router listens on"""
-    prefix: str = "puppeteer"
-    """key prefix: keys live under <prefix>/<robot>/"""
+    listen: tuple[str, ...] = ("127.0.0.1:7447",)
+    """endpoints to listen on: tls/HOST:PORT (bare HOST:PORT = tls/, tcp/ with --insecure); the follower certificate must name HOST"""
+    follower_id: str = ""
+    """this follower's name in follower/status; a leader with --expect-follower-id binds only that name"""
     state_rate_hz: float | None = None
     """state publish rate (default: robot TOML [follower] state_rate_hz; at most the control rate)"""
     control_rate_hz: float | None = None
@@ -86,7 +95,32 @@ class FollowerOptions:
     """also publish the smoothed, limited target on follower/target at the state rate (benchmarks)"""
     scene_rate_hz: float = 60.0
     """publish rate of scene/poses (object poses), when the backend has a world (`mujoco`)"""
-    log_level: str = "INFO"
+    max_message_bytes: int = 1 << 20
+    """largest message the router accepts, larger ones are dropped (a command is ~270 bytes; room left for camera images)"""
+    lifeline_fd: int | None = None
+    """(set by a supervisor such as `ar-puppeteer demo`) stop when this pipe reports EOF"""
+
+    def check(self) -> Secured:
+        """Validate what can be checked before starting; the checked endpoints and credentials."""
+        from ar_puppeteer.apps.options import check_positive
+
+        for flag, value in (("--status-rate-hz", self.status_rate_hz),
+                            ("--rebind-after-s", self.rebind_after_s),
+                            ("--future-tolerance-s", self.future_tolerance_s),
+                            ("--max-catchup-s", self.max_catchup_s),
+                            ("--scene-rate-hz", self.scene_rate_hz)):
+            check_positive(flag, value)
+        for flag, value in (("--state-rate-hz", self.state_rate_hz),
+                            ("--control-rate-hz", self.control_rate_hz)):
+            if value is not None:
+                check_positive(flag, value, 100_000)
+        if not 4096 <= self.max_message_bytes <= 1 << 30:
+            raise ConfigError(f"--max-message-bytes {self.max_message_bytes} must be in [4096, 2^30]")
+        if not 0 <= self.rt_priority <= 99:
+            raise ConfigError(f"--rt-priority {self.rt_priority} is outside 0-99")
+        if len(self.follower_id) > 64 or not self.follower_id.isprintable():
+            raise ConfigError("--follower-id must be at most 64 printable characters")
+        return self.check_security("follower", self.listen, listening=True)
 
 
 class _RateLimitedLog:
@@ -111,13 +145,17 @@ class FollowerNode:
     """The follower, usable in-process: `with FollowerNode(opts) as node: node.wait()`.
 
     `on_command(verdict, received_ns)` (optional, runs on zenoh's thread) lets a benchmark see
-    every command with its reception time."""
+    every command with its reception time. Options are validated here (ConfigError), so an
+    in-process follower obeys the same rules as the process (plain TCP only with insecure)."""
 
     def __init__(self, options: FollowerOptions = FollowerOptions(), robot: RobotConfig | None = None,
                  backend: Backend | None = None,
                  on_command: Callable[[Verdict, int], None] | None = None,
                  backend_options: Any = None):
         self.options = options
+        self._security = options.check()
+        self.listen = self._security.endpoints
+        self.secure = self._security.tls
         self.robot = with_follower(robot or load_robot(options.robot), options.smoothing,
                                    options.gain_set)
         self.keys = Keys(options.prefix, self.robot.name)
@@ -140,13 +178,17 @@ class FollowerNode:
         self._reset_request: tuple[int, _RecoverRequest] | None = None
         self.last_reject_reason: str | None = None
         self.last_reject_detail: str | None = None
+        self.binds_accepted = 0
+        self.binds_refused = {r: 0 for r in BIND_REASONS}
         self.states_published = 0
+        self.boot_id = ""
         self._rate_window = (time.monotonic(), 0, 0)  # (t, ticks, states) for measured rates
         self._rates = (0.0, 0.0)
         self._session: zenoh.Session | None = None
         self._thread: threading.Thread | None = None
         self._entities: list = []
         self._scene: ScenePublisher | None = None
+        self._leaders: TokenWatcher | None = None
         self._state_pub: JointStatePublisher | None = None
         self._target_pub: JointStatePublisher | None = None
         self._state_thread: threading.Thread | None = None
@@ -158,11 +200,15 @@ class FollowerNode:
     # lifecycle
     def start(self) -> "FollowerNode":
         o = self.options
+        link = self._security.link("router", listening=True, multicast_scouting=o.multicast,
+                                   acl=self.keys if self.secure else None,
+                                   max_message_bytes=o.max_message_bytes)
         first = self.backend.connect()
         self.controller.start(first, time.monotonic())
-        self._session = open_session(LinkConfig(mode="router", listen=tuple(o.listen),
-                                                multicast_scouting=o.multicast))
+        self._session = open_session(link)
         s, k = self._session, self.keys
+        self.boot_id = session_sender(s).hex()
+        self.validator.boot_id = self.boot_id
         # Batched, not express: with the state thread at SCHED_FIFO and zenoh's own threads not,
         # express samples overflowed the transmit queue whenever the machine was busy (65-96 of
         # 100 samples/s reached a client at load average 10-15; batched: all of them).
@@ -173,10 +219,11 @@ class FollowerNode:
             self._target_pub = JointStatePublisher(s, k.follower_target, self.robot.joint_names,
                                                    priority=zenoh.Priority.INTERACTIVE_LOW)
         self._status_pub = s.declare_publisher(k.follower_status, congestion_control=zenoh.CongestionControl.DROP)
+        self._leaders = TokenWatcher(s, k.leader_alive_any, self._on_leader_token)
         self._entities += [
-            s.liveliness().declare_subscriber(k.leader_alive_any, self._on_leader_token, history=True),
             s.declare_subscriber(k.command, self._on_command),
             s.declare_queryable(k.follower_status, self._on_status_query),
+            s.declare_queryable(k.follower_bind, self._on_bind),
             s.declare_queryable(k.follower_recover, self._on_recover_query),
         ]
         if callable(getattr(self.backend, "reset_objects", None)):
@@ -195,9 +242,14 @@ class FollowerNode:
         self._state_thread.start()
         self._entities.append(s.liveliness().declare_token(k.follower_alive))
         fol = self.robot.follower
-        log.info("follower ready: robot=%s backend=%s listen=%s keys=%s/ control=%.0f Hz state=%.0f Hz "
-                 "smoothing=%s gains=%s", self.robot.name, self.backend.name, ",".join(o.listen),
-                 k.root, self.controller.rate_hz, self.state_rate_hz, fol.smoothing, fol.gain_set)
+        log.info("follower ready: robot=%s backend=%s listen=%s (%s) keys=%s/ boot id %s "
+                 "control=%.0f Hz state=%.0f Hz smoothing=%s gains=%s", self.robot.name,
+                 self.backend.name, ",".join(self.listen), "mutual TLS + access control"
+                 if self.secure else "INSECURE plain TCP", k.root, self.boot_id,
+                 self.controller.rate_hz, self.state_rate_hz, fol.smoothing, fol.gain_set)
+        if not self.secure:
+            log.warning("no TLS, no access control (--insecure): anyone who can reach %s can read "
+                        "everything and move the arm", ",".join(self.listen))
         return self
 
     def stop(self) -> None:
@@ -208,6 +260,8 @@ class FollowerNode:
                 thread.join(timeout=2.0)
                 setattr(self, attr, None)
         if self._session is not None:
+            if self._leaders is not None:
+                self._leaders.close()
             for ent in reversed(self._entities):
                 try:
                     ent.undeclare()
@@ -298,8 +352,8 @@ class FollowerNode:
     def _on_command(self, sample: zenoh.Sample) -> None:
         now_ns, now_s = time.time_ns(), time.monotonic()
         att = sample.attachment
-        raw_att = None if att is None else att.to_bytes()
-        payload = sample.payload.to_bytes()
+        raw_att = None if att is None or len(att) > 64 else att.to_bytes()
+        size = len(sample.payload)
         fault = self.backend.fault
         if fault is not None:   # the arm cannot follow: refuse without binding or sequencing
             with self._lock:
@@ -308,7 +362,12 @@ class FollowerNode:
                 self._reject_log.warning("fault", fault, now_s)
             return
         with self._lock:
-            verdict = self.validator.check(payload, raw_att, now_ns, now_s, self.controller.references())
+            if size > MAX_COMMAND_BYTES:
+                verdict = Verdict(None, "payload", f"{size} bytes (a command is at most "
+                                                   f"{MAX_COMMAND_BYTES})")
+            else:
+                verdict = self.validator.check(sample.payload.to_bytes(), raw_att, now_ns, now_s,
+                                               self.controller.references())
             if verdict.ok:
                 cmd = verdict.command
                 self.controller.set_target(cmd.q, cmd.gripper_m, now_s)
@@ -320,15 +379,34 @@ class FollowerNode:
         if self.on_command is not None:
             self.on_command(verdict, now_ns)
 
-    def _on_leader_token(self, sample: zenoh.Sample) -> None:
-        sender_hex = str(sample.key_expr).rsplit("/", 1)[-1]
-        present = sample.kind == zenoh.SampleKind.PUT
+    def _on_leader_token(self, key: str, present: bool) -> None:
+        sender_hex = key.rsplit("/", 1)[-1]
         with self._lock:
             self.validator.leader_token(sender_hex, present)
         log.info("leader token %s %s", sender_hex, "appeared" if present else "gone")
 
     def _on_status_query(self, query: zenoh.Query) -> None:
         query.reply(self.keys.follower_status, json.dumps(self.status()))
+
+    def _on_bind(self, query: zenoh.Query) -> None:
+        payload = query.payload
+        if payload is None or len(payload) > MAX_BIND_BYTES:
+            raw = b"" if payload is None else b"x" * (MAX_BIND_BYTES + 1)   # refused by size
+        else:
+            raw = payload.to_bytes()
+        with self._lock:
+            verdict: BindVerdict = self.validator.bind(raw, time.monotonic())
+            bound = self.validator.bound_leader
+            if verdict.ok:
+                self.binds_accepted += 1
+            else:
+                self.binds_refused[verdict.reason] += 1
+        if verdict.ok:
+            log.info("bound leader %s", verdict.sender_hex)
+        else:
+            self._reject_log.warning(f"bind-{verdict.reason}", f"bind request refused "
+                                     f"({verdict.reason}): {verdict.detail}", time.monotonic())
+        query.reply(self.keys.follower_bind, verdict.to_json(self.boot_id, bound))
 
     # recover (after a fault of a real arm)
     def recover(self, timeout_s: float = 15.0) -> dict:
@@ -423,6 +501,8 @@ class FollowerNode:
             rejected = dict(self.rejected)
             accepted = self.commands_accepted
             last_reason, last_detail = self.last_reject_reason, self.last_reject_detail
+            binds = {"accepted": self.binds_accepted, "refused": dict(self.binds_refused)}
+            leaders = sorted(self.validator.binding.alive_tokens)
         fault = self.backend.fault
         status = "holding" if c.holding or fault is not None else "following"
         if c.holding and accepted == 0 and fault is None:
@@ -433,6 +513,8 @@ class FollowerNode:
             "robot": self.robot.name, "backend": self.backend.name,
             "holding": c.holding or fault is not None, "fault": fault,
             "backend_status": self.backend.status(),
+            "boot_id": self.boot_id, "follower_id": self.options.follower_id,
+            "secure": self.secure, "binds": binds, "leaders_alive": leaders,
             "bound_leader": bound, "commands_accepted": accepted, "rejected": rejected,
             "last_reject_reason": last_reason, "last_reject_detail": last_detail,
             "last_command_age_s": None if last_valid == float("-inf") else round(now - last_valid, 4),
@@ -505,7 +587,8 @@ def parse_cli(argv: list[str] | None) -> tuple[FollowerOptions, Any]:
     description = (__doc__.split("\n\n")[0] + f" Backends ({listing}). "
                    "`--backend NAME --help` lists that backend's options.")
     if extra is None:
-        return tyro.cli(FollowerOptions, args=args, description=description), None
+        return tyro.cli(FollowerOptions, args=args, prog="ar-puppeteer follower",
+                        description=description), None
     clash = {f.name for f in fields(FollowerOptions)} & {f.name for f in fields(extra)}
     if clash:
         raise TypeError(f"backend '{name}' options clash with follower options: {sorted(clash)}")
@@ -513,43 +596,56 @@ def parse_cli(argv: list[str] | None) -> tuple[FollowerOptions, Any]:
     group = name if name.isidentifier() and name != "follower" else "backend"   # the help's group title
     cli = make_dataclass("FollowerCli", [("follower", Annotated[FollowerOptions, omit]),
                                          (group, Annotated[extra, omit])], frozen=True)
-    parsed = tyro.cli(cli, args=args, description=description)
+    parsed = tyro.cli(cli, args=args, prog="ar-puppeteer follower", description=description)
     return parsed.follower, getattr(parsed, group)
 
 
 def main(argv: list[str] | None = None) -> int:
-    opts, backend_options = parse_cli(argv)
-    logging.basicConfig(level=opts.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    # A thread waiting for the GIL gets it after at most this long (default 5 ms): the 1 kHz
-    # loop must not wait a whole default interval behind a zenoh callback.
-    sys.setswitchinterval(5e-4)
-    # Before the session exists: every thread created from here on (zenoh's) inherits it. Only
-    # in the process, never for an in-process FollowerNode (it would renice its caller).
-    nice_note = (raise_nice(-10, "follower zenoh and main threads") if opts.rt_priority > 0
-                 else None)
-    try:
-        node = FollowerNode(opts, backend_options=backend_options)
-    except ArPuppeteerError as exc:
-        log.error("%s", exc)
-        return 2
-    if nice_note is not None:
-        node.realtime["other"] = nice_note
-    stop = node.stop_event
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    try:
-        node.start()
-    except ArPuppeteerError as exc:   # e.g. the robot is unreachable: one clear line
-        log.error("follower failed to start: %s", exc)
-        node.stop()
-        return 2
-    except Exception as exc:  # e.g. the listen endpoint is taken: say so and exit non-zero
-        log.error("follower failed to start: %s", exc)
-        node.stop()
-        return 1
-    try:
-        node.wait()
-    finally:
-        node.stop()
-    log.info("follower stopped")
-    return 0
+    from ar_puppeteer.apps.options import fail
+    from ar_puppeteer.apps.process import StopSignals, watch_lifeline
+
+    prog = "ar-puppeteer follower"
+    with StopSignals() as stopper:
+        opts, backend_options = parse_cli(argv)
+        try:
+            opts.setup_logging()
+            # A thread waiting for the GIL gets it after at most this long (default 5 ms): the
+            # 1 kHz loop must not wait a whole default interval behind a zenoh callback.
+            sys.setswitchinterval(5e-4)
+            opts.check()
+            # Before the session exists: every thread created from here on (zenoh's) inherits
+            # it. Only in the process, never for an in-process FollowerNode (it would renice
+            # its caller).
+            nice_note = (raise_nice(-10, "follower zenoh and main threads") if opts.rt_priority > 0
+                         else None)
+            node = FollowerNode(opts, backend_options=backend_options)
+        except ArPuppeteerError as exc:
+            return fail(prog, exc)
+        if nice_note is not None:
+            node.realtime["other"] = nice_note
+        if opts.lifeline_fd is not None:
+            watch_lifeline(opts.lifeline_fd, stopper)
+        stopper.running(node.stop_event)
+        try:
+            node.start()
+        except ArPuppeteerError as exc:   # e.g. the robot is unreachable: one clear line
+            log.error("follower failed to start: %s", exc)
+            node.stop()
+            return 2
+        except Exception as exc:  # e.g. the listen endpoint is taken: say so and exit non-zero
+            log.error("follower failed to start: %s", _start_error(exc, node.listen))
+            node.stop()
+            return 1
+        try:
+            node.wait()
+        finally:
+            node.stop()
+        log.info("follower stopped")
+        return 0
+
+
+def _start_error(exc: Exception, listen: tuple[str, ...]) -> str:
+    text = str(exc)
+    if "in use" in text.lower():
+        return f"{', '.join(listen)}: the port is in use (another follower?): {text}"
+    return text

@@ -3,10 +3,18 @@
 Pure logic (no zenoh): the node feeds it raw sample bytes and the times of reception. A command
 is either accepted whole or refused with exactly one reason; a refused command changes nothing,
 not even the sequence bookkeeping or the binding. Rules and their order are in docs/protocol.md.
+
+Binding: only the bound leader's commands are accepted, and a leader binds only with a bind
+request naming this follower's boot id (its session id, new at every start, which a leader
+learns from the `state` samples it aligned to). So after a restart no stream from before it is
+adopted, however valid its samples look. A sequence number may only move forward, by at most
+`max_seq_jump` per accepted command: a forged far-ahead number cannot lock the real leader out.
 """
 
 from __future__ import annotations
 
+import json
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -49,6 +57,47 @@ class ValidationConfig:
     future_tolerance_s: float = 0.05   # clocks of leader and follower must agree to this (NTP)
     rebind_after_s: float = 2.0        # silence after which a token-less leader may be replaced
     limit_tolerance: float = 1e-9
+    max_seq_jump: int = 1000           # a sequence number this far ahead of the last is refused
+
+
+BIND_REASONS = ("malformed", "boot_id", "bound", "sequence")
+"""Why a bind request is refused (counted in follower/status `binds_refused`)."""
+MAX_BIND_BYTES = 512
+_HEX32 = re.compile(r"[0-9a-f]{32}")
+
+
+@dataclass(frozen=True)
+class BindVerdict:
+    ok: bool
+    reason: str | None = None     # one of BIND_REASONS when refused
+    detail: str = ""
+    sender_hex: str | None = None
+
+    def to_json(self, boot_id: str, bound: str | None) -> str:
+        return json.dumps({"v": 1, "ok": self.ok, "reason": self.reason, "detail": self.detail,
+                           "boot_id": boot_id, "bound_leader": bound})
+
+
+def parse_bind_request(raw: bytes) -> tuple[str, str, int]:
+    """`{"v": 1, "boot_id": hex, "sender": hex, "seq": int}` -> (boot_id, sender, seq); raises
+    ValueError with the reason for anything else (size, JSON, types, ranges)."""
+    if len(raw) > MAX_BIND_BYTES:
+        raise ValueError(f"bind request of {len(raw)} bytes (max {MAX_BIND_BYTES})")
+    try:
+        obj = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise ValueError(f"bind request is not JSON: {str(exc)[:80]}") from None
+    if not isinstance(obj, dict) or set(obj) != {"v", "boot_id", "sender", "seq"}:
+        raise ValueError("bind request must be an object with exactly v, boot_id, sender, seq")
+    v, boot, sender, seq = obj["v"], obj["boot_id"], obj["sender"], obj["seq"]
+    if type(v) is not int or v != 1:
+        raise ValueError(f"bind request version {v!r}, expected 1")
+    for name, value in (("boot_id", boot), ("sender", sender)):
+        if not (isinstance(value, str) and _HEX32.fullmatch(value)):
+            raise ValueError(f"{name} must be 32 lowercase hex digits")
+    if type(seq) is not int or not 0 <= seq < 2**64:
+        raise ValueError("seq must be an integer in [0, 2^64)")
+    return boot, sender, seq
 
 
 @dataclass
@@ -67,7 +116,8 @@ class Binding:
 
 
 class CommandValidator:
-    def __init__(self, config: RobotConfig, model: RobotModel, vcfg: ValidationConfig):
+    def __init__(self, config: RobotConfig, model: RobotModel, vcfg: ValidationConfig,
+                 boot_id: str = ""):
         self.names = config.joint_names
         self.n = config.n_joints
         self.q_min = model.q_min.copy()
@@ -75,6 +125,7 @@ class CommandValidator:
         self.g_lo = min(config.gripper_closed_m, config.gripper_open_m)
         self.g_hi = max(config.gripper_closed_m, config.gripper_open_m)
         self.cfg = vcfg
+        self.boot_id = boot_id
         self.binding = Binding()
         self._peers: dict[str, _Peer] = {}
 
@@ -92,9 +143,9 @@ class CommandValidator:
         return self.binding.sender_hex
 
     def may_bind(self, sender_hex: str, now_s: float) -> bool:
-        """The first sender binds. Another one takes over only once the bound leader is gone:
-        its liveliness token disappeared, or, if it never declared one, it has been silent for
-        `rebind_after_s`. A bound leader whose token is alive is never replaced."""
+        """The first bind request binds. Another leader takes over only once the bound leader is
+        gone: its liveliness token disappeared, or, if it never declared one, it has been silent
+        for `rebind_after_s`. A bound leader whose token is alive is never replaced."""
         b = self.binding
         if b.sender_hex is None or b.sender_hex == sender_hex:
             return True
@@ -104,6 +155,36 @@ class CommandValidator:
             return True
         last = self._peers.get(b.sender_hex, _Peer()).last_accepted_s
         return now_s - last > self.cfg.rebind_after_s
+
+    def bind(self, request: bytes, now_s: float) -> BindVerdict:
+        """Handle a bind request (never raises). On success its sender is the bound leader and
+        its next command must carry a sequence number above the request's `seq`."""
+        try:
+            boot, sender, seq = parse_bind_request(request)
+        except ValueError as exc:
+            return BindVerdict(False, "malformed", str(exc))
+        if boot != self.boot_id:
+            return BindVerdict(False, "boot_id", f"names boot id {boot}, this follower is "
+                                                 f"{self.boot_id}: realign to its state first",
+                               sender)
+        if not self.may_bind(sender, now_s):
+            b = self.binding
+            why = ("whose liveliness token is alive" if b.sender_hex in b.alive_tokens else
+                   f"which has no liveliness token and sent a command less than "
+                   f"{self.cfg.rebind_after_s} s ago")
+            return BindVerdict(False, "bound", f"bound to leader {b.sender_hex}, {why}", sender)
+        peer = self._peers.get(sender)
+        if peer is not None and (seq < peer.last_seq or (
+                sender == self.binding.sender_hex and seq > peer.last_seq + self.cfg.max_seq_jump)):
+            return BindVerdict(False, "sequence", f"seq {seq} after {peer.last_seq} from {sender}",
+                               sender)
+        if peer is None:
+            peer = self._peers[sender] = _Peer()
+        peer.last_seq = seq
+        peer.last_accepted_s = now_s
+        self.binding.sender_hex = sender
+        self.binding.had_token = sender in self.binding.alive_tokens
+        return BindVerdict(True, sender_hex=sender)
 
     def check(self, payload: bytes, attachment: bytes | None, now_ns: int, now_s: float,
               references: tuple[np.ndarray, ...]) -> Verdict:
@@ -134,12 +215,17 @@ class CommandValidator:
         if not np.all(np.isfinite(pos)):
             return Verdict(None, "nonfinite", f"NaN/inf in position {pos.tolist()}")
         sender = att.sender_hex
-        if not self.may_bind(sender, now_s):
-            return Verdict(None, "sender", f"sender {sender} is not the bound leader "
-                                           f"{self.binding.sender_hex}")
-        peer = self._peers.get(sender)
-        if peer is not None and att.seq <= peer.last_seq:
+        if sender != self.binding.sender_hex:
+            bound = self.binding.sender_hex
+            return Verdict(None, "sender", f"sender {sender} is not bound (no bind request since "
+                                           "this follower started)" if bound is None else
+                                           f"sender {sender} is not the bound leader {bound}")
+        peer = self._peers[sender]
+        if att.seq <= peer.last_seq:
             return Verdict(None, "sequence", f"seq {att.seq} after {peer.last_seq} from {sender}")
+        if att.seq > peer.last_seq + self.cfg.max_seq_jump:
+            return Verdict(None, "sequence", f"seq {att.seq} jumps {att.seq - peer.last_seq} ahead "
+                                             f"of {peer.last_seq} (max {self.cfg.max_seq_jump})")
         age_s = (now_ns - att.stamp_ns) * 1e-9
         if age_s > self.cfg.max_command_age_s:
             return Verdict(None, "stale", f"command is {age_s * 1e3:.1f} ms old, "
@@ -162,12 +248,7 @@ class CommandValidator:
             if dev[j] > self.cfg.max_step_rad:
                 return Verdict(None, "step", f"{self.names[j]} moves {dev[j]:.3f} rad from the current "
                                              f"target/position, max {self.cfg.max_step_rad}")
-        if peer is None:
-            peer = self._peers[sender] = _Peer()
         peer.last_seq = att.seq
         peer.last_accepted_s = now_s
-        if self.binding.sender_hex != sender:
-            self.binding.sender_hex = sender
-            self.binding.had_token = sender in self.binding.alive_tokens
         return Verdict(Command(q=q.copy(), gripper_m=grip, seq=att.seq, stamp_ns=att.stamp_ns,
                                sender_hex=sender))

@@ -153,7 +153,8 @@ def recording_view(raw: dict | None) -> dict | None:
             **{k: v for k, v in raw.items() if k not in ("recording", "active", "task", "episode")}}
 
 
-def _message(teleop, presence, locked: bool, reasons: list[str], endpoint: str) -> str:
+def _message(teleop, presence, locked: bool, reasons: list[str], endpoint: str,
+             follower=None) -> str:
     """The current state in one line (a notice is a separate field: it never hides a lock)."""
     if not teleop.initialised:
         if presence.reason:
@@ -165,6 +166,9 @@ def _message(teleop, presence, locked: bool, reasons: list[str], endpoint: str) 
         return "LOCKED: " + "; ".join(reasons) + "; " + then
     if locked:
         return "LOCKED: " + "; ".join(reasons) + "; press Realign"
+    if follower is not None and not follower.bound:
+        return "aligned; waiting for the follower to accept this leader" + (
+            f" ({follower.bind_problem})" if follower.bind_problem else "")
     sphere = teleop.grasp.state.value
     if sphere == "FAULT":
         return f"FAULT: {teleop.grasp.fault_reason}; let go and grasp again"
@@ -227,7 +231,7 @@ def build_status(teleop, follower, now: float, seq: int, *, endpoint: str = "",
         commands_sent=teleop.commands_sent, events_applied=teleop.events_applied,
         ignored_other_operator=teleop.ignored_other_operator, rejected=dict(rejected or {}),
         last_rejection=last_rejection,
-        message=_message(teleop, presence, locked, lock_reasons, endpoint),
+        message=_message(teleop, presence, locked, lock_reasons, endpoint, follower),
         command_rate_hz=1.0 / interval if interval > 0 and streaming else 0.0,
         ik_us=teleop.ik_us,
         tick_us=tick_us, follower_latency_ms=latency,

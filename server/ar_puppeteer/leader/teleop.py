@@ -62,6 +62,9 @@ class FollowerView:
     alive: bool | None = None            # liveliness token present; None = never seen one
     age_s: float | None = None           # its age in leader awake time (health.StateAge);
     # None = plain `now - state.received_s` (tests of the pure step)
+    bound: bool = True                   # this follower accepted this leader (binding): commands
+                                         # reach it; False after a follower (re)start until it has
+    bind_problem: str | None = None      # why it has not (refused, no answer), for the status
 
 
 @dataclass(frozen=True)
@@ -178,7 +181,7 @@ class Teleop:
             # fire first: the latch above uses the same timeout), so a loss has one reason.
             self.decision = self.gate.check(now, q, self.arm.qdot, state.q,
                                             now - self._age(now, follower))
-            if not self.decision.locked:
+            if not self.decision.locked and follower.bound:
                 command = Command(q, self.gripper_m)
                 self.commands_sent += 1
                 self.command_q, self.command_gripper_m = q, self.gripper_m

@@ -35,6 +35,7 @@ from ar_puppeteer.recorder.health import episode_health, frame_flags
 from ar_puppeteer.recorder.saver import EpisodeSaver
 from ar_puppeteer.recorder.spill import FinishedEpisode, SpillDir, default_spill_dir
 from ar_puppeteer.transport.link import StateSubscriber
+from ar_puppeteer.transport.liveliness import TokenWatcher
 from ar_puppeteer.wire import PROTOCOL_VERSION, joint_state
 from ar_puppeteer.wire.attachment import Attachment, AttachmentError
 from ar_puppeteer.wire.keys import Keys
@@ -110,7 +111,7 @@ class Recorder:
                 session.declare_subscriber(keys.command, self._on_command),
                 session.declare_subscriber(keys.leader_status, self._on_leader_status),
                 session.declare_subscriber(keys.recorder_control, self._on_control),
-                session.liveliness().declare_subscriber(keys.follower_alive, self._on_follower_token, history=True),
+                TokenWatcher(session, keys.follower_alive, self._on_follower_token),
             ]
             self._status_pub = session.declare_publisher(keys.recorder_status)
             self._entities += [self._status_pub,
@@ -151,9 +152,9 @@ class Recorder:
                 return
             self._latest.leader = (status, now)
 
-    def _on_follower_token(self, sample: zenoh.Sample) -> None:
+    def _on_follower_token(self, _key: str, present: bool) -> None:
         with self._latest.lock:
-            self._latest.follower_token = sample.kind == zenoh.SampleKind.PUT
+            self._latest.follower_token = present
         self._status_dirty.set()
 
     def _on_control(self, sample: zenoh.Sample) -> None:

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
+from ar_puppeteer.apps.options import ConnectOptions, LogOptions, RobotOptions, SecurityOptions
 from ar_puppeteer.core.config import RobotConfig
 from ar_puppeteer.core.errors import ArPuppeteerError
 from ar_puppeteer.recorder.follower_watch import StatusWatch, leader_alive
@@ -309,19 +310,14 @@ def _approach(client, watch, state, target_q: np.ndarray, target_g: float, fps: 
     return s
 
 
-@dataclass(frozen=True)
-class ReplayOptions:
+@dataclass(frozen=True, kw_only=True)
+class ReplayOptions(LogOptions, SecurityOptions, ConnectOptions, RobotOptions):
     """Replay options (`ar-puppeteer replay --help`)."""
 
     dataset: tyro.conf.Positional[Path]
     """dataset directory written by `ar-puppeteer record`"""
     episode: int = 0
     """episode index"""
-    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
-    """zenoh endpoints of the follower's router"""
-    robot: str = "panda"
-    """robot name (urdf/<robot>.toml) or path to a robot TOML"""
-    prefix: str = "puppeteer"
     wait: float = 0.0
     """seconds to keep retrying while the follower is unreachable (0: fail at once, exit 3)"""
     approach: bool = False
@@ -336,36 +332,46 @@ class ReplayOptions:
     """stop if the tracking error exceeds this (default 2 x thresholds.divergence_rad)"""
     json_out: Path | None = None
     """also write the report as JSON here"""
-    log_level: str = "INFO"
 
 
 def main(argv: list[str] | None = None) -> int:
+    from ar_puppeteer.apps.options import fail
+    from ar_puppeteer.apps.process import StopSignals
+    from ar_puppeteer.core.errors import ConfigError
+    from ar_puppeteer.core.robot_model import RobotModel
+    from ar_puppeteer.recorder.dataset import read_episode, read_info
+
+    prog = "ar-puppeteer replay"
+    with StopSignals():   # nothing to save: a signal ends the replay at once (the follower holds)
+        opts = tyro.cli(ReplayOptions, args=argv, prog=prog, description=__doc__.split("\n\n")[0])
+        try:
+            opts.setup_logging()
+            robot, keys = opts.check_robot()
+            if opts.wait < 0:
+                raise ConfigError(f"--wait {opts.wait} must be >= 0")
+            sec = opts.check_security("leader", opts.connect)
+            model = RobotModel(robot)
+            info = read_info(opts.dataset)
+            episode = read_episode(opts.dataset, opts.episode)
+            check_episode(np.asarray(episode["action"], dtype=float), robot, model.q_min, model.q_max)
+        except ArPuppeteerError as exc:
+            fail(prog, exc)
+            return EXIT_USAGE
+        return _replay(opts, robot, keys, sec, model, info, episode)
+
+
+def _replay(opts, robot, keys, sec, model, info, episode) -> int:
     import zenoh
 
     from ar_puppeteer.client import FollowerClient
-    from ar_puppeteer.core.config import load_robot
-    from ar_puppeteer.core.robot_model import RobotModel
-    from ar_puppeteer.recorder.dataset import read_episode, read_info
-    from ar_puppeteer.wire.keys import Keys
 
-    opts = tyro.cli(ReplayOptions, args=argv, description=__doc__.split("\n\n")[0])
-    logging.basicConfig(level=opts.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    try:
-        robot = load_robot(opts.robot)
-        model = RobotModel(robot)
-        info = read_info(opts.dataset)
-        episode = read_episode(opts.dataset, opts.episode)
-        check_episode(np.asarray(episode["action"], dtype=float), robot, model.q_min, model.q_max)
-    except ArPuppeteerError as exc:
-        log.error("%s", exc)
-        return EXIT_USAGE
     settings = ReplaySettings(approach=opts.approach, approach_speed_rad_s=opts.approach_speed_rad_s,
                               settle_rad=opts.settle_rad, align_timeout_s=opts.align_timeout_s,
                               abort_error_rad=opts.abort_error_rad)
-    endpoints = ",".join(opts.connect)
+    endpoints = ",".join(sec.endpoints)
     try:
-        fc = FollowerClient(tuple(opts.connect), Keys(opts.prefix, robot.name), robot,
-                            connect_timeout_s=opts.wait)
+        fc = FollowerClient(sec.endpoints, keys, robot, role="leader", pki=sec.pki,
+                            credentials=sec.credentials, connect_timeout_s=opts.wait)
     except zenoh.ZError as exc:
         log.error("follower unreachable at %s: %s (is it running? --wait S retries for S seconds)",
                   endpoints, str(exc).split(" at /")[0].strip())

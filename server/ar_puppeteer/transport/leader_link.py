@@ -3,6 +3,12 @@
 It implements `leader.link.LeaderLinkApi`, the only network interface the owner loop knows.
 zenoh callbacks run on zenoh's threads, so they only store the newest value or hand an input
 payload to the subscribed input device; the owner loop reads the rest through `follower()`.
+
+Binding: when the owner loop has aligned to a follower state it calls `on_aligned`; a `Binder`
+thread (transport/binding.py) then asks that follower, named by the boot id of the state and
+checked against `LinkConfig.follower_id` when one is expected, to bind this leader. Commands go
+out only while the newest state comes from the follower that accepted: a restarted follower
+gets none until the leader has realigned and bound again.
 """
 
 from __future__ import annotations
@@ -16,10 +22,12 @@ from typing import Callable
 import numpy as np
 import zenoh
 
+from ar_puppeteer.core.state import FollowerState
 from ar_puppeteer.leader.link import LeaderLinkApi
 from ar_puppeteer.leader.scene import EMPTY as EMPTY_SCENE
 from ar_puppeteer.leader.scene import SceneSnapshot
 from ar_puppeteer.leader.teleop import FollowerView
+from ar_puppeteer.transport.binding import Binder, small_json
 from ar_puppeteer.transport.link import (
     CommandPublisher,
     LinkConfig,
@@ -27,9 +35,11 @@ from ar_puppeteer.transport.link import (
     zenoh_config,
 )
 from ar_puppeteer.transport.scene_link import SceneLink
+from ar_puppeteer.transport.liveliness import TokenWatcher
 from ar_puppeteer.wire.keys import Keys
 
 MAX_RECORDER_STATUS_BYTES = 8192
+MAX_FOLLOWER_STATUS_BYTES = 16384
 log = logging.getLogger("ar_puppeteer.leader")
 
 
@@ -61,10 +71,11 @@ class LeaderLink(LeaderLinkApi):
         self.endpoint = ",".join(link.connect) or ",".join(link.listen) or "(scouting)"
         self.session: zenoh.Session | None = None
         self._lock = threading.Lock()
-        self._follower_tokens: set[str] = set()
-        self._liveliness_seen = False
+        self._follower: TokenWatcher | None = None
         self._recorder_status: dict | None = None
         self._recorder_t: float | None = None
+        self._follower_status: dict | None = None
+        self._config = leader_zenoh_config(link)   # missing certificates raise here, at once
         self._on_input: Callable[[bytes], None] | None = None
         self._names, self._n = tuple(joint_names), n_joints
         self._ready = threading.Event()
@@ -87,7 +98,7 @@ class LeaderLink(LeaderLinkApi):
         while not self._stop.is_set():
             self.open_attempts += 1
             try:
-                session = zenoh.open(leader_zenoh_config(self.link))
+                session = zenoh.open(self._config)
             except zenoh.ZError as exc:
                 self.last_open_error = str(exc)
                 if self.open_attempts == 1:
@@ -116,36 +127,49 @@ class LeaderLink(LeaderLinkApi):
             keys.leader_status, congestion_control=zenoh.CongestionControl.DROP)
         self._recorder_pub = self.session.declare_publisher(keys.recorder_control)
         self._token = self.session.liveliness().declare_token(keys.leader_alive(self.sender_hex))
-        self._alive_sub = self.session.liveliness().declare_subscriber(
-            keys.follower_alive, self._on_alive, history=True)
+        self._follower = TokenWatcher(self.session, keys.follower_alive, self._on_follower_token)
         self._recorder_sub = self.session.declare_subscriber(keys.recorder_status, self._on_recorder)
+        self._follower_sub = self.session.declare_subscriber(keys.follower_status,
+                                                             self._on_follower_status)
         self._input_sub = self.session.declare_subscriber(keys.leader_input, self._on_input_sample)
         self._scene = SceneLink(self.session, keys)
+        self._binder = Binder(self.session, keys, self.sender_hex, lambda: self.commands.seq,
+                              lambda: self.state.latest_with_sender()[1], self.endpoint,
+                              self.link.follower_id)
 
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        with self._lock:
-            self._liveliness_seen = True
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._follower_tokens.add(key)
-            else:
-                self._follower_tokens.discard(key)
+    def _on_follower_status(self, sample: zenoh.Sample) -> None:
+        status = small_json(sample.payload, MAX_FOLLOWER_STATUS_BYTES)
+        if status is not None:
+            with self._lock:
+                self._follower_status = status
+
+    def _on_follower_token(self, key: str, present: bool) -> None:
         scene = getattr(self, "_scene", None)   # the token may arrive before it is declared
         if scene is not None:
-            scene.on_follower_token(sample.kind == zenoh.SampleKind.PUT)
+            scene.on_follower_token(present)
 
     def _on_recorder(self, sample: zenoh.Sample) -> None:
-        raw = sample.payload.to_bytes()
-        if len(raw) > MAX_RECORDER_STATUS_BYTES:
-            return
-        try:
-            obj = json.loads(raw)
-        except ValueError:
-            return
-        if isinstance(obj, dict):
+        obj = small_json(sample.payload, MAX_RECORDER_STATUS_BYTES)
+        if obj is not None:
             with self._lock:
                 self._recorder_status = obj
                 self._recorder_t = time.monotonic()
+
+    # --- binding (transport/binding.py) ----------------------------------------------------
+    def on_aligned(self, state: FollowerState) -> None:
+        """The owner loop has just set itself to the newest follower state: ask that follower
+        (the sender of the newest state) to bind this leader; returns at once."""
+        if self.ready:
+            self._binder.request()
+
+    def bound(self) -> bool:
+        """Whether the follower whose state is newest has accepted this leader."""
+        return self.ready and self._binder.bound()
+
+    @property
+    def bind_problem(self) -> str | None:
+        """Why the last bind did not happen (refused, not answered, another follower), or None."""
+        return self._binder.problem if self.ready else None
 
     def _on_input_sample(self, sample: zenoh.Sample) -> None:
         callback = self._on_input
@@ -165,9 +189,15 @@ class LeaderLink(LeaderLinkApi):
         """Newest state; liveliness None until any follower token was seen (a follower
         without one is judged by state age alone)."""
         state = self.state.latest() if self.ready else None
+        watcher = self._follower
+        alive = None if watcher is None or not watcher.seen else watcher.any()
+        bound = self.bound()
+        return FollowerView(state, alive, bound, None if bound else self.bind_problem)
+
+    def follower_status(self) -> dict | None:
+        """The newest follower/status (boot_id, follower_id, counters), or None."""
         with self._lock:
-            alive = bool(self._follower_tokens) if self._liveliness_seen else None
-        return FollowerView(state, alive)
+            return self._follower_status
 
     def recorder_status(self) -> dict | None:
         with self._lock:
@@ -186,7 +216,8 @@ class LeaderLink(LeaderLinkApi):
 
     # --- written by the owner loop ----------------------------------------------------------
     def send_command(self, q: np.ndarray, gripper_m: float) -> None:
-        if self.ready:
+        """Publish a target if bound to the follower whose state is newest; else drop it."""
+        if self.bound():
             self.commands.send(q, gripper_m)
 
     def publish_status(self, status_json: str) -> None:
@@ -204,8 +235,10 @@ class LeaderLink(LeaderLinkApi):
         self._thread.join(timeout=10.0)
         if not self._ready.is_set():
             return
+        self._binder.close()
         self._scene.close()
-        for thing in (self._input_sub, self._recorder_sub, self._alive_sub, self._token,
+        self._follower.close()
+        for thing in (self._input_sub, self._follower_sub, self._recorder_sub, self._token,
                       self._recorder_pub, self._status_pub):
             try:
                 thing.undeclare()

@@ -10,6 +10,11 @@ Publishing options are chosen here, once (rationale in docs/protocol.md):
   the backlog shares a batch and none is lost, at the same median latency (measured: batching
   only merges what is already queued behind a busy link).
 - `state`: priority INTERACTIVE_HIGH, DROP, express: only the newest state matters.
+
+Security is chosen here too: a session with any `tls/` endpoint presents its role's certificate
+and checks the other side's against the CA (mutual TLS, `security/pki.py`); the follower's router
+adds the access-control table (`security/acl.py`) and a bound on what it accepts (message size,
+no shared memory from local processes). See docs/protocol.md, "Security".
 """
 
 from __future__ import annotations
@@ -18,12 +23,17 @@ import json
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import zenoh
 
+from ar_puppeteer.core.errors import ConfigError
 from ar_puppeteer.core.state import FollowerState
+from ar_puppeteer.security.acl import access_control
+from ar_puppeteer.security.endpoints import uses_tls
+from ar_puppeteer.security.pki import Credentials, find_credentials
 from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.attachment import Attachment, AttachmentError, sender_id
 from ar_puppeteer.wire.keys import Keys
@@ -36,12 +46,26 @@ class LinkConfig:
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = False
     lease_ms: int = 1000  # a hung peer is declared gone after this (liveliness)
+    role: str = "leader"  # whose certificate a tls/ session presents (security/pki.py ROLES)
+    pki: Path | None = None  # PKI directory; None: $XDG_CONFIG_HOME/ar-puppeteer/pki
+    credentials: Credentials | None = None  # explicit files (a lab's own CA); else the role's in `pki`
+    acl: Keys | None = None  # router only: enforce security/acl.py for these keys
+    max_message_bytes: int | None = None  # router only: larger messages are dropped on receipt
+    follower_id: str | None = None  # leader: bind only a follower reporting this follower_id
+
+    def tls_credentials(self) -> Credentials | None:
+        """The checked credentials when any endpoint is tls/, else None (CredentialsError if
+        they are missing or do not belong together)."""
+        if not uses_tls((*self.listen, *self.connect)):
+            return None
+        if self.credentials is not None:
+            self.credentials.check()
+            return self.credentials
+        return find_credentials(self.role, self.pki)
 
 
 def zenoh_config(cfg: LinkConfig) -> zenoh.Config:
     if cfg.mode not in ("peer", "client", "router"):
-        from ar_puppeteer.core.errors import ConfigError
-
         raise ConfigError(f"zenoh mode '{cfg.mode}' is not one of: peer, client, router")
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(cfg.mode))
@@ -50,6 +74,26 @@ def zenoh_config(cfg: LinkConfig) -> zenoh.Config:
     conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
     conf.insert_json5("transport/link/tx/lease", json.dumps(cfg.lease_ms))
     conf.insert_json5("timestamping/enabled", json.dumps(False))
+    creds = cfg.tls_credentials()
+    if creds is not None:
+        # A client presents its certificate only with enable_mtls; the router then requires one.
+        tls = {"root_ca_certificate": str(creds.ca), "enable_mtls": True,
+               "connect_certificate": str(creds.cert), "connect_private_key": str(creds.key),
+               "verify_name_on_connect": True, "close_link_on_expiration": True}
+        if cfg.listen:
+            tls.update(listen_certificate=str(creds.cert), listen_private_key=str(creds.key))
+        conf.insert_json5("transport/link/tls", json.dumps(tls))
+        if all(e.startswith("tls/") for e in (*cfg.listen, *cfg.connect)):
+            conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
+    if cfg.acl is not None:
+        if creds is None:
+            raise ConfigError("access control needs tls/ endpoints (the role is the certificate's name)")
+        conf.insert_json5("access_control", json.dumps(access_control(cfg.acl)))
+    if cfg.max_message_bytes is not None:
+        conf.insert_json5("transport/link/rx/max_message_size", json.dumps(int(cfg.max_message_bytes)))
+        # Local publishers would otherwise hand large payloads over in shared memory, around
+        # the limit; the follower takes its input over the link only.
+        conf.insert_json5("transport/shared_memory/enabled", json.dumps(False))
     return conf
 
 
@@ -118,6 +162,7 @@ class StateSubscriber:
         self._n = n_joints
         self._lock = threading.Lock()
         self._latest: FollowerState | None = None
+        self._latest_sender = ""
         self._on_state = on_state
         self.rejected = 0
         self.received = 0
@@ -139,7 +184,7 @@ class StateSubscriber:
                               gripper_m=float(pos[n]), stamp_ns=att.stamp_ns,
                               received_s=time.monotonic(), seq=att.seq, names=msg.names)
         with self._lock:
-            self._latest = state
+            self._latest, self._latest_sender = state, att.sender_hex
             self.received += 1
         if self._on_state is not None:
             self._on_state(state)
@@ -147,6 +192,12 @@ class StateSubscriber:
     def latest(self) -> FollowerState | None:
         with self._lock:
             return self._latest
+
+    def latest_with_sender(self) -> tuple[FollowerState | None, str]:
+        """The newest state and the sender id (hex) of the follower session that sent it: its
+        boot id, new at every follower start (docs/protocol.md, binding)."""
+        with self._lock:
+            return self._latest, self._latest_sender
 
     def close(self) -> None:
         self._sub.undeclare()

@@ -9,9 +9,12 @@ Layout (36 bytes, little-endian, struct format `<2sBBQq16s`):
 | 3 | 1 | flags (reserved, 0) |
 | 4 | 8 | uint64 sequence number, +1 per sample from one sender |
 | 12 | 8 | int64 source timestamp, ns since the Unix epoch (`time.time_ns()`) |
-| 20 | 16 | sender id (the sending zenoh session's id, 16 bytes) |
+| 20 | 16 | sender id: the sending zenoh session's id as a 128-bit big-endian number |
 
-A sample whose attachment is missing or malformed is refused by the receiver.
+The sender id is `int(str(zid), 16).to_bytes(16, "big")`: its hex is the session id zenoh
+prints, left-padded with zeros to 32 digits (zenoh drops leading zeros when printing). Beware
+`bytes(zid)`: the same 16 bytes in little-endian order. A sample whose attachment is missing or
+malformed is refused by the receiver.
 """
 
 from __future__ import annotations
@@ -58,7 +61,8 @@ class Attachment:
 
 
 def sender_id(zid) -> bytes:
-    """16 bytes from a zenoh session id (`session.info.zid()`), zero-padded on the right."""
-    text = str(zid)
-    raw = bytes.fromhex(text if len(text) % 2 == 0 else "0" + text)  # zids drop leading zeros
-    return raw[:16].ljust(16, b"\0")
+    """The 16 sender bytes of a zenoh session id (`session.info.zid()` or its string)."""
+    value = int(str(zid), 16)
+    if not 0 < value < 1 << 128:
+        raise ValueError(f"zenoh session id {zid!s} is not 1 to 16 bytes")
+    return value.to_bytes(16, "big")

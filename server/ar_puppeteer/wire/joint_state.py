@@ -5,7 +5,9 @@ zenoh-bridge-ros2dds forwards to and from ROS 2. Both directions are written her
 `struct` because they run on every command and state sample: encoding builds the constant
 names/frame-id bytes once per publisher and packs a message in one call (~5 us against ~26 us
 through rosbags' object model); decoding bounds-checks every length against the buffer before
-using it (the payload is untrusted) and reads the arrays with `np.frombuffer`.
+using it (the payload is untrusted) and reads the arrays with `np.frombuffer`. Like rosbags, it
+refuses a message followed by more than 3 bytes (alignment padding, which must be zero) and a
+string whose length does not end on its NUL terminator.
 tests/test_wire.py checks both against rosbags and pycdr2, and fuzzes the decoder.
 """
 
@@ -119,7 +121,9 @@ def _decode(b: bytes) -> JointStateMsg:
         at += 4
         if length > size - at:
             raise ValueError(f"string of {length} bytes at offset {at} overruns {size} bytes")
-        return b[at:at + max(length - 1, 0)].decode(), at + length   # length counts the NUL
+        if length == 0 or b[at + length - 1] != 0:
+            raise ValueError(f"string at offset {at} does not end with its NUL")
+        return b[at:at + length - 1].decode(), at + length   # length counts the NUL
 
     sec, nsec = struct.unpack_from(e + "iI", b, 4)
     for block, (frame_id, names) in _SEEN_BLOCKS.items():   # a stream repeats its names
@@ -138,7 +142,7 @@ def _decode(b: bytes) -> JointStateMsg:
             name, at = string(at)
             names.append(name)
         names = tuple(names)
-        if len(_SEEN_BLOCKS) < 16:
+        if len(_SEEN_BLOCKS) < 16 and at - 12 <= 1024:   # a few small blocks, never a flood
             _SEEN_BLOCKS[b[12:at]] = (frame_id, names)
     arrays = []
     for _ in range(3):
@@ -153,5 +157,8 @@ def _decode(b: bytes) -> JointStateMsg:
             at += 8 * count
         else:
             arrays.append(np.zeros(0))
+    tail = b[at:]
+    if len(tail) > 3 or tail.strip(b"\0"):
+        raise ValueError(f"{len(tail)} bytes after the message (at most 3 zero bytes of padding)")
     return JointStateMsg(names=names, position=arrays[0], velocity=arrays[1],
                          effort=arrays[2], stamp_ns=sec * 1_000_000_000 + nsec, frame_id=frame_id)

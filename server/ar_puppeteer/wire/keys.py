@@ -54,6 +54,11 @@ class Keys:
         return f"{self.root}/follower/target"
 
     @property
+    def follower_bind(self) -> str:
+        """Queryable: a leader asks the follower to bind it (docs/protocol.md, binding)."""
+        return f"{self.root}/follower/bind"
+
+    @property
     def follower_alive(self) -> str:
         return f"{self.root}/alive/follower"
 

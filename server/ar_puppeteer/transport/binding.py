@@ -1,0 +1,145 @@
+"""Binding, the leader's side: ask a follower to accept this leader's commands.
+
+A bind request is a query on `follower/bind` naming the follower's boot id (the sender of the
+`state` samples the leader aligned to), the leader's sender id and its last sequence number;
+the follower answers once (docs/protocol.md, "Binding"). `request_bind` is one round trip
+(`FollowerClient.bind` uses it); `Binder` runs them on a thread of its own for the leader, so the
+owner loop never waits on the network, and says whether the follower whose state is newest has
+accepted this leader.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from typing import Callable
+
+import zenoh
+
+from ar_puppeteer.wire.keys import Keys
+
+MAX_ANSWER_BYTES = 16384
+RETRIES = 5   # unanswered requests are retried every 0.5 s; a refusal waits for the next realign
+log = logging.getLogger("ar_puppeteer.leader")
+
+
+def small_json(payload: zenoh.ZBytes | None, limit: int = MAX_ANSWER_BYTES) -> dict | None:
+    """A JSON object of at most `limit` bytes, or None (never raises)."""
+    if payload is None or len(payload) > limit:
+        return None
+    try:
+        obj = json.loads(payload.to_bytes())
+    except (ValueError, RecursionError):
+        return None
+    return obj if isinstance(obj, dict) else None
+
+
+def _first_answer(session: zenoh.Session, key: str, timeout_s: float, payload=None) -> dict | None:
+    try:
+        for reply in session.get(key, payload=payload, timeout=timeout_s):
+            if reply.ok is not None:
+                return small_json(reply.ok.payload)
+    except zenoh.ZError:
+        return None
+    return None
+
+
+def request_bind(session: zenoh.Session, keys: Keys, boot_id: str, sender_hex: str, seq: int,
+                 timeout_s: float) -> dict | None:
+    """The follower's answer (`ok`, `reason`, `detail`, ...), or None when none came: timeout,
+    or the router's access control dropped the request (only a `leader` may bind)."""
+    request = json.dumps({"v": 1, "boot_id": boot_id, "sender": sender_hex, "seq": int(seq)})
+    return _first_answer(session, keys.follower_bind, timeout_s, request)
+
+
+def query_status(session: zenoh.Session, keys: Keys, timeout_s: float) -> dict | None:
+    return _first_answer(session, keys.follower_status, timeout_s)
+
+
+class Binder:
+    """Binds the leader to the follower it aligned to, off the owner loop; `close()` stops it.
+
+    `latest_boot()` gives the boot id of the newest state, `seq()` the leader's last sequence
+    number. With `expect_follower_id`, a follower whose status reports another id is never bound
+    (the demo's leader talks only to the follower it started)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, sender_hex: str,
+                 seq: Callable[[], int], latest_boot: Callable[[], str], endpoint: str,
+                 expect_follower_id: str | None = None):
+        self._session, self._keys, self._sender = session, keys, sender_hex
+        self._seq, self._latest_boot = seq, latest_boot
+        self.endpoint, self.expect_follower_id = endpoint, expect_follower_id
+        self.problem: str | None = None     # why the last attempt did not bind, for the UI/log
+        self._lock = threading.Lock()
+        self._wanted: str | None = None     # boot id the owner loop asked to bind
+        self._bound: str | None = None      # boot id of the follower that accepted
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="leader-bind", daemon=True)
+        self._thread.start()
+
+    def request(self, boot_id: str | None = None) -> None:
+        """Bind to `boot_id` (default: the sender of the newest state); returns at once."""
+        boot = boot_id or self._latest_boot()
+        if boot:
+            with self._lock:
+                self._wanted = boot
+            self._wake.set()
+
+    def bound(self) -> bool:
+        """Whether the follower whose state is newest has accepted this leader."""
+        boot = self._latest_boot()
+        with self._lock:
+            return boot != "" and boot == self._bound
+
+    def close(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout=3.0)
+
+    def _run(self) -> None:
+        tries = 0
+        while not self._stop.is_set():
+            self._wake.wait(0.5)
+            self._wake.clear()
+            with self._lock:
+                boot = self._wanted
+            if boot is None or self._stop.is_set():
+                tries = 0
+                continue
+            answered = self._attempt(boot)
+            tries = 0 if answered else tries + 1
+            with self._lock:
+                if (answered or tries >= RETRIES) and self._wanted == boot:
+                    self._wanted = None
+            if tries >= RETRIES:
+                log.warning("giving up binding: %s", self.problem)
+                tries = 0
+
+    def _attempt(self, boot: str) -> bool:
+        """One try; True when it is settled (bound, refused, or not the expected follower)."""
+        expected = self.expect_follower_id
+        if expected is not None:
+            status = query_status(self._session, self._keys, 1.0)
+            if status is None or status.get("boot_id") != boot:
+                self.problem = f"no follower/status from follower {boot} at {self.endpoint}"
+                return False
+            if status.get("follower_id") != expected:
+                self.problem = (f"the follower at {self.endpoint} is '{status.get('follower_id')}', "
+                                f"not the expected '{expected}': not binding")
+                log.error("%s", self.problem)
+                return True
+        answer = request_bind(self._session, self._keys, boot, self._sender, self._seq(), 1.0)
+        if answer is None:
+            self.problem = f"no answer to the bind request at {self.endpoint}"
+            return False
+        if answer.get("ok") is True:
+            with self._lock:
+                self._bound = boot
+            self.problem = None
+            log.info("bound to follower %s at %s", boot, self.endpoint)
+        else:
+            self.problem = f"bind refused ({answer.get('reason')}): {answer.get('detail')}"
+            log.warning("%s", self.problem)
+        return True
