@@ -246,7 +246,7 @@ def run_config(model, smoothing: str, gains: str, drag_s: float, tmp: Path) -> d
 
     keys = Keys(robot=model.config.name)
     port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tls/127.0.0.1:{port}"
     follower = start([sys.executable, "-m", "ar_puppeteer.cli", "follower", "--listen", endpoint,
                       "--smoothing", smoothing, "--gain-set", gains, "--publish-target",
                       "--state-rate-hz", "200"], tmp / f"follower-{port}.log", "follower ready")
@@ -358,6 +358,9 @@ def main() -> int:
     args = ap.parse_args()
     if args.leader_child:
         return leader_child(args.leader_child)
+    from ar_puppeteer.security import pki
+
+    pki.use_temporary_pki()   # the follower's mutual TLS, without the user's own files
     from ar_puppeteer.core.robot_model import RobotModel
 
     model = RobotModel.load("panda")

@@ -222,13 +222,13 @@ def run(rt: bool, args, tmp: Path) -> tuple[list, dict]:
 
     keys = Keys()
     port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tls/127.0.0.1:{port}"
     fcmd = [sys.executable, "-m", "ar_puppeteer.cli", "follower", "--listen", endpoint]
     if not rt:
         fcmd += ["--rt-priority", "0"]
     tag = "rt" if rt else "nort"
     follower = Proc(fcmd, tmp / f"follower-{tag}.log", "follower ready")
-    env = {"XDG_CONFIG_HOME": str(tmp / "config"), "XDG_CACHE_HOME": str(tmp / "cache")}
+    env = {"XDG_CACHE_HOME": str(tmp / "cache")}   # XDG_CONFIG_HOME: the bench's throwaway PKI
     leader = Proc([sys.executable, "-m", "ar_puppeteer.cli", "leader", "--follower", endpoint,
                    "--port", str(free_port()), "--xr-port", "0", "--auto-realign-s", "1.0"],
                   tmp / f"leader-{tag}.log", "leader ready", env)
@@ -314,6 +314,9 @@ def main() -> int:
     ap.add_argument("--hogs", type=int, default=4)
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-load-"))
+    from ar_puppeteer.security import pki
+
+    pki.use_temporary_pki()   # mutual TLS for the follower and the leader, not the user's files
     results = {}
     for rt in (False, True):
         results[rt] = run(rt, args, tmp)

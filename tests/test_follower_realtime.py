@@ -83,7 +83,7 @@ def test_refused_realtime_is_one_clear_line_and_the_follower_works(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tls/127.0.0.1:{port}"
     log = tmp_path / "follower.log"
     cmd = ["setpriv", "--inh-caps=-sys_nice", "--bounding-set=-sys_nice", sys.executable, "-m",
            "ar_puppeteer.cli", "follower", "--listen", endpoint]
@@ -123,7 +123,7 @@ def test_a_hung_control_loop_stops_the_state_stream_and_it_resumes():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tls/127.0.0.1:{port}"
     backend = HangableSim(RobotModel(ROBOT))
     opts = FollowerOptions(listen=(endpoint,), rt_priority=0)   # no FIFO inside pytest
     with FollowerNode(opts, robot=ROBOT, backend=backend), \
