@@ -155,7 +155,7 @@ def loop_run(args: list[str], seconds: float, log_dir: Path, env: dict) -> dict:
 
     robot = RobotModel.load("panda")
     port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tls/127.0.0.1:{port}"
     log = log_dir / f"follower-{port}.log"
     with open(log, "wb") as out:
         proc = subprocess.Popen([sys.executable, "-m", "ar_puppeteer.cli", "follower",
@@ -195,6 +195,9 @@ def main() -> int:
     ap.add_argument("--ticks", type=int, default=5000, help="ticks per step-cost case")
     args = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")    # before mujoco is imported: offscreen cameras
+    from ar_puppeteer.security import pki
+
+    pki.use_temporary_pki()   # the follower's mutual TLS, without the user's own files
     with tempfile.TemporaryDirectory(prefix="bench-mujoco-") as tmp:
         tmp = Path(tmp)
         env = {**os.environ, "XDG_CACHE_HOME": str(tmp), "PYTHONUNBUFFERED": "1"}

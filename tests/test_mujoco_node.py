@@ -80,7 +80,7 @@ def test_scene_options_belong_to_the_mujoco_backend():
     name stops the follower at start with the valid ones."""
     def follower(*args: str) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, "-m", "ar_puppeteer.cli", "follower", *args,
-                               "--listen", "tcp/127.0.0.1:1"], capture_output=True, text=True,
+                               "--listen", "tls/127.0.0.1:1"], capture_output=True, text=True,
                               timeout=60)
     out = follower("--backend", "sim", "--scene", "stack")
     assert out.returncode == 2 and "--scene" in out.stdout + out.stderr
