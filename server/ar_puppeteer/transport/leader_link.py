@@ -192,7 +192,8 @@ class LeaderLink(LeaderLinkApi):
         watcher = self._follower
         alive = None if watcher is None or not watcher.seen else watcher.any()
         bound = self.bound()
-        return FollowerView(state, alive, bound, None if bound else self.bind_problem)
+        return FollowerView(state, alive, bound=bound,
+                            bind_problem=None if bound else self.bind_problem)
 
     def follower_status(self) -> dict | None:
         """The newest follower/status (boot_id, follower_id, counters), or None."""
