@@ -31,6 +31,10 @@ from pathlib import Path
 import pytest
 from ar_puppeteer.wire.keys import Keys
 
+# MuJoCo picks its OpenGL platform when it is first imported, by whichever test module comes first:
+# offscreen EGL (Mesa llvmpipe) for the simulated-camera tests.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 _CONFIG_HOME: str | None = None
 
 

@@ -207,5 +207,5 @@ def test_every_key_has_an_owner_in_the_table_and_in_the_docs():
         assert writers or subscribe_only, f"nobody may write {name} ({key})"
         rel = key[len(root):].replace("wrist", "<name>").replace("ab" * 16, "<sender_hex>")
         assert f"`{rel}`" in text or subscribe_only, f"docs/protocol.md does not name `{rel}`"
-    assert acl.GRANTS["leader"].ask == ("follower/bind", "follower/recover")
+    assert acl.GRANTS["leader"].ask == ("follower/bind", "follower/recover", "follower/reset_scene")
 

@@ -163,8 +163,11 @@ def test_the_headset_page_draws_the_cubes_and_the_left_trigger_resets_them(rig):
         page.add_init_script(path=str(IWER))
         page.add_init_script(script=DEVICE)
         page.goto(xr.url)
-        page.wait_for_function("window.arpState && window.arpState.objects.meshes.size >= 4",
-                               timeout=30_000)
+        # Polled with evaluate (the DevTools protocol): the page's CSP forbids the string
+        # evaluation wait_for_function relies on.
+        wait_until(lambda: page.evaluate("!!(window.arpState && window.arpState.objects"
+                                         " && window.arpState.objects.meshes.size >= 4)"),
+                   30.0, "the scene's meshes in the page", 0.1)
 
         def drawn():
             pos = page.evaluate("window.arpState.objects.positions()")
@@ -178,7 +181,7 @@ def test_the_headset_page_draws_the_cubes_and_the_left_trigger_resets_them(rig):
         before = np.array(pos["cube_red"])
 
         page.click("#enter")
-        page.wait_for_function("window.arpState.mode !== null", timeout=15_000)
+        wait_until(lambda: page.evaluate("window.arpState.mode !== null"), 15.0, "an XR session", 0.1)
         gen = leader.status().trial["generation"]
         page.evaluate("window.__xrDevice.controllers.left.updateButtonValue('trigger', 1.0)")
         wait_until(lambda: leader.status().trial["generation"] == gen + 1, 20.0,

@@ -15,9 +15,9 @@ from ar_puppeteer.core.config import load_robot
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.transport.camera import CameraSubscriber
 from ar_puppeteer.transport.jpeg import JpegDecoder
-from ar_puppeteer.transport.link import LinkConfig, open_session
+from ar_puppeteer.transport.link import open_session
 from ar_puppeteer.wire.keys import Keys
-from conftest import free_port
+from conftest import router_link
 from mujoco_support import mesh_cache_dir
 from waiting import wait_until
 
@@ -50,7 +50,7 @@ def test_wrist_camera_sees_the_cube_under_the_gripper():
             time.sleep(0.001)
 
     keys = Keys()
-    with open_session(LinkConfig(mode="router", listen=(f"tcp/127.0.0.1:{free_port()}",))) as s:
+    with open_session(router_link(keys, acl=False)[0]) as s:
         wrist, front = CameraSubscriber(s, keys, "wrist"), CameraSubscriber(s, keys, "front")
         thread = threading.Thread(target=control, daemon=True)
         thread.start()

@@ -131,7 +131,7 @@ class TowerOnFirstReset(MujocoBackend):
 def _free_endpoint() -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+        return f"tls/127.0.0.1:{s.getsockname()[1]}"   # mutual TLS, the test run's PKI
 
 
 def test_reset_from_leader_input_restarts_the_trial_and_a_stack_succeeds(recorders, tmp_path):
@@ -239,7 +239,29 @@ def _moved(start, poses):
     return d if d > 0.01 else None
 
 
-@pytest.mark.skip(reason="needs the security branch's ACL (follower/reset_scene: leader role "
-                  "only); the lead enables it once security lands")
-def test_a_non_leader_certificate_cannot_reset_the_scene():
-    raise NotImplementedError
+def _ask_reset(session, key: str, seed: int, timeout_s: float) -> dict | None:
+    """The follower's JSON answer to a reset_scene query, or None when no answer came."""
+    for reply in session.get(key, payload=json.dumps({"seed": seed}), timeout=timeout_s):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())
+    return None
+
+
+def test_a_non_leader_certificate_cannot_reset_the_scene(follower_proc):
+    """The router's access control (security/acl.py) lets only the leader role ask
+    follower/reset_scene: a viewer's or recorder's query gets no answer and the cubes stay; a
+    leader's is served."""
+    fp = follower_proc("--backend", "mujoco", "--scene", "stack", "--seed", "3")
+    key = fp.keys.follower_reset_scene
+    sessions = {role: open_session(LinkConfig(mode="client", connect=(fp.endpoint,), role=role))
+                for role in ("viewer", "recorder", "leader")}
+    try:
+        for role in ("viewer", "recorder"):
+            assert _ask_reset(sessions[role], key, 11, 1.5) is None, f"a {role} reset the scene"
+        answer = wait_until(lambda: _ask_reset(sessions["leader"], key, 11, 3.0), 20.0,
+                            "the leader's reset answered")
+        assert answer["ok"] and answer["seed"] == 11, answer
+        assert answer["generation"] == 1, answer    # the refused queries never reached the scene
+    finally:
+        for s in sessions.values():
+            s.close()

@@ -37,9 +37,10 @@ GRANTS: dict[str, Grant] = {
                            "scene/description"),
                       tokens=("alive/follower",),
                       serve=("follower/status", "follower/bind", "follower/recover",
-                             "scene/description")),
+                             "follower/reset_scene", "scene/description")),
     "leader": Grant(put=("command", "leader/status", "leader/input", "recorder/control"),
-                    tokens=("alive/leader/*",), ask=("follower/bind", "follower/recover")),
+                    tokens=("alive/leader/*",), ask=("follower/bind", "follower/recover",
+                                                         "follower/reset_scene")),
     "recorder": Grant(put=("recorder/status",), serve=("recorder/status",)),
     "camera": Grant(put=("camera/*/image",), serve=("camera/*/info",)),
     "viewer": Grant(),
@@ -47,8 +48,8 @@ GRANTS: dict[str, Grant] = {
 """Who may write what. The follower's process publishes its smoothed target (`follower/target`)
 and a simulated scene (`scene/poses`, `scene/description`); camera images and their info come
 from a camera process holding the `camera` role (a camera PC then holds no certificate that could
-publish `state`). Asking the follower to bind or to recover a real arm's fault acts on the arm:
-leaders only. No other role declares liveliness tokens."""
+publish `state`). Asking the follower to bind, to recover a real arm's fault or to re-place a simulated scene's
+objects acts on what the operator works with: leaders only. No other role declares liveliness tokens."""
 
 _READ = ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query")
 _EGRESS = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
