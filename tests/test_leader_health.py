@@ -115,11 +115,10 @@ def _statuses(endpoint: str, keys: Keys):
 
 def test_leader_process_waits_says_so_and_a_starved_leader_does_not_blame_its_follower(
         free_port, tmp_path, monkeypatch):
-    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "config"))
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))   # (the run's PKI stays)
     from conftest import free_port as another_port
 
-    endpoint = f"tcp/127.0.0.1:{another_port()}"
+    endpoint = f"tls/127.0.0.1:{another_port()}"
     leader = Proc("leader", "--follower", endpoint, "--port", str(free_port), "--xr-port", "0")
     follower = None
     try:

@@ -118,7 +118,6 @@ def test_the_desktop_view_draws_the_cubes_and_they_move_on_the_follower(rig):
             n0, c0 = wait_until(red_cube, 90.0, "the red cube on the canvas", 1.0)
         except AssertionError:
             raise AssertionError(f"red pixel counts seen: {seen[-5:]}") from None
-        updates = ui.world.updates
         red0 = np.array(leader.status().scene["poses"]["cube_red"][:3])
         _reset(leader)
         try:
@@ -129,9 +128,10 @@ def test_the_desktop_view_draws_the_cubes_and_they_move_on_the_follower(rig):
         except AssertionError:
             raise AssertionError(f"red was {red0}, scene now {leader.status().scene}, "
                                  f"trial {leader.status().trial}") from None
-        node = ui.world.nodes["cube_red"]
-        wait_until(lambda: np.allclose(node.position, red1, atol=1e-3), 5.0, "node follows")
-        assert ui.world.updates > updates
+        # (the reset's new description may rebuild the nodes instead of moving them: either way
+        # the node named cube_red must end where the follower says the cube is)
+        wait_until(lambda: np.allclose(ui.world.nodes["cube_red"].position, red1, atol=1e-3), 5.0,
+                   "node follows")
 
         def moved_on_canvas():
             n, c = _red(page.screenshot(timeout=60_000))

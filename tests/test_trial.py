@@ -148,7 +148,8 @@ def test_reset_from_leader_input_restarts_the_trial_and_a_stack_succeeds(recorde
                    node.keys) as leader:
         first = wait_until(lambda: leader.status().trial, 20.0, "a trial from scene/description")
         assert first["state"] == RUNNING and first["seed"] == 3 and first["time_limit_s"] == 120.0
-        assert set(leader.status().scene["poses"]) == {"cube_red", "cube_green", "cube_blue"}
+        wait_until(lambda: set(leader.status().scene["poses"]) == {"cube_red", "cube_green", "cube_blue"},
+                   10.0, "the cubes' poses (scene/poses) after the description")
         start = {n: p[:3] for n, p in leader.status().scene["poses"].items()}
 
         root = tmp_path / "ds"
