@@ -145,3 +145,12 @@ def test_encoder_refuses_mismatched_input():
         tf_message.encode_poses("base", ["a", "b"], [(0,) * 7])
     with pytest.raises(ValueError, match="6 values"):
         tf_message.encode_poses("base", ["a"], [(0,) * 6])
+
+
+def test_a_string_without_its_nul_is_refused():
+    """As rosbags: a CDR string's length counts its terminating NUL, which must be there."""
+    raw = bytearray(tf_message.encode_poses("panda_link0", ["cube_red"], [(0.4, 0.1, 0.025, 0, 0, 0, 1)], 5))
+    at = raw.index(b"panda_link0\x00")
+    raw[at + len("panda_link0")] = ord("X")
+    with pytest.raises(tf_message.DecodeError, match="NUL"):
+        tf_message.decode(bytes(raw))

@@ -129,3 +129,12 @@ def test_camera_keys_and_names():
     for bad in ("", "a/b", "*", "front cam", "x" * 65, None):
         with pytest.raises(ConfigError, match="camera name"):
             camera_name(bad)
+
+
+def test_a_string_without_its_nul_is_refused():
+    """As rosbags: a CDR string's length counts its terminating NUL, which must be there."""
+    raw = bytearray(image.encode_fields(b"\xff\xd8\xff", 5, "front_optical", "jpeg"))
+    at = raw.index(b"front_optical\x00")
+    raw[at + len("front_optical")] = ord("X")
+    with pytest.raises(DecodeError, match="NUL"):
+        image.decode(bytes(raw))

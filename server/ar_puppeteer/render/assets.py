@@ -89,18 +89,19 @@ def _cache_key(config: RobotConfig, visuals, max_faces_per_link: int) -> str:
     return h.hexdigest()[:16]
 
 
-def _link_parts(paths_origins, max_faces: int):
-    """Merge one link's visuals per colour and decimate them to share `max_faces`."""
+def merged_color_parts(placed, max_faces: int) -> list[tuple[object, tuple[int, ...]]]:
+    """Load meshes (`placed`: (path, 4x4 placement) pairs), merge them per material colour and
+    decimate the merged meshes to share `max_faces` in proportion to their size; returns
+    (trimesh mesh, rgba 0..255) pairs. The headset GLB and the MuJoCo model both draw from this."""
     import fast_simplification
     import trimesh
 
     by_color: dict[tuple[int, ...], list] = {}
-    for path, origin, scale in paths_origins:
+    for path, place in placed:
         try:
             scene = trimesh.load(str(path), force="scene")
         except Exception as exc:  # trimesh raises many types for a bad file
             raise MeshError(f"cannot load mesh {path}: {exc}") from None
-        place = origin @ np.diag([*scale, 1.0])
         for mesh in scene.dump():
             if len(mesh.faces) == 0:
                 continue
@@ -125,8 +126,18 @@ def _link_parts(paths_origins, max_faces: int):
                                                 np.asarray(merged.faces, np.int64),
                                                 target_reduction=1.0 - budget / n)
             merged = trimesh.Trimesh(v, f, process=True)
-        if len(merged.faces) == 0:
-            continue
+        if len(merged.faces) > 0:
+            parts.append((merged, color))
+    return parts
+
+
+def _link_parts(paths_origins, max_faces: int):
+    """One link's visuals, merged per colour and decimated, each with its PBR material."""
+    import trimesh
+
+    placed = [(path, origin @ np.diag([*scale, 1.0])) for path, origin, scale in paths_origins]
+    parts = []
+    for merged, color in merged_color_parts(placed, max_faces):
         merged.visual = trimesh.visual.TextureVisuals(material=trimesh.visual.material.PBRMaterial(
             baseColorFactor=list(color), metallicFactor=0.1, roughnessFactor=0.6,
             doubleSided=True))

@@ -93,7 +93,9 @@ def _decode(b: bytes) -> CompressedImageMsg:
         at += 4
         if length > size - at:
             raise ValueError(f"string of {length} bytes at offset {at} overruns {size} bytes")
-        return b[at:at + max(length - 1, 0)].decode(), at + length   # length counts the NUL
+        if length == 0 or b[at + length - 1] != 0:   # as rosbags: a string carries its NUL
+            raise ValueError(f"string at offset {at} does not end with its NUL")
+        return b[at:at + length - 1].decode(), at + length   # length counts the NUL
 
     sec, nsec = struct.unpack_from(e + "iI", b, 4)
     frame_id, at = string(12)

@@ -122,7 +122,9 @@ def _decode(b: bytes) -> tuple[Transform, ...]:
         at += 4
         if length > size - at:
             raise ValueError(f"string of {length} bytes at offset {at} overruns {size} bytes")
-        return b[at:at + max(length - 1, 0)].decode(), at + length   # length counts the NUL
+        if length == 0 or b[at + length - 1] != 0:   # as rosbags: a string carries its NUL
+            raise ValueError(f"string at offset {at} does not end with its NUL")
+        return b[at:at + length - 1].decode(), at + length   # length counts the NUL
 
     (count,) = u32(b, 4)
     if count > (size - 8) // _MIN_TRANSFORM_BYTES + 1:

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ar_puppeteer.core.config import RobotConfig
-from ar_puppeteer.render.assets import MeshError, cache_dir, resolve
+from ar_puppeteer.render.assets import MeshError, cache_dir, merged_color_parts, resolve
 
 __all__ = ["MeshError", "VisualPart", "mesh_visuals", "visual_parts"]
 
@@ -79,43 +79,9 @@ def _key(config: RobotConfig, visuals, faces_per_link: int) -> str:
 
 
 def _convert_link(items, faces_per_link: int) -> list[tuple[object, tuple[float, ...]]]:
-    """(trimesh mesh, rgba 0..1) per colour for one link."""
-    import fast_simplification
-    import trimesh
-
-    by_color: dict[tuple[int, ...], list] = {}
-    for path, place in items:
-        try:
-            scene = trimesh.load(str(path), force="scene")
-        except Exception as exc:  # trimesh raises many types for a bad file
-            raise MeshError(f"cannot load mesh {path}: {exc}") from None
-        for mesh in scene.dump():
-            if len(mesh.faces) == 0:
-                continue
-            color = (200, 200, 200, 255)
-            material = getattr(mesh.visual, "material", None)
-            if material is not None and getattr(material, "main_color", None) is not None:
-                color = tuple(int(c) for c in material.main_color)
-            elif hasattr(mesh.visual, "face_colors"):
-                color = tuple(int(c) for c in mesh.visual.face_colors[0])
-            mesh = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
-            mesh.apply_transform(place)
-            by_color.setdefault(color, []).append(mesh)
-    total = sum(len(m.faces) for ms in by_color.values() for m in ms)
-    parts = []
-    for color, meshes in by_color.items():
-        merged = trimesh.util.concatenate(meshes)
-        merged.merge_vertices()
-        n = len(merged.faces)
-        budget = max(12, int(faces_per_link * n / max(total, 1)))
-        if n > budget:
-            v, f = fast_simplification.simplify(np.asarray(merged.vertices, np.float32),
-                                                np.asarray(merged.faces, np.int64),
-                                                target_reduction=1.0 - budget / n)
-            merged = trimesh.Trimesh(v, f, process=True)
-        if len(merged.faces) >= 4:
-            parts.append((merged, tuple(round(c / 255.0, 4) for c in color)))
-    return parts
+    """(trimesh mesh, rgba 0..1) per colour for one link (`items`: (path, 4x4 placement))."""
+    return [(mesh, tuple(round(c / 255.0, 4) for c in color))
+            for mesh, color in merged_color_parts(items, faces_per_link) if len(mesh.faces) >= 4]
 
 
 def _read_manifest(target: Path) -> list[VisualPart] | None:
