@@ -1,6 +1,7 @@
 """#9.4 on a real follower process: valid command ramps at 1x-5x the joint speed limit on every
-joint at once; the follower's measured speed never exceeds the limit (5 % tolerance), seen both
-in the state stream and in the follower's own 1 kHz peaks (`follower/status` limits)."""
+joint at once, then reversals at 3x; the follower's measured speed never exceeds the limit (5 %
+tolerance), seen both in the state stream and in the follower's own 1 kHz peaks
+(`follower/status` limits), and its planned target's jerk stays within the datasheet (#20)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from waiting import wait_until
 
 ROBOT = load_robot("panda")
 V_MAX = np.array(ROBOT.limits.velocity_max_rad_s)
+J_MAX = np.array(ROBOT.limits.jerk_max_rad_s3)
 TRAVEL = 0.3   # rad per ramp, alternating direction per joint and per ramp (stays in range)
 
 
@@ -46,6 +48,9 @@ def test_ramps_up_to_5x_the_speed_limit_never_drive_a_joint_past_it(follower):
             fc.stream((q, g), 100.0, duration_s=1.0)
             wait_until(lambda q=q: np.abs(fc.latest_state().q - q).max() < 0.01, 10.0,
                        f"the end of the {factor}x ramp")
+        # reversals the arm cannot follow: the target brakes within the jerk limit
+        fc.stream(lambda t, q=q: (q + sign * 0.1 * np.sin(3.0 * V_MAX / 0.1 * t), g), 100.0,
+                  duration_s=0.6)
         status = fc.status()
         sub.undeclare()
     seen = np.array(speeds).max(axis=0)
@@ -58,3 +63,5 @@ def test_ramps_up_to_5x_the_speed_limit_never_drive_a_joint_past_it(follower):
     # (joints 2-3 hit their acceleration limit first within the 0.3 rad travel)
     assert target.max() <= 0.9 + 1e-3 and target[0] > 0.85, target.round(3)
     assert max(status["limits"]["peak_torque_rate_nm_s"]) <= 1000.0 + 1e-6
+    jerk = np.array(status["limits"]["peak_target_jerk_rad_s3"])   # rounded to 1 rad/s^3
+    assert np.all(jerk <= J_MAX + 0.5) and np.all(jerk > 0.5 * J_MAX), (jerk / J_MAX).round(2)

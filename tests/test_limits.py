@@ -12,12 +12,14 @@ from ar_puppeteer.core.config import SMOOTHERS, load_robot, with_follower
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.follower.backend import Backend, BackendState
 from ar_puppeteer.follower.controller import Controller
-from ar_puppeteer.follower.limits import TargetLimiter, TorqueLimiter
+from ar_puppeteer.core.tuning import joint_inertia_kgm2
+from ar_puppeteer.follower.limits import TargetLimiter, TorqueLimiter, pd_acceleration_gain
 from ar_puppeteer.follower.sim import SimBackend
 
 ROBOT = load_robot("panda")
 LIM = ROBOT.limits
 V_MAX, A_MAX = np.array(LIM.velocity_max_rad_s), np.array(LIM.acceleration_max_rad_s2)
+J_MAX = np.array(LIM.jerk_max_rad_s3)
 TAU_MAX, TAU_RATE = np.array(LIM.torque_max_nm), np.array(LIM.torque_rate_max_nm_s)
 Q0 = np.array(ROBOT.rest_q_rad)
 DT = 1e-3
@@ -151,3 +153,71 @@ def test_position_mode_backend_gets_the_limited_target(smoothing):
     assert np.all(np.abs(v) <= V_MAX * (1 + 1e-9) + 1e-9)
     assert np.all(np.abs(np.diff(v, axis=0)) / DT <= A_MAX * (1 + 1e-6) + 1e-6)
     assert math.isclose(q[-1][0], Q0[0] - 0.1, abs_tol=0.02)
+
+
+class RecordingSim(SimBackend):
+    """The sim arm, keeping its acceleration at every sub-step (exact for its integrator)."""
+
+    def connect(self):
+        self.acc = []
+        return super().connect()
+
+    def apply_command(self, tau_nm, q_target_rad, gripper_target_m, dt_s):
+        before = np.array(self.dynamics.qdot_list)
+        super().apply_command(tau_nm, q_target_rad, gripper_target_m, dt_s)
+        self.acc.append(((np.array(self.dynamics.qdot_list) - before) / dt_s, dt_s))
+
+
+def _measured(gains: str, command, seconds: float):
+    """Peak measured acceleration and jerk per joint, the controller on the sim arm."""
+    cfg = with_follower(ROBOT, "oneeuro_ruckig", gains)
+    sim = RecordingSim(RobotModel(cfg))
+    ctl = Controller(sim, cfg.follower)
+    ctl.start(sim.connect(), 0.0)
+    for k in range(1, int(round(seconds / DT)) + 1):
+        if k % 20 == 1:
+            ctl.set_target(command(k * DT), 0.02, k * DT)
+        ctl.step(k * DT)
+    acc = np.array([a for a, _ in sim.acc])
+    jerk = np.diff(acc, axis=0) / np.array([dt for _, dt in sim.acc[1:]])[:, None]
+    return np.abs(acc).max(axis=0), np.abs(jerk).max(axis=0)
+
+
+_SIGN = np.where(np.arange(7) % 2 == 0, 1.0, -1.0)
+_STREAMS = {f"{kind} {f:g}x": fn for f in (1.0, 3.0, 5.0) for kind, fn in (
+    ("ramp", lambda t, f=f: Q0 + _SIGN * np.minimum(f * V_MAX * t, 0.3)),
+    ("reversals", lambda t, f=f: Q0 + _SIGN * 0.3 * np.sin(f * V_MAX / 0.3 * t)))}
+_STREAMS["steps"] = lambda t: Q0 + _SIGN * 0.2 * (np.sin(2 * np.pi * 1.5 * t) > 0)
+
+
+@pytest.mark.parametrize("gains", ["derived", "paper"])
+def test_measured_jerk_stays_within_the_datasheet_for_any_stream(gains):
+    """Every joint at once, 1x/3x/5x the speed limit, ramps, reversals and steps: the arm's
+    measured jerk stays within jerk_max_rad_s3 (the target's is planned within it, and the
+    torque-rate limit caps the arm's at about rate_max / M_ii, 1000 / 0.107 N m/s on joint 7)."""
+    for name, command in _STREAMS.items():
+        _, jerk = _measured(gains, command, 1.0)
+        assert np.all(jerk <= J_MAX), (name, (jerk / J_MAX).round(2))
+
+
+def test_measured_acceleration_stays_within_the_pd_overshoot_bound():
+    """The PD with velocity feed-forward passes its target's acceleration through
+    (kd s + kp) / (m s^2 + kd s + kp): the arm can exceed a_max by that filter's L1 gain, 1.27
+    for the derived (critically damped) gains. Each joint alone, reversals at 3x and steps:
+    measured within that bound (10 % for the inertia changing with the posture), and the bound
+    is reached (the figure is not loose)."""
+    cfg = with_follower(ROBOT, "oneeuro_ruckig", "derived")
+    g = cfg.follower.gains
+    inertia = joint_inertia_kgm2(RobotModel(cfg), g.armature_kgm2)
+    bound = np.array([pd_acceleration_gain(p, d, m)
+                      for p, d, m in zip(g.kp_nm_per_rad, g.kd_nms_per_rad, inertia)])
+    assert np.allclose(bound, 1.0 + 2.0 * np.exp(-2.0), atol=1e-3)
+    worst = np.zeros(7)
+    for j in range(7):
+        e = np.eye(7)[j]
+        for command in (lambda t: Q0 + e * 0.3 * np.sin(3.0 * V_MAX / 0.3 * t),
+                        lambda t: Q0 + e * 0.2 * (np.sin(2 * np.pi * 1.5 * t) > 0)):
+            acc, _ = _measured("derived", command, 0.8)
+            worst[j] = max(worst[j], acc[j] / A_MAX[j])
+    assert np.all(worst <= bound * 1.1), (worst.round(2), bound.round(2))
+    assert worst.max() > 1.1, "the arm never exceeded its target's acceleration: test too gentle"

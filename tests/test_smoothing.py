@@ -129,3 +129,42 @@ def test_a_sparse_command_ramp_is_tracked_without_stop_and_go(name):
     steady = np.abs(v[300:])
     assert steady.max() < 0.4 * 1.2, steady.max(axis=0).round(3)
     assert np.abs(z[-1] - (Q0 + 0.4 * 1.5)).max() < 0.04   # and it keeps up (lag < 0.1 s)
+
+
+def _streams():
+    """Command streams at 1x, 3x and 5x the speed limit (ramps, and sine reversals that the
+    target cannot follow), and 0.2 rad steps back and forth; joints alternate directions."""
+    sign = np.where(np.arange(7) % 2 == 0, 1.0, -1.0)
+    out = {}
+    for f in (1.0, 3.0, 5.0):
+        out[f"ramp {f:g}x"] = lambda t, f=f: Q0 + sign * np.minimum(f * V_MAX * t, 0.3)
+        out[f"reversals {f:g}x"] = lambda t, f=f: Q0 + sign * 0.3 * np.sin(f * V_MAX / 0.3 * t)
+    out["steps"] = lambda t: Q0 + sign * 0.2 * (np.sin(2 * np.pi * 1.5 * t) > 0)
+    return out
+
+
+STREAMS = _streams()
+
+
+@pytest.mark.parametrize("stream", sorted(STREAMS))
+def test_planned_target_jerk_stays_within_the_datasheet_for_any_stream(stream):
+    """Where ruckig plans (the default), the target's jerk stays within jerk_max_rad_s3 however
+    the stream moves: third differences of the positions at 1 ms ticks, and the follower's own
+    figure (`peak_jerk`, follower/status) on uneven sub-steps like a loaded loop's (a late 1.5 ms
+    step, then a 0.5 ms catch-up). The limiter used to clamp ruckig's output on reversals (and
+    over uneven steps) with an acceleration jump: 4x the datasheet jerk."""
+    z = run("oneeuro_ruckig", STREAMS[stream], 2.0)
+    _, a, j = derivatives(z)
+    assert np.all(np.abs(j) <= J_MAX * 1.01 + 1.0), (np.abs(j).max(axis=0) / J_MAX).round(2)
+    assert np.abs(a).max(axis=0).min() > 0.5 * A_MAX.min()   # it was pushed, not idle
+    shaper = TargetShaper("oneeuro_ruckig", ROBOT.follower, LIM, 1000.0)
+    shaper.reset(Q0)
+    dts = np.tile([1.0e-3, 1.5e-3, 0.5e-3, 1.0e-3, 0.1e-3, 1.9e-3], 400)
+    t, goal, next_cmd = 0.0, None, 0.0
+    for dt in dts:
+        t += dt
+        if t >= next_cmd:
+            goal, next_cmd = STREAMS[stream](t).tolist(), next_cmd + 0.02
+        shaper.step(goal, float(dt))
+    assert shaper.limiter.clamped_steps == 0
+    assert np.all(np.array(shaper.peak_jerk) <= J_MAX * (1 + 1e-6)), np.array(shaper.peak_jerk) / J_MAX

@@ -15,6 +15,8 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
+import numpy as np
+
 from ar_puppeteer.core.config import JointLimits
 
 
@@ -59,8 +61,35 @@ class TargetLimiter:
 
     @property
     def accel(self) -> list[float]:
-        """The output's acceleration over the last step, rad/s^2."""
+        """The output's acceleration, rad/s^2: over the last step, or the planner's own."""
         return self._a
+
+    def step_planned(self, p: Sequence[float], v: Sequence[float], a: Sequence[float],
+                     dt: float) -> list[float] | None:
+        """A planner's state after `dt` s (position, velocity, acceleration: ruckig's, exact):
+        taken as the output when it is within the limits, else None (the caller then limits
+        the planner's position with `step` and re-plans from there).
+
+        Checked exactly, not by finite differences: over sub-steps of uneven length (1 ms, then
+        0.4 ms after a late wake-up) the differences of mean velocities read a path that is
+        within a_max as over it, and clamping it would turn a jerk-limited plan into an
+        acceleration jump (a jerk of 2 a_max / dt). The step itself is still checked: a
+        position that moved farther than v_max dt is refused whatever velocity is reported."""
+        inv_dt = 1.0 / dt
+        for pi, zi, vi, ai, vm, am in zip(p, self.z, v, a, self.v_max, self.a_max):
+            vt = vm * (1.0 + 1e-9) + _EPS_RAD_S
+            if not (-vt <= vi <= vt and -vt <= (pi - zi) * inv_dt <= vt
+                    and -am * (1.0 + 1e-9) <= ai <= am * (1.0 + 1e-9)):
+                return None
+        zn, vn, an = list(p), list(v), list(a)
+        pv, pa = self.peak_v, self.peak_a
+        for i in range(self.n):
+            if abs(vn[i]) > pv[i]:
+                pv[i] = abs(vn[i])
+            if abs(an[i]) > pa[i]:
+                pa[i] = abs(an[i])
+        self.z, self.v, self._a, self._y, self._dt = zn, vn, an, list(p), dt
+        return zn
 
     def step(self, y: Sequence[float], dt: float, rest: Sequence[float] | None = None) -> list[float]:
         """The limited target after `dt` s, given the input target `y` now (and optionally the
@@ -168,3 +197,22 @@ class TorqueLimiter:
         if clamped:
             self.clamped_steps += 1
         return out
+
+
+def pd_acceleration_gain(kp_nm_per_rad: float, kd_nms_per_rad: float, inertia_kgm2: float) -> float:
+    """How far a joint's measured acceleration can exceed its target's, for the PD with velocity
+    feed-forward on a decoupled joint of inertia m: the arm's acceleration is the target's
+    through H(s) = (kd s + kp) / (m s^2 + kd s + kp), so its peak is at most the L1 norm of H's
+    impulse response times the target's peak (1 + 2 e^-2 = 1.27 when critically damped; more
+    when underdamped). Inertial coupling between joints moving at once comes on top."""
+    m, kd = inertia_kgm2, kd_nms_per_rad
+    a = np.array([[0.0, 1.0], [-kp_nm_per_rad / m, -kd / m]])
+    lam, vec = np.linalg.eig(a)
+    if abs(lam[0] - lam[1]) < 1e-6 * abs(lam[0]):   # critically damped: a repeated pole
+        return pd_acceleration_gain(kp_nm_per_rad, kd * (1.0 + 1e-6), m)
+    c = np.array([kp_nm_per_rad, kd]) / m
+    weights = (c @ vec) * np.linalg.solve(vec, np.array([0.0, 1.0]))   # h(t) = sum w e^(lam t)
+    dt = 2e-3 / np.abs(lam).max()
+    t = np.arange(0.0, 40.0 / -lam.real.max(), dt)[:2_000_000]
+    h = np.abs((weights[None, :] * np.exp(t[:, None] * lam[None, :])).sum(axis=1).real)
+    return float(np.trapezoid(h, dx=dt))

@@ -17,8 +17,11 @@ there. Resume: the filter restarts from the current target, so the first command
 is tracked from where the target is, never from a stale filter state.
 
 `TargetShaper` is what the controller runs: the smoother, then `limits.TargetLimiter` (a no-op
-when the output is within limits, which ruckig's always is; when it clamps, the tracker re-plans
-from what was applied).
+when the output is within limits, which ruckig's always is, checked on ruckig's exact velocity and
+acceleration; when it clamps, the tracker re-plans from what was applied). Where ruckig plans,
+the target's jerk is within `jerk_max_rad_s3` for any command stream; the filters alone bound
+velocity and acceleration only (a first-order filter on a 50 Hz staircase has a velocity step at
+every command).
 """
 
 from __future__ import annotations
@@ -277,18 +280,24 @@ class TargetShaper:
         return self.limiter.v
 
     def step(self, goal: Sequence[float] | None, dt: float) -> list[float]:
-        """The limited target after `dt` s; `goal=None` holds."""
+        """The limited target after `dt` s; `goal=None` holds.
+
+        With a tracker, its exact state is the target when within the limits (always, unless
+        ruckig misbehaves): the limiter does not second-guess a jerk-limited plan by finite
+        differences, and the rest-point rule is the planner's own (it reaches its goal at rest;
+        on a reversal it brakes within the jerk limit, passing the newest command by the
+        braking distance rather than stopping on it with an acceleration jump). Otherwise, and
+        for the filters, the limiter clamps and the tracker re-plans from what was applied."""
         lim, tracker = self.limiter, self.smoother.tracker
-        clamped = lim.clamped_steps
-        z = lim.step(self.smoother.step(goal, dt), dt, goal)
-        if lim.clamped_steps != clamped:
-            self.smoother.sync(z, lim.v, lim.accel)
-            acc = lim.accel
-        else:
-            # ruckig's own acceleration when it planned the target (exact: the limiter's finite
-            # differences of mean velocities over uneven sub-steps overstate jerk ~2x)
-            acc = tracker.a if tracker is not None else lim.accel
-        pj, inv_dt = self.peak_jerk, 1.0 / dt
+        y = self.smoother.step(goal, dt)
+        z = None if tracker is None else lim.step_planned(tracker.p, tracker.v, tracker.a, dt)
+        if z is None:
+            clamped = lim.clamped_steps
+            z = lim.step(y, dt, goal)
+            if lim.clamped_steps != clamped:
+                self.smoother.sync(z, lim.v, lim.accel)
+        # the jerk of the acceleration the target has: ruckig's exact one when it planned
+        pj, inv_dt, acc = self.peak_jerk, 1.0 / dt, lim.accel
         for i, (a, a0) in enumerate(zip(acc, self._a)):
             j = (a - a0) * inv_dt
             if j > pj[i] or -j > pj[i]:
