@@ -108,3 +108,31 @@ def test_check_event_validates_in_process_events():
     for event, code in cases:
         err = check_event(event)
         assert err is not None and err.code == code, (event, err)
+
+
+@pytest.mark.parametrize("raw", [
+    '{"record": "start", "task": "a\\u0000b"}',     # an escaped NUL decodes to one (#20)
+    '{"record": "start", "task": "pick\\nplace"}',
+    '{"record": "start", "task": "\\u001b[31mred"}',
+    '{"record": "start", "task": "del\\u007f"}',
+    '{"record": "start", "task": "c1\\u0085"}',
+    '{"record": "start", "task": "tab\\there"}',
+])
+def test_control_characters_in_a_task_are_refused_like_a_raw_nul(raw):
+    with pytest.raises(InputEventError) as info:
+        parse_event(raw)
+    assert info.value.code == ev.BAD_ENCODING and "control character" in str(info.value)
+    with pytest.raises(InputEventError) as raw_nul:
+        parse_event(b'{"record": "start", "task": "a\x00b"}')
+    assert raw_nul.value.code == info.value.code
+
+
+def test_check_task_text_is_the_one_task_rule():
+    """The recorder's own control input calls the same function."""
+    assert ev.check_task_text("Stack the three cubes, red on top (ü, 日本)") is None
+    assert ev.check_task_text("t" * ev.MAX_TASK_CHARS) is None
+    assert ev.check_task_text("t" * (ev.MAX_TASK_CHARS + 1)).code == ev.OUT_OF_RANGE
+    assert ev.check_task_text(7).code == ev.BAD_TYPE
+    assert ev.check_task_text("a\ud800b").code == ev.BAD_ENCODING
+    assert ev.check_task_text("a\x00b").code == ev.BAD_ENCODING
+    assert check_event(InputEvent(source="s", task="a\x00b")).code == ev.BAD_ENCODING

@@ -38,6 +38,7 @@ MAX_JSON_DEPTH = 8          # valid messages nest 3 deep; deeper ones are refuse
 MAX_INT_DIGITS = 16         # integers beyond 10^16 are no counter, coordinate or flag of ours
 _SOURCE = re.compile(r"[A-Za-z0-9_.:\-]{1,64}")    # always used with fullmatch
 _RECORD = ("start", "stop")
+_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f]")   # Unicode category Cc
 _BOOL_KEYS = ("grasp", "place", "realign", "disconnect", "reset_scene")
 KEYS = ("v", "source", "pose", "grasp", "place", "realign", "gripper", "record", "task", "disconnect",
         "reset_scene")
@@ -45,7 +46,7 @@ _POSE_KEYS = ("position", "wxyz")
 
 # Reason codes (the status `rejected` counters use these names), for every input path.
 MALFORMED_JSON = "malformed_json"
-BAD_ENCODING = "bad_encoding"      # not UTF-8, a byte-order mark, or a NUL character
+BAD_ENCODING = "bad_encoding"      # not UTF-8, a byte-order mark, a NUL; a control char in a task
 TOO_DEEP = "too_deep"
 NOT_AN_OBJECT = "not_an_object"
 UNKNOWN_KEY = "unknown_key"
@@ -221,6 +222,28 @@ def source_name(name) -> str:
     return name
 
 
+def check_task_text(text) -> InputEventError | None:
+    """Why a recording's task text must be refused, or None: the one rule for every path that
+    takes a task (leader input events, the recorder's own control). A string of at most
+    MAX_TASK_CHARS characters, encodable as UTF-8 (no unpaired surrogates) and without control
+    characters (C0, DEL, C1: a NUL, a newline or an escape sequence has no place in a dataset's
+    task column or a log line). JSON's escapes decode before this check, so `"a\\u0000b"` is
+    refused like a raw 0x00 byte."""
+    if not isinstance(text, str):
+        return InputEventError(BAD_TYPE, "task must be a string or null")
+    if len(text) > MAX_TASK_CHARS:
+        return InputEventError(OUT_OF_RANGE, f"task longer than {MAX_TASK_CHARS} characters")
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return InputEventError(BAD_ENCODING, "task contains unpaired surrogates")
+    bad = _CONTROL.search(text)
+    if bad is not None:
+        return InputEventError(BAD_ENCODING, f"task contains the control character "
+                               f"U+{ord(bad.group()):04X} at {bad.start()}: plain text only")
+    return None
+
+
 # --- events -----------------------------------------------------------------------------------
 
 def check_event(event: object, pose_checked: bool = False) -> InputEventError | None:
@@ -254,14 +277,9 @@ def check_event(event: object, pose_checked: bool = False) -> InputEventError | 
     if event.record is not None and event.record not in _RECORD:
         return InputEventError(BAD_VALUE, f"record {event.record!r}; valid: {list(_RECORD)} or null")
     if event.task is not None:
-        if not isinstance(event.task, str):
-            return InputEventError(BAD_TYPE, "task must be a string or null")
-        if len(event.task) > MAX_TASK_CHARS:
-            return InputEventError(OUT_OF_RANGE, f"task longer than {MAX_TASK_CHARS} characters")
-        try:
-            event.task.encode("utf-8")
-        except UnicodeEncodeError:
-            return InputEventError(BAD_ENCODING, "task contains unpaired surrogates")
+        err = check_task_text(event.task)
+        if err is not None:
+            return err
     t = event.t_s
     if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float))
                           or not math.isfinite(t)):
