@@ -13,6 +13,8 @@ import pytest
 from ar_puppeteer.client import BindError, FollowerClient
 from ar_puppeteer.core.config import load_robot
 from ar_puppeteer.transport.binding import request_bind
+from ar_puppeteer.wire import auth
+from ar_puppeteer.wire.attachment import Attachment
 from waiting import wait_until
 
 ROBOT = load_robot("panda")
@@ -95,27 +97,57 @@ def test_tokenless_leader_is_replaced_after_silence(follower):
         assert _send_once(d)["bound_leader"] == d.sender_hex
 
 
-def test_forged_sequence_jump_is_refused_and_the_leader_keeps_control(follower):
-    """An insider forging the bound leader's sender id with a far-ahead sequence number (2^63)
-    neither moves the arm nor locks the real leader out."""
+def test_a_second_leader_session_forging_the_sender_id_gets_nothing_accepted(follower):
+    """#20: another session holding the leader certificate writes the bound leader's sender id
+    (public in its token) with sequence numbers +1..+1000 ahead, untagged or tagged under a key
+    of its own, while the real leader streams: none is accepted (all refused `auth`), the arm
+    does not go where they point, the real leader's window is untouched (no `sequence`
+    refusal) and it keeps streaming; re-binding the leader's id needs the leader's key."""
     with _client(follower) as leader, _client(follower, auto_bind=False) as forger:
         _bind(leader)
         s = leader.wait_for_state()
-        leader.send(s.q, s.gripper_m)
-        q = s.q.copy()
-        q[0] += 0.1
+        home, g = s.q.copy(), s.gripper_m
+        away = home.copy()
+        away[0] += 0.2
+        stop = threading.Event()
+        streamer = threading.Thread(target=leader.stream, args=((home, g), 100.0),
+                                    kwargs={"stop": stop}, daemon=True)
         before = leader.status()
-        for seq in (leader.last_seq + 1001, 2**63, 2**64 - 1):
-            forger.send_raw(forger.encode_command(q, s.gripper_m),
-                            forger.make_attachment(seq=seq, sender=leader.sender))
-        st = leader.wait_status(lambda st: st["rejected"]["sequence"] >= before["rejected"]["sequence"] + 3)
-        assert "jumps" in st["last_reject_detail"] and st["commands_accepted"] == before["commands_accepted"]
-        # nor can it re-bind the leader's id far ahead
-        answer = request_bind(forger.session, forger.keys, leader.boot_id, leader.sender_hex, 2**63, 3.0)
-        assert answer["reason"] == "sequence" and not answer["ok"]
-        assert np.abs(leader.wait_for_state().q - s.q).max() < 1e-3, "a forged command moved the arm"
-        st = _send_once(leader)   # the real leader's next sequence number is still accepted
-        assert st["commands_accepted"] == before["commands_accepted"] + 1
+        streamer.start()
+        try:
+            fake_key, moved = auth.new_key(), []
+            for k in range(1, 1001):
+                stamp = time.time_ns()
+                payload = forger.encode_command(away, g, stamp_ns=stamp)
+                seq = leader.last_seq + k
+                att = (Attachment(seq, stamp, leader.sender).encode() if k % 2 else
+                       Attachment.signed(seq, stamp, leader.sender, payload, fake_key))
+                forger.send_raw(payload, att)
+                if k % 100 == 0:
+                    moved.append(leader.latest_state().q[0] - home[0])
+                    time.sleep(0.005)
+            st = leader.wait_status(lambda st: st["rejected"]["auth"] >= before["rejected"]["auth"] + 1000,
+                                    5.0)
+            for proof in (None, "0" * 32):
+                answer = request_bind(forger.session, forger.keys, leader.boot_id, leader.sender_hex,
+                                      leader.last_seq + 10, 3.0, proof)
+                assert not answer["ok"] and answer["reason"] == "auth" and answer["key"] is None
+            accepted = st["commands_accepted"]
+            time.sleep(0.3)
+            after = leader.status()
+        finally:
+            stop.set()
+            streamer.join(5.0)
+        assert st["rejected"]["auth"] - before["rejected"]["auth"] == 1000
+        assert after["commands_accepted"] > accepted, "the real leader stopped being accepted"
+        for reason in ("sequence", "sender", "step"):
+            assert after["rejected"][reason] == before["rejected"][reason], reason
+        assert after["bound_leader"] == leader.sender_hex and after["binds"]["refused"]["auth"] >= 2
+        assert max(np.abs(moved)) < 0.02 and abs(leader.wait_for_state().q[0] - home[0]) < 0.02
+        assert leader.bind()["key"] is None   # the real leader re-binds with its proof: key kept
+        n = leader.status()["commands_accepted"]
+        st = _send_once(leader)
+        assert st["commands_accepted"] == n + 1 and st["rejected"] == after["rejected"]
 
 
 def test_squatted_leader_token_does_not_block_a_new_leader(follower):

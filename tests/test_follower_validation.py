@@ -13,6 +13,7 @@ import pytest
 from ar_puppeteer.client import FollowerClient
 from ar_puppeteer.core.config import load_robot
 from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.wire import auth
 
 ROBOT = load_robot("panda")
 MODEL = RobotModel(ROBOT)
@@ -122,15 +123,17 @@ def test_step_larger_than_max_step(leader):
 def test_stale_source_timestamp(leader):
     s, q = _target(leader)
     old = time.time_ns() - int(2 * ROBOT.follower.max_command_age_s * 1e9)
+    payload = leader.encode_command(q, s.gripper_m, stamp_ns=old)
     assert_rejected(leader, "stale", lambda: leader.send_raw(
-        leader.encode_command(q, s.gripper_m, stamp_ns=old), leader.make_attachment(stamp_ns=old)))
+        payload, leader.make_attachment(stamp_ns=old, payload=payload)))
 
 
 def test_timestamp_from_the_future(leader):
     s, q = _target(leader)
     future = time.time_ns() + 1_000_000_000
+    payload = leader.encode_command(q, s.gripper_m, stamp_ns=future)
     assert_rejected(leader, "future", lambda: leader.send_raw(
-        leader.encode_command(q, s.gripper_m, stamp_ns=future), leader.make_attachment(stamp_ns=future)))
+        payload, leader.make_attachment(stamp_ns=future, payload=payload)))
 
 
 def test_sequence_repeating_or_going_backwards(leader):
@@ -138,8 +141,8 @@ def test_sequence_repeating_or_going_backwards(leader):
     payload = leader.encode_command(q, s.gripper_m)
 
     def send():
-        leader.send_raw(payload, leader.make_attachment(seq=1))   # accepted long ago
-        leader.send_raw(payload, leader.make_attachment(seq=0))
+        leader.send_raw(payload, leader.make_attachment(seq=1, payload=payload))   # accepted long ago
+        leader.send_raw(payload, leader.make_attachment(seq=0, payload=payload))
     assert_rejected(leader, "sequence", send, count=2)
 
 
@@ -181,15 +184,61 @@ def test_bind_requests_are_parsed_strictly_and_never_raise():
            json.dumps({k: good[k] for k in ("v", "boot_id", "sender")}).encode()]
     rng = np.random.default_rng(1)
     bad += [bytes(rng.integers(0, 256, int(rng.integers(1, 80)), dtype=np.uint8)) for _ in range(300)]
+    bad += [json.dumps({**good, "proof": p}).encode() for p in (7, "x", "A" * 32, "a" * 31, None)]
     for raw in bad:
         verdict = v.bind(raw, 0.0)
         assert not verdict.ok and verdict.reason == "malformed", raw
     assert v.bound_leader is None
     assert v.bind(json.dumps({**good, "boot_id": "d" * 32}).encode(), 0.0).reason == "boot_id"
-    assert v.bind(json.dumps(good).encode(), 0.0).ok and v.bound_leader == a
-    assert v.bind(json.dumps({**good, "seq": 4}).encode(), 0.0).reason == "sequence"   # backwards
-    assert v.bind(json.dumps({**good, "seq": 5 + 1001}).encode(), 0.0).reason == "sequence"
+    first = v.bind(json.dumps(good).encode(), 0.0)
+    assert first.ok and v.bound_leader == a and len(first.key) == 32
+    assert json.loads(first.to_json(boot, a))["key"] == first.key.hex()
+
+    def proven(seq, key=first.key):
+        return json.dumps({**good, "seq": seq, "proof": auth.bind_proof(key, boot, a, seq)}).encode()
+    assert v.bind(proven(4), 0.0).reason == "sequence"   # backwards
+    assert v.bind(proven(5 + 1001), 0.0).reason == "sequence"
+    # naming the bound sender id is not enough: no proof, a wrong one, one for another seq
+    for raw in (json.dumps({**good, "seq": 6}).encode(), proven(6, key=bytes(32)),
+                json.dumps({**good, "seq": 7, "proof": auth.bind_proof(first.key, boot, a, 6)}).encode()):
+        assert v.bind(raw, 0.0).reason == "auth"
+    again = v.bind(proven(6), 0.0)
+    assert again.ok and again.key is None and v.binding.key == first.key   # the key stays
     v.leader_token(a, True)
     assert v.bind(json.dumps({**good, "sender": b}).encode(), 100.0).reason == "bound"
+    assert v.bind(json.dumps({**good, "seq": 9}).encode(), 100.0).reason == "auth"
     v.leader_token(a, False)
-    assert v.bind(json.dumps({**good, "sender": b}).encode(), 100.0).ok and v.bound_leader == b
+    taken = v.bind(json.dumps({**good, "sender": b}).encode(), 100.0)
+    assert taken.ok and v.bound_leader == b and taken.key not in (None, first.key)
+
+
+def test_commands_count_only_with_the_binding_tag_and_a_refused_one_moves_no_window():
+    """Pure: the bound sender id with no tag, a tag under another key, or a payload changed
+    after tagging is refused `auth`, also far ahead in sequence; the real next command is still
+    accepted (the forged ones moved no window)."""
+    import json
+
+    from ar_puppeteer.follower.validation import CommandValidator, ValidationConfig
+    from ar_puppeteer.wire import joint_state
+    from ar_puppeteer.wire.attachment import Attachment
+
+    boot, a = "b" * 32, "a" * 32
+    v = CommandValidator(ROBOT, MODEL, ValidationConfig(max_step_rad=0.25, max_command_age_s=0.2),
+                         boot_id=boot)
+    key = v.bind(json.dumps({"v": 1, "boot_id": boot, "sender": a, "seq": 5}).encode(), 0.0).key
+    q0 = np.array(ROBOT.rest_q_rad)
+    now = time.time_ns()
+    payload = joint_state.encode(joint_state.JointStateMsg(
+        names=ROBOT.joint_names, position=np.append(q0 + 0.1, 0.02), stamp_ns=now))
+    other = joint_state.encode(joint_state.JointStateMsg(
+        names=ROBOT.joint_names, position=np.append(q0 - 0.1, 0.02), stamp_ns=now))
+    sender = bytes.fromhex(a)
+    forged = [Attachment(6, now, sender).encode(),
+              *(Attachment.signed(5 + k, now, sender, payload, auth.new_key()) for k in (1, 500, 1000))]
+    for att in forged:
+        verdict = v.check(payload, att, now, 1.0, (q0,))
+        assert verdict.reason == "auth" and "tag" in verdict.detail
+    tampered = v.check(other, Attachment.signed(6, now, sender, payload, key), now, 1.0, (q0,))
+    assert tampered.reason == "auth"
+    ok = v.check(payload, Attachment.signed(6, now, sender, payload, key), now, 1.0, (q0,))
+    assert ok.ok and ok.command.seq == 6

@@ -2,6 +2,7 @@
 # (no `from __future__ import annotations`: pycdr2 needs real annotation objects)
 
 
+import hmac
 import struct
 import threading
 from dataclasses import dataclass
@@ -11,8 +12,8 @@ import pytest
 from ar_puppeteer.client import FollowerClient
 from ar_puppeteer.core.config import load_robot
 from ar_puppeteer.transport.link import LinkConfig, open_session
-from ar_puppeteer.wire import PROTOCOL_VERSION, joint_state
-from ar_puppeteer.wire.attachment import SIZE, Attachment, AttachmentError
+from ar_puppeteer.wire import PROTOCOL_VERSION, auth, joint_state
+from ar_puppeteer.wire.attachment import SIZE, TAGGED_SIZE, Attachment, AttachmentError
 from ar_puppeteer.wire.keys import Keys
 from conftest import free_port
 from pycdr2 import IdlStruct
@@ -198,9 +199,26 @@ def test_attachment_layout_byte_by_byte():
     assert Attachment.decode(raw) == Attachment(0x0102030405060708, STAMP_NS, sender)
 
 
+def test_command_attachment_carries_its_tag_after_the_header():
+    sender, key, payload = bytes(range(16)), bytes(range(32)), b"\x00\x01\x00\x00cdr"
+    raw = Attachment.signed(7, STAMP_NS, sender, payload, key)
+    assert len(raw) == TAGGED_SIZE == 52 and raw[3] == 0x01       # flag bit 0: a tag follows
+    att = Attachment.decode(raw)
+    assert att == Attachment(7, STAMP_NS, sender, tag=raw[36:]) and att.header == raw[:36]
+    assert raw[36:] == hmac.digest(key, raw[:36] + payload, "sha256")[:16]
+    assert auth.command_tag_ok(key, att.header, payload, att.tag)
+    assert not auth.command_tag_ok(key, att.header, payload + b"x", att.tag)
+    assert not auth.command_tag_ok(bytes(32), att.header, payload, att.tag)
+    assert not auth.command_tag_ok(None, att.header, payload, att.tag)
+    assert Attachment.decode(att.encode()) == att
+
+
 @pytest.mark.parametrize("raw, why", [
     (None, "no attachment"),
     (b"AP\x01\x00" + bytes(31), "35 bytes"),
+    (b"AP\x01\x01" + bytes(32), "flags 0x01"),            # tag flag without a tag
+    (b"AP\x01\x00" + bytes(48), "flags 0x00"),            # 52 bytes without the flag
+    (b"AP\x01\x02" + bytes(32), "flags 0x02"),            # reserved bits
     (b"XX\x01\x00" + bytes(32), "magic"),
     (b"AP\x02\x00" + bytes(32), "version 2"),
 ])

@@ -14,7 +14,8 @@ TLS with its role's certificate from `ar-puppeteer pair` (`role="leader"` by def
 can only read), and, by default, acts as a well-behaved leader: it declares
 `alive/leader/<sender_hex>` so the follower can tell when it is gone, and before its first
 command it binds to the follower it has seen (`bind()`, naming the boot id of the follower's
-state). A follower that restarts refuses this client's commands until it calls `bind()` again
+state); the bind reply's key then tags every command it sends (`wire/auth.py`), exactly as the
+leader's. A follower that restarts refuses this client's commands until it calls `bind()` again
 (after looking at the new follower's state).
 """
 
@@ -44,7 +45,7 @@ from ar_puppeteer.transport.link import (
     StateSubscriber,
     open_session,
 )
-from ar_puppeteer.transport.binding import request_bind
+from ar_puppeteer.transport.binding import bind as bind_follower
 from ar_puppeteer.transport.liveliness import TokenWatcher
 from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.attachment import Attachment
@@ -139,7 +140,7 @@ class FollowerClient:
         has (waits for one). Returns the follower's answer; BindError if it refused."""
         self.wait_for_state(timeout_s)
         boot = self.boot_id
-        answer = request_bind(self.session, self.keys, boot, self.sender_hex, self._cmd.seq, timeout_s)
+        answer = bind_follower(self.session, self.keys, self._cmd, boot, timeout_s)
         if answer is None:
             self.bind_error = f"no answer on {self.keys.follower_bind} within {timeout_s} s" + (
                 "" if self.role == "leader" else f" (only a leader may bind, this is a {self.role})")
@@ -186,11 +187,15 @@ class FollowerClient:
             stamp_ns=time.time_ns() if stamp_ns is None else stamp_ns))
 
     def make_attachment(self, seq: int | None = None, stamp_ns: int | None = None,
-                        sender: bytes | None = None) -> bytes:
-        """Attachment bytes; `seq=None` takes the next number of this client's sequence."""
-        return Attachment(self._cmd.next_seq() if seq is None else seq,
-                          time.time_ns() if stamp_ns is None else stamp_ns,
-                          self.sender if sender is None else sender).encode()
+                        sender: bytes | None = None, payload: bytes | None = None) -> bytes:
+        """Attachment bytes; `seq=None` takes the next number of this client's sequence. With
+        `payload`, tagged under this client's binding key (as `send` does) once it is bound;
+        without, untagged (a follower refuses it as `auth` if it gets that far)."""
+        seq = self._cmd.next_seq() if seq is None else seq
+        stamp_ns = time.time_ns() if stamp_ns is None else stamp_ns
+        if payload is not None:
+            return self._cmd.attachment(payload, seq, stamp_ns, sender)
+        return Attachment(seq, stamp_ns, self.sender if sender is None else sender).encode()
 
     def send_raw(self, payload: bytes, attachment: bytes | None) -> None:
         self._ensure_bound()

@@ -9,6 +9,12 @@ request naming this follower's boot id (its session id, new at every start, whic
 learns from the `state` samples it aligned to). So after a restart no stream from before it is
 adopted, however valid its samples look. A sequence number may only move forward, by at most
 `max_seq_jump` per accepted command: a forged far-ahead number cannot lock the real leader out.
+
+The sender id is public, so it names the bound leader but proves nothing: every new binding
+gets a fresh random key, handed to the bound leader in the bind reply only, and a command
+counts only with a valid tag under it (`wire/auth.py`; reason `auth`). A re-bind of the bound
+sender id must prove the key too, or it is judged like another leader's (refused `auth` while
+the bound leader is there). A refused command never moves the sequence window.
 """
 
 from __future__ import annotations
@@ -23,8 +29,9 @@ from ar_puppeteer.core.config import RobotConfig
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.attachment import Attachment, AttachmentError
+from ar_puppeteer.wire.auth import bind_proof_ok, command_tag_ok, new_key
 
-REASONS = ("attachment", "payload", "length", "names", "nonfinite", "sender", "sequence",
+REASONS = ("attachment", "payload", "length", "names", "nonfinite", "sender", "auth", "sequence",
            "stale", "future", "limits", "step")
 """Rejection reasons, in the order they are checked (the first failing one is counted)."""
 
@@ -60,7 +67,7 @@ class ValidationConfig:
     max_seq_jump: int = 1000           # a sequence number this far ahead of the last is refused
 
 
-BIND_REASONS = ("malformed", "boot_id", "bound", "sequence")
+BIND_REASONS = ("malformed", "boot_id", "bound", "auth", "sequence")
 """Why a bind request is refused (counted in follower/status `binds_refused`)."""
 MAX_BIND_BYTES = 512
 _HEX32 = re.compile(r"[0-9a-f]{32}")
@@ -72,23 +79,32 @@ class BindVerdict:
     reason: str | None = None     # one of BIND_REASONS when refused
     detail: str = ""
     sender_hex: str | None = None
+    key: bytes | None = None      # a new binding's key, for the reply (to the querier only)
 
     def to_json(self, boot_id: str, bound: str | None) -> str:
+        """The reply; `key` (64 hex) is set only when this request created the binding (a
+        proven re-bind keeps the key its leader holds: null)."""
         return json.dumps({"v": 1, "ok": self.ok, "reason": self.reason, "detail": self.detail,
-                           "boot_id": boot_id, "bound_leader": bound})
+                           "boot_id": boot_id, "bound_leader": bound,
+                           "key": None if self.key is None else self.key.hex()})
 
 
-def parse_bind_request(raw: bytes) -> tuple[str, str, int]:
-    """`{"v": 1, "boot_id": hex, "sender": hex, "seq": int}` -> (boot_id, sender, seq); raises
-    ValueError with the reason for anything else (size, JSON, types, ranges)."""
+_BIND_KEYS = {"v", "boot_id", "sender", "seq"}
+
+
+def parse_bind_request(raw: bytes) -> tuple[str, str, int, str | None]:
+    """`{"v": 1, "boot_id": hex, "sender": hex, "seq": int[, "proof": hex]}` ->
+    (boot_id, sender, seq, proof); raises ValueError with the reason for anything else (size,
+    JSON, types, ranges)."""
     if len(raw) > MAX_BIND_BYTES:
         raise ValueError(f"bind request of {len(raw)} bytes (max {MAX_BIND_BYTES})")
     try:
         obj = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise ValueError(f"bind request is not JSON: {str(exc)[:80]}") from None
-    if not isinstance(obj, dict) or set(obj) != {"v", "boot_id", "sender", "seq"}:
-        raise ValueError("bind request must be an object with exactly v, boot_id, sender, seq")
+    if not isinstance(obj, dict) or not _BIND_KEYS <= set(obj) <= _BIND_KEYS | {"proof"}:
+        raise ValueError("bind request must be an object with v, boot_id, sender, seq and "
+                         "optionally proof")
     v, boot, sender, seq = obj["v"], obj["boot_id"], obj["sender"], obj["seq"]
     if type(v) is not int or v != 1:
         raise ValueError(f"bind request version {v!r}, expected 1")
@@ -97,7 +113,10 @@ def parse_bind_request(raw: bytes) -> tuple[str, str, int]:
             raise ValueError(f"{name} must be 32 lowercase hex digits")
     if type(seq) is not int or not 0 <= seq < 2**64:
         raise ValueError("seq must be an integer in [0, 2^64)")
-    return boot, sender, seq
+    proof = obj.get("proof")
+    if "proof" in obj and not (isinstance(proof, str) and _HEX32.fullmatch(proof)):
+        raise ValueError("proof must be 32 lowercase hex digits (or absent)")
+    return boot, sender, seq, proof
 
 
 @dataclass
@@ -113,6 +132,7 @@ class Binding:
     sender_hex: str | None = None
     had_token: bool = False
     alive_tokens: set[str] = field(default_factory=set)
+    key: bytes | None = field(default=None, repr=False)   # the bound leader's command key
 
 
 class CommandValidator:
@@ -142,12 +162,14 @@ class CommandValidator:
     def bound_leader(self) -> str | None:
         return self.binding.sender_hex
 
-    def may_bind(self, sender_hex: str, now_s: float) -> bool:
-        """The first bind request binds. Another leader takes over only once the bound leader is
-        gone: its liveliness token disappeared, or, if it never declared one, it has been silent
-        for `rebind_after_s`. A bound leader whose token is alive is never replaced."""
+    def may_bind(self, sender_hex: str, now_s: float, proven: bool = False) -> bool:
+        """The first bind request binds; the bound leader re-binds with `proven` (its key). Any
+        other request (another leader, or one that only names the bound sender id) takes over
+        only once the bound leader is gone: its liveliness token disappeared, or, if it never
+        declared one, it has been silent for `rebind_after_s`. A bound leader whose token is
+        alive is never replaced."""
         b = self.binding
-        if b.sender_hex is None or b.sender_hex == sender_hex:
+        if b.sender_hex is None or (proven and b.sender_hex == sender_hex):
             return True
         if b.sender_hex in b.alive_tokens:
             return False
@@ -158,33 +180,42 @@ class CommandValidator:
 
     def bind(self, request: bytes, now_s: float) -> BindVerdict:
         """Handle a bind request (never raises). On success its sender is the bound leader and
-        its next command must carry a sequence number above the request's `seq`."""
+        its next command must carry a sequence number above the request's `seq`; a new binding
+        gets a fresh key (in the verdict, for the reply), a proven re-bind keeps its key."""
         try:
-            boot, sender, seq = parse_bind_request(request)
+            boot, sender, seq, proof = parse_bind_request(request)
         except ValueError as exc:
             return BindVerdict(False, "malformed", str(exc))
         if boot != self.boot_id:
             return BindVerdict(False, "boot_id", f"names boot id {boot}, this follower is "
                                                  f"{self.boot_id}: realign to its state first",
                                sender)
-        if not self.may_bind(sender, now_s):
-            b = self.binding
+        b = self.binding
+        proven = (sender == b.sender_hex and bind_proof_ok(b.key, boot, sender, seq, proof))
+        if not self.may_bind(sender, now_s, proven):
+            if sender == b.sender_hex:
+                return BindVerdict(False, "auth", f"re-bind of the bound leader {sender} "
+                                   f"{'with a wrong' if proof else 'without'} proof of its key "
+                                   "(only the session the follower answered holds it)", sender)
             why = ("whose liveliness token is alive" if b.sender_hex in b.alive_tokens else
                    f"which has no liveliness token and sent a command less than "
                    f"{self.cfg.rebind_after_s} s ago")
             return BindVerdict(False, "bound", f"bound to leader {b.sender_hex}, {why}", sender)
         peer = self._peers.get(sender)
         if peer is not None and (seq < peer.last_seq or (
-                sender == self.binding.sender_hex and seq > peer.last_seq + self.cfg.max_seq_jump)):
+                sender == b.sender_hex and seq > peer.last_seq + self.cfg.max_seq_jump)):
             return BindVerdict(False, "sequence", f"seq {seq} after {peer.last_seq} from {sender}",
                                sender)
         if peer is None:
             peer = self._peers[sender] = _Peer()
         peer.last_seq = seq
         peer.last_accepted_s = now_s
-        self.binding.sender_hex = sender
-        self.binding.had_token = sender in self.binding.alive_tokens
-        return BindVerdict(True, sender_hex=sender)
+        key = None if proven else new_key()
+        if key is not None:
+            b.key = key
+        b.sender_hex = sender
+        b.had_token = sender in b.alive_tokens
+        return BindVerdict(True, sender_hex=sender, key=key)
 
     def check(self, payload: bytes, attachment: bytes | None, now_ns: int, now_s: float,
               references: tuple[np.ndarray, ...]) -> Verdict:
@@ -220,6 +251,11 @@ class CommandValidator:
             return Verdict(None, "sender", f"sender {sender} is not bound (no bind request since "
                                            "this follower started)" if bound is None else
                                            f"sender {sender} is not the bound leader {bound}")
+        if not command_tag_ok(self.binding.key, att.header, payload, att.tag):
+            return Verdict(None, "auth", f"command from {sender} " + (
+                "has no tag: every command needs its binding's tag (bind first)" if not att.tag
+                else "has a wrong tag: not signed with the key this follower gave the bound "
+                     "leader (another session writing its sender id?)"))
         peer = self._peers[sender]
         if att.seq <= peer.last_seq:
             return Verdict(None, "sequence", f"seq {att.seq} after {peer.last_seq} from {sender}")

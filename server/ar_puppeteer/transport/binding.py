@@ -2,10 +2,12 @@
 
 A bind request is a query on `follower/bind` naming the follower's boot id (the sender of the
 `state` samples the leader aligned to), the leader's sender id and its last sequence number;
-the follower answers once (docs/protocol.md, "Binding"). `request_bind` is one round trip
-(`FollowerClient.bind` uses it); `Binder` runs them on a thread of its own for the leader, so the
-owner loop never waits on the network, and says whether the follower whose state is newest has
-accepted this leader.
+the follower answers once (docs/protocol.md, "Binding"). An accepted new binding's answer
+carries the key every command must then be tagged with (`wire/auth.py`); the bound leader
+re-binds (after a realign) with a proof of that key. `bind` is that one round trip, for every
+sender: `FollowerClient.bind` (and replay through it) and `Binder`, which runs it on a thread
+of its own for the leader, so the owner loop never waits on the network, and says whether the
+follower whose state is newest has accepted this leader.
 """
 
 from __future__ import annotations
@@ -13,11 +15,15 @@ from __future__ import annotations
 import json
 import logging
 import threading
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import zenoh
 
+from ar_puppeteer.wire.auth import KEY_SIZE, bind_proof
 from ar_puppeteer.wire.keys import Keys
+
+if TYPE_CHECKING:
+    from ar_puppeteer.transport.link import CommandPublisher
 
 MAX_ANSWER_BYTES = 16384
 RETRIES = 5   # unanswered requests are retried every 0.5 s; a refusal waits for the next realign
@@ -46,11 +52,40 @@ def _first_answer(session: zenoh.Session, key: str, timeout_s: float, payload=No
 
 
 def request_bind(session: zenoh.Session, keys: Keys, boot_id: str, sender_hex: str, seq: int,
-                 timeout_s: float) -> dict | None:
-    """The follower's answer (`ok`, `reason`, `detail`, ...), or None when none came: timeout,
-    or the router's access control dropped the request (only a `leader` may bind)."""
-    request = json.dumps({"v": 1, "boot_id": boot_id, "sender": sender_hex, "seq": int(seq)})
-    return _first_answer(session, keys.follower_bind, timeout_s, request)
+                 timeout_s: float, proof: str | None = None) -> dict | None:
+    """The follower's answer (`ok`, `reason`, `detail`, `key`, ...), or None when none came:
+    timeout, or the router's access control dropped the request (only a `leader` may bind)."""
+    obj = {"v": 1, "boot_id": boot_id, "sender": sender_hex, "seq": int(seq)}
+    if proof is not None:
+        obj["proof"] = proof
+    return _first_answer(session, keys.follower_bind, timeout_s, json.dumps(obj))
+
+
+def bind(session: zenoh.Session, keys: Keys, commands: "CommandPublisher", boot_id: str,
+         timeout_s: float) -> dict | None:
+    """Bind `commands`' session to follower `boot_id`: a bind request (with a proof when this
+    publisher already holds that follower's key), and on acceptance the publisher tags its
+    commands with the binding's key. Returns the answer (None: no answer); an accepted answer
+    without a usable key is turned into a refusal (`ok` false, reason `auth`)."""
+    seq = commands.seq
+    held = commands.key_for(boot_id)
+    proof = None if held is None else bind_proof(held, boot_id, commands.sender_hex, seq)
+    answer = request_bind(session, keys, boot_id, commands.sender_hex, seq, timeout_s, proof)
+    if answer is None or answer.get("ok") is not True:
+        return answer
+    key = answer.get("key")
+    if key is None and held is not None:
+        return answer                   # a proven re-bind: the binding keeps its key
+    try:
+        raw = bytes.fromhex(key) if isinstance(key, str) else b""
+    except ValueError:
+        raw = b""
+    if len(raw) != KEY_SIZE:
+        return {**answer, "ok": False, "reason": "auth",
+                "detail": f"the follower accepted but sent no {KEY_SIZE}-byte key (an older "
+                          "follower?): its commands could not be authenticated"}
+    commands.set_binding(boot_id, raw)
+    return answer
 
 
 def query_status(session: zenoh.Session, keys: Keys, timeout_s: float) -> dict | None:
@@ -60,15 +95,15 @@ def query_status(session: zenoh.Session, keys: Keys, timeout_s: float) -> dict |
 class Binder:
     """Binds the leader to the follower it aligned to, off the owner loop; `close()` stops it.
 
-    `latest_boot()` gives the boot id of the newest state, `seq()` the leader's last sequence
-    number. With `expect_follower_id`, a follower whose status reports another id is never bound
+    `latest_boot()` gives the boot id of the newest state; `commands` is the leader's command
+    publisher (its sequence number goes into the request, the binding's key into it). With `expect_follower_id`, a follower whose status reports another id is never bound
     (the demo's leader talks only to the follower it started)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, sender_hex: str,
-                 seq: Callable[[], int], latest_boot: Callable[[], str], endpoint: str,
+    def __init__(self, session: zenoh.Session, keys: Keys, commands: "CommandPublisher",
+                 latest_boot: Callable[[], str], endpoint: str,
                  expect_follower_id: str | None = None):
-        self._session, self._keys, self._sender = session, keys, sender_hex
-        self._seq, self._latest_boot = seq, latest_boot
+        self._session, self._keys, self._commands = session, keys, commands
+        self._latest_boot = latest_boot
         self.endpoint, self.expect_follower_id = endpoint, expect_follower_id
         self.problem: str | None = None     # why the last attempt did not bind, for the UI/log
         self._lock = threading.Lock()
@@ -130,7 +165,7 @@ class Binder:
                                 f"not the expected '{expected}': not binding")
                 log.error("%s", self.problem)
                 return True
-        answer = request_bind(self._session, self._keys, boot, self._sender, self._seq(), 1.0)
+        answer = bind(self._session, self._keys, self._commands, boot, 1.0)
         if answer is None:
             self.problem = f"no answer to the bind request at {self.endpoint}"
             return False

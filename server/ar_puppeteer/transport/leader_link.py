@@ -6,9 +6,10 @@ payload to the subscribed input device; the owner loop reads the rest through `f
 
 Binding: when the owner loop has aligned to a follower state it calls `on_aligned`; a `Binder`
 thread (transport/binding.py) then asks that follower, named by the boot id of the state and
-checked against `LinkConfig.follower_id` when one is expected, to bind this leader. Commands go
-out only while the newest state comes from the follower that accepted: a restarted follower
-gets none until the leader has realigned and bound again.
+checked against `LinkConfig.follower_id` when one is expected, to bind this leader; the reply's
+key then tags every command (`wire/auth.py`). Commands go out only while the newest state comes
+from the follower that accepted: a restarted follower gets none until the leader has realigned
+and bound again (with a new key).
 """
 
 from __future__ import annotations
@@ -133,7 +134,7 @@ class LeaderLink(LeaderLinkApi):
                                                              self._on_follower_status)
         self._input_sub = self.session.declare_subscriber(keys.leader_input, self._on_input_sample)
         self._scene = SceneLink(self.session, keys)
-        self._binder = Binder(self.session, keys, self.sender_hex, lambda: self.commands.seq,
+        self._binder = Binder(self.session, keys, self.commands,
                               lambda: self.state.latest_with_sender()[1], self.endpoint,
                               self.link.follower_id)
 

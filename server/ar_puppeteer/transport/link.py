@@ -123,8 +123,12 @@ class JointStatePublisher:
         stamp = time.time_ns()
         self._seq += 1
         payload = joint_state.encode_fields(self.names, position, velocity, effort, stamp)
-        self._pub.put(payload, attachment=Attachment(self._seq, stamp, self.sender).encode())
+        self._pub.put(payload, attachment=self.attachment(payload, self._seq, stamp))
         return self._seq
+
+    def attachment(self, payload: bytes, seq: int, stamp_ns: int, sender: bytes | None = None) -> bytes:
+        """The attachment bytes of a sample with this payload (untagged here)."""
+        return Attachment(seq, stamp_ns, self.sender if sender is None else sender).encode()
 
     @property
     def seq(self) -> int:
@@ -145,10 +149,29 @@ class JointStatePublisher:
 
 
 class CommandPublisher(JointStatePublisher):
-    """Leader side: joint targets (rad) + gripper (m) on `<root>/command`."""
+    """Leader side: joint targets (rad) + gripper (m) on `<root>/command`, each tagged with the
+    key of the binding (`wire/auth.py`) once a follower has bound this publisher's session
+    (`transport/binding.py` `bind` sets it). Without a key the commands go out untagged and a
+    follower refuses them."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, names: tuple[str, ...]):
         super().__init__(session, keys.command, names, zenoh.Priority.REAL_TIME, express=False)
+        self._binding: tuple[str, bytes] | None = None   # (follower boot id, key): one swap
+
+    def set_binding(self, boot_id: str, key: bytes) -> None:
+        self._binding = (boot_id, key)
+
+    def key_for(self, boot_id: str) -> bytes | None:
+        """The key this publisher holds for follower `boot_id`, or None."""
+        binding = self._binding
+        return binding[1] if binding is not None and binding[0] == boot_id else None
+
+    def attachment(self, payload: bytes, seq: int, stamp_ns: int, sender: bytes | None = None) -> bytes:
+        binding = self._binding
+        if binding is None:
+            return super().attachment(payload, seq, stamp_ns, sender)
+        return Attachment.signed(seq, stamp_ns, self.sender if sender is None else sender,
+                                 payload, binding[1])
 
     def send(self, q, gripper_m: float) -> int:
         return self.publish(np.asarray(q, dtype=float).tolist() + [float(gripper_m)])
