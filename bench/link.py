@@ -12,6 +12,11 @@ this process (the floor, same machine, same run). One-way latency = reception `t
 the sender's stamp (one clock). The leader stamps before CDR-encoding, as
 `CommandPublisher.send` does, so the zenoh figures include the encode.
 
+Every command is tagged with its binding's key (wire/auth.py), so the latencies include signing
+and verifying; the table also gives that cost alone (sign and verify, us per command, against
+the untagged attachment's encode / decode). Every row carries the load average when its figure
+was measured (quiet machine: < 2).
+
 Also, on the TLS link: command QoS variants at 500 Hz, the control step's cost against its floor
 (one ABA call), the 1 kHz overrun rate, watchdog reaction (last command -> holding) and
 liveliness loss after SIGKILL of a follower subprocess and of the leader child.
@@ -20,6 +25,7 @@ liveliness loss after SIGKILL of a follower subprocess and of the leader child.
 from __future__ import annotations
 
 import argparse
+import hmac
 import json
 import os
 import signal
@@ -106,7 +112,8 @@ def child(endpoints: dict[str, str], udp_port: int, seconds: float, pki_dir: str
 
             def send_variant(pub=pub):
                 t = time.time_ns()
-                pub.put(fc.encode_command(q, g, stamp_ns=t), attachment=fc.make_attachment(stamp_ns=t))
+                payload = fc.encode_command(q, g, stamp_ns=t)
+                pub.put(payload, attachment=fc.make_attachment(stamp_ns=t, payload=payload))
             n = pace(500, send_variant)
             slices[name].append((first, fc.last_seq, n))
             time.sleep(0.05)
@@ -134,14 +141,16 @@ class Table:
     def __init__(self):
         self.rows = []
 
-    def add(self, metric, value, floor=None, target=None, ok=None, unit=""):
+    def add(self, metric, value, floor=None, target=None, ok=None, unit="", load=None):
+        """`load`: the 1-minute load average when the figure was measured (default: now)."""
         ratio = "" if floor in (None, 0) or value is None else f"{value / floor:.1f}x"
+        load = os.getloadavg()[0] if load is None else load
         self.rows.append((metric, _fmt(value, unit), _fmt(floor, unit), ratio, target or "",
-                          "" if ok is None else ("ok" if ok else "MISS")))
+                          "" if ok is None else ("ok" if ok else "MISS"), f"{load:.2f}"))
 
     def print(self):
-        head = ("metric", "measured", "floor", "ratio", "target", "")
-        widths = [max(len(str(r[i])) for r in [head, *self.rows]) for i in range(6)]
+        head = ("metric", "measured", "floor", "ratio", "target", "", "load")
+        widths = [max(len(str(r[i])) for r in [head, *self.rows]) for i in range(7)]
         line = lambda r: "  ".join(str(c).ljust(w) for c, w in zip(r, widths))
         print(line(head))
         print("  ".join("-" * w for w in widths))
@@ -167,6 +176,47 @@ def _best_us(fn, n=1000, repeats=5):
             fn()
         best = min(best, (time.perf_counter() - t0) / n * 1e6)
     return best
+
+
+def command_auth_cost():
+    """The per-command cost of the binding's tag (wire/auth.py): signing as `CommandPublisher`
+    does (floor: the untagged attachment), verifying as the follower does (floor: decoding the
+    attachment), and the follower's whole check of one valid command, tag included."""
+    from ar_puppeteer.core.config import load_robot
+    from ar_puppeteer.core.robot_model import RobotModel
+    from ar_puppeteer.follower.validation import CommandValidator, ValidationConfig
+    from ar_puppeteer.wire import joint_state
+    from ar_puppeteer.wire.attachment import Attachment
+    from ar_puppeteer.wire.auth import command_tag_ok
+
+    robot = load_robot("panda")
+    model = RobotModel(robot)
+    boot, sender_hex = "b" * 32, "a" * 32
+    v = CommandValidator(robot, model, ValidationConfig(max_step_rad=0.25, max_command_age_s=1e9),
+                         boot_id=boot)
+    key = v.bind(json.dumps({"v": 1, "boot_id": boot, "sender": sender_hex, "seq": 0}).encode(),
+                 0.0).key
+    sender, q = bytes.fromhex(sender_hex), model.q_rest
+    stamp = time.time_ns()
+    payload = joint_state.encode_fields(robot.joint_names, q.tolist() + [0.02], (), (), stamp)
+    raw = Attachment.signed(1, stamp, sender, payload, key)
+    sign_us = _best_us(lambda: Attachment.signed(1, stamp, sender, payload, key), 5000)
+    header = raw[:36]
+    hmac_us = _best_us(lambda: hmac.digest(key, header + payload, "sha256")[:16], 5000)
+    encode_us = _best_us(lambda: Attachment(1, stamp, sender).encode(), 5000)
+    att = Attachment.decode(raw)
+    verify_us = _best_us(lambda: command_tag_ok(key, att.header, payload, att.tag), 5000)
+    decode_us = _best_us(lambda: Attachment.decode(raw), 5000)
+    seq = [0]
+    refs = (q,)
+
+    def check():
+        seq[0] += 1
+        return v.check(payload, Attachment.signed(seq[0], stamp, sender, payload, key), stamp,
+                       1.0, refs)
+    assert check().ok
+    check_us = _best_us(check, 2000) - sign_us
+    return sign_us, encode_us, verify_us, decode_us, check_us, hmac_us
 
 
 def control_step_cost():
@@ -288,7 +338,7 @@ def main() -> int:
                 continue
             if msg["phase"] == "done":
                 break
-            phases[msg["phase"]] = msg
+            phases[msg["phase"]] = {**msg, "load": os.getloadavg()[0]}
         c = node.controller
         ticks, overruns, busy, subs = c.ticks - ticks0, c.overruns - overruns0, c.busy_s - busy0, c.substeps - sub0
         run_s = time.monotonic() - t_run0
@@ -324,10 +374,11 @@ def main() -> int:
         usent = phases[f"udp {rate}"]["sent"]
         tls50, tls99 = pct(lat["tls"], 50), pct(lat["tls"], 99)
         tcp50, tcp99 = pct(lat["tcp"], 50), pct(lat["tcp"], 99)
+        load = phases[f"tls {rate}"]["load"]
         table.add(f"command latency p50 @ {rate} Hz, mTLS (floor: tcp)", tls50, tcp50, "<= 500 us",
-                  tls50 <= 500, "us")
+                  tls50 <= 500, "us", load=load)
         table.add(f"command latency p99 @ {rate} Hz, mTLS (floor: tcp)", tls99, tcp99, "<= 3000 us",
-                  tls99 <= 3000, "us")
+                  tls99 <= 3000, "us", load=load)
         table.add(f"  plain tcp p50 / p99 @ {rate} Hz (floor: udp)", tcp50, pct(ulat_us, 50), "", None, "us")
         table.add(f"  plain tcp p99 @ {rate} Hz (floor: udp)", tcp99, pct(ulat_us, 99), "", None, "us")
         lost = lat["tls lost"]
@@ -349,6 +400,13 @@ def main() -> int:
         reasons = {k: v for k, v in nodes[kind].rejected.items() if v}
         table.add(f"commands rejected, {kind} (VM stalls -> stale)", f"{rejected} {reasons or ''}".strip())
 
+    sign_us, encode_us, verify_us, decode_us, check_us, hmac_us = command_auth_cost()
+    table.add("command tag: sign (floor: untagged attachment)", sign_us, encode_us, "a few us",
+              sign_us <= 10, "us")
+    table.add("command tag: verify (floor: attachment decode)", verify_us, decode_us, "a few us",
+              verify_us <= 10, "us")
+    table.add("  whole command check with the tag (floor: verify)", check_us, verify_us, "", None, "us")
+    table.add("  HMAC-SHA256 of the same bytes (floor: our sign)", hmac_us, sign_us, "", None, "us")
     step_us, plant_us, dyn_us, aba_us = control_step_cost()
     table.add("control step (isolated, best of 5)", step_us, aba_us, "<= 10 us", step_us <= 10, "us")
     table.add("  of which the sim plant (apply_command)", plant_us, aba_us, "", None, "us")

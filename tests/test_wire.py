@@ -2,7 +2,7 @@
 # (no `from __future__ import annotations`: pycdr2 needs real annotation objects)
 
 
-import hmac
+import hashlib
 import struct
 import threading
 from dataclasses import dataclass
@@ -205,7 +205,8 @@ def test_command_attachment_carries_its_tag_after_the_header():
     assert len(raw) == TAGGED_SIZE == 52 and raw[3] == 0x01       # flag bit 0: a tag follows
     att = Attachment.decode(raw)
     assert att == Attachment(7, STAMP_NS, sender, tag=raw[36:]) and att.header == raw[:36]
-    assert raw[36:] == hmac.digest(key, raw[:36] + payload, "sha256")[:16]
+    assert raw[36:] == hashlib.blake2b(raw[:36] + payload, digest_size=16, key=key,
+                                       person=b"ap-command-v1").digest()
     assert auth.command_tag_ok(key, att.header, payload, att.tag)
     assert not auth.command_tag_ok(key, att.header, payload + b"x", att.tag)
     assert not auth.command_tag_ok(bytes(32), att.header, payload, att.tag)
