@@ -144,6 +144,7 @@ def test_a_second_leader_session_forging_the_sender_id_gets_nothing_accepted(fol
             assert after["rejected"][reason] == before["rejected"][reason], reason
         assert after["bound_leader"] == leader.sender_hex and after["binds"]["refused"]["auth"] >= 2
         assert max(np.abs(moved)) < 0.02 and abs(leader.wait_for_state().q[0] - home[0]) < 0.02
+        assert "command rejected (auth): command from " + leader.sender_hex in follower.log()
         assert leader.bind()["key"] is None   # the real leader re-binds with its proof: key kept
         n = leader.status()["commands_accepted"]
         st = _send_once(leader)
