@@ -320,7 +320,9 @@ def test_one_operator_at_a_time(rig):
     time.sleep(0.5)
     st = rig.status()
     assert st.operator == "zenoh:alice" and st.sphere == "GRASPED"
-    assert st.ignored_other_operator >= 20
+    # Each of Bob's poses was ignored, or replaced by his next one while still queued.
+    assert st.ignored_other_operator >= 1
+    assert st.ignored_other_operator + st.input_events["coalesced"] >= 20
     assert np.linalg.norm(rig.follower_ee() - f0) < 0.01
     # Alice lets go; Bob's still-held button is no grasp; his fresh press is.
     op.send("alice", ee0, grasp=False)

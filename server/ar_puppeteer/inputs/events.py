@@ -58,9 +58,10 @@ TOO_LARGE = "too_large"
 BINARY = "binary"                  # a binary WebSocket frame
 OUT_OF_ORDER = "out_of_order"      # a headset frame time older than the previous one
 QUEUE_FULL = "queue_full"
+STALE = "stale"                    # a pose older than LeaderConfig.max_input_age_s when it arrived
 REASONS = (MALFORMED_JSON, BAD_ENCODING, TOO_DEEP, NOT_AN_OBJECT, UNKNOWN_KEY, BAD_TYPE,
            NOT_FINITE, NON_UNIT_QUATERNION, OUT_OF_RANGE, BAD_VALUE, TOO_LARGE, BINARY,
-           OUT_OF_ORDER, QUEUE_FULL)
+           OUT_OF_ORDER, QUEUE_FULL, STALE)
 
 
 class InputEventError(ArPuppeteerError):
@@ -85,6 +86,9 @@ class InputEvent:
     reset_scene: bool = False       # new object placement (trial) from a simulated follower
     t_s: float | None = None        # when the pose was sampled, time.monotonic() s (the leader's
     # clock); None = at submission. The speed check measures over these times.
+    gap_s: float | None = None      # the source's longest silence before this event, over every
+    # event the leader received (leader/input_queue.py sets it; coalescing keeps the longest);
+    # None = the step measures it from the events it applies
 
 
 # --- untrusted JSON ---------------------------------------------------------------------------
@@ -222,6 +226,13 @@ def source_name(name) -> str:
 
 
 # --- events -----------------------------------------------------------------------------------
+
+def one_shot(event: InputEvent) -> bool:
+    """Does `event` carry an action that happens once (never coalesced, never refused as
+    stale: the next event would not repeat it)?"""
+    return (event.record is not None or event.task is not None or event.disconnect
+            or event.reset_scene)
+
 
 def check_event(event: object, pose_checked: bool = False) -> InputEventError | None:
     """Why `event` must be refused, or None. Used for events built in-process (viser, headset);

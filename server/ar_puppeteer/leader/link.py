@@ -45,8 +45,15 @@ class LeaderLinkApi(ABC):
         return None
 
     @abstractmethod
-    def subscribe_input(self, callback: Callable[[bytes], None]) -> Callable[[], None]:
-        """Deliver every `leader/input` payload to `callback`; returns the unsubscribe call."""
+    def subscribe_input(self, callback: Callable[[bytes, float | None, float], None],
+                        on_overflow: Callable[[], None] | None = None) -> Callable[[], None]:
+        """Deliver every `leader/input` payload to `callback(raw, sent_wall_s, received_s)`
+        (the sender's timestamp, Unix s, or None; the reception, time.monotonic()), report
+        any it had no room for to `on_overflow`; returns the unsubscribe call."""
+
+    def input_backlog(self) -> int:
+        """`leader/input` samples received and not yet handed to `callback` (still counted)."""
+        return 0
 
     def scene(self) -> SceneSnapshot:
         """The follower's world (description, object poses, last reset reply); empty when the

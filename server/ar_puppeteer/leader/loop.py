@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import collections
 import logging
-import queue
 import threading
 import time
 from dataclasses import replace
@@ -34,12 +33,14 @@ import pinocchio as pin
 
 from ar_puppeteer.core.frames import se3_from_pos_wxyz
 from ar_puppeteer.core.robot_model import RobotModel
-from ar_puppeteer.inputs.events import QUEUE_FULL, InputEvent, InputEventError, check_event
+from ar_puppeteer.inputs.events import (QUEUE_FULL, STALE, InputEvent, InputEventError,
+                                        check_event, one_shot)
 from ar_puppeteer.inputs.zenoh_input import ZenohInput
 from ar_puppeteer.leader import health
 from ar_puppeteer.leader.config import LeaderConfig
+from ar_puppeteer.leader.input_queue import InputQueue
 from ar_puppeteer.leader.link import LeaderLinkApi
-from ar_puppeteer.leader.metrics import LagMeter, RateLimitedLog
+from ar_puppeteer.leader.metrics import InputLag, LagMeter, RateLimitedLog
 from ar_puppeteer.leader.scene import SceneTracker
 from ar_puppeteer.leader.status import LeaderStatus, build_status
 from ar_puppeteer.leader.teleop import FollowerView, Teleop
@@ -74,13 +75,15 @@ class Leader:
         self.stop_event = threading.Event()
         self.teleop = Teleop(robot, config, base)
         self.scene = SceneTracker()        # owner-thread state: the follower's world and trial
-        self._queue: queue.Queue = queue.Queue(maxsize=config.queue_size)
+        self._queue = InputQueue(config.queue_size)
         self._link: LeaderLinkApi | None = None
-        self.zenoh_input = ZenohInput(self, lambda callback: self._link.subscribe_input(callback))
+        self.zenoh_input = ZenohInput(
+            self, lambda *callbacks: self._link.subscribe_input(*callbacks))
         self._thread: threading.Thread | None = None
-        self._count_lock = threading.Lock()
+        self._count_lock = threading.RLock()   # submit is counted whole (see input_counts)
         self._rejected: dict[str, int] = {}
         self._last_rejection: tuple[float, str] | None = None    # (when, what)
+        self._submitted = 0                  # Leader.submit calls (every device's events)
         self._status_lock = threading.Lock()
         self._status_seq = 0
         self._last_status_t = -1.0
@@ -92,6 +95,7 @@ class Leader:
         self.clock = health.AwakeClock(AWAKE_GAP_S)
         self._age = health.StateAge(self.clock)
         self.lag = LagMeter()
+        self.input_lag = InputLag()
         self.log = RateLimitedLog(log)
         self._waiting_logged = -1.0
         self._status: LeaderStatus = self._build_status(time.monotonic(), _NO_FOLLOWER)
@@ -117,10 +121,7 @@ class Leader:
 
     def stop(self) -> None:
         self.stop_event.set()
-        try:
-            self._queue.put_nowait(None)  # wake the owner loop
-        except queue.Full:
-            pass
+        self._queue.wake()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
@@ -142,20 +143,44 @@ class Leader:
             self._last_rejection = (time.monotonic(), f"{err.code}: {err}")
 
     def submit(self, event: InputEvent) -> bool:
-        """Validate, stamp (`t_s` = now if unset) and enqueue; thread-safe, never blocks.
-        False if refused (counted by reason in the status)."""
-        err = check_event(event)
-        if err is not None:
-            self._reject(err)
-            return False
-        if event.t_s is None:
-            event = replace(event, t_s=time.monotonic())
-        try:
-            self._queue.put_nowait(event)
-        except queue.Full:
-            self._reject(InputEventError(QUEUE_FULL, "input queue full; event dropped"))
-            return False
-        return True
+        """Validate, stamp (`t_s` = now if unset) and enqueue or coalesce (input_queue.py);
+        thread-safe, never blocks. False if refused (counted by reason in the status)."""
+        with self._count_lock:
+            self._submitted += 1
+            err = check_event(event)
+            if err is not None:
+                self._reject(err)
+                return False
+            now = time.monotonic()
+            if event.t_s is None:
+                event = replace(event, t_s=now)
+            elif (event.pose is not None and now - event.t_s > self.config.max_input_age_s
+                  and not one_shot(event)):
+                self._queue.seen(event)     # the source was not silent, only late
+                self._reject(InputEventError(STALE, f"pose {now - event.t_s:.2f} s old (> "
+                                             f"{self.config.max_input_age_s:.2f} s): not where "
+                                             "the hand is now"))
+                return False
+            if not self._queue.put(event):
+                self._reject(InputEventError(QUEUE_FULL, "input queue full; event dropped"))
+                return False
+            return True
+
+    def input_counts(self) -> dict:
+        """Every input event the leader received (its `submit` calls, the `leader/input`
+        payloads refused before one and those still waiting to be parsed), and what became of
+        it: received = applied + coalesced + refused + pending. Read by the owner thread
+        (`applied` is its count); a test compares `received` with what it sent."""
+        link = self._link
+        with self._count_lock:
+            backlog = 0 if link is None else link.input_backlog()
+            submitted = self._submitted
+            own_refused = sum(self._rejected.values())
+            _, coalesced, _, pending = self._queue.counts()
+            zenoh_refused = sum(self.zenoh_input.rejected.values())
+        return {"received": submitted + zenoh_refused + backlog,
+                "applied": self.teleop.events_applied, "coalesced": coalesced,
+                "refused": own_refused + zenoh_refused, "pending": pending + backlog}
 
     def submit_json(self, raw: bytes | str) -> bool:
         """A JSON input event as it would arrive on `leader/input` (docs/protocol.md)."""
@@ -188,22 +213,14 @@ class Leader:
             due_tick = last_tick + period
             due = min(due_tick, teleop.last_advance_t + advance_period,
                       self._last_status_t + status_period)
-            events: list[InputEvent] = []
-            try:
-                first = self._queue.get(timeout=max(0.0, due - now))
-                if first is not None:
-                    events.append(first)
-                    # Throttle only event-driven ticks (a flood of input), never the first
-                    # event after a periodic tick: that one is applied at once.
-                    wait = last_event_tick + min_tick - time.monotonic()
-                    if wait > 0:
-                        self.stop_event.wait(wait)
-                while True:
-                    ev = self._queue.get_nowait()
-                    if ev is not None:
-                        events.append(ev)
-            except queue.Empty:
-                pass
+            if self._queue.wait(max(0.0, due - now)):
+                # Throttle only event-driven ticks (a flood of input), never the first event
+                # after a periodic tick: that one is applied at once. Poses that arrive
+                # meanwhile coalesce in the queue.
+                wait = last_event_tick + min_tick - time.monotonic()
+                if wait > 0:
+                    self.stop_event.wait(wait)
+            events = self._queue.drain()
             if self.stop_event.is_set():
                 break
             now = time.monotonic()
@@ -258,6 +275,10 @@ class Leader:
             if out.command is not None:
                 link.send_command(out.command.q, out.command.gripper_m)
                 self.lag.command(now, out.command.q)
+        if out.command is not None:
+            for ev in events:
+                if ev.pose is not None and ev.t_s is not None:
+                    self.input_lag.applied(now, now - ev.t_s)
             for message in out.recorder_control:
                 link.send_recorder_control(message)
         self.ticks += 1
@@ -293,7 +314,8 @@ class Leader:
                             scene=self.scene.scene_status(now), trial=self.scene.trial_status(now))
 
     def _publish_status(self, now: float, follower: FollowerView) -> None:
-        status = self._build_status(now, follower)
+        status = replace(self._build_status(now, follower), input_events=self.input_counts(),
+                         input_lag_ms=self.input_lag.summary(now))
         self._last_status_t = now
         with self._status_lock:
             self._status = status

@@ -1,5 +1,11 @@
 """Live numbers the operator watches: how far behind the commands the follower's arm is (lag),
-and a terminal log that never floods.
+how old input is when it is applied (input lag), and a terminal log that never floods.
+
+Input lag: for every pose event that produced a command, the command's time minus the event's
+own sample time (`InputEvent.t_s`: the headset's frame time, a zenoh sample's source
+timestamp, the browser's event time, each mapped onto the leader's clock; the arrival only
+when the event carries no time of its own). Queueing, a starved leader or a backlog in the
+network all show in it; `InputLag.summary` gives p50 / p99 / max over the last `window_s`.
 
 Lag: the follower's measured joints are matched against the commands of the last
 `window_s` (each a point of the commanded joint path): the command the measured pose is
@@ -66,6 +72,33 @@ class LagMeter:
         lag = max(0.0, t_rx - t_match)
         self.lag_s = lag if self.lag_s is None else self.lag_s + 0.3 * (lag - self.lag_s)
         return self.lag_s
+
+
+class InputLag:
+    """Applied-input lag samples (s) of the last `window_s`, summarised in ms."""
+
+    def __init__(self, window_s: float = 5.0, max_samples: int = 4000):
+        self.window_s = window_s
+        self._t: collections.deque = collections.deque(maxlen=max_samples)
+        self._lag: collections.deque = collections.deque(maxlen=max_samples)
+        self.total = 0
+
+    def applied(self, now: float, lag_s: float) -> None:
+        self._t.append(now)
+        self._lag.append(max(0.0, lag_s))
+        self.total += 1
+
+    def summary(self, now: float) -> dict | None:
+        """{"n", "p50", "p99", "max"} (ms) over the window; None without samples in it."""
+        while self._t and now - self._t[0] > self.window_s:
+            self._t.popleft()
+            self._lag.popleft()
+        if not self._lag:
+            return None
+        lag = np.fromiter(self._lag, float) * 1e3
+        p50, p99 = np.percentile(lag, [50, 99])
+        return {"n": int(lag.size), "p50": round(float(p50), 2), "p99": round(float(p99), 2),
+                "max": round(float(lag.max()), 2)}
 
 
 class RateLimitedLog:

@@ -94,6 +94,9 @@ class LeaderStatus:
     lag_ms: float | None = None            # follower's measured joints behind the commands
     scene: dict | None = None              # leader/scene.py: placement + object poses (base frame)
     trial: dict | None = None              # leader/trial.py: state, elapsed/remaining s, seed
+    input_events: dict | None = None       # {received, applied, coalesced, refused, pending}:
+    # received = applied + coalesced + refused + pending (leader/loop.py input_counts)
+    input_lag_ms: dict | None = None       # applied input lag {n, p50, p99, max} over 5 s
 
     def to_dict(self) -> dict:
         return {
@@ -125,6 +128,7 @@ class LeaderStatus:
             "input_latency_ms": self.input_latency_ms, "latency_ms": self.latency_ms,
             "lag_ms": self.lag_ms,
             "scene": self.scene, "trial": self.trial,
+            "input_events": self.input_events, "input_lag_ms": self.input_lag_ms,
         }
 
     def to_json(self) -> str:

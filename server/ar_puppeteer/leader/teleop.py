@@ -327,7 +327,8 @@ class Teleop:
             return
         s = self._sources.setdefault(src, _Source())
         t = now if ev.t_s is None else ev.t_s
-        gap = 0.0 if s.last_t is None else max(0.0, t - s.last_t)
+        gap = (0.0 if s.last_t is None else max(0.0, t - s.last_t)) if ev.gap_s is None \
+            else ev.gap_s
         s.last_t = t if s.last_t is None else max(t, s.last_t)
         rising_place = ev.place and not s.place
         rising_realign = ev.realign and not s.realign

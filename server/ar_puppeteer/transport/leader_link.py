@@ -28,6 +28,7 @@ from ar_puppeteer.leader.scene import EMPTY as EMPTY_SCENE
 from ar_puppeteer.leader.scene import SceneSnapshot
 from ar_puppeteer.leader.teleop import FollowerView
 from ar_puppeteer.transport.binding import Binder, small_json
+from ar_puppeteer.transport.input_pump import InputPump
 from ar_puppeteer.transport.link import (
     CommandPublisher,
     LinkConfig,
@@ -76,7 +77,8 @@ class LeaderLink(LeaderLinkApi):
         self._recorder_t: float | None = None
         self._follower_status: dict | None = None
         self._config = leader_zenoh_config(link)   # missing certificates raise here, at once
-        self._on_input: Callable[[bytes], None] | None = None
+        self._on_input: Callable[[bytes, float | None, float], None] | None = None
+        self._on_input_overflow: Callable[[], None] | None = None
         self._names, self._n = tuple(joint_names), n_joints
         self._ready = threading.Event()
         self._stop = threading.Event()
@@ -131,7 +133,8 @@ class LeaderLink(LeaderLinkApi):
         self._recorder_sub = self.session.declare_subscriber(keys.recorder_status, self._on_recorder)
         self._follower_sub = self.session.declare_subscriber(keys.follower_status,
                                                              self._on_follower_status)
-        self._input_sub = self.session.declare_subscriber(keys.leader_input, self._on_input_sample)
+        self._input = InputPump(self.session, keys.leader_input, self._on_input_payload,
+                                self._on_input_full)
         self._scene = SceneLink(self.session, keys)
         self._binder = Binder(self.session, keys, self.sender_hex, lambda: self.commands.seq,
                               lambda: self.state.latest_with_sender()[1], self.endpoint,
@@ -171,17 +174,28 @@ class LeaderLink(LeaderLinkApi):
         """Why the last bind did not happen (refused, not answered, another follower), or None."""
         return self._binder.problem if self.ready else None
 
-    def _on_input_sample(self, sample: zenoh.Sample) -> None:
+    def _on_input_payload(self, raw: bytes, sent_wall_s: float | None, received_s: float) -> None:
         callback = self._on_input
         if callback is not None:
-            callback(sample.payload.to_bytes())
+            callback(raw, sent_wall_s, received_s)
 
-    def subscribe_input(self, callback: Callable[[bytes], None]) -> Callable[[], None]:
-        """`leader/input` payloads go to `callback` (declared once the session is up)."""
-        self._on_input = callback
+    def _on_input_full(self) -> None:
+        callback = self._on_input_overflow
+        if callback is not None:
+            callback()
+
+    def input_backlog(self) -> int:
+        return self._input.backlog if self.ready else 0
+
+    def subscribe_input(self, callback: Callable[[bytes, float | None, float], None],
+                        on_overflow: Callable[[], None] | None = None) -> Callable[[], None]:
+        """`leader/input` payloads (with the publisher's wall-clock timestamp, s, or None, and
+        the reception time, time.monotonic()) go to `callback` from the input pump's thread (transport/input_pump.py); samples it had
+        no room for are reported to `on_overflow`."""
+        self._on_input, self._on_input_overflow = callback, on_overflow
 
         def unsubscribe() -> None:
-            self._on_input = None
+            self._on_input = self._on_input_overflow = None
         return unsubscribe
 
     # --- read by the owner loop -------------------------------------------------------------
@@ -231,7 +245,7 @@ class LeaderLink(LeaderLinkApi):
 
     def close(self) -> None:
         """Stop retrying, undeclare everything, close the session (the token goes with it)."""
-        self._on_input = None
+        self._on_input = self._on_input_overflow = None
         self._stop.set()
         self._thread.join(timeout=10.0)
         if not self._ready.is_set():
@@ -239,7 +253,8 @@ class LeaderLink(LeaderLinkApi):
         self._binder.close()
         self._scene.close()
         self._follower.close()
-        for thing in (self._input_sub, self._follower_sub, self._recorder_sub, self._token,
+        self._input.close()
+        for thing in (self._follower_sub, self._recorder_sub, self._token,
                       self._recorder_pub, self._status_pub):
             try:
                 thing.undeclare()
