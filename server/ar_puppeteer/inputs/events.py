@@ -58,7 +58,7 @@ TOO_LARGE = "too_large"
 BINARY = "binary"                  # a binary WebSocket frame
 OUT_OF_ORDER = "out_of_order"      # a headset frame time older than the previous one
 QUEUE_FULL = "queue_full"
-STALE = "stale"                    # a pose older than LeaderConfig.max_input_age_s when it arrived
+STALE = "stale"                    # a pose older than LeaderConfig.max_input_age_s at its turn
 REASONS = (MALFORMED_JSON, BAD_ENCODING, TOO_DEEP, NOT_AN_OBJECT, UNKNOWN_KEY, BAD_TYPE,
            NOT_FINITE, NON_UNIT_QUATERNION, OUT_OF_RANGE, BAD_VALUE, TOO_LARGE, BINARY,
            OUT_OF_ORDER, QUEUE_FULL, STALE)

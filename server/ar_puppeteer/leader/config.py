@@ -17,8 +17,8 @@ class LeaderConfig:
     # (no publishing), so an event's tick integrates at most 1 / sim_advance_hz of simulation
     status_rate_hz: float = 30.0       # `leader/status` snapshots (built and published)
     queue_size: int = 1024
-    max_input_age_s: float = 0.5       # a pose older than this (its own sample time, on
-    # arrival at the queue) is refused `stale`: it is not where the hand is now
+    max_input_age_s: float = 0.5       # a pose older than this (its own sample time) when the
+    # owner loop takes it from the queue is refused `stale`: it is not where the hand is now
     max_input_gap_s: float = 1.0       # a grasped source silent longer than this faults on
     # its next pose (it may reappear far away, e.g. after lost tracking or a stalled link)
     auto_realign_after_s: float | None = None  # demo: realign by itself once the follower has

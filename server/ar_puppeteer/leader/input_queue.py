@@ -60,11 +60,6 @@ class InputQueue:
         self._seen_t[src] = t if seen is None else max(t, seen)
         return 0.0 if seen is None else max(0.0, t - seen)
 
-    def seen(self, event: InputEvent) -> None:
-        """An event of this source that was refused (stale): its input still was not silent."""
-        with self._cond:
-            self._seen(event.source, event.t_s)
-
     def put(self, event: InputEvent) -> bool:
         """Queue or coalesce `event` (its `t_s` must be set); False if the queue is full."""
         with self._cond:

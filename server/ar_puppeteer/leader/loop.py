@@ -151,16 +151,8 @@ class Leader:
             if err is not None:
                 self._reject(err)
                 return False
-            now = time.monotonic()
             if event.t_s is None:
-                event = replace(event, t_s=now)
-            elif (event.pose is not None and now - event.t_s > self.config.max_input_age_s
-                  and not one_shot(event)):
-                self._queue.seen(event)     # the source was not silent, only late
-                self._reject(InputEventError(STALE, f"pose {now - event.t_s:.2f} s old (> "
-                                             f"{self.config.max_input_age_s:.2f} s): not where "
-                                             "the hand is now"))
-                return False
+                event = replace(event, t_s=time.monotonic())
             if not self._queue.put(event):
                 self._reject(InputEventError(QUEUE_FULL, "input queue full; event dropped"))
                 return False
@@ -220,7 +212,7 @@ class Leader:
                 wait = last_event_tick + min_tick - time.monotonic()
                 if wait > 0:
                     self.stop_event.wait(wait)
-            events = self._queue.drain()
+            events = self._fresh(self._queue.drain(), time.monotonic())
             if self.stop_event.is_set():
                 break
             now = time.monotonic()
@@ -234,6 +226,22 @@ class Leader:
                 self.tick(now, events)
             elif now >= self._last_status_t + status_period:
                 self._publish_status(now, self._follower(now))
+
+    def _fresh(self, events: list[InputEvent], now: float) -> list[InputEvent]:
+        """The events still worth applying: a pose older than `max_input_age_s` now (its own
+        sample time) is refused `stale`, however it got old (network, backlog, a starved
+        leader), so none is ever applied later than that; actions that happen once are kept."""
+        limit = self.config.max_input_age_s
+        keep = [ev for ev in events
+                if ev.pose is None or now - ev.t_s <= limit or one_shot(ev)]
+        if len(keep) < len(events):
+            with self._count_lock:
+                for ev in events:
+                    if ev.pose is not None and now - ev.t_s > limit and not one_shot(ev):
+                        self._reject(InputEventError(STALE, f"pose {now - ev.t_s:.2f} s old "
+                                                     f"(> {limit:.2f} s) when its turn came: "
+                                                     "not where the hand is now"))
+        return keep
 
     def _pass(self, now: float) -> None:
         """Book-keeping of every owner-loop pass: the awake clock and what to say about it."""
