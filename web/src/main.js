@@ -174,7 +174,8 @@ function panelLines() {
     : rec && rec.active ? [`REC ● ${rec.task || ''} ep ${rec.episode ?? ''}`, '#ff5050', 26]
       : ['Y: start recording', '#aab3bf', 26];
   const lines = [head, [why, '#dddddd', 26],
-    [`latency ${ms(s.latency_ms)}  lag ${ms(s.lag_ms)}`, '#dddddd', 26],
+    [`input ${ms(s.input_lag_ms && s.input_lag_ms.p99)}  latency ${ms(s.latency_ms)}  lag ${ms(s.lag_ms)}`,
+      '#dddddd', 26],
     [`follower ${s.connection}  rtt ${ms(state.rttMs)}`, '#aab3bf', 24], recLine];
   if (s.trial) lines.push(trialLine(s.trial));
   return lines;

@@ -38,6 +38,7 @@ import pinocchio as pin
 
 from ar_puppeteer.core import frames
 from ar_puppeteer.inputs.base import InputDevice
+from ar_puppeteer.inputs.drag_clock import DragClock
 from ar_puppeteer.inputs.events import InputEvent
 from ar_puppeteer.inputs.viser_plots import LivePlots
 from ar_puppeteer.inputs.viser_scene import ViserScene, trial_markdown
@@ -156,6 +157,8 @@ class ViserUi(InputDevice):
         self._held_lock = threading.Lock()
         self._held: dict[int, tuple[pin.SE3, float]] = {}   # client -> (pose, last sent)
         self.drag_events = 0
+        # Drag updates dated by viser's client throttle, not their arrival (drag_clock.py).
+        self.drag_clock, self.gizmo_clock = DragClock(), DragClock()
         self._build_gui()
         self._wire_scene()
         self._last: dict[str, object] = {}
@@ -173,9 +176,10 @@ class ViserUi(InputDevice):
         return f"http://{host}:{self.port}"
 
     # --- input: only builds events -----------------------------------------------------------
-    def _submit(self, client_id: int, **kw) -> None:
+    def _submit(self, client_id: int, t_s: float | None = None, **kw) -> None:
         now = time.monotonic()
-        event = InputEvent(source=f"{self.source_prefix}{client_id}", t_s=now, **kw)
+        event = InputEvent(source=f"{self.source_prefix}{client_id}",
+                           t_s=now if t_s is None else t_s, **kw)
         with self._held_lock:
             if event.grasp and event.pose is not None:
                 self._held[client_id] = (event.pose, now)
@@ -200,10 +204,12 @@ class ViserUi(InputDevice):
         @self.sphere.on_drag
         async def _(event) -> None:
             cid = event.client_id
+            arrival = time.monotonic()
             p = np.asarray(event.end_position, dtype=float)
             if event.phase == "start":
                 centre = np.asarray(self.leader.status().ee.position, dtype=float)
                 self._drag[cid] = (p, centre)
+                self.drag_clock.start(cid, arrival)
             start = self._drag.get(cid)
             if start is None:
                 return
@@ -212,16 +218,24 @@ class ViserUi(InputDevice):
             if event.phase == "end":
                 # No pose on release: viser reports no hover, so the sphere goes back to IDLE.
                 self._drag.pop(cid, None)
+                self.drag_clock.end(cid)
                 self._submit(cid, pose=None, grasp=False)
             else:
-                self._submit(cid, pose=pose, grasp=True)
+                self._submit(cid, t_s=self.drag_clock.time(cid, arrival), pose=pose, grasp=True)
 
         @self.gizmo.on_update
         async def _(event) -> None:
             cid = event.client_id if event.client_id is not None else 0
+            arrival = time.monotonic()
             pose = frames.se3_from_pos_wxyz(event.target.position, event.target.wxyz)
-            self._gizmo_active = event.phase != "end"
-            self._submit(cid, pose=pose, grasp=event.phase != "end")
+            was, self._gizmo_active = self._gizmo_active, event.phase != "end"
+            if not self._gizmo_active:
+                self.gizmo_clock.end(cid)
+                self._submit(cid, pose=pose, grasp=False)
+                return
+            t = (self.gizmo_clock.time(cid, arrival) if was
+                 else self.gizmo_clock.start(cid, arrival))
+            self._submit(cid, t_s=t, pose=pose, grasp=True)
 
         @server.on_client_connect
         async def _(client) -> None:
@@ -344,8 +358,15 @@ class ViserUi(InputDevice):
             e2e = "n/a" if s.latency_ms is None else f"{s.latency_ms:.1f} ms"
             lag = "n/a" if s.lag_ms is None else f"{s.lag_ms:.0f} ms"
             age = "n/a" if s.follower_age_ms is None else f"{s.follower_age_ms:.0f} ms"
+            il, ie = s.input_lag_ms, s.input_events
+            in_lag = "n/a" if not il else f"{il['p50']:.0f} / {il['p99']:.0f} ms"
+            counts = "n/a" if not ie else (f"{ie['received']} = {ie['applied']} + "
+                                           f"{ie['coalesced']} + {ie['refused']} + "
+                                           f"{ie['pending']}")
             md = (f"| | |\n|---|---|\n| command rate | {s.command_rate_hz:.1f} Hz |\n"
                   f"| IK | {s.ik_us:.0f} us |\n| tick | {s.tick_us:.0f} us |\n"
+                  f"| input lag p50 / p99 (event time -> command) | {in_lag} |\n"
+                  f"| input received = applied + coalesced + refused + pending | {counts} |\n"
                   f"| latency (input -> command + link) | {e2e} |\n| lag | {lag} |\n"
                   f"| follower state age | {age} |\n"
                   f"| follower latency | {lat} |\n| divergence (rad) | {div} |\n"

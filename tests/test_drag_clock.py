@@ -1,0 +1,65 @@
+"""Desktop drag timing (inputs/drag_clock.py): a burst of viser drag updates after a stall is
+dated by viser's client throttle, so a slow drag in a slow browser no longer reads fast."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.inputs.drag_clock import MAX_LEAD_S, UPDATE_FLOOR_S, DragClock
+from ar_puppeteer.inputs.events import InputEvent
+from ar_puppeteer.leader.teleop import FollowerView, Teleop
+from ar_puppeteer.core.state import FollowerState
+
+
+def test_a_burst_is_spaced_by_the_throttle_and_regular_updates_keep_their_arrival():
+    c = DragClock()
+    assert c.start(1, 10.0) == 10.0
+    assert c.time(1, 10.06) == pytest.approx(10.06)            # regular: arrival
+    burst = [c.time(1, 10.5 + 0.001 * k) for k in range(4)]
+    assert np.diff(burst) == pytest.approx([UPDATE_FLOOR_S] * 3)
+    assert c.time(1, 12.0) == 12.0                               # after a gap: arrival again
+    many = [c.time(2, 20.0 + 1e-4 * k) for k in range(40)]       # unknown client: from arrival
+    assert max(t - (20.0 + 1e-4 * k) for k, t in enumerate(many)) <= MAX_LEAD_S + 1e-9
+    c.end(1)
+    assert c.time(1, 30.0) == 30.0
+
+
+def _drag(teleop: Teleop, follower: FollowerView, times, arrivals, ee: pin.SE3, step_m: float):
+    """Drag points `step_m` apart along +y, applied at their arrivals with times `times`."""
+    for k, (t, now) in enumerate(zip(times, arrivals)):
+        pose = pin.SE3(ee.rotation, ee.translation + np.array([0.0, step_m * k, 0.0]))
+        teleop.advance(now)
+        teleop.step(now, [InputEvent(source="viser:1", pose=pose, grasp=True, t_s=t)], follower)
+    return teleop.grasp.fault_reason
+
+
+def test_a_slow_drag_from_a_slow_browser_is_no_fast_move():
+    """A page at 1.7 updates/s dragging 25 mm/s: 15 mm per update, arriving in bursts of 5
+    within 4 ms once a second. Dated on arrival (the command period the floor) it reads as a
+    fast move (1.8 rad/s on joint 7) and faults; dated by the drag clock it does not. (At 20 mm
+    per update the drag clock reads 1.04 rad/s: a lower bound of the spacing only.)"""
+    robot = RobotModel.load("panda")
+    q0 = robot.q_rest.copy()
+    results = {}
+    for name in ("arrival", "drag clock"):
+        teleop = Teleop(robot)
+        state = FollowerState(q=q0, qdot=np.zeros(7), gripper_m=0.04, stamp_ns=0,
+                              received_s=0.0, seq=1)
+        follower = FollowerView(state, alive=True)
+        arrivals = []
+        for burst in range(4):
+            arrivals += [1.0 + burst + 0.001 * k for k in range(5)]
+        teleop.advance(0.0)
+        teleop.step(0.0, [], follower)
+        ee = robot.fk(teleop.arm.q, robot.new_data())
+        clock = DragClock()
+        clock.start(1, 0.99)
+        times = arrivals if name == "arrival" else [clock.time(1, a) for a in arrivals]
+        first = InputEvent(source="viser:1", pose=ee, grasp=True, t_s=0.99)
+        teleop.step(0.99, [first], FollowerView(state, alive=True))
+        assert teleop.grasp.state.value == "GRASPED"
+        results[name] = _drag(teleop, follower, times, arrivals, ee, 0.015)
+    assert results["arrival"] is not None and "too fast" in results["arrival"], results
+    assert results["drag clock"] is None, results
