@@ -1,9 +1,12 @@
 """Live plots in the desktop GUI (viser's uPlot charts): the last 10 s of what the operator feels.
 
-- tracking error: |leader - follower| per joint (rad), the status' `divergence_rad`;
+- tracking error: |leader - follower| per joint, in mrad (the status' `divergence_rad`; in
+  rad, uPlot's integer-spaced ticks all read "0");
 - command rate (Hz) actually streamed (0 while locked);
-- latency (input event -> command + the link one way, ms) and lag (how far in time the
-  follower's measured joints trail the commands, ms; leader/metrics.py), when defined.
+- lag by stage (ms), the stages of hand -> follower: input (the event's own time -> the command
+  it produced, p50), virtual arm (how far in time the simulated arm trails the IK target),
+  follower (how far the follower's measured joints trail the commands; it includes the
+  state's trip back), and the state link one way, each when defined (leader/metrics.py).
 
 `LivePlots.sample(status)` is called by the UI's refresh thread for every snapshot it draws;
 the charts are re-sent at `send_hz` (a chart update carries the whole window, so 30 Hz would
@@ -19,6 +22,10 @@ import time
 import numpy as np
 
 WINDOW_S = 10.0
+# (label, colour) and the LeaderStatus.stage_lag_ms key of each stage, hand to follower
+STAGES = (("input", "#f58231"), ("virtual arm", "#3cb44b"), ("follower", "#911eb4"),
+          ("state link", "#7d8590"))
+STAGE_KEYS = ("input", "virtual_arm", "follower", "state_link")
 JOINT_COLOURS = ("#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4", "#f032e6")
 
 
@@ -33,34 +40,42 @@ class LivePlots:
         self._last_send = -math.inf
         self._last_seq = None
         self.n = len(joint_names)
-        self._rows: collections.deque = collections.deque()   # (t, err[n], rate, latency, lag)
+        self._rows: collections.deque = collections.deque()   # (t, err[n], rate, *STAGES)
         self.updates = 0
         x_time = {"x": {"time": False}}
         empty = np.zeros(1)
         short = [name.replace("panda_", "") for name in joint_names]
+
+        def axes(y_label: str):
+            return ({"label": "time (s, 0 = now)"}, {"label": y_label, "size": 56})
+
         self.error = gui.add_uplot(
             (empty,) + (empty,) * self.n,
             ({"label": "s"},) + tuple({"label": s, "stroke": JOINT_COLOURS[i % 7], "width": 1.5}
                                       for i, s in enumerate(short)),
-            title="Tracking error leader vs follower (rad)", scales=x_time, aspect=1.6)
+            title="Tracking error |leader - follower| per joint (mrad)", scales=x_time,
+            axes=axes("error (mrad)"), aspect=1.6)
         self.rate = gui.add_uplot(
             (empty, empty), ({"label": "s"}, {"label": "Hz", "stroke": "#2f7de1", "width": 1.5}),
-            title="Command rate (Hz)", scales=x_time, aspect=2.2)
+            title="Command rate streamed (Hz)", scales=x_time, axes=axes("rate (Hz)"),
+            aspect=2.2)
         self.timing = gui.add_uplot(
-            (empty, empty, empty),
-            ({"label": "s"}, {"label": "latency ms", "stroke": "#f58231", "width": 1.5},
-             {"label": "lag ms", "stroke": "#911eb4", "width": 1.5}),
-            title="Latency and lag (ms)", scales=x_time, aspect=1.8)
+            (empty,) * (1 + len(STAGES)),
+            ({"label": "s"},) + tuple({"label": f"{name} ms", "stroke": colour, "width": 1.5}
+                                      for name, colour in STAGES),
+            title="Lag by stage, hand -> follower (ms)", scales=x_time,
+            axes=axes("lag (ms)"), aspect=1.8)
 
     def sample(self, s) -> bool:
         """Record one status snapshot; re-send the charts when due. True if they were sent."""
         now = self.clock()
         if s.seq != self._last_seq:
             self._last_seq = s.seq
-            err = (s.divergence_rad if s.divergence_rad is not None
-                   else (math.nan,) * self.n)
-            self._rows.append((now, tuple(err), float(s.command_rate_hz) if s.streaming else 0.0,
-                               _nan(s.latency_ms), _nan(s.lag_ms)))
+            err = (tuple(abs(v) * 1e3 for v in s.divergence_rad)
+                   if s.divergence_rad is not None else (math.nan,) * self.n)
+            stages = s.stage_lag_ms or {}
+            self._rows.append((now, err, float(s.command_rate_hz) if s.streaming else 0.0,
+                               *(_nan(stages.get(key)) for key in STAGE_KEYS)))
         while self._rows and self._rows[0][0] < now - WINDOW_S:
             self._rows.popleft()
         if now - self._last_send < self.send_period or len(self._rows) < 2:
@@ -71,6 +86,6 @@ class LivePlots:
         cols = np.array([r[2:] for r in self._rows], dtype=float)
         self.error.data = (t,) + tuple(err[:, j] for j in range(self.n))
         self.rate.data = (t, cols[:, 0])
-        self.timing.data = (t, cols[:, 1], cols[:, 2])
+        self.timing.data = (t,) + tuple(cols[:, 1 + k] for k in range(len(STAGES)))
         self.updates += 1
         return True

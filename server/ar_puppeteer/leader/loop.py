@@ -40,7 +40,7 @@ from ar_puppeteer.leader import health
 from ar_puppeteer.leader.config import LeaderConfig
 from ar_puppeteer.leader.input_queue import InputQueue
 from ar_puppeteer.leader.link import LeaderLinkApi
-from ar_puppeteer.leader.metrics import InputLag, LagMeter, RateLimitedLog
+from ar_puppeteer.leader.metrics import ArmSample, InputLag, LagMeter, RateLimitedLog
 from ar_puppeteer.leader.scene import SceneTracker
 from ar_puppeteer.leader.status import LeaderStatus, build_status
 from ar_puppeteer.leader.teleop import FollowerView, Teleop
@@ -96,6 +96,7 @@ class Leader:
         self._age = health.StateAge(self.clock)
         self.lag = LagMeter()
         self.input_lag = InputLag()
+        self.arm_lag = LagMeter()     # the virtual arm behind its IK target (the same matching)
         self.log = RateLimitedLog(log)
         self._waiting_logged = -1.0
         self._status: LeaderStatus = self._build_status(time.monotonic(), _NO_FOLLOWER)
@@ -283,6 +284,7 @@ class Leader:
             if out.command is not None:
                 link.send_command(out.command.q, out.command.gripper_m)
                 self.lag.command(now, out.command.q)
+        self.arm_lag.command(now, self.teleop.goal_q)
         if out.command is not None:
             for ev in events:
                 if ev.pose is not None and ev.t_s is not None:
@@ -322,8 +324,14 @@ class Leader:
                             scene=self.scene.scene_status(now), trial=self.scene.trial_status(now))
 
     def _publish_status(self, now: float, follower: FollowerView) -> None:
-        status = replace(self._build_status(now, follower), input_events=self.input_counts(),
-                         input_lag_ms=self.input_lag.summary(now))
+        status = self._build_status(now, follower)
+        input_lag = self.input_lag.summary(now)
+        arm = self.arm_lag.update(ArmSample(self._status_seq, now, self.teleop.arm.q))
+        stages = {"input": None if input_lag is None else input_lag["p50"],
+                  "virtual_arm": None if arm is None else arm * 1e3,
+                  "follower": status.lag_ms, "state_link": status.follower_latency_ms}
+        status = replace(status, input_events=self.input_counts(), input_lag_ms=input_lag,
+                         stage_lag_ms=stages)
         self._last_status_t = now
         with self._status_lock:
             self._status = status

@@ -21,10 +21,19 @@ from __future__ import annotations
 import collections
 import logging
 import time
+from typing import NamedTuple
 
 import numpy as np
 
 MIN_PATH_RAD = 0.01      # the commanded path must move this much (joint-space norm) in the window
+
+
+class ArmSample(NamedTuple):
+    """A joint sample to match against a path (`LagMeter.update`), like a FollowerState."""
+
+    seq: int
+    received_s: float
+    q: np.ndarray
 
 
 class LagMeter:

@@ -97,6 +97,8 @@ class LeaderStatus:
     input_events: dict | None = None       # {received, applied, coalesced, refused, pending}:
     # received = applied + coalesced + refused + pending (leader/loop.py input_counts)
     input_lag_ms: dict | None = None       # applied input lag {n, p50, p99, max} over 5 s
+    stage_lag_ms: dict | None = None       # lag by stage, ms or None each: input (p50 event ->
+    # command), virtual_arm (arm behind the IK target), follower (= lag_ms), state_link
 
     def to_dict(self) -> dict:
         return {
@@ -129,6 +131,7 @@ class LeaderStatus:
             "lag_ms": self.lag_ms,
             "scene": self.scene, "trial": self.trial,
             "input_events": self.input_events, "input_lag_ms": self.input_lag_ms,
+            "stage_lag_ms": self.stage_lag_ms,
         }
 
     def to_json(self) -> str:

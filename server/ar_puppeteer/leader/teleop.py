@@ -242,6 +242,11 @@ class Teleop:
         return self.base * self.robot.fk(self.arm.q, self._data)
 
     @property
+    def goal_q(self) -> np.ndarray:
+        """Where the virtual arm is headed (the last accepted IK solution, or the alignment)."""
+        return self._goal_q
+
+    @property
     def locked(self) -> bool:
         d = self.decision
         return not self.initialised or self.comms_latched or (d is not None and d.locked)
