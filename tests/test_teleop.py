@@ -259,3 +259,48 @@ def test_fault_and_operator_changes_are_logged(robot):
     assert kinds["fault"].startswith("FAULT (op): ")
     out = rig.step([rig.ev("op", None, False)])
     assert ("operator", "operator: op let go") in out.log
+
+
+def _drag_run(robot, feedforward: bool, noise: bool = False):
+    """A 0.2 rad/s turn about the base (or the hand held still with 0.5 mm / 1 mrad noise),
+    events at 60 Hz, the arm advanced every 5 ms: (arm lag behind its IK target, s; arm rms
+    motion over the last 2 s, rad)."""
+    from ar_puppeteer.leader.metrics import ArmSample, LagMeter
+
+    rng = np.random.default_rng(3)
+    teleop = Teleop(robot, LeaderConfig(feedforward=feedforward))
+    follower = follower_at(robot.q_rest, 0.0)
+    teleop.advance(0.0)
+    teleop.step(0.0, [], follower)
+    ee = robot.fk(teleop.arm.q, robot.new_data())
+    meter, lags, qs = LagMeter(), [], []
+    t, next_ev, k = 0.0, 0.01, 0
+    while t < 3.0:
+        t += 0.005
+        teleop.advance(t)
+        if t >= next_ev:
+            turn = 0.0 if noise else 0.2 * next_ev
+            pose = pin.SE3(pin.utils.rpyToMatrix(0, 0, turn), np.zeros(3)) * ee
+            if noise:
+                pose = pose * pin.SE3(pin.exp3(rng.normal(0, 1e-3, 3)), rng.normal(0, 5e-4, 3))
+            teleop.step(t, [InputEvent(source="a", pose=pose, grasp=True, t_s=next_ev)],
+                        follower_at(robot.q_rest, t))
+            next_ev += 1 / 60
+        meter.command(t, teleop.goal_q)
+        k += 1
+        if t > 1.0 and k % 6 == 0:
+            lags.append(meter.update(ArmSample(k, t, teleop.arm.q)))
+            qs.append(teleop.arm.q)
+    assert teleop.grasp.state.value == "GRASPED", teleop.grasp.fault_reason
+    qs = np.array(qs)
+    rms = float(np.sqrt(((qs - qs.mean(axis=0)) ** 2).mean(axis=0).sum()))
+    return float(np.median([x for x in lags if x is not None] or [np.nan])), rms
+
+
+def test_feed_forward_tracks_a_drag_without_the_pd_lag_and_adds_no_jitter(robot):
+    lag_pd, _ = _drag_run(robot, feedforward=False)
+    lag_ff, _ = _drag_run(robot, feedforward=True)
+    assert 0.045 < lag_pd < 0.075 and lag_ff < 0.015, (lag_pd, lag_ff)
+    _, still_pd = _drag_run(robot, feedforward=False, noise=True)
+    _, still_ff = _drag_run(robot, feedforward=True, noise=True)
+    assert still_ff <= 1.05 * still_pd, (still_pd, still_ff)     # the dead band holds jitter

@@ -189,3 +189,25 @@ def test_reset_teleports_and_state_is_copied(robot):
     arm.reset(q)
     run_frames(arm, 0.5)  # target followed the reset: nothing moves
     np.testing.assert_allclose(arm.q, q, atol=1e-9)
+
+
+def test_velocity_feed_forward_removes_the_pd_lag_behind_a_ramp(robot):
+    """A target ramping at 0.2 rad/s on joint 1: without its velocity the PD trails by about
+    2 zeta / wn (60 ms with the derived gains); with it, by almost nothing."""
+    lag = {}
+    for ff in (False, True):
+        arm = VirtualArm.from_config(robot)
+        q0 = robot.q_rest.copy()
+        arm.reset(q0)
+        v = np.zeros(7)
+        v[0] = 0.2
+        for k in range(1, 301):                     # 1.5 s in 5 ms steps
+            arm.set_target(q0 + v * k * 0.005, v if ff else None)
+            arm.step(0.005)
+        lag[ff] = (q0[0] + 0.2 * 1.5 - arm.q[0]) / 0.2   # s behind the ramp
+        if ff:
+            assert np.allclose(arm.target_velocity, v)
+    assert 0.045 < lag[False] < 0.075, lag
+    assert abs(lag[True]) < 0.005, lag
+    arm.set_target(arm.q)                            # a target at rest: no feed-forward left
+    assert not arm.target_velocity.any()

@@ -3,8 +3,15 @@
 The leader never teleports its arm to the IK solution. A simulated arm chases the target, so
 what gets streamed to the follower is smooth, physically plausible motion with bounded
 acceleration, and the operator sees the same dynamics the follower will exhibit.
-Torques are tau = kp (q_target - q) - kd qdot; gravity is compensated exactly inside
-`ArmDynamics` (ABA on a zero-gravity model copy), so no gravity term appears here.
+Torques are tau = kp (q_target - q) + kd (qdot_target - qdot); gravity is compensated exactly
+inside `ArmDynamics` (ABA on a zero-gravity model copy), so no gravity term appears here.
+
+The velocity feed-forward `qdot_target` (the IK target's velocity, `set_target`) removes the PD's
+lag behind a moving target: without it a joint trails a ramp by 2 zeta / wn (60 ms with the
+derived gains, wn 30 rad/s, zeta 0.9), the largest stage of hand -> follower. It is applied as
+the equivalent position lead, kp (q_t - q) + kd (v_t - qdot) = kp (q_t + (kd / kp) v_t - q) -
+kd qdot, so the dynamics stay the one PD of `ArmDynamics.step_pd`. It is still a simulated arm
+under PD: its acceleration and speed are the physics', and its speed is checked as before.
 """
 
 from __future__ import annotations
@@ -55,6 +62,8 @@ class VirtualArm:
             margins.append(self._dyn.check_stable(kd, self.substep_s, who="virtual arm"))
             self._dyn.reset(q_init)
         self.stability_margin = max(margins)
+        # kd / kp per joint: the position lead of one rad/s of target velocity, s
+        self._lead_s = [d / p if p > 0 else 0.0 for p, d in zip(self._kp_list, self._kd_list)]
         self._keep_target(q_init.copy())
         self._remainder_s = 0.0
         self.sim_time_s = 0.0   # total simulated time, s
@@ -95,6 +104,10 @@ class VirtualArm:
             raise ValueError(f"{what}: non-finite value at joint index {bad}")
         return v
 
+    @property
+    def target_velocity(self) -> np.ndarray:
+        return np.array(self._qdot_target)
+
     def reset(self, q, qdot=None) -> None:
         """Teleport: only for realign (leader := follower) and start-up. Target follows q."""
         qv = self._vector(q, "reset q")
@@ -103,12 +116,22 @@ class VirtualArm:
         self._keep_target(qv.copy())
         self._remainder_s = 0.0
 
-    def set_target(self, q_target) -> None:
-        """New joint target; clipped into the model's (margin-reduced) limits, off the stops."""
-        self._keep_target(self.model.clip(self._vector(q_target, "virtual arm target")))
+    def set_target(self, q_target, qdot_target=None) -> None:
+        """New joint target (clipped into the model's margin-reduced limits, off the stops) and
+        its velocity feed-forward, rad/s (None: a target at rest)."""
+        q = self.model.clip(self._vector(q_target, "virtual arm target"))
+        v = None if qdot_target is None else self._vector(qdot_target, "virtual arm target velocity")
+        self._keep_target(q, v)
 
-    def _keep_target(self, q: np.ndarray) -> None:
-        self._target, self._target_list = q, q.tolist()
+    def _keep_target(self, q: np.ndarray, qdot: np.ndarray | None = None) -> None:
+        self._target = q
+        if qdot is None or not any(qdot.tolist()):
+            self._qdot_target = [0.0] * len(self._lead_s)
+            self._target_list = q.tolist()
+            return
+        self._qdot_target = qdot.tolist()
+        led = [t + lead * v for t, lead, v in zip(q.tolist(), self._lead_s, self._qdot_target)]
+        self._target_list = self.model.clip(np.array(led)).tolist()
 
     def step(self, elapsed_s: float) -> None:
         """Advance by the measured frame time in fixed substeps; the fraction left over is kept."""

@@ -21,12 +21,14 @@ class LeaderConfig:
     # owner loop takes it from the queue is refused `stale`: it is not where the hand is now
     max_input_gap_s: float = 1.0       # a grasped source silent longer than this faults on
     # its next pose (it may reappear far away, e.g. after lost tracking or a stalled link)
+    feedforward: bool = True           # the virtual arm gets the IK target's velocity as
+    # feed-forward (leader/teleop.py): it tracks a drag without the PD's 2 zeta / wn lag
     auto_realign_after_s: float | None = None  # demo: realign by itself once the follower has
     # been back (live, fresh) this long while nobody holds the arm; None = operator realigns
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            if f.name in ("queue_size", "auto_realign_after_s"):
+            if f.name in ("queue_size", "auto_realign_after_s", "feedforward"):
                 continue
             value = getattr(self, f.name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
