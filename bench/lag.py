@@ -1,18 +1,21 @@
 """Hand-to-follower lag, end to end with real processes, split by stage, per smoothing and gains.
 
-    python bench/lag.py [--configs lowpass:paper,oneeuro_ruckig:derived,...] [--drag-s 2.5]
+    python bench/lag.py [--configs lowpass:paper:noff,oneeuro_ruckig:derived:ff,...] [--drag-s 2.5]
 
-For every configuration (follower `--smoothing S --gain-set G`; the first one, the paper's low
-pass and gains, is the baseline) this starts a sim follower process and a leader process (the
-real `Leader`, headless, client of the follower's router), and plays the operator from this
-process: JSON input events on `leader/input` at 60 Hz, as a headset would send them. The hand
+For every configuration (follower `--smoothing S --gain-set G`, leader virtual arm with `ff` or
+without `noff` the IK target's velocity as feed-forward; the first one, the paper's low pass and
+gains without feed-forward, is the baseline) this starts a sim follower process and a leader
+process (the real `Leader`, headless, client of the follower's router), and plays the operator
+from this process: JSON input events on `leader/input` at 60 Hz, each stamped with its send time
+(the leader dates it by that), as a headset would send them. The hand
 grasps the sphere at the end-effector's own pose (grasp offset = identity) and then:
 
 - steps: the hand turns 0.08 rad about the base's vertical axis (joint 1 alone), then 0.08 rad
   about the tool axis (joint 7 alone), each after 0.2 s of silence (the leader's speed check then
   reads 0.8 rad/s, under its 1 rad/s): t63 / t90 of each stage from the event;
-- drags at 0.2 rad/s, the same two motions: lag of each stage behind the hand, p50 over the
-  steady part (every sample's time minus the time the hand was at that angle);
+- drags at 0.2 rad/s, the same two motions: lag of each stage behind the hand, p50 (and p90 for
+  the measured joints) over the steady part (every sample's time minus the time the hand was at
+  that angle);
 - stationary jitter: the hand still, with 0.5 mm rms position and 1 mrad rms rotation noise:
   rms motion of each stage / rms of the hand's own joint-space noise.
 
@@ -23,8 +26,10 @@ limited, `follower/target`, published with `--publish-target`), measured joints 
 Peak target jerk and torque rate come from the follower's own 1 kHz peaks (`follower/status`
 limits), over the whole run, against the Franka limits.
 
-Goal (#14): drag lag hand -> follower <= 74 ms p50 at 0.2 rad/s with the default, jitter no worse
-than the paper's filter, peak jerk and torque rate within the Franka limits.
+Goal (#24): drag lag hand -> follower measured joints p50 <= 60 ms and p90 <= 80 ms at 0.2 rad/s
+with the default, jitter no worse than the paper's filter, peak jerk and torque rate within the
+Franka limits. The load average is printed with every table (numbers from a busy machine are
+not comparable).
 """
 
 from __future__ import annotations
@@ -57,7 +62,7 @@ def free_port() -> int:
 
 
 # ------------------------------------------------------------------ leader child process
-def leader_child(endpoint: str) -> int:
+def leader_child(endpoint: str, feedforward: bool) -> int:
     from ar_puppeteer.core.robot_model import RobotModel
     from ar_puppeteer.leader.loop import Leader, LeaderConfig
     from ar_puppeteer.transport.link import LinkConfig
@@ -66,7 +71,7 @@ def leader_child(endpoint: str) -> int:
     robot = RobotModel.load("panda")
     link = LinkConfig(mode="client", connect=(endpoint,))
     with Leader(robot, link, Keys(robot=robot.config.name),
-                LeaderConfig(rate_hz=50.0, auto_realign_after_s=0.3)):
+                LeaderConfig(rate_hz=50.0, auto_realign_after_s=0.3, feedforward=feedforward)):
         print("leader up", flush=True)
         sys.stdin.read()   # until the parent closes our stdin
     return 0
@@ -155,6 +160,7 @@ class Operator:
     """Sends input events and remembers (send time, pose in the base frame) for each."""
 
     def __init__(self, session, keys, base: pin.SE3):
+        self.session = session
         self.pub = session.declare_publisher(keys.leader_input)
         self.base = base
         self.sent: list[tuple[float, pin.SE3]] = []
@@ -167,7 +173,7 @@ class Operator:
               "pose": {"position": [float(x) for x in world.translation],
                        "wxyz": [float(q.w), float(q.x), float(q.y), float(q.z)]}}
         t = time.time_ns() * 1e-9
-        self.pub.put(json.dumps(ev))
+        self.pub.put(json.dumps(ev), timestamp=self.session.new_timestamp())
         self.sent.append((t, pose_base))
 
     def play(self, pose_of_t, seconds: float) -> None:
@@ -205,14 +211,15 @@ def step_times(t, y, t_step, y0, amplitude) -> tuple[float, float]:
     return out[0], out[1]
 
 
-def drag_lag_ms(t, y, t_ref, y_ref) -> float:
-    """p50 of (sample time - time the hand was at the sample's angle), monotone reference."""
+def drag_lag_ms(t, y, t_ref, y_ref, q: float = 50.0) -> float:
+    """Percentile `q` of (sample time - time the hand was at the sample's angle), monotone
+    reference."""
     if len(t) == 0:
         return math.nan
     order = np.argsort(y_ref)
     when = np.interp(y, y_ref[order], t_ref[order], left=math.nan, right=math.nan)
     lag = (t - when) * 1e3
-    return float(np.nanmedian(lag)) if np.isfinite(lag).any() else math.nan
+    return float(np.nanpercentile(lag, q)) if np.isfinite(lag).any() else math.nan
 
 
 def detrended_rms(t, y) -> float:
@@ -239,7 +246,7 @@ def hand_joints(model, poses: list[pin.SE3], q0: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ one configuration
-def run_config(model, smoothing: str, gains: str, drag_s: float, tmp: Path) -> dict:
+def run_config(model, smoothing: str, gains: str, ff: bool, drag_s: float, tmp: Path) -> dict:
     import zenoh  # noqa: F401  (the session below)
     from ar_puppeteer.transport.link import LinkConfig, open_session
     from ar_puppeteer.wire.keys import Keys
@@ -252,7 +259,8 @@ def run_config(model, smoothing: str, gains: str, drag_s: float, tmp: Path) -> d
                       "--state-rate-hz", "200"], tmp / f"follower-{port}.log", "follower ready")
     leader = None
     try:
-        leader = start([sys.executable, __file__, "--leader-child", endpoint],
+        leader = start([sys.executable, __file__, "--leader-child", endpoint,
+                        "--leader-ff", "ff" if ff else "noff"],
                        tmp / f"leader-{port}.log", "leader up", stdin=subprocess.PIPE)
         with open_session(LinkConfig(mode="client", connect=(endpoint,))) as session:
             obs = Observer(session, keys)
@@ -313,7 +321,8 @@ def run_config(model, smoothing: str, gains: str, drag_s: float, tmp: Path) -> d
 
     sent_t = np.array([t for t, _ in op.sent])
     q_hand = hand_joints(model, [p for _, p in op.sent], q0)
-    res = {"config": f"{smoothing} + {gains}", "status": f_status, "leader": leader_status,
+    res = {"config": f"{smoothing} + {gains} + {'ff' if ff else 'no ff'}", "status": f_status,
+           "leader": leader_status,
            "locks": dict(obs.locks)}
     for name, (t0, t1) in phases.items():
         joint = 0 if name.endswith("j1") else 6
@@ -335,6 +344,8 @@ def run_config(model, smoothing: str, gains: str, drag_s: float, tmp: Path) -> d
             elif name.startswith("drag"):
                 w = (t >= t0 + 0.7) & (t <= t1)
                 res[(name, stage)] = drag_lag_ms(t[w], y[w, joint], tr, yr) if stage != "hand" else 0.0
+                res[(name, stage, "p90")] = (drag_lag_ms(t[w], y[w, joint], tr, yr, 90.0)
+                                             if stage != "hand" else 0.0)
             else:
                 w = t >= t0 + 0.5
                 hw = sent_t[sel] >= t0 + 0.5
@@ -349,15 +360,16 @@ def fmt(x, w=6, d=0) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--configs", default="lowpass:paper,lowpass:derived,ruckig:derived,"
-                                         "oneeuro_ruckig:paper,oneeuro_ruckig:derived",
-                    help="smoothing:gain_set pairs; the first is the baseline, the last is split "
-                         "by stage next to it")
+    ap.add_argument("--configs", default="lowpass:paper:noff,oneeuro_ruckig:derived:noff,"
+                                         "oneeuro_ruckig:derived:ff",
+                    help="smoothing:gain_set:ff|noff triples (leader feed-forward on or off); "
+                         "the first is the baseline (the paper's), each is split by stage")
     ap.add_argument("--drag-s", type=float, default=2.5)
     ap.add_argument("--leader-child", help=argparse.SUPPRESS)
+    ap.add_argument("--leader-ff", default="ff", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.leader_child:
-        return leader_child(args.leader_child)
+        return leader_child(args.leader_child, args.leader_ff == "ff")
     from ar_puppeteer.security import pki
 
     pki.use_temporary_pki()   # the follower's mutual TLS, without the user's own files
@@ -367,41 +379,62 @@ def main() -> int:
     lim = model.config.limits
     tmp = Path(tempfile.mkdtemp(prefix="bench-lag-"))
     results = []
-    for pair in args.configs.split(","):
-        smoothing, gains = pair.split(":")
-        print(f"running {smoothing} + {gains} ...", flush=True)
-        results.append(run_config(model, smoothing, gains, args.drag_s, tmp))
+    load_start = os.getloadavg()[0]
+    for triple in args.configs.split(","):
+        smoothing, gains, *ff = triple.split(":")
+        ff_on = (ff or ["ff"])[0] == "ff"
+        print(f"running {smoothing} + {gains} + {'ff' if ff_on else 'no ff'} ...", flush=True)
+        results.append(run_config(model, smoothing, gains, ff_on, args.drag_s, tmp))
     base = results[0]
     print(f"\nlag bench: hand -> follower measured joints, real processes, {os.cpu_count()} CPUs, "
           f"events {EVENT_HZ:.0f} Hz, drag {DRAG_RAD_S} rad/s, step {STEP_RAD} rad; "
-          f"baseline = {base['config']}")
-    print(f"{'config':<24} {'j1 t63':>6} {'t90':>5} {'j7 t63':>6} {'t90':>5} {'drag j1':>7} "
-          f"{'drag j7':>7} {'ratio':>5} {'jitter':>6} {'ratio':>5} {'jerk/lim':>8} "
-          f"{'dtau max':>8} {'clamped':>7}")
+          f"baseline = {base['config']}; load average {load_start:.1f} at the start, "
+          f"{os.getloadavg()[0]:.1f} now")
+    print(f"{'config':<32} {'j1 t63':>6} {'t90':>5} {'j7 t63':>6} {'t90':>5} {'drag j1':>7} "
+          f"{'p90':>5} {'drag j7':>7} {'p90':>5} {'ratio':>5} {'jitter':>6} {'ratio':>5} "
+          f"{'jerk/lim':>8} {'dtau max':>8} {'clamped':>7}")
     for r in results:
         st = r["status"]["limits"]
         jerk = max(j / lm for j, lm in zip(st["peak_target_jerk_rad_s3"], lim.jerk_max_rad_s3))
         s1, s7 = r[("step j1", "measured")], r[("step j7", "measured")]
         d1, d7 = r[("drag j1", "measured")], r[("drag j7", "measured")]
         jit = r[("jitter", "measured")]
-        print(f"{r['config']:<24} {fmt(s1[0])} {fmt(s1[1], 5)} {fmt(s7[0])} {fmt(s7[1], 5)} "
-              f"{fmt(d1, 7, 1)} {fmt(d7, 7, 1)} {fmt(d1 / base[('drag j1', 'measured')], 5, 2)} "
+        p1, p7 = r[("drag j1", "measured", "p90")], r[("drag j7", "measured", "p90")]
+        print(f"{r['config']:<32} {fmt(s1[0])} {fmt(s1[1], 5)} {fmt(s7[0])} {fmt(s7[1], 5)} "
+              f"{fmt(d1, 7, 1)} {fmt(p1, 5)} {fmt(d7, 7, 1)} {fmt(p7, 5)} "
+              f"{fmt(d1 / base[('drag j1', 'measured')], 5, 2)} "
               f"{fmt(jit, 6, 3)} {fmt(jit / base[('jitter', 'measured')], 5, 2)} "
               f"{fmt(jerk, 8, 2)} {fmt(max(st['peak_torque_rate_nm_s']), 8)} "
               f"{st['torque_clamped_steps']:>7}")
-    print("(ms; drag = p50 lag behind the hand; jitter = rms passed of the hand's noise; jerk/lim "
-          "= peak target jerk / Franka jerk limit, worst joint; dtau max = peak torque rate N m/s "
+    print("(ms; drag = p50 lag behind the hand, p90 its 90th percentile; jitter = rms passed of "
+          "the hand's noise; jerk/lim = peak target jerk / Franka jerk limit, worst joint; "
+          "dtau max = peak torque rate N m/s "
           f"(limit {max(lim.torque_rate_max_nm_s):.0f}); clamped = 1 kHz steps the torque limiter "
           "clamped)")
-    for r in (base, results[-1]) if len(results) > 1 else (base,):
-        print(f"\nsplit by stage: {r['config']}")
+    today = results[1] if len(results) > 2 else base
+
+    def share(r, stage, joint):
+        """This stage's own part of the drag lag: its lag minus the previous stage's."""
+        order = ("hand", *STAGES)
+        prev = order[order.index(stage) - 1] if stage != "hand" else None
+        return (r[(f"drag {joint}", stage)] - (r[(f"drag {joint}", prev)] if prev else 0.0))
+
+    for r in results:
+        print(f"\nsplit by stage: {r['config']} (load average {os.getloadavg()[0]:.1f}); "
+              f"own = this stage's share of the drag lag, vs paper / vs today = that share minus "
+              f"the same stage's in {base['config']} / {today['config']}")
         print(f"{'stage':<16} {'j1 t63':>6} {'t90':>5} {'j7 t63':>6} {'t90':>5} {'drag j1':>7} "
-              f"{'drag j7':>7} {'jitter':>6}")
+              f"{'drag j7':>7} {'own j1':>6} {'own j7':>6} {'vs paper':>8} {'vs today':>8} "
+              f"{'jitter':>6}")
         for stage in ("hand", *STAGES):
             s1, s7 = r[("step j1", stage)], r[("step j7", stage)]
+            o1, o7 = share(r, stage, "j1"), share(r, stage, "j7")
+            vp = (o1 - share(base, stage, "j1"), o7 - share(base, stage, "j7"))
+            vt = (o1 - share(today, stage, "j1"), o7 - share(today, stage, "j7"))
             print(f"{stage:<16} {fmt(s1[0])} {fmt(s1[1], 5)} {fmt(s7[0])} {fmt(s7[1], 5)} "
                   f"{fmt(r[('drag j1', stage)], 7, 1)} {fmt(r[('drag j7', stage)], 7, 1)} "
-                  f"{fmt(r[('jitter', stage)], 6, 3)}")
+                  f"{fmt(o1, 6, 1)} {fmt(o7, 6, 1)} {fmt(vp[0], 4)}/{fmt(vp[1], 3)} "
+                  f"{fmt(vt[0], 4)}/{fmt(vt[1], 3)} {fmt(r[('jitter', stage)], 6, 3)}")
     print()
     for r in results:
         if r["locks"]:
