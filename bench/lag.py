@@ -437,6 +437,14 @@ def main() -> int:
                   f"{fmt(vt[0], 4)}/{fmt(vt[1], 3)} {fmt(r[('jitter', stage)], 6, 3)}")
     print()
     for r in results:
+        st = r["leader"] or {}
+        print(f"leader input, {r['config']}: {st.get('input_events')}, refused by reason "
+              f"{st.get('rejected')}, applied lag {st.get('input_lag_ms')} ms, its own stage "
+              f"estimate {st.get('stage_lag_ms')} ms, stalls {st.get('leader_stalls')}")
+        if (st.get("rejected") or {}).get("stale"):
+            print(f"WARNING {r['config']}: poses refused stale (older than 0.5 s when applied): "
+                  "the leader or the machine was starved; the numbers are not the pipeline's")
+    for r in results:
         if r["locks"]:
             print(f"WARNING {r['config']}: the leader locked or faulted during the run (its numbers "
                   f"after that are missing or wrong): {r['locks']} (status samples)")

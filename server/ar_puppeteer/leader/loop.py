@@ -284,13 +284,13 @@ class Leader:
             if out.command is not None:
                 link.send_command(out.command.q, out.command.gripper_m)
                 self.lag.command(now, out.command.q)
+            for message in out.recorder_control:
+                link.send_recorder_control(message)
         self.arm_lag.command(now, self.teleop.goal_q)
         if out.command is not None:
             for ev in events:
                 if ev.pose is not None and ev.t_s is not None:
                     self.input_lag.applied(now, now - ev.t_s)
-            for message in out.recorder_control:
-                link.send_recorder_control(message)
         self.ticks += 1
         self._tick_us = (time.perf_counter() - t0) * 1e6
         if events:
