@@ -253,7 +253,7 @@ def main() -> int:
          f"{pct(cpu, 50) / f50:.2f}x / {pct(cpu, 99) / f99:.2f}x"),
     ]
     print(f"\nleader bench: {args.events} events at {args.rate_hz:.0f} Hz, loopback, "
-          f"{os.cpu_count()} CPUs")
+          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
     print(f"{'what':<32} {'p50 us':>9} {'p99 us':>9} {'target p99':>11}  ratio to baseline p50/p99")
     for name, p50, p99, target, ratio in rows:
         print(f"{name:<32} {p50:>9.0f} {p99:>9.0f} {target:>11}  {ratio}")
