@@ -29,7 +29,7 @@ def test_sender_times_keep_their_spacing_and_age_whatever_the_clock_offset(skew_
     d = c.to_leader(skew_s + 0.2, 100.5)
     assert a == pytest.approx(100.002)
     assert (b - a, d - b) == pytest.approx((0.1, 0.1))
-    assert 100.4 - b == pytest.approx(0.3)          # its real age, not 0
+    assert 100.4 - b == pytest.approx(0.298)   # its age less the least delay seen (2 ms), not 0
 
 
 def test_payloads_are_dated_per_source_and_unstamped_ones_on_reception():
