@@ -123,7 +123,8 @@ class Teleop:
         self._setpoint_q = self.arm.q      # goal approached at a bounded joint speed
         self._slew_rad_s = SLEW_FRACTION * rc.thresholds.virtual_joint_speed_max_rad_s
         self._ff_v: np.ndarray | None = None   # the IK target's velocity estimate, rad/s
-        self._ff_t = 0.0                       # sample time of the target it was updated with
+        self._ff_t = 0.0                       # when (leader clock) it was last updated
+        self._step_now = 0.0                   # `now` of the step being applied
         self._ff_path: collections.deque = collections.deque()   # (t, q) accepted targets
         self.last_advance_t: float | None = None
         self.gripper_m = rc.rest_gripper_m
@@ -205,12 +206,14 @@ class Teleop:
         raw = (q_new - q0) / (t - t0)      # over ~FF_WINDOW_S: the noise of one sample / 6
         prev = np.zeros_like(raw) if self._ff_v is None else self._ff_v
         self._ff_v = prev + (dt_s / (FF_TAU_S + dt_s)) * (raw - prev)
-        self._ff_t = t
+        self._ff_t = self._step_now        # the hold is timed on arrival: a delayed stream is
+        # no stopped hand
 
     # --- the step -------------------------------------------------------------------------
     def step(self, now: float, events: list[InputEvent], follower: FollowerView) -> StepOutput:
         """Apply `events` (in order), then decide whether the virtual arm may be streamed."""
         self._recorder, self._aligned, self._log = [], None, []
+        self._step_now = now
         state = follower.state
         self._follower_update(now, follower)
         newest_input = None
