@@ -34,6 +34,7 @@ def test_a_newer_pose_replaces_the_unprocessed_one_and_is_counted():
     assert [e.source for e in out] == ["a", "b"]
     assert out[0].pose.translation[0] == pytest.approx(0.34) and out[0].t_s == 0.04
     assert out[0].gripper == 0.5            # a gripper value is carried to the newer pose
+    assert [t for t, _ in out[0].trail] == [0.0, 0.01, 0.02, 0.03]   # for the speed check
     assert q.counts() == (6, 4, 0, 0)
 
 
@@ -83,3 +84,28 @@ def test_a_stale_pose_is_refused_when_its_turn_comes_and_counted():
     assert st.input_events == {"received": 3, "applied": 2, "coalesced": 0, "refused": 1,
                                "pending": 0}
     assert "when its turn came" in st.last_rejection
+
+
+def test_a_fast_move_hidden_between_coalesced_poses_still_faults():
+    """Grasped, then three poses coalesced into one: the middle one 10 cm away 20 ms later.
+    The newest is back where the hand was: applied alone it would look still."""
+    from ar_puppeteer.core.state import FollowerState
+    from ar_puppeteer.leader.teleop import FollowerView, Teleop
+
+    robot = RobotModel.load("panda")
+    teleop = Teleop(robot)
+    state = FollowerState(q=robot.q_rest.copy(), qdot=np.zeros(7), gripper_m=0.0, stamp_ns=0,
+                          received_s=0.0, seq=1)
+    follower = FollowerView(state, alive=True, age_s=0.0)
+    teleop.step(0.0, [], follower)
+    ee = robot.fk(teleop.arm.q, robot.new_data())
+    teleop.step(0.01, [InputEvent(source="a", pose=ee, grasp=True, t_s=0.01)], follower)
+    assert teleop.grasp.state.value == "GRASPED"
+    q = InputQueue(8)
+    away = pin.SE3(ee.rotation, ee.translation + np.array([0.0, 0.1, 0.0]))
+    for t, pose in ((0.03, ee), (0.05, away), (0.07, ee)):
+        q.put(InputEvent(source="a", pose=pose, grasp=True, t_s=t))
+    (only,) = q.drain()
+    assert len(only.trail) == 2
+    teleop.step(0.08, [only], follower)
+    assert teleop.grasp.state.value == "FAULT" and "too fast" in teleop.grasp.fault_reason

@@ -267,14 +267,18 @@ def test_headset_frame_times_drive_the_speed_check(rig):
         ws.send(input_msg(1, right=hand(p0, q, a=False), ms=page_ms()))
         ws.send(input_msg(2, right=hand(p0, q, a=True), ms=page_ms()))
         wait_for(lambda: leader.status().sphere == "GRASPED", 5, "GRASPED")
-        applied = leader.status().events_applied
+        def handled() -> int:   # applied, or replaced by a newer pose, or refused stale
+            c = leader.input_counts()
+            return c["applied"] + c["coalesced"] + c["refused"] if c["pending"] == 0 else -1
+
+        before = handled()
         start = page_ms()
         time.sleep(1.8)                                # the frames below happen meanwhile...
         ms = start
         for k in range(1, 6):                          # 4 cm per 0.2 s, a 0.6 s gap after 2
             ms += 200.0 + (600.0 if k == 3 else 0.0)
             ws.send(input_msg(2 + k, right=hand(p0 + [0.04 * k, 0, 0], q, a=True), ms=ms))
-        wait_for(lambda: leader.status().events_applied >= applied + 5, 5, "the slow burst")
+        wait_for(lambda: handled() >= before + 5, 5, "the slow burst")
         st = leader.status()
         assert st.sphere == "GRASPED", st.fault_reason
         p1, start = p0 + [0.2, 0, 0], page_ms()

@@ -89,6 +89,9 @@ class InputEvent:
     gap_s: float | None = None      # the source's longest silence before this event, over every
     # event the leader received (leader/input_queue.py sets it; coalescing keeps the longest);
     # None = the step measures it from the events it applies
+    trail: tuple = ()               # (t_s, pose) of the poses this one replaced while queued
+    # (coalescing), oldest first: the step still checks their speed, in order, but moves to
+    # this event's pose only
 
 
 # --- untrusted JSON ---------------------------------------------------------------------------

@@ -15,6 +15,10 @@ with `drain`. Three things can happen to an event, each counted:
 
 `received == applied + coalesced + refused + pending` holds at every status snapshot.
 
+Coalescing never weakens the speed check: the replaced poses travel with the newer one
+(`InputEvent.trail`, the newest `MAX_TRAIL`) and the step checks each of them in order, as if it
+had applied them, before it moves to the newest; only the motion toward them is skipped.
+
 The longest silence of a source before an event (`InputEvent.gap_s`) is measured here over
 every event received, coalesced or not, so the step's "no input for > max_input_gap_s while
 grasped" rule judges the operator's real input rate, not how often the leader got to run.
@@ -28,6 +32,8 @@ from dataclasses import replace
 from ar_puppeteer.inputs.events import InputEvent, one_shot
 
 MAX_SOURCES_TRACKED = 4096   # sample times kept per source; beyond, the table starts afresh
+MAX_TRAIL = 64               # replaced poses kept for the speed check (> 1 s at 60 Hz; older
+# ones are refused stale anyway)
 
 
 def coalesces(old: InputEvent, new: InputEvent) -> bool:
@@ -74,7 +80,8 @@ class InputQueue:
             if old is not None and coalesces(old, event):
                 self._items[i] = replace(
                     event, gripper=event.gripper if event.gripper is not None else old.gripper,
-                    gap_s=max(gap, old.gap_s or 0.0))
+                    gap_s=max(gap, old.gap_s or 0.0),
+                    trail=(old.trail + ((old.t_s, old.pose),))[-MAX_TRAIL:])
                 self.coalesced += 1
                 return True
             if len(self._items) >= self.capacity:

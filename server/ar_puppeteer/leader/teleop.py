@@ -427,13 +427,30 @@ class Teleop:
                 self.grasp.fault(f"no input for {gap:.2f} s while grasped (> "
                                  f"{self.config.max_input_gap_s:.2f} s): let go and grasp again")
             if self.grasp.state is SphereState.GRASPED and out.target is not None:
-                self._solve(out.target, t)
+                if was is SphereState.GRASPED:
+                    self._check_trail(ev)
+                if self.grasp.state is SphereState.GRASPED:
+                    self._solve(out.target, t)
         if self.grasp.state is not SphereState.GRASPED:
             self._ff_v = None
         held = self.grasp.state in (SphereState.GRASPED, SphereState.FAULT) and ev.grasp
         self.operator = src if held else None
         if self.grasp.state is not SphereState.FAULT:
             self.ik_fault = self.velocity_fault = False
+
+    def _check_trail(self, ev: InputEvent) -> None:
+        """The poses `ev` replaced in the queue (coalescing), checked in order as targets: a
+        fast move hidden between two applied poses still faults; the arm is headed for `ev`'s
+        pose only (each accepted one is overwritten by the next)."""
+        offset = self.grasp.offset
+        if not ev.trail or offset is None:
+            return
+        for t_i, pose_i in ev.trail:
+            if t_i is None or pose_i is None or t_i < self._target_t:
+                continue
+            self._solve(self.base.actInv(pose_i) * offset, t_i)
+            if self.grasp.state is not SphereState.GRASPED:
+                return
 
     def _solve(self, target: pin.SE3, t: float) -> None:
         t0 = time.perf_counter()
