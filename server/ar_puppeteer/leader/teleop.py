@@ -2,7 +2,8 @@
 
     events -> operator arbitration -> Grasp (controller pose in the robot BASE frame)
     -> IK (warm start: the previous target) -> speed check over the events' sample times
-    -> set point ramped toward the IK solution -> virtual arm -> SafetyGate -> command
+    -> set point ramped toward the IK solution, its velocity fed forward (feedforward.py)
+    -> virtual arm -> SafetyGate -> command
 
 No threads, no clocks of its own (every time is a `now` or an event's `t_s`), no zenoh, no
 viser: `tests/test_teleop.py` drives it with plain values. The owner loop (loop.py) feeds it
@@ -31,7 +32,6 @@ the owner loop to print.
 
 from __future__ import annotations
 
-import collections
 import time
 from dataclasses import dataclass
 
@@ -48,13 +48,9 @@ from ar_puppeteer.core.virtual_arm import VirtualArm
 from ar_puppeteer.inputs.events import InputEvent
 from ar_puppeteer.leader import health
 from ar_puppeteer.leader.config import LeaderConfig
+from ar_puppeteer.leader.feedforward import TargetVelocity
 
 MAX_ELAPSED_S = 0.1    # a stalled loop ramps the set point at most this much time at once
-FF_MAX_DT_S = 0.1      # two accepted targets further apart than this say nothing of a velocity
-FF_TAU_S = 0.03        # the target-velocity estimate's time constant
-FF_WINDOW_S = 0.1      # ... over targets this far apart: hand jitter is not motion
-FF_DEADBAND_RAD_S = 0.03   # estimated joint speeds below this get no feed-forward, twice it all
-FF_HOLD_S = 0.05       # no new target for this long: the estimate decays to rest
 SLEW_FRACTION = 0.7    # set point speed, as a fraction of the virtual joint-speed lock threshold
 NOTICE_S = 3.0         # how long a transient UI line stays
 LATE_FRACTION = 0.4    # a state older than this fraction of follower_timeout_s is shown "late"
@@ -122,10 +118,8 @@ class Teleop:
         self._goal_q = self.arm.q          # where the virtual arm is headed
         self._setpoint_q = self.arm.q      # goal approached at a bounded joint speed
         self._slew_rad_s = SLEW_FRACTION * rc.thresholds.virtual_joint_speed_max_rad_s
-        self._ff_v: np.ndarray | None = None   # the IK target's velocity estimate, rad/s
-        self._ff_t = 0.0                       # when (leader clock) it was last updated
+        self._velocity = TargetVelocity(self._slew_rad_s)   # feed-forward (leader/feedforward.py)
         self._step_now = 0.0                   # `now` of the step being applied
-        self._ff_path: collections.deque = collections.deque()   # (t, q) accepted targets
         self.last_advance_t: float | None = None
         self.gripper_m = rc.rest_gripper_m
         self.ik_fault = self.velocity_fault = False
@@ -164,50 +158,15 @@ class Teleop:
         `LeaderConfig.feedforward`, the target's estimated velocity (bounded by the same speed)
         goes with it (core/virtual_arm.py): the PD then tracks a drag without its lag."""
         goal, setpoint = self._goal_q.tolist(), self._setpoint_q.tolist()
-        moving = self._ff_v is not None
+        moving = self._velocity.active
         if goal == setpoint and not moving:
             return
         dt = min(elapsed_s, MAX_ELAPSED_S)
         lim = self._slew_rad_s * dt
         self._setpoint_q = np.array([s + min(max(g - s, -lim), lim)
                                      for g, s in zip(goal, setpoint)])
-        if not moving:
-            self.arm.set_target(self._setpoint_q)
-            return
-        if now - self._ff_t > FF_HOLD_S:            # the hand has stopped: decay to rest
-            self._ff_v = self._ff_v * (FF_TAU_S / (FF_TAU_S + dt))
-            if float(np.max(np.abs(self._ff_v))) < 1e-4:
-                self._ff_v = None
-        v = None
-        if self._ff_v is not None:
-            # A soft dead band: what hand jitter alone makes of the estimate (~0.02 rad/s) gets
-            # no feed-forward, a real motion all of it.
-            gain = np.clip((np.abs(self._ff_v) - FF_DEADBAND_RAD_S) / FF_DEADBAND_RAD_S, 0.0, 1.0)
-            v = np.clip(self._ff_v * gain, -self._slew_rad_s, self._slew_rad_s)
-        self.arm.set_target(self._setpoint_q, v)
-
-    def _ff_update(self, q_new: np.ndarray, dt_s: float | None, t: float) -> None:
-        """The IK target's velocity from two accepted targets `dt_s` apart (sample times),
-        low-passed; None ends the estimate (a new grasp, a jump after silence, a release)."""
-        if not self.config.feedforward:
-            return
-        path = self._ff_path
-        if dt_s is None or not 0.0 < dt_s <= FF_MAX_DT_S:
-            self._ff_v = None
-            path.clear()
-            path.append((t, q_new))
-            return
-        path.append((t, q_new))
-        while len(path) > 2 and t - path[1][0] >= FF_WINDOW_S:
-            path.popleft()
-        t0, q0 = path[0]
-        if t <= t0:
-            return
-        raw = (q_new - q0) / (t - t0)      # over ~FF_WINDOW_S: the noise of one sample / 6
-        prev = np.zeros_like(raw) if self._ff_v is None else self._ff_v
-        self._ff_v = prev + (dt_s / (FF_TAU_S + dt_s)) * (raw - prev)
-        self._ff_t = self._step_now        # the hold is timed on arrival: a delayed stream is
-        # no stopped hand
+        self.arm.set_target(self._setpoint_q,
+                            self._velocity.feedforward(now, dt) if moving else None)
 
     # --- the step -------------------------------------------------------------------------
     def step(self, now: float, events: list[InputEvent], follower: FollowerView) -> StepOutput:
@@ -348,7 +307,7 @@ class Teleop:
         self.arm.set_target(state.q)
         self._target_q = self._goal_q = self._setpoint_q = self.arm.q
         self._target_ee = None
-        self._ff_v = None
+        self._velocity.reset()
         self.gripper_m = float(state.gripper_m)
         self.gate.request_realign()
         self._aligned = state
@@ -420,7 +379,7 @@ class Teleop:
         if out.state is SphereState.GRASPED:
             if was is not SphereState.GRASPED:
                 self._target_q, self._target_t, self._target_ee = self.arm.q, t, None
-                self._ff_v = None
+                self._velocity.reset()
                 self.ik_fault = self.velocity_fault = False
             elif gap > self.config.max_input_gap_s:
                 self.velocity_fault = True
@@ -432,7 +391,7 @@ class Teleop:
                 if self.grasp.state is SphereState.GRASPED:
                     self._solve(out.target, t)
         if self.grasp.state is not SphereState.GRASPED:
-            self._ff_v = None
+            self._velocity.reset()
         held = self.grasp.state in (SphereState.GRASPED, SphereState.FAULT) and ev.grasp
         self.operator = src if held else None
         if self.grasp.state is not SphereState.FAULT:
@@ -470,6 +429,7 @@ class Teleop:
             self.velocity_fault = True
             self.grasp.fault(f"too fast: {vc.reason}")
             return
-        self._ff_update(result.q, t - self._target_t, t)
+        if self.config.feedforward:
+            self._velocity.accepted(self._target_q, result.q, self._target_t, t, self._step_now)
         self._target_q = self._goal_q = result.q
         self._target_t, self._target_ee = t, ee
