@@ -190,8 +190,8 @@ class LeaderLink(LeaderLinkApi):
     def subscribe_input(self, callback: Callable[[bytes, float | None, float], None],
                         on_overflow: Callable[[], None] | None = None) -> Callable[[], None]:
         """`leader/input` payloads (with the publisher's wall-clock timestamp, s, or None, and
-        the reception time, time.monotonic()) go to `callback` from the input pump's thread (transport/input_pump.py); samples it had
-        no room for are reported to `on_overflow`."""
+        the reception time, time.monotonic()) go to `callback` from the input pump's thread
+        (transport/input_pump.py); samples it had no room for are reported to `on_overflow`."""
         self._on_input, self._on_input_overflow = callback, on_overflow
 
         def unsubscribe() -> None:
