@@ -2,7 +2,8 @@
 
     events -> operator arbitration -> Grasp (controller pose in the robot BASE frame)
     -> IK (warm start: the previous target) -> speed check over the events' sample times
-    -> set point ramped toward the IK solution -> virtual arm -> SafetyGate -> command
+    -> set point ramped toward the IK solution, its velocity fed forward (feedforward.py)
+    -> virtual arm -> SafetyGate -> command
 
 No threads, no clocks of its own (every time is a `now` or an event's `t_s`), no zenoh, no
 viser: `tests/test_teleop.py` drives it with plain values. The owner loop (loop.py) feeds it
@@ -47,6 +48,7 @@ from ar_puppeteer.core.virtual_arm import VirtualArm
 from ar_puppeteer.inputs.events import InputEvent
 from ar_puppeteer.leader import health
 from ar_puppeteer.leader.config import LeaderConfig
+from ar_puppeteer.leader.feedforward import TargetVelocity
 
 MAX_ELAPSED_S = 0.1    # a stalled loop ramps the set point at most this much time at once
 SLEW_FRACTION = 0.7    # set point speed, as a fraction of the virtual joint-speed lock threshold
@@ -116,6 +118,8 @@ class Teleop:
         self._goal_q = self.arm.q          # where the virtual arm is headed
         self._setpoint_q = self.arm.q      # goal approached at a bounded joint speed
         self._slew_rad_s = SLEW_FRACTION * rc.thresholds.virtual_joint_speed_max_rad_s
+        self._velocity = TargetVelocity(self._slew_rad_s)   # feed-forward (leader/feedforward.py)
+        self._step_now = 0.0                   # `now` of the step being applied
         self.last_advance_t: float | None = None
         self.gripper_m = rc.rest_gripper_m
         self.ik_fault = self.velocity_fault = False
@@ -143,26 +147,32 @@ class Teleop:
         """Ramp the set point and integrate the virtual arm up to `now` (time-driven)."""
         if self.last_advance_t is not None:
             elapsed = max(0.0, now - self.last_advance_t)
-            self._slew(elapsed)
+            self._slew(elapsed, now)
             self.arm.step(elapsed)
         self.last_advance_t = now
 
-    def _slew(self, elapsed_s: float) -> None:
+    def _slew(self, elapsed_s: float, now: float) -> None:
         """Move the set point toward the goal at a bounded joint speed: input can come in
         bursts (a browser on software WebGL sends a drag point every second or two), and a
-        step in the PD set point would make the virtual arm overshoot its speed limit."""
+        step in the PD set point would make the virtual arm overshoot its speed limit. With
+        `LeaderConfig.feedforward`, the target's estimated velocity (bounded by the same speed)
+        goes with it (core/virtual_arm.py): the PD then tracks a drag without its lag."""
         goal, setpoint = self._goal_q.tolist(), self._setpoint_q.tolist()
-        if goal == setpoint:
+        moving = self._velocity.active
+        if goal == setpoint and not moving:
             return
-        lim = self._slew_rad_s * min(elapsed_s, MAX_ELAPSED_S)
+        dt = min(elapsed_s, MAX_ELAPSED_S)
+        lim = self._slew_rad_s * dt
         self._setpoint_q = np.array([s + min(max(g - s, -lim), lim)
                                      for g, s in zip(goal, setpoint)])
-        self.arm.set_target(self._setpoint_q)
+        self.arm.set_target(self._setpoint_q,
+                            self._velocity.feedforward(now, dt) if moving else None)
 
     # --- the step -------------------------------------------------------------------------
     def step(self, now: float, events: list[InputEvent], follower: FollowerView) -> StepOutput:
         """Apply `events` (in order), then decide whether the virtual arm may be streamed."""
         self._recorder, self._aligned, self._log = [], None, []
+        self._step_now = now
         state = follower.state
         self._follower_update(now, follower)
         newest_input = None
@@ -242,6 +252,11 @@ class Teleop:
         return self.base * self.robot.fk(self.arm.q, self._data)
 
     @property
+    def goal_q(self) -> np.ndarray:
+        """Where the virtual arm is headed (the last accepted IK solution, or the alignment)."""
+        return self._goal_q
+
+    @property
     def locked(self) -> bool:
         d = self.decision
         return not self.initialised or self.comms_latched or (d is not None and d.locked)
@@ -292,6 +307,7 @@ class Teleop:
         self.arm.set_target(state.q)
         self._target_q = self._goal_q = self._setpoint_q = self.arm.q
         self._target_ee = None
+        self._velocity.reset()
         self.gripper_m = float(state.gripper_m)
         self.gate.request_realign()
         self._aligned = state
@@ -327,7 +343,8 @@ class Teleop:
             return
         s = self._sources.setdefault(src, _Source())
         t = now if ev.t_s is None else ev.t_s
-        gap = 0.0 if s.last_t is None else max(0.0, t - s.last_t)
+        gap = (0.0 if s.last_t is None else max(0.0, t - s.last_t)) if ev.gap_s is None \
+            else ev.gap_s
         s.last_t = t if s.last_t is None else max(t, s.last_t)
         rising_place = ev.place and not s.place
         rising_realign = ev.realign and not s.realign
@@ -362,17 +379,37 @@ class Teleop:
         if out.state is SphereState.GRASPED:
             if was is not SphereState.GRASPED:
                 self._target_q, self._target_t, self._target_ee = self.arm.q, t, None
+                self._velocity.reset()
                 self.ik_fault = self.velocity_fault = False
             elif gap > self.config.max_input_gap_s:
                 self.velocity_fault = True
                 self.grasp.fault(f"no input for {gap:.2f} s while grasped (> "
                                  f"{self.config.max_input_gap_s:.2f} s): let go and grasp again")
             if self.grasp.state is SphereState.GRASPED and out.target is not None:
-                self._solve(out.target, t)
+                if was is SphereState.GRASPED:
+                    self._check_trail(ev)
+                if self.grasp.state is SphereState.GRASPED:
+                    self._solve(out.target, t)
+        if self.grasp.state is not SphereState.GRASPED:
+            self._velocity.reset()
         held = self.grasp.state in (SphereState.GRASPED, SphereState.FAULT) and ev.grasp
         self.operator = src if held else None
         if self.grasp.state is not SphereState.FAULT:
             self.ik_fault = self.velocity_fault = False
+
+    def _check_trail(self, ev: InputEvent) -> None:
+        """The poses `ev` replaced in the queue (coalescing), checked in order as targets: a
+        fast move hidden between two applied poses still faults; the arm is headed for `ev`'s
+        pose only (each accepted one is overwritten by the next)."""
+        offset = self.grasp.offset
+        if not ev.trail or offset is None:
+            return
+        for t_i, pose_i in ev.trail:
+            if t_i is None or pose_i is None or t_i < self._target_t:
+                continue
+            self._solve(self.base.actInv(pose_i) * offset, t_i)
+            if self.grasp.state is not SphereState.GRASPED:
+                return
 
     def _solve(self, target: pin.SE3, t: float) -> None:
         t0 = time.perf_counter()
@@ -392,5 +429,7 @@ class Teleop:
             self.velocity_fault = True
             self.grasp.fault(f"too fast: {vc.reason}")
             return
+        if self.config.feedforward:
+            self._velocity.accepted(self._target_q, result.q, self._target_t, t, self._step_now)
         self._target_q = self._goal_q = result.q
         self._target_t, self._target_ee = t, ee
