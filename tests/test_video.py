@@ -117,6 +117,23 @@ def test_writer_refusals_abort_and_backlog(tmp_path):
     assert (ev.frames, ev.frames_substituted, ev.frames_blank) == (2, 1, 1)
 
 
+def test_latency_is_each_frames_own_age_at_mux(tmp_path):
+    """Frame k is handed over already 100 + 10 k ms old: the per-frame latency (capture stamp to
+    muxed) is at least that age, so p50 and p95 follow the ages (a latency read from one frame
+    only would give p50 == p95)."""
+    jpeg = JpegEncoder(96, 64).encode(_flat((90, 120, 150)))
+    w = EpisodeVideoWriter(tmp_path, "front", 0, 0, 30, 96, 64)
+    ages_ms = 100.0 + 10.0 * np.arange(31)
+    for tick, age in enumerate(ages_ms):
+        w.add(jpeg, tick, time.time_ns() - int(age * 1e6))
+    ev = w.finish()
+    assert ev.frames == 31
+    assert ev.latency_ms_p50 >= np.percentile(ages_ms, 50)          # 250 ms
+    assert ev.latency_ms_p95 >= np.percentile(ages_ms, 95)          # 385 ms
+    # the spread of the ages survives (the encoding delay adds to every frame alike, roughly)
+    assert ev.latency_ms_p95 - ev.latency_ms_p50 > 60.0
+
+
 def test_video_feature_is_what_lerobot_writes():
     assert video_feature(320, 240, 30) == {
         "dtype": "video", "shape": [240, 320, 3], "names": ["height", "width", "channels"],

@@ -294,13 +294,17 @@ class EpisodeVideoWriter:
 
             time_base = Fraction(1, self.fps)
 
-            def put(frame, index: int) -> None:
-                frame.time_base, frame.pts = time_base, index
-                for packet in stream.encode(frame):
+            def mux(packets) -> None:
+                for packet in packets:
+                    tick = packet.pts            # the frame index (1/fps): read before mux() rescales it
                     out.mux(packet)
-                    stamp = stamps.pop(packet.pts, None)
+                    stamp = stamps.pop(tick, None)
                     if stamp is not None:
                         latencies.append((time.time_ns() - stamp) / 1e6)
+
+            def put(frame, index: int) -> None:
+                frame.time_base, frame.pts = time_base, index
+                mux(stream.encode(frame))
 
             while True:
                 tick, item, stamp_ns = self._queue.get()
@@ -342,11 +346,7 @@ class EpisodeVideoWriter:
                     previous = frame
                 next_index = tick + 1
                 encode_s += time.perf_counter() - t0
-            for packet in stream.encode():     # flush what the encoder still holds
-                out.mux(packet)
-                stamp = stamps.pop(packet.pts, None)
-                if stamp is not None:
-                    latencies.append((time.time_ns() - stamp) / 1e6)
+            mux(stream.encode())               # flush what the encoder still holds
             out.close()
             out = None
             with open(self._tmp, "rb+") as fh:
