@@ -87,6 +87,9 @@ def test_published_image_reaches_a_subscriber_through_the_router_with_its_info(r
     assert sub.nearest(frame.stamp_ns + 1) == frame
     oldest = sub.frames()[0]
     assert sub.nearest(0) == oldest and oldest.stamp_ns < frame.stamp_ns
+    assert sub.at_or_before(frame.stamp_ns) == frame and sub.at_or_before(0) is None
+    before = sub.at_or_before(frame.stamp_ns - 1)
+    assert before is not None and before.stamp_ns < frame.stamp_ns
     sub.close()
 
 

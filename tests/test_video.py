@@ -142,6 +142,40 @@ def test_video_feature_is_what_lerobot_writes():
     assert video_feature(64, 64, 15, VideoConfig(codec="av1"))["info"]["video.codec"] == "av1"
 
 
+def test_row_shows_the_newest_frame_captured_at_or_before_its_sample_instant(tmp_path):
+    """Frames captured 90 ms and 40 ms before a row's sample instant and one 30 ms after it (and
+    already received): the row shows the one from 40 ms before (the nearest would be the later one)
+    with age 0.040 s; a row sampled 35 ms later shows the third frame, 5 ms old. The instant is
+    the `now` the recorder passes (its joints' sample time, monotonic), not when sample_tick runs."""
+    from ar_puppeteer.recorder.camera_channel import CameraChannel
+    from ar_puppeteer.transport.camera import CameraInfo, CameraPublisher
+
+    colours = ((220, 40, 40), (40, 220, 40), (40, 40, 220))
+    enc = JpegEncoder(96, 64)
+    with open_session(LinkConfig(mode="router", listen=(f"tcp/127.0.0.1:{free_port()}",))) as s:
+        ch = CameraChannel("front", tmp_path, 30, 96, 64)
+        ch.open(s, KEYS)
+        pub = CameraPublisher(s, KEYS, CameraInfo("front", 96, 64, 30.0))
+        t_wall, t_mono = time.time_ns(), time.monotonic()
+        for offset_ms, rgb in zip((-90, -40, 30), colours):
+            pub.publish_jpeg(enc.encode(_flat(rgb)), t_wall + offset_ms * 1_000_000)
+        wait_until(lambda: len(ch.track.subscriber.frames()) == 3, 10.0, "three frames")
+        time.sleep(0.05)                     # sample_tick runs well after the rows' instants
+        ch.episode_started(0, "t")
+        row0 = ch.sample_tick(0, t_mono)
+        row1 = ch.sample_tick(1, t_mono + 0.035)
+        ch.episode_finished(False)
+        video = ch.take_videos()[0].finish()
+        pub.close()
+        ch.close()
+    assert abs(float(row0["camera.front.age_s"]) - 0.040) < 0.002 and not row0["flags.camera_front_stale"]
+    assert abs(float(row1["camera.front.age_s"]) - 0.005) < 0.002
+    means = _decoded_means(tmp_path / video.tmp_path.relative_to(tmp_path))
+    assert len(means) == 2
+    for got, want in zip(means, colours[1:]):
+        assert np.abs(np.asarray(got) - want).max() < 12, (got, want)
+
+
 def test_track_without_any_frame_is_stale_and_black(tmp_path):
     with open_session(LinkConfig(mode="router", listen=(f"tcp/127.0.0.1:{free_port()}",))) as s:
         sub = CameraSubscriber(s, KEYS, "wrist")

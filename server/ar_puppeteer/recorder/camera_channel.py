@@ -2,7 +2,7 @@
 
 Each camera adds the video feature `observation.images.<name>` (MP4 files under `videos/`),
 the per-frame columns `camera.<name>.age_s` and `flags.camera_<name>_stale`, and the episode
-health `health/camera_<name>/*`. Per tick the sampler thread only hands the nearest JPEG to the
+health `health/camera_<name>/*`. Per tick the sampler thread only hands the newest JPEG captured by then to the
 episode's encoder queue (camera_track.py); the encoder thread does the rest, and the episode's
 video is finished (encoder drained, file closed) on the saver's thread, so neither encoding nor
 the end of an episode delays a joint frame. The dataset writer commits the file after the data
@@ -87,10 +87,12 @@ class CameraChannel:
         raise NotImplementedError("a camera channel is sampled with sample_tick(tick, now_s)")
 
     def sample_tick(self, tick: int, now_s: float) -> Mapping[str, Any]:
-        """Tick `tick` of the episode (frame `tick` of its video): the nearest frame to now."""
+        """Tick `tick` of the episode (frame `tick` of its video), sampled at `now_s` (monotonic
+        s, the instant the row's joints were read): the newest frame captured by then."""
         import time
 
-        age, stale = self.track.sample(tick, time.time_ns())
+        wall_ns = time.time_ns() - int((time.monotonic() - now_s) * 1e9)
+        age, stale = self.track.sample(tick, wall_ns)
         return {self._age: np.float32(age), self._stale: bool(stale)}
 
     def episode_started(self, index: int, task: str) -> None:

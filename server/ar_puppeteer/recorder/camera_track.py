@@ -1,9 +1,10 @@
-"""The recorder's view of one camera: the frame nearest each dataset tick, and its video.
+"""The recorder's view of one camera: the frame each dataset row shows, and its video.
 
-Alignment follows the joints' rule: at every tick of the dataset's fixed rate, take the newest
-information (here: the kept frame whose capture stamp is nearest the tick), record how old it
-is, and flag the row when it is too old. The frame goes to the episode's `EpisodeVideoWriter`,
-which repeats the previous image when the same frame is nearest again.
+Alignment follows the joints' rule: a row holds what was known at its sample instant, the
+instant its joints were read. Its image is the newest frame captured at or before that instant
+(never one captured after the joints), its age is the difference, and the row is flagged when
+that age is too large. The frame goes to the episode's `EpisodeVideoWriter`,
+which repeats the previous image when the same frame is still the newest.
 """
 
 from __future__ import annotations
@@ -29,9 +30,9 @@ def stale_column(name: str) -> str:
 
 
 class CameraTrack:
-    """One camera in the recorder: the frame nearest each tick goes to the episode's video.
+    """One camera in the recorder: each tick's frame goes to the episode's video.
 
-    `subscriber` is a `transport.camera.CameraSubscriber` (anything with `nearest(wall_ns)`).
+    `subscriber` is a `transport.camera.CameraSubscriber` (anything with `at_or_before(wall_ns)`).
     """
 
     def __init__(self, subscriber, fps: int, width: int, height: int,
@@ -60,15 +61,20 @@ class CameraTrack:
         if self._writer is not None:
             self._writer.abort()
         self._last_seq = None
+        self.last_frame = None
         self._writer = EpisodeVideoWriter(root, self.name, chunk_index, file_index, self.fps,
                                           self.width, self.height, self.config)
 
     def sample(self, tick: int, wall_ns: int) -> tuple[float, bool]:
-        """Give tick `tick` (from the episode start) the frame nearest `wall_ns`; returns
-        (age_s, stale): age is `wall_ns` minus the frame's capture stamp, -1.0 without any frame."""
+        """Give tick `tick` (from the episode start) the newest frame captured at or before
+        `wall_ns` (the row's sample instant); returns (age_s, stale): `wall_ns` minus that frame's
+        capture stamp (>= 0), -1.0 without any frame yet."""
         if self._writer is None:
             raise VideoError(f"{self.key}: sample() outside an episode; call start_episode() first")
-        frame = self.last_frame = self.subscriber.nearest(wall_ns)
+        frame = self.subscriber.at_or_before(wall_ns)
+        if frame is None or (self.last_frame is not None and frame.stamp_ns < self.last_frame.stamp_ns):
+            frame = self.last_frame        # only newer frames kept: the one shown last is still the newest before
+        self.last_frame = frame
         if frame is None:
             self._writer.add(None, tick)
             return -1.0, True
@@ -76,7 +82,7 @@ class CameraTrack:
         self._writer.add(None if ident == self._last_seq else frame.jpeg, tick, frame.stamp_ns)
         self._last_seq = ident
         age = (wall_ns - frame.stamp_ns) / 1e9
-        return age, not (-self.stale_after_s <= age <= self.stale_after_s)
+        return age, not (0.0 <= age <= self.stale_after_s)
 
     def hand_over(self) -> EpisodeVideoWriter | None:
         """End the episode without waiting for its encoder: the caller finishes (or aborts) the

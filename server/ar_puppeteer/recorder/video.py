@@ -15,8 +15,8 @@ Two pieces, both free of the recorder's own code so it can adopt them with a few
   columns for meta/episodes (`videos/<key>/chunk_index`, `file_index`, `from_timestamp`,
   `to_timestamp`), per-channel image stats as LeRobot computes them (shape (3, 1, 1), on
   [0, 1]), and the encoding numbers. `commit()` renames the `.tmp` file into place.
-- `CameraTrack` (camera_track.py): one subscribed camera per recorder. `sample(tick, wall_ns)` takes the frame
-  nearest the tick (capture stamps), hands it to the writer and returns its age and a stale flag
+- `CameraTrack` (camera_track.py): one subscribed camera per recorder. `sample(tick, wall_ns)` takes the newest
+  frame captured at or before the row's sample instant, hands it to the writer and returns its age and a stale flag
   for the frame's `camera.<name>.age_s` / `flags.camera_<name>_stale` columns.
 
 Codecs (`VideoConfig.codec`): "h264" (libx264, the default here) and "av1" (libsvtav1, LeRobot's

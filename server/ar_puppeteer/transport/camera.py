@@ -260,6 +260,15 @@ class CameraSubscriber:
             return None
         return min(frames, key=lambda f: abs(f.stamp_ns - wall_ns))
 
+    def at_or_before(self, wall_ns: int) -> CameraFrame | None:
+        """The newest kept frame captured at or before `wall_ns` (None if all are newer): what a
+        camera could have shown at that instant. The recorder pairs it with that instant's joints."""
+        best = None
+        for f in self.frames():
+            if f.stamp_ns <= wall_ns and (best is None or f.stamp_ns > best.stamp_ns):
+                best = f
+        return best
+
     def query_info(self, timeout_s: float = 2.0) -> CameraInfo | None:
         """Ask the camera's info queryable; None if nobody answers in time."""
         for reply in self.session.get(self.keys.camera_info(self.name), timeout=timeout_s):
