@@ -251,10 +251,19 @@ def test_control_errors_stale_command_and_low_rate_flag(tmp_path, follower_proc,
         wait_recorder(s, f.keys, lambda st: "non-empty 'task'" in (st["error"] or ""))
         s.put(f.keys.recorder_control, b"not json")
         wait_recorder(s, f.keys, lambda st: "must be one of start, stop, discard" in (st["error"] or ""))
-        control(s, f.keys, "start", "idle arm")
+        control(s, f.keys, "start", "t" * 501)                  # leader/input's cap, the same rule
+        wait_recorder(s, f.keys, lambda st: "longer than 500 characters" in (st["error"] or ""))
+        s.put(f.keys.recorder_control, b'{"cmd": "start", "task": "a\\u0000b"}')
+        wait_recorder(s, f.keys, lambda st: "control characters" in (st["error"] or ""))
+        control(s, f.keys, "start", "to discard")
         wait_recorder(s, f.keys, lambda st: st["recording"] and st["error"] is None)
         control(s, f.keys, "start", "again")
         wait_recorder(s, f.keys, lambda st: "already recording" in (st["error"] or ""))
+        control(s, f.keys, "discard")                           # succeeds: the old refusal goes
+        wait_recorder(s, f.keys, lambda st: not st["recording"] and st["error"] is None)
+        control(s, f.keys, "start", "idle arm")
+        st = wait_recorder(s, f.keys, lambda st: st["recording"] and st["error"] is None)
+        assert st["episode"] == 0 and st["total_episodes"] == 0      # the discarded one took no index
         time.sleep(0.5)
         control(s, f.keys, "stop")
         st = wait_recorder(s, f.keys, lambda st: st["total_episodes"] == 1)

@@ -15,6 +15,7 @@ from ar_puppeteer.recorder.check import inspect_dataset
 from ar_puppeteer.recorder.dataset import read_episode, read_episodes
 from test_dataset import run_lerobot_reader
 from test_recorder_support import control, wait_recorder
+from waiting import wait_until
 
 
 @pytest.fixture
@@ -103,3 +104,34 @@ def test_full_and_read_only_disk_keep_episodes_and_recover(tmp_path, small_fs, f
     got = run_lerobot_reader(root, tmp_path)
     assert got["episodes"] == 4 and got["len"] == rows[-1]["dataset_to_index"]
     assert got["index"] == list(range(got["len"]))
+
+
+def test_next_episode_index_counts_an_episode_once_while_the_saver_commits_it(tmp_path):
+    """The index the recorder announces for a new episode is committed + pending, read under the
+    lock that covers the commit: polled while three episodes are saved it is always 3 (the writer's
+    total and the queue used to be read apart: "episode 2" announced while episode 1 was stored)."""
+    import threading
+
+    from ar_puppeteer.recorder.saver import EpisodeSaver
+    from ar_puppeteer.recorder.spill import FinishedEpisode, SpillDir
+    from test_dataset import _frames, _writer
+
+    saver = EpisodeSaver(_writer(tmp_path / "ds"), SpillDir(tmp_path / "spill", tmp_path / "ds"))
+    seen, done = set(), threading.Event()
+
+    def poll():
+        while not done.is_set():
+            seen.add(saver.next_index())
+
+    t = threading.Thread(target=poll)
+    try:
+        for i in range(3):
+            saver.submit(FinishedEpisode(frames=_frames(200, i), task="t", fields={}, start_unix_s=float(i)))
+        t.start()
+        wait_until(lambda: saver.status()["total_episodes"] == 3, 20.0, "three episodes saved")
+    finally:
+        done.set()
+        if t.is_alive():
+            t.join()
+        saver.close()
+    assert seen == {3}

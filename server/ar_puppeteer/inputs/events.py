@@ -71,6 +71,26 @@ class InputEventError(ArPuppeteerError):
         self.code = code
 
 
+def check_task_text(task) -> InputEventError | None:
+    """The one rule for a task text, wherever it arrives (`leader/input`, `recorder/control`): a
+    string of at most MAX_TASK_CHARS characters, valid UTF-8 (no unpaired surrogates), without
+    NUL or other control characters (a JSON escape such as \\u0000 decodes to one). None if fine."""
+    if not isinstance(task, str):
+        return InputEventError(BAD_TYPE, "task must be a string or null")
+    if len(task) > MAX_TASK_CHARS:
+        return InputEventError(OUT_OF_RANGE, f"task longer than {MAX_TASK_CHARS} characters")
+    try:
+        task.encode("utf-8")
+    except UnicodeEncodeError:
+        return InputEventError(BAD_ENCODING, "task contains unpaired surrogates")
+    if _CONTROL_CHARS.search(task):
+        return InputEventError(BAD_ENCODING, "task contains NUL or control characters")
+    return None
+
+
+_CONTROL_CHARS = re.compile("[\x00-\x1f\x7f-\x9f]")
+
+
 @dataclass(frozen=True)
 class InputEvent:
     source: str                     # "viser:<client id>", "xr:<connection id>", "zenoh:<name>"
@@ -254,14 +274,9 @@ def check_event(event: object, pose_checked: bool = False) -> InputEventError | 
     if event.record is not None and event.record not in _RECORD:
         return InputEventError(BAD_VALUE, f"record {event.record!r}; valid: {list(_RECORD)} or null")
     if event.task is not None:
-        if not isinstance(event.task, str):
-            return InputEventError(BAD_TYPE, "task must be a string or null")
-        if len(event.task) > MAX_TASK_CHARS:
-            return InputEventError(OUT_OF_RANGE, f"task longer than {MAX_TASK_CHARS} characters")
-        try:
-            event.task.encode("utf-8")
-        except UnicodeEncodeError:
-            return InputEventError(BAD_ENCODING, "task contains unpaired surrogates")
+        err = check_task_text(event.task)
+        if err is not None:
+            return err
     t = event.t_s
     if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float))
                           or not math.isfinite(t)):

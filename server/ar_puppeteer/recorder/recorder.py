@@ -27,6 +27,7 @@ import numpy as np
 import zenoh
 
 from ar_puppeteer.core.config import RobotConfig
+from ar_puppeteer.inputs.events import check_task_text
 from ar_puppeteer.recorder.channels import Channel
 from ar_puppeteer.recorder.config import RecorderConfig, dataset_features, episode_fields, open_writer
 from ar_puppeteer.recorder.dataset import DatasetWriter
@@ -255,6 +256,7 @@ class Recorder:
                 if self._episode is None:
                     self._error("stop: no episode is being recorded")
                 else:
+                    self.last_error = None
                     self._finish()
             elif cmd == "discard":
                 if self._episode is None:
@@ -262,6 +264,7 @@ class Recorder:
                 else:
                     log.info("episode %d discarded (%d frames)", self._episode.index, len(self._episode.times))
                     self._episode = None
+                    self.last_error = None
                     for ch in self.channels:
                         ch.episode_finished(True)
                     self._publish_status()
@@ -280,6 +283,10 @@ class Recorder:
         if not task:
             self._error("start: a non-empty 'task' text is required")
             return
+        bad = check_task_text(task)          # the leader's rule for task text (inputs/events.py)
+        if bad is not None:
+            self._error(f"start: {bad}")
+            return
         state = self._states.latest()
         with self._latest.lock:
             token = self._latest.follower_token
@@ -287,7 +294,7 @@ class Recorder:
             self._error(f"start: no recent follower state on {self.keys.state}; is the follower running?")
             return
         self.last_error = None
-        index = self.writer.total_episodes + self.saver.pending
+        index = self.saver.next_index()
         self._episode = _Episode(index=index, task=task, tick0=tick, t_nominal0=deadline)
         for ch in self.channels:
             ch.episode_started(index, task)

@@ -69,6 +69,12 @@ class EpisodeSaver:
                 "write_error": self.write_error, "last_saved": self.last_saved,
             }
 
+    def next_index(self) -> int:
+        """The index the next submitted episode will get: committed plus pending, read under the
+        lock that also covers the commit (an episode is counted once, never as both)."""
+        with self._lock:
+            return self._totals[0] + len(self._pending)
+
     @property
     def pending(self) -> int:
         with self._lock:
@@ -112,7 +118,6 @@ class EpisodeSaver:
             ok = self._write(ep)
             with self._wake:
                 if ok:
-                    self._pending.popleft()
                     self._next_try = 0.0
                 else:
                     delays = self.retry_delays_s
@@ -156,10 +161,12 @@ class EpisodeSaver:
             log.error("episode (task %r) refused by the writer: %s", ep.task, exc)
             self._spill_one(ep, refused=True)
             with self._lock:
+                self._pending.popleft()
                 self.dropped.append(str(exc))
             return True
         self.spill.remove(ep)
         with self._lock:
+            self._pending.popleft()          # with the totals: next_index() never counts it twice
             self.saved += 1
             self._totals = (self.writer.total_episodes, self.writer.total_frames)
             self.write_error = None if not self.writer.derived_dirty else self.write_error
