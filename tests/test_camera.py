@@ -247,3 +247,29 @@ def test_camera_process_fails_cleanly_without_a_source(router, tmp_path):
     proc = _camera(endpoint, tmp_path)
     assert proc.wait(30) == 2
     assert "give exactly one of --device" in _log(tmp_path)
+
+
+def test_demo_and_record_take_several_cameras_in_both_forms():
+    """`demo --cameras front wrist` is accepted and reaches its MuJoCo follower's own option
+    parser; `record --camera front wrist` and `record --camera front --camera wrist` record both."""
+    from ar_puppeteer.apps.demo import DemoOptions, follower_backend_args
+    from ar_puppeteer.apps.options import cli
+    from ar_puppeteer.apps.record import RecordOptions, camera_channels
+    from ar_puppeteer.follower.node import parse_cli
+
+    demo = cli(DemoOptions, ["--backend", "mujoco", "--scene", "stack", "--cameras", "front", "wrist"], "demo")
+    _, backend = parse_cli(["--backend", "mujoco", *follower_backend_args(demo)])
+    assert backend.cameras == ("front", "wrist") and backend.scene == "stack"
+    for argv in (["--camera", "front", "wrist:160x120"], ["--camera", "front", "--camera", "wrist:160x120"]):
+        opts = cli(RecordOptions, ["--root", "/nonexistent/ds", *argv], "record")
+        got = [(ch.name, ch.width, ch.height) for ch in camera_channels(opts)]
+        assert got == [("front", 320, 240), ("wrist", 160, 120)], argv
+    with pytest.raises(ConfigError, match="must differ"):
+        camera_channels(cli(RecordOptions, ["--root", "/x", "--camera", "front", "--camera", "front"], "record"))
+
+
+def test_demo_refuses_cameras_without_the_mujoco_backend(capfd):
+    from ar_puppeteer.apps import demo
+
+    assert demo.main(["--cameras", "front"]) == 2
+    assert "--scene, --seed and --cameras need --backend mujoco" in capfd.readouterr().err

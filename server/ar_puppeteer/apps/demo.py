@@ -62,6 +62,9 @@ class DemoOptions(LogOptions, PkiOptions, UiOptions, RobotOptions):
     """with `--backend mujoco`: urdf/scenes/<name>.toml (e.g. `stack`), default an empty table"""
     seed: int | None = None
     """with `--scene`: seed of the objects' random start poses"""
+    cameras: tuple[str, ...] = ()
+    """with `--backend mujoco`: simulated cameras the follower renders and publishes on
+    camera/<name>/image (front, wrist; none by default: rendering costs CPU)"""
 
 
 SIM_BACKENDS = ("sim", "mujoco")
@@ -182,6 +185,15 @@ class FollowerSupervisor:
                 pass
 
 
+def follower_backend_args(opts: DemoOptions) -> tuple[str, ...]:
+    """The demo's world and camera options, as the follower's backend options take them."""
+    args = [arg for key in ("scene", "seed") if getattr(opts, key) is not None
+            for arg in (f"--{key}", str(getattr(opts, key)))]
+    if opts.cameras:
+        args += ["--cameras", *opts.cameras]
+    return tuple(args)
+
+
 def main(argv: list[str] | None = None) -> int:
     prog = "ar-puppeteer demo"
     with StopSignals() as signals:
@@ -193,8 +205,8 @@ def main(argv: list[str] | None = None) -> int:
             check_port("--follower-port", opts.follower_port)
             if opts.backend not in SIM_BACKENDS:
                 raise ConfigError(f"--backend {opts.backend!r} is not one of {', '.join(SIM_BACKENDS)}")
-            if opts.backend != "mujoco" and (opts.scene is not None or opts.seed is not None):
-                raise ConfigError("--scene and --seed need --backend mujoco")
+            if opts.backend != "mujoco" and (opts.scene is not None or opts.seed is not None or opts.cameras):
+                raise ConfigError("--scene, --seed and --cameras need --backend mujoco")
             if opts.follower_port and port_taken("127.0.0.1", opts.follower_port):
                 raise ConfigError(f"--follower-port {opts.follower_port} is in use on 127.0.0.1 "
                                   "(another demo or follower?); use another port, or 0 for a free one")
@@ -213,12 +225,10 @@ def main(argv: list[str] | None = None) -> int:
         except ArPuppeteerError as exc:
             return fail(prog, exc)
         log_dir = Path(tempfile.mkdtemp(prefix="ar-puppeteer-demo-"))
-        world = [arg for key in ("scene", "seed") if getattr(opts, key) is not None
-                 for arg in (f"--{key}", str(getattr(opts, key)))]
         supervisor = FollowerSupervisor(opts.robot, opts.prefix, port, log_dir, opts.max_restarts,
                                         insecure=opts.insecure, pki_dir=opts.pki,
                                         follower_id=follower_id, backend=opts.backend,
-                                        backend_args=tuple(world))
+                                        backend_args=follower_backend_args(opts))
         try:
             return run_leader(leader_opts, signals=signals)
         except ArPuppeteerError as exc:

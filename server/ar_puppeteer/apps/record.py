@@ -14,6 +14,9 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
+
+import tyro
 
 from ar_puppeteer.apps.options import ConnectOptions, LogOptions, RobotOptions, SecurityOptions
 
@@ -52,9 +55,10 @@ class RecordOptions(LogOptions, SecurityOptions, ConnectOptions, RobotOptions):
     """how often an episode the dataset could not take (disk full, read-only) is retried"""
     task: str | None = None
     """start one episode with this task text at launch (stop it with recorder/control or SIGINT)"""
-    camera: tuple[str, ...] = ()
-    """record this camera (repeat for more): NAME, or NAME:WIDTHxHEIGHT; as LeRobot video
-    observation.images.NAME with per-frame camera.NAME.age_s and flags.camera_NAME_stale"""
+    camera: Annotated[tuple[tuple[str, ...], ...], tyro.conf.UseAppendAction] = ()
+    """record these cameras (`--camera front wrist`, or repeat `--camera front --camera wrist`):
+    NAME, or NAME:WIDTHxHEIGHT; as LeRobot video observation.images.NAME with per-frame
+    camera.NAME.age_s and flags.camera_NAME_stale"""
     camera_size: str = "320x240"
     """size cameras are recorded at unless NAME:WxH says otherwise (other sizes are scaled)"""
     video_codec: str = "h264"
@@ -94,7 +98,7 @@ def camera_channels(opts: RecordOptions) -> list:
 
     default = parse_size(opts.camera_size)
     video = VideoConfig(codec=opts.video_codec)
-    cams = [parse_camera(spec, default) for spec in opts.camera]
+    cams = [parse_camera(spec, default) for specs in opts.camera for spec in specs]
     names = [n for n, _ in cams]
     if len(set(names)) != len(names):
         raise ConfigError(f"--camera names must differ, got {names}")
