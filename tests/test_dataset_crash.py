@@ -17,7 +17,7 @@ from ar_puppeteer.recorder.dataset import DatasetWriter, read_episode, read_info
 from ar_puppeteer.recorder.files import FAULT_ENV
 from test_dataset import FEATURES, FIELDS, _frames, run_lerobot_reader_many
 
-STEPS = ("tasks", "data_tmp", "meta_tmp", "data_commit", "meta_commit", "stats", "info")
+STEPS = ("data_tmp", "meta_tmp", "tasks", "data_commit", "meta_commit", "stats", "info")
 COMMITTED_FROM = STEPS.index("meta_commit")     # the episode exists once its metadata is renamed in
 
 _WRITE_SECOND = textwrap.dedent("""

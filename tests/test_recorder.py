@@ -331,7 +331,7 @@ def test_follower_unreachable_is_one_line_and_exit_3(tmp_path, free_port):
     """No router at --connect: one clear line, exit 3, after retrying for --wait seconds."""
     t0 = time.monotonic()
     out = subprocess.run([sys.executable, "-m", "ar_puppeteer.cli", "record", "--root", str(tmp_path / "ds"),
-                          "--connect", f"tls/127.0.0.1:{free_port}", "--wait", "1.0",
+                          "--connect", f"tls/127.0.0.1:{free_port}", "--wait", "1.0", "--camera", "front",
                           "--spill-dir", str(tmp_path / "spill")],
                          capture_output=True, text=True, timeout=60)
     took = time.monotonic() - t0
@@ -340,3 +340,9 @@ def test_follower_unreachable_is_one_line_and_exit_3(tmp_path, free_port):
     assert len(lines) == 1 and "follower unreachable at tls/127.0.0.1:" in lines[0], lines
     assert "--wait S" in lines[0] and "Traceback" not in out.stderr
     assert took >= 1.0
+    # the failed start left no dataset: a run with other features (no camera) takes the root
+    assert not (tmp_path / "ds" / "meta" / "info.json").exists()
+    from ar_puppeteer.recorder.config import open_writer
+    with open_writer(load_robot("panda"), RecorderConfig(root=tmp_path / "ds")) as w:
+        w.create()
+    assert "observation.images.front" not in read_info(tmp_path / "ds")["features"]

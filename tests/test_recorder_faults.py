@@ -87,6 +87,7 @@ def test_full_and_read_only_disk_keep_episodes_and_recover(tmp_path, small_fs, f
         _episode(fc, f.keys, "read-only", q0)
         st = wait_recorder(fc.session, f.keys, lambda st: len(st["pending_files"]) == 1, 15)
         assert "Read-only file system" in st["write_error"]
+        assert inspect_dataset(root).problems == []   # the new task was not committed without its episode
     assert rec.stop() == 0
     assert "not in the dataset; kept in" in rec.log()
     subprocess.run(["umount", str(root / "data")], check=True)

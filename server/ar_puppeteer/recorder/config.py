@@ -65,10 +65,11 @@ def episode_fields(channels: Sequence[Channel] = ()) -> dict[str, str]:
 
 
 def open_writer(robot: RobotConfig, cfg: RecorderConfig, channels: Sequence[Channel] = ()) -> DatasetWriter:
-    """Lock, validate (repairing crash leftovers) and open `cfg.root` for this recorder."""
+    """Lock, validate (repairing crash leftovers) and open `cfg.root` for this recorder. A new
+    root gets its meta/info.json only once the recorder is up (`Recorder` calls `create()`)."""
     if cfg.fps <= 0:
         raise ConfigError(f"--fps must be positive, got {cfg.fps}")
-    return DatasetWriter(cfg.root, cfg.fps, dataset_features(robot, channels), robot_type=robot.name,
+    return DatasetWriter(cfg.root, cfg.fps, dataset_features(robot, channels), robot_type=robot.name, create=False,
                          file_size_mb=cfg.file_size_mb, episode_fields=episode_fields(channels),
                          extra_info={"ar_puppeteer": {"joint_names": list(robot.joint_names),
                                                       "rate_threshold": cfg.rate_threshold,

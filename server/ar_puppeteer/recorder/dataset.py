@@ -10,9 +10,9 @@ running aggregate). A LeRobot reader loads a few large files much faster than ma
 Write order for one episode, each step atomic (a temp file unique to this writer, fsynced, then
 renamed; see files.py), and what a kill after that step leaves:
 
-    1 tasks      meta/tasks.parquet with the new task       an unused task (harmless)
-    2 data_tmp   the data file's new version, staged        a temp file (removed on open)
-    3 meta_tmp   the metadata file's new version, staged    temp files
+    1 data_tmp   the data file's new version, staged        a temp file (removed on open)
+    2 meta_tmp   the metadata file's new version, staged    temp files
+    3 tasks      meta/tasks.parquet with the new task       an unused task (harmless)
     4 data_commit    data file renamed into place           frames without metadata (cut on open)
     5 meta_commit    metadata renamed: THE COMMIT POINT     info/stats totals one episode behind
     6 stats      meta/stats.json                            info.json one episode behind
@@ -22,8 +22,8 @@ After every step a LeRobot reader loads the dataset with every episode committed
 (`len(ds)` and the episode table come from info.json and the metadata, so frames of an
 uncommitted episode are not reachable). Opening the root again (`record`, `dataset repair`)
 validates everything and repairs the leftovers; a corrupt root is refused with what is wrong.
-A failed write (disk full, read-only) raises `DatasetWriteError` and changes nothing committed:
-the caller keeps the episode and retries.
+A failed write (disk full, read-only) raises `DatasetWriteError` and changes nothing committed
+(every file is staged before the first rename): the caller keeps the episode and retries.
 """
 
 from __future__ import annotations
@@ -129,7 +129,7 @@ class DatasetWriter:
                  robot_type: str | None = None, chunks_size: int = 1000,
                  file_size_mb: float = DEFAULT_FILE_SIZE_MB, meta_episodes: int = DEFAULT_META_EPISODES,
                  episode_fields: Mapping[str, str] | None = None,
-                 extra_info: Mapping[str, Any] | None = None):
+                 extra_info: Mapping[str, Any] | None = None, create: bool = True):
         self.root = Path(root)
         self.fps = int(fps)
         clash = sorted(set(features) & set(DEFAULT_FEATURES))
@@ -165,13 +165,45 @@ class DatasetWriter:
             self._lock = DatasetLock(self.root).acquire()
         except OSError as exc:
             raise DatasetWriteError(f"cannot write to {self.root}: {exc.strerror}", exc) from None
+        self._created = (self.root / INFO_PATH).exists()
         try:
-            if (self.root / INFO_PATH).exists():
+            if self._created:
                 self._resume()
-            self._write_derived()
+                self._write_derived()
+            elif create:
+                self.create()
         except BaseException:
             self._lock.release()
             raise
+
+    def create(self) -> None:
+        """Write a new dataset's meta/info.json (once). `create=False` defers it: a process that
+        fails to start after taking the lock (a follower unreachable, a camera refused) then leaves
+        no dataset behind, only an empty directory that any later recorder may use. Raises
+        DatasetWriteError if the disk refuses."""
+        if self._created:
+            return
+        try:
+            self._write_derived()
+        except OSError as exc:
+            raise DatasetWriteError(f"cannot write to {self.root}: {exc.strerror or exc}", exc) from None
+        self._created = True
+
+    def warm_up(self) -> None:
+        """Run one episode's table building, stats and parquet encoding on a one-frame dummy,
+        in memory. The first `pa.array` of a process imports pandas and pyarrow.compute (1.4 s on
+        a quiet 2-core machine, tens of seconds under load): paid here, at start, instead of by
+        the first episode the operator stops."""
+        cols = {name: np.zeros((1, *f.shape), dtype=f.numpy_dtype).reshape(1, -1).squeeze(-1)
+                if f.shape == (1,) else np.zeros((1, f.shape[0]), dtype=f.numpy_dtype)
+                for name, f in self.features.items() if f.in_parquet}
+        table = frames_table(self.features, cols)
+        columns_stats({k: v for k, v in cols.items() if k in caller_columns(self.features)})
+        meta = pa.Table.from_pylist([{"episode_index": 0, "tasks": ["warm-up"]}], schema=self._meta_schema)
+        for t, schema in ((table, self._schema), (meta, self._meta_schema), (tasks_table(["warm-up"]), None)):
+            sink = pa.BufferOutputStream()
+            pq.write_table(t if schema is None else t.cast(schema), sink)
+        stats_json({}, {})
 
     # -- state
     @property
@@ -194,7 +226,7 @@ class DatasetWriter:
     def close(self) -> None:
         """Retry a pending info/stats update once, then release the lock."""
         if self._lock.held:
-            if self._derived_dirty:
+            if self._derived_dirty and self._created:
                 try:
                     self.flush()
                 except DatasetWriteError as exc:
@@ -344,18 +376,24 @@ class DatasetWriter:
         meta_row = pa.Table.from_pylist([row], schema=self._meta_schema)
         data_path, meta_path = data_file(self.root, *data.loc), episodes_file(self.root, *meta.loc)
         data_tmp = meta_tmp = None
+        tasks_tmp = None
         try:
-            if new_task:
-                files.commit(files.stage_parquet(self.root / TASKS_PATH, [tasks_table(tasks)],
-                                                 tasks_table(tasks).schema), self.root / TASKS_PATH)
-                self._tasks = tasks
-                fault_point("tasks", ep)
+            self.create()
+            # everything is staged before anything is renamed: a disk that refuses a write (full,
+            # read-only data/) leaves the committed dataset exactly as it was, task table included
             data_tmp = files.stage_parquet(data_path, [pa.concat_tables([*data.parts, table])], self._schema,
                                            **_DATA_OPTIONS)
             fault_point("data_tmp", ep)
             meta_table = pa.concat_tables([*meta.parts, meta_row]).combine_chunks()
             meta_tmp = files.stage_parquet(meta_path, [meta_table], self._meta_schema)
             fault_point("meta_tmp", ep)
+            if new_task:
+                tasks_tmp = files.stage_parquet(self.root / TASKS_PATH, [tasks_table(tasks)],
+                                                tasks_table(tasks).schema)
+                files.commit(tasks_tmp, self.root / TASKS_PATH)
+                tasks_tmp = None
+                self._tasks = tasks
+                fault_point("tasks", ep)
             files.commit(data_tmp, data_path)
             data_tmp = None
             fault_point("data_commit", ep)
@@ -367,7 +405,7 @@ class DatasetWriter:
             meta_tmp = None
             fault_point("meta_commit", ep)
         except OSError as exc:
-            files.discard(data_tmp, meta_tmp)
+            files.discard(data_tmp, meta_tmp, tasks_tmp)
             raise DatasetWriteError(f"writing episode {ep} to {self.root} failed: {exc.strerror or exc}; "
                                     "nothing was committed", exc) from None
         self._data = _OpenFile(data.loc, [*data.parts, table], data_path.stat().st_size, data.episodes + 1)

@@ -103,8 +103,7 @@ class Recorder:
         self.sample_cpu_s = 0.0            # thread CPU spent sampling frames (benchmark)
         self._thread: threading.Thread | None = None
         self._leader_ever = False
-        self.saver = EpisodeSaver(self.writer, SpillDir(cfg.spill_dir or default_spill_dir(), cfg.root),
-                                  retry_every_s=cfg.retry_every_s, on_change=self._status_dirty.set)
+        self.saver: EpisodeSaver | None = None
         self._entities: list = []
         try:
             self._states = StateSubscriber(session, keys, self.n)
@@ -119,9 +118,16 @@ class Recorder:
                                session.declare_queryable(keys.recorder_status, self._on_status_query)]
             for ch in self.channels:
                 ch.open(session, keys)
+            # the recorder is up: only now does a new root become a dataset (a failed start
+            # leaves no meta/info.json that a later, correct run would have to match)
+            self.writer.create()
+            self.writer.warm_up()    # the first episode's commit then costs what later ones do
+            self.saver = EpisodeSaver(self.writer, SpillDir(cfg.spill_dir or default_spill_dir(), cfg.root),
+                                      retry_every_s=cfg.retry_every_s, on_change=self._status_dirty.set)
         except BaseException:
             self._undeclare()
-            self.saver.close()
+            if self.saver is not None:
+                self.saver.close()
             raise
         self._refresh_status()
 
