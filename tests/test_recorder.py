@@ -309,6 +309,25 @@ def test_channels_add_declared_features_and_episode_fields(tmp_path, follower_pr
     assert read_episodes(tmp_path / "ds")[0]["env_frames"] == len(ep["index"])
 
 
+def test_scene_recording_against_a_follower_without_that_world_is_refused(tmp_path, follower_proc, recorders):
+    """`record --scene stack` against a sim follower (no world, no scene/poses): a start is
+    refused with one line naming the key, so no episode of all-zero object poses is recorded."""
+    f = follower_proc()
+    root = tmp_path / "ds"
+    rec = recorders(root, f.endpoint, "--scene", "stack")
+    with _session(f.endpoint) as s:
+        wait_recorder(s, f.keys, lambda st: st["follower_present"], 15)
+        control(s, f.keys, "start", "stack the cubes")
+        st = wait_recorder(s, f.keys, lambda st: st["error"] is not None, 10)
+        time.sleep(0.3)
+        st = recorder_status(s, f.keys)
+    assert st["recording"] is False and st["total_episodes"] == 0
+    assert f"no object poses on {f.keys.scene_poses}" in st["error"]
+    assert "cube_red" in st["error"]
+    assert rec.stop() == 0
+    assert sum(f"no object poses on {f.keys.scene_poses}" in ln for ln in rec.log().splitlines()) == 1
+
+
 def test_start_refused_without_follower_state(tmp_path, free_port):
     """No follower on the network: a start is refused (nothing recorded) and says why."""
     robot = load_robot("panda")

@@ -8,7 +8,8 @@ the recorder's owner loop on every frame. The dataset's schema is the union of a
 fixed when the dataset is created; a channel whose declaration differs from an existing root's is
 refused at open, like any feature change.
 
-A channel's `sample()` runs on the sampler thread: it must only read the newest value its own
+A channel may also refuse an episode start (`start_refusal()` returns the reason, e.g. the scene
+channel before any object pose arrived). A channel's `sample()` runs on the sampler thread: it must only read the newest value its own
 callbacks stored (no blocking, no disk). `episode_finished()` may return frames-free metadata
 (e.g. success, seed) and precomputed stats for features stored outside parquet (video).
 """

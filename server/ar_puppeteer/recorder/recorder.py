@@ -293,6 +293,12 @@ class Recorder:
         if bad is not None:
             self._error(f"start: {bad}")
             return
+        for ch in self.channels:             # a channel that would record nothing but zeros
+            refusal = getattr(ch, "start_refusal", None)
+            why = refusal() if refusal is not None else None
+            if why:
+                self._error(f"start: {why}")
+                return
         state = self._states.latest()
         with self._latest.lock:
             token = self._latest.follower_token

@@ -9,7 +9,8 @@ before the first frame (a dataset's features cannot change later).
 Per frame, as LeRobot's simulated datasets (gym-pusht, gym-aloha) store them:
 - `observation.environment_state` float32 (7 * objects): x, y, z, qx, qy, qz, qw of each object
   in the robot base frame, in the scene's object order (names `<object>.<x|y|z|qx|qy|qz|qw>`);
-  before the first pose arrives the row is all zero and `scene_poses_missing` counts it;
+  an episode does not start before the first pose has arrived (`start_refusal`), so no row
+  holds made-up zeros;
 - `next.success` bool: the running trial has succeeded (by this frame);
 - `next.done` bool: the trial is over (success or time up) by this frame, or this is the
   episode's last frame (an episode stopped by the operator ends its rollout too).
@@ -66,6 +67,7 @@ class SceneChannel:
         return cls(tuple(o.name for o in load_scene(scene).objects))
 
     def open(self, session, keys) -> None:
+        self._poses_key = keys.scene_poses
         self._subs = [session.declare_subscriber(keys.scene_poses, self._on_poses),
                       session.declare_subscriber(keys.leader_status, self._on_status)]
 
@@ -96,6 +98,16 @@ class SceneChannel:
             return
         with self._lock:
             self._trial = trial if isinstance(trial, dict) else None
+
+    def start_refusal(self) -> str | None:
+        """Why an episode must not start yet: no object pose has arrived, so every row would hold
+        zeros that look like data (a follower without this world, e.g. `--backend sim`)."""
+        with self._lock:
+            have = self._have_poses
+        if have:
+            return None
+        return (f"no object poses on {getattr(self, '_poses_key', 'scene/poses')}: does the follower "
+                f"simulate this scene (--backend mujoco --scene ...)? Objects expected: {', '.join(self.names)}")
 
     def sample(self, now_s: float) -> Mapping[str, np.ndarray]:
         with self._lock:
