@@ -187,3 +187,46 @@ def test_camera_specs():
     ch = CameraChannel("front", "/tmp/x", 30, 160, 120)
     assert sorted(ch.features) == ["camera.front.age_s", "flags.camera_front_stale", "observation.images.front"]
     assert ch.features["observation.images.front"].shape == (120, 160, 3)
+
+
+def test_repair_drop_broken_drops_only_the_episodes_whose_video_is_missing(tmp_path, capsys):
+    """Three episodes with videos, the middle one's MP4 deleted: `check` names it and suggests
+    --drop-broken, plain `repair` changes nothing, `repair --drop-broken` drops episode 1 only,
+    says so, renumbers episode 2 to 1 (frames, indices, stats), and LeRobot loads the result."""
+    from ar_puppeteer.cli import main
+    from test_dataset import _snapshot
+    from test_video import run_video_reader
+
+    root = tmp_path / "ds"
+    lengths = (6, 5, 7)
+    with _writer(root) as w:
+        for e, n in enumerate(lengths):
+            ev = _video(root, "front", n, file=e, rgb=(40 + 80 * e, 90, 200 - 70 * e))
+            frames = {**_frames(n), "observation.state": np.full(n, float(e))}
+            w.write_episode(frames, f"task {e}", fields=ev.health_fields(), videos=[ev])
+    (root / "videos/observation.images.front/chunk-000/file-001.mp4").unlink()
+    capsys.readouterr()
+    assert main(["dataset", "check", str(root)]) == 1
+    assert "--drop-broken drops episodes [1]" in capsys.readouterr().out
+    before = _snapshot(root)
+    assert main(["dataset", "repair", str(root)]) == 1
+    assert "--drop-broken drops episodes [1]" in capsys.readouterr().out
+    assert {k: v for k, v in _snapshot(root).items() if k != ".ar-puppeteer.lock"} == \
+        {k: v for k, v in before.items() if k != ".ar-puppeteer.lock"}
+    assert main(["dataset", "repair", str(root), "--drop-broken"]) == 0
+    out = capsys.readouterr().out
+    assert "dropped episode 1: its video videos/observation.images.front/chunk-000/file-001.mp4 is missing" in out
+    assert "dropped episode 0" not in out and "dropped episode 2" not in out
+    assert not inspect_dataset(root).problems
+    rows = read_episodes(root)
+    assert [r["episode_index"] for r in rows] == [0, 1] and [r["length"] for r in rows] == [6, 7]
+    assert [r["tasks"] for r in rows] == [["task 0"], ["task 2"]]
+    assert rows[1]["dataset_from_index"] == 6 and rows[1]["videos/observation.images.front/file_index"] == 2
+    ep = read_episode(root, 1)
+    assert ep["index"].tolist() == list(range(6, 13)) and (ep["observation.state"] == 2.0).all()
+    assert read_info(root)["total_episodes"] == 2 and read_info(root)["total_frames"] == 13
+    got, images = run_video_reader(root, tmp_path)
+    assert got["len"] == 13
+    means = images.reshape(13, 3, -1).mean(-1)
+    np.testing.assert_allclose(means[0], (40, 90, 200), atol=8)
+    np.testing.assert_allclose(means[6], (200, 90, 60), atol=8)     # episode 2's colour, now episode 1

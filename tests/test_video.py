@@ -221,6 +221,19 @@ _READER = textwrap.dedent("""
 """)
 
 
+def run_video_reader(root: Path, tmp_path: Path) -> tuple[dict, np.ndarray]:
+    """LeRobot's reader on a dataset with the video feature `observation.images.front`, in an
+    offline subprocess: (its summary, every row's image as uint8 (N, 3, H, W))."""
+    pytest.importorskip("ledataset", reason="lerobot-dataset not installed (pip install -e '.[test]')")
+    pytest.importorskip("torchcodec", reason="torchcodec not installed (pip install -e '.[test]')")
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf"),
+           "HF_LEROBOT_HOME": str(tmp_path / "lerobot-home")}
+    out = subprocess.run([sys.executable, "-c", _READER, str(root), str(tmp_path / "img.npy")],
+                         capture_output=True, text=True, timeout=240, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1]), np.load(tmp_path / "img.npy")
+
+
 def _attach_video(root: Path, ev: EpisodeVideo, feature: dict) -> None:
     """What the recorder will do in DatasetWriter (#11) once it lands: commit the video, add its
     feature + `video_path` to info.json, its columns to meta/episodes and its stats to stats.json."""

@@ -52,9 +52,11 @@ _INDEX_COLUMNS = ["episode_index", "index", "frame_index", "task_index"]
 class Problem:
     text: str
     repairable: bool
-    kind: str = ""                  # tmp | trim | orphan | derived (repairable ones)
+    kind: str = ""                  # tmp | trim | orphan | derived (repairable ones); video (an
+                                    # episode's video missing or unreadable: `--drop-broken`)
     path: Path | None = None
     keep_rows: int = 0              # trim: rows of `path` to keep (0: delete the file)
+    episode: int | None = None      # video: the committed episode it breaks
 
     def __str__(self) -> str:
         return f"{'[repairable] ' if self.repairable else '[corrupt] '}{self.text}"
@@ -263,12 +265,14 @@ def _inspect_videos(st: DatasetState, deep: bool) -> None:
         for row in st.episodes:
             e = row["episode_index"]
             if row.get(chunk_c) is None or row.get(file_c) is None:
-                st.problems.append(Problem(f"episode {e}: no {key} video in its metadata", False))
+                st.problems.append(Problem(f"episode {e}: no {key} video in its metadata", False, "video",
+                                           episode=e))
                 continue
             path = video_file(root, key, int(row[chunk_c]), int(row[file_c]))
             referenced.add(path)
             if not path.is_file():
-                st.problems.append(Problem(f"episode {e}: its video {_rel(root, path)} is missing", False))
+                st.problems.append(Problem(f"episode {e}: its video {_rel(root, path)} is missing", False,
+                                           "video", path, episode=e))
                 continue
             if deep:
                 fps = float(st.info.get("fps", 0))
@@ -277,7 +281,8 @@ def _inspect_videos(st: DatasetState, deep: bool) -> None:
                 if have is None or have < min(need, row["length"]):
                     st.problems.append(Problem(f"episode {e}: video {_rel(root, path)} "
                                                f"{'does not open' if have is None else f'has {have} frames'}"
-                                               f", the episode needs {need}", False))
+                                               f", the episode needs {need}", False, "video", path,
+                                               episode=e))
         for path in sorted((root / "videos" / key).glob("chunk-*/file-*.mp4")):
             if path not in referenced:
                 st.problems.append(Problem(f"video {_rel(root, path)} belongs to no committed episode",

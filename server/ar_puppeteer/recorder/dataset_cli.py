@@ -5,7 +5,8 @@ problem, marking what `repair` can fix; it changes nothing and needs no lock, so
 on a dataset being recorded (it may then see an episode half-written: run it again). `repair`
 takes the writer lock (refused while a recorder holds the root), fixes what a crashed writer
 leaves (temp files, uncommitted frames, stale info/stats) and refuses, changing nothing, if
-anything else is wrong. Both list side files of episodes that have not reached the dataset yet.
+anything else is wrong; with `--drop-broken` it drops the committed episodes whose video is
+missing or unreadable (saying which) when nothing else is corrupt (drop.py). Both list side files of episodes that have not reached the dataset yet.
 
 Exit codes: 0 clean (after repair), 1 problems remain, 2 not a dataset / bad options / locked.
 """
@@ -19,6 +20,7 @@ from pathlib import Path
 import tyro
 
 from ar_puppeteer.recorder.check import corrupt_message, inspect_dataset, repair
+from ar_puppeteer.recorder.drop import broken_episodes, drop_episodes
 from ar_puppeteer.recorder.files import DatasetError, DatasetLock
 from ar_puppeteer.recorder.layout import read_info
 from ar_puppeteer.recorder.spill import SpillDir, default_spill_dir
@@ -42,6 +44,9 @@ class Repair:
     root: tyro.conf.Positional[Path]
     spill_dir: Path | None = None
     """where the recorder keeps episodes it could not write (default $XDG_STATE_HOME/ar-puppeteer/pending)"""
+    drop_broken: bool = False
+    """drop the committed episodes whose video is missing or unreadable (each is listed) and
+    renumber the rest, so the remaining dataset loads; nothing else that is corrupt is touched"""
 
 
 def _summary(st) -> str:
@@ -70,6 +75,9 @@ def run(cmd: Check | Repair, out=sys.stdout) -> int:
             out.write(f"  {p}\n")
         if st.corrupt:
             out.write(f"  {len(st.corrupt)} corrupt: `dataset repair` will not touch this dataset\n")
+            if broken_episodes(st) and all(p.kind == "video" for p in st.corrupt):
+                out.write(f"  only videos are broken: ar-puppeteer dataset repair {root} --drop-broken "
+                          f"drops episodes {sorted(broken_episodes(st))}\n")
         else:
             out.write(f"  all repairable: ar-puppeteer dataset repair {root}\n")
         _pending(root, cmd.spill_dir, out)
@@ -77,8 +85,15 @@ def run(cmd: Check | Repair, out=sys.stdout) -> int:
     read_info(root)                    # not a dataset: say so before creating the lock file
     with DatasetLock(root):
         st = inspect_dataset(root, deep=True)
+        broken = broken_episodes(st)
+        if cmd.drop_broken and broken and all(p.kind == "video" for p in st.corrupt):
+            for line in drop_episodes(st, set(broken)):
+                out.write(f"repaired: {line}\n")
+            st = inspect_dataset(root, deep=True)
         if st.corrupt:
             out.write(corrupt_message(st).replace("refusing to append", "nothing was changed") + "\n")
+            if broken and not cmd.drop_broken and all(p.kind == "video" for p in st.corrupt):
+                out.write(f"only videos are broken: --drop-broken drops episodes {sorted(broken)}\n")
             return 1
         for line in repair(st):
             out.write(f"repaired: {line}\n")
