@@ -230,3 +230,58 @@ def test_repair_drop_broken_drops_only_the_episodes_whose_video_is_missing(tmp_p
     means = images.reshape(13, 3, -1).mean(-1)
     np.testing.assert_allclose(means[0], (40, 90, 200), atol=8)
     np.testing.assert_allclose(means[6], (200, 90, 60), atol=8)     # episode 2's colour, now episode 1
+
+
+def test_sigint_right_after_a_two_camera_stop_under_load_loses_no_episode(tmp_path, follower_proc, recorders):
+    """Two camera processes, two CPU hogs, a 2 s episode stopped and SIGINT sent the moment the
+    recorder says it stopped: the process exits 0 within its grace, and whether the save finished
+    or was cut short into a side file (one line says so), the restarted recorder has the episode,
+    with both videos one frame per row."""
+    import signal
+
+    f = follower_proc()
+    root = tmp_path / "ds"
+    procs = [subprocess.Popen([sys.executable, "-m", "ar_puppeteer", "camera", "--connect", f.endpoint,
+                               "--name", name, "--source", "testsrc2=size=320x240:rate=30",
+                               "--source-format", "lavfi", "--max-frames", "3000"],
+                              stdout=open(tmp_path / f"{name}.log", "wb"), stderr=subprocess.STDOUT)
+             for name in ("front", "wrist")]
+    hog = "import time\nend = time.monotonic() + 40\nwhile time.monotonic() < end: pass"
+    try:
+        with open_session(LinkConfig(mode="client", connect=(f.endpoint,))) as s:
+            seen = [CameraSubscriber(s, f.keys, n) for n in ("front", "wrist")]
+            wait_until(lambda: all(c.latest() for c in seen), 30.0, "both cameras")
+            rp = recorders(root, f.endpoint, "--camera", "front", "wrist")
+            wait_recorder(s, f.keys, lambda st: st["follower_present"], 15)
+            procs += [subprocess.Popen([sys.executable, "-c", hog]) for _ in range(2)]
+            control(s, f.keys, "start", "under load")
+            wait_recorder(s, f.keys, lambda st: st["frames"] >= 60, 30)
+            control(s, f.keys, "stop")
+            wait_recorder(s, f.keys, lambda st: not st["recording"], 15)
+            rp.proc.send_signal(signal.SIGINT)
+            code = rp.proc.wait(15)
+            for c in seen:
+                c.close()
+        for p in procs[2:]:
+            p.kill()
+        log = rp.log()
+        assert code == 0 and "exiting now" not in log and "LOST" not in log, log[-3000:]
+        spilled = "was still being saved at the stop" in log
+        if spilled:
+            assert len(list((tmp_path / "spill").rglob("video-*.mp4"))) == 2
+        rp2 = recorders(root, f.endpoint, "--camera", "front", "wrist")
+        with open_session(LinkConfig(mode="client", connect=(f.endpoint,))) as s:
+            wait_recorder(s, f.keys, lambda st: st["total_episodes"] == 1 and st["pending_episodes"] == 0, 60)
+        assert rp2.stop() == 0
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait(10)
+    assert not inspect_dataset(root).problems          # deep: each video has a frame per row
+    (row,) = read_episodes(root)
+    assert row["length"] >= 60 and row["tasks"] == ["under load"]
+    for cam in ("front", "wrist"):
+        assert row[f"videos/observation.images.{cam}/to_timestamp"] * 30 >= row["length"] - 1e-6
+        assert row[f"health/camera_{cam}/frames_blank"] < row["length"]
+    assert not list((tmp_path / "spill").rglob("*.parquet"))
+    print("spilled at the stop" if spilled else "saved before the stop's deadline")

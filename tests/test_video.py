@@ -321,3 +321,45 @@ def test_lerobot_reads_a_recorded_camera_episode_frame_for_frame(tmp_path):
     # the published frames were distinct colours, so a row showing its neighbour's frame would fail above
     assert len({r[3].seq for r in rows}) >= 10
     np.testing.assert_allclose(np.asarray(got["stats_mean"]).ravel(), ev.stats["mean"].ravel())
+
+
+def test_suspended_video_survives_a_side_file_and_resumes_frame_for_frame(tmp_path):
+    """A stop that cannot wait: the encoder is suspended with most ticks still queued, the episode
+    goes to a side file with the encoded part (MP4) and the queued JPEGs, and the next start
+    rebuilds one video with every tick's image, the same stats and counters."""
+    from ar_puppeteer.recorder.spill import FinishedEpisode, SpillDir
+    from ar_puppeteer.recorder.video_spill import resume_writer
+
+    enc = JpegEncoder(96, 64)
+    colours = [(20 + 7 * k, 200 - 5 * k, 90) for k in range(30)]
+    jpegs = [enc.encode(_flat(c)) for c in colours]
+    root, spill = tmp_path / "ds", SpillDir(tmp_path / "spill", tmp_path / "ds")
+    w = EpisodeVideoWriter(root, "front", 0, 0, 30, 96, 64)
+    for tick in range(12):
+        w.add(jpegs[tick], tick, time.time_ns())
+    wait_until(lambda: w.backlog_frames == 0, 20.0, "twelve frames taken by the encoder")
+    w._suspend.set()                  # as suspend() does: the encoder stops at its next item
+    for tick in range(12, 30):
+        w.add(jpegs[tick] if tick != 20 else None, tick, time.time_ns())
+    sv = w.suspend()
+    assert sv is not None and sv.frames_done == 12 and [t for t, _, _ in sv.items] == list(range(12, 30))
+    assert len(_decoded_means(sv.mp4)) == 12                          # a closed, playable MP4
+    with pytest.raises(VideoError, match="suspended"):
+        w.finish()
+    ep = FinishedEpisode(frames={"timestamp": np.arange(30) / 30}, task="t", fields={}, start_unix_s=1.0,
+                         videos=[w])
+    side = spill.save(ep, 30)
+    assert sorted(p.name.split(".", 1)[1] for p in side.parent.glob("video-*")) == ["front.jpegs.parquet", "front.mp4"]
+    (loaded,), skipped = spill.load(30)
+    assert not skipped and loaded.side_videos
+    resumed = resume_writer(loaded.videos[0], root, 0, 1000)
+    assert (resumed.chunk_index, resumed.file_index) == (0, 1)       # file 0's .tmp is still there
+    video = resumed.finish()
+    assert video.frames == 30 and video.stats["count"][0] == 29       # tick 20 repeated
+    means = _decoded_means(video.tmp_path)
+    want = [colours[t if t != 20 else 19] for t in range(30)]
+    assert len(means) == 30
+    for t, (got, c) in enumerate(zip(means, want)):
+        assert np.abs(np.asarray(got) - c).max() < 10, t
+    spill.remove(loaded)
+    assert not list((tmp_path / "spill").rglob("*.*"))

@@ -2,8 +2,9 @@
 
 Episodes start and stop on `<prefix>/<robot>/recorder/control` (JSON {"cmd": "start", "task":
 "..."} / {"cmd": "stop"} / {"cmd": "discard"}), which the leader's GUI and headset forward to;
-`--task` starts one episode right away. SIGINT/SIGTERM save the open episode and exit; a SIGKILL
-loses only the open episode. Exit codes: 0 stopped, 2 bad options or unusable dataset (another
+`--task` starts one episode right away. SIGINT/SIGTERM save the open episode and exit (an
+episode still being saved after SAVE_WAIT_S goes to a side file, videos included, which the next
+start writes); a SIGKILL loses only the open episode. Exit codes: 0 stopped, 2 bad options or unusable dataset (another
 recorder holds it, corrupt, other fps/features, not writable), 3 follower unreachable. Layout,
 flags and health: docs/recording.md.
 """
@@ -23,6 +24,8 @@ from ar_puppeteer.apps.options import ConnectOptions, LogOptions, RobotOptions, 
 log = logging.getLogger("ar_puppeteer.recorder")
 
 EXIT_OK, EXIT_USAGE, EXIT_UNREACHABLE = 0, 2, 3
+SAVE_WAIT_S = 2.0       # after a signal: how long a pending save may run before it is spilled
+SIGNAL_GRACE_S = 8.0    # after a signal: the process ends by then whatever it is doing
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -112,8 +115,9 @@ def main(argv: list[str] | None = None) -> int:
     from ar_puppeteer.recorder.recorder import Recorder, RecorderConfig, open_writer
 
     prog = "ar-puppeteer record"
-    # Saving the open episode on SIGINT/SIGTERM may take longer than a leader's shutdown.
-    with StopSignals(grace_s=5.0) as stopper:
+    # On SIGINT/SIGTERM the open episode is saved, or (after SAVE_WAIT_S) kept in a side file
+    # with its videos; the grace covers that under load, then the process ends regardless.
+    with StopSignals(grace_s=SIGNAL_GRACE_S) as stopper:
         opts = cli(RecordOptions, argv, prog, __doc__.split("\n\n")[0])
         try:
             opts.setup_logging()
@@ -161,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 rec.run()
             finally:
-                rec.close()
+                rec.close(save_wait_s=SAVE_WAIT_S if stopper.signum is not None else 10.0)
             log.info("recorder stopped: %d episodes in %s", rec.writer.total_episodes, opts.root)
             return EXIT_OK
         finally:

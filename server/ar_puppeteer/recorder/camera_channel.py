@@ -21,7 +21,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ar_puppeteer.recorder.camera_track import CameraTrack, age_column, stale_column
-from ar_puppeteer.recorder.layout import Feature, next_location, video_file
+from ar_puppeteer.recorder.layout import Feature, free_video_location
 from ar_puppeteer.transport.camera import parse_size
 from ar_puppeteer.recorder.video import (
     VIDEO_HEALTH_FIELDS,
@@ -96,14 +96,7 @@ class CameraChannel:
         return {self._age: np.float32(age), self._stale: bool(stale)}
 
     def episode_started(self, index: int, task: str) -> None:
-        chunk, file = divmod(index, self.chunks_size)
-        while self._taken(chunk, file):
-            chunk, file = next_location((chunk, file), self.chunks_size)
-        self.track.start_episode(self.root, chunk, file)
-
-    def _taken(self, chunk: int, file: int) -> bool:
-        path = video_file(self.root, self.key, chunk, file)
-        return path.exists() or path.with_name(path.name + ".tmp").exists()
+        self.track.start_episode(self.root, *free_video_location(self.root, self.key, index, self.chunks_size))
 
     def episode_finished(self, discarded: bool):
         """Discard: drop the video. Otherwise hand its writer over (`take_videos`): the saver

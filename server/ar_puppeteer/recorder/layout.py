@@ -148,6 +148,17 @@ def video_file(root: Path, key: str, chunk: int, file: int) -> Path:
     return Path(root) / VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
 
 
+def free_video_location(root: Path, key: str, index: int, chunks_size: int) -> tuple[int, int]:
+    """Where episode `index`'s video of `key` goes: from the episode's own (chunk, file) on, the
+    first location with neither a file nor a writer's `.tmp` (a video is never overwritten)."""
+    chunk, file = divmod(index, chunks_size)
+    while True:
+        path = video_file(root, key, chunk, file)
+        if not path.exists() and not path.with_name(path.name + ".tmp").exists():
+            return chunk, file
+        chunk, file = next_location((chunk, file), chunks_size)
+
+
 def tasks_table(tasks: list[str]) -> pa.Table:
     """`task_index` plus the task text as the pandas index, which is how LeRobot reads it
     (`pd.read_parquet(...).iloc[i].name`); the pandas metadata is written by hand so the

@@ -194,14 +194,15 @@ class Recorder:
         self._thread = threading.Thread(target=self.run, name="recorder-sampler", daemon=True)
         self._thread.start()
 
-    def close(self) -> None:
-        """Stop the loop (saving an open episode), write what is pending, undeclare everything."""
+    def close(self, save_wait_s: float = 10.0) -> None:
+        """Stop the loop (saving an open episode), write what is pending for up to `save_wait_s`,
+        keep the rest in side files (videos included), undeclare everything."""
         self.stop_event.set()
         if self._thread is not None:
             self._thread.join(10.0)
         elif self._episode is not None:
             self._finish()
-        self.saver.close()
+        self.saver.close(wait_s=save_wait_s)
         self._undeclare()
 
     def _undeclare(self) -> None:

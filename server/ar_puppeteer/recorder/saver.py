@@ -19,6 +19,8 @@ from collections import deque
 from ar_puppeteer.recorder.dataset import DatasetWriter, DatasetWriteError
 from ar_puppeteer.recorder.files import DatasetError
 from ar_puppeteer.recorder.spill import FinishedEpisode, SpillDir
+from ar_puppeteer.recorder.video import EpisodeVideoWriter, VideoSuspended
+from ar_puppeteer.recorder.video_spill import resume_writer
 
 log = logging.getLogger("ar_puppeteer.recorder")
 
@@ -46,7 +48,11 @@ class EpisodeSaver:
             log.warning("side file skipped: %s", line)
         if recovered:
             log.warning("%d episode(s) from side files in %s will be written first", len(recovered), spill.path)
+        for i, ep in enumerate(recovered):       # videos cut short at a stop: rebuilt into the dataset
+            ep.videos = [resume_writer(v, writer.root, writer.total_episodes + i, writer.chunks_size)
+                         for v in ep.videos]
         self._pending.extend(recovered)
+        self._current: FinishedEpisode | None = None     # the episode the thread is writing
         self._thread = threading.Thread(target=self._run, name="recorder-saver", daemon=True)
         self._thread.start()
 
@@ -85,20 +91,43 @@ class EpisodeSaver:
             self._next_try = 0.0
             self._wake.notify()
 
-    def close(self, timeout_s: float = 10.0) -> None:
-        """Write what is pending (retrying until `timeout_s`), spill the rest, release the root."""
+    def close(self, wait_s: float = 10.0) -> None:
+        """Write what is pending (retrying for up to `wait_s`), spill the rest, release the root.
+
+        An episode still being saved after `wait_s` (its camera encoders behind: a loaded machine,
+        a stop right after a long episode) is not lost: its encoders are suspended and the episode
+        goes to a side file with its videos, which the next `record` on the root writes."""
         with self._wake:
             self._stop = True
             self._next_try = 0.0
             self._wake.notify()
-        self._thread.join(timeout_s)
+        self._thread.join(wait_s)
+        cut_short = False
+        if self._thread.is_alive():
+            with self._lock:
+                left = list(self._pending)
+            for ep in left:
+                for v in ep.videos:
+                    if isinstance(v, EpisodeVideoWriter) and v.finished is None:
+                        cut_short = v.suspend(timeout_s=2.0) is not None or cut_short
+            self._thread.join(2.0)
+        busy = self._current if self._thread.is_alive() else None    # inside a write: it may commit
         with self._lock:
-            left = list(self._pending)
+            left = [ep for ep in self._pending if ep is not busy]
+        if busy is not None:
+            log.error("episode (task %r) was still being written when the recorder stopped; "
+                      "`ar-puppeteer dataset check %s` tells whether it landed", busy.task, self.writer.root)
         for ep in left:
+            interrupted = any(isinstance(v, EpisodeVideoWriter) and v.suspended is not None for v in ep.videos)
             try:
                 path = self.spill.save(ep, self.writer.fps)
-                log.error("episode (task %r, %d frames) not in the dataset; kept in %s: the next "
-                          "`record` on %s writes it", ep.task, ep.length, path, self.writer.root)
+                if interrupted:
+                    log.warning("episode (task %r, %d frames) was still being saved at the stop: kept "
+                                "with its video in %s; the next `record` on %s writes it", ep.task,
+                                ep.length, path, self.writer.root)
+                else:
+                    log.error("episode (task %r, %d frames) not in the dataset; kept in %s: the next "
+                              "`record` on %s writes it", ep.task, ep.length, path, self.writer.root)
             except OSError as exc:
                 log.error("episode (task %r, %d frames) LOST: dataset write failed (%s) and its side "
                           "file failed too (%s)", ep.task, ep.length, ep.last_error, exc)
@@ -113,9 +142,10 @@ class EpisodeSaver:
                     self._wake.wait(timeout)
                 if not self._pending and self._stop:
                     return
-                ep = self._pending[0]
+                ep = self._current = self._pending[0]
                 stopping = self._stop
             ok = self._write(ep)
+            self._current = None
             with self._wake:
                 if ok:
                     self._next_try = 0.0
@@ -130,12 +160,14 @@ class EpisodeSaver:
     def _finish_videos(self, ep: FinishedEpisode) -> None:
         """Drain each camera's encoder and close its file (here, never on the sampling thread);
         its health joins the episode's fields. Raises DatasetError if a video failed."""
-        from ar_puppeteer.recorder.video import EpisodeVideoWriter, VideoError
+        from ar_puppeteer.recorder.video import VideoError
 
         for i, v in enumerate(ep.videos):
             if isinstance(v, EpisodeVideoWriter):
                 try:
                     ep.videos[i] = v = v.finish()
+                except VideoSuspended:
+                    raise                 # a stop cut it short: close() keeps it in a side file
                 except VideoError as exc:
                     ep.videos[i] = None
                     raise DatasetError(str(exc)) from None
@@ -147,6 +179,8 @@ class EpisodeSaver:
         try:
             self._finish_videos(ep)
             summary = self.writer.write_episode(ep.frames, ep.task, ep.fields, ep.stats, ep.videos)
+        except VideoSuspended:
+            return False                  # close() keeps it, videos included, in a side file
         except DatasetWriteError as exc:
             ep.attempts += 1
             ep.last_error = str(exc)

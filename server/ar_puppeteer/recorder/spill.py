@@ -27,6 +27,7 @@ import pyarrow.parquet as pq
 
 from ar_puppeteer.recorder import files
 from ar_puppeteer.recorder.layout import table_to_numpy
+from ar_puppeteer.recorder.video_spill import load_videos, video_paths
 
 _META_KEY = b"ar_puppeteer.pending"
 
@@ -45,8 +46,10 @@ class FinishedEpisode:
     stats: Mapping[str, Mapping[str, np.ndarray]] | None = field(default=None, repr=False)
     videos: list = field(default_factory=list, repr=False)
     """One per camera: its `EpisodeVideoWriter` (still encoding) until the saver finishes it,
-    then the `EpisodeVideo`. A side file does not carry them: an episode reloaded from one
-    without its videos is refused by a dataset that has video features (kept aside)."""
+    then the `EpisodeVideo`; from a side file, a `SuspendedVideo` the saver resumes
+    (video_spill.py). A side file written while a video was still encoding carries the joints
+    only (`side_videos` False) and is written again, videos included, at the stop."""
+    side_videos: list[dict] | None = field(default=None, repr=False)   # the side file's video entries
 
     @property
     def length(self) -> int:
@@ -70,7 +73,11 @@ class SpillDir:
     def save(self, ep: FinishedEpisode, fps: int, refused: bool = False) -> Path:
         """Write `ep` as a side file (atomic); raises OSError if even that fails. A `refused`
         episode (the writer rejected its content) is kept under another name, never reloaded."""
-        if ep.side_file is not None and ep.side_file.exists() and not refused:
+        from ar_puppeteer.recorder.video_spill import save_videos, spillable
+
+        videos = spillable(ep.videos)
+        if (ep.side_file is not None and ep.side_file.exists() and not refused
+                and (ep.side_videos is not None or videos is None)):
             return ep.side_file
         arrays, names = [], []
         for name, values in ep.frames.items():
@@ -81,15 +88,18 @@ class SpillDir:
                 n, w = arr.shape[0], int(np.prod(arr.shape[1:]))
                 arrays.append(pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(n * w)), w))
             names.append(name)
-        meta = {"task": ep.task, "fields": ep.fields, "start_unix_s": ep.start_unix_s, "fps": fps,
-                "root": str(self.root), "saved_unix_s": time.time()}
-        table = pa.Table.from_arrays(arrays, names=names)
-        table = table.replace_schema_metadata({_META_KEY: json.dumps(meta, default=_json_default).encode()})
         kind = "refused" if refused else "episode"
         path = self.path / f"{kind}-{int(ep.start_unix_s * 1e9):020d}-{os.getpid()}.parquet"
         self.path.mkdir(parents=True, exist_ok=True)
+        entries = save_videos(videos, path) if videos is not None and not refused else None
+        meta = {"task": ep.task, "fields": ep.fields, "start_unix_s": ep.start_unix_s, "fps": fps,
+                "root": str(self.root), "saved_unix_s": time.time(), "videos": entries}
+        table = pa.Table.from_arrays(arrays, names=names)
+        table = table.replace_schema_metadata({_META_KEY: json.dumps(meta, default=_json_default).encode()})
         files.commit(files.stage_parquet(path, [table], table.schema), path)
-        ep.side_file = path
+        if ep.side_file is not None and ep.side_file != path:
+            self.remove(ep)
+        ep.side_file, ep.side_videos = path, entries
         return path
 
     def load(self, fps: int) -> tuple[list[FinishedEpisode], list[str]]:
@@ -108,14 +118,23 @@ class SpillDir:
                 skipped.append(f"{path}: belongs to {meta.get('root')} at {meta.get('fps')} fps")
                 continue
             frames = table_to_numpy(table, {})
+            entries = meta.get("videos")
+            try:
+                videos = load_videos(entries, path.parent) if entries else []
+            except (OSError, pa.ArrowException, KeyError, ValueError) as exc:
+                skipped.append(f"{path}: its videos are unreadable ({exc})")
+                continue
             episodes.append(FinishedEpisode(frames=frames, task=meta["task"], fields=dict(meta["fields"]),
-                                            start_unix_s=float(meta["start_unix_s"]), side_file=path))
+                                            start_unix_s=float(meta["start_unix_s"]), side_file=path,
+                                            videos=videos, side_videos=entries))
         return episodes, skipped
 
     def remove(self, ep: FinishedEpisode) -> None:
         if ep.side_file is not None:
             ep.side_file.unlink(missing_ok=True)
-            ep.side_file = None
+            for p in video_paths(ep.side_videos, ep.side_file.parent):
+                p.unlink(missing_ok=True)
+            ep.side_file, ep.side_videos = None, None
 
 
 def _json_default(obj):

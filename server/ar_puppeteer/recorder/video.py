@@ -134,6 +134,7 @@ class EpisodeVideo:
     latency_ms_p50: float = 0.0   # capture stamp -> frame muxed into the file
     latency_ms_p95: float = 0.0
     from_timestamp: float = 0.0
+    spill_state: dict = field(default_factory=dict, repr=False)   # what a side file needs (SuspendedVideo.state)
 
     @property
     def to_timestamp(self) -> float:
@@ -168,6 +169,12 @@ class EpisodeVideo:
         """`health()` under the episode-table names `health/camera_<name>/<field>`."""
         return {f"health/camera_{self.name}/{k}": v for k, v in self.health().items()}
 
+    def as_suspended(self) -> SuspendedVideo:
+        """This finished (not yet committed) video in the form a side file keeps."""
+        return SuspendedVideo(name=self.name, fps=self.fps, width=self.width, height=self.height,
+                              codec=self.spill_state.get("codec", "h264"), mp4=self.tmp_path,
+                              frames_done=self.frames, items=[], state=dict(self.spill_state))
+
     def commit(self) -> Path:
         """Rename the finished file into place (before the episode's metadata commit). Calling
         it again after it succeeded (a retried episode write) is a no-op."""
@@ -185,6 +192,29 @@ class EpisodeVideo:
 
 _REPEAT = object()   # add(): this tick shows the same image as the previous one
 _STOP = object()
+_WAKE = object()     # suspend(): wake the encoder thread
+
+
+class VideoSuspended(VideoError):
+    """finish() on a writer that was suspended: its state is in `writer.suspended` (a side file)."""
+
+
+@dataclass
+class SuspendedVideo:
+    """A video cut short at a stop (video_spill.py keeps it in a side file): `mp4` holds frames
+    0..frames_done-1, closed and playable; `items` are the ticks still queued, (tick, JPEG or None
+    to repeat, stamp_ns); `state` the counters and image histograms so far. A writer made with
+    `resume=` re-encodes the MP4's frames and goes on with the items."""
+
+    name: str
+    fps: int
+    width: int
+    height: int
+    codec: str
+    mp4: Path
+    frames_done: int
+    items: list
+    state: dict
 
 
 class EpisodeVideoWriter:
@@ -195,7 +225,8 @@ class EpisodeVideoWriter:
     """
 
     def __init__(self, root: str | Path, name: str, chunk_index: int, file_index: int, fps: int,
-                 width: int, height: int, config: VideoConfig = VideoConfig()):
+                 width: int, height: int, config: VideoConfig = VideoConfig(),
+                 resume: SuspendedVideo | None = None):
         if width % 2 or height % 2 or width < 16 or height < 16:
             raise VideoError(f"video size {width}x{height}: yuv420p needs even sizes of at least 16x16")
         self.key = image_key(name)
@@ -212,11 +243,21 @@ class EpisodeVideoWriter:
         self.error: BaseException | None = None
         self._result: EpisodeVideo | None = None
         self._black = None
+        self._name = name
+        self._resume = resume
+        self._suspend = threading.Event()
+        self.suspended: SuspendedVideo | None = None
         tmp = self.root / (str(self.path) + ".tmp")
         tmp.parent.mkdir(parents=True, exist_ok=True)
+        tmp.touch()                  # the location is taken from now on (CameraChannel looks)
         self._tmp = tmp
         self._thread = threading.Thread(target=self._run, name=f"video-{name}", daemon=True)
         self._thread.start()
+        if resume is not None:
+            self.substituted = int(resume.state.get("substituted", 0))
+            self._last_tick = resume.frames_done - 1
+            for tick, jpeg, stamp in resume.items:
+                self.add(jpeg, tick, stamp)
 
     # ---- sampling thread
     def add(self, jpeg: bytes | None, tick: int, stamp_ns: int | None = None) -> None:
@@ -241,12 +282,30 @@ class EpisodeVideoWriter:
         return self._queue.qsize()
 
     def finish(self, timeout_s: float = 120.0) -> EpisodeVideo:
-        """Wait for the encoder to drain, close the file (still `.tmp`) and return its metadata."""
+        """Wait for the encoder to drain, close the file (still `.tmp`) and return its metadata.
+        Raises VideoSuspended if `suspend()` cut it short."""
         self._stop(abort=False, timeout_s=timeout_s)
+        if self.suspended is not None:
+            raise VideoSuspended(f"{self.key}: suspended at frame {self.suspended.frames_done}")
         if self.error is not None or self._result is None:
             self._remove_tmp()
             raise VideoError(f"{self.key}: the video could not be written: {self.error!r}")
         return self._result
+
+    @property
+    def finished(self) -> EpisodeVideo | None:
+        """The result if the encoder already drained and closed the file (finish() returns at once)."""
+        return self._result if not self._thread.is_alive() else None
+
+    def suspend(self, timeout_s: float = 2.0) -> SuspendedVideo | None:
+        """Stop encoding at the next frame, close what is encoded as a playable MP4 (the `.tmp`)
+        and keep the rest of the queue as JPEGs: what a stop that cannot wait for the encoder
+        hands to a side file. None if the video already finished (or failed)."""
+        if self._thread.is_alive():
+            self._suspend.set()
+            self._queue.put((None, _WAKE, None))
+            self._thread.join(timeout_s)
+        return self.suspended
 
     def abort(self) -> None:
         """Drop the episode's video (discard, or the episode failed)."""
@@ -306,8 +365,41 @@ class EpisodeVideoWriter:
                 frame.time_base, frame.pts = time_base, index
                 mux(stream.encode(frame))
 
+            if self._resume is not None:      # a video cut short at a stop: its frames first
+                st = self._resume.state
+                stats.hist[:] = np.asarray(st["hist"], dtype=np.int64)
+                stats.frames = int(st["image_frames"])
+                latencies.extend(float(v) for v in st["latencies_ms"])
+                counts.update({k: int(st[k]) for k in counts})
+                encode_s = float(st["encode_s"])
+                with av.open(str(self._resume.mp4)) as src:
+                    for decoded in src.decode(src.streams.video[0]):
+                        if next_index >= self._resume.frames_done:
+                            break
+                        frame = decoded.reformat(width=self.width, height=self.height, format="yuv420p",
+                                                 dst_color_range=1)
+                        put(frame, next_index)
+                        previous = frame
+                        next_index += 1
+                while next_index < self._resume.frames_done:    # a short MP4: repeat its last image
+                    put(previous if previous is not None else self._blank(av), next_index)
+                    next_index += 1
+
             while True:
                 tick, item, stamp_ns = self._queue.get()
+                if item is _WAKE:
+                    item = None
+                if self._suspend.is_set():
+                    rest = [] if item is None or item is _STOP else [(tick, item, stamp_ns)]
+                    mux(stream.encode())
+                    out.close()
+                    out = None
+                    with open(self._tmp, "rb+") as fh:
+                        os.fsync(fh.fileno())
+                    self._suspended_state(next_index, rest, stats, latencies, counts, encode_s)
+                    return
+                if item is None:
+                    continue
                 if item is _STOP:
                     if stamp_ns:            # abort: no flush, the file is removed
                         return
@@ -360,7 +452,10 @@ class EpisodeVideoWriter:
                 height=self.height, frames_repeated=counts["repeated"], frames_blank=counts["blank"],
                 frames_undecodable=counts["undecodable"], frames_substituted=self.substituted,
                 stats=stats.result(), encode_ms_mean=encode_s / next_index * 1e3,
-                latency_ms_p50=float(np.percentile(lat, 50)), latency_ms_p95=float(np.percentile(lat, 95)))
+                latency_ms_p50=float(np.percentile(lat, 50)), latency_ms_p95=float(np.percentile(lat, 95)),
+                spill_state={"hist": stats.hist.tolist(), "image_frames": stats.frames,
+                             "latencies_ms": list(latencies), **counts, "encode_s": encode_s,
+                             "substituted": self.substituted, "codec": self.config.codec})
         except BaseException as exc:        # reported by finish(); the thread must not die silently
             self.error = exc
             log.error("%s: video encoding failed: %r", self.key, exc)
@@ -370,6 +465,21 @@ class EpisodeVideoWriter:
                     out.close()
                 except Exception:       # closing a broken container: the file is removed anyway
                     pass
+
+    def _suspended_state(self, frames_done, rest, stats, latencies, counts, encode_s) -> None:
+        while True:                                  # what is still queued, as JPEGs
+            try:
+                tick, item, stamp_ns = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if item is not _STOP and item is not _WAKE:
+                rest.append((tick, item, stamp_ns))
+        items = [(t, None if it is _REPEAT else it, st) for t, it, st in rest]
+        self.suspended = SuspendedVideo(
+            name=self._name, fps=self.fps, width=self.width, height=self.height, codec=self.config.codec,
+            mp4=self._tmp, frames_done=frames_done, items=items,
+            state={"hist": stats.hist.tolist(), "image_frames": stats.frames, "latencies_ms": list(latencies),
+                   **counts, "encode_s": encode_s, "substituted": self.substituted})
 
     def _blank(self, av):
         if self._black is None:
