@@ -134,7 +134,7 @@ def pipeline(seconds: float, width: int, height: int, codec: str | None, tmp: Pa
                         ages.append(t.sample(k, wall)[0] * 1e3)
                         backlog.append(t._writer.backlog_frames)
                     else:
-                        f = s.nearest(wall)
+                        f = s.at_or_before(wall)
                         ages.append((wall - f.stamp_ns) / 1e6)
                 k += 1
             wall_s = time.monotonic() - t0

@@ -30,16 +30,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from ar_puppeteer.core.config import load_robot  # noqa: E402
+from lerobot_reader import reader_command  # noqa: E402
 from ar_puppeteer.recorder.dataset import DatasetWriter  # noqa: E402
 from ar_puppeteer.recorder.recorder import FLAGS, dataset_features, episode_fields  # noqa: E402
 
 TICK = os.sysconf("SC_CLK_TCK")
 
 _LOAD = """
-import json, sys, time, types
-import datasets
-tv = types.ModuleType("torchvision"); tv.transforms = types.ModuleType("torchvision.transforms")
-sys.modules.setdefault("torchvision", tv); sys.modules.setdefault("torchvision.transforms", tv.transforms)
+import json, sys, time
+#STANDIN
 from ledataset.datasets.lerobot_dataset import LeRobotDataset
 t0 = time.perf_counter()
 ds = LeRobotDataset("local/bench", root=sys.argv[1])
@@ -88,7 +87,7 @@ def dataset_part(episodes: int, frames: int, fps: int = 30) -> list[dict]:
         open_s = time.perf_counter() - t0
         env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1",
                "HF_HOME": tempfile.mkdtemp(prefix="bench-record-hf-")}
-        out = subprocess.run([sys.executable, "-c", _LOAD, str(root)], capture_output=True, text=True, env=env)
+        out = subprocess.run(reader_command(_LOAD, str(root)), capture_output=True, text=True, env=env)
         load = json.loads(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else {"load_s": float("nan")}
         k = min(10, episodes)
         rows.append({"layout": label, "files": len(list(root.glob("data/*/*.parquet"))) +

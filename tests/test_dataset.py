@@ -15,6 +15,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from ar_puppeteer.recorder.check import inspect_dataset
+from lerobot_reader import reader_command, user_reader
 from ar_puppeteer.recorder.dataset import (
     STAT_KEYS,
     DatasetError,
@@ -311,13 +312,8 @@ def test_dataset_cli_check_and_repair(tmp_path, capsys):
 # ---------------------------------------------------------------- the independent reader
 
 _LEROBOT_READER = textwrap.dedent("""
-    import json, sys, types
-    import datasets  # before the stand-in below: datasets probes for torchvision at import
-    # lerobot-dataset imports torchvision at module level for image/video features only. The
-    # PyPI torchvision wheel is a CUDA build that cannot load next to the CPU torch wheel, so an
-    # empty stand-in module satisfies those imports; these datasets have no image or video feature.
-    tv = types.ModuleType("torchvision"); tv.transforms = types.ModuleType("torchvision.transforms")
-    sys.modules.setdefault("torchvision", tv); sys.modules.setdefault("torchvision.transforms", tv.transforms)
+    import json, sys
+    #STANDIN
     from ledataset.datasets.lerobot_dataset import LeRobotDataset
     out = {}
     for root in sys.argv[1:]:
@@ -344,12 +340,14 @@ _LEROBOT_READER = textwrap.dedent("""
 
 def run_lerobot_reader_many(roots: list[Path], tmp_path: Path) -> dict[str, dict]:
     """Open each root with the independent LeRobot v3 reader (lerobot-dataset), in one offline
-    subprocess (its imports cost seconds); a root it cannot load maps to {"error": ...}."""
-    pytest.importorskip("ledataset", reason="lerobot-dataset not installed (pip install -e '.[test]')")
-    pytest.importorskip("torch", reason="torch not installed (pip install -e '.[test]')")
+    subprocess (its imports cost seconds; which interpreter: tests/lerobot_reader.py); a root
+    it cannot load maps to {"error": ...}."""
+    if not user_reader():
+        pytest.importorskip("ledataset", reason="lerobot-dataset not installed (pip install -e '.[test]')")
+        pytest.importorskip("torch", reason="torch not installed (pip install -e '.[test]')")
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf"),
            "HF_LEROBOT_HOME": str(tmp_path / "lerobot-home")}
-    out = subprocess.run([sys.executable, "-c", _LEROBOT_READER, *map(str, roots)], capture_output=True,
+    out = subprocess.run(reader_command(_LEROBOT_READER, *map(str, roots)), capture_output=True,
                          text=True, timeout=900, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout.strip().splitlines()[-1])

@@ -20,6 +20,7 @@ from ar_puppeteer.recorder.video import EpisodeVideoWriter
 from ar_puppeteer.transport.camera import CameraSubscriber
 from ar_puppeteer.transport.jpeg import JpegDecoder, JpegEncoder
 from ar_puppeteer.transport.link import LinkConfig, open_session
+from lerobot_reader import reader_command
 from test_recorder_support import control, wait_recorder
 from test_video import _READER, COLOUR_SOURCE
 from waiting import wait_until
@@ -78,7 +79,7 @@ def test_recorded_camera_episode_reads_back_frame_for_frame(tmp_path, follower_p
     n = len(ep["timestamp"])
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf"),
            "HF_LEROBOT_HOME": str(tmp_path / "lerobot-home")}
-    out = subprocess.run([sys.executable, "-c", _READER, str(root), str(tmp_path / "img.npy")],
+    out = subprocess.run(reader_command(_READER, str(root), str(tmp_path / "img.npy")),
                          capture_output=True, text=True, timeout=240, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     got = json.loads(out.stdout.strip().splitlines()[-1])

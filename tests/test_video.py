@@ -33,6 +33,7 @@ from ar_puppeteer.transport.jpeg import JpegDecoder, JpegEncoder
 from ar_puppeteer.transport.link import LinkConfig, open_session
 from ar_puppeteer.wire.keys import Keys
 from conftest import free_port, router_link
+from lerobot_reader import reader_command
 from waiting import wait_until
 
 KEYS = Keys()
@@ -197,13 +198,9 @@ COLOUR_SOURCE = ("color=c=black:s=160x120:r=30,format=rgb24,"
                  "geq=r='N*37-256*floor(N*37/256)':g='128':b='N*91-256*floor(N*91/256)'")
 
 _READER = textwrap.dedent("""
-    import json, sys, types
+    import json, sys
     import numpy as np
-    import datasets  # before the stand-in below: datasets probes for torchvision at import
-    # lerobot-dataset imports torchvision at module level; the PyPI torchvision wheel cannot load
-    # next to the CPU torch wheel, and the torchcodec decoder this test uses does not need it.
-    tv = types.ModuleType("torchvision"); tv.transforms = types.ModuleType("torchvision.transforms")
-    sys.modules.setdefault("torchvision", tv); sys.modules.setdefault("torchvision.transforms", tv.transforms)
+    #STANDIN
     from ledataset.datasets.lerobot_dataset import LeRobotDataset
     ds = LeRobotDataset("local/cameras", root=sys.argv[1])
     items = [ds[i] for i in range(len(ds))]
@@ -228,7 +225,7 @@ def run_video_reader(root: Path, tmp_path: Path) -> tuple[dict, np.ndarray]:
     pytest.importorskip("torchcodec", reason="torchcodec not installed (pip install -e '.[test]')")
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf"),
            "HF_LEROBOT_HOME": str(tmp_path / "lerobot-home")}
-    out = subprocess.run([sys.executable, "-c", _READER, str(root), str(tmp_path / "img.npy")],
+    out = subprocess.run(reader_command(_READER, str(root), str(tmp_path / "img.npy")),
                          capture_output=True, text=True, timeout=240, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout.strip().splitlines()[-1]), np.load(tmp_path / "img.npy")
@@ -297,7 +294,7 @@ def test_lerobot_reads_a_recorded_camera_episode_frame_for_frame(tmp_path):
     _attach_video(tmp_path / "ds", ev, track.feature())
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf"),
            "HF_LEROBOT_HOME": str(tmp_path / "lerobot-home")}
-    out = subprocess.run([sys.executable, "-c", _READER, str(tmp_path / "ds"), str(tmp_path / "img.npy")],
+    out = subprocess.run(reader_command(_READER, str(tmp_path / "ds"), str(tmp_path / "img.npy")),
                          capture_output=True, text=True, timeout=240, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     got = json.loads(out.stdout.strip().splitlines()[-1])

@@ -55,14 +55,16 @@ def _summary(st) -> str:
 
 def _pending(root: Path, spill_dir: Path | None, out) -> None:
     spill = SpillDir(spill_dir or default_spill_dir(), root)
-    found = sorted(spill.path.glob("*.parquet")) if spill.path.is_dir() else []
+    found = sorted(p for p in spill.path.glob("*.parquet") if not p.name.startswith("video-")) \
+        if spill.path.is_dir() else []             # video-*: a side file's camera parts
     for path in found:
         out.write(f"  side file not yet in the dataset: {path}\n")
     if found:
         out.write(f"  ({len(found)} side file(s): the next `ar-puppeteer record --root {root}` writes them)\n")
 
 
-def run(cmd: Check | Repair, out=sys.stdout) -> int:
+def run(cmd: Check | Repair, out=None) -> int:
+    out = out or sys.stdout          # read at call time (a test may have replaced it)
     root = cmd.root
     if isinstance(cmd, Check):
         st = inspect_dataset(root, deep=not cmd.quick)

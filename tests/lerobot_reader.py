@@ -1,0 +1,42 @@
+"""Support for the tests and benches that read datasets with LeRobot's own reader (no tests here).
+
+Two ways to run the reader, in a subprocess:
+
+- default, the suite's venv (`pip install -e '.[test]'`): lerobot-dataset 0.4.4 beside the CPU
+  torch 2.13.0 wheel. lerobot-dataset imports torchvision at module level without declaring it,
+  and PyPI's torchvision does not load beside that CPU wheel, so an empty stand-in module is put
+  in its place; the reader's video decoder here is torchcodec, which does not need torchvision.
+  This keeps CI's install small (the torchvision that loads is a 5.5 GB CUDA build of torch).
+- `AR_PUPPETEER_LEROBOT_PYTHON=/path/to/venv/bin/python`: the reader as a user installs it,
+  with its real dependencies and no stand-in (docs/recording.md, "Reading a dataset", gives the
+  command that makes such a venv). Checked with lerobot-dataset 0.4.4, torch 2.14.1, torchvision
+  0.29.1 and torchcodec 0.14.0.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+READER_ENV = "AR_PUPPETEER_LEROBOT_PYTHON"
+STANDIN_MARK = "#STANDIN"
+
+_STANDIN = (
+    "import sys, types\n"
+    "import datasets  # before the stand-in: datasets probes for torchvision at import\n"
+    "tv = types.ModuleType('torchvision'); tv.transforms = types.ModuleType('torchvision.transforms')\n"
+    "sys.modules.setdefault('torchvision', tv); sys.modules.setdefault('torchvision.transforms', tv.transforms)\n"
+)
+
+
+def reader_command(script: str, *args: str) -> list[str]:
+    """`[python, "-c", script, *args]` for a reader script that holds a line `#STANDIN` where the
+    torchvision stand-in goes when (and only when) the suite's own venv runs it."""
+    python = os.environ.get(READER_ENV)
+    body = script.replace(STANDIN_MARK, "" if python else _STANDIN)
+    return [python or sys.executable, "-c", body, *args]
+
+
+def user_reader() -> bool:
+    """Whether the reader runs as a user installs it (real torchvision, no stand-in)."""
+    return bool(os.environ.get(READER_ENV))
