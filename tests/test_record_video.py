@@ -286,3 +286,46 @@ def test_sigint_right_after_a_two_camera_stop_under_load_loses_no_episode(tmp_pa
         assert row[f"health/camera_{cam}/frames_blank"] < row["length"]
     assert not list((tmp_path / "spill").rglob("*.parquet"))
     print("spilled at the stop" if spilled else "saved before the stop's deadline")
+
+
+def test_disk_refusal_keeps_the_finished_video_in_the_side_file_and_the_next_start_writes_it(tmp_path, monkeypatch):
+    """The dataset refuses an episode with a finished video (every write fails, as on a full
+    disk): its side file carries the MP4, and a saver opened later on the same root writes the
+    episode with a video of every frame and the same image stats."""
+    from ar_puppeteer.recorder.dataset import DatasetWriteError
+    from ar_puppeteer.recorder.saver import EpisodeSaver
+    from ar_puppeteer.recorder.spill import FinishedEpisode, SpillDir
+
+    root, spill_base = tmp_path / "ds", tmp_path / "spill"
+    writer = _writer(root)
+    ev_writer = EpisodeVideoWriter(root, "front", 0, 0, 30, 32, 32)
+    jpeg = JpegEncoder(32, 32).encode(np.full((32, 32, 3), (200, 60, 30), np.uint8))
+    for t in range(9):
+        ev_writer.add(jpeg if t % 3 == 0 else None, t, time.time_ns())
+
+    def refuse(*_a, **_k):
+        raise DatasetWriteError("writing episode 0 failed: No space left on device; nothing was committed")
+
+    monkeypatch.setattr(writer, "write_episode", refuse)
+    saver = EpisodeSaver(writer, SpillDir(spill_base, root), retry_delays_s=(0.05,), retry_every_s=60.0)
+    saver.submit(FinishedEpisode(frames=_frames(9), task="refused once", fields={}, start_unix_s=5.0,
+                                 videos=[ev_writer]))
+    wait_until(lambda: saver.status()["pending_files"], 20.0, "a side file")
+    saver.close(wait_s=1.0)
+    side = list(spill_base.rglob("episode-*.parquet"))
+    assert len(side) == 1 and len(list(spill_base.rglob("video-*.front.mp4"))) == 1
+    monkeypatch.undo()
+
+    writer2 = _writer(root)                   # the next start: repairs the stray .tmp, then writes it
+    saver2 = EpisodeSaver(writer2, SpillDir(spill_base, root))
+    wait_until(lambda: saver2.status()["total_episodes"] == 1, 30.0, "the side file written")
+    saver2.close()
+    assert not list(spill_base.rglob("*.*"))
+    assert not inspect_dataset(root).problems
+    row = read_episodes(root, with_stats=True)[0]
+    assert row["tasks"] == ["refused once"] and row["length"] == 9
+    assert row["videos/observation.images.front/to_timestamp"] * 30 == pytest.approx(9)
+    assert row["stats/observation.images.front/count"] == [3.0]             # three distinct images
+    np.testing.assert_allclose(np.ravel(row["stats/observation.images.front/mean"]), np.array([200, 60, 30]) / 255,
+                               atol=0.03)
+    assert row["health/camera_front/frames_repeated"] == 6

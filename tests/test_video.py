@@ -320,7 +320,8 @@ def test_lerobot_reads_a_recorded_camera_episode_frame_for_frame(tmp_path):
     np.testing.assert_allclose(np.asarray(got["stats_mean"]).ravel(), ev.stats["mean"].ravel())
 
 
-def test_suspended_video_survives_a_side_file_and_resumes_frame_for_frame(tmp_path):
+@pytest.mark.parametrize("link", [True, False], ids=["hard-link", "copy"])
+def test_suspended_video_survives_a_side_file_and_resumes_frame_for_frame(tmp_path, monkeypatch, link):
     """A stop that cannot wait: the encoder is suspended with most ticks still queued, the episode
     goes to a side file with the encoded part (MP4) and the queued JPEGs, and the next start
     rebuilds one video with every tick's image, the same stats and counters."""
@@ -345,6 +346,10 @@ def test_suspended_video_survives_a_side_file_and_resumes_frame_for_frame(tmp_pa
         w.finish()
     ep = FinishedEpisode(frames={"timestamp": np.arange(30) / 30}, task="t", fields={}, start_unix_s=1.0,
                          videos=[w])
+    if not link:                      # the spill directory on another filesystem than the dataset
+        def cross_device(src, dst):
+            raise OSError(18, "Invalid cross-device link")
+        monkeypatch.setattr(os, "link", cross_device)
     side = spill.save(ep, 30)
     assert sorted(p.name.split(".", 1)[1] for p in side.parent.glob("video-*")) == ["front.jpegs.parquet", "front.mp4"]
     (loaded,), skipped = spill.load(30)

@@ -172,7 +172,8 @@ class EpisodeVideo:
     def as_suspended(self) -> SuspendedVideo:
         """This finished (not yet committed) video in the form a side file keeps."""
         return SuspendedVideo(name=self.name, fps=self.fps, width=self.width, height=self.height,
-                              codec=self.spill_state.get("codec", "h264"), mp4=self.tmp_path,
+                              codec=self.spill_state.get("codec", "h264"),
+                              mp4=self.tmp_path if self.tmp_path.exists() else self.root / self.path,
                               frames_done=self.frames, items=[], state=dict(self.spill_state))
 
     def commit(self) -> Path:
