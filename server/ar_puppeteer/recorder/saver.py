@@ -102,14 +102,10 @@ class EpisodeSaver:
             self._next_try = 0.0
             self._wake.notify()
         self._thread.join(wait_s)
-        cut_short = False
-        if self._thread.is_alive():
+        if self._thread.is_alive():        # most likely waiting for an encoder: cut them short
             with self._lock:
-                left = list(self._pending)
-            for ep in left:
-                for v in ep.videos:
-                    if isinstance(v, EpisodeVideoWriter) and v.finished is None:
-                        cut_short = v.suspend(timeout_s=2.0) is not None or cut_short
+                pending = list(self._pending)
+            self._suspend_videos(pending, timeout_s=2.0)
             self._thread.join(2.0)
         busy = self._current if self._thread.is_alive() else None    # inside a write: it may commit
         with self._lock:
@@ -117,6 +113,7 @@ class EpisodeSaver:
         if busy is not None:
             log.error("episode (task %r) was still being written when the recorder stopped; "
                       "`ar-puppeteer dataset check %s` tells whether it landed", busy.task, self.writer.root)
+        self._suspend_videos(left, timeout_s=2.0)    # encoders of episodes still queued behind it
         for ep in left:
             interrupted = any(isinstance(v, EpisodeVideoWriter) and v.suspended is not None for v in ep.videos)
             try:
@@ -132,6 +129,17 @@ class EpisodeSaver:
                 log.error("episode (task %r, %d frames) LOST: dataset write failed (%s) and its side "
                           "file failed too (%s)", ep.task, ep.length, ep.last_error, exc)
         self.writer.close()
+
+    @staticmethod
+    def _suspend_videos(episodes: list[FinishedEpisode], timeout_s: float) -> None:
+        """Suspend every still-running encoder of `episodes` at once, then wait for them together."""
+        running = [v for ep in episodes for v in ep.videos
+                   if isinstance(v, EpisodeVideoWriter) and v.finished is None and v.suspended is None]
+        for v in running:
+            v.suspend(timeout_s=0.0)
+        end = time.monotonic() + timeout_s
+        for v in running:
+            v.suspend(timeout_s=max(0.0, end - time.monotonic()))
 
     # -- the thread
     def _run(self) -> None:

@@ -303,8 +303,9 @@ class EpisodeVideoWriter:
         and keep the rest of the queue as JPEGs: what a stop that cannot wait for the encoder
         hands to a side file. None if the video already finished (or failed)."""
         if self._thread.is_alive():
-            self._suspend.set()
-            self._queue.put((None, _WAKE, None))
+            if not self._suspend.is_set():
+                self._suspend.set()
+                self._queue.put((None, _WAKE, None))
             self._thread.join(timeout_s)
         return self.suspended
 
