@@ -365,3 +365,18 @@ def test_suspended_video_survives_a_side_file_and_resumes_frame_for_frame(tmp_pa
         assert np.abs(np.asarray(got) - c).max() < 10, t
     spill.remove(loaded)
     assert not list((tmp_path / "spill").rglob("*.*"))
+
+
+def test_video_suspended_before_its_first_frame_resumes_from_the_queued_jpegs(tmp_path):
+    from ar_puppeteer.recorder.video_spill import resume_writer
+
+    jpeg = JpegEncoder(32, 32).encode(np.full((32, 32, 3), (10, 200, 10), np.uint8))
+    w = EpisodeVideoWriter(tmp_path, "front", 0, 0, 30, 32, 32)
+    w._suspend.set()                  # stopped before the encoder took anything
+    for tick in range(5):
+        w.add(jpeg, tick, time.time_ns())
+    sv = w.suspend()
+    assert (sv.frames_done, len(sv.items)) == (0, 5)
+    video = resume_writer(sv, tmp_path, 0, 1000).finish()
+    assert video.frames == 5 and video.stats["count"][0] == 5
+    assert len(_decoded_means(video.tmp_path)) == 5

@@ -374,15 +374,16 @@ class EpisodeVideoWriter:
                 latencies.extend(float(v) for v in st["latencies_ms"])
                 counts.update({k: int(st[k]) for k in counts})
                 encode_s = float(st["encode_s"])
-                with av.open(str(self._resume.mp4)) as src:
-                    for decoded in src.decode(src.streams.video[0]):
-                        if next_index >= self._resume.frames_done:
-                            break
-                        frame = decoded.reformat(width=self.width, height=self.height, format="yuv420p",
-                                                 dst_color_range=1)
-                        put(frame, next_index)
-                        previous = frame
-                        next_index += 1
+                if self._resume.frames_done > 0:   # (an MP4 closed before its first frame does not open)
+                    with av.open(str(self._resume.mp4)) as src:
+                        for decoded in src.decode(src.streams.video[0]):
+                            if next_index >= self._resume.frames_done:
+                                break
+                            frame = decoded.reformat(width=self.width, height=self.height,
+                                                     format="yuv420p", dst_color_range=1)
+                            put(frame, next_index)
+                            previous = frame
+                            next_index += 1
                 while next_index < self._resume.frames_done:    # a short MP4: repeat its last image
                     put(previous if previous is not None else self._blank(av), next_index)
                     next_index += 1
