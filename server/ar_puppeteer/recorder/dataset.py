@@ -194,8 +194,7 @@ class DatasetWriter:
         in memory. The first `pa.array` of a process imports pandas and pyarrow.compute (1.4 s on
         a quiet 2-core machine, tens of seconds under load): paid here, at start, instead of by
         the first episode the operator stops."""
-        cols = {name: np.zeros((1, *f.shape), dtype=f.numpy_dtype).reshape(1, -1).squeeze(-1)
-                if f.shape == (1,) else np.zeros((1, f.shape[0]), dtype=f.numpy_dtype)
+        cols = {name: np.zeros((1, f.shape[0]) if f.shape != (1,) else 1, dtype=f.numpy_dtype)
                 for name, f in self.features.items() if f.in_parquet}
         table = frames_table(self.features, cols)
         columns_stats({k: v for k, v in cols.items() if k in caller_columns(self.features)})
