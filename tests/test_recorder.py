@@ -254,7 +254,7 @@ def test_control_errors_stale_command_and_low_rate_flag(tmp_path, follower_proc,
         control(s, f.keys, "start", "t" * 501)                  # leader/input's cap, the same rule
         wait_recorder(s, f.keys, lambda st: "longer than 500 characters" in (st["error"] or ""))
         s.put(f.keys.recorder_control, b'{"cmd": "start", "task": "a\\u0000b"}')
-        wait_recorder(s, f.keys, lambda st: "control characters" in (st["error"] or ""))
+        wait_recorder(s, f.keys, lambda st: "control character" in (st["error"] or ""))
         control(s, f.keys, "start", "to discard")
         wait_recorder(s, f.keys, lambda st: st["recording"] and st["error"] is None)
         control(s, f.keys, "start", "again")

@@ -38,6 +38,7 @@ MAX_JSON_DEPTH = 8          # valid messages nest 3 deep; deeper ones are refuse
 MAX_INT_DIGITS = 16         # integers beyond 10^16 are no counter, coordinate or flag of ours
 _SOURCE = re.compile(r"[A-Za-z0-9_.:\-]{1,64}")    # always used with fullmatch
 _RECORD = ("start", "stop")
+_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f]")   # Unicode category Cc
 _BOOL_KEYS = ("grasp", "place", "realign", "disconnect", "reset_scene")
 KEYS = ("v", "source", "pose", "grasp", "place", "realign", "gripper", "record", "task", "disconnect",
         "reset_scene")
@@ -45,7 +46,7 @@ _POSE_KEYS = ("position", "wxyz")
 
 # Reason codes (the status `rejected` counters use these names), for every input path.
 MALFORMED_JSON = "malformed_json"
-BAD_ENCODING = "bad_encoding"      # not UTF-8, a byte-order mark, or a NUL character
+BAD_ENCODING = "bad_encoding"      # not UTF-8, a byte-order mark, a NUL; a control char in a task
 TOO_DEEP = "too_deep"
 NOT_AN_OBJECT = "not_an_object"
 UNKNOWN_KEY = "unknown_key"
@@ -69,26 +70,6 @@ class InputEventError(ArPuppeteerError):
     def __init__(self, code: str, message: str):
         super().__init__(message)
         self.code = code
-
-
-def check_task_text(task) -> InputEventError | None:
-    """The one rule for a task text, wherever it arrives (`leader/input`, `recorder/control`): a
-    string of at most MAX_TASK_CHARS characters, valid UTF-8 (no unpaired surrogates), without
-    NUL or other control characters (a JSON escape such as \\u0000 decodes to one). None if fine."""
-    if not isinstance(task, str):
-        return InputEventError(BAD_TYPE, "task must be a string or null")
-    if len(task) > MAX_TASK_CHARS:
-        return InputEventError(OUT_OF_RANGE, f"task longer than {MAX_TASK_CHARS} characters")
-    try:
-        task.encode("utf-8")
-    except UnicodeEncodeError:
-        return InputEventError(BAD_ENCODING, "task contains unpaired surrogates")
-    if _CONTROL_CHARS.search(task):
-        return InputEventError(BAD_ENCODING, "task contains NUL or control characters")
-    return None
-
-
-_CONTROL_CHARS = re.compile("[\x00-\x1f\x7f-\x9f]")
 
 
 @dataclass(frozen=True)
@@ -239,6 +220,28 @@ def source_name(name) -> str:
         raise InputEventError(BAD_VALUE, f"source {name!r} must be 1-64 chars of letters, "
                               "digits, '_', '-', '.', ':'")
     return name
+
+
+def check_task_text(text) -> InputEventError | None:
+    """Why a recording's task text must be refused, or None: the one rule for every path that
+    takes a task (leader input events, the recorder's own control). A string of at most
+    MAX_TASK_CHARS characters, encodable as UTF-8 (no unpaired surrogates) and without control
+    characters (C0, DEL, C1: a NUL, a newline or an escape sequence has no place in a dataset's
+    task column or a log line). JSON's escapes decode before this check, so `"a\\u0000b"` is
+    refused like a raw 0x00 byte."""
+    if not isinstance(text, str):
+        return InputEventError(BAD_TYPE, "task must be a string or null")
+    if len(text) > MAX_TASK_CHARS:
+        return InputEventError(OUT_OF_RANGE, f"task longer than {MAX_TASK_CHARS} characters")
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return InputEventError(BAD_ENCODING, "task contains unpaired surrogates")
+    bad = _CONTROL.search(text)
+    if bad is not None:
+        return InputEventError(BAD_ENCODING, f"task contains the control character "
+                               f"U+{ord(bad.group()):04X} at {bad.start()}: plain text only")
+    return None
 
 
 # --- events -----------------------------------------------------------------------------------
