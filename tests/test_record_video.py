@@ -20,6 +20,7 @@ from ar_puppeteer.recorder.video import EpisodeVideoWriter
 from ar_puppeteer.transport.camera import CameraSubscriber
 from ar_puppeteer.transport.jpeg import JpegDecoder, JpegEncoder
 from ar_puppeteer.transport.link import LinkConfig, open_session
+from lerobot_reader import reader_command
 from test_recorder_support import control, wait_recorder
 from test_video import _READER, COLOUR_SOURCE
 from waiting import wait_until
@@ -78,7 +79,7 @@ def test_recorded_camera_episode_reads_back_frame_for_frame(tmp_path, follower_p
     n = len(ep["timestamp"])
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf"),
            "HF_LEROBOT_HOME": str(tmp_path / "lerobot-home")}
-    out = subprocess.run([sys.executable, "-c", _READER, str(root), str(tmp_path / "img.npy")],
+    out = subprocess.run(reader_command(_READER, str(root), str(tmp_path / "img.npy")),
                          capture_output=True, text=True, timeout=240, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     got = json.loads(out.stdout.strip().splitlines()[-1])
@@ -187,3 +188,144 @@ def test_camera_specs():
     ch = CameraChannel("front", "/tmp/x", 30, 160, 120)
     assert sorted(ch.features) == ["camera.front.age_s", "flags.camera_front_stale", "observation.images.front"]
     assert ch.features["observation.images.front"].shape == (120, 160, 3)
+
+
+def test_repair_drop_broken_drops_only_the_episodes_whose_video_is_missing(tmp_path, capsys):
+    """Three episodes with videos, the middle one's MP4 deleted: `check` names it and suggests
+    --drop-broken, plain `repair` changes nothing, `repair --drop-broken` drops episode 1 only,
+    says so, renumbers episode 2 to 1 (frames, indices, stats), and LeRobot loads the result."""
+    from ar_puppeteer.cli import main
+    from test_dataset import _snapshot
+    from test_video import run_video_reader
+
+    root = tmp_path / "ds"
+    lengths = (6, 5, 7)
+    with _writer(root) as w:
+        for e, n in enumerate(lengths):
+            ev = _video(root, "front", n, file=e, rgb=(40 + 80 * e, 90, 200 - 70 * e))
+            frames = {**_frames(n), "observation.state": np.full(n, float(e))}
+            w.write_episode(frames, f"task {e}", fields=ev.health_fields(), videos=[ev])
+    (root / "videos/observation.images.front/chunk-000/file-001.mp4").unlink()
+    capsys.readouterr()
+    assert main(["dataset", "check", str(root)]) == 1
+    assert "--drop-broken drops episodes [1]" in capsys.readouterr().out
+    before = _snapshot(root)
+    assert main(["dataset", "repair", str(root)]) == 1
+    assert "--drop-broken drops episodes [1]" in capsys.readouterr().out
+    assert {k: v for k, v in _snapshot(root).items() if k != ".ar-puppeteer.lock"} == \
+        {k: v for k, v in before.items() if k != ".ar-puppeteer.lock"}
+    assert main(["dataset", "repair", str(root), "--drop-broken"]) == 0
+    out = capsys.readouterr().out
+    assert "dropped episode 1: its video videos/observation.images.front/chunk-000/file-001.mp4 is missing" in out
+    assert "dropped episode 0" not in out and "dropped episode 2" not in out
+    assert not inspect_dataset(root).problems
+    rows = read_episodes(root)
+    assert [r["episode_index"] for r in rows] == [0, 1] and [r["length"] for r in rows] == [6, 7]
+    assert [r["tasks"] for r in rows] == [["task 0"], ["task 2"]]
+    assert rows[1]["dataset_from_index"] == 6 and rows[1]["videos/observation.images.front/file_index"] == 2
+    ep = read_episode(root, 1)
+    assert ep["index"].tolist() == list(range(6, 13)) and (ep["observation.state"] == 2.0).all()
+    assert read_info(root)["total_episodes"] == 2 and read_info(root)["total_frames"] == 13
+    got, images = run_video_reader(root, tmp_path)
+    assert got["len"] == 13
+    means = images.reshape(13, 3, -1).mean(-1)
+    np.testing.assert_allclose(means[0], (40, 90, 200), atol=8)
+    np.testing.assert_allclose(means[6], (200, 90, 60), atol=8)     # episode 2's colour, now episode 1
+
+
+def test_sigint_right_after_a_two_camera_stop_under_load_loses_no_episode(tmp_path, follower_proc, recorders):
+    """Two camera processes, two CPU hogs, a 2 s episode stopped and SIGINT sent the moment the
+    recorder says it stopped: the process exits 0 within its grace, and whether the save finished
+    or was cut short into a side file (one line says so), the restarted recorder has the episode,
+    with both videos one frame per row."""
+    import signal
+
+    f = follower_proc()
+    root = tmp_path / "ds"
+    procs = [subprocess.Popen([sys.executable, "-m", "ar_puppeteer", "camera", "--connect", f.endpoint,
+                               "--name", name, "--source", "testsrc2=size=320x240:rate=30",
+                               "--source-format", "lavfi", "--max-frames", "3000"],
+                              stdout=open(tmp_path / f"{name}.log", "wb"), stderr=subprocess.STDOUT)
+             for name in ("front", "wrist")]
+    hog = "import time\nend = time.monotonic() + 40\nwhile time.monotonic() < end: pass"
+    try:
+        with open_session(LinkConfig(mode="client", connect=(f.endpoint,))) as s:
+            seen = [CameraSubscriber(s, f.keys, n) for n in ("front", "wrist")]
+            wait_until(lambda: all(c.latest() for c in seen), 30.0, "both cameras")
+            rp = recorders(root, f.endpoint, "--camera", "front", "wrist")
+            wait_recorder(s, f.keys, lambda st: st["follower_present"], 15)
+            procs += [subprocess.Popen([sys.executable, "-c", hog]) for _ in range(2)]
+            control(s, f.keys, "start", "under load")
+            wait_recorder(s, f.keys, lambda st: st["frames"] >= 60, 30)
+            control(s, f.keys, "stop")
+            wait_recorder(s, f.keys, lambda st: not st["recording"], 15)
+            rp.proc.send_signal(signal.SIGINT)
+            code = rp.proc.wait(15)
+            for c in seen:
+                c.close()
+        for p in procs[2:]:
+            p.kill()
+        log = rp.log()
+        assert code == 0 and "exiting now" not in log and "LOST" not in log, log[-3000:]
+        spilled = "was still being saved at the stop" in log
+        if spilled:
+            assert len(list((tmp_path / "spill").rglob("video-*.mp4"))) == 2
+        rp2 = recorders(root, f.endpoint, "--camera", "front", "wrist")
+        with open_session(LinkConfig(mode="client", connect=(f.endpoint,))) as s:
+            wait_recorder(s, f.keys, lambda st: st["total_episodes"] == 1 and st["pending_episodes"] == 0, 60)
+        assert rp2.stop() == 0
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait(10)
+    assert not inspect_dataset(root).problems          # deep: each video has a frame per row
+    (row,) = read_episodes(root)
+    assert row["length"] >= 60 and row["tasks"] == ["under load"]
+    for cam in ("front", "wrist"):
+        assert row[f"videos/observation.images.{cam}/to_timestamp"] * 30 >= row["length"] - 1e-6
+        assert row[f"health/camera_{cam}/frames_blank"] < row["length"]
+    assert not list((tmp_path / "spill").rglob("*.parquet"))
+    print("spilled at the stop" if spilled else "saved before the stop's deadline")
+
+
+def test_disk_refusal_keeps_the_finished_video_in_the_side_file_and_the_next_start_writes_it(tmp_path, monkeypatch):
+    """The dataset refuses an episode with a finished video (every write fails, as on a full
+    disk): its side file carries the MP4, and a saver opened later on the same root writes the
+    episode with a video of every frame and the same image stats."""
+    from ar_puppeteer.recorder.dataset import DatasetWriteError
+    from ar_puppeteer.recorder.saver import EpisodeSaver
+    from ar_puppeteer.recorder.spill import FinishedEpisode, SpillDir
+
+    root, spill_base = tmp_path / "ds", tmp_path / "spill"
+    writer = _writer(root)
+    ev_writer = EpisodeVideoWriter(root, "front", 0, 0, 30, 32, 32)
+    jpeg = JpegEncoder(32, 32).encode(np.full((32, 32, 3), (200, 60, 30), np.uint8))
+    for t in range(9):
+        ev_writer.add(jpeg if t % 3 == 0 else None, t, time.time_ns())
+
+    def refuse(*_a, **_k):
+        raise DatasetWriteError("writing episode 0 failed: No space left on device; nothing was committed")
+
+    monkeypatch.setattr(writer, "write_episode", refuse)
+    saver = EpisodeSaver(writer, SpillDir(spill_base, root), retry_delays_s=(0.05,), retry_every_s=60.0)
+    saver.submit(FinishedEpisode(frames=_frames(9), task="refused once", fields={}, start_unix_s=5.0,
+                                 videos=[ev_writer]))
+    wait_until(lambda: saver.status()["pending_files"], 20.0, "a side file")
+    saver.close(wait_s=1.0)
+    side = list(spill_base.rglob("episode-*.parquet"))
+    assert len(side) == 1 and len(list(spill_base.rglob("video-*.front.mp4"))) == 1
+    monkeypatch.undo()
+
+    writer2 = _writer(root)                   # the next start: repairs the stray .tmp, then writes it
+    saver2 = EpisodeSaver(writer2, SpillDir(spill_base, root))
+    wait_until(lambda: saver2.status()["total_episodes"] == 1, 30.0, "the side file written")
+    saver2.close()
+    assert not list(spill_base.rglob("*.*"))
+    assert not inspect_dataset(root).problems
+    row = read_episodes(root, with_stats=True)[0]
+    assert row["tasks"] == ["refused once"] and row["length"] == 9
+    assert row["videos/observation.images.front/to_timestamp"] * 30 == pytest.approx(9)
+    assert row["stats/observation.images.front/count"] == [3.0]             # three distinct images
+    np.testing.assert_allclose(np.ravel(row["stats/observation.images.front/mean"]), np.array([200, 60, 30]) / 255,
+                               atol=0.03)
+    assert row["health/camera_front/frames_repeated"] == 6

@@ -251,10 +251,19 @@ def test_control_errors_stale_command_and_low_rate_flag(tmp_path, follower_proc,
         wait_recorder(s, f.keys, lambda st: "non-empty 'task'" in (st["error"] or ""))
         s.put(f.keys.recorder_control, b"not json")
         wait_recorder(s, f.keys, lambda st: "must be one of start, stop, discard" in (st["error"] or ""))
-        control(s, f.keys, "start", "idle arm")
+        control(s, f.keys, "start", "t" * 501)                  # leader/input's cap, the same rule
+        wait_recorder(s, f.keys, lambda st: "longer than 500 characters" in (st["error"] or ""))
+        s.put(f.keys.recorder_control, b'{"cmd": "start", "task": "a\\u0000b"}')
+        wait_recorder(s, f.keys, lambda st: "control character" in (st["error"] or ""))
+        control(s, f.keys, "start", "to discard")
         wait_recorder(s, f.keys, lambda st: st["recording"] and st["error"] is None)
         control(s, f.keys, "start", "again")
         wait_recorder(s, f.keys, lambda st: "already recording" in (st["error"] or ""))
+        control(s, f.keys, "discard")                           # succeeds: the old refusal goes
+        wait_recorder(s, f.keys, lambda st: not st["recording"] and st["error"] is None)
+        control(s, f.keys, "start", "idle arm")
+        st = wait_recorder(s, f.keys, lambda st: st["recording"] and st["error"] is None)
+        assert st["episode"] == 0 and st["total_episodes"] == 0      # the discarded one took no index
         time.sleep(0.5)
         control(s, f.keys, "stop")
         st = wait_recorder(s, f.keys, lambda st: st["total_episodes"] == 1)
@@ -300,6 +309,25 @@ def test_channels_add_declared_features_and_episode_fields(tmp_path, follower_pr
     assert read_episodes(tmp_path / "ds")[0]["env_frames"] == len(ep["index"])
 
 
+def test_scene_recording_against_a_follower_without_that_world_is_refused(tmp_path, follower_proc, recorders):
+    """`record --scene stack` against a sim follower (no world, no scene/poses): a start is
+    refused with one line naming the key, so no episode of all-zero object poses is recorded."""
+    f = follower_proc()
+    root = tmp_path / "ds"
+    rec = recorders(root, f.endpoint, "--scene", "stack")
+    with _session(f.endpoint) as s:
+        wait_recorder(s, f.keys, lambda st: st["follower_present"], 15)
+        control(s, f.keys, "start", "stack the cubes")
+        st = wait_recorder(s, f.keys, lambda st: st["error"] is not None, 10)
+        time.sleep(0.3)
+        st = recorder_status(s, f.keys)
+    assert st["recording"] is False and st["total_episodes"] == 0
+    assert f"no object poses on {f.keys.scene_poses}" in st["error"]
+    assert "cube_red" in st["error"]
+    assert rec.stop() == 0
+    assert sum(f"no object poses on {f.keys.scene_poses}" in ln for ln in rec.log().splitlines()) == 1
+
+
 def test_start_refused_without_follower_state(tmp_path, free_port):
     """No follower on the network: a start is refused (nothing recorded) and says why."""
     robot = load_robot("panda")
@@ -322,7 +350,7 @@ def test_follower_unreachable_is_one_line_and_exit_3(tmp_path, free_port):
     """No router at --connect: one clear line, exit 3, after retrying for --wait seconds."""
     t0 = time.monotonic()
     out = subprocess.run([sys.executable, "-m", "ar_puppeteer.cli", "record", "--root", str(tmp_path / "ds"),
-                          "--connect", f"tls/127.0.0.1:{free_port}", "--wait", "1.0",
+                          "--connect", f"tls/127.0.0.1:{free_port}", "--wait", "1.0", "--camera", "front",
                           "--spill-dir", str(tmp_path / "spill")],
                          capture_output=True, text=True, timeout=60)
     took = time.monotonic() - t0
@@ -331,3 +359,9 @@ def test_follower_unreachable_is_one_line_and_exit_3(tmp_path, free_port):
     assert len(lines) == 1 and "follower unreachable at tls/127.0.0.1:" in lines[0], lines
     assert "--wait S" in lines[0] and "Traceback" not in out.stderr
     assert took >= 1.0
+    # the failed start left no dataset: a run with other features (no camera) takes the root
+    assert not (tmp_path / "ds" / "meta" / "info.json").exists()
+    from ar_puppeteer.recorder.config import open_writer
+    with open_writer(load_robot("panda"), RecorderConfig(root=tmp_path / "ds")) as w:
+        w.create()
+    assert "observation.images.front" not in read_info(tmp_path / "ds")["features"]

@@ -33,6 +33,7 @@ from ar_puppeteer.transport.jpeg import JpegDecoder, JpegEncoder
 from ar_puppeteer.transport.link import LinkConfig, open_session
 from ar_puppeteer.wire.keys import Keys
 from conftest import free_port, router_link
+from lerobot_reader import reader_command
 from waiting import wait_until
 
 KEYS = Keys()
@@ -117,12 +118,63 @@ def test_writer_refusals_abort_and_backlog(tmp_path):
     assert (ev.frames, ev.frames_substituted, ev.frames_blank) == (2, 1, 1)
 
 
+def test_latency_is_each_frames_own_age_at_mux(tmp_path):
+    """Frame k is handed over already 100 + 10 k ms old: the per-frame latency (capture stamp to
+    muxed) is at least that age, so p50 and p95 follow the ages (a latency read from one frame
+    only would give p50 == p95)."""
+    jpeg = JpegEncoder(96, 64).encode(_flat((90, 120, 150)))
+    w = EpisodeVideoWriter(tmp_path, "front", 0, 0, 30, 96, 64)
+    ages_ms = 100.0 + 10.0 * np.arange(31)
+    for tick, age in enumerate(ages_ms):
+        w.add(jpeg, tick, time.time_ns() - int(age * 1e6))
+    ev = w.finish()
+    assert ev.frames == 31
+    assert ev.latency_ms_p50 >= np.percentile(ages_ms, 50)          # 250 ms
+    assert ev.latency_ms_p95 >= np.percentile(ages_ms, 95)          # 385 ms
+    # the spread of the ages survives (the encoding delay adds to every frame alike, roughly)
+    assert ev.latency_ms_p95 - ev.latency_ms_p50 > 60.0
+
+
 def test_video_feature_is_what_lerobot_writes():
     assert video_feature(320, 240, 30) == {
         "dtype": "video", "shape": [240, 320, 3], "names": ["height", "width", "channels"],
         "info": {"video.height": 240, "video.width": 320, "video.codec": "h264", "video.pix_fmt": "yuv420p",
                  "video.is_depth_map": False, "video.fps": 30, "video.channels": 3, "has_audio": False}}
     assert video_feature(64, 64, 15, VideoConfig(codec="av1"))["info"]["video.codec"] == "av1"
+
+
+def test_row_shows_the_newest_frame_captured_at_or_before_its_sample_instant(tmp_path):
+    """Frames captured 90 ms and 40 ms before a row's sample instant and one 30 ms after it (and
+    already received): the row shows the one from 40 ms before (the nearest would be the later one)
+    with age 0.040 s; a row sampled 35 ms later shows the third frame, 5 ms old. The instant is
+    the `now` the recorder passes (its joints' sample time, monotonic), not when sample_tick runs."""
+    from ar_puppeteer.recorder.camera_channel import CameraChannel
+    from ar_puppeteer.transport.camera import CameraInfo, CameraPublisher
+
+    colours = ((220, 40, 40), (40, 220, 40), (40, 40, 220))
+    enc = JpegEncoder(96, 64)
+    with open_session(LinkConfig(mode="router", listen=(f"tcp/127.0.0.1:{free_port()}",))) as s:
+        ch = CameraChannel("front", tmp_path, 30, 96, 64)
+        ch.open(s, KEYS)
+        pub = CameraPublisher(s, KEYS, CameraInfo("front", 96, 64, 30.0))
+        t_wall, t_mono = time.time_ns(), time.monotonic()
+        for offset_ms, rgb in zip((-90, -40, 30), colours):
+            pub.publish_jpeg(enc.encode(_flat(rgb)), t_wall + offset_ms * 1_000_000)
+        wait_until(lambda: len(ch.track.subscriber.frames()) == 3, 10.0, "three frames")
+        time.sleep(0.05)                     # sample_tick runs well after the rows' instants
+        ch.episode_started(0, "t")
+        row0 = ch.sample_tick(0, t_mono)
+        row1 = ch.sample_tick(1, t_mono + 0.035)
+        ch.episode_finished(False)
+        video = ch.take_videos()[0].finish()
+        pub.close()
+        ch.close()
+    assert abs(float(row0["camera.front.age_s"]) - 0.040) < 0.002 and not row0["flags.camera_front_stale"]
+    assert abs(float(row1["camera.front.age_s"]) - 0.005) < 0.002
+    means = _decoded_means(tmp_path / video.tmp_path.relative_to(tmp_path))
+    assert len(means) == 2
+    for got, want in zip(means, colours[1:]):
+        assert np.abs(np.asarray(got) - want).max() < 12, (got, want)
 
 
 def test_track_without_any_frame_is_stale_and_black(tmp_path):
@@ -146,13 +198,9 @@ COLOUR_SOURCE = ("color=c=black:s=160x120:r=30,format=rgb24,"
                  "geq=r='N*37-256*floor(N*37/256)':g='128':b='N*91-256*floor(N*91/256)'")
 
 _READER = textwrap.dedent("""
-    import json, sys, types
+    import json, sys
     import numpy as np
-    import datasets  # before the stand-in below: datasets probes for torchvision at import
-    # lerobot-dataset imports torchvision at module level; the PyPI torchvision wheel cannot load
-    # next to the CPU torch wheel, and the torchcodec decoder this test uses does not need it.
-    tv = types.ModuleType("torchvision"); tv.transforms = types.ModuleType("torchvision.transforms")
-    sys.modules.setdefault("torchvision", tv); sys.modules.setdefault("torchvision.transforms", tv.transforms)
+    #STANDIN
     from ledataset.datasets.lerobot_dataset import LeRobotDataset
     ds = LeRobotDataset("local/cameras", root=sys.argv[1])
     items = [ds[i] for i in range(len(ds))]
@@ -168,6 +216,19 @@ _READER = textwrap.dedent("""
         "stats_mean": np.asarray(ds.meta.stats["observation.images.front"]["mean"]).tolist(),
     }))
 """)
+
+
+def run_video_reader(root: Path, tmp_path: Path) -> tuple[dict, np.ndarray]:
+    """LeRobot's reader on a dataset with the video feature `observation.images.front`, in an
+    offline subprocess: (its summary, every row's image as uint8 (N, 3, H, W))."""
+    pytest.importorskip("ledataset", reason="lerobot-dataset not installed (pip install -e '.[test]')")
+    pytest.importorskip("torchcodec", reason="torchcodec not installed (pip install -e '.[test]')")
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf"),
+           "HF_LEROBOT_HOME": str(tmp_path / "lerobot-home")}
+    out = subprocess.run(reader_command(_READER, str(root), str(tmp_path / "img.npy")),
+                         capture_output=True, text=True, timeout=240, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1]), np.load(tmp_path / "img.npy")
 
 
 def _attach_video(root: Path, ev: EpisodeVideo, feature: dict) -> None:
@@ -233,7 +294,7 @@ def test_lerobot_reads_a_recorded_camera_episode_frame_for_frame(tmp_path):
     _attach_video(tmp_path / "ds", ev, track.feature())
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf"),
            "HF_LEROBOT_HOME": str(tmp_path / "lerobot-home")}
-    out = subprocess.run([sys.executable, "-c", _READER, str(tmp_path / "ds"), str(tmp_path / "img.npy")],
+    out = subprocess.run(reader_command(_READER, str(tmp_path / "ds"), str(tmp_path / "img.npy")),
                          capture_output=True, text=True, timeout=240, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     got = json.loads(out.stdout.strip().splitlines()[-1])
@@ -257,3 +318,65 @@ def test_lerobot_reads_a_recorded_camera_episode_frame_for_frame(tmp_path):
     # the published frames were distinct colours, so a row showing its neighbour's frame would fail above
     assert len({r[3].seq for r in rows}) >= 10
     np.testing.assert_allclose(np.asarray(got["stats_mean"]).ravel(), ev.stats["mean"].ravel())
+
+
+@pytest.mark.parametrize("link", [True, False], ids=["hard-link", "copy"])
+def test_suspended_video_survives_a_side_file_and_resumes_frame_for_frame(tmp_path, monkeypatch, link):
+    """A stop that cannot wait: the encoder is suspended with most ticks still queued, the episode
+    goes to a side file with the encoded part (MP4) and the queued JPEGs, and the next start
+    rebuilds one video with every tick's image, the same stats and counters."""
+    from ar_puppeteer.recorder.spill import FinishedEpisode, SpillDir
+    from ar_puppeteer.recorder.video_spill import resume_writer
+
+    enc = JpegEncoder(96, 64)
+    colours = [(20 + 7 * k, 200 - 5 * k, 90) for k in range(30)]
+    jpegs = [enc.encode(_flat(c)) for c in colours]
+    root, spill = tmp_path / "ds", SpillDir(tmp_path / "spill", tmp_path / "ds")
+    w = EpisodeVideoWriter(root, "front", 0, 0, 30, 96, 64)
+    for tick in range(12):
+        w.add(jpegs[tick], tick, time.time_ns())
+    wait_until(lambda: w.backlog_frames == 0, 20.0, "twelve frames taken by the encoder")
+    w._suspend.set()                  # as suspend() does: the encoder stops at its next item
+    for tick in range(12, 30):
+        w.add(jpegs[tick] if tick != 20 else None, tick, time.time_ns())
+    sv = w.suspend()
+    assert sv is not None and sv.frames_done == 12 and [t for t, _, _ in sv.items] == list(range(12, 30))
+    assert len(_decoded_means(sv.mp4)) == 12                          # a closed, playable MP4
+    with pytest.raises(VideoError, match="suspended"):
+        w.finish()
+    ep = FinishedEpisode(frames={"timestamp": np.arange(30) / 30}, task="t", fields={}, start_unix_s=1.0,
+                         videos=[w])
+    if not link:                      # the spill directory on another filesystem than the dataset
+        def cross_device(src, dst):
+            raise OSError(18, "Invalid cross-device link")
+        monkeypatch.setattr(os, "link", cross_device)
+    side = spill.save(ep, 30)
+    assert sorted(p.name.split(".", 1)[1] for p in side.parent.glob("video-*")) == ["front.jpegs.parquet", "front.mp4"]
+    (loaded,), skipped = spill.load(30)
+    assert not skipped and loaded.side_videos
+    resumed = resume_writer(loaded.videos[0], root, 0, 1000)
+    assert (resumed.chunk_index, resumed.file_index) == (0, 1)       # file 0's .tmp is still there
+    video = resumed.finish()
+    assert video.frames == 30 and video.stats["count"][0] == 29       # tick 20 repeated
+    means = _decoded_means(video.tmp_path)
+    want = [colours[t if t != 20 else 19] for t in range(30)]
+    assert len(means) == 30
+    for t, (got, c) in enumerate(zip(means, want)):
+        assert np.abs(np.asarray(got) - c).max() < 10, t
+    spill.remove(loaded)
+    assert not list((tmp_path / "spill").rglob("*.*"))
+
+
+def test_video_suspended_before_its_first_frame_resumes_from_the_queued_jpegs(tmp_path):
+    from ar_puppeteer.recorder.video_spill import resume_writer
+
+    jpeg = JpegEncoder(32, 32).encode(np.full((32, 32, 3), (10, 200, 10), np.uint8))
+    w = EpisodeVideoWriter(tmp_path, "front", 0, 0, 30, 32, 32)
+    w._suspend.set()                  # stopped before the encoder took anything
+    for tick in range(5):
+        w.add(jpeg, tick, time.time_ns())
+    sv = w.suspend()
+    assert (sv.frames_done, len(sv.items)) == (0, 5)
+    video = resume_writer(sv, tmp_path, 0, 1000).finish()
+    assert video.frames == 5 and video.stats["count"][0] == 5
+    assert len(_decoded_means(video.tmp_path)) == 5

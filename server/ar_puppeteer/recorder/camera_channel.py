@@ -2,7 +2,7 @@
 
 Each camera adds the video feature `observation.images.<name>` (MP4 files under `videos/`),
 the per-frame columns `camera.<name>.age_s` and `flags.camera_<name>_stale`, and the episode
-health `health/camera_<name>/*`. Per tick the sampler thread only hands the nearest JPEG to the
+health `health/camera_<name>/*`. Per tick the sampler thread only hands the newest JPEG captured by then to the
 episode's encoder queue (camera_track.py); the encoder thread does the rest, and the episode's
 video is finished (encoder drained, file closed) on the saver's thread, so neither encoding nor
 the end of an episode delays a joint frame. The dataset writer commits the file after the data
@@ -21,7 +21,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ar_puppeteer.recorder.camera_track import CameraTrack, age_column, stale_column
-from ar_puppeteer.recorder.layout import Feature, next_location, video_file
+from ar_puppeteer.recorder.layout import Feature, free_video_location
 from ar_puppeteer.transport.camera import parse_size
 from ar_puppeteer.recorder.video import (
     VIDEO_HEALTH_FIELDS,
@@ -87,21 +87,16 @@ class CameraChannel:
         raise NotImplementedError("a camera channel is sampled with sample_tick(tick, now_s)")
 
     def sample_tick(self, tick: int, now_s: float) -> Mapping[str, Any]:
-        """Tick `tick` of the episode (frame `tick` of its video): the nearest frame to now."""
+        """Tick `tick` of the episode (frame `tick` of its video), sampled at `now_s` (monotonic
+        s, the instant the row's joints were read): the newest frame captured by then."""
         import time
 
-        age, stale = self.track.sample(tick, time.time_ns())
+        wall_ns = time.time_ns() - int((time.monotonic() - now_s) * 1e9)
+        age, stale = self.track.sample(tick, wall_ns)
         return {self._age: np.float32(age), self._stale: bool(stale)}
 
     def episode_started(self, index: int, task: str) -> None:
-        chunk, file = divmod(index, self.chunks_size)
-        while self._taken(chunk, file):
-            chunk, file = next_location((chunk, file), self.chunks_size)
-        self.track.start_episode(self.root, chunk, file)
-
-    def _taken(self, chunk: int, file: int) -> bool:
-        path = video_file(self.root, self.key, chunk, file)
-        return path.exists() or path.with_name(path.name + ".tmp").exists()
+        self.track.start_episode(self.root, *free_video_location(self.root, self.key, index, self.chunks_size))
 
     def episode_finished(self, discarded: bool):
         """Discard: drop the video. Otherwise hand its writer over (`take_videos`): the saver

@@ -27,6 +27,7 @@ import numpy as np
 import zenoh
 
 from ar_puppeteer.core.config import RobotConfig
+from ar_puppeteer.inputs.events import check_task_text
 from ar_puppeteer.recorder.channels import Channel
 from ar_puppeteer.recorder.config import RecorderConfig, dataset_features, episode_fields, open_writer
 from ar_puppeteer.recorder.dataset import DatasetWriter
@@ -102,8 +103,7 @@ class Recorder:
         self.sample_cpu_s = 0.0            # thread CPU spent sampling frames (benchmark)
         self._thread: threading.Thread | None = None
         self._leader_ever = False
-        self.saver = EpisodeSaver(self.writer, SpillDir(cfg.spill_dir or default_spill_dir(), cfg.root),
-                                  retry_every_s=cfg.retry_every_s, on_change=self._status_dirty.set)
+        self.saver: EpisodeSaver | None = None
         self._entities: list = []
         try:
             self._states = StateSubscriber(session, keys, self.n)
@@ -118,9 +118,16 @@ class Recorder:
                                session.declare_queryable(keys.recorder_status, self._on_status_query)]
             for ch in self.channels:
                 ch.open(session, keys)
+            # the recorder is up: only now does a new root become a dataset (a failed start
+            # leaves no meta/info.json that a later, correct run would have to match)
+            self.writer.create()
+            self.writer.warm_up()    # the first episode's commit then costs what later ones do
+            self.saver = EpisodeSaver(self.writer, SpillDir(cfg.spill_dir or default_spill_dir(), cfg.root),
+                                      retry_every_s=cfg.retry_every_s, on_change=self._status_dirty.set)
         except BaseException:
             self._undeclare()
-            self.saver.close()
+            if self.saver is not None:
+                self.saver.close()
             raise
         self._refresh_status()
 
@@ -187,14 +194,15 @@ class Recorder:
         self._thread = threading.Thread(target=self.run, name="recorder-sampler", daemon=True)
         self._thread.start()
 
-    def close(self) -> None:
-        """Stop the loop (saving an open episode), write what is pending, undeclare everything."""
+    def close(self, save_wait_s: float = 10.0) -> None:
+        """Stop the loop (saving an open episode), write what is pending for up to `save_wait_s`,
+        keep the rest in side files (videos included), undeclare everything."""
         self.stop_event.set()
         if self._thread is not None:
             self._thread.join(10.0)
         elif self._episode is not None:
             self._finish()
-        self.saver.close()
+        self.saver.close(wait_s=save_wait_s)
         self._undeclare()
 
     def _undeclare(self) -> None:
@@ -255,6 +263,7 @@ class Recorder:
                 if self._episode is None:
                     self._error("stop: no episode is being recorded")
                 else:
+                    self.last_error = None
                     self._finish()
             elif cmd == "discard":
                 if self._episode is None:
@@ -262,6 +271,7 @@ class Recorder:
                 else:
                     log.info("episode %d discarded (%d frames)", self._episode.index, len(self._episode.times))
                     self._episode = None
+                    self.last_error = None
                     for ch in self.channels:
                         ch.episode_finished(True)
                     self._publish_status()
@@ -280,6 +290,16 @@ class Recorder:
         if not task:
             self._error("start: a non-empty 'task' text is required")
             return
+        bad = check_task_text(task)          # the leader's rule for task text (inputs/events.py)
+        if bad is not None:
+            self._error(f"start: {bad}")
+            return
+        for ch in self.channels:             # a channel that would record nothing but zeros
+            refusal = getattr(ch, "start_refusal", None)
+            why = refusal() if refusal is not None else None
+            if why:
+                self._error(f"start: {why}")
+                return
         state = self._states.latest()
         with self._latest.lock:
             token = self._latest.follower_token
@@ -287,7 +307,7 @@ class Recorder:
             self._error(f"start: no recent follower state on {self.keys.state}; is the follower running?")
             return
         self.last_error = None
-        index = self.writer.total_episodes + self.saver.pending
+        index = self.saver.next_index()
         self._episode = _Episode(index=index, task=task, tick0=tick, t_nominal0=deadline)
         for ch in self.channels:
             ch.episode_started(index, task)
