@@ -61,9 +61,9 @@ class StatusWatch:
     def refused(self, sent: int, since_s: float, st: dict | None = None) -> str | None:
         """Why our commands are not applied, judged from a status (default: the latest), or None.
         The follower applies only its bound leader's commands, so `bound_leader` tells whether
-        ours count; rejections for reasons other than 'sender' are ours once we are bound (the
-        counters are per follower, not per sender, so another sender's 'sender' refusals are
-        not held against us)."""
+        ours count; rejections for reasons other than 'sender' are ours once we are bound, except
+        'sender' and 'auth' (the counters are per follower, not per sender: another sender's
+        commands, or a forger's untagged ones, are not held against us)."""
         with self._lock:
             latest, holds = self.latest, self._consecutive_holds
         st = st or latest
@@ -73,12 +73,16 @@ class StatusWatch:
         if st.get("bound_leader") != self.client.sender_hex:
             return (f"the follower refused our commands: it is bound to leader {st.get('bound_leader')} "
                     f"({last})")
-        ours = sum(v for k, v in self.rejected(st).items() if k != "sender")
+        ours = sum(v for k, v in self.rejected(st).items() if k not in OTHERS_REASONS)
         if ours > 0.5 * sent:
             return f"the follower refused {ours} of our {sent} commands ({last})"
         if holds >= 3:       # three polls in a row (>= 0.5 s): not a scheduling hiccup
             return "the follower is holding (its watchdog saw no valid command); commands are not reaching it"
         return None
+
+
+OTHERS_REASONS = ("sender", "auth")
+"""Refusals another session's commands cause (not ours: ours carry the binding's tag)."""
 
 
 def leader_alive(client, sender_hex: str, timeout_s: float = 1.0) -> bool:
