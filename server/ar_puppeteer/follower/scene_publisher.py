@@ -5,7 +5,10 @@ A backend has a world when it offers (duck-typed, as `follower/mujoco/backend.py
 - `object_names`: tuple of names; `object_poses()`: (x, y, z, qx, qy, qz, qw) per name in the
   robot base frame, called on the control thread (the only thread that steps the world);
 - `description()`: JSON-ready dict of the bodies (any thread, an immutable snapshot) and
-  `generation`: an int that changes when the world is reset (the description is re-published).
+  `generation`: an int that changes when the world is reset (the description is re-published);
+- optionally `object_contacts()`: (names touching the robot, linear m/s and angular rad/s speed
+  per object), control thread: published on `scene/contacts` with each pose message, so the
+  scorer can tell a released, resting cube from a held one (a pose cannot).
 
 Poses go out from the control thread's after-tick hook at `rate_hz` (encoding + put ~20 us, at
 60 Hz ~0.1 % of a core); the description is published at start and after each reset, and
@@ -53,6 +56,10 @@ class ScenePublisher:
         self._poses = session.declare_publisher(keys.scene_poses, priority=zenoh.Priority.DATA_HIGH,
                                                 congestion_control=zenoh.CongestionControl.DROP,
                                                 express=True)
+        self._contacts_of = getattr(backend, "object_contacts", None)
+        self._contacts = None if self._contacts_of is None else session.declare_publisher(
+            keys.scene_contacts, priority=zenoh.Priority.DATA_HIGH,
+            congestion_control=zenoh.CongestionControl.DROP, express=True)
         self._desc = session.declare_publisher(keys.scene_description)
         self._query = session.declare_queryable(keys.scene_description, self._on_query)
 
@@ -74,15 +81,32 @@ class ScenePublisher:
         stamp = time.time_ns()
         self._seq += 1
         payload = tf_message.encode_poses(self.frame_id, self.names, self.backend.object_poses(), stamp)
-        self._poses.put(payload, attachment=Attachment(self._seq, stamp, self.sender).encode())
+        attachment = Attachment(self._seq, stamp, self.sender).encode()
+        self._poses.put(payload, attachment=attachment)
+        if self._contacts is not None:
+            self._contacts.put(self.contacts_json(stamp, generation), attachment=attachment)
         self.published += 1
+
+    def contacts_json(self, stamp_ns: int, generation) -> str:
+        """`scene/contacts` (control thread) for the same tick (and `seq`) as the poses."""
+        return contacts_payload(self._seq, stamp_ns, generation, self.names, *self._contacts_of())
 
     def _on_query(self, query: zenoh.Query) -> None:
         query.reply(self.keys.scene_description, self.description_json())
 
     def undeclare(self) -> None:
-        for ent in (self._query, self._desc, self._poses):
+        for ent in (self._query, self._desc, self._contacts, self._poses):
             try:
-                ent.undeclare()
+                if ent is not None:
+                    ent.undeclare()
             except Exception:  # already gone with a closing session
                 pass
+
+
+def contacts_payload(seq: int, stamp_ns: int, generation, names, touching, speed_m_s,
+                     spin_rad_s) -> str:
+    """The JSON of `scene/contacts`: which objects touch the robot, how fast each moves."""
+    return json.dumps({"v": PROTOCOL_VERSION, "seq": seq, "t_ns": stamp_ns,
+                       "generation": generation, "touching": list(touching),
+                       "speed_m_s": {n: round(v, 4) for n, v in zip(names, speed_m_s)},
+                       "spin_rad_s": {n: round(v, 3) for n, v in zip(names, spin_rad_s)}})

@@ -33,6 +33,7 @@ from dataclasses import replace
 import pinocchio as pin
 
 from ar_puppeteer.core.frames import se3_from_pos_wxyz
+from ar_puppeteer.core.grasp import SphereState
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.inputs.events import QUEUE_FULL, InputEvent, InputEventError, check_event
 from ar_puppeteer.inputs.zenoh_input import ZenohInput
@@ -252,7 +253,8 @@ class Leader:
         if link is not None:
             if any(ev.reset_scene for ev in events):
                 link.reset_scene(None)
-            self.scene.update(now, link.scene())
+            grasped = self.teleop.grasp.state is SphereState.GRASPED
+            self.scene.update(now, link.scene(), grasped=grasped)   # the first grasp starts a trial
             if out.aligned_to is not None:
                 link.on_aligned(out.aligned_to)
             if out.command is not None:

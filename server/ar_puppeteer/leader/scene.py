@@ -24,6 +24,8 @@ class SceneSnapshot:
     poses: dict = field(default_factory=dict)   # name -> (x, y, z, qx, qy, qz, qw), base frame
     poses_received_s: float | None = None       # time.monotonic() of the newest poses
     reset: dict | None = None            # the newest reset_scene reply (or failure)
+    contacts: dict | None = None         # the newest scene/contacts (transport.scene_link.parse_contacts)
+    contacts_received_s: float | None = None
 
 
 EMPTY = SceneSnapshot()
@@ -43,19 +45,30 @@ class SceneTracker:
         self._key = None
         self.trials_started = 0
 
-    def update(self, now_s: float, snap: SceneSnapshot) -> None:
+    def update(self, now_s: float, snap: SceneSnapshot, grasped: bool = False) -> None:
+        """`grasped`: the operator holds the sphere now (the first grasp starts a trial's timer)."""
         self.snapshot = snap
         desc = snap.description
         key = description_key(desc)
         if key != self._key:
             self._key = key
             rule = None if desc is None else TrialRule.from_description(desc)
-            self.trial = None if rule is None else Trial(rule, desc, now_s)
-            self.trials_started += self.trial is not None
+            self.trials_started += rule is not None
+            self.trial = None if rule is None else Trial(rule, desc, number=self.trials_started)
         if self.trial is not None:       # stale poses: no verdict, but the timer still runs
             fresh = snap.poses and self._fresh(now_s)
             self.trial.update(now_s, {n: tuple(p[:3]) for n, p in snap.poses.items()}
-                              if fresh else None)
+                              if fresh else None, self._contacts(now_s), grasped)
+
+    def _contacts(self, now_s: float) -> dict | None:
+        """The newest contact flags if they are fresh and of this placement (else unknown)."""
+        snap = self.snapshot
+        c, t = snap.contacts, snap.contacts_received_s
+        if c is None or t is None or now_s - t > POSES_STALE_S:
+            return None
+        if snap.description is not None and c.get("generation") != snap.description.get("generation"):
+            return None
+        return c
 
     def _fresh(self, now_s: float) -> bool:
         t = self.snapshot.poses_received_s

@@ -1,23 +1,44 @@
-"""Scored practice trials, judged from the follower's object poses and the scene description.
+"""Scored trials, judged from the follower's object poses, its contact flags and the scene
+description.
 
-Pure (no zenoh, no viser): the leader's owner loop feeds it the newest `scene/poses` and reads a
-`to_dict()` for its status, which the desktop panel, the headset panel and the recorder show or
-store. The rule and its tolerances come from the scene TOML's `[trial]` table (sent by the
-follower inside `scene/description`), so a scene changes its task without code.
+Pure (no zenoh, no viser): the leader's owner loop feeds it the newest `scene/poses`, the newest
+`scene/contacts` (which objects touch the robot, how fast each moves) and whether the operator
+holds the grasp, and reads a `to_dict()` for its status, which the desktop panel, the headset
+panel and the recorder show or store. The rule and its tolerances come from the scene TOML's
+`[trial]` table (sent by the follower inside `scene/description`), so a scene changes its task
+without code.
 
-`stack`: the objects form one tower, in any order: sorted by height, the lowest rests on the
-surface and each next one rests on the one below (centre height = below + both half heights,
-within `z_tolerance_m`) and is centred on it (xy within `xy_tolerance_m`). Success once the tower
-has stood for `hold_s` with no object moving more than `still_m` from where it was when the
-tower formed. A trial ends at success or when `time_limit_s` has passed (timeout).
+What cannot fool it:
+- an object counts only when it is free: not touching the robot (a cube squeezed in the fingers
+  a few mm above the tower is held, not stacked) and resting (linear speed <= `rest_speed_m_s`,
+  angular <= `rest_spin_rad_s`); without fresh contact flags nothing counts;
+- the timer starts when the operator first grasps the sphere after the placement, not when the
+  trial object is made (a page opened late does not find the time already up);
+- each trial carries its own number and wall-clock start/end, so a recording episode that starts
+  after a trial ended can tell that verdict is not its own (recorder/scene_channel.py).
+
+Kinds:
+- `stack`: the objects form one tower, in any order: sorted by height, the lowest rests on the
+  surface and each next one rests on the one below (centre height = below + both half heights,
+  within `z_tolerance_m`) and is centred on it (xy within `xy_tolerance_m`). Success once the
+  tower has stood for `hold_s` with no object moving more than `still_m`. Ends at success or at
+  `time_limit_s` (timeout).
+- `stack_count` (the paper's ten-cube task): the score is the height of the tallest tower of free
+  objects whose bottom object rests on the surface inside the `area` body (a fixed box or plane of
+  the description, e.g. a white square), each next one centred and resting on the one below; a
+  height counts once it has stood for `hold_s`. The trial's score is the best over the trial;
+  it runs for `time_limit_s` (success when every object stands in one tower).
 """
 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 RUNNING, SUCCESS, TIMEOUT = "running", "success", "timeout"
+KINDS = ("stack", "stack_count")
+REST_SPEED_M_S, REST_SPIN_RAD_S = 0.01, 0.1      # defaults of the "resting" thresholds
 
 
 @dataclass(frozen=True)
@@ -28,22 +49,61 @@ class TrialRule:
     xy_tolerance_m: float
     z_tolerance_m: float
     still_m: float
+    rest_speed_m_s: float = REST_SPEED_M_S
+    rest_spin_rad_s: float = REST_SPIN_RAD_S
+    area: str | None = None         # stack_count: the fixed body whose footprint is the target
 
     @classmethod
     def from_description(cls, desc: dict) -> "TrialRule | None":
         """The description's `trial` (None: the scene is not a scored task). Untrusted input:
         a malformed rule is treated as no rule."""
         raw = desc.get("trial") if isinstance(desc, dict) else None
-        if not isinstance(raw, dict) or raw.get("kind") != "stack":
+        if not isinstance(raw, dict) or raw.get("kind") not in KINDS:
             return None
         try:
             nums = {k: float(raw[k]) for k in ("time_limit_s", "hold_s", "xy_tolerance_m",
                                                "z_tolerance_m", "still_m")}
+            nums["rest_speed_m_s"] = float(raw.get("rest_speed_m_s", REST_SPEED_M_S))
+            nums["rest_spin_rad_s"] = float(raw.get("rest_spin_rad_s", REST_SPIN_RAD_S))
         except (KeyError, TypeError, ValueError):
             return None
         if not all(math.isfinite(v) and v > 0 for v in nums.values()):
             return None
-        return cls(kind="stack", **nums)
+        area = raw.get("area")
+        if raw["kind"] == "stack_count" and (not isinstance(area, str) or area_of(desc, area) is None):
+            return None
+        return cls(kind=raw["kind"], area=area if raw["kind"] == "stack_count" else None, **nums)
+
+
+@dataclass(frozen=True)
+class Area:
+    """A fixed body's footprint on the surface: centre (m), half extents (m), yaw (rad)."""
+
+    x: float
+    y: float
+    half_x: float
+    half_y: float
+    yaw: float
+
+    def contains(self, x: float, y: float) -> bool:
+        dx, dy = x - self.x, y - self.y
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return abs(c * dx + s * dy) <= self.half_x and abs(-s * dx + c * dy) <= self.half_y
+
+
+def area_of(desc: dict, name: str) -> Area | None:
+    """The footprint of the fixed box or plane `name` of the description (None if absent)."""
+    for b in desc.get("bodies", ()):
+        if not isinstance(b, dict) or b.get("name") != name or not b.get("fixed"):
+            continue
+        try:
+            sx, sy = (float(v) for v in b["size_m"][:2])
+            (px, py, _), (w, _, _, qz) = b["pose"]["position"], b["pose"]["wxyz"]
+            area = Area(float(px), float(py), sx / 2, sy / 2, 2 * math.atan2(float(qz), float(w)))
+        except (KeyError, TypeError, ValueError):
+            return None
+        return area if b.get("shape") in ("box", "plane") and sx > 0 and sy > 0 else None
+    return None
 
 
 def half_heights(desc: dict) -> dict[str, float]:
@@ -59,9 +119,26 @@ def half_heights(desc: dict) -> dict[str, float]:
     return out
 
 
+def not_free(rule: TrialRule, names, contacts: dict | None) -> dict[str, str]:
+    """name -> why it does not count (held by the robot, moving, unknown), for `names`."""
+    if contacts is None:
+        return {n: "no contact flags from the follower" for n in names}
+    out = {}
+    touching, speed, spin = contacts["touching"], contacts["speed_m_s"], contacts["spin_rad_s"]
+    for n in names:
+        if n in touching:
+            out[n] = f"{n} is held (touching the robot)"
+        elif n not in speed or n not in spin:
+            out[n] = f"{n} has no contact flags"
+        elif speed[n] > rule.rest_speed_m_s or spin[n] > rule.rest_spin_rad_s:
+            out[n] = f"{n} is moving"
+    return out
+
+
 def tower_error(rule: TrialRule, halves: dict[str, float], surface_z_m: float,
-                positions: dict[str, tuple[float, float, float]]) -> str | None:
-    """None when the objects stand as one tower within tolerance, else why not (for the UI)."""
+                positions: dict[str, tuple[float, float, float]],
+                contacts: dict | None = None, check_free: bool = True) -> str | None:
+    """None when the objects stand free as one tower within tolerance, else why not (for the UI)."""
     names = [n for n in halves if n in positions]
     if len(names) < len(halves) or len(names) < 2:
         return "objects missing"
@@ -75,64 +152,155 @@ def tower_error(rule: TrialRule, halves: dict[str, float], surface_z_m: float,
             return f"{top} is not on {below}"
         if abs(pt[2] - pb[2] - (halves[below] + halves[top])) > rule.z_tolerance_m:
             return f"{top} is not resting on {below}"
+    if check_free:
+        why = not_free(rule, order, contacts)
+        if why:
+            return next(iter(why.values()))
     return None
 
 
-class Trial:
-    """One trial from a reset (or the first scene seen) to success or timeout."""
+def tallest_tower(rule: TrialRule, halves: dict[str, float], surface_z_m: float, area: Area,
+                  positions: dict[str, tuple[float, float, float]],
+                  contacts: dict | None) -> tuple[int, str]:
+    """(height of the tallest tower of free objects standing in `area`, why not taller)."""
+    blocked = not_free(rule, [n for n in halves if n in positions], contacts)
+    free = [n for n in halves if n in positions and n not in blocked]
+    best, why = 0, next(iter(blocked.values()), "nothing stacked in the square")
+    for base in free:
+        x, y, z = positions[base]
+        if not area.contains(x, y) or abs(z - surface_z_m - halves[base]) > rule.z_tolerance_m:
+            continue
+        height, below, used = 1, base, {base}
+        while True:
+            pb = positions[below]
+            top = next((n for n in free if n not in used
+                        and math.hypot(positions[n][0] - pb[0], positions[n][1] - pb[1])
+                        <= rule.xy_tolerance_m
+                        and abs(positions[n][2] - pb[2] - halves[below] - halves[n])
+                        <= rule.z_tolerance_m), None)
+            if top is None:
+                break
+            height, below = height + 1, top
+            used.add(top)
+        best = max(best, height)
+    return best, why
 
-    def __init__(self, rule: TrialRule, desc: dict, start_s: float):
+
+class Trial:
+    """One trial from a placement (a reset, or the first scene seen) to its end. Its timer starts
+    at the first grasp (`update(..., grasped=True)`), or at `start_s` when given."""
+
+    def __init__(self, rule: TrialRule, desc: dict, start_s: float | None = None, number: int = 1):
         self.rule = rule
+        self.number = number
         self.halves = half_heights(desc)
         self.surface_z_m = float(desc.get("surface_z_m") or 0.0)
+        self.area = area_of(desc, rule.area) if rule.area else None
         self.seed = desc.get("seed")
         self.generation = desc.get("generation")
         self.scene = desc.get("scene")
-        self.start_s = start_s
+        self.start_s: float | None = None
+        self.started_t_ns: int | None = None
         self.state = RUNNING
         self.end_s: float | None = None
-        self.detail = "not stacked yet"
+        self.ended_t_ns: int | None = None
+        self.detail = "grasp the sphere to start the timer"
+        self.score = 0                      # stack_count: the best tower height that stood
+        self.height = 0                     # stack_count: the current free tower height
         self._hold_since: float | None = None
         self._hold_at: dict[str, tuple[float, float, float]] = {}
+        self._height_since: dict[int, float] = {}
+        if start_s is not None:
+            self._start(start_s)
 
     @property
     def done(self) -> bool:
         return self.state != RUNNING
 
+    @property
+    def started(self) -> bool:
+        return self.start_s is not None
+
+    def _start(self, now_s: float) -> None:
+        self.start_s, self.started_t_ns = now_s, time.time_ns()
+        self.detail = "not stacked yet"
+
+    def _end(self, state: str, end_s: float, detail: str) -> None:
+        self.state, self.end_s, self.detail = state, end_s, detail
+        self.ended_t_ns = time.time_ns()
+
     def elapsed_s(self, now_s: float) -> float:
+        if self.start_s is None:
+            return 0.0
         return (self.end_s if self.end_s is not None else now_s) - self.start_s
 
-    def update(self, now_s: float, positions: dict[str, tuple[float, float, float]] | None) -> None:
-        """Judge the newest positions (base frame, m; None: none fresh, only the timer runs); a
-        finished trial does not change."""
+    def update(self, now_s: float, positions: dict[str, tuple[float, float, float]] | None,
+               contacts: dict | None = None, grasped: bool = False) -> None:
+        """Judge the newest positions (base frame, m; None: none fresh, only the timer runs) with
+        the newest contact flags (None: unknown, nothing counts); `grasped`: the operator holds
+        the sphere now (the first one starts the timer). A finished trial does not change."""
         if self.done:
             return
+        if self.start_s is None:
+            if not grasped:
+                return
+            self._start(now_s)
+        if self.rule.kind == "stack_count":
+            self._judge_count(now_s, positions, contacts)
+        else:
+            self._judge_tower(now_s, positions, contacts)
+        if not self.done and now_s - self.start_s >= self.rule.time_limit_s:
+            self._end(TIMEOUT, self.start_s + self.rule.time_limit_s,
+                      f"time is up ({self.rule.time_limit_s:.0f} s)")
+
+    def _judge_tower(self, now_s, positions, contacts) -> None:
         rule = self.rule
         err = "no fresh object poses" if positions is None else tower_error(
-            rule, self.halves, self.surface_z_m, positions)
-        if err is None:
-            moved = self._hold_since is not None and any(
-                math.dist(positions[n], self._hold_at[n]) > rule.still_m for n in self._hold_at)
-            if self._hold_since is None or moved:
-                self._hold_since, self._hold_at = now_s, {n: positions[n] for n in self.halves}
-            held = now_s - self._hold_since
-            self.detail = f"stacked, holding {held:.1f} / {rule.hold_s:.1f} s"
-            if held >= rule.hold_s:
-                self.state, self.end_s, self.detail = SUCCESS, now_s, "stacked: success"
-                return
-        else:
+            rule, self.halves, self.surface_z_m, positions, contacts)
+        if err is not None:
             self._hold_since, self.detail = None, err
-        if now_s - self.start_s >= rule.time_limit_s:
-            self.state, self.end_s = TIMEOUT, self.start_s + rule.time_limit_s
-            self.detail = f"time is up ({rule.time_limit_s:.0f} s)"
+            return
+        moved = self._hold_since is not None and any(
+            math.dist(positions[n], self._hold_at[n]) > rule.still_m for n in self._hold_at)
+        if self._hold_since is None or moved:
+            self._hold_since, self._hold_at = now_s, {n: positions[n] for n in self.halves}
+        held = now_s - self._hold_since
+        self.detail = f"stacked, holding {held:.1f} / {rule.hold_s:.1f} s"
+        if held >= rule.hold_s:
+            self._end(SUCCESS, now_s, "stacked: success")
+
+    def _judge_count(self, now_s, positions, contacts) -> None:
+        rule = self.rule
+        if positions is None:
+            self.height, why = 0, "no fresh object poses"
+        else:
+            self.height, why = tallest_tower(rule, self.halves, self.surface_z_m, self.area,
+                                             positions, contacts)
+        since = self._height_since
+        for k in list(since):
+            if k > self.height:
+                del since[k]
+        for k in range(1, self.height + 1):
+            since.setdefault(k, now_s)
+        stood = max((k for k, t in since.items() if now_s - t >= rule.hold_s), default=0)
+        self.score = max(self.score, stood)
+        self.detail = f"tower {self.height} in the square, best {self.score}" + (
+            "" if self.height else f" ({why})")
+        if self.score >= len(self.halves):
+            self._end(SUCCESS, now_s, f"all {self.score} stacked: success")
 
     def to_dict(self, now_s: float) -> dict:
         elapsed = self.elapsed_s(now_s)
-        return {"state": self.state, "success": self.state == SUCCESS, "done": self.done,
-                "elapsed_s": round(elapsed, 3),
-                "remaining_s": round(max(0.0, self.rule.time_limit_s - elapsed), 3),
-                "time_limit_s": self.rule.time_limit_s, "seed": self.seed,
-                "generation": self.generation, "scene": self.scene, "detail": self.detail}
+        out = {"state": self.state, "success": self.state == SUCCESS, "done": self.done,
+               "kind": self.rule.kind, "number": self.number, "started": self.started,
+               "elapsed_s": round(elapsed, 3),
+               "remaining_s": round(max(0.0, self.rule.time_limit_s - elapsed), 3),
+               "time_limit_s": self.rule.time_limit_s, "seed": self.seed,
+               "generation": self.generation, "scene": self.scene, "detail": self.detail,
+               "started_t_ns": self.started_t_ns, "ended_t_ns": self.ended_t_ns}
+        if self.rule.kind == "stack_count":
+            out |= {"score": self.score, "height": self.height, "max_score": len(self.halves)}
+        return out
 
 
 def format_clock(seconds: float) -> str:

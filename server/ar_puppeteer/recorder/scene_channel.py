@@ -15,12 +15,15 @@ Per frame, as LeRobot's simulated datasets (gym-pusht, gym-aloha) store them:
   episode's last frame (an episode stopped by the operator ends its rollout too).
 Per episode: `success` (the trial's verdict at the last frame), `duration_s` (the trial's elapsed
 time then: time to success when it succeeded) and `seed` (the placement's seed, -1 if unknown).
+A trial that ended (its `ended_t_ns`, wall clock) before the episode started is not the
+episode's: its frames and metadata then say no success, duration 0 and seed -1.
 """
 
 from __future__ import annotations
 
 import json
 import threading
+import time
 from typing import Mapping
 
 import numpy as np
@@ -54,6 +57,7 @@ class SceneChannel:
         self._trial: dict | None = None
         self._last_trial: dict | None = None
         self._frames = 0
+        self._episode_t_ns = 0
         self.scene_poses_missing = 0
         self.dropped = 0
         self._subs: list = []
@@ -103,6 +107,9 @@ class SceneChannel:
         if not have:
             self.scene_poses_missing += 1
         self._frames += 1
+        ended = (trial or {}).get("ended_t_ns")
+        if isinstance(ended, int) and ended < self._episode_t_ns:
+            trial = {"seed": None}          # an earlier trial's verdict: not this episode's
         self._last_trial = trial
         t = trial or {}
         return {ENV: poses, SUCCESS: np.array([bool(t.get("success"))]),
@@ -110,6 +117,7 @@ class SceneChannel:
 
     def episode_started(self, index: int, task: str) -> None:
         self._frames, self._last_trial = 0, None
+        self._episode_t_ns = time.time_ns()
 
     def episode_finished(self, discarded: bool):
         t = self._last_trial or {}

@@ -34,7 +34,7 @@ QUERYABLE = ("follower/status", "recorder/status", "scene/description", "camera/
 
 GRANTS: dict[str, Grant] = {
     "follower": Grant(put=("state", "follower/status", "follower/target", "scene/poses",
-                           "scene/description"),
+                           "scene/contacts", "scene/description"),
                       tokens=("alive/follower",),
                       serve=("follower/status", "follower/bind", "follower/recover",
                              "follower/reset_scene", "scene/description")),
@@ -46,7 +46,7 @@ GRANTS: dict[str, Grant] = {
     "viewer": Grant(),
 }
 """Who may write what. The follower's process publishes its smoothed target (`follower/target`)
-and a simulated scene (`scene/poses`, `scene/description`); camera images and their info come
+and a simulated scene (`scene/poses`, `scene/contacts`, `scene/description`); camera images and their info come
 from a camera process holding the `camera` role (a camera PC then holds no certificate that could
 publish `state`). Asking the follower to bind, to recover a real arm's fault or to re-place a simulated scene's
 objects acts on what the operator works with: leaders only. No other role declares liveliness tokens."""

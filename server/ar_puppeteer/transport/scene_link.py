@@ -1,5 +1,5 @@
 """The leader's view of the follower's world over zenoh: `scene/poses` (CDR TFMessage),
-`scene/description` (JSON, published and a queryable) and the leader-only `follower/reset_scene`
+`scene/contacts` (JSON: what touches the robot, how fast each object moves), `scene/description` (JSON, published and a queryable) and the leader-only `follower/reset_scene`
 queryable.
 
 zenoh callbacks only replace one immutable `SceneSnapshot`. One worker thread owns every query:
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import queue
 import threading
 import time
@@ -25,6 +26,7 @@ from ar_puppeteer.wire.keys import Keys
 log = logging.getLogger("ar_puppeteer.leader")
 
 MAX_DESCRIPTION_BYTES = 64 * 1024
+MAX_CONTACTS_BYTES = 16 * 1024
 MAX_OBJECTS = 64
 QUERY_TIMEOUT_S = 2.0
 RESET_TIMEOUT_S = 6.0        # the follower answers from its control thread (5 s bound there)
@@ -43,6 +45,7 @@ class SceneLink:
         self._jobs: queue.Queue = queue.Queue(maxsize=16)
         self._stop = threading.Event()
         self._subs = [session.declare_subscriber(keys.scene_poses, self._on_poses),
+                      session.declare_subscriber(keys.scene_contacts, self._on_contacts),
                       session.declare_subscriber(keys.scene_description, self._on_description)]
         self._thread = threading.Thread(target=self._worker, name="leader-scene", daemon=True)
         self._thread.start()
@@ -64,6 +67,15 @@ class SceneLink:
             for t in transforms:
                 poses[t.child_frame_id] = (*t.translation_m, *t.rotation_xyzw)
             self._replace(poses=poses, poses_received_s=now)
+
+    def _on_contacts(self, sample: zenoh.Sample) -> None:
+        contacts = parse_contacts(sample.payload.to_bytes())
+        if contacts is None:
+            self.dropped += 1
+            return
+        now = time.monotonic()
+        with self._lock:
+            self._replace(contacts=contacts, contacts_received_s=now)
 
     def _on_description(self, sample: zenoh.Sample) -> None:
         self._take_description(sample.payload.to_bytes())
@@ -102,7 +114,8 @@ class SceneLink:
         s = self._snap
         self._snap = SceneSnapshot(**{**{"description": s.description, "poses": s.poses,
                                          "poses_received_s": s.poses_received_s,
-                                         "reset": s.reset}, **kw})
+                                         "reset": s.reset, "contacts": s.contacts,
+                                         "contacts_received_s": s.contacts_received_s}, **kw})
 
     # --- the owner loop -------------------------------------------------------------------------
     def snapshot(self) -> SceneSnapshot:
@@ -175,3 +188,32 @@ class SceneLink:
                 sub.undeclare()
             except zenoh.ZError:
                 pass
+
+
+def parse_contacts(raw: bytes) -> dict | None:
+    """A `scene/contacts` payload as {"touching": frozenset of names, "speed_m_s": {name: m/s},
+    "spin_rad_s": {name: rad/s}, "generation": ...}; None when it is not one (untrusted)."""
+    if len(raw) > MAX_CONTACTS_BYTES:
+        return None
+    try:
+        obj = json.loads(raw)
+    except ValueError:
+        return None
+    if not isinstance(obj, dict):
+        return None
+    touching, speed, spin = obj.get("touching"), obj.get("speed_m_s"), obj.get("spin_rad_s")
+    if not isinstance(touching, list) or not all(isinstance(n, str) for n in touching) \
+            or len(touching) > MAX_OBJECTS:
+        return None
+    out = {}
+    for key, table in (("speed_m_s", speed), ("spin_rad_s", spin)):
+        if not isinstance(table, dict) or len(table) > MAX_OBJECTS:
+            return None
+        vals = {}
+        for n, v in table.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                    or v < 0:
+                return None
+            vals[n] = float(v)
+        out[key] = vals
+    return {"touching": frozenset(touching), **out, "generation": obj.get("generation")}

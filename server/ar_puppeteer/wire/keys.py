@@ -107,6 +107,11 @@ class Keys:
         """The scene's bodies (shapes, sizes, colours): JSON, published and a queryable."""
         return f"{self.root}/scene/description"
 
+    @property
+    def scene_contacts(self) -> str:
+        """Per object: touching the robot, linear and angular speed (JSON, with the poses)."""
+        return f"{self.root}/scene/contacts"
+
 
 _CAMERA = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 

@@ -27,6 +27,7 @@ import numpy as np
 from ar_puppeteer.core.errors import ArPuppeteerError, UnstableGainsError
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.follower.backend import Backend, BackendState
+from ar_puppeteer.follower.mujoco.contacts import ObjectContacts
 from ar_puppeteer.follower.mujoco.model import build_model
 from ar_puppeteer.follower.mujoco.scene import load_scene
 
@@ -76,6 +77,8 @@ class MujocoBackend(Backend):
         self.object_names = tuple(o.name for o in self.scene.objects)
         self._obj_at = [b.object_qpos[n] for n in self.object_names]
         self._obj_dof = [b.object_dof[n] for n in self.object_names]
+        self._contacts = ObjectContacts(
+            self.model, {n: self.model.body(n).id for n in self.object_names}, b.object_dof)
         self.seed = int(seed)
         self.generation = 0              # +1 per scene reset (viewers re-read the description)
         self._pending_reset: tuple[int, dict] | None = None   # (seed, poses) to apply
@@ -216,6 +219,11 @@ class MujocoBackend(Backend):
             x, y, z, w, qx, qy, qz = qpos[at:at + 7].tolist()
             out.append((x, y, z, qx, qy, qz, w))
         return out
+
+    def object_contacts(self) -> tuple[list[str], list[float], list[float]]:
+        """Objects touching the robot, and each object's linear (m/s) and angular (rad/s)
+        speed, in `object_names` order (follower/mujoco/contacts.py); control thread only."""
+        return self._contacts.read(self.data)
 
     def description(self) -> dict:
         """The scene as JSON-ready data (any thread): shapes, sizes, colours, fixed poses, the

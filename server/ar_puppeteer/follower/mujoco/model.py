@@ -202,9 +202,10 @@ def build_spec(config: RobotConfig, scene: Scene, cache_dir: Path | None = None)
     spec.visual.headlight.ambient = [0.3, 0.3, 0.3]
     world.add_light(name="top", pos=[0.4, 0.0, 2.0], dir=[0, 0, -1], diffuse=[0.6, 0.6, 0.6])
     for body in scene.fixed:
+        solid = not body.visual_only          # a marked area is drawn, never touched
         geom = world.add_geom(name=body.name, pos=list(body.position_m), quat=_quat_yaw(body.yaw_rad),
-                              rgba=list(body.rgba), contype=SCENE_CONTYPE,
-                              conaffinity=SCENE_CONAFFINITY)
+                              rgba=list(body.rgba), contype=SCENE_CONTYPE * solid,
+                              conaffinity=SCENE_CONAFFINITY * solid)
         _shape(geom, body)
         _contact(geom, scene)
     for body in scene.objects:

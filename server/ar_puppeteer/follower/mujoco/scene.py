@@ -67,6 +67,7 @@ class Body:
     mass_kg: float = 0.0                    # free objects only
     position_m: tuple[float, float, float] | None = None   # fixed bodies (objects: from spawn)
     yaw_rad: float = 0.0
+    visual_only: bool = False               # fixed bodies: drawn, no contact (a marked area)
 
     @property
     def half_height_m(self) -> float:
@@ -89,25 +90,33 @@ class Spawn:
 
 @dataclass(frozen=True)
 class Trial:
-    """A scored practice trial (`[trial]`): success when the objects stand on each other, each
-    centred on the one below within `xy_tolerance_m` and resting on it within `z_tolerance_m`
-    (from the scene's sizes), the bottom one on the surface, and none moves more than
-    `still_m` for `hold_s`. The trial ends at success or after `time_limit_s`."""
+    """A scored practice trial (`[trial]`, judged by leader/trial.py): objects count when they
+    stand on each other, each centred on the one below within `xy_tolerance_m` and resting on it
+    within `z_tolerance_m` (from the scene's sizes), the bottom one on the surface, none touching
+    the robot nor moving faster than `rest_speed_m_s` / `rest_spin_rad_s`, for `hold_s`.
+    `stack`: success when all form one tower (none moving more than `still_m`); `stack_count`:
+    the score is the tallest such tower standing in the fixed body `area`. Both end after
+    `time_limit_s` (counted from the operator's first grasp)."""
 
-    kind: str                 # "stack": every object on top of another, one tower
+    kind: str                 # "stack": one tower of all; "stack_count": tallest tower in `area`
     time_limit_s: float
     hold_s: float
     xy_tolerance_m: float
     z_tolerance_m: float
     still_m: float
+    rest_speed_m_s: float = 0.01
+    rest_spin_rad_s: float = 0.1
+    area: str | None = None
 
     def to_dict(self) -> dict:
-        return {"kind": self.kind, "time_limit_s": self.time_limit_s, "hold_s": self.hold_s,
-                "xy_tolerance_m": self.xy_tolerance_m, "z_tolerance_m": self.z_tolerance_m,
-                "still_m": self.still_m}
+        out = {"kind": self.kind, "time_limit_s": self.time_limit_s, "hold_s": self.hold_s,
+               "xy_tolerance_m": self.xy_tolerance_m, "z_tolerance_m": self.z_tolerance_m,
+               "still_m": self.still_m, "rest_speed_m_s": self.rest_speed_m_s,
+               "rest_spin_rad_s": self.rest_spin_rad_s}
+        return out | ({"area": self.area} if self.area else {})
 
 
-TRIAL_KINDS = ("stack",)
+TRIAL_KINDS = ("stack", "stack_count")
 
 
 @dataclass(frozen=True)
@@ -192,7 +201,8 @@ def _body(raw: dict, where: str, free: bool) -> Body:
     rgba = _nums(_get(raw, "rgba", where), f"{where}.rgba", 4)
     if any(c < 0 or c > 1 for c in rgba):
         raise ConfigError(f"{where}.rgba: components must be in [0, 1], got {rgba}")
-    known = {"name", "shape", "size_m", "rgba", "yaw_rad"} | ({"mass_kg"} if free else {"position_m"})
+    known = {"name", "shape", "size_m", "rgba", "yaw_rad"} | (
+        {"mass_kg"} if free else {"position_m", "visual_only"})
     unknown = sorted(set(raw) - known)
     if unknown:
         raise ConfigError(f"{where}: unknown keys {unknown}; valid: {sorted(known)}")
@@ -200,7 +210,14 @@ def _body(raw: dict, where: str, free: bool) -> Body:
                 mass_kg=_num(_get(raw, "mass_kg", where), f"{where}.mass_kg", True) if free else 0.0,
                 position_m=None if free else _nums(_get(raw, "position_m", where),
                                                    f"{where}.position_m", 3),
-                yaw_rad=_num(raw.get("yaw_rad", 0.0), f"{where}.yaw_rad"))
+                yaw_rad=_num(raw.get("yaw_rad", 0.0), f"{where}.yaw_rad"),
+                visual_only=_flag(raw.get("visual_only", False), f"{where}.visual_only"))
+
+
+def _flag(value, where: str) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{where}: expected true or false, got {value!r}")
+    return value
 
 
 _CHOICES = {"integrator": ("euler", "implicit", "implicitfast", "rk4"),
@@ -235,16 +252,28 @@ def _contact(raw: dict, where: str) -> Contact:
     return Contact(friction=friction, condim=int(condim), solref=solref, solimp=solimp)
 
 
-def _trial(raw: dict, where: str) -> Trial:
+_TRIAL_NUMS = ("time_limit_s", "hold_s", "xy_tolerance_m", "z_tolerance_m", "still_m")
+_TRIAL_OPTIONAL = ("rest_speed_m_s", "rest_spin_rad_s")
+
+
+def _trial(raw: dict, where: str, fixed: tuple[Body, ...]) -> Trial:
     kind = str(_get(raw, "kind", where))
     if kind not in TRIAL_KINDS:
         raise ConfigError(f"{where}.kind: '{kind}' is not one of {list(TRIAL_KINDS)}")
-    known = {"kind", "time_limit_s", "hold_s", "xy_tolerance_m", "z_tolerance_m", "still_m"}
+    known = {"kind", *_TRIAL_NUMS, *_TRIAL_OPTIONAL} | ({"area"} if kind == "stack_count" else set())
     unknown = sorted(set(raw) - known)
     if unknown:
         raise ConfigError(f"{where}: unknown keys {unknown}; valid: {sorted(known)}")
-    return Trial(kind=kind, **{k: _num(_get(raw, k, where), f"{where}.{k}", True)
-                               for k in sorted(known - {"kind"})})
+    area = None
+    if kind == "stack_count":
+        area = str(_get(raw, "area", where))
+        areas = [b.name for b in fixed if b.shape in ("box", "plane") and all(b.size_m[:2])]
+        if area not in areas:
+            raise ConfigError(f"{where}.area: '{area}' is not a fixed box or finite plane; "
+                              f"valid: {areas}")
+    nums = {k: _num(_get(raw, k, where), f"{where}.{k}", True) for k in _TRIAL_NUMS}
+    nums |= {k: _num(raw[k], f"{where}.{k}", True) for k in _TRIAL_OPTIONAL if k in raw}
+    return Trial(kind=kind, area=area, **nums)
 
 
 def load_scene(name_or_path: str | Path) -> Scene:
@@ -282,4 +311,4 @@ def load_scene(name_or_path: str | Path) -> Scene:
                  physics=_physics(_get(raw, "physics", where), f"{where}[physics]"),
                  contact=_contact(_get(raw, "contact", where), f"{where}[contact]"),
                  fixed=fixed, objects=objects, spawn=spawn,
-                 trial=_trial(raw["trial"], f"{where}[trial]") if "trial" in raw else None)
+                 trial=_trial(raw["trial"], f"{where}[trial]", fixed) if "trial" in raw else None)
