@@ -106,3 +106,64 @@ def test_bad_scene_files_say_what_is_wrong(tmp_path, edit, match):
 def test_unknown_scene_lists_the_available_ones():
     with pytest.raises(ConfigError, match="available: .*stack"):
         load_scene("kitchen")
+
+
+def test_stack10_is_ten_cubes_five_either_side_of_a_drawn_untouchable_white_square():
+    scene = load_scene("stack10")
+    square = next(b for b in scene.fixed if b.name == "target_square")
+    assert square.visual_only and min(square.rgba[:3]) > 0.9 and square.size_m[:2] == (0.12, 0.12)
+    assert scene.trial.kind == "stack_count" and scene.trial.area == "target_square"
+    assert scene.trial.time_limit_s == 120.0
+    assert len(scene.objects) == 10 and all(o.size_m == (0.05, 0.05, 0.05) for o in scene.objects)
+    edge = square.size_m[1] / 2 + 0.05 / 2 * math.sqrt(2)   # a turned cube's corner
+    for seed in range(60):
+        poses = list(scene.sample_poses(seed).values())
+        ys = [p[1] for p, _ in poses]
+        assert all(y > edge for y in ys[:5]) and all(y < -edge for y in ys[5:]), seed
+        xy = [np.array(p[:2]) for p, _ in poses]
+        assert min(np.linalg.norm(u - v) for i, u in enumerate(xy) for v in xy[i + 1:]) >= \
+            scene.spawn.min_separation_m
+
+
+def test_stack10_spawn_poses_and_a_tall_tower_in_the_square_are_reachable_top_down():
+    scene = load_scene("stack10")
+    robot = RobotModel.load("panda")
+    ik = IkSolver(robot)
+    down = robot.fk(robot.q_rest).rotation
+    goals = [np.array([x, y, z + 0.02]) for seed in range(3)
+             for (x, y, z), _ in scene.sample_poses(seed).values()]
+    goals.append(np.array([0.5, 0.0, 0.025 + 0.05 * 9 + 0.02]))   # placing the tenth cube
+    for goal in goals:
+        q = robot.q_rest
+        for lift in (0.1, 0.0):
+            res = ik.solve(pin.SE3(down, goal + [0, 0, lift]), q)
+            assert res.converged, (goal, lift, res.reason)
+            q = res.q
+
+
+def test_the_visual_only_square_has_no_contact_in_mujoco():
+    from ar_puppeteer.core.config import load_robot
+    from ar_puppeteer.follower.mujoco.model import build_model
+    from mujoco_support import mesh_cache_dir
+
+    built = build_model(load_robot("panda"), load_scene("stack10"), mesh_cache_dir())
+    m = built.model
+    import mujoco
+
+    square = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "target_square")
+    table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table")
+    assert m.geom_contype[square] == m.geom_conaffinity[square] == 0
+    assert m.geom_contype[table] > 0 and len(built.object_qpos) == 10
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda t: t.replace("objects = 5\n", "objects = 4\n", 1), "regions hold 9 objects"),
+    (lambda t: t.replace('area = "target_square"', 'area = "table_x"'), "not a fixed box"),
+    (lambda t: t.replace("visual_only = true", "visual_only = 1"), "true or false"),
+])
+def test_bad_stack10_files_say_what_is_wrong(tmp_path, edit, match):
+    text = (scenes_dir() / "stack10.toml").read_text()
+    changed = edit(text)
+    assert changed != text
+    with pytest.raises(ConfigError, match=match):
+        load_scene(_write(tmp_path, changed)).sample_poses(0)

@@ -419,3 +419,57 @@ def test_mujoco_tells_a_cube_squeezed_on_the_tower_from_a_released_one():
     _, t_end = run(3.0, 0.04, 1.5)               # open: it drops onto the tower and rests
     assert trial.state == SUCCESS, trial.detail
     assert t_end - 1.5 >= trial.rule.hold_s
+
+
+COUNT_RULE = TrialRule("stack_count", time_limit_s=120.0, hold_s=1.0, xy_tolerance_m=0.02,
+                       z_tolerance_m=0.006, still_m=0.002, area="square")
+FOUR = ("a", "b", "c", "d")
+COUNT_DESC = {"scene": "stack10", "seed": 4, "generation": 0, "surface_z_m": 0.0,
+              "trial": COUNT_RULE.__dict__,
+              "bodies": [{"name": "square", "shape": "box", "size_m": [0.12, 0.12, 0.001],
+                          "fixed": True, "pose": {"position": [0.5, 0.0, 0.0005],
+                                                  "wxyz": [1.0, 0.0, 0.0, 0.0]}}]
+              + [{"name": n, "shape": "box", "size_m": [0.05] * 3, "fixed": False} for n in FOUR]}
+
+
+def piles(*heights_at):
+    """Towers: ((x, y), [names bottom first]) -> positions; the rest far off on the table."""
+    out = {n: (0.3 + 0.1 * i, 0.3, 0.025) for i, n in enumerate(FOUR)}
+    for (x, y), names in heights_at:
+        for k, n in enumerate(names):
+            out[n] = (x, y, 0.025 + 0.05 * k)
+    return out
+
+
+def test_the_count_rule_reads_its_area_from_the_description():
+    assert TrialRule.from_description(COUNT_DESC) == COUNT_RULE
+    no_area = COUNT_DESC | {"trial": COUNT_RULE.__dict__ | {"area": "nowhere"}}
+    assert TrialRule.from_description(no_area) is None      # malformed: not a scored task
+    rule = load_scene("stack10").trial
+    assert rule.kind == "stack_count" and rule.area == "target_square"
+
+
+def test_the_score_is_the_best_freestanding_tower_in_the_square_over_the_trial():
+    t = Trial(COUNT_RULE, COUNT_DESC, start_s=0.0)
+    four = flags(names=FOUR)
+
+    def at(now, positions, contacts=four):
+        t.update(now, positions, contacts)
+        return t.height, t.score
+
+    assert at(1.0, piles(((0.5, 0.0), ["a", "b"]))) == (2, 0)     # not yet stood for hold_s
+    assert at(2.0, piles(((0.5, 0.0), ["a", "b"]))) == (2, 2)
+    three = piles(((0.51, 0.02), ["a", "b", "c"]))
+    for now in (3.0, 4.0, 5.0):                                    # top cube still in the fingers
+        assert at(now, three, flags(touching={"c"}, names=FOUR)) == (2, 2)
+    assert at(6.0, three, flags(moving={"b"}, names=FOUR)) == (1, 2)   # the middle one wobbles
+    assert at(7.0, three) == (3, 2) and at(8.0, three) == (3, 3)   # released and resting
+    assert at(9.0, piles()) == (0, 3)                              # knocked off: the best stays
+    outside = piles(((0.65, 0.0), ["a", "b", "c", "d"]))           # a taller tower off the square
+    assert at(10.0, outside) == (0, 3) and at(12.0, outside) == (0, 3)
+    d = t.to_dict(12.0)
+    assert d["score"] == 3 and d["max_score"] == 4 and d["state"] == RUNNING
+    t.update(130.0, None)
+    d = t.to_dict(130.0)
+    assert d["state"] == TIMEOUT and d["score"] == 3 and d["elapsed_s"] == 120.0
+    assert d["ended_t_ns"] >= d["started_t_ns"] > 0

@@ -77,8 +77,19 @@ class Body:
 
 
 @dataclass(frozen=True)
+class Region:
+    """Part of the spawn area holding the next `objects` objects (in the scene's order)."""
+
+    x_m: tuple[float, float]
+    y_m: tuple[float, float]
+    objects: int
+
+
+@dataclass(frozen=True)
 class Spawn:
-    """Where free objects start: uniform in x/y on a surface, random yaw, apart from each other."""
+    """Where free objects start: uniform in x/y on a surface, random yaw, apart from each other.
+    With `regions` ([[spawn.region]]), the objects are dealt to them in order (e.g. five on
+    either side of a target square); otherwise all share `x_m` x `y_m`."""
 
     x_m: tuple[float, float]
     y_m: tuple[float, float]
@@ -86,6 +97,13 @@ class Spawn:
     yaw_rad: tuple[float, float]
     min_separation_m: float
     gripper_clearance_m: float = 0.12   # a reset puts no object this close (xy) to a low gripper
+    regions: tuple[Region, ...] = ()
+
+    def region_of(self, n_objects: int) -> list[tuple[tuple[float, float], tuple[float, float]]]:
+        """(x range, y range) for each of `n_objects` objects."""
+        if not self.regions:
+            return [(self.x_m, self.y_m)] * n_objects
+        return [(r.x_m, r.y_m) for r in self.regions for _ in range(r.objects)]
 
 
 @dataclass(frozen=True)
@@ -139,9 +157,9 @@ class Scene:
         rng = np.random.default_rng(seed)
         placed: list[tuple[float, float]] = []
         out = {}
-        for obj in self.objects:
+        for obj, (x_m, y_m) in zip(self.objects, sp.region_of(len(self.objects))):
             for _ in range(2000):
-                x, y = float(rng.uniform(*sp.x_m)), float(rng.uniform(*sp.y_m))
+                x, y = float(rng.uniform(*x_m)), float(rng.uniform(*y_m))
                 if all(math.hypot(x - px, y - py) >= sp.min_separation_m for px, py in placed):
                     break
             else:
@@ -252,6 +270,25 @@ def _contact(raw: dict, where: str) -> Contact:
     return Contact(friction=friction, condim=int(condim), solref=solref, solimp=solimp)
 
 
+def _regions(raw, where: str, n_objects: int) -> tuple[Region, ...]:
+    if not isinstance(raw, list):
+        raise ConfigError(f"{where}: expected [[spawn.region]] tables")
+    out = []
+    for i, r in enumerate(raw):
+        w = f"{where}[{i}]"
+        count = _get(r, "objects", w)
+        if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+            raise ConfigError(f"{w}.objects: expected an integer >= 1, got {count!r}")
+        unknown = sorted(set(r) - {"x_m", "y_m", "objects"})
+        if unknown:
+            raise ConfigError(f"{w}: unknown keys {unknown}; valid: ['objects', 'x_m', 'y_m']")
+        out.append(Region(x_m=_range(r, "x_m", w), y_m=_range(r, "y_m", w), objects=count))
+    if out and sum(r.objects for r in out) != n_objects:
+        raise ConfigError(f"{where}: the regions hold {sum(r.objects for r in out)} objects, "
+                          f"the scene has {n_objects}")
+    return tuple(out)
+
+
 _TRIAL_NUMS = ("time_limit_s", "hold_s", "xy_tolerance_m", "z_tolerance_m", "still_m")
 _TRIAL_OPTIONAL = ("rest_speed_m_s", "rest_spin_rad_s")
 
@@ -305,7 +342,8 @@ def load_scene(name_or_path: str | Path) -> Scene:
                       yaw_rad=_range(s, "yaw_rad", w),
                       min_separation_m=_num(_get(s, "min_separation_m", w), f"{w}.min_separation_m"),
                       gripper_clearance_m=_num(s.get("gripper_clearance_m", 0.12),
-                                               f"{w}.gripper_clearance_m"))
+                                               f"{w}.gripper_clearance_m"),
+                      regions=_regions(s.get("region", []), f"{w}.region", len(objects)))
     return Scene(name=str(raw.get("name", path.stem)), path=path,
                  description=str(raw.get("description", "")),
                  physics=_physics(_get(raw, "physics", where), f"{where}[physics]"),
