@@ -10,6 +10,9 @@ import time
 
 import numpy as np
 from ar_puppeteer.core import frames
+from ar_puppeteer.follower.mujoco.backend import _describe
+from ar_puppeteer.follower.mujoco.scene import load_scene
+from ar_puppeteer.follower.scene_publisher import contacts_payload
 from ar_puppeteer.inputs.viser_scene import ViserScene, trial_markdown
 from ar_puppeteer.inputs.xr.protocol import (
     RESET_TRIGGER,
@@ -64,6 +67,26 @@ def test_viser_nodes_follow_the_description_and_the_poses():
         server.stop()
 
 
+def test_both_views_draw_the_stack10_square():
+    """The white square is a fixed (visual-only) box of the description: the desktop makes a
+    node for it, the headset's scene message carries it."""
+    import viser
+
+    scene = load_scene("stack10")
+    bodies = [_describe(b, b.position_m, (1.0, 0.0, 0.0, 0.0), True) for b in scene.fixed]
+    desc = DESC | {"scene": "stack10", "bodies": bodies}
+    square = next(b for b in scene_message(desc)["bodies"] if b["name"] == "target_square")
+    assert square["fixed"] and square["shape"] == "box" and square["size_m"] == [0.12, 0.12, 0.001]
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        world = ViserScene(server.scene)
+        world.apply(desc, {"poses": {}})
+        assert {"table", "target_square"} <= set(world.nodes)
+        np.testing.assert_allclose(world.nodes["target_square"].position, [0.5, 0.0, 0.0005])
+    finally:
+        server.stop()
+
+
 def test_trial_panel_text():
     assert "no scene" in trial_markdown(None, None)
     running = {"state": "running", "remaining_s": 61.2, "elapsed_s": 58.8, "seed": 3,
@@ -72,6 +95,10 @@ def test_trial_panel_text():
     assert "SUCCESS" in trial_markdown(running | {"state": "success"}, {})
     failed = trial_markdown(running, {"reset": {"ok": False, "detail": "no follower answered"}})
     assert "reset failed: no follower answered" in failed
+    waiting = running | {"started": False, "remaining_s": 120.0, "elapsed_s": 0.0}
+    assert trial_markdown(waiting, {}).startswith("**2:00** (starts at the first grasp)")
+    scored = running | {"score": 3, "max_score": 10, "started": True}
+    assert trial_markdown(scored, {}).startswith("**1:02** left · score **3** / 10 · seed 3")
 
 
 def test_headset_scene_message_and_objects_in_xr_coordinates():
@@ -122,7 +149,18 @@ def test_scene_link_keeps_good_payloads_drops_bad_ones_and_reports_an_unanswered
         for junk in (b"not json", b"[1, 2]", json.dumps({"bodies": "no"}).encode(),
                      b"{" * 70000):
             router.put(keys.scene_description, junk)
-        wait_until(lambda: link.dropped >= 7, 5.0, "bad payloads counted")
+        router.put(keys.scene_contacts, contacts_payload(
+            1, 1, 0, ["cube_red"], ["cube_red"], [0.02], [0.3]))
+        wait_until(lambda: link.snapshot().contacts, 5.0, "contact flags")
+        for junk in (b"nope", json.dumps({"touching": "cube_red"}).encode(),
+                     json.dumps({"touching": [], "speed_m_s": {"cube_red": -1},
+                                 "spin_rad_s": {}}).encode(),
+                     b'{"touching": [], "speed_m_s": {"cube_red": NaN}, "spin_rad_s": {}}'):
+            router.put(keys.scene_contacts, junk)
+        wait_until(lambda: link.dropped >= 11, 5.0, "bad payloads counted")
+        c = link.snapshot().contacts
+        assert c["touching"] == {"cube_red"} and c["speed_m_s"] == {"cube_red": 0.02}
+        assert c["spin_rad_s"] == {"cube_red": 0.3} and c["generation"] == 0
         assert link.snapshot().poses["cube_red"][:3] == (0.4, 0.1, 0.03)
         assert link.snapshot().description["seed"] == 4
         # a new placement: the old poses are not its poses

@@ -110,6 +110,10 @@ def trial_markdown(trial: dict | None, scene: dict | None) -> str:
     head = {"running": f"**{format_clock(trial['remaining_s'])}** left",
             "success": f"**SUCCESS** in {trial['elapsed_s']:.1f} s",
             "timeout": "**TIME UP**"}.get(state, state)
+    if state == "running" and trial.get("started") is False:
+        head = f"**{format_clock(trial['remaining_s'])}** (starts at the first grasp)"
+    if "score" in trial:
+        head += f" · score **{trial['score']}** / {trial.get('max_score')}"
     out = f"{head} · seed {trial.get('seed')}  \n{trial.get('detail', '')}"
     reset = (scene or {}).get("reset")
     if reset and not reset.get("ok"):
