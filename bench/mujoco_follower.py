@@ -7,12 +7,14 @@
 1. Step cost, in this process: the follower's own `Controller` ticking a backend on simulated
    1 ms time as fast as it can (no pacing, no zenoh), per tick p50/p99 in microseconds:
    `sim` (Pinocchio ABA), `mujoco` with the empty scene, with `stack` (three cubes resting on
-   the table: 12+ contacts), and with a cube held in the fingers (the heaviest contact case).
+   the table: 12+ contacts), with `stack10` (the paper's ten cubes), and with a cube held in
+   the fingers (the heaviest contact case).
    The bare `mj_step` of the stack model is the floor. Ratios are against `sim`.
 2. The 1 kHz loop, as a process: a real `ar-puppeteer follower` per backend (one after the
    other), a client streaming valid commands at 50 Hz for `--seconds`, and the follower's
    `follower/status` before/after: ticks, overruns (> 1.5 periods), dropped stall time, the
-   measured rate and the process's CPU share. Ratios are against `sim`; the run with the two
+   measured rate and the process's CPU share (`stack` and `stack10`: the issue's < 2 % overrun
+   target on a quiet machine). Ratios are against `sim`; the run with the two
    simulated cameras (front + wrist, 320x240 at 30 Hz, rendered on their own thread) is also
    given against the same scene without cameras.
 3. Simulated camera cost: render and JPEG ms per 320x240 frame, per camera (EGL, llvmpipe).
@@ -74,6 +76,8 @@ def step_costs(ticks: int, cache: Path) -> list[tuple[str, float, float]]:
     timed(MujocoBackend(robot, scene="empty", cache_dir=cache), label="mujoco, empty table")
     stack = MujocoBackend(robot, scene="stack", seed=5, cache_dir=cache)
     timed(stack, label="mujoco, stack: 3 cubes resting")
+    timed(MujocoBackend(robot, scene="stack10", seed=5, cache_dir=cache),
+          label="mujoco, stack10: 10 cubes resting")
 
     def grasp(c, t):
         """Drive the hand onto the first cube and close the fingers on it (simulated time)."""
@@ -216,6 +220,7 @@ def main() -> int:
 
         cases = [("sim", ["--backend", "sim"]),
                  ("mujoco --scene stack", ["--backend", "mujoco", "--scene", "stack"]),
+                 ("mujoco --scene stack10", ["--backend", "mujoco", "--scene", "stack10"]),
                  ("mujoco stack + 2 cameras", ["--backend", "mujoco", "--scene", "stack",
                                                "--cameras", "front", "wrist"])]
         results = [(name, loop_run(a, args.seconds, tmp, env)) for name, a in cases]
@@ -228,7 +233,7 @@ def main() -> int:
                   f"{r['cpu_pct']:7.1f} {r['accepted']:9d} "
                   f"{r['overrun_pct'] / max(s['overrun_pct'], 1e-9):15.2f} "
                   f"{r['cpu_pct'] / max(s['cpu_pct'], 1e-9):10.2f}")
-        none, cams = results[1][1], results[2][1]
+        none, cams = results[1][1], results[3][1]
         print(f"overruns with 2 cameras rendering 30 Hz / without, same scene: "
               f"{cams['overrun_pct']:.2f} % / {none['overrun_pct']:.2f} % = "
               f"{cams['overrun_pct'] / max(none['overrun_pct'], 1e-9):.2f}x")
