@@ -150,3 +150,35 @@ def test_a_drag_held_still_keeps_sending_its_pose(ui):
         assert [e.grasp for e in got] == [True, True, False]
     finally:
         ui.sink = sink
+
+
+def test_the_paper_palette_on_the_desktop(ui):
+    """`--palette paper`: white idle sphere, green grasped, red fault; green aligned ghost, red
+    diverged one. Today's palette stays the default."""
+    from ar_puppeteer.core.errors import ConfigError
+    from ar_puppeteer.inputs.palette import PALETTES, palette
+
+    assert ui.palette is PALETTES["default"]
+    with pytest.raises(ConfigError, match=r"not one of \['default', 'paper'\]"):
+        palette("sepia")
+    s = ui.leader.status()
+    ui.palette = palette("paper")    # as ViserUi(..., palette="paper") holds it
+    ui._last.clear()                 # forget what was drawn in the default colours
+    try:
+        ui.apply_status(replace(s, sphere="IDLE"))
+        assert tuple(ui.sphere.color) == (255, 255, 255)
+        aligned = replace(s, sphere="GRASPED", locked=False, follower_q=s.q,
+                          follower_gripper_m=0.02)
+        ui.apply_status(aligned)
+        assert tuple(ui.sphere.color) == (20, 190, 60)
+        assert {tuple(int(c) for c in m.color) for m in ui.ghost.meshes} == {(20, 190, 60)}
+        ui.apply_status(replace(aligned, sphere="FAULT", locked=True))
+        assert tuple(ui.sphere.color) == (230, 20, 20)
+        assert {tuple(int(c) for c in m.color) for m in ui.ghost.meshes} == {(230, 20, 20)}
+    finally:
+        ui.palette = PALETTES["default"]
+        ui._last.clear()
+        ui.apply_status(s)
+    web = PALETTES["paper"].to_web()
+    assert web["sphere"]["IDLE"] == 0xFFFFFF and web["ghost"] == {"aligned": 0x14BE3C,
+                                                                  "locked": 0xE61414}

@@ -193,6 +193,7 @@ def test_hello_then_status_in_xr_coordinates(rig):
         assert hello["t"] == "hello" and hello["robot"] == "panda"
         assert hello["links"][0] == "panda_link0" and "panda_hand" in hello["links"]
         assert hello["sphere_radius_m"] == pytest.approx(0.08)
+        assert hello["palette"] is None        # default: the page keeps its own colours
         status = json.loads(ws.recv(timeout=20))
     assert status["t"] == "status" and status["follower_present"] is True
     assert len(status["arm"]) == 7 * len(hello["links"])

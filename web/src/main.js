@@ -3,7 +3,7 @@
 import * as THREE from 'three';
 import { Link } from './net.js';
 import { Panel } from './panel.js';
-import { Robot, loadRobot, makeSphere, makeBaseMarker, makeController } from './scene.js';
+import { Robot, loadRobot, makeSphere, makeBaseMarker, makeController, setPalette } from './scene.js';
 import { SceneObjects } from './objects.js';
 
 const state = {
@@ -72,6 +72,7 @@ const wsUrl = `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.hos
 function onHello(msg) {
   state.hello = msg;
   state.connected = true;
+  setPalette(msg.palette);
   if (!sphere) {
     sphere = makeSphere(msg.sphere_radius_m);
     scene.add(sphere);

@@ -7,10 +7,15 @@ import { GLTFLoader } from 'three/examples/jsm/loaders/GLTFLoader.js';
 // the controller inside, green grasped, red on a FAULT only; the ghost (the real arm) is a
 // translucent teal shell while aligned and violet while LOCKED; the leader arm keeps the
 // robot's own materials, solid.
+// `--palette paper` (the hello's `palette`) swaps in the paper's colours before anything is made.
 export const SPHERE_COLORS = { IDLE: 0xff9600, HOVER: 0x2f6fff, GRASPED: 0x22cc55, FAULT: 0xff2020 };
 const SPHERE_OPACITY = { IDLE: 0.6, HOVER: 0.65, GRASPED: 0.65, FAULT: 0.8 };
-export const GHOST_OK = 0x00afbe;
-export const GHOST_LOCKED = 0x9632e6;
+export const GHOST_COLORS = { aligned: 0x00afbe, locked: 0x9632e6 };
+
+export function setPalette(palette) {
+  if (palette?.sphere) Object.assign(SPHERE_COLORS, palette.sphere);
+  if (palette?.ghost) Object.assign(GHOST_COLORS, palette.ghost);
+}
 
 export class Robot {
   // Link groups for one arm; `ghost` draws every mesh with one shared transparent material.
@@ -24,9 +29,9 @@ export class Robot {
       return g;
     });
     this.material = ghost
-      ? new THREE.MeshStandardMaterial({ color: GHOST_OK, transparent: true, opacity: 0.3,
+      ? new THREE.MeshStandardMaterial({ color: GHOST_COLORS.aligned, transparent: true, opacity: 0.3,
                                         depthWrite: false, roughness: 0.7,
-                                        emissive: GHOST_OK, emissiveIntensity: 0.25 })
+                                        emissive: GHOST_COLORS.aligned, emissiveIntensity: 0.25 })
       : null;
     const index = new Map(links.map((n, i) => [n, i]));
     const meshes = [];
@@ -63,7 +68,7 @@ export class Robot {
 
   setGhostOk(ok) {
     if (!this.material) return;
-    const c = ok ? GHOST_OK : GHOST_LOCKED;
+    const c = ok ? GHOST_COLORS.aligned : GHOST_COLORS.locked;
     this.material.color.setHex(c);
     this.material.emissive.setHex(c);
     this.material.opacity = ok ? 0.3 : 0.5;

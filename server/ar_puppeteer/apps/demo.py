@@ -208,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
                 port=opts.port, rate_hz=opts.rate_hz, xr_port=opts.xr_port, xr_host=opts.xr_host,
                 insecure=opts.insecure, pki=opts.pki,
                 auto_realign_s=opts.auto_realign_s if opts.auto_realign_s and opts.auto_realign_s > 0
-                else None, expect_follower_id=follower_id, log_level=opts.log_level)
+                else None, expect_follower_id=follower_id, log_level=opts.log_level,
+                palette=opts.palette)
             leader_opts.check()   # the headset port, the leader's certificate: before any start
         except ArPuppeteerError as exc:
             return fail(prog, exc)

@@ -30,6 +30,7 @@ from ar_puppeteer.apps.options import (
 )
 from ar_puppeteer.apps.process import StopSignals
 from ar_puppeteer.core.errors import ArPuppeteerError, ConfigError
+from ar_puppeteer.inputs.palette import palette as get_palette
 
 log = logging.getLogger("ar_puppeteer.leader")
 _ALL_INTERFACES = ("0.0.0.0", "::", "")
@@ -49,11 +50,14 @@ class UiOptions:
     """headset HTTPS/WSS port; 0 = no headset server"""
     auto_realign_s: float | None = None
     """realign by itself once the follower has been back this long and nobody holds the arm; default: only the operator realigns"""
+    palette: str = "default"
+    """sphere and ghost colours on both views: default (amber/blue/green/red sphere, teal/violet ghost) or paper (the paper's white/blue/green/red sphere, green/red ghost)"""
 
     def check_ui(self) -> None:
         check_port("--port", self.port)
         check_port("--xr-port", self.xr_port)
         check_positive("--rate-hz", self.rate_hz, 1000)
+        get_palette(self.palette)
         if self.auto_realign_s is not None and not self.auto_realign_s >= 0:
             raise ConfigError(f"--auto-realign-s {self.auto_realign_s} must be >= 0 (0 = never)")
 
@@ -128,7 +132,7 @@ def run_leader(opts: LeaderOptions, stop: threading.Event | None = None,
     realign = opts.auto_realign_s if opts.auto_realign_s else None
     with Leader(robot, link, keys, LeaderConfig(rate_hz=opts.rate_hz,
                                                 auto_realign_after_s=realign)) as leader:
-        with ViserUi(leader, host=opts.host, port=opts.port) as ui:
+        with ViserUi(leader, host=opts.host, port=opts.port, palette=opts.palette) as ui:
             xr = _start_xr(leader, opts)
             try:
                 if signals is not None:
@@ -161,7 +165,7 @@ def _start_xr(leader, opts: LeaderOptions):
     _warn_exposed("headset server", host)
     try:
         xr = XrServer(leader, host=host, port=opts.xr_port, cert=opts.cert, key=opts.key,
-                      token=opts.token)
+                      token=opts.token, palette=opts.palette)
         xr.__enter__()
         return xr
     except OSError as exc:   # the port is taken: say which, and stop (the user asked for it)

@@ -43,14 +43,14 @@ from ar_puppeteer.inputs.viser_plots import LivePlots
 from ar_puppeteer.inputs.viser_scene import ViserScene, trial_markdown
 from ar_puppeteer.leader.status import LeaderStatus
 from ar_puppeteer.render.assets import load_meshes, mesh_parts
+from ar_puppeteer.inputs.palette import PALETTES, palette as get_palette
 from ar_puppeteer.render.link_poses import LinkPoser
 
 log = logging.getLogger("ar_puppeteer.leader")
 
-SPHERE_RGB = {"IDLE": (255, 150, 0), "HOVER": (40, 100, 255), "GRASPED": (20, 190, 60),
-              "FAULT": (230, 20, 20)}
+SPHERE_RGB = PALETTES["default"].sphere     # --palette picks another (inputs/palette.py)
 SPHERE_OPACITY = {"IDLE": 0.6, "HOVER": 0.65, "GRASPED": 0.65, "FAULT": 0.8}
-GHOST_RGB = {"aligned": (0, 175, 190), "locked": (150, 50, 230)}
+GHOST_RGB = PALETTES["default"].ghost
 GHOST_OPACITY = {"aligned": 0.3, "locked": 0.5}
 RECORD_HINT = "ar-puppeteer record --robot {robot} --connect {endpoint}"
 GHOST_SHELL_M = 0.004      # the ghost is drawn this far outside the arm's surface
@@ -71,7 +71,8 @@ class _Arm:
 
     MOVED = 1e-7    # relative pose change (m, or quaternion units) worth sending
 
-    def __init__(self, scene, root: str, parts: dict, poser: LinkPoser, *, ghost: bool):
+    def __init__(self, scene, root: str, parts: dict, poser: LinkPoser, *, ghost: bool,
+                 ghost_rgb: tuple[int, int, int] = GHOST_RGB["locked"]):
         self.poser = poser
         self.root = scene.add_frame(root, show_axes=False)
         names: list[str] = []
@@ -84,7 +85,7 @@ class _Arm:
                 if ghost:
                     mesh = scene.add_mesh_simple(
                         f"{name}/mesh{i}", part.inflated(GHOST_SHELL_M), part.faces,
-                        color=GHOST_RGB["locked"], opacity=GHOST_OPACITY["locked"],
+                        color=ghost_rgb, opacity=GHOST_OPACITY["locked"],
                         cast_shadow=False, receive_shadow=False)
                 else:
                     mesh = scene.add_mesh_simple(f"{name}/mesh{i}", part.vertices, part.faces,
@@ -117,8 +118,10 @@ class ViserUi(InputDevice):
 
     def __init__(self, leader, host: str = "127.0.0.1", port: int = 8080,
                  refresh_hz: float = 30.0, camera_offset=(1.1, -1.0, 0.45),
-                 cache_dir=None):
+                 cache_dir=None, palette: str = "default"):
         import viser
+
+        self.palette = get_palette(palette)
 
         super().__init__(leader)
         self.leader = leader
@@ -138,13 +141,14 @@ class ViserUi(InputDevice):
         parts = mesh_parts(meshes)
         poser = LinkPoser(cfg, meshes.links)
         self.robot_arm = _Arm(scene, "/base/robot", parts, poser, ghost=False)
-        self.ghost = _Arm(scene, "/base/ghost", parts, poser, ghost=True)
+        self.ghost = _Arm(scene, "/base/ghost", parts, poser, ghost=True,
+                          ghost_rgb=self.palette.ghost["locked"])
         self.ghost.root.visible = False     # no ghost before a follower state has been seen
         self.ghost_state = "locked"
         status = leader.status()
         self.robot_arm.pose(status.q, status.gripper_m)
         self.sphere = scene.add_icosphere("/sphere", radius=status.sphere_radius_m,
-                                          color=SPHERE_RGB["IDLE"],
+                                          color=self.palette.sphere["IDLE"],
                                           opacity=SPHERE_OPACITY["IDLE"],
                                           subdivisions=3, position=status.ee.position,
                                           cast_shadow=False, receive_shadow=False)
@@ -317,7 +321,7 @@ class ViserUi(InputDevice):
             self.robot_arm.pose(s.q, s.gripper_m)
         ghost_state = "locked" if s.locked and s.follower_q is not None else "aligned"
         if self._changed("ghost", ghost_state):
-            self.ghost.tint(GHOST_RGB[ghost_state], GHOST_OPACITY[ghost_state])
+            self.ghost.tint(self.palette.ghost[ghost_state], GHOST_OPACITY[ghost_state])
             self.ghost_state = ghost_state
         if s.follower_q is not None and self._changed(
                 "fq", _quantised((*s.follower_q, s.follower_gripper_m or 0.0))):
@@ -327,7 +331,8 @@ class ViserUi(InputDevice):
         if self._changed("ee", s.ee.position):
             self.sphere.position = s.ee.position
         if self._changed("sphere", s.sphere):
-            self.sphere.color = SPHERE_RGB.get(s.sphere, SPHERE_RGB["IDLE"])
+            sphere_rgb = self.palette.sphere
+            self.sphere.color = sphere_rgb.get(s.sphere, sphere_rgb["IDLE"])
             self.sphere.opacity = SPHERE_OPACITY.get(s.sphere, SPHERE_OPACITY["IDLE"])
         if not self._gizmo_active and self._changed("gizmo", (s.ee.position, s.ee.wxyz)):
             self.gizmo.position = s.ee.position

@@ -31,6 +31,7 @@ from ar_puppeteer.core.config import RobotConfig, load_robot
 from ar_puppeteer.core.errors import ArPuppeteerError
 from ar_puppeteer.inputs.base import InputDevice
 from ar_puppeteer.inputs.events import InputEvent, InputEventError
+from ar_puppeteer.inputs.palette import palette as get_palette
 from ar_puppeteer.inputs.xr import certs, http
 from ar_puppeteer.inputs.xr.protocol import (
     CLOSE_BAD_TOKEN,
@@ -82,9 +83,10 @@ class XrServer(InputDevice):
                  token: str | None = None, *, robot: RobotConfig | None = None,
                  cert_dir: str | Path | None = None, cache_dir: str | Path | None = None,
                  web_dir: str | Path | None = None, status_hz: float = 60.0,
-                 announce: bool = True, out: TextIO | None = None):
+                 announce: bool = True, out: TextIO | None = None, palette: str = "default"):
         if not 1.0 <= status_hz <= 240.0:
             raise XrServerError(f"status_hz {status_hz} outside [1, 240]")
+        self.palette = get_palette(palette)
         super().__init__(leader)
         self.leader = leader
         self.host = host
@@ -261,7 +263,9 @@ class XrServer(InputDevice):
         await ws.send(json.dumps({
             "t": "hello", "v": PROTOCOL_VERSION, "conn": conn_id, "source": conn.source,
             "robot": self.robot.name, "links": list(self.mesh_links), "mesh": self.mesh_url,
-            "sphere_radius_m": self.robot.sphere_radius_m, "status_hz": self.status_hz}))
+            "sphere_radius_m": self.robot.sphere_radius_m, "status_hz": self.status_hz,
+            # null: the page keeps its own default colours (tuned for the headset)
+            "palette": None if self.palette.name == "default" else self.palette.to_web()}))
         sender = asyncio.create_task(self._send_status(ws, conn))
         try:
             async for raw in ws:
