@@ -391,3 +391,32 @@ def test_wrong_token_refused(rig):
         assert "refused" in page.evaluate("document.getElementById('st-server').textContent")
     finally:
         xr.token = good
+
+
+def test_the_paper_palette_reaches_the_headset(rig):
+    """`--palette paper` (here set on the running server): a page that connects gets the paper's
+    colours in its hello and draws the sphere and the ghost in them."""
+    from ar_puppeteer.inputs.palette import PALETTES
+
+    xr, browser = rig["xr"], rig["browser"]
+    paper = PALETTES["paper"].to_web()
+    xr.palette = PALETTES["paper"]
+    context = browser.new_context(viewport={"width": 360, "height": 240}, ignore_https_errors=True)
+    try:
+        page = context.new_page()
+        page.add_init_script(path=str(IWER))
+        page.add_init_script(script=DEVICE)
+        page.goto(xr.url)
+        wait_for(lambda: page.evaluate("!!(window.arpState && window.arpState.ghostColor "
+                                       "!= null && window.arpState.status)"), 30,
+                 "the page drew the ghost", 0.1)
+        def drawn():
+            s = page_state(page, "status")
+            return (page_state(page, "sphereColor") == paper["sphere"][s["sphere"]] and
+                    page_state(page, "ghostColor") == paper["ghost"][
+                        "aligned" if s["ghost_ok"] else "locked"])
+        wait_for(drawn, 10, "the paper's colours on the page")
+        assert page_state(page, "hello.palette.name") == "paper"
+    finally:
+        xr.palette = PALETTES["default"]
+        context.close()
