@@ -36,8 +36,16 @@ def test_follower_publishes_object_poses_and_answers_the_scene_description(follo
         with lock:
             samples.append((time.monotonic(), att, msg))
 
+    contacts: list[tuple[Attachment, dict]] = []
+
+    def on_contacts(sample) -> None:
+        att = Attachment.decode(sample.attachment.to_bytes())
+        with lock:
+            contacts.append((att, json.loads(sample.payload.to_bytes())))
+
     with open_session(LinkConfig(mode="client", connect=(fp.endpoint,))) as s:
         sub = s.declare_subscriber(fp.keys.scene_poses, on_poses)
+        sub_contacts = s.declare_subscriber(fp.keys.scene_contacts, on_contacts)
         replies = [r.ok for r in s.get(fp.keys.scene_description, timeout=5.0) if r.ok is not None]
         assert len(replies) == 1
         desc = json.loads(replies[0].payload.to_bytes())
@@ -46,6 +54,7 @@ def test_follower_publishes_object_poses_and_answers_the_scene_description(follo
         status = [json.loads(r.ok.payload.to_bytes()) for r in
                   s.get(fp.keys.follower_status, timeout=5.0) if r.ok is not None][0]
         sub.undeclare()
+        sub_contacts.undeclare()
 
     assert desc["v"] == 1 and desc["scene"] == "stack" and desc["seed"] == 4
     assert desc["frame_id"] == "panda_link0" and desc["poses_key"] == fp.keys.scene_poses
@@ -71,6 +80,15 @@ def test_follower_publishes_object_poses_and_answers_the_scene_description(follo
         w, x, y, z = cube["pose"]["wxyz"]
         assert np.allclose(tr.rotation_xyzw, (x, y, z, w), atol=1e-3)
     assert abs(got[-1][1].stamp_ns - time.time_ns()) < 10e9
+    # scene/contacts rides with the poses (same sequence numbers): resting cubes, nothing held
+    with lock:
+        flags = list(contacts)
+    assert all(a.seq == c["seq"] for a, c in flags)
+    assert len({a.seq for a, _ in flags} & set(seqs)) >= 5
+    c = flags[-1][1]
+    assert c["generation"] == 0 and c["touching"] == []
+    assert set(c["speed_m_s"]) == set(c["spin_rad_s"]) == {"cube_red", "cube_green", "cube_blue"}
+    assert max(c["speed_m_s"].values()) < 0.01 and max(c["spin_rad_s"].values()) < 0.1
     assert status["backend"] == "mujoco"
     assert status["backend_status"]["scene"] == "stack" and status["backend_status"]["seed"] == 4
 
@@ -87,8 +105,8 @@ def test_scene_options_belong_to_the_mujoco_backend():
     out = follower("--backend", "mujoco", "--help")
     assert out.returncode == 0 and "--scene" in out.stdout and "--seed" in out.stdout
     out = follower("--backend", "mujoco", "--scene", "kitchen")
-    assert out.returncode == 2 and "unknown scene 'kitchen'; available: ['empty', 'stack']" in \
-        out.stdout + out.stderr
+    assert out.returncode == 2 and \
+        "unknown scene 'kitchen'; available: ['empty', 'stack', 'stack10']" in out.stdout + out.stderr
 
 
 def test_demo_supervisor_runs_a_mujoco_follower_with_its_scene(tmp_path):
