@@ -24,7 +24,7 @@ class SceneSnapshot:
     poses: dict = field(default_factory=dict)   # name -> (x, y, z, qx, qy, qz, qw), base frame
     poses_received_s: float | None = None       # time.monotonic() of the newest poses
     reset: dict | None = None            # the newest reset_scene reply (or failure)
-    contacts: dict | None = None         # the newest scene/contacts (transport.scene_link.parse_contacts)
+    contacts: dict | None = None         # the newest scene/contacts (scene_link.parse_contacts)
     contacts_received_s: float | None = None
 
 

@@ -70,7 +70,8 @@ class TrialRule:
         if not all(math.isfinite(v) and v > 0 for v in nums.values()):
             return None
         area = raw.get("area")
-        if raw["kind"] == "stack_count" and (not isinstance(area, str) or area_of(desc, area) is None):
+        if raw["kind"] == "stack_count" and (not isinstance(area, str)
+                                             or area_of(desc, area) is None):
             return None
         return cls(kind=raw["kind"], area=area if raw["kind"] == "stack_count" else None, **nums)
 

@@ -1,6 +1,7 @@
 """The leader's view of the follower's world over zenoh: `scene/poses` (CDR TFMessage),
-`scene/contacts` (JSON: what touches the robot, how fast each object moves), `scene/description` (JSON, published and a queryable) and the leader-only `follower/reset_scene`
-queryable.
+`scene/contacts` (JSON: what touches the robot, how fast each object moves),
+`scene/description` (JSON, published and a queryable) and the leader-only
+`follower/reset_scene` queryable.
 
 zenoh callbacks only replace one immutable `SceneSnapshot`. One worker thread owns every query:
 it asks for the description once the session is up, again whenever the follower's liveliness
