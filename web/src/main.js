@@ -3,7 +3,7 @@
 import * as THREE from 'three';
 import { Link } from './net.js';
 import { Panel } from './panel.js';
-import { Robot, loadRobot, makeSphere, makeBaseMarker, makeController } from './scene.js';
+import { Robot, loadRobot, makeSphere, makeBaseMarker, makeController, setPalette } from './scene.js';
 import { SceneObjects } from './objects.js';
 
 const state = {
@@ -72,6 +72,7 @@ const wsUrl = `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.hos
 function onHello(msg) {
   state.hello = msg;
   state.connected = true;
+  setPalette(msg.palette);
   if (!sphere) {
     sphere = makeSphere(msg.sphere_radius_m);
     scene.add(sphere);
@@ -184,9 +185,11 @@ function panelLines() {
 function trialLine(t) {
   const secs = Math.max(0, Math.ceil(t.remaining_s));
   const clock = `${Math.floor(secs / 60)}:${String(secs % 60).padStart(2, '0')}`;
-  if (t.state === 'success') return [`SUCCESS ${t.elapsed_s.toFixed(1)} s · L-trig: new`, '#3ccf6e', 26];
-  if (t.state === 'timeout') return ['TIME UP · L-trigger: new trial', '#ff6060', 26];
-  return [`task ${clock} left · L-trigger: reset`, '#e8b93c', 26];
+  const score = t.score == null ? '' : ` · score ${t.score}/${t.max_score}`;
+  if (t.state === 'success') return [`SUCCESS ${t.elapsed_s.toFixed(1)} s${score || ' · L-trig: new'}`, '#3ccf6e', 26];
+  if (t.state === 'timeout') return [`TIME UP${score} · L-trig: new`, '#ff6060', 26];
+  if (t.started === false) return [`task ${clock} · starts at grasp`, '#e8b93c', 26];
+  return [`task ${clock} left${score}`, '#e8b93c', 26];
 }
 
 function onScene(msg) {
