@@ -99,7 +99,7 @@ def test_joints_out_of_chain_order_are_refused(tmp_path):
 
 
 def test_rest_pose_outside_limits_is_refused(tmp_path):
-    with pytest.raises(ConfigError, match="rest_q_rad is outside the joint limits"):
+    with pytest.raises(ConfigError, match=r"\[posture\].rest_q_rad: outside the joint limits"):
         variant(tmp_path, "rest_q_rad = [0.0, -0.785398, 0.0, -2.35619,",
                 "rest_q_rad = [0.0, -0.785398, 0.0, 0.5,")
 

@@ -85,6 +85,13 @@ class JointLimits:
     torque_rate_max_nm_s: tuple[float, ...]
 
 
+NO_GRIPPER_JOINT = "no_gripper"
+"""The wire name of the gripper value of an arm without a gripper (`[model]` has no
+`gripper_joint`): the command and state keep one gripper value, always 0, so every arm speaks the
+same message shape and the trigger does nothing."""
+
+GRIPPER_UNITS = {"m": "prismatic finger travel", "rad": "revolute jaw angle"}
+
 SMOOTHERS = ("lowpass", "oneeuro_ruckig", "oneeuro", "ruckig", "none")
 """Follower target smoothing choices (`follower/smoothing.py`); `lowpass` is the paper's."""
 
@@ -116,6 +123,11 @@ class FollowerConfig:
 
 @dataclass(frozen=True)
 class RobotConfig:
+    """A robot as data. `gripper_open_m`, `gripper_closed_m` and `rest_gripper_m` hold the gripper
+    joint's position in its own unit, `gripper_unit`: metres for a prismatic finger (TOML keys
+    `*_m`), radians for a revolute jaw (TOML keys `*_rad`); the field names follow the wire's
+    `gripper_m`. Without a gripper all three are 0 and `gripper_joint` is NO_GRIPPER_JOINT."""
+
     name: str
     toml_path: Path
     urdf_path: Path
@@ -129,6 +141,7 @@ class RobotConfig:
     rest_q_rad: tuple[float, ...]
     rest_gripper_m: float
     position_margin_rad: float
+    continuous_joint_limit_rad: float | None   # range [-x, x] given to URDF continuous joints
     velocity_max_rad_s: tuple[float, ...]   # = limits.velocity_max_rad_s
     limits: JointLimits
     sphere_radius_m: float
@@ -138,6 +151,11 @@ class RobotConfig:
     virtual_arm_gain_sets: tuple[GainSet, ...]
     virtual_arm_substep_s: float
     follower: FollowerConfig
+    gripper_unit: str = "m"    # "m" (prismatic) or "rad" (revolute); see GRIPPER_UNITS
+
+    @property
+    def has_gripper(self) -> bool:
+        return self.gripper_joint != NO_GRIPPER_JOINT
 
     @property
     def n_joints(self) -> int:
@@ -150,6 +168,8 @@ class RobotConfig:
 
 
 def _get(table: dict, key: str, where: str):
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: expected a table, got {table!r}")
     if key not in table:
         raise ConfigError(f"{where}: missing key '{key}' (present: {sorted(table) or 'none'})")
     return table[key]
@@ -171,6 +191,31 @@ def _floats(table: dict, key: str, where: str, n: int | None) -> tuple[float, ..
     if n is not None and len(out) != n:
         raise ConfigError(f"{where}.{key}: expected {n} values (one per arm joint), got {len(out)}")
     return out
+
+
+def _gripper(model: dict, posture: dict, where: str) -> tuple[str, str, float, float, float]:
+    """(joint, unit, open, closed, rest) from `[model]` and `[posture]`; a TOML without
+    `gripper_joint` has no gripper. The unit is the suffix of the keys (`_m` or `_rad`), checked
+    against the URDF joint type by RobotModel."""
+    w_model, w_post = f"{where}[model]", f"{where}[posture]"
+    if "gripper_joint" not in model:
+        extra = [k for k in model if k.startswith("gripper_")]
+        extra += [k for k in posture if k.startswith("rest_gripper")]
+        if extra:
+            raise ConfigError(f"{where}: {extra} given but no [model].gripper_joint "
+                              "(remove them for an arm without a gripper, or name the joint)")
+        return NO_GRIPPER_JOINT, "m", 0.0, 0.0, 0.0
+    joint = _get(model, "gripper_joint", w_model)
+    if not isinstance(joint, str) or not joint or joint == NO_GRIPPER_JOINT:
+        raise ConfigError(f"{w_model}.gripper_joint: expected a URDF joint name, got {joint!r}")
+    units = [u for u in GRIPPER_UNITS if f"gripper_open_{u}" in model]
+    if len(units) != 1:
+        raise ConfigError(f"{w_model}: give the gripper range as gripper_open_m/gripper_closed_m "
+                          "(prismatic finger, m) or gripper_open_rad/gripper_closed_rad (revolute "
+                          "jaw, rad), exactly one of them")
+    u = units[0]
+    return (joint, u, _float(model, f"gripper_open_{u}", w_model),
+            _float(model, f"gripper_closed_{u}", w_model), _float(posture, f"rest_gripper_{u}", w_post))
 
 
 def _resolve_urdf(spec: str, toml_path: Path) -> tuple[Path, tuple[Path, ...]]:
@@ -267,7 +312,13 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotConfig:
         raise ConfigError(f"{path.name}: not valid TOML: {exc}") from None
     where = path.name
     model = _get(raw, "model", where)
-    arm_joints = tuple(_get(model, "arm_joints", f"{where}[model]"))
+    arm_joints = _get(model, "arm_joints", f"{where}[model]")
+    if (not isinstance(arm_joints, list) or not arm_joints
+            or not all(isinstance(j, str) and j for j in arm_joints)
+            or len(set(arm_joints)) != len(arm_joints)):
+        raise ConfigError(f"{where}[model].arm_joints: expected a list of distinct URDF joint "
+                          f"names, got {arm_joints!r}")
+    arm_joints = tuple(arm_joints)
     n = len(arm_joints)
     urdf_path, dirs = _resolve_urdf(str(_get(model, "urdf", f"{where}[model]")), path)
     posture = _get(raw, "posture", where)
@@ -287,6 +338,15 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotConfig:
     if smoothing not in SMOOTHERS:
         raise ConfigError(f"{w_fol}.smoothing: unknown smoother '{smoothing}'; "
                           f"valid: {', '.join(SMOOTHERS)}")
+    g_joint, g_unit, g_open, g_closed, g_rest = _gripper(model, posture, where)
+    if not min(g_open, g_closed) <= g_rest <= max(g_open, g_closed):
+        raise ConfigError(f"{where}[posture].rest_gripper_{g_unit}: {g_rest} is outside the "
+                          f"gripper range [{min(g_open, g_closed)}, {max(g_open, g_closed)}]")
+    cont = limits.get("continuous_joint_limit_rad")
+    if cont is not None:
+        cont = _float(limits, "continuous_joint_limit_rad", w_lim)
+        if not (math.isfinite(cont) and cont > 0):
+            raise ConfigError(f"{w_lim}.continuous_joint_limit_rad: must be finite and > 0")
     unresolved = (0.0,) * n   # kp/kd placeholders until _resolve_gains
     cfg = RobotConfig(
         name=str(raw.get("name", path.stem)),
@@ -294,14 +354,16 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotConfig:
         urdf_path=urdf_path,
         package_dirs=dirs,
         arm_joints=arm_joints,
-        gripper_joint=str(_get(model, "gripper_joint", f"{where}[model]")),
-        gripper_open_m=_float(model, "gripper_open_m", f"{where}[model]"),
-        gripper_closed_m=_float(model, "gripper_closed_m", f"{where}[model]"),
+        gripper_joint=g_joint,
+        gripper_unit=g_unit,
+        gripper_open_m=g_open,
+        gripper_closed_m=g_closed,
         ee_frame=str(_get(model, "ee_frame", f"{where}[model]")),
         base_frame=str(_get(model, "base_frame", f"{where}[model]")),
         rest_q_rad=_floats(posture, "rest_q_rad", f"{where}[posture]", n),
-        rest_gripper_m=_float(posture, "rest_gripper_m", f"{where}[posture]"),
+        rest_gripper_m=g_rest,
         position_margin_rad=_float(limits, "position_margin_rad", w_lim),
+        continuous_joint_limit_rad=cont,
         velocity_max_rad_s=joint_limits.velocity_max_rad_s,
         limits=joint_limits,
         sphere_radius_m=_float(_get(raw, "grasp", where), "sphere_radius_m", f"{where}[grasp]"),

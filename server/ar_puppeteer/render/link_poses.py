@@ -13,6 +13,7 @@ import pinocchio as pin
 
 from ar_puppeteer.core.config import RobotConfig
 from ar_puppeteer.core.errors import ArPuppeteerError
+from ar_puppeteer.core.robot_model import build_full_model
 
 
 class LinkPoseError(ArPuppeteerError):
@@ -27,7 +28,7 @@ class LinkPoser:
     CACHE = 8   # the UIs ask for the same few poses again and again (two arms, at rest)
 
     def __init__(self, config: RobotConfig, links: tuple[str, ...]):
-        self.model = pin.buildModelFromUrdf(str(config.urdf_path))
+        self.model = build_full_model(config)
         self.data = self.model.createData()
         self.links = tuple(links)
         self.frame_ids = []
