@@ -4,11 +4,13 @@ import * as THREE from 'three';
 import { GLTFLoader } from 'three/examples/jsm/loaders/GLTFLoader.js';
 
 // One colour, one meaning (the desktop UI uses the same): the sphere is amber idle, blue with
-// the controller inside, green grasped, red on a FAULT only; the ghost (the real arm) is a
+// the controller inside, green grasped (lime when an arm with fewer than 6 joints follows the
+// position but not the orientation), red on a FAULT only; the ghost (the real arm) is a
 // translucent teal shell while aligned and violet while LOCKED; the leader arm keeps the
 // robot's own materials, solid.
-export const SPHERE_COLORS = { IDLE: 0xff9600, HOVER: 0x2f6fff, GRASPED: 0x22cc55, FAULT: 0xff2020 };
-const SPHERE_OPACITY = { IDLE: 0.6, HOVER: 0.65, GRASPED: 0.65, FAULT: 0.8 };
+export const SPHERE_COLORS = { IDLE: 0xff9600, HOVER: 0x2f6fff, GRASPED: 0x22cc55, FAULT: 0xff2020,
+                               PARTIAL: 0xaad200 };
+const SPHERE_OPACITY = { IDLE: 0.6, HOVER: 0.65, GRASPED: 0.65, FAULT: 0.8, PARTIAL: 0.65 };
 export const GHOST_OK = 0x00afbe;
 export const GHOST_LOCKED = 0x9632e6;
 

@@ -17,12 +17,16 @@ import pinocchio as pin
 
 
 class SphereState(Enum):
-    """What the sphere shows; each UI picks its own colours (white, blue, green, red)."""
+    """What the sphere shows; each UI picks its own colours (white, blue, green, red).
+
+    PARTIAL is shown, never a state of the machine: GRASPED while the arm (fewer than 6 joints)
+    follows the hand's position but cannot take its orientation (`Grasp.shown`)."""
 
     IDLE = "IDLE"
     HOVER = "HOVER"
     GRASPED = "GRASPED"
     FAULT = "FAULT"
+    PARTIAL = "PARTIAL"
 
 
 class GraspOutput(NamedTuple):
@@ -50,9 +54,19 @@ class Grasp:
         self._was_pressed = False
         self._inside = False
         self.rejected_poses = 0  # controller poses with NaN/inf, treated as tracking lost
+        # The last target was reached in position only (IkResult.orientation_partial); set by
+        # the leader after each solve, cleared whenever the hold ends.
+        self.partial = False
 
     @property
     def state(self) -> SphereState:
+        return self._state
+
+    @property
+    def shown(self) -> SphereState:
+        """What the sphere shows: the state, or PARTIAL while GRASPED with `partial` set."""
+        if self._state is SphereState.GRASPED and self.partial:
+            return SphereState.PARTIAL
         return self._state
 
     @property
@@ -86,6 +100,7 @@ class Grasp:
             dist = math.dist(controller.translation.tolist(), ee.translation.tolist())
             self._inside = dist <= self.radius_m
 
+        self.partial = False
         if state is SphereState.GRASPED:
             self._offset = None  # let go, or tracking lost: the link is dropped
             self._state = self._idle_or_hover(pressed)
@@ -111,10 +126,12 @@ class Grasp:
             self._state = SphereState.FAULT
             self._fault_reason = str(reason)
             self._offset = None
+            self.partial = False
 
     def release(self) -> None:
         """Forced release (socket dropped, realign): a new grasp needs a fresh press."""
         self._offset = None
         self._fault_reason = None
+        self.partial = False
         self._state = self._idle_or_hover(self._was_pressed)
         self._was_pressed = True  # the next rising edge must follow an observed release

@@ -22,6 +22,13 @@ full Gauss-Newton step), written so that it runs at drag rate from Python:
 - One step's joint-space 2-norm is capped (`max_step_rad`, a trust region): near a singularity
   a tiny-damped step can otherwise fling the arm away; this took 10-20 cm jumps from ~99 % to
   100 % convergence (bench/ik.py) and never binds on drag steps.
+- Posture (arms with more than 6 joints): while the error is above ~20x the tolerance, each step
+  also moves `nullspace_gain` of the way to the rest posture inside the null space of the pose
+  task, `dq = z + J^T (J J^T + lambda^2 I)^-1 (e - J z)`, `z = gain (q_rest - q)`. Without it a
+  scripted operator drove the Panda's joint 7 to 2.855 of 2.887 rad over many picks, where a
+  slow descent needed more than 1 rad/s (tests/test_robots.py checks the margin it keeps).
+- Arms with fewer than 6 joints take `core/ik_partial.py` (position first, then the
+  orientation the arm can reach).
 - Numpy and Pinocchio calls cost ~1 us each from Python, more than the arithmetic at 7 joints,
   so per-joint bookkeeping (the limit test) runs on Python floats.
 
@@ -38,6 +45,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg import blas, lapack
 
+from ar_puppeteer.core.ik_partial import PartialPoseIk
 from ar_puppeteer.core.robot_model import RobotModel
 
 # Give up when, with joints pinned at limits, the error has not dropped below _PROGRESS x
@@ -51,6 +59,9 @@ _FAR_E2 = 1e5
 # tolerance: ~2 mm / 20 mrad with the defaults) and after the error shrank to 1/16.
 _CHORD_MAX_E2 = 400.0
 _CHORD_FRACTION = 1.0 / 16.0
+# The posture pull (redundant arms) acts only above this squared error in tolerance units (~2 mm
+# / 20 mrad): it moves the EE at second order, so the last steps to the tolerance go without it.
+_PULL_MIN_E2 = 400.0
 # Only a start this far (m) from the target can be beyond the reach bound: test it only then.
 _FAR2 = 0.05 ** 2
 
@@ -61,8 +72,14 @@ class IkConfig:
     tol_position_m: float = 1e-4
     tol_rotation_rad: float = 1e-3
     damping: float = 1e-6          # DLS lambda^2
-    nullspace_gain: float = 0.0    # pull toward rest posture per iteration, 0 = off
+    # Redundant arms (> 6 joints) only: each iteration also moves this fraction of the way to
+    # the rest posture inside the null space of the pose task (the EE does not move to first
+    # order), so a long session drifts back toward rest instead of toward the joint limits.
+    nullspace_gain: float = 0.02
     max_step_rad: float = 0.35     # trust region: 2-norm cap of one joint step
+    # Arms with < 6 joints (core/ik_partial.py): a converged result whose orientation residual
+    # exceeds this is marked `orientation_partial` (the sphere shows it), rad
+    partial_orientation_rad: float = 0.05
 
 
 class IkResult(NamedTuple):
@@ -77,6 +94,9 @@ class IkResult(NamedTuple):
     # FK of q as (x, y, z, qx, qy, qz, qw) in the base frame, m, when converged: the solver has
     # it already, so the speed check need not redo it
     ee_xyzquat: np.ndarray | None = None
+    # converged on position, but the arm (< 6 joints) cannot take the asked orientation: the
+    # rotation residual exceeds IkConfig.partial_orientation_rad
+    orientation_partial: bool = False
 
 
 def _margin(q: list[float], lo: list[float], hi: list[float]) -> float:
@@ -145,7 +165,11 @@ class IkSolver:
         self._difference = pin.liegroups.SE3().difference
         self._tol_p2, self._tol_r2 = config.tol_position_m ** 2, config.tol_rotation_rad ** 2
         self._cap2 = config.max_step_rad ** 2
-        self._pull = config.nullspace_gain != 0.0
+        # The posture pull needs a null space: only arms with more joints than the 6-D task.
+        self._gain = config.nullspace_gain if self._n > 6 else 0.0
+        self._pull = self._gain != 0.0
+        # Fewer joints than the 6-D task: position first, then the reachable orientation.
+        self._partial = PartialPoseIk(self) if self._n < 6 else None
         # Chord steps below this error (see solve); bench/ik.py sets 0 on a second solver to
         # show, in the same run, what they buy (a few us of a ~35 us drag solve).
         self.chord_max_e2 = _CHORD_MAX_E2
@@ -161,6 +185,10 @@ class IkSolver:
         if q.shape != (self._n,):
             return IkResult(self._q_rest.copy(), False, 0, math.inf, math.inf,
                             f"q_start must have shape ({self._n},), got {q.shape}")
+        if self._partial is not None:
+            if not np.all(np.isfinite(q)):
+                return self._not_finite(q_start, 0)
+            return self._partial.solve(target, self.robot.clip(q))
         cfg = self.config
         model, data, fid = self._model, self._data, self._fid
         tol_p2, tol_r2 = self._tol_p2, self._tol_r2
@@ -217,14 +245,15 @@ class IkSolver:
                 jt = pin.getFrameJacobian(model, data, fid, pin.LOCAL).T   # 7x6 Fortran view
                 factor = None
             far = e2 > _FAR_E2
-            step = self._free_step(q, jt, err, margin, factor)
+            pull = self._pull and e2 > _PULL_MIN_E2
+            step = self._free_step(q, jt, err, margin, factor, pull)
             if step is not None:
                 q, margin, factor = step
                 continue
             if chord:
                 jt = pin.getFrameJacobian(model, data, fid, pin.LOCAL).T
-            # The step would leave the box (or there is a null-space pull): the active set.
-            q, stuck, margin = self._constrained_step(q, jt, err)
+            # The step would leave the box: the active set.
+            q, stuck, margin = self._constrained_step(q, jt, err, pull)
             if stuck is not None:
                 break
         return self._failure(q, target, it, stuck)
@@ -245,33 +274,47 @@ class IkSolver:
                         "target pose is not finite")
 
     def _free_step(self, q: np.ndarray, jt: np.ndarray, err: np.ndarray, margin: float,
-                   factor: np.ndarray | None) -> tuple[np.ndarray, float, np.ndarray] | None:
-        """The plain damped step, capped by the trust region, when it stays inside the limits
-        and no null-space pull is asked for: (new q, lower bound of its limit distance, the
-        Cholesky factor used), else None (the caller then takes the active-set step).
-        `factor` reuses a previous factor of J J^T + lambda^2 I (a chord step)."""
-        if self._pull or margin <= 0.0:
+                   factor: np.ndarray | None,
+                   pull: bool) -> tuple[np.ndarray, float, np.ndarray] | None:
+        """The damped step (with the posture pull when `pull`), capped by the trust region, when
+        it stays inside the limits: (new q, lower bound of its limit distance, the Cholesky
+        factor used), else None (the caller then takes the active-set step). `factor` reuses a
+        previous factor of J J^T + lambda^2 I (a chord step)."""
+        if margin <= 0.0:
             return None
-        if factor is None:
-            factor, x, info = lapack.dposv(blas.dsyrk(1.0, jt, 1.0, self._lam, 1), err, 0, 1)
+        if pull:
+            # dq = z + J^T (J J^T + lambda^2 I)^-1 (e - J z), z = gain (q_rest - q)
+            z = self._gain * (self._q_rest - q)
+            rhs = blas.dgemv(-1.0, jt, z, 1.0, err, trans=1)   # e - J z
         else:
-            x, info = lapack.dpotrs(factor, err)
+            z, rhs = None, err
+        if factor is None:
+            factor, x, info = lapack.dposv(blas.dsyrk(1.0, jt, 1.0, self._lam, 1), rhs, 0, 1)
+        else:
+            x, info = lapack.dpotrs(factor, rhs)
         if info != 0:
             return None
-        # |dq|^2 = x.(J J^T) x <= x.e: cap the step so that a near-singular J cannot fling the
-        # arm across the workspace in one step.
-        step2 = blas.ddot(x, err)
-        cap2 = self._cap2
-        scale = 1.0 if step2 <= cap2 else math.sqrt(cap2 / step2)
-        cand = blas.dgemv(scale, jt, x, 1.0, q)            # q + scale J^T x, a new array
+        if z is None:
+            # |dq|^2 = x.(J J^T) x <= x.e: cap the step so that a near-singular J cannot fling
+            # the arm across the workspace in one step.
+            step2 = blas.ddot(x, err)
+            cap2 = self._cap2
+            scale = 1.0 if step2 <= cap2 else math.sqrt(cap2 / step2)
+            cand = blas.dgemv(scale, jt, x, 1.0, q)            # q + scale J^T x, a new array
+        else:
+            dq = blas.dgemv(1.0, jt, x, 1.0, z)                # z + J^T x
+            step2 = blas.ddot(dq, dq)
+            cap2 = self._cap2
+            scale = 1.0 if step2 <= cap2 else math.sqrt(cap2 / step2)
+            cand = q + scale * dq
         # No joint moves by more than |dq| <= bound: a step shorter than the margin stays
         # inside without looking at the joints; only a longer one is checked joint by joint.
         bound = math.sqrt(step2 if step2 <= cap2 else cap2) + 1e-9
         left = margin - bound if bound < margin else _margin(cand.tolist(), self._lo, self._hi)
         return (cand, left, factor) if left >= 0.0 else None
 
-    def _constrained_step(self, q: np.ndarray, jt: np.ndarray,
-                          err: np.ndarray) -> tuple[np.ndarray, str | None, float]:
+    def _constrained_step(self, q: np.ndarray, jt: np.ndarray, err: np.ndarray,
+                          pull: bool) -> tuple[np.ndarray, str | None, float]:
         """Step with the active set: clamp violators to their limit, freeze them, re-solve.
 
         With gain > 0 it also pulls the free joints toward the rest posture inside the null
@@ -280,7 +323,7 @@ class IkSolver:
         Python floats: for 7 joints that is cheaper than numpy masks. Returns the new q, why it
         is stuck (None if it moved) and its distance to the nearest limit (0 when one is held).
         """
-        gain = self.config.nullspace_gain
+        gain = self._gain if pull else 0.0
         n = self._n
         lo, hi, rest = self._lo, self._hi, self._rest
         jt = np.array(jt, order="F")          # private copy: frozen columns of J get zeroed

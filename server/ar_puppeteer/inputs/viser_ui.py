@@ -48,8 +48,8 @@ from ar_puppeteer.render.link_poses import LinkPoser
 log = logging.getLogger("ar_puppeteer.leader")
 
 SPHERE_RGB = {"IDLE": (255, 150, 0), "HOVER": (40, 100, 255), "GRASPED": (20, 190, 60),
-              "FAULT": (230, 20, 20)}
-SPHERE_OPACITY = {"IDLE": 0.6, "HOVER": 0.65, "GRASPED": 0.65, "FAULT": 0.8}
+              "FAULT": (230, 20, 20), "PARTIAL": (170, 210, 0)}   # PARTIAL: position only
+SPHERE_OPACITY = {"IDLE": 0.6, "HOVER": 0.65, "GRASPED": 0.65, "FAULT": 0.8, "PARTIAL": 0.65}
 GHOST_RGB = {"aligned": (0, 175, 190), "locked": (150, 50, 230)}
 GHOST_OPACITY = {"aligned": 0.3, "locked": 0.5}
 RECORD_HINT = "ar-puppeteer record --robot {robot} --connect {endpoint}"
@@ -244,7 +244,9 @@ class ViserUi(InputDevice):
             self.md_stream = gui.add_markdown("")
             realign = gui.add_button("Realign (leader := follower)")
             self.gripper = gui.add_slider("Gripper closure", min=0.0, max=1.0, step=0.01,
-                                          initial_value=0.0)
+                                          initial_value=0.0, disabled=not cfg.has_gripper)
+            if not cfg.has_gripper:
+                gui.add_markdown(f"{cfg.name} has no gripper: the slider and the trigger do nothing")
             self.rotate = gui.add_checkbox("Rotate gizmo", initial_value=False)
         with gui.add_folder("Robot base", expand_by_default=False):
             self.base_xy = gui.add_vector2("Base x, y (m)", initial_value=(0.0, 0.0), step=0.01)

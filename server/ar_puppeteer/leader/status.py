@@ -50,7 +50,7 @@ class LeaderStatus:
     gripper_m: float                       # leader gripper target, m
     command_q: tuple[float, ...]           # last streamed target (virtual q before the first)
     command_gripper_m: float
-    sphere: str                            # "IDLE" | "HOVER" | "GRASPED" | "FAULT"
+    sphere: str                            # "IDLE" | "HOVER" | "GRASPED" | "FAULT" | "PARTIAL"
     sphere_radius_m: float
     fault_reason: str | None
     grasped: bool
@@ -169,9 +169,12 @@ def _message(teleop, presence, locked: bool, reasons: list[str], endpoint: str,
     if follower is not None and not follower.bound:
         return "aligned; waiting for the follower to accept this leader" + (
             f" ({follower.bind_problem})" if follower.bind_problem else "")
-    sphere = teleop.grasp.state.value
+    sphere = teleop.grasp.shown.value
     if sphere == "FAULT":
         return f"FAULT: {teleop.grasp.fault_reason}; let go and grasp again"
+    if sphere == "PARTIAL":
+        return (f"streaming, held by {teleop.operator}: the arm follows the hand's position "
+                "but cannot turn to its orientation")
     if sphere == "GRASPED":
         return f"streaming, held by {teleop.operator}"
     return "aligned and streaming: drag the sphere to move the arm"
@@ -217,7 +220,7 @@ def build_status(teleop, follower, now: float, seq: int, *, endpoint: str = "",
         t_ns=time.time_ns(), seq=seq, robot=teleop.robot.config.name, follower_endpoint=endpoint,
         connection=presence.word, q=_t(q), qdot=_t(qdot), gripper_m=float(teleop.gripper_m),
         command_q=_t(teleop.command_q), command_gripper_m=float(teleop.command_gripper_m),
-        sphere=sphere.value, sphere_radius_m=teleop.grasp.radius_m,
+        sphere=teleop.grasp.shown.value, sphere_radius_m=teleop.grasp.radius_m,
         fault_reason=teleop.grasp.fault_reason, grasped=sphere.value == "GRASPED",
         streaming=streaming,
         locked=locked, lock_reasons=tuple(lock_reasons), ik_fault=teleop.ik_fault,

@@ -345,7 +345,7 @@ class Teleop:
             self._realign(now, follower, f"by {src}")
             s.pressed = ev.grasp
             return
-        if ev.gripper is not None:
+        if ev.gripper is not None and self.robot.config.has_gripper:
             rc = self.robot.config
             self.gripper_m = rc.gripper_open_m + ev.gripper * (rc.gripper_closed_m - rc.gripper_open_m)
         ee = self.robot.fk(self.arm.q, self._data)
@@ -394,3 +394,4 @@ class Teleop:
             return
         self._target_q = self._goal_q = result.q
         self._target_t, self._target_ee = t, ee
+        self.grasp.partial = result.orientation_partial

@@ -66,8 +66,24 @@ def check_velocity(model: RobotModel, q_from, q_to, dt_s: float,
         count = sum(1 for o in over if o > 1.0)
         more = f" (and {count - 1} more)" if count > 1 else ""
         reasons.append(f"joint {names[worst]} speed {speed[worst]:.2f} rad/s > "
-                       f"{limit[worst]:.2f} rad/s{more}")
+                       f"{limit[worst]:.2f} rad/s{more}{_at_limit(model, b, over)}")
     return VelocityCheck(not reasons, ee_speed, np.array(speed), "; ".join(reasons) or None)
+
+
+AT_LIMIT_RAD = 0.05   # a joint this close to its limit is named "at its limit" in a speed fault
+
+
+def _at_limit(model: RobotModel, q: list[float], over: list[float]) -> str:
+    """Near a joint limit the IK takes large joint steps for small hand motions (the arm is
+    cornered): say so when an over-speed joint ends at its limit, naming the joint."""
+    lo, hi = model.q_min.tolist(), model.q_max.tolist()
+    notes = []
+    for i, o in enumerate(over):
+        if o > 1.0 and min(q[i] - lo[i], hi[i] - q[i]) <= AT_LIMIT_RAD:
+            side, bound = ("upper", hi[i]) if hi[i] - q[i] < q[i] - lo[i] else ("lower", lo[i])
+            notes.append(f"{model.config.arm_joints[i]} is at its {side} limit "
+                         f"({q[i]:.3f} of {bound:.3f} rad)")
+    return f"; {', '.join(notes)}: move away from it or let go and grasp again" if notes else ""
 
 
 def virtual_speed_problems(qdot: list[float], limit_rad_s: float,

@@ -73,6 +73,8 @@ class MujocoBackend(Backend):
         cfg = robot.config
         self._g_lo = min(cfg.gripper_closed_m, cfg.gripper_open_m)
         self._g_hi = max(cfg.gripper_closed_m, cfg.gripper_open_m)
+        # +1 when closing lowers the gripper value (the Panda's fingers, the SO-101's jaw)
+        self._close_sign = 1.0 if cfg.gripper_closed_m <= cfg.gripper_open_m else -1.0
         self.object_names = tuple(o.name for o in self.scene.objects)
         self._obj_at = [b.object_qpos[n] for n in self.object_names]
         self._obj_dof = [b.object_dof[n] for n in self.object_names]
@@ -121,7 +123,8 @@ class MujocoBackend(Backend):
         d.qpos[self._q_at] = self._q0
         g = min(max(self.config.rest_gripper_m, self._g_lo), self._g_hi)
         d.qpos[self._finger_qpos] = g
-        d.ctrl[self.built.gripper_actuator] = g
+        if self._grip_at is not None:
+            d.ctrl[self._grip_at] = g
         self._grip_ctrl, self._squeezing = g, False
         self._place_objects(self.seed)
         mujoco.mj_forward(m, d)
@@ -142,7 +145,8 @@ class MujocoBackend(Backend):
             return
         ctrl = self._ctrl
         ctrl[self._u_at] = tau_nm
-        ctrl[self._grip_at] = self._gripper_ctrl(gripper_target_m)
+        if self._grip_at is not None:
+            ctrl[self._grip_at] = self._gripper_ctrl(gripper_target_m)
         dt = dt_s if dt_s < MAX_STEP_S else MAX_STEP_S
         if dt != self._dt:                 # a pybind property write: only when it changes
             self.model.opt.timestep = self._dt = dt
@@ -189,7 +193,7 @@ class MujocoBackend(Backend):
         opening = self._state.gripper_m
         if self._squeezing and abs(target - opening) < GRASP_BAND_M:
             return self._grip_ctrl          # "hold here" while grasping: keep the grasp force
-        self._squeezing = target < opening - GRASP_BAND_M
+        self._squeezing = (opening - target) * self._close_sign > GRASP_BAND_M
         self._grip_ctrl = target
         return target
 
@@ -205,7 +209,8 @@ class MujocoBackend(Backend):
     def _snapshot(self) -> None:
         qpos = self._qpos
         self._state = BackendState(qpos[self._q_at].tolist(), self._qvel[self._v_at].tolist(),
-                                   self._tau, float(qpos[self._gq_at]))
+                                   self._tau,
+                                   0.0 if self._gq_at is None else float(qpos[self._gq_at]))
 
     # the world: objects, description, reset
     def object_poses(self) -> list[tuple[float, ...]]:

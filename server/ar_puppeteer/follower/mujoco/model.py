@@ -10,10 +10,11 @@ MuJoCo compiles the URDF itself; this module only prepares it and adds what a UR
 - Every robot body gets `gravcomp = 1`, the torque-controlled Panda's own gravity compensation:
   the controller's PD torques act on a weightless arm, exactly like the `sim` backend; a carried
   cube still weighs on it.
-- One motor per arm joint (the controller's torque), and the gripper: the two fingers keep the
-  URDF's mimic coupling (an equality) and are pulled together through a tendon that averages
-  their travel, by one position actuator with a force limit ([mujoco] in the robot TOML), like the
-  Franka Hand's single motor and rack.
+- One motor per arm joint (the controller's torque), and the gripper: the fingers (the Panda's
+  two, which keep the URDF's mimic coupling as an equality; a revolute jaw alone) are pulled
+  through a tendon that averages their travel, by one position actuator with a force limit
+  ([mujoco] in the robot TOML), like the Franka Hand's single motor and rack. An arm without a
+  gripper has neither tendon nor gripper actuator.
 - A site at the end-effector frame (`ee`), which `fusestatic` would otherwise merge away.
 """
 
@@ -29,6 +30,7 @@ import tomllib
 
 from ar_puppeteer.core.config import RobotConfig
 from ar_puppeteer.core.errors import ConfigError
+from ar_puppeteer.core.robot_model import bounded_urdf_xml
 from ar_puppeteer.follower.mujoco.meshes import visual_parts
 from ar_puppeteer.render.assets import resolve
 from ar_puppeteer.follower.mujoco.scene import Body, Scene
@@ -50,23 +52,31 @@ class MujocoRobotConfig:
 
 
 def load_mujoco_config(config: RobotConfig) -> MujocoRobotConfig:
+    """The `[mujoco]` section. An arm without a gripper lists no finger joints and needs no
+    gripper keys; for a revolute jaw the gripper gains are per rad (N m/rad, N m s/rad, N m)."""
     where = f"{config.toml_path.name}[mujoco]"
     raw = tomllib.loads(config.toml_path.read_text()).get("mujoco")
     if raw is None:
         raise ConfigError(f"{config.toml_path.name}: the mujoco backend needs a [mujoco] section "
                           "(finger_joints, gripper_kp_n_per_m, gripper_kv_ns_per_m, "
                           "gripper_force_max_n, visual_faces_per_link); see urdf/panda.toml")
+    gripper = config.has_gripper
     try:
         out = MujocoRobotConfig(
             finger_joints=tuple(str(j) for j in raw["finger_joints"]),
-            gripper_kp_n_per_m=float(raw["gripper_kp_n_per_m"]),
-            gripper_kv_ns_per_m=float(raw["gripper_kv_ns_per_m"]),
-            gripper_force_max_n=float(raw["gripper_force_max_n"]),
+            gripper_kp_n_per_m=float(raw["gripper_kp_n_per_m"]) if gripper else 0.0,
+            gripper_kv_ns_per_m=float(raw["gripper_kv_ns_per_m"]) if gripper else 0.0,
+            gripper_force_max_n=float(raw["gripper_force_max_n"]) if gripper else 0.0,
             visual_faces_per_link=int(raw["visual_faces_per_link"]))
     except KeyError as exc:
         raise ConfigError(f"{where}: missing key {exc} (present: {sorted(raw)})") from None
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{where}: {exc}") from None
+    if not gripper:
+        if out.finger_joints:
+            raise ConfigError(f"{where}.finger_joints: {list(out.finger_joints)} given, but the "
+                              "robot has no [model].gripper_joint")
+        return out
     if config.gripper_joint not in out.finger_joints:
         raise ConfigError(f"{where}.finger_joints {list(out.finger_joints)} must include the "
                           f"gripper joint '{config.gripper_joint}'")
@@ -80,11 +90,11 @@ class BuiltModel:
     model: mujoco.MjModel
     arm_qpos: tuple[int, ...]        # qpos address of each arm joint, config order
     arm_dof: tuple[int, ...]         # dof address of each arm joint
-    gripper_qpos: int                # qpos address of config.gripper_joint
-    gripper_dof: int
+    gripper_qpos: int | None         # qpos address of config.gripper_joint (None: no gripper)
+    gripper_dof: int | None
     finger_qpos: tuple[int, ...]     # every finger joint (the tendon's), gripper joint included
     arm_actuators: tuple[int, ...]   # motor per arm joint
-    gripper_actuator: int
+    gripper_actuator: int | None
     object_qpos: dict[str, int]      # free object -> qpos address of its free joint (xyz, wxyz)
     object_dof: dict[str, int]
     ee_site: int
@@ -92,7 +102,7 @@ class BuiltModel:
 
 def _urdf_xml(config: RobotConfig) -> str:
     """The URDF without visuals, its mesh references made absolute file paths."""
-    root = ET.fromstring(config.urdf_path.read_text())
+    root = ET.fromstring(bounded_urdf_xml(config))   # continuous joints with their range
     for link in root.findall("link"):
         for visual in link.findall("visual"):
             link.remove(visual)
@@ -189,14 +199,17 @@ def build_spec(config: RobotConfig, scene: Scene, cache_dir: Path | None = None)
         act = spec.add_actuator(name=f"motor_{name}", target=name,
                                 trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_motor()
-    tendon = spec.add_tendon(name="gripper")
-    for j in mjc.finger_joints:
-        tendon.wrap_joint(j, 1.0 / len(mjc.finger_joints))
-    grip = spec.add_actuator(name="gripper", target="gripper", trntype=mujoco.mjtTrn.mjTRN_TENDON)
-    grip.set_to_position(kp=mjc.gripper_kp_n_per_m, kv=mjc.gripper_kv_ns_per_m)
-    lo, hi = sorted((config.gripper_closed_m, config.gripper_open_m))
-    grip.ctrlrange, grip.ctrllimited = [lo, hi], True
-    grip.forcerange, grip.forcelimited = [-mjc.gripper_force_max_n, mjc.gripper_force_max_n], True
+    if mjc.finger_joints:
+        tendon = spec.add_tendon(name="gripper")
+        for j in mjc.finger_joints:
+            tendon.wrap_joint(j, 1.0 / len(mjc.finger_joints))
+        grip = spec.add_actuator(name="gripper", target="gripper",
+                                 trntype=mujoco.mjtTrn.mjTRN_TENDON)
+        grip.set_to_position(kp=mjc.gripper_kp_n_per_m, kv=mjc.gripper_kv_ns_per_m)
+        lo, hi = sorted((config.gripper_closed_m, config.gripper_open_m))
+        grip.ctrlrange, grip.ctrllimited = [lo, hi], True
+        grip.forcerange, grip.forcelimited = [-mjc.gripper_force_max_n,
+                                              mjc.gripper_force_max_n], True
 
     world = spec.worldbody
     spec.visual.headlight.ambient = [0.3, 0.3, 0.3]
@@ -232,16 +245,17 @@ def build_model(config: RobotConfig, scene: Scene, cache_dir: Path | None = None
         return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
 
     arm = [jid(n) for n in config.arm_joints]
-    g = jid(config.gripper_joint)
+    g = jid(config.gripper_joint) if mjc.finger_joints else None
     objs = {b.name: jid(b.name) for b in scene.objects}
     return BuiltModel(
         model=m,
         arm_qpos=tuple(int(m.jnt_qposadr[j]) for j in arm),
         arm_dof=tuple(int(m.jnt_dofadr[j]) for j in arm),
-        gripper_qpos=int(m.jnt_qposadr[g]), gripper_dof=int(m.jnt_dofadr[g]),
+        gripper_qpos=None if g is None else int(m.jnt_qposadr[g]),
+        gripper_dof=None if g is None else int(m.jnt_dofadr[g]),
         finger_qpos=tuple(int(m.jnt_qposadr[jid(n)]) for n in mjc.finger_joints),
         arm_actuators=tuple(aid(f"motor_{n}") for n in config.arm_joints),
-        gripper_actuator=aid("gripper"),
+        gripper_actuator=None if g is None else aid("gripper"),
         object_qpos={n: int(m.jnt_qposadr[j]) for n, j in objs.items()},
         object_dof={n: int(m.jnt_dofadr[j]) for n, j in objs.items()},
         ee_site=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "ee"))
