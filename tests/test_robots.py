@@ -214,11 +214,11 @@ def test_speed_fault_names_a_joint_at_its_limit(robot):
     assert f"{robot.config.arm_joints[-1]} is at its upper limit" in vc.reason, vc.reason
 
 
-def test_headset_glb_and_viser_link_poses_build(robot, tmp_path):
+def test_headset_glb_and_viser_link_poses_build(robot):
     from ar_puppeteer.render.assets import load_meshes, mesh_parts
     from ar_puppeteer.render.link_poses import LinkPoser
 
-    meshes = load_meshes(robot.config, tmp_path)
+    meshes = load_meshes(robot.config)   # the user cache: the UIs' tests reuse it
     assert meshes.glb[:4] == b"glTF" and meshes.faces > 0
     parts = mesh_parts(meshes)
     assert all(parts[link] for link in meshes.links), [k for k, v in parts.items() if not v]
@@ -229,7 +229,7 @@ def test_headset_glb_and_viser_link_poses_build(robot, tmp_path):
     assert np.max(np.abs(moved - rest)) > 0.01     # the links follow the joints
 
 
-def test_mujoco_model_builds_from_the_same_urdf(robot, tmp_path):
+def test_mujoco_model_builds_from_the_same_urdf(robot):
     import tomllib
 
     from ar_puppeteer.follower.mujoco.model import build_model
@@ -238,9 +238,9 @@ def test_mujoco_model_builds_from_the_same_urdf(robot, tmp_path):
     cfg = robot.config
     if "mujoco" not in tomllib.loads(cfg.toml_path.read_text()):
         with pytest.raises(ConfigError, match=rf"{cfg.toml_path.name}: the mujoco backend needs"):
-            build_model(cfg, load_scene("stack"), tmp_path)
+            build_model(cfg, load_scene("stack"))
         return
-    built = build_model(cfg, load_scene("stack"), tmp_path)
+    built = build_model(cfg, load_scene("stack"))
     m = built.model
     assert len(built.arm_qpos) == cfg.n_joints and len(built.arm_actuators) == cfg.n_joints
     assert (built.gripper_actuator is not None) == cfg.has_gripper
@@ -253,21 +253,24 @@ def test_mujoco_model_builds_from_the_same_urdf(robot, tmp_path):
         assert any(m.geom_contype[g] & 1 or m.geom_conaffinity[g] & 1 for g in geoms)
 
 
-def test_a_leader_streams_to_a_real_follower_of_each_robot(robot, follower_proc):
+def _leader_drags_follower(robot: RobotModel, fp) -> None:
+    """A real Leader on a real follower (a process, or a FollowerNode in-process): aligned,
+    streaming, and a 3 cm drag upward moves the follower's end effector by at least 2 cm."""
     from ar_puppeteer.leader.loop import Leader, LeaderConfig
     from ar_puppeteer.transport.link import LinkConfig, StateSubscriber, open_session
     from waiting import wait_until
 
-    fp = follower_proc(robot=robot.config.name)
-    leader = Leader(robot, LinkConfig(mode="client", connect=(fp.endpoint,)), fp.keys,
+    name = robot.config.name
+    endpoint = fp.endpoint if hasattr(fp, "endpoint") else fp.listen[0]
+    leader = Leader(robot, LinkConfig(mode="client", connect=(endpoint,)), fp.keys,
                     LeaderConfig(rate_hz=50.0))
-    session = open_session(LinkConfig(mode="client", connect=(fp.endpoint,)))
+    session = open_session(LinkConfig(mode="client", connect=(endpoint,)))
     states = StateSubscriber(session, fp.keys, robot.config.n_joints)
     leader.start()
     try:
         wait_until(lambda: not leader.status().locked and leader.status().streaming, 20.0,
-                   f"{robot.config.name}: leader aligned and streaming")
-        first = wait_until(states.latest, 5.0, "a follower state")
+                   f"{name}: leader aligned and streaming")
+        first = wait_until(states.latest, 5.0, f"{name}: a follower state")
         ee0 = leader.base_pose() * robot.fk(np.asarray(first.q))
         for k in range(31):
             pose = pin.SE3(ee0.rotation, ee0.translation + np.array([0.0, 0.0, 0.001 * k]))
@@ -275,14 +278,40 @@ def test_a_leader_streams_to_a_real_follower_of_each_robot(robot, follower_proc)
             time.sleep(0.02)
 
         def risen():
-            st = states.latest()
-            z = (leader.base_pose() * robot.fk(np.asarray(st.q))).translation[2]
+            z = (leader.base_pose() * robot.fk(np.asarray(states.latest().q))).translation[2]
             return z - ee0.translation[2] if z - ee0.translation[2] > 0.02 else None
 
-        wait_until(risen, 5.0, f"{robot.config.name}: the follower EE rises 2 cm "
+        wait_until(risen, 5.0, f"{name}: the follower EE rises 2 cm "
                                f"({leader.status().sphere}, {leader.status().fault_reason})")
-        assert leader.status().sphere in ("GRASPED", "PARTIAL")
+        assert leader.status().sphere in ("GRASPED", "PARTIAL"), leader.status().fault_reason
     finally:
         leader.stop()
         states.close()
         session.close()
+
+
+def test_a_leader_drives_an_in_process_follower_node(robot, free_port):
+    """The follower node in-process (its real zenoh router, validation and 1 kHz loop on the
+    sim backend): quick enough to run for every robot."""
+    from ar_puppeteer.follower.node import FollowerNode, FollowerOptions
+
+    opts = FollowerOptions(robot=robot.config.name, listen=(f"tls/127.0.0.1:{free_port}",),
+                           rt_priority=0)
+    with FollowerNode(opts) as node:
+        _leader_drags_follower(robot, node)
+
+
+def test_follower_processes_start_for_every_robot_and_follow(follower_proc):
+    """`ar-puppeteer follower --robot NAME` for every robot, started side by side (the process
+    checks the config, the gains' stability and opens its router); one of them is then driven
+    by a leader end to end."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(len(ROBOTS)) as pool:
+        procs = dict(zip(ROBOTS, pool.map(lambda name: follower_proc(robot=name), ROBOTS)))
+    assert all(fp.alive() for fp in procs.values())
+    fewest = min(ROBOTS, key=lambda name: load_robot(name).n_joints)
+    for name, fp in procs.items():
+        if name != fewest:
+            fp.terminate(3.0)      # five 1 kHz loops on a 2-core machine would starve the sixth
+    _leader_drags_follower(RobotModel.load(fewest), procs[fewest])

@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +24,14 @@ import numpy as np
 from ar_puppeteer.core.config import RobotConfig
 from ar_puppeteer.core.errors import ArPuppeteerError
 
-_FORMAT_VERSION = 3  # bump when the conversion changes, so old caches are not reused
+_FORMAT_VERSION = 4  # bump when the conversion changes, so old caches are not reused
+# A mesh this many times over its face budget is first clustered (see _cluster) to about
+# _CLUSTER_TO times the budget, then decimated by quadric error. The CAD exports of the SO-101
+# (30-70k faces per link) took fast_simplification ~5 s per link here and still ended 5x over
+# budget (a 2.8 MB GLB); clustered first they take ~0.4 s and meet it. The Panda's COLLADA
+# meshes stay under 9x and are decimated as before.
+_CLUSTER_ABOVE = 10.0
+_CLUSTER_TO = 4.0
 
 
 class MeshError(ArPuppeteerError):
@@ -89,6 +97,28 @@ def _cache_key(config: RobotConfig, visuals, max_faces_per_link: int) -> str:
     return h.hexdigest()[:16]
 
 
+def _cluster(vertices: np.ndarray, faces: np.ndarray, target_faces: int):
+    """Vertex clustering: snap vertices to a grid whose cell gives about `target_faces` faces
+    over the mesh's area, average each cell, drop the faces that collapse."""
+    v = np.asarray(vertices, dtype=float)
+    f = np.asarray(faces, dtype=np.int64)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    area = 0.5 * float(np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
+    cell = math.sqrt(area / max(target_faces / 2.0, 1.0))
+    if not cell > 0:
+        return v, f
+    key = np.floor((v - v.min(axis=0)) / cell).astype(np.int64)
+    span = key.max(axis=0) + 1
+    flat = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
+    _, inv = np.unique(flat, return_inverse=True)
+    inv = inv.ravel()
+    count = np.bincount(inv)
+    nv = np.stack([np.bincount(inv, weights=v[:, k]) / count for k in range(3)], axis=1)
+    nf = inv[f]
+    keep = (nf[:, 0] != nf[:, 1]) & (nf[:, 1] != nf[:, 2]) & (nf[:, 0] != nf[:, 2])
+    return nv, nf[keep]
+
+
 def merged_color_parts(placed, max_faces: int) -> list[tuple[object, tuple[int, ...]]]:
     """Load meshes (`placed`: (path, 4x4 placement) pairs), merge them per material colour and
     decimate the merged meshes to share `max_faces` in proportion to their size; returns
@@ -122,9 +152,13 @@ def merged_color_parts(placed, max_faces: int) -> list[tuple[object, tuple[int, 
         n = len(merged.faces)
         budget = max(12, int(max_faces * n / max(total, 1)))
         if n > budget:
-            v, f = fast_simplification.simplify(np.asarray(merged.vertices, np.float32),
-                                                np.asarray(merged.faces, np.int64),
-                                                target_reduction=1.0 - budget / n)
+            v, f = np.asarray(merged.vertices), np.asarray(merged.faces)
+            if n > _CLUSTER_ABOVE * budget:
+                v, f = _cluster(v, f, int(_CLUSTER_TO * budget))
+            if len(f) > budget:
+                v, f = fast_simplification.simplify(np.asarray(v, np.float32),
+                                                    np.asarray(f, np.int64),
+                                                    target_reduction=1.0 - budget / len(f))
             merged = trimesh.Trimesh(v, f, process=True)
         if len(merged.faces) > 0:
             parts.append((merged, color))

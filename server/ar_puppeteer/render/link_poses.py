@@ -35,7 +35,7 @@ class LinkPoser:
         for name in self.links:
             if not self.model.existFrame(name):
                 raise LinkPoseError(f"mesh link '{name}' is not a frame of {config.urdf_path.name}")
-            self.frame_ids.append(self.model.getFrameId(name))
+            self.frame_ids.append(self.model.getFrameId(name, pin.BODY))
         model = self.model
         self.parents = tuple(self._parent(fid) for fid in self.frame_ids)
         self.arm_idx = [model.joints[model.getJointId(j)].idx_q for j in config.arm_joints]
