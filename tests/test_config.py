@@ -204,3 +204,77 @@ def test_override_names_valid_choices():
         with_follower(cfg, smoothing="fast")
     with pytest.raises(ConfigError, match="unknown gain set 'x'; valid: paper, derived"):
         with_follower(cfg, gain_set_name="x")
+
+
+# --- every shipped robot: a wrong value is one ConfigError naming the file and the field -------
+
+def _variant(tmp_path: Path, robot: str, edit) -> Path:
+    return write(tmp_path, edit((robots_dir() / f"{robot}.toml").read_text()), f"{robot}_variant.toml")
+
+
+@pytest.mark.parametrize("robot", available_robots())
+@pytest.mark.parametrize("key, section, line, field", [
+    ("ee_frame", "model", 'ee_frame = "nowhere"', "[model].ee_frame"),
+    ("arm_joints", "model", None, "[model].arm_joints"),
+    ("rest_q_rad", "posture", "rest_q_rad = [0.0]", "[posture].rest_q_rad"),
+    ("velocity_max_rad_s", "limits", "velocity_max_rad_s = [1.0]", "[limits].velocity_max_rad_s"),
+    ("torque_max_nm", "limits", "torque_max_nm = [1, 1, 1, 1, 1, 1, 1, 1, 1]",
+     "[limits].torque_max_nm"),
+    ("divergence_rad", "thresholds", 'divergence_rad = "a lot"', "[thresholds].divergence_rad"),
+])
+def test_every_robot_names_the_file_and_field(tmp_path, robot, key, section, line, field):
+    if line is None:   # the right number of joints, one of them not in the URDF
+        first = load_robot(robot).arm_joints[0]
+        path = _variant(tmp_path, robot, lambda t: t.replace(f'"{first}"', '"not_a_joint"', 1))
+    else:
+        path = _variant(tmp_path, robot, lambda t: replace_line(t, key, line, section))
+    with pytest.raises(ConfigError) as exc:
+        load_robot(path)
+    assert str(exc.value).startswith(f"{robot}_variant.toml"), exc.value
+    assert field in str(exc.value), exc.value
+
+
+def test_shipped_grippers():
+    so101, z1, panda = load_robot("so101"), load_robot("z1"), load_robot("panda")
+    assert so101.has_gripper and so101.gripper_unit == "rad" and so101.gripper_joint == "gripper"
+    assert z1.has_gripper and z1.gripper_unit == "rad"
+    assert panda.has_gripper and panda.gripper_unit == "m"
+    for name in ("ur5", "kinova", "xarm7"):
+        cfg = load_robot(name)
+        assert not cfg.has_gripper and cfg.joint_names[-1] == "no_gripper"
+        assert cfg.gripper_open_m == cfg.gripper_closed_m == cfg.rest_gripper_m == 0.0
+    assert load_robot("so101").n_joints == 5 and load_robot("ur5").n_joints == 6
+    assert load_robot("kinova").continuous_joint_limit_rad == pytest.approx(6.2832)
+
+
+@pytest.mark.parametrize("robot, edit, message", [
+    # a revolute jaw given in metres (and a prismatic finger in rad)
+    ("so101", lambda t: t.replace("gripper_open_rad", "gripper_open_m")
+                        .replace("gripper_closed_rad", "gripper_closed_m")
+                        .replace("rest_gripper_rad", "rest_gripper_m"),
+     "[model].gripper_joint 'gripper' is revolute in the URDF but its range is given in m"),
+    ("panda", lambda t: t.replace("gripper_open_m", "gripper_open_rad")
+                        .replace("gripper_closed_m", "gripper_closed_rad")
+                        .replace("rest_gripper_m", "rest_gripper_rad"),
+     "is prismatic in the URDF but its range is given in rad"),
+    ("so101", lambda t: t.replace("gripper_open_rad = 1.2", "gripper_open_rad = 3.0"),
+     "[model].gripper_open_rad: 3.0 is outside the URDF range"),
+    ("so101", lambda t: t.replace("rest_gripper_rad = 0.3", "rest_gripper_rad = 1.5"),
+     "[posture].rest_gripper_rad: 1.5 is outside the gripper range"),
+    ("so101", lambda t: t.replace('gripper_joint = "gripper"', 'gripper_joint = "jaw"'),
+     "[model].gripper_joint: unknown joints ['jaw']"),
+    ("so101", lambda t: t.replace("gripper_open_rad = 1.2\n", "gripper_open_rad = 1.2\ngripper_open_m = 0.1\n"),
+     "exactly one of them"),
+    ("ur5", lambda t: t.replace('ee_frame = "tool0"', 'ee_frame = "tool0"\ngripper_open_m = 0.04'),
+     "['gripper_open_m'] given but no [model].gripper_joint"),
+    ("kinova", lambda t: replace_line(t, "continuous_joint_limit_rad", None, "limits"),
+     "[limits].continuous_joint_limit_rad: joints ['j2s6s200_joint_1', 'j2s6s200_joint_4', "
+     "'j2s6s200_joint_6'] are continuous"),
+    ("kinova", lambda t: t.replace("continuous_joint_limit_rad = 6.2832", "continuous_joint_limit_rad = -1"),
+     "[limits].continuous_joint_limit_rad: must be finite and > 0"),
+])
+def test_gripper_and_joint_type_errors_name_the_field(tmp_path, robot, edit, message):
+    with pytest.raises(ConfigError) as exc:
+        load_robot(_variant(tmp_path, robot, edit))
+    assert str(exc.value).startswith(f"{robot}_variant.toml"), exc.value
+    assert message in str(exc.value), exc.value

@@ -88,7 +88,29 @@ def test_transitions(steps, expected):
 
 
 def test_state_names_are_the_wire_values():
-    assert [s.value for s in SphereState] == ["IDLE", "HOVER", "GRASPED", "FAULT"]
+    assert [s.value for s in SphereState] == ["IDLE", "HOVER", "GRASPED", "FAULT", "PARTIAL"]
+
+
+def test_partial_is_shown_only_while_grasped_and_cleared_by_any_end_of_the_hold():
+    ee = pin.SE3.Identity()
+    g = Grasp(0.08)
+    g.update(ee, True, ee)
+    assert g.state is SphereState.GRASPED and g.shown is SphereState.GRASPED
+    g.partial = True                          # the leader: IK reached the position only
+    assert g.shown is SphereState.PARTIAL and g.state is SphereState.GRASPED
+    g.update(ee, True, ee)                    # still held: still shown partial
+    assert g.shown is SphereState.PARTIAL
+    g.update(ee, False, ee)                   # let go
+    assert not g.partial and g.shown is SphereState.HOVER
+    g.update(ee, True, ee)
+    g.partial = True
+    g.fault("IK: no convergence")
+    assert g.shown is SphereState.FAULT and not g.partial
+    g.update(ee, False, ee)
+    g.update(ee, True, ee)
+    g.partial = True
+    g.release()
+    assert not g.partial and g.shown is not SphereState.PARTIAL
 
 
 def assert_se3_close(a: pin.SE3, b: pin.SE3, tol=1e-12):

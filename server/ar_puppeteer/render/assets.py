@@ -115,8 +115,13 @@ def _cluster(vertices: np.ndarray, faces: np.ndarray, target_faces: int):
     count = np.bincount(inv)
     nv = np.stack([np.bincount(inv, weights=v[:, k]) / count for k in range(3)], axis=1)
     nf = inv[f]
-    keep = (nf[:, 0] != nf[:, 1]) & (nf[:, 1] != nf[:, 2]) & (nf[:, 0] != nf[:, 2])
-    return nv, nf[keep]
+    nf = nf[(nf[:, 0] != nf[:, 1]) & (nf[:, 1] != nf[:, 2]) & (nf[:, 0] != nf[:, 2])]
+    # A thin wall collapses onto itself: two faces on the same three cells, facing opposite
+    # ways (their vertex normals would cancel). Keep one face per vertex set.
+    _, first = np.unique(np.sort(nf, axis=1), axis=0, return_index=True)
+    nf = nf[np.sort(first)]
+    used, compact = np.unique(nf, return_inverse=True)   # drop the cells no face uses
+    return nv[used], compact.reshape(nf.shape)
 
 
 def merged_color_parts(placed, max_faces: int) -> list[tuple[object, tuple[int, ...]]]:
@@ -160,6 +165,9 @@ def merged_color_parts(placed, max_faces: int) -> list[tuple[object, tuple[int, 
                                                     np.asarray(f, np.int64),
                                                     target_reduction=1.0 - budget / len(f))
             merged = trimesh.Trimesh(v, f, process=True)
+            if n > _CLUSTER_ABOVE * budget:   # clustering can leave slivers of no area
+                merged.update_faces(merged.nondegenerate_faces())
+                merged.remove_unreferenced_vertices()
         if len(merged.faces) > 0:
             parts.append((merged, color))
     return parts
