@@ -15,7 +15,12 @@ Peers, timed on the same cases in alternating blocks:
 - ours without chord steps (a fresh Jacobian every iteration): what that one trick buys.
 Target for ours: drag median <= 35 us on a quiet 2-core VM.
 
-Run: python bench/ik.py [--samples N] [--seed S]
+Then every shipped arm (`available_robots()`), ours only, on the same two kinds of case built
+from its own model: median / p99 and success per arm. For arms with fewer than 6 joints a third
+suite turns the hand by 0-25 deg at random (mostly outside what the arm can do): success there
+is converged with the position within 1 mm; the share marked `orientation_partial` is printed.
+
+Run: python bench/ik.py [--samples N] [--arm-samples M] [--seed S] [--arms panda,so101]
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pinocchio as pin  # noqa: E402
+from ar_puppeteer.core.config import available_robots  # noqa: E402
 from ar_puppeteer.core.ik import IkConfig, IkSolver  # noqa: E402
 from ar_puppeteer.core.robot_model import RobotModel  # noqa: E402
 
@@ -157,10 +163,72 @@ def run(solvers: dict, robot: RobotModel, cases, block: int = 100) -> dict:
     return out
 
 
+def turned_cases(robot: RobotModel, rng: np.random.Generator, count: int):
+    """(q_start, target) with the hand moved 1-2 cm and turned 0-25 deg about a random axis."""
+    span = robot.q_max - robot.q_min
+    lo, hi = robot.q_min + 0.05 * span, robot.q_max - 0.05 * span
+    data = robot.new_data()
+    out = []
+    for _ in range(count):
+        q0 = rng.uniform(lo, hi)
+        ee = robot.fk(q0, data)
+        axis = rng.normal(size=3)
+        turn = pin.exp3(axis / np.linalg.norm(axis) * rng.uniform(0.0, math.radians(25)))
+        step = rng.normal(size=3)
+        move = step / np.linalg.norm(step) * rng.uniform(0.01, 0.02)
+        out.append((q0, pin.SE3(ee.rotation @ turn, ee.translation + move)))
+    return out
+
+
+def arms_table(names: list[str], samples: int, seed: int) -> None:
+    """Ours on every arm: drag and jump (reachable by construction), and turned hands."""
+    print(f"\nPer arm, ar_puppeteer IkSolver, {samples} samples per suite, seed {seed}, "
+          f"load average {os.getloadavg()[0]:.1f}")
+    header = f"{'arm':8s} {'dof':>3s} {'suite':26s} {'median us':>10s} {'p99 us':>9s} " \
+             f"{'mean it':>8s} {'success':>8s} {'partial':>8s}"
+    print(header)
+    print("-" * len(header))
+    for name in names:
+        robot = RobotModel.load(name)
+        rng = np.random.default_rng(seed)
+        solver = IkSolver(robot)
+        unpack = lambda r: (r.q, r.converged, r.iterations)  # noqa: E731
+        suites = {
+            "drag 1-2 cm / 2-5 deg": sample_cases(robot, rng, samples, (0.01, 0.02),
+                                                   (math.radians(2), math.radians(5))),
+            "jump 10-20 cm / 0-20 deg": sample_cases(robot, rng, samples, (0.10, 0.20),
+                                                      (0.0, math.radians(20))),
+        }
+        for suite, cases in suites.items():
+            r = run({"ours": (solver.solve, unpack)}, robot, cases)["ours"]
+            print(f"{name:8s} {robot.nq:3d} {suite:26s} {r['median']:10.1f} {r['p99']:9.1f} "
+                  f"{r['iters']:8.2f} {r['success'] * 100:7.1f}% {'':>8s}")
+        if robot.nq < 6:
+            cases = turned_cases(robot, rng, samples)
+            times, ok, partial, iters = [], 0, 0, []
+            data = robot.new_data()
+            for q0, target in cases:
+                t0 = time.perf_counter_ns()
+                res = solver.solve(target, q0)
+                times.append((time.perf_counter_ns() - t0) / 1e3)
+                iters.append(res.iterations)
+                dp = float(np.linalg.norm(robot.fk(res.q, data).translation - target.translation))
+                ok += res.converged and dp <= 1e-3 and robot.within_limits(res.q)
+                partial += res.orientation_partial
+            print(f"{name:8s} {robot.nq:3d} {'turned hand 1-2 cm/0-25 deg':26s} "
+                  f"{np.median(times):10.1f} {np.percentile(times, 99):9.1f} "
+                  f"{np.mean(iters):8.2f} {ok / len(cases) * 100:7.1f}% "
+                  f"{partial / len(cases) * 100:7.1f}%")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=3000)
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--arm-samples", type=int, default=1000,
+                        help="samples per suite in the per-arm table (0: skip it)")
+    parser.add_argument("--arms", default=",".join(available_robots()),
+                        help="comma-separated robots for the per-arm table")
     args = parser.parse_args()
     robot = RobotModel.load("panda")
     rng = np.random.default_rng(args.seed)
@@ -202,6 +270,8 @@ def main() -> int:
             if b is not a:
                 print(f"{suite:26s} {'ratio ' + short[name] + ' / ours':22s} "
                       f"{b['median'] / a['median']:9.2f}x {b['p99'] / a['p99']:8.2f}x")
+    if args.arm_samples > 0:
+        arms_table([a for a in args.arms.split(",") if a], args.arm_samples, args.seed)
     return 0
 
 

@@ -29,11 +29,23 @@ import math
 
 import numpy as np
 import pinocchio as pin
+from scipy.linalg import lapack
+
+_I3 = np.eye(3)
 
 
 def _dpinv(a: np.ndarray, damping: float) -> np.ndarray:
-    """Damped pseudo-inverse a^T (a a^T + damping I)^-1 of a (3 x n) block."""
-    return a.T @ np.linalg.solve(a @ a.T + damping * np.eye(a.shape[0]), np.eye(a.shape[0]))
+    """Damped pseudo-inverse a^T (a a^T + damping I)^-1 of a (3 x n) block, as the transpose of
+    (a a^T + damping I)^-1 a: one LAPACK Cholesky solve (`dposv`), ~10x cheaper here than
+    `np.linalg.solve` on these 3x3 systems."""
+    _, x, info = lapack.dposv(a @ a.T + damping * _I3, a)
+    if info != 0:
+        return np.zeros((a.shape[1], 3))
+    return x.T
+
+
+def _norm(v: np.ndarray) -> float:
+    return math.sqrt(float(v.dot(v)))
 
 
 class PartialPoseIk:
@@ -66,12 +78,12 @@ class PartialPoseIk:
         orientation part is halved, down to none (backtracking on the primary task)."""
         s = self.s
         j = pin.getFrameJacobian(s._model, s._data, s._fid, pin.LOCAL_WORLD_ALIGNED)
-        worst = max(float(np.linalg.norm(e_p)), s.config.tol_position_m)
+        worst = max(_norm(e_p), s.config.tol_position_m)
         for scale in (1.0, 0.5, 0.25, 0.125, 0.0):
             cand, size2 = self._limited_step(q, j, e_p, e_o, scale)
             pin.forwardKinematics(s._model, self._trial, cand)
             pos = pin.updateFramePlacement(s._model, self._trial, s._fid).translation
-            if scale == 0.0 or float(np.linalg.norm(target.translation - pos)) <= worst:
+            if scale == 0.0 or _norm(target.translation - pos) <= worst:
                 return cand, size2
         return cand, size2
 
@@ -94,18 +106,18 @@ class PartialPoseIk:
             # so a long orientation step never slows the position down.
             cap = s.config.max_step_rad
             base = fixed + dq1
-            size1 = float(np.linalg.norm(base))
+            size1 = _norm(base)
             if size1 >= cap:
                 dq, dq2 = base * (cap / size1), dq2 * 0.0
             else:
-                size2 = float(np.linalg.norm(dq2))
+                size2 = _norm(dq2)
                 if size1 + size2 > cap:
                     dq2 = dq2 * ((cap - size1) / size2)
                 dq = base + dq2
             cand = q + dq
             out = free & ((cand < lo) | (cand > hi))
             if not out.any():
-                return cand, float(np.linalg.norm(dq2))
+                return cand, _norm(dq2)
             limit = np.where(cand < lo, lo, hi)
             fixed = np.where(out, limit - q, fixed)
             free &= ~out
@@ -120,7 +132,7 @@ class PartialPoseIk:
         best, idle = math.inf, 0
         for it in range(cfg.max_iterations + 1):
             e_p, e_o, pose = self.errors(q, target)
-            pos, rot = float(np.linalg.norm(e_p)), float(np.linalg.norm(e_o))
+            pos, rot = _norm(e_p), _norm(e_o)
             if not (math.isfinite(pos) and math.isfinite(rot)):
                 return s._not_finite(q, it)
             # Done: position within tolerance, and the orientation too, or as good as this arm
