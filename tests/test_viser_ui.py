@@ -98,7 +98,8 @@ def test_one_colour_one_meaning():
     """Red is a sphere FAULT only; a locked ghost has its own colour; the idle sphere is no
     white on a white page; the leader arm keeps the robot's materials, never a ghost tint."""
     assert GHOST_RGB["locked"] != SPHERE_RGB["FAULT"]
-    assert len(set(SPHERE_RGB.values()) | set(GHOST_RGB.values())) == 6
+    # five sphere states (PARTIAL: a 5-joint arm follows position only), two ghost colours
+    assert len(set(SPHERE_RGB.values()) | set(GHOST_RGB.values())) == 7
     r, g, b = SPHERE_RGB["IDLE"]
     assert max(r, g, b) - min(r, g, b) > 150, "the idle sphere is a saturated colour"
 
