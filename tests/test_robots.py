@@ -136,6 +136,25 @@ def test_fewer_than_six_joints_follow_position_and_mark_the_orientation(name):
     assert shown[0] == "GRASPED" and "PARTIAL" in shown
 
 
+def test_trigger_drives_the_gripper_in_its_unit_or_does_nothing(robot):
+    """The trigger (0 open .. 1 closed) maps onto the gripper joint's range; an arm without a
+    gripper keeps sending 0, whatever the trigger says."""
+    cfg = robot.config
+    teleop = Teleop(robot)
+    t = 10.0
+    state = FollowerState(robot.q_rest.copy(), np.zeros(robot.nq), cfg.rest_gripper_m, 0, t, 1)
+    teleop.step(t, [], FollowerView(state))
+    for closure, want in ((1.0, cfg.gripper_closed_m), (0.0, cfg.gripper_open_m),
+                          (0.5, 0.5 * (cfg.gripper_open_m + cfg.gripper_closed_m))):
+        t += 0.02
+        state = FollowerState(teleop.arm.q, np.zeros(robot.nq), cfg.rest_gripper_m, 0, t, 1)
+        out = teleop.step(t, [InputEvent("zenoh:op", None, gripper=closure, t_s=t)],
+                          FollowerView(state))
+        assert out.command is not None and out.command.gripper_m == pytest.approx(want)
+        if not cfg.has_gripper:
+            assert out.command.gripper_m == 0.0
+
+
 def test_gains_are_derived_and_stable(robot):
     cfg = robot.config
     va = check_stability(robot, cfg.virtual_arm, cfg.virtual_arm_substep_s)

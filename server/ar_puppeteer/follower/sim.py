@@ -1,5 +1,7 @@
-"""`sim` backend: the Panda simulated with the shared `ArmDynamics`, gravity-compensated like the
-real robot's torque controller, integrated on whatever `dt_s` the controller measured."""
+"""`sim` backend: the robot's arm simulated with the shared `ArmDynamics`, gravity-compensated
+like a torque-controlled arm's own controller, integrated on whatever `dt_s` the controller
+measured. The gripper is a first-order lag toward its target, in the gripper joint's unit (and
+stays at 0 on an arm without a gripper, whose range is 0 .. 0)."""
 
 from __future__ import annotations
 
@@ -52,4 +54,4 @@ class SimBackend(Backend):
         self.connected = False
 
 
-register_backend("sim", SimBackend, summary="the Panda simulated in-process (no robot needed)")
+register_backend("sim", SimBackend, summary="the robot's arm simulated in-process (no robot needed)")

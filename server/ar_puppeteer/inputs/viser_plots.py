@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import collections
 import math
+import os
 import time
 
 import numpy as np
@@ -37,7 +38,10 @@ class LivePlots:
         self.updates = 0
         x_time = {"x": {"time": False}}
         empty = np.zeros(1)
-        short = [name.replace("panda_", "") for name in joint_names]
+        # Legend labels without the prefix every joint name shares ("panda_", "j2s6s200_").
+        prefix = os.path.commonprefix(list(joint_names)) if len(joint_names) > 1 else ""
+        prefix = prefix[:prefix.rfind("_") + 1]
+        short = [name[len(prefix):] or name for name in joint_names]
         self.error = gui.add_uplot(
             (empty,) + (empty,) * self.n,
             ({"label": "s"},) + tuple({"label": s, "stroke": JOINT_COLOURS[i % 7], "width": 1.5}

@@ -44,4 +44,4 @@ def _make(robot, options: MujocoOptions) -> Backend:
 
 
 register_backend("mujoco", _make, MujocoOptions,
-                 summary="the Panda and a scene with contact (table, cubes) in MuJoCo")
+                 summary="the robot's arm and a scene with contact (table, cubes) in MuJoCo")
