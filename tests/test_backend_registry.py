@@ -12,7 +12,7 @@ from ar_puppeteer.core.config import load_robot
 from ar_puppeteer.core.errors import ConfigError
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.follower import backend as reg
-from ar_puppeteer.follower.node import parse_cli
+from ar_puppeteer.apps.follower import parse_cli
 from ar_puppeteer.follower.ros2 import Ros2Backend, Ros2Options
 
 
@@ -72,7 +72,7 @@ def test_option_names_may_not_clash_with_the_followers(monkeypatch):
 
 
 def test_listing_backends_imports_no_hardware_driver():
-    code = ("import sys; from ar_puppeteer.follower.node import parse_cli; "
+    code = ("import sys; from ar_puppeteer.apps.follower import parse_cli; "
             "from ar_puppeteer.follower.backend import backend_names; backend_names(); "
             "parse_cli(['--backend', 'franky', '--robot-ip', '1.2.3.4']); "
             "assert 'franky' not in sys.modules and 'franky_sim' not in sys.modules, 'franky imported'")

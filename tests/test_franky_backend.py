@@ -135,7 +135,7 @@ def test_unreachable_robot_ip_is_one_clear_error():
 
 
 def test_robot_ip_is_required_and_every_option_is_documented(capsys):
-    from ar_puppeteer.follower.node import parse_cli
+    from ar_puppeteer.apps.follower import parse_cli
     with pytest.raises(SystemExit) as exc:
         parse_cli(["--backend", "franky"])
     assert exc.value.code == 2 and "--robot-ip" in capsys.readouterr().err

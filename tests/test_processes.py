@@ -12,7 +12,7 @@ import time
 import pytest
 from ar_puppeteer import cli
 from ar_puppeteer.apps import demo, leader, record
-from ar_puppeteer.follower import node
+from ar_puppeteer.apps import follower as follower_app
 from ar_puppeteer import client
 from ar_puppeteer.recorder import replay
 from ar_puppeteer.security import pki
@@ -42,9 +42,9 @@ def _cases(pki_dir, foreign, tmp):
         (demo.main, ["--port", "70000"], "--port 70000 is outside 0-65535"),
         (demo.main, ["--follower-port", "-1"], "--follower-port -1 is outside 0-65535"),
         (leader.main, ["--xr-port", "65536"], "--xr-port 65536 is outside 0-65535"),
-        (node.main, ["--listen", "tls/127.0.0.1:70000"], "port 70000 is outside 0-65535"),
-        (node.main, ["--listen", "tcp/0.0.0.0:7447"], "refusing to listen on tcp/0.0.0.0:7447 without TLS"),
-        (node.main, ["--listen", "udp/127.0.0.1:7447"], "protocol 'udp' is not one of tls, tcp"),
+        (follower_app.main, ["--listen", "tls/127.0.0.1:70000"], "port 70000 is outside 0-65535"),
+        (follower_app.main, ["--listen", "tcp/0.0.0.0:7447"], "refusing to listen on tcp/0.0.0.0:7447 without TLS"),
+        (follower_app.main, ["--listen", "udp/127.0.0.1:7447"], "protocol 'udp' is not one of tls, tcp"),
         (leader.main, ["--connect", "tcp/127.0.0.1:7447"], "is plain TCP: use tls/"),
         (leader.main, ["--cert", str(tmp / "nope.pem"), "--key", str(tmp / "nope.key")], "no such file"),
         (leader.main, ["--cert", str(own / "leader.crt"), "--key", str(own / "viewer.key")],
@@ -59,7 +59,7 @@ def _cases(pki_dir, foreign, tmp):
         (client.main, ["state", "--tls-cert", str(own / "viewer.crt")], "give all of --tls-ca"),
         (client.main, ["step", "--joint", "9"], "--joint 9 must be 1..7"),
         (replay.main, [str(tmp / "no-dataset")], "no-dataset"),
-        (node.main, ["--robot", "nope"], "unknown robot 'nope'"),
+        (follower_app.main, ["--robot", "nope"], "unknown robot 'nope'"),
     ]
 
 
@@ -91,7 +91,7 @@ def _check_cases(capfd, cases):
 
 def test_credentials_missing_say_how_to_pair(capfd, tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path))   # a machine that never paired
-    assert node.main([]) == 2
+    assert follower_app.main([]) == 2
     err = capfd.readouterr().err
     assert "no 'follower' credentials" in err and "ar-puppeteer pair" in err and "--insecure" in err
 

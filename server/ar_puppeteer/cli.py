@@ -12,7 +12,7 @@ import sys
 COMMANDS = {
     "demo": ("ar_puppeteer.apps.demo", "leader + supervised sim follower on one machine"),
     "leader": ("ar_puppeteer.apps.leader", "the leader alone (viser UI, headset server)"),
-    "follower": ("ar_puppeteer.follower.node", "the follower process (sim or real backend)"),
+    "follower": ("ar_puppeteer.apps.follower", "the follower process (sim or real backend)"),
     "probe": ("ar_puppeteer.client", "headless client: stream targets, read states, liveliness"),
     "record": ("ar_puppeteer.apps.record", "record demonstrations to a LeRobot v3 dataset"),
     "replay": ("ar_puppeteer.recorder.replay", "replay a recorded episode on a follower"),

@@ -18,26 +18,20 @@ from __future__ import annotations
 import json
 import logging
 import secrets
-import sys
 import threading
 import time
-from dataclasses import dataclass, fields, make_dataclass
-from typing import Annotated, Any, Callable
+from typing import Any, Callable
 
 import zenoh
 
-from ar_puppeteer.apps.options import LogOptions, RobotOptions, Secured, SecurityOptions
 from ar_puppeteer.core.config import RobotConfig, load_robot, with_follower
-from ar_puppeteer.core.errors import ArPuppeteerError, ConfigError
+from ar_puppeteer.core.errors import ArPuppeteerError
 from ar_puppeteer.core.robot_model import RobotModel
-from ar_puppeteer.follower.backend import (
-    Backend,
-    backend_names,
-    backend_spec,
-    make_backend,
-)
+from ar_puppeteer.follower.backend import Backend, make_backend
 from ar_puppeteer.follower.controller import Controller
-from ar_puppeteer.follower.realtime import DEFAULT_PRIORITY, raise_nice, request_fifo
+from ar_puppeteer.follower.options import FollowerOptions
+from ar_puppeteer.follower.queries import MAX_SEED, _RecoverRequest, parse_reset_request
+from ar_puppeteer.follower.realtime import request_fifo
 from ar_puppeteer.follower.scene_publisher import ScenePublisher, has_world
 from ar_puppeteer.follower.validation import (
     BIND_REASONS,
@@ -56,71 +50,6 @@ from ar_puppeteer.wire.keys import Keys
 log = logging.getLogger("ar_puppeteer.follower")
 MAX_COMMAND_BYTES = 4096
 """A command is ~270 bytes; a larger payload is refused (`payload`) before it is even copied."""
-
-
-@dataclass(frozen=True, kw_only=True)
-class FollowerOptions(LogOptions, SecurityOptions, RobotOptions):
-    """Follower process options (`ar-puppeteer follower --help`)."""
-
-    backend: str = "sim"
-    """arm backend; `sim` simulates the arm"""
-    listen: tuple[str, ...] = ("127.0.0.1:7447",)
-    """endpoints to listen on: tls/HOST:PORT (bare HOST:PORT = tls/, tcp/ with --insecure); the follower certificate must name HOST"""
-    follower_id: str = ""
-    """this follower's name in follower/status; a leader with --expect-follower-id binds only that name"""
-    state_rate_hz: float | None = None
-    """state publish rate (default: robot TOML [follower] state_rate_hz; at most the control rate)"""
-    control_rate_hz: float | None = None
-    """control loop rate (default: robot TOML [follower] control_rate_hz)"""
-    status_rate_hz: float = 2.0
-    """follower/status publish rate (it is also a queryable)"""
-    multicast: bool = False
-    """enable zenoh multicast scouting (off: peers must connect to a listen endpoint)"""
-    rebind_after_s: float = 2.0
-    """a bound leader that never declared a liveliness token may be replaced after this silence"""
-    future_tolerance_s: float = 0.05
-    """accept command stamps at most this far in the future (clock skew between hosts)"""
-    max_catchup_s: float = 0.05
-    """longest stall the control loop integrates through in sub-steps; beyond, time is dropped"""
-    smoothing: str | None = None
-    """target smoothing (default: robot TOML [follower] smoothing): lowpass (the paper's),
-    oneeuro_ruckig, oneeuro, ruckig, none"""
-    gain_set: str | None = None
-    """PD gain set (default: robot TOML [follower] gain_set), e.g. paper or derived"""
-    rt_priority: int = DEFAULT_PRIORITY
-    """SCHED_FIFO priority of the control thread (the state publisher runs one below; the other
-    threads of the process get nice -10); refused without CAP_SYS_NICE / rtprio (one warning line, then normal
-    scheduling); 0 = do not ask"""
-    publish_target: bool = False
-    """also publish the smoothed, limited target on follower/target at the state rate (benchmarks)"""
-    scene_rate_hz: float = 60.0
-    """publish rate of scene/poses (object poses), when the backend has a world (`mujoco`)"""
-    max_message_bytes: int = 1 << 20
-    """largest message the router accepts, larger ones are dropped (a command is ~270 bytes; room left for camera images)"""
-    lifeline_fd: int | None = None
-    """(set by a supervisor such as `ar-puppeteer demo`) stop when this pipe reports EOF"""
-
-    def check(self) -> Secured:
-        """Validate what can be checked before starting; the checked endpoints and credentials."""
-        from ar_puppeteer.apps.options import check_positive
-
-        for flag, value in (("--status-rate-hz", self.status_rate_hz),
-                            ("--rebind-after-s", self.rebind_after_s),
-                            ("--future-tolerance-s", self.future_tolerance_s),
-                            ("--max-catchup-s", self.max_catchup_s),
-                            ("--scene-rate-hz", self.scene_rate_hz)):
-            check_positive(flag, value)
-        for flag, value in (("--state-rate-hz", self.state_rate_hz),
-                            ("--control-rate-hz", self.control_rate_hz)):
-            if value is not None:
-                check_positive(flag, value, 100_000)
-        if not 4096 <= self.max_message_bytes <= 1 << 30:
-            raise ConfigError(f"--max-message-bytes {self.max_message_bytes} must be in [4096, 2^30]")
-        if not 0 <= self.rt_priority <= 99:
-            raise ConfigError(f"--rt-priority {self.rt_priority} is outside 0-99")
-        if len(self.follower_id) > 64 or not self.follower_id.isprintable():
-            raise ConfigError("--follower-id must be at most 64 printable characters")
-        return self.check_security("follower", self.listen, listening=True)
 
 
 class _RateLimitedLog:
@@ -535,117 +464,3 @@ class FollowerNode:
             self._gap_window = 0.0
             c.tick_gap_max_s = 0.0
             self._status_pub.put(json.dumps(st))
-
-
-MAX_SEED = 2**31 - 1
-
-
-def parse_reset_request(raw: bytes) -> tuple[int | None, str | None]:
-    """(seed or None for a fresh one, error) of an untrusted `reset_scene` query payload."""
-    if not raw.strip():
-        return None, None
-    if len(raw) > 256:
-        return None, "reset_scene payload longer than 256 bytes"
-    try:
-        obj = json.loads(raw)
-    except (ValueError, UnicodeDecodeError):
-        return None, 'reset_scene payload is not JSON; send {"seed": <0..2^31-1>} or nothing'
-    if not isinstance(obj, dict) or set(obj) - {"seed"}:
-        return None, 'reset_scene payload must be {"seed": <int>} (or empty)'
-    seed = obj.get("seed")
-    if seed is None:
-        return None, None
-    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
-        return None, f"seed must be an integer in [0, {MAX_SEED}], got {seed!r}"
-    return seed, None
-
-
-class _RecoverRequest:
-    def __init__(self):
-        self.done = threading.Event()
-        self.result: dict = {}
-
-
-def parse_cli(argv: list[str] | None) -> tuple[FollowerOptions, Any]:
-    """`FollowerOptions` plus the chosen backend's own options dataclass, as one tyro CLI: the
-    backend is read from `--backend` first, so `--backend NAME --help` lists its options."""
-    import argparse
-    import sys
-
-    import tyro
-
-    args = sys.argv[1:] if argv is None else list(argv)
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--backend", default=FollowerOptions.backend)
-    name = pre.parse_known_args(args)[0].backend
-    try:
-        extra = backend_spec(name).options
-    except ArPuppeteerError:
-        extra = None   # unknown backend: parse the rest, FollowerNode says which are valid
-    listing = "; ".join(f"{n}: {backend_spec(n).summary}" if backend_spec(n).summary else n
-                        for n in backend_names())
-    description = (__doc__.split("\n\n")[0] + f" Backends ({listing}). "
-                   "`--backend NAME --help` lists that backend's options.")
-    if extra is None:
-        return tyro.cli(FollowerOptions, args=args, prog="ar-puppeteer follower",
-                        description=description), None
-    clash = {f.name for f in fields(FollowerOptions)} & {f.name for f in fields(extra)}
-    if clash:
-        raise TypeError(f"backend '{name}' options clash with follower options: {sorted(clash)}")
-    omit = tyro.conf.OmitArgPrefixes
-    group = name if name.isidentifier() and name != "follower" else "backend"   # the help's group title
-    cli = make_dataclass("FollowerCli", [("follower", Annotated[FollowerOptions, omit]),
-                                         (group, Annotated[extra, omit])], frozen=True)
-    parsed = tyro.cli(cli, args=args, prog="ar-puppeteer follower", description=description)
-    return parsed.follower, getattr(parsed, group)
-
-
-def main(argv: list[str] | None = None) -> int:
-    from ar_puppeteer.apps.options import fail
-    from ar_puppeteer.apps.process import StopSignals, watch_lifeline
-
-    prog = "ar-puppeteer follower"
-    with StopSignals() as stopper:
-        opts, backend_options = parse_cli(argv)
-        try:
-            opts.setup_logging()
-            # A thread waiting for the GIL gets it after at most this long (default 5 ms): the
-            # 1 kHz loop must not wait a whole default interval behind a zenoh callback.
-            sys.setswitchinterval(5e-4)
-            opts.check()
-            # Before the session exists: every thread created from here on (zenoh's) inherits
-            # it. Only in the process, never for an in-process FollowerNode (it would renice
-            # its caller).
-            nice_note = (raise_nice(-10, "follower zenoh and main threads") if opts.rt_priority > 0
-                         else None)
-            node = FollowerNode(opts, backend_options=backend_options)
-        except ArPuppeteerError as exc:
-            return fail(prog, exc)
-        if nice_note is not None:
-            node.realtime["other"] = nice_note
-        if opts.lifeline_fd is not None:
-            watch_lifeline(opts.lifeline_fd, stopper)
-        stopper.running(node.stop_event)
-        try:
-            node.start()
-        except ArPuppeteerError as exc:   # e.g. the robot is unreachable: one clear line
-            log.error("follower failed to start: %s", exc)
-            node.stop()
-            return 2
-        except Exception as exc:  # e.g. the listen endpoint is taken: say so and exit non-zero
-            log.error("follower failed to start: %s", _start_error(exc, node.listen))
-            node.stop()
-            return 1
-        try:
-            node.wait()
-        finally:
-            node.stop()
-        log.info("follower stopped")
-        return 0
-
-
-def _start_error(exc: Exception, listen: tuple[str, ...]) -> str:
-    text = str(exc)
-    if "in use" in text.lower():
-        return f"{', '.join(listen)}: the port is in use (another follower?): {text}"
-    return text
