@@ -320,17 +320,30 @@ def test_a_leader_drives_an_in_process_follower_node(robot, free_port):
         _leader_drags_follower(robot, node)
 
 
-def test_follower_processes_start_for_every_robot_and_follow(follower_proc):
-    """`ar-puppeteer follower --robot NAME` for every robot, started side by side (the process
-    checks the config, the gains' stability and opens its router); one of them is then driven
-    by a leader end to end."""
-    from concurrent.futures import ThreadPoolExecutor
+def test_every_command_takes_each_robot(robot):
+    """`--robot NAME` parses in every process CLI (they share RobotOptions) and names the keys
+    `<prefix>/<robot>/...`; `tune` takes the name as its argument."""
+    import tyro
+    from ar_puppeteer.apps.camera import CameraOptions
+    from ar_puppeteer.apps.demo import DemoOptions
+    from ar_puppeteer.apps.follower import parse_cli
+    from ar_puppeteer.apps.leader import LeaderOptions
+    from ar_puppeteer.apps.record import RecordOptions
+    from ar_puppeteer.apps.tune import TuneOptions
 
-    with ThreadPoolExecutor(len(ROBOTS)) as pool:
-        procs = dict(zip(ROBOTS, pool.map(lambda name: follower_proc(robot=name), ROBOTS)))
-    assert all(fp.alive() for fp in procs.values())
+    name = robot.config.name
+    parsed = [tyro.cli(cls, args=["--robot", name, *extra]) for cls, extra in (
+        (LeaderOptions, ()), (DemoOptions, ()), (RecordOptions, ("--root", "ds")),
+        (CameraOptions, ()))]
+    parsed.append(parse_cli(["--robot", name])[0])
+    for opts in parsed:
+        cfg, keys = opts.check_robot()
+        assert cfg.name == name and keys.command == f"puppeteer/{name}/command"
+    assert tyro.cli(TuneOptions, args=[name]).robot == name
+
+
+def test_a_follower_process_follows(follower_proc):
+    """`ar-puppeteer follower --robot NAME` as a process, for the arm with the fewest joints
+    (the others run the same node in-process above), driven by a leader end to end."""
     fewest = min(ROBOTS, key=lambda name: load_robot(name).n_joints)
-    for name, fp in procs.items():
-        if name != fewest:
-            fp.terminate(3.0)      # five 1 kHz loops on a 2-core machine would starve the sixth
-    _leader_drags_follower(RobotModel.load(fewest), procs[fewest])
+    _leader_drags_follower(RobotModel.load(fewest), follower_proc(robot=fewest))
