@@ -113,7 +113,8 @@ def test_fewer_than_six_joints_follow_position_and_mark_the_orientation(name):
         r = solver.solve(target, q0)
         assert r.converged and r.reason is None, r.reason
         assert r.position_error_m <= solver.config.tol_position_m
-        assert r.orientation_partial == (r.rotation_error_rad > solver.config.partial_orientation_rad)
+        limit = solver.config.partial_orientation_rad
+        assert r.orientation_partial == (r.rotation_error_rad > limit)
         partial += r.orientation_partial
     assert partial >= 30    # most random turns are out of a 5-joint arm's reach
 
@@ -190,7 +191,8 @@ def pick_loops(robot: RobotModel, solver: IkSolver, loops: int) -> tuple[np.ndar
     posture creeps along the null space loop after loop."""
     q = robot.q_rest.copy()
     home = robot.fk(q)
-    corners = [(0.15, 0.0, 0.0, 0.0), (0.15, 0.2, -0.1, 1.2), (0.0, 0.2, -0.1, 1.2), (0.0, 0.0, 0.0, 0.0)]
+    corners = [(0.15, 0.0, 0.0, 0.0), (0.15, 0.2, -0.1, 1.2), (0.0, 0.2, -0.1, 1.2),
+               (0.0, 0.0, 0.0, 0.0)]   # (dx, dy, dz m, yaw rad) from the rest pose
     margin = np.full(robot.nq, np.inf)
     pose = home
     for _ in range(loops):

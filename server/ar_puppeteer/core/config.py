@@ -215,7 +215,8 @@ def _gripper(model: dict, posture: dict, where: str) -> tuple[str, str, float, f
                           "jaw, rad), exactly one of them")
     u = units[0]
     return (joint, u, _float(model, f"gripper_open_{u}", w_model),
-            _float(model, f"gripper_closed_{u}", w_model), _float(posture, f"rest_gripper_{u}", w_post))
+            _float(model, f"gripper_closed_{u}", w_model),
+            _float(posture, f"rest_gripper_{u}", w_post))
 
 
 def _resolve_urdf(spec: str, toml_path: Path) -> tuple[Path, tuple[Path, ...]]:

@@ -68,7 +68,8 @@ class RobotModel:
         if missing:
             valid = [n for n in full.names[1:]]
             field = "arm_joints" if set(missing) - set(grip) else "gripper_joint"
-            raise ConfigError(f"{where}[model].{field}: unknown joints {missing}; URDF joints: {valid}")
+            raise ConfigError(f"{where}[model].{field}: unknown joints {missing}; "
+                              f"URDF joints: {valid}")
         if config.has_gripper:
             self._check_gripper(config, full)
         keep = set(config.arm_joints)
@@ -101,7 +102,8 @@ class RobotModel:
         """The gripper joint's type matches the unit of its TOML keys, its range the URDF's."""
         where = f"{config.toml_path.name}[model]"
         root = ET.fromstring(config.urdf_path.read_text())
-        kind = next(j.get("type") for j in root.iter("joint") if j.get("name") == config.gripper_joint)
+        kind = next(j.get("type") for j in root.iter("joint")
+                    if j.get("name") == config.gripper_joint)
         u = config.gripper_unit
         if kind not in _GRIPPER_TYPES[u]:
             want = next(k for k, types in _GRIPPER_TYPES.items() if kind in types) \
