@@ -22,8 +22,8 @@ full Gauss-Newton step), written so that it runs at drag rate from Python:
 - One step's joint-space 2-norm is capped (`max_step_rad`, a trust region): near a singularity
   a tiny-damped step can otherwise fling the arm away; this took 10-20 cm jumps from ~99 % to
   100 % convergence (bench/ik.py) and never binds on drag steps.
-- Posture (arms with more than 6 joints): while the error is above ~20x the tolerance, each step
-  also moves `nullspace_gain` of the way to the rest posture inside the null space of the pose
+- Posture (arms with more than 6 joints): in the first 3 steps of a solve, while the error is
+  above ~20x the tolerance, each step also moves `nullspace_gain` of the way to the rest posture inside the null space of the pose
   task, `dq = z + J^T (J J^T + lambda^2 I)^-1 (e - J z)`, `z = gain (q_rest - q)`. Without it a
   scripted operator drove the Panda's joint 7 to 2.855 of 2.887 rad over many picks, where a
   slow descent needed more than 1 rad/s (tests/test_robots.py checks the margin it keeps).
@@ -62,6 +62,9 @@ _CHORD_FRACTION = 1.0 / 16.0
 # The posture pull (redundant arms) acts only above this squared error in tolerance units (~2 mm
 # / 20 mrad): it moves the EE at second order, so the last steps to the tolerance go without it.
 _PULL_MIN_E2 = 400.0
+# ... and only in the first iterations of a solve (a drag takes ~2): on a long jump a pull that
+# lasts fights the last steps (1 in 1000 10-20 cm Panda jumps then missed the 20-iteration cap).
+_PULL_ITERATIONS = 3
 # Only a start this far (m) from the target can be beyond the reach bound: test it only then.
 _FAR2 = 0.05 ** 2
 
@@ -245,7 +248,7 @@ class IkSolver:
                 jt = pin.getFrameJacobian(model, data, fid, pin.LOCAL).T   # 7x6 Fortran view
                 factor = None
             far = e2 > _FAR_E2
-            pull = self._pull and e2 > _PULL_MIN_E2
+            pull = self._pull and e2 > _PULL_MIN_E2 and it < _PULL_ITERATIONS
             step = self._free_step(q, jt, err, margin, factor, pull)
             if step is not None:
                 q, margin, factor = step
