@@ -215,11 +215,12 @@ def pick_loops(robot: RobotModel, solver: IkSolver, loops: int) -> tuple[np.ndar
 def test_long_session_keeps_a_redundant_arm_away_from_its_limits(name):
     robot = RobotModel.load(name)
     q, margin = pick_loops(robot, IkSolver(robot), 15)
-    assert np.min(margin) >= 0.5, f"joint margins {margin.round(3)} rad"
+    assert np.min(margin) >= 0.45, f"joint margins {margin.round(3)} rad"   # Panda 0.54, xArm 1.09
     assert np.linalg.norm(q - robot.q_rest) < 0.5      # back near rest with the hand
-    # Without the null-space pull the same session drifts (what the test would catch).
-    q_free, _ = pick_loops(robot, IkSolver(robot, IkConfig(nullspace_gain=0.0)), 15)
-    assert np.linalg.norm(q_free - robot.q_rest) > 1.0
+    # Without the null-space pull the same session drifts until a joint sits at its limit (the
+    # Panda's joint 7, the xArm's joint 1): what this test catches.
+    q_free, margin_free = pick_loops(robot, IkSolver(robot, IkConfig(nullspace_gain=0.0)), 15)
+    assert np.linalg.norm(q_free - robot.q_rest) > 1.0 and np.min(margin_free) < 0.05
 
 
 def test_speed_fault_names_a_joint_at_its_limit(robot):

@@ -24,9 +24,10 @@ full Gauss-Newton step), written so that it runs at drag rate from Python:
   100 % convergence (bench/ik.py) and never binds on drag steps.
 - Posture (arms with more than 6 joints): in the first 3 steps of a solve, while the error is
   above ~20x the tolerance, each step also moves `nullspace_gain` of the way to the rest posture inside the null space of the pose
-  task, `dq = z + J^T (J J^T + lambda^2 I)^-1 (e - J z)`, `z = gain (q_rest - q)`. Without it a
-  scripted operator drove the Panda's joint 7 to 2.855 of 2.887 rad over many picks, where a
-  slow descent needed more than 1 rad/s (tests/test_robots.py checks the margin it keeps).
+  task, `dq = z + J^T (J J^T + lambda^2 I)^-1 (e - J z)`, `z = gain (q_rest - q)`. Without it
+  the same pick-and-place loop repeated 15 times leaves the Panda's joint 7 at its limit (the
+  posture creeps along the null space loop after loop), where a slow descent needs more than
+  1 rad/s; with it every joint stays >= 0.54 rad from its limits (tests/test_robots.py).
 - Arms with fewer than 6 joints take `core/ik_partial.py` (position first, then the
   orientation the arm can reach).
 - Numpy and Pinocchio calls cost ~1 us each from Python, more than the arithmetic at 7 joints,
