@@ -19,7 +19,7 @@ RGB = tuple[int, int, int]
 @dataclass(frozen=True)
 class Palette:
     name: str
-    sphere: dict[str, RGB]     # IDLE, HOVER, GRASPED, FAULT
+    sphere: dict[str, RGB]     # IDLE, HOVER, GRASPED, FAULT, PARTIAL (position only, < 6 joints)
     ghost: dict[str, RGB]      # aligned, locked
 
     def to_web(self) -> dict:
@@ -32,11 +32,13 @@ class Palette:
 PALETTES = {
     "default": Palette("default",
                        sphere={"IDLE": (255, 150, 0), "HOVER": (40, 100, 255),
-                               "GRASPED": (20, 190, 60), "FAULT": (230, 20, 20)},
+                               "GRASPED": (20, 190, 60), "FAULT": (230, 20, 20),
+                               "PARTIAL": (170, 210, 0)},
                        ghost={"aligned": (0, 175, 190), "locked": (150, 50, 230)}),
     "paper": Palette("paper",
                      sphere={"IDLE": (255, 255, 255), "HOVER": (40, 100, 255),
-                             "GRASPED": (20, 190, 60), "FAULT": (230, 20, 20)},
+                             "GRASPED": (20, 190, 60), "FAULT": (230, 20, 20),
+                             "PARTIAL": (170, 210, 0)},
                      ghost={"aligned": (20, 190, 60), "locked": (230, 20, 20)}),
 }
 
