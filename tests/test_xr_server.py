@@ -7,6 +7,8 @@ Real parts: a sim follower subprocess, a real `Leader` connected to it over zeno
 from __future__ import annotations
 
 import json
+import re
+import socket
 import ssl
 import sys
 import time
@@ -115,16 +117,48 @@ def test_page_and_assets_served_with_budget(rig):
     with urllib.request.urlopen(xr.url, context=ctx, timeout=5) as r:
         assert r.status == 200
         html = r.read().decode()
-    assert "Enter AR" in html and 'src="app.js"' in html
+    assert "Enter AR" in html
     sizes = xr.asset_bytes()
     assert sizes["/app.js"] > 100_000 and sizes["/robot.glb"] > 50_000
     assert sum(sizes.values()) <= 5 * 1024 * 1024
-    req = urllib.request.Request(f"https://127.0.0.1:{xr.port}/app.js",
+    script = re.search(r'src="(app\.[0-9a-f]{16}\.js)"', html).group(1)
+    req = urllib.request.Request(f"https://127.0.0.1:{xr.port}/{script}",
                                  headers={"Accept-Encoding": "gzip"})
     with urllib.request.urlopen(req, context=ctx, timeout=5) as r:
         assert r.headers["Content-Encoding"] == "gzip"
         assert r.headers["Content-Type"].startswith("text/javascript")
     assert "iwer" not in (xr._web_dir / "app.js").read_text().lower()  # the emulator is test-only
+
+
+def test_page_is_revalidated_and_digest_named_assets_are_cached_for_good(rig):
+    """A reload costs the small page only: the script and the GLB carry their content's digest
+    in their names and are served immutable; the page (which names them) is no-cache."""
+    import gzip
+    import hashlib
+
+    _, xr = rig
+    ctx = tls(xr)
+    with urllib.request.urlopen(xr.url, context=ctx, timeout=5) as r:
+        assert r.headers["Cache-Control"] == "no-cache"
+        html = r.read().decode()
+    script = re.search(r'src="(app\.([0-9a-f]{16})\.js)"', html)
+    with urllib.request.urlopen(f"https://127.0.0.1:{xr.port}/{script.group(1)}", context=ctx,
+                                timeout=5) as r:
+        assert r.headers["Cache-Control"] == "public, max-age=31536000, immutable"
+        body = r.read()
+    assert body == (xr._web_dir / "app.js").read_bytes()
+    assert hashlib.sha256(body).hexdigest()[:16] == script.group(2)
+    with connect(ws_url(xr), ssl=tls(xr), open_timeout=30) as ws:
+        mesh = json.loads(ws.recv(timeout=20))["mesh"]
+    req = urllib.request.Request(f"https://127.0.0.1:{xr.port}{mesh}",
+                                 headers={"Accept-Encoding": "gzip"})
+    with urllib.request.urlopen(req, context=ctx, timeout=5) as r:
+        assert r.headers["Cache-Control"] == "public, max-age=31536000, immutable"
+        glb = gzip.decompress(r.read())
+    assert mesh == f"/robot.{hashlib.sha256(glb).hexdigest()[:16]}.glb"
+    with urllib.request.urlopen(f"https://127.0.0.1:{xr.port}/app.js", context=ctx,
+                                timeout=5) as r:
+        assert r.headers["Cache-Control"] == "no-cache"     # the plain name may change content
 
 
 def test_page_without_or_with_wrong_token_is_refused(rig):
@@ -303,6 +337,30 @@ def test_server_drop_closes_pages(rig):
                 ws.recv(timeout=20)
     assert closed.value.rcvd.code == 1012
     wait_for(lambda: xr.connections == 0, 5, "connection gone")
+    assert xr.closes[-1] == "the server closed it (1012 'test restart')"
+
+
+def test_every_close_is_logged_with_its_cause(rig, caplog):
+    """A page that says goodbye, and one whose TCP connection just ends (no close frame): both
+    release the grasp, and the log says which happened; only the second is a warning."""
+    _, xr = rig
+    caplog.set_level("INFO", logger="ar_puppeteer.xr")
+    with connect(ws_url(xr), ssl=tls(xr), open_timeout=30) as ws:
+        ws.recv(timeout=20)
+        n = len(xr.closes)
+    wait_for(lambda: len(xr.closes) > n, 5, "the close recorded")
+    assert xr.closes[-1] == "the page closed it (1000)"
+    ws = connect(ws_url(xr), ssl=tls(xr), open_timeout=30)
+    ws.recv(timeout=20)
+    n = len(xr.closes)
+    ws.socket.shutdown(socket.SHUT_RDWR)      # gone without a closing handshake
+    ws.socket.close()
+    wait_for(lambda: len(xr.closes) > n, 10, "the drop recorded")
+    assert xr.closes[-1].startswith("the connection dropped without a closing handshake (1006")
+    lines = [(r.levelname, r.getMessage()) for r in caplog.records if "disconnected" in r.getMessage()]
+    assert lines[-2][0] == "INFO" and lines[-2][1].endswith("the page closed it (1000)")
+    assert lines[-1][0] == "WARNING" and "(its grasp is released)" in lines[-1][1]
+    assert "without a closing handshake" in lines[-1][1]
 
 
 def test_banner_prints_url_with_token_and_qr(rig, tmp_path):
@@ -380,3 +438,16 @@ def test_20000_malformed_inputs_over_zenoh_and_websocket_are_counted(rig, capfd,
     out, err = capfd.readouterr()
     assert "Traceback" not in out + err
     assert not [r for r in caplog.records if r.exc_info], [r.getMessage() for r in caplog.records]
+
+
+def test_close_cause_names_who_closed_and_the_keepalive():
+    from ar_puppeteer.inputs.xr.server import PING_TIMEOUT_S, close_cause
+    from websockets.frames import Close
+
+    ping = close_cause(None, Close(1011, "keepalive ping timeout"), False)
+    assert ping.startswith("the server closed it (1011 'keepalive ping timeout'): no answer to "
+                           f"its ping within {PING_TIMEOUT_S:.0f} s")
+    assert close_cause(Close(1001, ""), Close(1001, ""), True) == "the page closed it (1001)"
+    assert close_cause(Close(1000, ""), Close(1001, "bye"), False) == \
+        "the server closed it (1001 'bye')"
+    assert PING_TIMEOUT_S >= 20.0      # a page starved for seconds is not dropped

@@ -101,6 +101,12 @@ class SecurityOptions(PkiOptions):
         matching their key or CA, or of another role."""
         resolved = eps.resolve(endpoints, self.insecure, listening,
                                "listen endpoint" if listening else "endpoint")
+        if listening:
+            for text in resolved:
+                ep = eps.parse(text)
+                if ep.port and port_taken(ep.host, ep.port):
+                    raise ConfigError(f"listen endpoint {ep}: the port is in use (another "
+                                      "follower?): stop it or pick another --listen port")
         creds = None
         if eps.uses_tls(resolved):
             explicit = self.explicit_credentials()
@@ -147,15 +153,21 @@ def check_port(flag: str, port: int) -> int:
 
 
 def port_taken(host: str, port: int) -> bool:
-    """Whether a TCP listener on host:port would fail right now (someone else holds it)."""
+    """Whether a TCP listener on host:port would fail right now because another socket listens
+    there. The probe reuses the address (SO_REUSEADDR), as every server socket of ours does
+    (asyncio's servers, zenoh's listener): connections of a stopped process that linger in
+    TIME-WAIT for up to a minute do not count, a live listener still does (Linux refuses the
+    bind while any socket listens on that address and port)."""
+    import errno
     import socket
 
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, port))
-        except OSError:
-            return True
+        except OSError as exc:   # another error (no such address here) is the server's to report
+            return exc.errno == errno.EADDRINUSE
     return False
 
 
@@ -173,11 +185,54 @@ def check_file(flag: str, path) -> Path:
     return Path(path)
 
 
+_BOX = "╭╮╰╯│─┌┐└┘├┤"
+
+
+def _one_line(rendered: str, prog: str) -> str:
+    """tyro's boxed parse error as one line: each box's message (the part above its first rule),
+    plus the unrecognized options, without the help text under a flag."""
+    parts: list[str] = []
+    for box in rendered.split("╭")[1:]:
+        segments: list[list[str]] = [[]]
+        for raw in box.splitlines()[1:]:
+            line = raw.strip().strip("│╰╯").rstrip()
+            if not line.strip() or set(line.strip()) <= set(_BOX):
+                if line.strip().startswith("─"):     # a rule: the message part ends
+                    segments.append([])
+                continue
+            if len(line) - len(line.lstrip()) >= 6:    # a flag's help text
+                continue
+            segments[-1].append(line.strip())
+        for i, seg in enumerate(segments):
+            if seg and (i == 0 or seg[0].startswith("Unrecognized")):
+                parts.append(" ".join(seg))
+    text = "; ".join(parts) or "invalid command line"
+    text = text.replace(f"Missing from {prog}:", "missing").replace("Unrecognized options:",
+                                                                       "unrecognized option")
+    return f"{prog}: {text} (see {prog} --help)"
+
+
 def cli(cls: type[T], argv: list[str] | None, prog: str, description: str | None = None) -> T:
-    """Parse with tyro (its own errors exit 2 too)."""
+    """Parse with tyro; a bad command line is one line on stderr and exit 2 (tyro draws a
+    multi-line box; `--help` is printed unchanged)."""
+    import contextlib
+    import io
+
     import tyro
 
-    return tyro.cli(cls, args=argv, prog=prog, description=description)
+    box = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(box):
+            opts = tyro.cli(cls, args=argv, prog=prog, description=description)
+    except SystemExit as exc:
+        if exc.code not in (0, None):
+            sys.stderr.write(_one_line(box.getvalue(), prog) + "\n")
+            sys.stderr.flush()
+            raise SystemExit(2) from None
+        sys.stderr.write(box.getvalue())
+        raise
+    sys.stderr.write(box.getvalue())     # warnings, if tyro had any
+    return opts
 
 
 def fail(prog: str, exc: BaseException) -> int:

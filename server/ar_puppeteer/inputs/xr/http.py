@@ -2,7 +2,10 @@
 
 Files are read and compressed once at start (the page is ~1 MB of JavaScript, the GLB ~1 MB),
 so a request costs a dictionary lookup. The page itself needs the leader's token; its assets
-(script, GLB) do not, they hold nothing that moves the robot.
+(script, GLB) do not, they hold nothing that moves the robot. The page is served `no-cache`;
+the script and the GLB are named by their content's digest (`/app.<digest>.js`, the page's
+reference rewritten to it) and served `immutable` for a year, so a reload fetches ~1 kB, not
+the whole build, and a new build can never be mixed with a cached old one.
 
 Every answer (page, asset, 403, 404) carries the same security headers (`security_headers`):
 a Content-Security-Policy that allows only this origin's script, the page's own inline style
@@ -30,11 +33,25 @@ from ar_puppeteer.inputs.xr.protocol import WS_PATH
 GZIP_MIN_BYTES = 1024
 
 
+NO_CACHE = "no-cache"                                   # ask the server each time (ETag-free)
+IMMUTABLE = "public, max-age=31536000, immutable"       # a digest-named file never changes
+DIGEST_CHARS = 16                                       # hex characters of SHA-256 in a name
+
+
 @dataclass(frozen=True)
 class Asset:
     body: bytes
     gzipped: bytes | None      # None when too small to be worth it
     content_type: str
+    cache: str = NO_CACHE      # Cache-Control
+
+
+def digest_path(path: str, body: bytes) -> str:
+    """`/app.js` -> `/app.<sha256 prefix>.js`: a name that changes with the content, so a
+    browser may keep it forever and a new build is fetched under its new name."""
+    stem, dot, suffix = path.rpartition(".")
+    digest = hashlib.sha256(body).hexdigest()[:DIGEST_CHARS]
+    return f"{stem}.{digest}.{suffix}" if dot and "/" not in suffix else f"{path}.{digest}"
 
 
 _STYLE = re.compile(rb"<style>(.*?)</style>", re.S)
@@ -67,9 +84,15 @@ def origin_ok(request) -> bool:
     return bool(host) and hmac.compare_digest(origin.lower(), f"https://{host}".lower())
 
 
+_REF = re.compile(rb'(src|href)="([A-Za-z0-9_.-]+)"')
+
+
 def load_assets(web_dir: Path, glb: bytes) -> dict[str, Asset]:
-    """Every file of the page build by URL path, plus `/robot.glb`."""
+    """Every file of the page build by URL path, each also under its digest name
+    (`digest_path`, cached for good), plus `/robot.glb`. The page (no-cache) names its script
+    by digest, so a reload costs one small request unless the build changed."""
     files: dict[str, Asset] = {}
+    hashed: dict[str, str] = {}
     for path in sorted(web_dir.rglob("*")):
         if path.is_file():
             rel = "/" + path.relative_to(web_dir).as_posix()
@@ -79,7 +102,23 @@ def load_assets(web_dir: Path, glb: bytes) -> dict[str, Asset]:
             body = path.read_bytes()
             files[rel] = Asset(body, gzip.compress(body, 6) if len(body) > GZIP_MIN_BYTES else None,
                                ctype)
+            if rel != "/index.html":
+                hashed[rel] = digest_path(rel, body)
+    for rel, name in hashed.items():
+        plain = files[rel]
+        files[name] = Asset(plain.body, plain.gzipped, plain.content_type, IMMUTABLE)
+    page = files.get("/index.html")
+    if page is not None:
+        def by_digest(m: re.Match) -> bytes:
+            name = hashed.get("/" + m.group(2).decode())
+            return m.group(0) if name is None else m.group(1) + b'="' + name[1:].encode() + b'"'
+
+        body = _REF.sub(by_digest, page.body)
+        files["/index.html"] = Asset(body, gzip.compress(body, 6) if len(body) > GZIP_MIN_BYTES
+                                     else None, page.content_type)
     files["/robot.glb"] = Asset(glb, gzip.compress(glb, 6), "model/gltf-binary")
+    files[digest_path("/robot.glb", glb)] = Asset(glb, files["/robot.glb"].gzipped,
+                                                  "model/gltf-binary", IMMUTABLE)
     return files
 
 
@@ -123,7 +162,7 @@ def respond(connection, request, files: dict[str, Asset], token: str):
     if asset is None:
         return refuse(404, f"404 Not Found: {path}\n"), False
     headers = Headers([("Content-Type", asset.content_type), ("Connection", "close"),
-                       ("Cache-Control", "no-cache"), *secure])
+                       ("Cache-Control", asset.cache), *secure])
     body = asset.body
     if asset.gzipped is not None and "gzip" in request.headers.get("Accept-Encoding", ""):
         body = asset.gzipped

@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import json
+import logging
 import secrets
 import ssl
 import sys
@@ -26,6 +27,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
+
+from websockets.exceptions import ConnectionClosed
 
 from ar_puppeteer.core.config import RobotConfig, load_robot
 from ar_puppeteer.core.errors import ArPuppeteerError
@@ -50,6 +53,37 @@ from ar_puppeteer.render.assets import load_meshes
 from ar_puppeteer.render.link_poses import LinkPoser
 
 WEB_DIST = Path(__file__).resolve().parents[2] / "web_dist"   # ar_puppeteer/web_dist
+# Keep-alive: a ping every 10 s, the connection given up after 30 s without its pong. A page
+# starved of CPU (a busy headset or laptop) may answer late; closing it would release the
+# operator's grasp for nothing. A page that really goes away closes its TCP connection (seen at
+# once); only a silent loss (Wi-Fi gone) waits for the timeout, and nothing moves meanwhile: the
+# leader faults a grasp whose source was silent when it speaks again.
+PING_INTERVAL_S = 10.0
+PING_TIMEOUT_S = 30.0
+log = logging.getLogger("ar_puppeteer.xr")
+
+
+def _peer(ws) -> str:
+    addr = ws.remote_address
+    return f"{addr[0]}:{addr[1]}" if isinstance(addr, tuple) and len(addr) >= 2 else str(addr)
+
+
+def close_cause(rcvd, sent, rcvd_then_sent: bool | None) -> str:
+    """Who ended a WebSocket and why, from its close frames (websockets' `Close` or None):
+    the page (its close came first), the server (a stop, a restart, a refused token, the
+    keep-alive), or neither (the TCP connection dropped without a closing handshake)."""
+    def frame(close) -> str:
+        return f"{close.code}" + (f" {close.reason!r}" if close.reason else "")
+
+    if sent is not None and sent.code == 1011 and "keepalive" in (sent.reason or ""):
+        return (f"the server closed it ({frame(sent)}): no answer to its ping within "
+                f"{PING_TIMEOUT_S:.0f} s (page starved or network gone)")
+    if rcvd is not None and (rcvd_then_sent or sent is None):
+        return f"the page closed it ({frame(rcvd)})"
+    if sent is not None:
+        return f"the server closed it ({frame(sent)})" + (
+            "" if rcvd is not None else ", the page did not answer")
+    return "the connection dropped without a closing handshake (1006: TCP reset or lost)"
 
 
 class XrServerError(ArPuppeteerError):
@@ -111,6 +145,7 @@ class XrServer(InputDevice):
         self.cert_info: certs.CertInfo | None = None
         self._status_cache: tuple[int, dict] | None = None
         self._sockets: set = set()          # open WebSocket connections (loop thread only)
+        self.closes: list[str] = []         # why each connection ended (close_cause), oldest first
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -129,7 +164,7 @@ class XrServer(InputDevice):
         self.robot = config
         meshes = load_meshes(config, self._cache_dir)
         self.mesh_links = meshes.links
-        self.mesh_url = f"/robot.glb?v={meshes.path.stem}"
+        self.mesh_url = http.digest_path("/robot.glb", meshes.glb)   # cached for good
         self._poser = LinkPoser(config, meshes.links)
         self._files = http.load_assets(self._web_dir, meshes.glb)
         self._thread = threading.Thread(target=self._run, name="xr-server", daemon=True)
@@ -173,10 +208,13 @@ class XrServer(InputDevice):
         # "::" or "" listens on every address of both families (asyncio's host=None);
         # "0.0.0.0" on every IPv4 address only.
         bind = None if self.host in ("::", "") else self.host
+        # reuse_address: a restart binds the port while the previous run's connections linger
+        # in TIME-WAIT (asyncio's default on POSIX, stated because a restart depends on it).
         async with serve(self._handle, bind, self.port, ssl=self._ssl,
                          process_request=self._process_request, max_size=MAX_MESSAGE_BYTES * 4,
-                         compression=None, ping_interval=5, ping_timeout=10,
-                         server_header="ar-puppeteer") as server:
+                         compression=None, ping_interval=PING_INTERVAL_S,
+                         ping_timeout=PING_TIMEOUT_S, server_header="ar-puppeteer",
+                         reuse_address=True) as server:
             self.port = server.sockets[0].getsockname()[1]
             self._ready.set()
             await self._stop.wait()
@@ -235,8 +273,10 @@ class XrServer(InputDevice):
 
     # ---------------------------------------------------------------- HTTP
     def asset_bytes(self) -> dict[str, int]:
-        """Uncompressed bytes per served file (the page budget)."""
-        return {name: len(asset.body) for name, asset in self._files.items()}
+        """Uncompressed bytes per served file (the page budget; a digest-named copy of a file
+        is the same bytes under its cacheable name and is not counted twice)."""
+        return {name: len(asset.body) for name, asset in self._files.items()
+                if asset.cache != http.IMMUTABLE}
 
     def _process_request(self, connection, request):
         response, refused = http.respond(connection, request, self._files, self.token)
@@ -263,17 +303,41 @@ class XrServer(InputDevice):
             "robot": self.robot.name, "links": list(self.mesh_links), "mesh": self.mesh_url,
             "sphere_radius_m": self.robot.sphere_radius_m, "status_hz": self.status_hz}))
         sender = asyncio.create_task(self._send_status(ws, conn))
+        opened = time.monotonic()
+        log.info("headset %s connected from %s", conn.source, _peer(ws))
+        closed: ConnectionClosed | None = None
+        failure: Exception | None = None
         try:
-            async for raw in ws:
+            while True:
+                raw = await ws.recv()
                 self.on_message(conn, raw, time.monotonic())
-        except Exception:  # a torn connection ends here like a clean close
-            pass
+        except ConnectionClosed as exc:     # its close frames say who ended it and why
+            closed = exc
+        except Exception as exc:  # a torn connection ends here like a clean close
+            failure = exc
         finally:
             sender.cancel()
             self._sockets.discard(ws)
             self._count("connections", -1)
             self.last_input.pop(conn.source, None)
             self.emit(InputEvent(source=conn.source, disconnect=True))
+            self._log_close(conn, time.monotonic() - opened, closed, failure)
+
+    def _log_close(self, conn: _Connection, open_s: float, closed, failure) -> None:
+        """Every close is logged with its cause: a normal one (1000/1001) as INFO, any other
+        (a drop, a keep-alive timeout, a restart) as a WARNING, since it released a grasp."""
+        if closed is not None:
+            cause = close_cause(closed.rcvd, closed.sent, closed.rcvd_then_sent)
+            first = closed.rcvd if closed.rcvd_then_sent else closed.sent
+            normal = first is not None and first.code in (1000, 1001)
+        elif failure is not None:
+            cause, normal = f"handler error {type(failure).__name__}: {failure}", False
+        else:
+            cause, normal = "the server stopped", True
+        self.closes.append(cause)
+        log.log(logging.INFO if normal else logging.WARNING,
+                "headset %s disconnected after %.1f s (its grasp is released): %s",
+                conn.source, open_s, cause)
 
     def on_message(self, conn: _Connection, raw, arrival_s: float) -> bool:
         """One page message: validated, its frame time mapped onto this clock, submitted."""
