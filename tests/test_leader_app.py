@@ -237,3 +237,90 @@ def test_help(cmd):
         assert flag in out.stdout
     if cmd == "leader":
         assert "--follower" in out.stdout and "--xr-port" in out.stdout
+
+
+def _time_wait(port: int) -> int:
+    """Sockets in TIME-WAIT whose local port is `port` (/proc/net/tcp, state 06)."""
+    n = 0
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            rows = open(table).read().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            cols = row.split()
+            if int(cols[1].rsplit(":", 1)[1], 16) == port and cols[3] == "06":
+                n += 1
+    return n
+
+
+def _leave_time_wait(port: int) -> None:
+    """What a server's closed connection leaves behind on its port: an accepted connection
+    that the server side closed first stays in TIME-WAIT for a minute."""
+    import socket
+
+    with socket.socket() as server:
+        server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        server.bind(("127.0.0.1", port))
+        server.listen()
+        client = socket.create_connection(("127.0.0.1", port))
+        conn, _ = server.accept()
+        conn.close()
+        client.recv(1)
+        client.close()
+
+
+def test_leader_restarts_at_once_on_the_same_ports_after_a_client(free_port, tmp_path,
+                                                                   monkeypatch, capfd):
+    """After a stop, the ports' closed connections may stay in TIME-WAIT for a minute (which
+    side closes first depends on the client); starting again at once must still get both
+    ports. Only a live listener blocks one."""
+    import ssl
+    import urllib.error
+    import urllib.request
+
+    from ar_puppeteer.apps import leader as leader_app
+    from conftest import free_port as another_port
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    xr_port = another_port()
+    args = ("leader", "--port", str(free_port), "--xr-port", str(xr_port),
+            "--follower", "tls/127.0.0.1:1")
+    ready = rf"leader ready: open http://127\.0\.0\.1:{free_port} "
+    first = Proc(*args)
+    try:
+        first.wait_for(ready, 60.0)
+        token = first.wait_for(rf"https://127\.0\.0\.1:{xr_port}/\?token=([\w-]+)", 10.0)[1]
+        ctx = ssl.create_default_context()
+        ctx.check_hostname, ctx.verify_mode = False, ssl.CERT_NONE
+        ctx.maximum_version = ssl.TLSVersion.TLSv1_2     # see test_xr_server.tls
+        with pytest.raises(urllib.error.HTTPError):      # no token: 403
+            urllib.request.urlopen(f"https://127.0.0.1:{xr_port}/", context=ctx, timeout=10)
+        urllib.request.urlopen(f"http://127.0.0.1:{free_port}/", timeout=10).read()
+        page = connect(f"wss://127.0.0.1:{xr_port}/ws?token={token}", ssl=ctx, open_timeout=30)
+        assert json.loads(page.recv(timeout=20))["t"] == "hello"
+        first.proc.send_signal(signal.SIGINT)            # a page still connected
+        with pytest.raises(ConnectionClosed):
+            while True:
+                page.recv(timeout=20)
+        assert first.proc.wait(10.0) == 0, first.text()
+    finally:
+        first.stop()
+    for port in (free_port, xr_port):
+        _leave_time_wait(port)
+        assert _time_wait(port) >= 1
+    second = Proc(*args)                                 # at once, on the same ports
+    try:
+        second.wait_for(ready, 60.0)
+        second.wait_for(rf"https://127\.0\.0\.1:{xr_port}/\?token=", 10.0)
+        assert "in use" not in second.text()
+        # A live listener is still refused, at once and in one line.
+        capfd.readouterr()
+        assert leader_app.main(list(args[1:])) == 2
+        err = capfd.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"headset server port 127.0.0.1:{xr_port} is in use" in err[0]
+    finally:
+        code = second.stop()
+    assert code == 0, second.text()

@@ -159,5 +159,42 @@ def test_follower_port_taken_fails_at_once_naming_it(follower_proc):
     f = follower_proc()
     out = subprocess.run([sys.executable, "-m", "ar_puppeteer", "follower", "--listen", f.endpoint],
                          capture_output=True, text=True, timeout=60)
-    assert out.returncode == 1
-    assert f"{f.endpoint}: the port is in use" in out.stdout + out.stderr
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert out.stderr.strip().splitlines() == [
+        f"ar-puppeteer follower: listen endpoint {f.endpoint}: the port is in use (another "
+        "follower?): stop it or pick another --listen port"], out.stderr
+
+
+@pytest.mark.parametrize("main, args, line", [
+    (demo.main, ["--bogus"], "ar-puppeteer demo: unrecognized option --bogus "
+     "(see ar-puppeteer demo --help)"),
+    (demo.main, ["--port", "abc"], "ar-puppeteer demo: Error parsing --port: invalid literal for "
+     "int() with base 10: 'abc' (see ar-puppeteer demo --help)"),
+    (record.main, [], "ar-puppeteer record: missing --root PATH (see ar-puppeteer record --help)"),
+])
+def test_a_bad_command_line_is_one_line_and_exit_2(capfd, main, args, line):
+    with pytest.raises(SystemExit) as exit_:
+        main(args)
+    assert exit_.value.code == 2
+    out = capfd.readouterr()
+    assert out.err.splitlines() == [line] and out.out == ""
+
+
+def test_port_probe_ignores_time_wait_but_not_a_listener():
+    """A stopped server's accepted connection, closed by the server first, lingers in
+    TIME-WAIT on the server's port: that port is free for a new listener; a live one is not."""
+    from ar_puppeteer.apps.options import port_taken
+
+    server = socket.socket()
+    server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    server.bind(("127.0.0.1", 0))
+    server.listen()
+    port = server.getsockname()[1]
+    assert port_taken("127.0.0.1", port)
+    client = socket.create_connection(("127.0.0.1", port))
+    conn, _ = server.accept()
+    conn.close()                       # the server side closes first: its end goes TIME-WAIT
+    client.recv(1)
+    client.close()
+    server.close()
+    assert not port_taken("127.0.0.1", port)

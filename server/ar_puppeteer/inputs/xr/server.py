@@ -60,6 +60,7 @@ WEB_DIST = Path(__file__).resolve().parents[2] / "web_dist"   # ar_puppeteer/web
 # leader faults a grasp whose source was silent when it speaks again.
 PING_INTERVAL_S = 10.0
 PING_TIMEOUT_S = 30.0
+STOP_WAIT_S = 1.0      # how long a stop waits for connections to close
 log = logging.getLogger("ar_puppeteer.xr")
 
 
@@ -210,16 +211,21 @@ class XrServer(InputDevice):
         bind = None if self.host in ("::", "") else self.host
         # reuse_address: a restart binds the port while the previous run's connections linger
         # in TIME-WAIT (asyncio's default on POSIX, stated because a restart depends on it).
-        async with serve(self._handle, bind, self.port, ssl=self._ssl,
-                         process_request=self._process_request, max_size=MAX_MESSAGE_BYTES * 4,
-                         compression=None, ping_interval=PING_INTERVAL_S,
-                         ping_timeout=PING_TIMEOUT_S, server_header="ar-puppeteer",
-                         reuse_address=True) as server:
-            self.port = server.sockets[0].getsockname()[1]
-            self._ready.set()
-            await self._stop.wait()
-            server.close(close_connections=True)
-            await server.wait_closed()
+        server = await serve(self._handle, bind, self.port, ssl=self._ssl,
+                             process_request=self._process_request,
+                             max_size=MAX_MESSAGE_BYTES * 4, compression=None,
+                             ping_interval=PING_INTERVAL_S, ping_timeout=PING_TIMEOUT_S,
+                             server_header="ar-puppeteer", reuse_address=True)
+        self.port = server.sockets[0].getsockname()[1]
+        self._ready.set()
+        await self._stop.wait()
+        server.close(close_connections=True)
+        # A connection still in its opening handshake (a browser's idle pre-connection) would
+        # hold the stop for the whole open timeout (10 s): it is cut when the loop ends.
+        try:
+            await asyncio.wait_for(server.wait_closed(), STOP_WAIT_S)
+        except asyncio.TimeoutError:
+            log.info("headset server: connections still opening at the stop were cut")
 
     def drop_connections(self, code: int = 1012, reason: str = "leader restarting") -> None:
         """Close every page's socket (the pages reconnect; their grasps are released)."""
