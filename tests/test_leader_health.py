@@ -221,3 +221,72 @@ def test_a_status_build_follows_a_lock_at_once(follower_proc, robot):
         _, dt = _locked_after(leader, t0, 5.0)
         assert dt < 0.45, f"the locked status came {dt:.2f} s after the kill (refresh 0.5 s)"
 
+
+
+def _disagreements(st) -> list[str]:
+    """What one snapshot says twice and differently (empty when its lines tell one story)."""
+    bad = []
+    word, line, reasons = st.connection, st.connection_line, " ".join(st.lock_reasons)
+    if word != "no follower yet" and not line.startswith(word + " · "):
+        bad.append(f"connection {word!r} but line {line!r}")
+    if st.streaming and (st.locked or word not in ("connected", "late")):
+        bad.append(f"streaming while locked={st.locked}, connection {word!r}")
+    if word in ("not answering", "lost") and not (st.locked and st.comms_lost):
+        bad.append(f"{word!r} but locked={st.locked} comms_lost={st.comms_lost}")
+    current = [r for r in st.lock_reasons if not r.startswith("earlier, ")]
+    if "token gone" in line and any("token is still there" in r for r in current):
+        bad.append(f"line {line!r} vs reasons {st.lock_reasons}")
+    if "token present" in line and any("token is gone" in r for r in current):
+        bad.append(f"line {line!r} vs reasons {st.lock_reasons}")
+    if word in ("not answering", "lost") and not any(r.startswith(f"follower {word}")
+                                                    for r in current):
+        bad.append(f"{word!r} but reasons {st.lock_reasons}")
+    if st.locked and reasons and reasons not in st.message:
+        bad.append(f"message {st.message!r} lacks {reasons!r}")
+    return bad
+
+
+def test_every_line_of_a_status_tells_the_same_story(follower_proc, robot):
+    """A follower stopped (SIGSTOP: not answering, its token still there), then killed while
+    stopped (its token goes): every snapshot's connection word, connection line, lock reason,
+    message and streaming flag agree, including the ones built in the milliseconds around each
+    change; > 1 s later the lock reason says the token is gone, as the line does."""
+    fp = follower_proc()
+    seen: dict[int, object] = {}
+    stop = multiprocessing.Event()
+
+    with Leader(robot, LinkConfig(mode="client", connect=(fp.endpoint,)), fp.keys) as leader:
+        _aligned(leader)
+
+        def sample() -> None:
+            while not stop.is_set():
+                st = leader.status()
+                seen.setdefault(st.seq, st)
+                time.sleep(0.001)
+
+        import threading
+
+        sampler = threading.Thread(target=sample, daemon=True)
+        sampler.start()
+        try:
+            time.sleep(0.3)
+            os.kill(fp.proc.pid, signal.SIGSTOP)
+            wait_until(lambda: leader.status().connection == "not answering" or None, 5.0,
+                       "not answering")
+            time.sleep(0.3)
+            fp.proc.kill()                                  # its token goes now
+            fp.proc.wait(5)
+            wait_until(lambda: leader.status().connection == "lost" or None, 5.0, "lost")
+            time.sleep(1.2)
+            last = leader.status()
+        finally:
+            stop.set()
+            sampler.join(5)
+    words = [st.connection for _, st in sorted(seen.items())]
+    assert {"connected", "not answering", "lost"} <= set(words), set(words)
+    bad = {seq: d for seq, st in seen.items() if (d := _disagreements(st))}
+    assert not bad, f"{len(bad)} of {len(seen)} snapshots disagree: {list(bad.items())[:3]}"
+    assert last.connection == "lost" and "token gone" in last.connection_line
+    assert last.lock_reasons == ("follower lost: its liveliness token is gone (process ended or "
+                                 "network link closed)",)
+    assert last.message.startswith("LOCKED: follower lost: its liveliness token is gone")

@@ -16,6 +16,11 @@ the follower's own watchdog holds the arm when commands stop.
 Presence words (`Presence`): "no follower yet" before the first state, "connected" (fresh),
 "late" (older than `late_after_s` but not yet a loss; shown, not locked), "not answering" (older
 than the timeout while its token is still there: hung, stopped or starved), "lost" (token gone).
+
+One judgement per snapshot: the status (status.py) shows the presence the step judged, and
+every line of it (connection line, lock reason, message, streaming) is worded from that one
+`Presence`, so a screen never says "token gone" beside "its token is still there", nor "not
+answering" beside "streaming".
 """
 
 from __future__ import annotations
@@ -116,6 +121,15 @@ def judge(state, age_s: float | None, alive: bool | None, timeout_s: float,
     if age_s > late_after_s:
         return Presence(LATE, age_s, alive, None)
     return Presence(CONNECTED, age_s, alive, None)
+
+
+def lock_reason(p: Presence, latched: str) -> str:
+    """The communication part of a latched lock, as of `p`: while the follower is still not
+    answering or lost, today's reason (the age grows, a token that has gone since is said);
+    once it is back, the reason that latched it, said as the past."""
+    if p.locking and p.reason:
+        return p.reason
+    return f"earlier, {latched}"
 
 
 def describe(p: Presence, endpoint: str) -> str:

@@ -54,7 +54,8 @@ class LeaderStatus:
     sphere_radius_m: float
     fault_reason: str | None
     grasped: bool
-    streaming: bool                        # a command went out within the last 2.5 periods
+    streaming: bool                        # not locked, and a command went out within the
+    # last 2.5 periods
     locked: bool
     lock_reasons: tuple[str, ...]
     ik_fault: bool
@@ -189,8 +190,13 @@ def build_status(teleop, follower, now: float, seq: int, *, endpoint: str = "",
     state = follower.state
     arm = teleop.arm
     q, qdot = arm.q, arm.qdot
-    presence = teleop.judge(now, follower)     # now, not as of the last step
+    # One judgement: the presence the step judged (it decided the lock and the commands);
+    # every line below is worded from it.
+    presence = teleop.presence
     lock_reasons = teleop.lock_reasons(endpoint)
+    latched = teleop.follower_lost_reason
+    if teleop.initialised and teleop.comms_latched and latched and lock_reasons[:1] == [latched]:
+        lock_reasons[0] = health.lock_reason(presence, latched)
     locked = teleop.locked
     div = None if decision is None or decision.divergence_rad is None or teleop.comms_latched \
         else _t(decision.divergence_rad)
@@ -202,8 +208,8 @@ def build_status(teleop, follower, now: float, seq: int, *, endpoint: str = "",
         wall_rx_ns = time.time_ns() - (time.monotonic() - state.received_s) * 1e9
         latency = (wall_rx_ns - state.stamp_ns) / 1e6
     period = 1.0 / teleop.config.rate_hz
-    streaming = teleop.last_command_t > 0 and now - teleop.last_command_t <= \
-        STREAMING_PERIODS * period
+    streaming = not locked and teleop.last_command_t > 0 and \
+        now - teleop.last_command_t <= STREAMING_PERIODS * period
     text, until = teleop.notice
     stall_ms, stalls = 0.0, 0
     if clock is not None:
