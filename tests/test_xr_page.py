@@ -116,6 +116,38 @@ def rig(follower_proc_module, tmp_path_factory):
         session.close()
 
 
+PANEL_TEXT_PX = 512 - 2 * 22      # web/src/panel.js: canvas width less its margins
+
+
+def ghost_cover(page, name: str) -> tuple[float, int]:
+    """How much of the leader arm the ghost changes on screen: pictures with and without the
+    ghost's meshes, and without the arm's too (that difference is where the arm is drawn);
+    returns the fraction of arm pixels the ghost changes (> 0.1 in a channel), and their count.
+    The panel is hidden meanwhile (its numbers change between pictures)."""
+    import numpy as np_
+
+    def shot(tag):
+        time.sleep(0.4)
+        return pixels.rgb(page.screenshot(path=str(ARTIFACTS / f"xr_ghost_{name}_{tag}.png")))
+
+    meshes = "(r, v) => r.traverse((o) => { if (o.isMesh) o.visible = v; })"
+    page.evaluate("window.arpState.panel.mesh.visible = false")
+    try:
+        full = shot("both")
+        page.evaluate(f"({meshes})(window.arpState.ghost.root, false)")
+        arm = shot("arm")
+        page.evaluate(f"({meshes})(window.arpState.arm.root, false)")
+        empty = shot("none")
+    finally:
+        page.evaluate(f"({meshes})(window.arpState.ghost.root, true)")
+        page.evaluate(f"({meshes})(window.arpState.arm.root, true)")
+        page.evaluate("window.arpState.panel.mesh.visible = true")
+    where = np_.abs(arm - empty).max(axis=-1) > 0.1
+    changed = np_.abs(full - arm).max(axis=-1) > 0.1
+    n = int(where.sum())
+    return (float((changed & where).sum()) / max(n, 1)), n
+
+
 def set_controller(page, side: str, p) -> None:
     page.evaluate(f"([x, y, z]) => window.__xrDevice.controllers.{side}.position.set(x, y, z)",
                   [float(v) for v in p])
@@ -183,43 +215,50 @@ def test_enter_ar_and_place_base_with_b(rig):
     assert np.allclose(marker, msg.right.position, atol=5e-3)
 
 
-def test_b_heading_robot_x_along_the_controller_forward(rig):
-    """IWER controller yawed 60 degrees (about XR +Y, tilted 20 degrees down): B places the
-    robot with +X along the controller's forward, projected on the floor, as docs/headset.md
-    says. Put back where it was afterwards (the later tests expect the base at the origin)."""
+B_POSES = {   # (yaw, pitch, roll) of the pointing ray, degrees: IWER's set pose is the ray
+    "level": (60.0, 0.0, 0.0),
+    "pitched down": (-35.0, -45.0, 0.0),
+    "rolled": (120.0, -20.0, 90.0),
+    "pitched 70 up": (30.0, 70.0, 0.0),
+}
+
+
+def test_b_heading_robot_x_where_the_controller_points(rig):
+    """B places the robot with +X along where the controller points (its target ray's forward
+    projected on the floor), not along the grip's -Z, which on IWER's Quest 3 is ~45 degrees
+    off the ray (pointing 70 degrees up, the grip's forward tips over backwards). Four poses,
+    each within 10 degrees. Put back at the origin afterwards (later tests expect it)."""
     page, leader = rig["page"], rig["leader"]
     base0 = leader.status().base
-    yaw, pitch = np.radians(60.0), np.radians(-20.0)
-    r = pin.utils.rpyToMatrix(0.0, yaw, 0.0) @ pin.utils.rpyToMatrix(pitch, 0.0, 0.0)
-    q = pin.Quaternion(r)
-    page.evaluate("([x, y, z, w]) => window.__xrDevice.controllers.right.quaternion.set(x, y, z, w)",
-                  [q.x, q.y, q.z, q.w])
     set_controller(page, "right", [0.1, 0.9, -0.6])
-    time.sleep(0.3)
-    button(page, "right", "b-button", 1.0)
-    wait_for(lambda: leader.status().base != base0, 5, "base placed")
-    button(page, "right", "b-button", 0.0)
-    b = leader.status().base
-    x_axis = frames.se3_from_pos_wxyz(b.position, b.wxyz).rotation[:, 0]
-    assert abs(x_axis[2]) < 1e-9
-
-    def off_deg(r_xr) -> float:
-        forward_world = frames.C_WORLD_XR @ (r_xr @ np.array([0.0, 0.0, -1.0]))
-        want = forward_world[:2] / np.linalg.norm(forward_world[:2])
-        return float(np.degrees(np.arccos(np.clip(np.dot(x_axis[:2], want), -1, 1))))
-
-    # Exactly the forward (-Z) of the grip pose the page sent, projected on the floor ...
+    errors = {}
+    for name, (yaw, pitch, roll) in B_POSES.items():
+        r = (pin.utils.rpyToMatrix(0.0, np.radians(yaw), 0.0)
+             @ pin.utils.rpyToMatrix(np.radians(pitch), 0.0, 0.0)
+             @ pin.utils.rpyToMatrix(0.0, 0.0, np.radians(roll)))
+        q = pin.Quaternion(r)
+        page.evaluate("([x, y, z, w]) => window.__xrDevice.controllers.right.quaternion"
+                      ".set(x, y, z, w)", [q.x, q.y, q.z, q.w])
+        time.sleep(0.3)
+        before = leader.status().base
+        button(page, "right", "b-button", 1.0)
+        wait_for(lambda: leader.status().base != before, 5, f"base placed ({name})")
+        button(page, "right", "b-button", 0.0)
+        b = leader.status().base
+        x_axis = frames.se3_from_pos_wxyz(b.position, b.wxyz).rotation[:, 0]
+        assert abs(x_axis[2]) < 1e-9                     # upright
+        forward = frames.C_WORLD_XR @ (r @ np.array([0.0, 0.0, -1.0]))
+        want = forward[:2] / np.linalg.norm(forward[:2])
+        errors[name] = float(np.degrees(np.arccos(np.clip(np.dot(x_axis[:2], want), -1, 1))))
+        time.sleep(0.2)
     msg = next(m for m in rig["xr"].last_input.values() if m.right is not None)
-    x, y, z, w = msg.right.quat_xyzw
-    grip = pin.Quaternion(w, x, y, z).toRotationMatrix()
-    assert off_deg(grip) < 0.5, f"robot +x is {off_deg(grip):.2f} deg off the grip's forward"
-    # ... which is where the controller points, up to IWER's grip offset (a few degrees).
-    assert off_deg(r) < 10.0, f"robot +x is {off_deg(r):.1f} deg off the pointing direction"
+    assert msg.right.ray_xyzw is not None, "the page sends its target ray"
     page.evaluate("window.__xrDevice.controllers.right.quaternion.set(0, 0, 0, 1)")
     leader.submit(InputEvent(source="test:base", pose=frames.se3_from_pos_wxyz(
         base0.position, base0.wxyz), place=True))
     leader.submit(InputEvent(source="test:base", place=False))
     wait_for(lambda: leader.status().base == base0, 5, "base back at the origin")
+    assert max(errors.values()) < 10.0, {k: round(v, 1) for k, v in errors.items()}
 
 
 def test_grasp_move_fault_and_regrasp(rig):
@@ -273,6 +312,8 @@ def test_grasp_move_fault_and_regrasp(rig):
     assert shot["red"] > 100, shot                  # a FAULT is red, and only the sphere
     assert shot["violet"] < 30, "a fault does not lock the ghost"
     assert any(h["why"] == "fault" for h in page_state(page, "haptics")), "a fault vibration"
+    wait_for(lambda: "Let go of A, then grasp again" in
+             [d["text"] for d in page_state(page, "panel.drawn")], 5, "the panel's way out")
     # Release A, come back into the sphere, press again: grasped (green) again.
     button(page, "right", "a-button", 0.0)
     wait_for(lambda: page_state(page, "status.sphere") in ("IDLE", "HOVER"), 5, "fault cleared")
@@ -336,10 +377,13 @@ def test_colours_and_vibration_say_fault_and_lock_apart(rig):
     time.sleep(0.5)
     aligned = pixels.counts(page.screenshot(path=str(ARTIFACTS / "xr_aligned.png")))
     assert aligned["amber"] > 150, aligned          # the idle sphere
-    assert aligned["teal"] > 500, aligned           # the aligned ghost
+    assert aligned["teal"] > 100, aligned           # the aligned ghost's outline
     assert aligned["grey"] > 2000, aligned          # the leader arm's own materials
     assert aligned["red"] < 30 and aligned["violet"] < 30, aligned
     assert page_state(page, "ghostColor") == GHOST_OK
+    covered, arm_px = ghost_cover(page, "aligned")
+    assert arm_px > 2000, arm_px
+    assert covered < 0.2, f"the aligned ghost changes {covered:.0%} of the arm's pixels"
     pulses = len(page_state(page, "haptics"))
     proc = rig["follower"].proc
     os.kill(proc.pid, signal.SIGSTOP)
@@ -350,8 +394,17 @@ def test_colours_and_vibration_say_fault_and_lock_apart(rig):
                  5, "a lock vibration")
         time.sleep(0.3)
         locked = pixels.counts(page.screenshot(path=str(ARTIFACTS / "xr_locked.png")))
+        covered_locked, _ = ghost_cover(page, "locked")
+        drawn = page_state(page, "panel.drawn")
+        reason = page_state(page, "status.lock_reasons")[0]
     finally:
         os.kill(proc.pid, signal.SIGCONT)
+    assert covered_locked > 0.6, f"a locked ghost covers only {covered_locked:.0%} of the arm"
+    # The headset panel shows the whole reason, wrapped within the panel, and what to do.
+    text = " ".join(d["text"] for d in drawn)
+    assert reason.startswith("follower not answering") and reason in text, (reason, text)
+    assert "Press X" in text, text
+    assert max(d["width"] for d in drawn) <= PANEL_TEXT_PX, drawn
     assert locked["violet"] > 500 and locked["teal"] < 100, locked
     assert locked["red"] < 30, "a lock is not drawn in the fault colour"
     assert locked["amber"] > 150, "the sphere keeps its own colour while locked"

@@ -1,5 +1,6 @@
 // ar-puppeteer headset page: connection screen, then an immersive-ar (or -vr) session that
-// streams both controllers' grip poses and buttons every XR frame and draws what the leader says.
+// streams both controllers' grip poses (and target-ray orientations) and buttons every XR
+// frame and draws what the leader says.
 import * as THREE from 'three';
 import { Link } from './net.js';
 import { Panel } from './panel.js';
@@ -47,6 +48,7 @@ panel.mesh.position.set(0, -0.2, -0.6);
 panel.mesh.rotation.x = -0.25;
 camera.add(panel.mesh);
 panel.mesh.visible = false;  // in view only inside XR; the connection screen shows it on desktop
+state.panel = panel;  // tests read panel.drawn (the wrapped lines)
 
 const objects = new SceneObjects(scene);
 state.objects = objects;  // tests read objects.positions()
@@ -81,6 +83,8 @@ function onHello(msg) {
       arm = new Robot(gltf, msg.links, false);
       ghost = new Robot(gltf, msg.links, true);
       scene.add(arm.root, ghost.root);
+      state.arm = arm;      // tests hide their meshes to compare pictures
+      state.ghost = ghost;
       state.meshesLoaded = true;
       if (state.status) applyStatus(state.status);
     }).catch((e) => { state.error = `meshes: ${e}`; });
@@ -166,18 +170,32 @@ function panelLines() {
     : s.sphere === 'FAULT' ? ['FAULT', '#ff5050', 40]
       : (s.streaming ? ['STREAMING', '#3ccf6e', 40] : ['READY', '#8fb8ff', 40]);
   const why = s.notice ? s.notice
-    : s.locked ? (s.lock_reasons || []).join(', ') || s.message
+    : s.locked ? (s.lock_reasons || []).join('; ') || s.message
       : `sphere ${s.sphere}${s.fault_reason ? ': ' + s.fault_reason : ''}`;
   const ms = (v) => (v == null ? '–' : `${v.toFixed(0)} ms`);
   const rec = s.recording;
-  const recLine = !s.recorder_present ? ['Y: no recorder (ar-puppeteer record)', '#7d8590', 24]
-    : rec && rec.active ? [`REC ● ${rec.task || ''} ep ${rec.episode ?? ''}`, '#ff5050', 26]
-      : ['Y: start recording', '#aab3bf', 26];
-  const lines = [head, [why, '#dddddd', 26],
-    [`latency ${ms(s.latency_ms)}  lag ${ms(s.lag_ms)}`, '#dddddd', 26],
-    [`follower ${s.connection}  rtt ${ms(state.rttMs)}`, '#aab3bf', 24], recLine];
+  const recLine = !s.recorder_present ? ['Y: no recorder (ar-puppeteer record)', '#7d8590', 22]
+    : rec && rec.active ? [`REC ● ${rec.task || ''} ep ${rec.episode ?? ''}`, '#ff5050', 24]
+      : ['Y: start recording', '#aab3bf', 24];
+  const lines = [head, [why, '#dddddd', 24]];
+  const todo = action(s);
+  if (todo) lines.push([todo, '#ffd27a', 24]);
+  lines.push([`latency ${ms(s.latency_ms)}  lag ${ms(s.lag_ms)}`, '#dddddd', 22],
+             [`follower ${s.connection}  rtt ${ms(state.rttMs)}`, '#aab3bf', 22], recLine);
   if (s.trial) lines.push(trialLine(s.trial));
   return lines;
+}
+
+// What the operator can do about the state shown, with the headset's own buttons (the
+// desktop panel says the same with its own: Realign, let go).
+function action(s) {
+  if (s.locked) {
+    if (s.comms_lost && !s.follower_present) return 'Press X to realign once the follower is back';
+    if (!s.follower_present) return 'Waiting for the follower to answer';
+    return 'Press X (left) to realign: leader := follower';
+  }
+  if (s.sphere === 'FAULT') return 'Let go of A, then grasp again';
+  return '';
 }
 
 function trialLine(t) {
@@ -256,6 +274,13 @@ function readHands(frame) {
     shape.quaternion.set(q.x, q.y, q.z, q.w);
     const gp = src.gamepad;
     const hand = { p: [p.x, p.y, p.z], q: [q.x, q.y, q.z, q.w], trigger: value(gp, 0) };
+    // Where the controller points (its target ray: ~45 deg off the grip's -Z on a Quest):
+    // B aims the robot along it.
+    const ray = src.gripSpace && src.targetRaySpace && frame.getPose(src.targetRaySpace, ref);
+    if (ray) {
+      const r = ray.transform.orientation;
+      hand.r = [r.x, r.y, r.z, r.w];
+    }
     if (src.handedness === 'right') { hand.a = pressed(gp, 4); hand.b = pressed(gp, 5); }
     else { hand.x = pressed(gp, 4); hand.y = pressed(gp, 5); }
     out[src.handedness] = hand;

@@ -4,13 +4,34 @@ import * as THREE from 'three';
 import { GLTFLoader } from 'three/examples/jsm/loaders/GLTFLoader.js';
 
 // One colour, one meaning (the desktop UI uses the same): the sphere is amber idle, blue with
-// the controller inside, green grasped, red on a FAULT only; the ghost (the real arm) is a
-// translucent teal shell while aligned and violet while LOCKED; the leader arm keeps the
-// robot's own materials, solid.
+// the controller inside, green grasped, red on a FAULT only; the leader arm keeps the robot's
+// own materials, solid. The ghost (the real arm) is a shell a few mm outside the arm: while
+// aligned only its back faces are drawn, which the arm hides except at its silhouette (or
+// where the real arm is elsewhere), a teal outline that lets the arm's own materials read
+// through; while LOCKED its front faces cover the arm in translucent violet.
 export const SPHERE_COLORS = { IDLE: 0xff9600, HOVER: 0x2f6fff, GRASPED: 0x22cc55, FAULT: 0xff2020 };
 const SPHERE_OPACITY = { IDLE: 0.6, HOVER: 0.65, GRASPED: 0.65, FAULT: 0.8 };
 export const GHOST_OK = 0x00afbe;
 export const GHOST_LOCKED = 0x9632e6;
+const GHOST_SHELL_M = 0.005;
+const GHOST_LOOK = {
+  aligned: { color: GHOST_OK, opacity: 0.85, side: THREE.BackSide },
+  locked: { color: GHOST_LOCKED, opacity: 0.5, side: THREE.FrontSide },
+};
+
+function inflated(geometry, d) {
+  // The same surface pushed `d` metres out along its vertex normals (the ghost's shell).
+  const g = geometry.clone();
+  if (!g.attributes.normal) g.computeVertexNormals();
+  const p = g.attributes.position;
+  const n = g.attributes.normal;
+  for (let i = 0; i < p.count; i++) {
+    p.setXYZ(i, p.getX(i) + d * n.getX(i), p.getY(i) + d * n.getY(i), p.getZ(i) + d * n.getZ(i));
+  }
+  p.needsUpdate = true;
+  g.computeBoundingSphere();
+  return g;
+}
 
 export class Robot {
   // Link groups for one arm; `ghost` draws every mesh with one shared transparent material.
@@ -24,9 +45,9 @@ export class Robot {
       return g;
     });
     this.material = ghost
-      ? new THREE.MeshStandardMaterial({ color: GHOST_OK, transparent: true, opacity: 0.3,
-                                        depthWrite: false, roughness: 0.7,
-                                        emissive: GHOST_OK, emissiveIntensity: 0.25 })
+      ? new THREE.MeshStandardMaterial({ color: GHOST_LOCKED, transparent: true, opacity: 0.5,
+                                        depthWrite: false, roughness: 0.7, side: THREE.FrontSide,
+                                        emissive: GHOST_LOCKED, emissiveIntensity: 0.25 })
       : null;
     const index = new Map(links.map((n, i) => [n, i]));
     const meshes = [];
@@ -35,12 +56,10 @@ export class Robot {
       const link = (m.name || m.parent?.name || '').split('__')[0];
       const i = index.get(link);
       if (i === undefined) continue;
-      const copy = ghost ? new THREE.Mesh(m.geometry, this.material) : m.clone();
+      const copy = ghost ? new THREE.Mesh(inflated(m.geometry, GHOST_SHELL_M), this.material)
+        : m.clone();
       copy.position.set(0, 0, 0);
       copy.quaternion.identity();
-      // The ghost is drawn a hair larger so it shows around the arm when both coincide.
-      const k = ghost ? 1.012 : 1;
-      copy.scale.set(k, k, k);
       if (ghost) copy.renderOrder = 2;
       this.links[i].add(copy);
     }
@@ -63,10 +82,14 @@ export class Robot {
 
   setGhostOk(ok) {
     if (!this.material) return;
-    const c = ok ? GHOST_OK : GHOST_LOCKED;
-    this.material.color.setHex(c);
-    this.material.emissive.setHex(c);
-    this.material.opacity = ok ? 0.3 : 0.5;
+    const look = ok ? GHOST_LOOK.aligned : GHOST_LOOK.locked;
+    this.material.color.setHex(look.color);
+    this.material.emissive.setHex(look.color);
+    this.material.opacity = look.opacity;
+    if (this.material.side !== look.side) {
+      this.material.side = look.side;
+      this.material.needsUpdate = true;
+    }
   }
 }
 

@@ -19,9 +19,10 @@ keeps its orientation. "Rotate gizmo" shows transform controls at the EE for ori
 viser reports no pointer-hover events, so the sphere shows HOVER only for XR/zenoh sources.
 
 Colours say one thing each: the leader (virtual) arm keeps the robot's own materials, solid;
-the ghost (the real arm) is a translucent shell, teal while aligned and violet while LOCKED;
-the sphere is a saturated, half-opaque ball (amber idle, blue hover, green grasped) that stands
-out against the light floor and sky, and only a FAULT is red. The panel's Recording controls are
+the ghost (the real arm) is a shell a few mm outside it: while aligned only a teal outline
+(the shell's back faces), so the arm's own materials read through; while LOCKED a violet
+translucent cover. The sphere is a saturated, half-opaque ball (amber idle, blue hover, green
+grasped) with a dark rim, so it stands out against the light floor and sky; only a FAULT is red. The panel's Recording controls are
 disabled, with the command to run, while no recorder answers; the live plots are
 inputs/viser_plots.py.
 """
@@ -51,7 +52,13 @@ SPHERE_RGB = {"IDLE": (255, 150, 0), "HOVER": (40, 100, 255), "GRASPED": (20, 19
               "FAULT": (230, 20, 20)}
 SPHERE_OPACITY = {"IDLE": 0.6, "HOVER": 0.65, "GRASPED": 0.65, "FAULT": 0.8}
 GHOST_RGB = {"aligned": (0, 175, 190), "locked": (150, 50, 230)}
-GHOST_OPACITY = {"aligned": 0.3, "locked": 0.5}
+GHOST_OPACITY = {"aligned": 0.85, "locked": 0.5}
+# Aligned, the ghost is an outline: only its shell's back faces are drawn, which the arm hides
+# everywhere but at its silhouette (and wherever the real arm is elsewhere), so the leader
+# arm's own materials read through. Locked, its front faces cover the arm in violet.
+GHOST_SIDE = {"aligned": "back", "locked": "front"}
+SPHERE_OUTLINE_RGB = (40, 40, 40)
+SPHERE_OUTLINE_SCALE = 1.08     # a dark rim around the sphere: it shows on a white floor too
 RECORD_HINT = "ar-puppeteer record --robot {robot} --connect {endpoint}"
 GHOST_SHELL_M = 0.004      # the ghost is drawn this far outside the arm's surface
 HOLD_RESEND_S = 0.25       # a held drag re-sends its pose this often while the mouse rests: the
@@ -85,7 +92,7 @@ class _Arm:
                     mesh = scene.add_mesh_simple(
                         f"{name}/mesh{i}", part.inflated(GHOST_SHELL_M), part.faces,
                         color=GHOST_RGB["locked"], opacity=GHOST_OPACITY["locked"],
-                        cast_shadow=False, receive_shadow=False)
+                        side=GHOST_SIDE["locked"], cast_shadow=False, receive_shadow=False)
                 else:
                     mesh = scene.add_mesh_simple(f"{name}/mesh{i}", part.vertices, part.faces,
                                                  color=part.rgba[:3])
@@ -104,10 +111,11 @@ class _Arm:
             self.frames[i].wxyz = wxyzs[i]
         self._sent = (positions, wxyzs)
 
-    def tint(self, rgb: tuple[int, int, int], opacity: float) -> None:
+    def tint(self, rgb: tuple[int, int, int], opacity: float, side: str = "front") -> None:
         for mesh in self.meshes:
             mesh.color = rgb
             mesh.opacity = opacity
+            mesh.side = side
 
 
 class ViserUi(InputDevice):
@@ -148,6 +156,9 @@ class ViserUi(InputDevice):
                                           opacity=SPHERE_OPACITY["IDLE"],
                                           subdivisions=3, position=status.ee.position,
                                           cast_shadow=False, receive_shadow=False)
+        scene.add_icosphere("/sphere/outline", radius=status.sphere_radius_m * SPHERE_OUTLINE_SCALE,
+                            color=SPHERE_OUTLINE_RGB, subdivisions=3, side="back",
+                            cast_shadow=False, receive_shadow=False)
         self.gizmo = scene.add_transform_controls("/gizmo", scale=0.18, depth_test=False,
                                                   disable_sliders=True, visible=False,
                                                   position=status.ee.position, wxyz=status.ee.wxyz)
@@ -317,7 +328,8 @@ class ViserUi(InputDevice):
             self.robot_arm.pose(s.q, s.gripper_m)
         ghost_state = "locked" if s.locked and s.follower_q is not None else "aligned"
         if self._changed("ghost", ghost_state):
-            self.ghost.tint(GHOST_RGB[ghost_state], GHOST_OPACITY[ghost_state])
+            self.ghost.tint(GHOST_RGB[ghost_state], GHOST_OPACITY[ghost_state],
+                            GHOST_SIDE[ghost_state])
             self.ghost_state = ghost_state
         if s.follower_q is not None and self._changed(
                 "fq", _quantised((*s.follower_q, s.follower_gripper_m or 0.0))):

@@ -3,16 +3,20 @@
 Page -> server, once per XR frame:
 
     {"t": "input", "seq": 17, "ms": 12345.6,
-     "right": {"p": [x, y, z], "q": [x, y, z, w], "trigger": 0.8, "a": true, "b": false} | null,
-     "left":  {"p": [x, y, z], "q": [x, y, z, w], "x": false, "y": false} | null}
+     "right": {"p": [x, y, z], "q": [x, y, z, w], "r": [x, y, z, w], "trigger": 0.8,
+               "a": true, "b": false} | null,
+     "left":  {"p": [x, y, z], "q": [x, y, z, w], "r": [x, y, z, w], "x": false, "y": false} | null}
 
 Poses are the controllers' grip poses in the page's XR reference space (`local-floor`: +Y up,
-metres, xyzw); `ms` is the page's frame time (`performance.now()`). Parsing uses the one input
+metres, xyzw); `r` (optional) is the target ray's orientation, where the controller points;
+`ms` is the page's frame time (`performance.now()`). Parsing uses the one input
 validator (inputs/events.py): the same limits, the same reason codes, never another exception.
 `event_from_input` turns a message into the `InputEvent` the desktop path would make: pose via
 `frames.xr_to_world` (the one conversion place), grasp = right A, place = B rising edge (its
 pose is `frames.controller_heading`: robot +X along the controller's forward),
-realign = left X rising edge, record toggle = left Y rising edge, gripper = right trigger.
+realign = left X rising edge, record toggle = left Y rising edge, gripper = right trigger. B aims
+along the target ray `r` when the page sent one (else the grip): its forward (-Z) projected
+on the floor; a ray within ~12 deg of vertical has no such heading, and its top (+Y) gives it.
 
 Server -> page: `{"t": "hello", ...}` once, then `{"t": "status", ...}` (`status_message`): the
 leader status fields the page shows, plus the arm's and the ghost's link poses and the sphere
@@ -56,7 +60,8 @@ CLOSE_BAD_TOKEN = 4403
 WS_PATH = "/ws"
 RESET_TRIGGER = 0.9     # left trigger past this (rising edge): reset the scene
 HEADSET_TASK = "headset demonstration"  # task text when Y starts the first episode
-_HAND_KEYS = {"right": ("p", "q", "trigger", "a", "b"), "left": ("p", "q", "trigger", "x", "y")}
+_HAND_KEYS = {"right": ("p", "q", "r", "trigger", "a", "b"),
+              "left": ("p", "q", "r", "trigger", "x", "y")}
 _KEYS = ("t", "seq", "ms", "right", "left")
 _STATUS_KEYS = ("seq", "t_ns", "connection", "message", "sphere", "sphere_radius_m",
                 "fault_reason", "grasped", "streaming", "locked", "lock_reasons", "diverged",
@@ -73,6 +78,8 @@ class Hand:
     trigger: float = 0.0                    # 0..1
     a: bool = False                         # right A / left X (buttons[4])
     b: bool = False                         # right B / left Y (buttons[5])
+    ray_xyzw: tuple[float, float, float, float] | None = None   # target-ray orientation
+    # (where the controller points), XR reference space; None when the page sent none
 
 
 @dataclass(frozen=True)
@@ -91,10 +98,11 @@ def _hand(obj, side: str) -> Hand | None:
     check_keys(obj, _HAND_KEYS[side], side)
     p = position(obj.get("p"), f"{side}.p")
     q = unit_quaternion(obj.get("q"), f"{side}.q")
+    ray = None if obj.get("r") is None else tuple(unit_quaternion(obj["r"], f"{side}.r"))
     trigger = unit_interval(obj.get("trigger", 0.0), f"{side}.trigger")
     first, second = ("a", "b") if side == "right" else ("x", "y")
     return Hand(tuple(p), tuple(q), trigger, flag(obj, first, f"{side}.{first}"),
-                flag(obj, second, f"{side}.{second}"))
+                flag(obj, second, f"{side}.{second}"), ray)
 
 
 def parse_input(raw: str | bytes) -> XrInput:
@@ -164,9 +172,11 @@ def event_from_input(source: str, msg: XrInput, buttons: Buttons, t_s: float,
     buttons.b, buttons.x, buttons.y, buttons.reset = b, x, y, reset
     pose = frames.xr_to_world(right.position, right.quat_xyzw) if right is not None else None
     if place and pose is not None:
-        # B places the robot facing the controller's forward (the one event that does), so
-        # the pose it carries is that heading; the leader keeps it upright.
-        pose = frames.controller_heading(pose)
+        # B places the robot facing where the controller points (the one event that does), so
+        # the pose it carries is that heading; the leader keeps it upright. Pointing is the
+        # target ray (on a Quest ~45 deg off the grip's -Z); a page without one: the grip.
+        aim = right.quat_xyzw if right.ray_xyzw is None else right.ray_xyzw
+        pose = frames.controller_heading(frames.xr_to_world(right.position, aim))
     toggle = {}
     if record:
         rec = recording or {}
