@@ -170,13 +170,16 @@ def _colours_say_one_thing_each(page, leader, ui) -> None:
     def aligned():
         c = _scene_counts(page, "aligned")
         seen.append(c)
-        return c if c["amber"] > 200 and c["teal"] > 500 and c["grey"] > 2000 else None
+        return c if c["amber"] > 200 and c["teal"] > 100 and c["grey"] > 2000 else None
 
     try:
-        c = _wait(aligned, 30.0, "grey arm, amber sphere, teal ghost", 1.0)
+        c = _wait(aligned, 30.0, "grey arm, amber sphere, teal ghost outline", 1.0)
     except AssertionError:
         raise AssertionError(f"colour counts: {seen[-3:]}") from None
     assert c["red"] < 50 and c["violet"] < 50, c
+    covered, arm_px = _ghost_cover(page, ui, "aligned")
+    assert arm_px > 2000, arm_px
+    assert covered < 0.2, f"the aligned ghost changes {covered:.0%} of the arm's pixels"
     ee = leader.status().ee
     grab = {"source": "test:colours", "grasp": True,
             "pose": {"position": list(ee.position), "wxyz": list(ee.wxyz)}}
@@ -196,10 +199,36 @@ def _colours_say_one_thing_each(page, leader, ui) -> None:
         _wait(lambda: leader.status().locked or None, 10.0, "LOCKED (follower stopped)")
         c = _wait(lambda: (lambda c: c if c["violet"] > 500 else None)(
             _scene_counts(page, "locked")), 30.0, "a violet ghost", 1.0)
+        covered, _ = _ghost_cover(page, ui, "locked")
+        assert covered > 0.6, f"a locked ghost covers only {covered:.0%} of the arm"
     finally:
         os.kill(fp_pid, signal.SIGCONT)
     assert c["red"] < 50 and c["teal"] < 200, c
     assert c["amber"] > 200, "the idle sphere keeps its colour while locked"
+
+
+def _ghost_cover(page, ui, name: str) -> tuple[float, int]:
+    """The fraction of the leader arm's pixels the ghost changes (> 0.1 in a channel), from
+    pictures with and without the ghost, and without the arm too (where the arm is drawn)."""
+    def shot(tag):
+        time.sleep(1.5)                     # software WebGL: let a frame or two render
+        png = page.screenshot(timeout=60_000)
+        (ARTIFACTS / f"leader_browser_ghost_{name}_{tag}.png").write_bytes(png)
+        return pixels.rgb(png)[SCENE]
+
+    full = shot("both")
+    ui.ghost.root.visible = False
+    try:
+        arm = shot("arm")
+        ui.robot_arm.root.visible = False
+        empty = shot("none")
+    finally:
+        ui.ghost.root.visible = True
+        ui.robot_arm.root.visible = True
+    where = np.abs(arm - empty).max(axis=-1) > 0.1
+    changed = np.abs(full - arm).max(axis=-1) > 0.1
+    n = int(where.sum())
+    return float((changed & where).sum()) / max(n, 1), n
 
 
 def _follower_moved(leader, robot, fq0, right) -> float | None:

@@ -82,3 +82,33 @@ def test_event_from_input_edges_pose_and_record_toggle():
     e5 = event_from_input("xr:1", parse_input(input_msg(5, left=left)), buttons, 5.04,
                           {"active": True, "task": "stack"})
     assert e5.record == "stop"
+
+
+def _heading_deg(event) -> float:
+    x = event.pose.rotation[:, 0]
+    return float(np.degrees(np.arctan2(x[1], x[0])))
+
+
+def test_b_aims_along_the_target_ray_and_falls_back_to_the_grip():
+    """The grip pitched 115 degrees up (its -Z tipped over backwards) but the ray pointing 70
+    degrees up ahead: B faces the robot along the ray. Without a ray: the grip's forward."""
+    import pinocchio as pin
+
+    def quat(yaw_deg, pitch_deg):
+        r = pin.utils.rpyToMatrix(0.0, np.radians(yaw_deg), 0.0) @ \
+            pin.utils.rpyToMatrix(np.radians(pitch_deg), 0.0, 0.0)
+        q = pin.Quaternion(r)
+        return [q.x, q.y, q.z, q.w]
+
+    grip, ray = quat(0.0, 115.0), quat(0.0, 70.0)
+    aimed = event_from_input("xr:1", parse_input(input_msg(1, right=hand(
+        [0, 1, 0], grip, r=ray, b=True))), Buttons(), 1.0, None)
+    gripped = event_from_input("xr:1", parse_input(input_msg(1, right=hand(
+        [0, 1, 0], grip, b=True))), Buttons(), 1.0, None)
+    ahead = _heading_deg(event_from_input("xr:1", parse_input(input_msg(1, right=hand(
+        [0, 1, 0], quat(0.0, 0.0), b=True))), Buttons(), 1.0, None))
+    assert abs(_heading_deg(aimed) - ahead) < 1e-6
+    assert abs(abs(_heading_deg(gripped) - ahead) - 180.0) < 1e-6   # the grip tips over
+    with pytest.raises(InputEventError) as err:
+        parse_input(input_msg(1, right=hand([0, 1, 0], r=[0, 0, 0, 2])))
+    assert err.value.code == ev.NON_UNIT_QUATERNION
