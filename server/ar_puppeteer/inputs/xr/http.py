@@ -4,7 +4,7 @@ Files are read and compressed once at start (the page is ~1 MB of JavaScript, th
 so a request costs a dictionary lookup. The page itself needs the leader's token; its assets
 (script, GLB) do not, they hold nothing that moves the robot. The page is served `no-cache`;
 the script and the GLB are named by their content's digest (`/app.<digest>.js`, the page's
-reference rewritten to it) and served `immutable` for a year, so a reload fetches ~1 kB, not
+reference rewritten to it) and served `immutable` for a year, so a reload fetches ~2 kB, not
 the whole build, and a new build can never be mixed with a cached old one.
 
 Every answer (page, asset, 403, 404) carries the same security headers (`security_headers`):
@@ -33,7 +33,7 @@ from ar_puppeteer.inputs.xr.protocol import WS_PATH
 GZIP_MIN_BYTES = 1024
 
 
-NO_CACHE = "no-cache"                                   # ask the server each time (ETag-free)
+NO_CACHE = "no-cache"                                   # the browser asks again each time
 IMMUTABLE = "public, max-age=31536000, immutable"       # a digest-named file never changes
 DIGEST_CHARS = 16                                       # hex characters of SHA-256 in a name
 
