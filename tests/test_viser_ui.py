@@ -87,11 +87,13 @@ def test_status_drives_sphere_ghost_and_base(ui):
     assert tuple(ui.sphere.color) == SPHERE_RGB["GRASPED"]
     assert ui.ghost.root.visible and ui.ghost_state == "aligned"
     assert {tuple(int(c) for c in m.color) for m in ui.ghost.meshes} == {GHOST_RGB["aligned"]}
+    assert {m.side for m in ui.ghost.meshes} == {"back"}     # an outline: the arm shows through
     assert np.allclose(ui.base_frame.position, (0.5, 0.0, 0.0))
     ui.apply_status(replace(moved, sphere="FAULT", locked=True))
     assert tuple(ui.sphere.color) == SPHERE_RGB["FAULT"]
     assert ui.ghost_state == "locked"
     assert {tuple(int(c) for c in m.color) for m in ui.ghost.meshes} == {GHOST_RGB["locked"]}
+    assert {m.side for m in ui.ghost.meshes} == {"front"}    # a cover: a lock stands out
 
 
 def test_one_colour_one_meaning():
