@@ -119,11 +119,11 @@ def rig(follower_proc_module, tmp_path_factory):
 PANEL_TEXT_PX = 512 - 2 * 22      # web/src/panel.js: canvas width less its margins
 
 
-def ghost_cover(page, name: str) -> tuple[float, int]:
-    """How much of the leader arm the ghost changes on screen: pictures with and without the
-    ghost's meshes, and without the arm's too (that difference is where the arm is drawn);
-    returns the fraction of arm pixels the ghost changes (> 0.1 in a channel), and their count.
-    The panel is hidden meanwhile (its numbers change between pictures)."""
+def ghost_cover(page, name: str, full_png: bytes) -> tuple[float, int]:
+    """How much of the leader arm the ghost changes on screen: `full_png` (everything drawn,
+    the panel hidden: its numbers change between pictures), then pictures without the ghost's
+    meshes and without the arm's too (that difference is where the arm is drawn). Returns the
+    fraction of arm pixels the ghost changes (> 0.1 in a channel), and their count."""
     import numpy as np_
 
     def shot(tag):
@@ -131,9 +131,7 @@ def ghost_cover(page, name: str) -> tuple[float, int]:
         return pixels.rgb(page.screenshot(path=str(ARTIFACTS / f"xr_ghost_{name}_{tag}.png")))
 
     meshes = "(r, v) => r.traverse((o) => { if (o.isMesh) o.visible = v; })"
-    page.evaluate("window.arpState.panel.mesh.visible = false")
     try:
-        full = shot("both")
         page.evaluate(f"({meshes})(window.arpState.ghost.root, false)")
         arm = shot("arm")
         page.evaluate(f"({meshes})(window.arpState.arm.root, false)")
@@ -141,11 +139,14 @@ def ghost_cover(page, name: str) -> tuple[float, int]:
     finally:
         page.evaluate(f"({meshes})(window.arpState.ghost.root, true)")
         page.evaluate(f"({meshes})(window.arpState.arm.root, true)")
-        page.evaluate("window.arpState.panel.mesh.visible = true")
     where = np_.abs(arm - empty).max(axis=-1) > 0.1
-    changed = np_.abs(full - arm).max(axis=-1) > 0.1
+    changed = np_.abs(pixels.rgb(full_png) - arm).max(axis=-1) > 0.1
     n = int(where.sum())
     return (float((changed & where).sum()) / max(n, 1)), n
+
+
+def show_panel(page, shown: bool) -> None:
+    page.evaluate(f"window.arpState.panel.mesh.visible = {'true' if shown else 'false'}")
 
 
 def set_controller(page, side: str, p) -> None:
@@ -374,14 +375,16 @@ def test_colours_and_vibration_say_fault_and_lock_apart(rig):
     wait_aligned(leader)
     wait_for(lambda: page_state(page, "status.locked") is False and
              page_state(page, "status.sphere") == "IDLE", 10, "aligned and idle on the page")
+    show_panel(page, False)               # (the panel's numbers change from picture to picture)
     time.sleep(0.5)
-    aligned = pixels.counts(page.screenshot(path=str(ARTIFACTS / "xr_aligned.png")))
+    aligned_png = page.screenshot(path=str(ARTIFACTS / "xr_aligned.png"))
+    aligned = pixels.counts(aligned_png)
     assert aligned["amber"] > 150, aligned          # the idle sphere
     assert aligned["teal"] > 100, aligned           # the aligned ghost's outline
     assert aligned["grey"] > 2000, aligned          # the leader arm's own materials
     assert aligned["red"] < 30 and aligned["violet"] < 30, aligned
     assert page_state(page, "ghostColor") == GHOST_OK
-    covered, arm_px = ghost_cover(page, "aligned")
+    covered, arm_px = ghost_cover(page, "aligned", aligned_png)
     assert arm_px > 2000, arm_px
     assert covered < 0.2, f"the aligned ghost changes {covered:.0%} of the arm's pixels"
     pulses = len(page_state(page, "haptics"))
@@ -393,16 +396,20 @@ def test_colours_and_vibration_say_fault_and_lock_apart(rig):
         wait_for(lambda: any(h["why"] == "lock" for h in page_state(page, "haptics")[pulses:]),
                  5, "a lock vibration")
         time.sleep(0.3)
-        locked = pixels.counts(page.screenshot(path=str(ARTIFACTS / "xr_locked.png")))
-        covered_locked, _ = ghost_cover(page, "locked")
+        locked_png = page.screenshot(path=str(ARTIFACTS / "xr_locked.png"))
+        locked = pixels.counts(locked_png)
+        covered_locked, _ = ghost_cover(page, "locked", locked_png)
         drawn = page_state(page, "panel.drawn")
         reason = page_state(page, "status.lock_reasons")[0]
     finally:
         os.kill(proc.pid, signal.SIGCONT)
+        show_panel(page, True)
     assert covered_locked > 0.6, f"a locked ghost covers only {covered_locked:.0%} of the arm"
     # The headset panel shows the whole reason, wrapped within the panel, and what to do.
     text = " ".join(d["text"] for d in drawn)
-    assert reason.startswith("follower not answering") and reason in text, (reason, text)
+    # (not answering; or lost once the stopped follower's zenoh lease ran out meanwhile)
+    assert reason.startswith(("follower not answering", "follower lost")), reason
+    assert reason in text, (reason, text)
     assert "Press X" in text, text
     assert max(d["width"] for d in drawn) <= PANEL_TEXT_PX, drawn
     assert locked["violet"] > 500 and locked["teal"] < 100, locked
