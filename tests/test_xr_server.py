@@ -416,7 +416,9 @@ def test_20000_malformed_inputs_over_zenoh_and_websocket_are_counted(rig, capfd,
     pub = session.declare_publisher(leader.keys.leader_input,
                                     congestion_control=zenoh.CongestionControl.BLOCK)
     try:
-        with connect(ws_url(xr), ssl=tls(xr), open_timeout=30) as ws:
+        # max_queue=None: the statuses this client does not read while it floods are buffered,
+        # so its reader keeps answering the server's keep-alive pings however long it takes.
+        with connect(ws_url(xr), ssl=tls(xr), open_timeout=30, max_queue=None) as ws:
             ws.recv(timeout=20)
             for a, b in zip(zenoh_bad, ws_bad):
                 pub.put(a)

@@ -340,10 +340,10 @@ class XrServer(InputDevice):
             cause, normal = f"handler error {type(failure).__name__}: {failure}", False
         else:
             cause, normal = "the server stopped", True
-        self.closes.append(cause)
         log.log(logging.INFO if normal else logging.WARNING,
                 "headset %s disconnected after %.1f s (its grasp is released): %s",
                 conn.source, open_s, cause)
+        self.closes.append(cause)
 
     def on_message(self, conn: _Connection, raw, arrival_s: float) -> bool:
         """One page message: validated, its frame time mapped onto this clock, submitted."""
