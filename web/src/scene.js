@@ -5,19 +5,39 @@ import { GLTFLoader } from 'three/examples/jsm/loaders/GLTFLoader.js';
 
 // One colour, one meaning (the desktop UI uses the same): the sphere is amber idle, blue with
 // the controller inside, green grasped (lime when an arm with fewer than 6 joints follows the
-// position but not the orientation), red on a FAULT only; the ghost (the real arm) is a
-// translucent teal shell while aligned and violet while LOCKED; the leader arm keeps the
-// robot's own materials, solid.
+// position but not the orientation), red on a FAULT only; the leader arm keeps the robot's own
+// materials, solid. The ghost (the real arm) is a shell a few mm outside the arm: while aligned
+// only its back faces are drawn, which the arm hides except at its silhouette (or where the real
+// arm is elsewhere), a teal outline that lets the arm's own materials read through; while
+// LOCKED its front faces cover the arm in translucent violet.
 // `--palette paper` (the hello's `palette`) swaps in the paper's colours before anything is made.
-// PARTIAL (lime): an arm with fewer than 6 joints follows the position but not the orientation.
 export const SPHERE_COLORS = { IDLE: 0xff9600, HOVER: 0x2f6fff, GRASPED: 0x22cc55, FAULT: 0xff2020,
                                PARTIAL: 0xaad200 };
 const SPHERE_OPACITY = { IDLE: 0.6, HOVER: 0.65, GRASPED: 0.65, FAULT: 0.8, PARTIAL: 0.65 };
 export const GHOST_COLORS = { aligned: 0x00afbe, locked: 0x9632e6 };
+const GHOST_SHELL_M = 0.005;
+const GHOST_LOOK = {
+  aligned: { opacity: 0.85, side: THREE.BackSide },
+  locked: { opacity: 0.5, side: THREE.FrontSide },
+};
 
 export function setPalette(palette) {
   if (palette?.sphere) Object.assign(SPHERE_COLORS, palette.sphere);
   if (palette?.ghost) Object.assign(GHOST_COLORS, palette.ghost);
+}
+
+function inflated(geometry, d) {
+  // The same surface pushed `d` metres out along its vertex normals (the ghost's shell).
+  const g = geometry.clone();
+  if (!g.attributes.normal) g.computeVertexNormals();
+  const p = g.attributes.position;
+  const n = g.attributes.normal;
+  for (let i = 0; i < p.count; i++) {
+    p.setXYZ(i, p.getX(i) + d * n.getX(i), p.getY(i) + d * n.getY(i), p.getZ(i) + d * n.getZ(i));
+  }
+  p.needsUpdate = true;
+  g.computeBoundingSphere();
+  return g;
 }
 
 export class Robot {
@@ -32,9 +52,9 @@ export class Robot {
       return g;
     });
     this.material = ghost
-      ? new THREE.MeshStandardMaterial({ color: GHOST_COLORS.aligned, transparent: true, opacity: 0.3,
-                                        depthWrite: false, roughness: 0.7,
-                                        emissive: GHOST_COLORS.aligned, emissiveIntensity: 0.25 })
+      ? new THREE.MeshStandardMaterial({ color: GHOST_COLORS.locked, transparent: true, opacity: 0.5,
+                                        depthWrite: false, roughness: 0.7, side: THREE.FrontSide,
+                                        emissive: GHOST_COLORS.locked, emissiveIntensity: 0.25 })
       : null;
     const index = new Map(links.map((n, i) => [n, i]));
     const meshes = [];
@@ -43,12 +63,10 @@ export class Robot {
       const link = (m.name || m.parent?.name || '').split('__')[0];
       const i = index.get(link);
       if (i === undefined) continue;
-      const copy = ghost ? new THREE.Mesh(m.geometry, this.material) : m.clone();
+      const copy = ghost ? new THREE.Mesh(inflated(m.geometry, GHOST_SHELL_M), this.material)
+        : m.clone();
       copy.position.set(0, 0, 0);
       copy.quaternion.identity();
-      // The ghost is drawn a hair larger so it shows around the arm when both coincide.
-      const k = ghost ? 1.012 : 1;
-      copy.scale.set(k, k, k);
       if (ghost) copy.renderOrder = 2;
       this.links[i].add(copy);
     }
@@ -71,10 +89,15 @@ export class Robot {
 
   setGhostOk(ok) {
     if (!this.material) return;
+    const look = ok ? GHOST_LOOK.aligned : GHOST_LOOK.locked;
     const c = ok ? GHOST_COLORS.aligned : GHOST_COLORS.locked;
     this.material.color.setHex(c);
     this.material.emissive.setHex(c);
-    this.material.opacity = ok ? 0.3 : 0.5;
+    this.material.opacity = look.opacity;
+    if (this.material.side !== look.side) {
+      this.material.side = look.side;
+      this.material.needsUpdate = true;
+    }
   }
 }
 
