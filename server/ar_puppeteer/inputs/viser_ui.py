@@ -39,6 +39,7 @@ import pinocchio as pin
 from ar_puppeteer.core import frames
 from ar_puppeteer.inputs.base import InputDevice
 from ar_puppeteer.inputs.events import InputEvent
+from ar_puppeteer.inputs.viser_cameras import ViserCameras
 from ar_puppeteer.inputs.viser_plots import LivePlots
 from ar_puppeteer.inputs.viser_scene import ViserScene, trial_markdown
 from ar_puppeteer.leader.status import LeaderStatus
@@ -260,6 +261,8 @@ class ViserUi(InputDevice):
             rec_stop = gui.add_button("Stop episode", disabled=True)
             self.rec_buttons = (rec_start, rec_stop)
             self.md_record = gui.add_markdown("")
+        with gui.add_folder("Cameras", expand_by_default=True):
+            self.camera_view = ViserCameras(self.server, self.leader.cameras)
         with gui.add_folder("Live plots", expand_by_default=True):
             self.plots = LivePlots(gui, cfg.arm_joints)
         with gui.add_folder("Live numbers", expand_by_default=False):
@@ -410,4 +413,5 @@ class ViserUi(InputDevice):
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
+        self.camera_view.close()
         self.server.stop()

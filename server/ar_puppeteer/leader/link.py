@@ -48,6 +48,11 @@ class LeaderLinkApi(ABC):
     def subscribe_input(self, callback: Callable[[bytes], None]) -> Callable[[], None]:
         """Deliver every `leader/input` payload to `callback`; returns the unsubscribe call."""
 
+    def subscribe_cameras(self, callback: Callable[[str, object], None]) -> Callable[[], None]:
+        """Deliver camera frames (`name, transport.camera.CameraFrame`) to `callback` until the
+        returned call; a link without cameras delivers none."""
+        return lambda: None
+
     def scene(self) -> SceneSnapshot:
         """The follower's world (description, object poses, last reset reply); empty when the
         follower has none (sim, franky)."""

@@ -35,6 +35,7 @@ import pinocchio as pin
 from ar_puppeteer.core.frames import se3_from_pos_wxyz
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.inputs.events import QUEUE_FULL, InputEvent, InputEventError, check_event
+from ar_puppeteer.inputs.camera_frames import LiveCameras
 from ar_puppeteer.inputs.zenoh_input import ZenohInput
 from ar_puppeteer.leader import health
 from ar_puppeteer.leader.config import LeaderConfig
@@ -77,6 +78,7 @@ class Leader:
         self._queue: queue.Queue = queue.Queue(maxsize=config.queue_size)
         self._link: LeaderLinkApi | None = None
         self.zenoh_input = ZenohInput(self, lambda callback: self._link.subscribe_input(callback))
+        self.cameras = LiveCameras(self.subscribe_cameras)   # the views' images, never the loop's
         self._thread: threading.Thread | None = None
         self._count_lock = threading.Lock()
         self._rejected: dict[str, int] = {}
@@ -95,6 +97,12 @@ class Leader:
         self.log = RateLimitedLog(log)
         self._waiting_logged = -1.0
         self._status: LeaderStatus = self._build_status(time.monotonic(), _NO_FOLLOWER)
+
+    def subscribe_cameras(self, callback):
+        """Camera frames to `callback` (see `LeaderLinkApi.subscribe_cameras`) until the
+        returned call; nothing before `start()`."""
+        link = self._link
+        return link.subscribe_cameras(callback) if link is not None else (lambda: None)
 
     # --- lifecycle ---------------------------------------------------------------------------
     def start(self, owner_thread: bool = True) -> "Leader":

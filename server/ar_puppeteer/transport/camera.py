@@ -195,6 +195,23 @@ class CameraCounters:
         "attachment": 0, "payload": 0, "format": 0, "sequence": 0})
 
 
+def parse_frame(sample: zenoh.Sample) -> "CameraFrame | str":
+    """One untrusted image sample -> a frame, or the reason it is refused ("attachment",
+    "payload", "format"): the one place camera samples are checked. No JPEG decoding."""
+    now = time.time_ns()
+    try:
+        att = Attachment.decode(None if sample.attachment is None else sample.attachment.to_bytes())
+    except AttachmentError:
+        return "attachment"
+    try:
+        msg = image.decode(sample.payload.to_bytes())
+    except DecodeError:
+        return "payload"
+    if not msg.is_jpeg:
+        return "format"
+    return CameraFrame(msg.data, att.stamp_ns, now, att.seq, att.sender_hex, msg.frame_id)
+
+
 class CameraSubscriber:
     """Keeps the newest `keep` frames of one camera (no JPEG decoding on zenoh's thread).
 
@@ -211,26 +228,15 @@ class CameraSubscriber:
         self._sub = session.declare_subscriber(keys.camera_image(name), self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        now = time.time_ns()
-        try:
-            att = Attachment.decode(None if sample.attachment is None else sample.attachment.to_bytes())
-        except AttachmentError:
-            self._reject("attachment")
+        frame = parse_frame(sample)
+        if isinstance(frame, str):
+            self._reject(frame)
             return
-        try:
-            msg = image.decode(sample.payload.to_bytes())
-        except DecodeError:
-            self._reject("payload")
-            return
-        if not msg.is_jpeg:
-            self._reject("format")
-            return
-        frame = CameraFrame(msg.data, att.stamp_ns, now, att.seq, att.sender_hex, msg.frame_id)
         with self._lock:
-            if att.seq <= self._last_seq.get(att.sender_hex, 0):
+            if frame.seq <= self._last_seq.get(frame.sender_hex, 0):
                 self.counters.rejected["sequence"] += 1
                 return
-            self._last_seq[att.sender_hex] = att.seq
+            self._last_seq[frame.sender_hex] = frame.seq
             self._frames.append(frame)
             self.counters.received += 1
 
@@ -271,3 +277,97 @@ class CameraSubscriber:
 
     def close(self) -> None:
         self._sub.undeclare()
+
+
+class CameraFeed:
+    """Every camera under `<root>/camera/*/image` through one wildcard subscriber: each accepted
+    frame goes to `callback(name, frame)` on zenoh's thread (no decoding; the callback only
+    stores it). The viewers' path (the desktop and headset views of the leader); the same checks
+    as `CameraSubscriber`, per camera and sender."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, callback):
+        self._callback = callback
+        self._prefix, self._suffix = f"{keys.root}/camera/", "/image"
+        self._last_seq: dict[tuple[str, str], int] = {}
+        self._lock = threading.Lock()
+        self.counters = CameraCounters()
+        self.counters.rejected["name"] = 0      # a key segment that is no camera name
+        self._sub = session.declare_subscriber(f"{keys.root}/camera/*/image", self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        name = key[len(self._prefix):-len(self._suffix)]
+        try:
+            camera_name(name)       # viewers print it: letters, digits, '_' and '-' only
+        except ConfigError:
+            frame = "name"
+        else:
+            frame = parse_frame(sample)
+        with self._lock:
+            if isinstance(frame, str):
+                self.counters.rejected[frame] += 1
+                return
+            at = (name, frame.sender_hex)
+            if frame.seq <= self._last_seq.get(at, 0):
+                self.counters.rejected["sequence"] += 1
+                return
+            self._last_seq[at] = frame.seq
+            self.counters.received += 1
+        self._callback(name, frame)
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except zenoh.ZError:        # the session closed first
+            pass
+
+
+class CameraFeedSlot:
+    """A `CameraFeed` declared only while someone wants images, on a session that may open
+    later (the leader's link opens its session in the background): `subscribe(callback)` returns
+    the unsubscribe call; `attach(session, keys)` is called once the session is up. While no
+    viewer is connected the leader subscribes to no camera, so a simulated camera that renders
+    only for subscribers stays idle."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._session: zenoh.Session | None = None
+        self._keys: Keys | None = None
+        self._callback = None
+        self._feed: CameraFeed | None = None
+
+    def _update(self) -> None:      # with the lock held
+        want = self._callback is not None and self._session is not None
+        if want and self._feed is None:
+            self._feed = CameraFeed(self._session, self._keys, self._deliver)
+        elif not want and self._feed is not None:
+            self._feed.close()
+            self._feed = None
+
+    def _deliver(self, name: str, frame: CameraFrame) -> None:
+        callback = self._callback
+        if callback is not None:
+            callback(name, frame)
+
+    def attach(self, session: zenoh.Session, keys: Keys) -> None:
+        with self._lock:
+            self._session, self._keys = session, keys
+            self._update()
+
+    def subscribe(self, callback):
+        with self._lock:
+            self._callback = callback
+            self._update()
+
+        def unsubscribe() -> None:
+            with self._lock:
+                if self._callback is callback:
+                    self._callback = None
+                    self._update()
+        return unsubscribe
+
+    def close(self) -> None:
+        with self._lock:
+            self._callback = None
+            self._update()
+            self._session = None

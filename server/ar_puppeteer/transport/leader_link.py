@@ -28,6 +28,7 @@ from ar_puppeteer.leader.scene import EMPTY as EMPTY_SCENE
 from ar_puppeteer.leader.scene import SceneSnapshot
 from ar_puppeteer.leader.teleop import FollowerView
 from ar_puppeteer.transport.binding import Binder, small_json
+from ar_puppeteer.transport.camera import CameraFeedSlot
 from ar_puppeteer.transport.link import (
     CommandPublisher,
     LinkConfig,
@@ -77,6 +78,7 @@ class LeaderLink(LeaderLinkApi):
         self._follower_status: dict | None = None
         self._config = leader_zenoh_config(link)   # missing certificates raise here, at once
         self._on_input: Callable[[bytes], None] | None = None
+        self._cameras = CameraFeedSlot()        # camera/*/image while a viewer wants images
         self._names, self._n = tuple(joint_names), n_joints
         self._ready = threading.Event()
         self._stop = threading.Event()
@@ -133,6 +135,7 @@ class LeaderLink(LeaderLinkApi):
                                                              self._on_follower_status)
         self._input_sub = self.session.declare_subscriber(keys.leader_input, self._on_input_sample)
         self._scene = SceneLink(self.session, keys)
+        self._cameras.attach(self.session, keys)
         self._binder = Binder(self.session, keys, self.sender_hex, lambda: self.commands.seq,
                               lambda: self.state.latest_with_sender()[1], self.endpoint,
                               self.link.follower_id)
@@ -184,6 +187,10 @@ class LeaderLink(LeaderLinkApi):
             self._on_input = None
         return unsubscribe
 
+    def subscribe_cameras(self, callback) -> Callable[[], None]:
+        """Camera frames (`name, CameraFrame`) to `callback` until the returned call."""
+        return self._cameras.subscribe(callback)
+
     # --- read by the owner loop -------------------------------------------------------------
     def follower(self) -> FollowerView:
         """Newest state; liveliness None until any follower token was seen (a follower
@@ -232,6 +239,7 @@ class LeaderLink(LeaderLinkApi):
     def close(self) -> None:
         """Stop retrying, undeclare everything, close the session (the token goes with it)."""
         self._on_input = None
+        self._cameras.close()
         self._stop.set()
         self._thread.join(timeout=10.0)
         if not self._ready.is_set():
