@@ -39,9 +39,14 @@ class Camera:
 
     def __init__(self, session, name: str, hz: float = 30.0):
         self.pub = CameraPublisher(session, KEYS, CameraInfo(name, 64, 48, hz))
-        self.hz, self._stop = hz, threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
+        self.hz, self._thread = hz, None
+        self.start()
+
+    def start(self):
+        if self._thread is None or not self._thread.is_alive():
+            self._stop = threading.Event()
+            self._thread = threading.Thread(target=self._run, daemon=True)
+            self._thread.start()
 
     def _run(self):
         while not self._stop.wait(1.0 / self.hz):
@@ -148,10 +153,12 @@ def test_the_desktop_panel_shows_every_camera_live_then_stale(rig):
             browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
             try:
                 page = browser.new_page(viewport={"width": 1100, "height": 800})
-                page.goto(ui.url, timeout=60_000)
+                page.goto(ui.url, timeout=120_000)
+                # software WebGL on a busy machine: the viser client can take a minute to start
+                wait_until(lambda: leader.cameras.viewers == 1, 120.0, "the browser connected")
                 seen = {}
                 for name in ("front", "wrist"):
-                    page.wait_for_function(f"({JS_IMG})('{name}') !== null", timeout=60_000)
+                    page.wait_for_function(f"({JS_IMG})('{name}') !== null", timeout=120_000)
                     seen[name] = page.evaluate(JS_IMG, name)
                 first = seen["front"]["seq"]
                 page.wait_for_function(f"(({JS_IMG})('front') || {{seq: 0}}).seq >= {first + 5}",
@@ -165,11 +172,11 @@ def test_the_desktop_panel_shows_every_camera_live_then_stale(rig):
                 ui.camera_view.choice.value = "wrist"
                 page.wait_for_function("(() => { const i = document.querySelector("
                                        "'img[data-camera=\"front\"]'); return !i || !i.checkVisibility(); })()",
-                                       timeout=30_000)
+                                       timeout=60_000)
                 assert page.evaluate(JS_IMG, "wrist") is not None
                 # a camera that stops is dimmed and says STALE, its age counting
                 rig["cams"][1].stop()
-                page.wait_for_function(f"(({JS_IMG})('wrist') || {{}}).stale === true", timeout=30_000)
+                page.wait_for_function(f"(({JS_IMG})('wrist') || {{}}).stale === true", timeout=60_000)
                 assert "STALE" in page.evaluate(JS_IMG, "wrist")["caption"]
             finally:
                 browser.close()

@@ -5,6 +5,7 @@ import { Link } from './net.js';
 import { Panel } from './panel.js';
 import { Robot, loadRobot, makeSphere, makeBaseMarker, makeController } from './scene.js';
 import { SceneObjects } from './objects.js';
+import { CameraPanel } from './cameras.js';
 
 const state = {
   connected: false, hello: null, status: null, statusCount: 0, sent: 0, mode: null,
@@ -194,8 +195,12 @@ function onScene(msg) {
   if (state.status) objects.setPoses(state.status.objects);
 }
 
-const link = new Link(wsUrl, { onHello, onStatus, onScene, onState: onLinkState });
+let cameraPanel = null;
+const link = new Link(wsUrl, { onHello, onStatus, onScene, onState: onLinkState,
+                               onBinary: (buf) => cameraPanel.onBinary(buf) });
 state.link = link;
+cameraPanel = new CameraPanel(scene, link);
+state.cameras = cameraPanel;  // tests read cameras.stats
 
 // ---------------------------------------------------------------- XR session
 async function chooseMode() {
@@ -273,6 +278,7 @@ renderer.setAnimationLoop((time, frame) => {
     panel.update(panelLines());
     lastPanel = time;
   }
+  cameraPanel.update(frame, frame ? renderer.xr.getReferenceSpace() : null, camera, state.status, time);
   renderer.render(scene, camera);
   if (state.firstRenderMs === null && state.meshesLoaded && arm && arm.root.visible) {
     state.firstRenderMs = performance.now();

@@ -5,7 +5,7 @@ export const CLOSE_BAD_TOKEN = 4403;
 export class Link {
   constructor(url, handlers) {
     this.url = url;
-    this.handlers = handlers;   // {onHello, onStatus, onState(text, cls)}
+    this.handlers = handlers;   // {onHello, onStatus, onState(text, cls), onScene, onBinary}
     this.ws = null;
     this.seq = 0;
     this.refused = null;        // reason string once the server refused the token
@@ -17,6 +17,7 @@ export class Link {
 
   connect() {
     const ws = new WebSocket(this.url);
+    ws.binaryType = 'arraybuffer';
     this.ws = ws;
     ws.onopen = () => {
       this.open = true;
@@ -24,6 +25,10 @@ export class Link {
       this.handlers.onState('Server: connected', 'ok');
     };
     ws.onmessage = (ev) => {
+      if (typeof ev.data !== 'string') {   // camera images (cameras.js)
+        if (this.handlers.onBinary) this.handlers.onBinary(ev.data);
+        return;
+      }
       let msg;
       try { msg = JSON.parse(ev.data); } catch { return; }
       if (msg.t === 'hello') this.handlers.onHello(msg);

@@ -47,6 +47,7 @@ class LiveCameras:
         self._cond = threading.Condition()
         self._latest: dict[str, LiveFrame] = {}
         self._arrivals: dict[str, deque] = {}
+        self._listeners: list = []          # called (no arguments) after each stored frame
         self.version = 0                    # +1 per stored frame
 
     # viewers
@@ -85,6 +86,20 @@ class LiveCameras:
             self._latest[name] = LiveFrame(name, frame.jpeg, frame.seq, frame.stamp_ns, now, rate)
             self.version += 1
             self._cond.notify_all()
+            listeners = tuple(self._listeners)
+        for wake in listeners:
+            wake()
+
+    def add_listener(self, wake) -> None:
+        """`wake()` after every stored frame (it must only signal, e.g. an asyncio loop's
+        `call_soon_threadsafe`); `remove_listener` ends it."""
+        with self._cond:
+            self._listeners.append(wake)
+
+    def remove_listener(self, wake) -> None:
+        with self._cond:
+            if wake in self._listeners:
+                self._listeners.remove(wake)
 
     def names(self) -> tuple[str, ...]:
         with self._cond:

@@ -32,6 +32,7 @@ from ar_puppeteer.core.errors import ArPuppeteerError
 from ar_puppeteer.inputs.base import InputDevice
 from ar_puppeteer.inputs.events import InputEvent, InputEventError
 from ar_puppeteer.inputs.xr import certs, http
+from ar_puppeteer.inputs.xr.cameras import XrCameras
 from ar_puppeteer.inputs.xr.protocol import (
     CLOSE_BAD_TOKEN,
     MAX_MESSAGE_BYTES,
@@ -111,6 +112,7 @@ class XrServer(InputDevice):
         self.cert_info: certs.CertInfo | None = None
         self._status_cache: tuple[int, dict] | None = None
         self._sockets: set = set()          # open WebSocket connections (loop thread only)
+        self.cameras = XrCameras(getattr(leader, "cameras", None))   # images (inputs/xr/cameras.py)
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -263,6 +265,7 @@ class XrServer(InputDevice):
             "robot": self.robot.name, "links": list(self.mesh_links), "mesh": self.mesh_url,
             "sphere_radius_m": self.robot.sphere_radius_m, "status_hz": self.status_hz}))
         sender = asyncio.create_task(self._send_status(ws, conn))
+        images = asyncio.create_task(self.cameras.run(ws, conn_id))
         try:
             async for raw in ws:
                 self.on_message(conn, raw, time.monotonic())
@@ -270,6 +273,7 @@ class XrServer(InputDevice):
             pass
         finally:
             sender.cancel()
+            images.cancel()
             self._sockets.discard(ws)
             self._count("connections", -1)
             self.last_input.pop(conn.source, None)
@@ -279,6 +283,8 @@ class XrServer(InputDevice):
         """One page message: validated, its frame time mapped onto this clock, submitted."""
         self._count("messages_in")
         try:
+            if self.cameras.on_message(conn.conn_id, raw):
+                return True
             msg = parse_input(raw)
             t_s = conn.clock.to_server(msg.ms, arrival_s)
         except InputEventError as err:
