@@ -106,40 +106,92 @@ def step_costs(ticks: int, cache: Path) -> list[tuple[str, float, float]]:
 
 
 RENDER_FRAMES = 60
+RENDER_CASES = (   # (label, geometry, MSAA samples, offscreen buffer = camera size)
+    ("before: visual meshes, 4x MSAA, 640x480 buffer", "visual", 4, False),
+    ("visual meshes, no MSAA, buffer at size", "visual", 0, True),
+    ("now: collision geometry, no MSAA, buffer at size", "collision", 0, True),
+)
 
 
-def render_costs(cache: Path) -> dict[str, tuple[float, float, float]]:
-    """Per camera: render ms p50/p99 and JPEG-encode ms p50 (the render thread's work per frame)."""
+def render_costs(cache: Path) -> list[tuple[str, float, float, float]]:
+    """Per render setting: ms p50/p99 to render both cameras once, and JPEG-encode ms p50 for
+    both (the render thread's work per pass)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import mujoco
 
     from ar_puppeteer.core.config import load_robot
     from ar_puppeteer.core.robot_model import RobotModel
     from ar_puppeteer.follower.mujoco.backend import MujocoBackend
+    from ar_puppeteer.follower.mujoco.cameras import scene_option
     from ar_puppeteer.transport.jpeg import JpegEncoder
 
-    b = MujocoBackend(RobotModel(load_robot("panda")), scene="stack", cache_dir=cache)
-    b.connect()
-    renderer = mujoco.Renderer(b.model, 240, 320)
     enc = JpegEncoder(320, 240)
-    out = {}
-    for cam in ("front", "wrist"):
-        renderer.update_scene(b.data, camera=cam)
-        renderer.render()                      # the first frame compiles shaders
+    out = []
+    for label, geometry, samples, at_size in RENDER_CASES:
+        b = MujocoBackend(RobotModel(load_robot("panda")), scene="stack", cache_dir=cache)
+        b.connect()
+        m = b.model
+        m.vis.quality.offsamples = samples
+        if at_size:
+            m.vis.global_.offwidth, m.vis.global_.offheight = 320, 240
+        renderer = mujoco.Renderer(m, 240, 320)
+        opt = scene_option(geometry)
         r_ms, j_ms = [], []
-        for _ in range(RENDER_FRAMES):
+        for k in range(RENDER_FRAMES + 1):
             t0 = time.perf_counter()
-            renderer.update_scene(b.data, camera=cam)
-            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False     # as the follower renders
-            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-            img = renderer.render()
+            imgs = []
+            for cam in ("front", "wrist"):
+                renderer.update_scene(b.data, camera=cam, scene_option=opt)
+                renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False     # as the follower renders
+                renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+                imgs.append(renderer.render())
             t1 = time.perf_counter()
-            enc.encode(img)
-            r_ms.append((t1 - t0) * 1e3)
-            j_ms.append((time.perf_counter() - t1) * 1e3)
-        out[cam] = (*_stats(r_ms), float(np.median(j_ms)))
-    renderer.close()
+            for img in imgs:
+                enc.encode(img)
+            if k:                                  # the first pass compiles shaders
+                r_ms.append((t1 - t0) * 1e3)
+                j_ms.append((time.perf_counter() - t1) * 1e3)
+        renderer.close()
+        out.append((label, *_stats(r_ms), float(np.median(j_ms))))
     return out
+
+
+class CameraWatch:
+    """A viewer session subscribed to the follower's simulated cameras (they render only for
+    subscribers): frames received per camera, and what camera info says was delivered."""
+
+    def __init__(self, endpoint: str, names):
+        self.endpoint, self.names = endpoint, tuple(names)
+        self.session, self.subs, self.base = None, {}, {}
+
+    def __enter__(self):
+        if self.names:
+            from ar_puppeteer.transport.camera import CameraSubscriber
+            from ar_puppeteer.transport.link import LinkConfig, open_session
+            from ar_puppeteer.wire.keys import Keys
+
+            self.session = open_session(LinkConfig(mode="client", connect=(self.endpoint,), role="viewer"))
+            self.subs = {n: CameraSubscriber(self.session, Keys(), n, keep=2) for n in self.names}
+        return self
+
+    def mark(self) -> None:
+        self.base = {n: s.counters.received for n, s in self.subs.items()}
+
+    def rates(self, seconds: float) -> dict[str, float]:
+        return {n: (s.counters.received - self.base.get(n, 0)) / seconds for n, s in self.subs.items()}
+
+    def info_fps(self) -> dict[str, float | None]:
+        out = {}
+        for n, s in self.subs.items():
+            info = s.query_info()
+            out[n] = None if info is None else info.delivered_fps
+        return out
+
+    def __exit__(self, *exc):
+        for s in self.subs.values():
+            s.close()
+        if self.session is not None:
+            self.session.close()
 
 
 def _cpu_s(pid: int) -> float:
@@ -147,7 +199,7 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def loop_run(args: list[str], seconds: float, log_dir: Path, env: dict) -> dict:
+def loop_run(args: list[str], seconds: float, log_dir: Path, env: dict, cameras=()) -> dict:
     from ar_puppeteer.apps.demo import free_port
     from ar_puppeteer.client import FollowerClient
     from ar_puppeteer.core.robot_model import RobotModel
@@ -167,19 +219,23 @@ def loop_run(args: list[str], seconds: float, log_dir: Path, env: dict) -> dict:
             if proc.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"follower did not start:\n{log.read_text(errors='replace')}")
             time.sleep(0.1)
-        with FollowerClient(endpoint, Keys()) as fc:
+        with FollowerClient(endpoint, Keys()) as fc, CameraWatch(endpoint, cameras) as watch:
             fc.wait_for_state(10.0)
-            time.sleep(1.0)   # past start-up
+            time.sleep(3.0 if cameras else 1.0)   # past start-up (the renderer compiles its shaders)
             a, cpu0, t0 = fc.status(), _cpu_s(proc.pid), time.monotonic()
+            watch.mark()
             amp = np.array([0.05, 0.05, 0.0, 0.05, 0.0, 0.05, 0.0])
             fc.stream(lambda t: (robot.q_rest + amp * math.sin(2 * math.pi * 0.2 * t), 0.02),
                       rate_hz=50.0, duration_s=seconds)
             b, cpu1, t1 = fc.status(), _cpu_s(proc.pid), time.monotonic()
+            camera_hz = watch.rates(t1 - t0)
+            info_fps = watch.info_fps()
         ticks = b["ticks"] - a["ticks"]
         return {"ticks": ticks, "overrun_pct": 100.0 * (b["overruns"] - a["overruns"]) / max(ticks, 1),
                 "rate_hz": ticks / (t1 - t0), "dropped_s": b["dropped_s"] - a["dropped_s"],
                 "cpu_pct": 100.0 * (cpu1 - cpu0) / (t1 - t0),
-                "accepted": b["commands_accepted"] - a["commands_accepted"]}
+                "accepted": b["commands_accepted"] - a["commands_accepted"],
+                "camera_hz": camera_hz, "info_fps": info_fps}
     finally:
         proc.terminate()
         try:
@@ -209,16 +265,21 @@ def main() -> int:
         for label, p50, p99 in rows:
             print(f"{label:42s} {p50:8.1f} {p99:8.1f} {p50 / base:10.2f}")
 
-        print(f"\n3) simulated camera render (EGL, llvmpipe), 320x240, {RENDER_FRAMES} frames each, this process")
-        print(f"{'camera':10s} {'render ms p50':>14s} {'p99':>8s} {'JPEG ms p50':>12s} {'/ 33.3 ms frame':>16s}")
-        for cam, (rp50, rp99, jp50) in render_costs(cache).items():
-            print(f"{cam:10s} {rp50:14.2f} {rp99:8.2f} {jp50:12.2f} {(rp50 + jp50) / (1e3 / 30):16.2f}")
+        print(f"\n3) simulated cameras, both rendered once (front + wrist), 320x240, stack scene, "
+              f"{RENDER_FRAMES} passes each, EGL llvmpipe, this process")
+        print(f"{'render setting':50s} {'ms p50':>7s} {'p99':>7s} {'JPEG ms':>8s} {'max Hz':>7s} {'/ before':>9s}")
+        costs = render_costs(cache)
+        before = costs[0][1] + costs[0][3]
+        for label, rp50, rp99, jp50 in costs:
+            print(f"{label:50s} {rp50:7.1f} {rp99:7.1f} {jp50:8.2f} {1e3 / (rp50 + jp50):7.1f} "
+                  f"{(rp50 + jp50) / before:9.2f}")
 
         cases = [("sim", ["--backend", "sim"]),
                  ("mujoco --scene stack", ["--backend", "mujoco", "--scene", "stack"]),
                  ("mujoco stack + 2 cameras", ["--backend", "mujoco", "--scene", "stack",
                                                "--cameras", "front", "wrist"])]
-        results = [(name, loop_run(a, args.seconds, tmp, env)) for name, a in cases]
+        results = [(name, loop_run(a, args.seconds, tmp, env, cameras=("front", "wrist") if "--cameras" in a else ()))
+                   for name, a in cases]
         s = results[0][1]
         print(f"\n2) 1 kHz follower process, {args.seconds:.0f} s streaming 50 Hz commands")
         print(f"{'backend':24s} {'rate Hz':>8s} {'overruns %':>11s} {'dropped s':>10s} "
@@ -229,6 +290,9 @@ def main() -> int:
                   f"{r['overrun_pct'] / max(s['overrun_pct'], 1e-9):15.2f} "
                   f"{r['cpu_pct'] / max(s['cpu_pct'], 1e-9):10.2f}")
         none, cams = results[1][1], results[2][1]
+        for cam in ("front", "wrist"):
+            print(f"camera {cam}: {cams['camera_hz'][cam]:.1f} Hz received by a subscriber "
+                  f"(target 30, >= 28 wanted); camera info delivered_fps {cams['info_fps'][cam]}")
         print(f"overruns with 2 cameras rendering 30 Hz / without, same scene: "
               f"{cams['overrun_pct']:.2f} % / {none['overrun_pct']:.2f} % = "
               f"{cams['overrun_pct'] / max(none['overrun_pct'], 1e-9):.2f}x")

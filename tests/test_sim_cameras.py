@@ -51,11 +51,14 @@ def test_wrist_camera_sees_the_cube_under_the_gripper():
 
     keys = Keys()
     with open_session(router_link(keys, acl=False)[0]) as s:
-        wrist, front = CameraSubscriber(s, keys, "wrist"), CameraSubscriber(s, keys, "front")
         thread = threading.Thread(target=control, daemon=True)
         thread.start()
         cams = backend.start_cameras(s, keys)
         try:
+            # nobody subscribed: nothing is rendered
+            wait_until(lambda: cams.skipped_unsubscribed >= 5, 30, "idle render passes")
+            assert cams.frames == 0 and cams.published == {"front": 0, "wrist": 0}
+            wrist, front = CameraSubscriber(s, keys, "wrist"), CameraSubscriber(s, keys, "front")
             info = wrist.query_info()
             assert (info.width, info.height, info.source) == (160, 120, "mujoco")
             # MuJoCo fuses the fixed hand links into link 7: the pose is given in that link
@@ -69,6 +72,11 @@ def test_wrist_camera_sees_the_cube_under_the_gripper():
             place["pose"] = (-0.6, 0.6, 0.025, 1.0, 0.0, 0.0, 0.0)    # behind the robot, out of view
             wait_until(lambda: wrist.latest().seq >= seq + 3, 60, "wrist frames after moving the cube")
             away = _red(dec.rgb(wrist.latest().jpeg))
+            # the stamp is the control thread's instant of the state shown; info says the real rate
+            assert abs(wrist.latest().stamp_ns - time.time_ns()) < 30e9
+            wait_until(lambda: (wrist.query_info().delivered_fps or 0) > 0, 10, "a delivered rate")
+            delivered = wrist.query_info().delivered_fps
+            assert 0 < delivered <= 15.0 * 1.5 and cams.last_sim_time_s > 0, delivered
         finally:
             cams.undeclare()
             stop.set()
@@ -77,3 +85,4 @@ def test_wrist_camera_sees_the_cube_under_the_gripper():
             front.close()
     assert under >= 15 and away < 3, (under, away)      # ~30 vs 0 pixels at 160x120
     assert cams.frames >= 6 and cams.render_ms_per_frame > 0
+    assert min(cams.published.values()) >= 6

@@ -76,9 +76,10 @@ def test_the_headset_panel_shows_cycles_and_dims_cameras(rig, tmp_path):  # noqa
                 page.add_init_script(path=str(IWER))
                 page.add_init_script(script=DEVICE)
                 page.goto(xr.url)
-                wait_until(lambda: page.evaluate("!!(window.arpState && window.arpState.hello)"),
-                           60, "the page's hello", 0.1)
-                page.click("#enter")
+                wait_until(lambda: page.evaluate("!!(window.arpState && window.arpState.hello) && "
+                                                 "!document.getElementById('enter').disabled"),
+                           90, "the page's hello", 0.2)
+                page.click("#enter", timeout=60_000)
                 wait_until(lambda: page.evaluate("window.arpState.mode !== null"), 30, "an XR session", 0.1)
                 wait_until(lambda: _stats(page)["drawn"] >= 3, 60, "camera images drawn", 0.2)
                 s = _stats(page)

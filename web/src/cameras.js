@@ -92,8 +92,10 @@ export class CameraPanel {
     this.placed = true;
   }
 
-  // Once per rendered frame: buttons, placement, redraw when something changed.
-  update(frame, refSpace, camera, status, now) {
+  // Once per rendered frame: buttons, placement, redraw when something changed. Ages are on
+  // performance.now()'s clock (an XR frame's own time may be on another).
+  update(frame, refSpace, camera, status) {
+    const now = performance.now();
     if (frame && refSpace) this.readButtons(frame, refSpace);
     if (!this.placed && status && status.base_xr) this.placeDefault(status.base_xr, camera);
     if (!this.bitmap) return;

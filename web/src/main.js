@@ -278,7 +278,7 @@ renderer.setAnimationLoop((time, frame) => {
     panel.update(panelLines());
     lastPanel = time;
   }
-  cameraPanel.update(frame, frame ? renderer.xr.getReferenceSpace() : null, camera, state.status, time);
+  cameraPanel.update(frame, frame ? renderer.xr.getReferenceSpace() : null, camera, state.status);
   renderer.render(scene, camera);
   if (state.firstRenderMs === null && state.meshesLoaded && arm && arm.root.visible) {
     state.firstRenderMs = performance.now();

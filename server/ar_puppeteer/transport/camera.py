@@ -19,7 +19,7 @@ import math
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import zenoh
 
@@ -77,6 +77,7 @@ class CameraInfo:
     distortion: tuple[float, ...] = ()
     pose: CameraPose | None = None
     source: str = ""                                               # e.g. "/dev/video0", "mujoco"
+    delivered_fps: float | None = None      # frames actually published per second (None: unmeasured)
 
     def __post_init__(self):
         camera_name(self.name)
@@ -107,6 +108,7 @@ class CameraInfo:
                 "parent": self.pose.parent, "position": list(self.pose.position_m),
                 "wxyz": list(self.pose.wxyz)},
             "source": self.source,
+            "delivered_fps": None if self.delivered_fps is None else round(self.delivered_fps, 2),
         }
 
     @staticmethod
@@ -124,7 +126,8 @@ class CameraInfo:
                 pose=None if pose is None else CameraPose(
                     str(pose["parent"]), tuple(float(v) for v in pose["position"]),
                     tuple(float(v) for v in pose["wxyz"])),
-                source=str(obj.get("source", "")))
+                source=str(obj.get("source", "")),
+                delivered_fps=None if obj.get("delivered_fps") is None else float(obj["delivered_fps"]))
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise ConfigError(f"camera info is malformed: {exc!r}") from None
 
@@ -147,6 +150,17 @@ class CameraPublisher:
 
     def _on_query(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, self._info_json)
+
+    def set_delivered_fps(self, fps: float) -> None:
+        """What the info answers as `delivered_fps` from now on (a producer measures its rate)."""
+        self.info = replace(self.info, delivered_fps=float(fps))
+        self._info_json = json.dumps(self.info.to_json())
+
+    @property
+    def has_subscribers(self) -> bool:
+        """Whether any subscriber (a viewer, the recorder) matches this camera's key now: a
+        renderer skips frames nobody would receive."""
+        return bool(self._pub.matching_status.matching)
 
     @property
     def seq(self) -> int:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from pathlib import Path
 
 import mujoco
@@ -93,6 +94,7 @@ class MujocoBackend(Backend):
         self._last_time_s = 0.0
         self._qpos_wanted = False        # a render thread asked for a copy of qpos (request_qpos)
         self._qpos_copy: np.ndarray | None = None
+        self.qpos_stamp = (0, 0.0)       # (wall ns, physics s) of the last copy (request_qpos)
         self._qpos_ready = threading.Event()
         self.camera_options = (tuple(cameras), tuple(camera_size), float(camera_fps))
         self._place_objects(self.seed)   # the description exists before connect()
@@ -156,12 +158,13 @@ class MujocoBackend(Backend):
         self._snapshot()
         if self._qpos_wanted:            # a render thread waits: copy, never render, here
             self._qpos_copy = self._qpos.copy()
+            self.qpos_stamp = (time.time_ns(), self.sim_time_s)   # the instant that state shows
             self._qpos_wanted = False
             self._qpos_ready.set()
 
     def request_qpos(self, timeout_s: float) -> np.ndarray | None:
         """Any thread: a copy of `qpos` taken by the control thread after its next step (None if
-        no step came within `timeout_s`)."""
+        no step came within `timeout_s`); `qpos_stamp` then says when, in wall and physics time."""
         self._qpos_ready.clear()
         self._qpos_wanted = True
         return self._qpos_copy if self._qpos_ready.wait(timeout_s) else None

@@ -4,9 +4,22 @@ hand, rendered offscreen on the CPU and published like a real camera (transport/
 Rendering never runs on the 1 kHz control thread. A render thread of its own, at the camera
 rate, asks the control thread for a copy of `qpos` (`MujocoBackend.request_qpos`: the control
 thread copies ~30 floats after its next step, a few microseconds, no lock held while it steps),
-runs the kinematics on its own `MjData`, renders each camera with its own OpenGL context
+runs the kinematics on its own `MjData`, renders every camera in one OpenGL context
 (`MUJOCO_GL=egl`: Mesa's llvmpipe on a machine without a GPU) and JPEG-encodes and publishes
-the frames. The frame stamp is the wall-clock time of that qpos copy: the instant the image shows.
+the frames. A frame is stamped with the wall-clock instant of the physics step whose state it
+shows (`qpos_stamp`, taken by the control thread at the copy); its physics time goes to the log
+of the bench (`last_sim_time_s`).
+
+What the render costs is what a camera needs, no more (bench/mujoco_follower.py measures it):
+- the robot's collision geometry (`geometry="collision"`, the default) instead of the
+  converted visual meshes (`"visual"`), and no sites or decorations;
+- no multisampling and an offscreen buffer of the camera's own size (MuJoCo's defaults, 4x MSAA
+  at 640x480, cost llvmpipe more than the scene itself), shadows and reflections off;
+- a camera renders only while someone subscribes to it (a viewer, the recorder: zenoh's
+  matching status), so an unwatched simulation costs no render at all.
+
+Camera info answers the rate each camera actually delivered over the last seconds
+(`delivered_fps`), beside the rate asked for (`fps`).
 
 The cameras are MuJoCo cameras of the model (model.py adds them): `front` in the world (the
 robot base frame), `wrist` on the hand looking along the fingers. Their pose and pinhole
@@ -31,9 +44,23 @@ log = logging.getLogger("ar_puppeteer.follower.mujoco")
 CAMERAS = ("front", "wrist")
 DEFAULT_SIZE = (320, 240)
 DEFAULT_FPS = 30.0
+GEOMETRY = {"collision": (0, 3), "visual": (0, 2)}   # geom groups drawn: the scene's, the robot's
+RATE_EVERY_S = 1.0      # camera info's delivered rate is refreshed this often
 # Shadows and reflections are off: on llvmpipe they cost ~6x the rest of a frame (measured here:
 # ~1.3 s vs ~0.2 s per 320x240 front frame on a loaded 2-core VM).
 _SHADOW, _REFLECTION = mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION
+
+
+def scene_option(geometry: str) -> mujoco.MjvOption:
+    """Only the geom groups a camera needs; no sites, joints or other decorations."""
+    if geometry not in GEOMETRY:
+        raise ConfigError(f"camera geometry {geometry!r}: choose from {', '.join(GEOMETRY)}")
+    opt = mujoco.MjvOption()
+    opt.geomgroup[:] = 0
+    for g in GEOMETRY[geometry]:
+        opt.geomgroup[g] = 1
+    opt.sitegroup[:] = 0
+    return opt
 
 
 def optical_wxyz(mj_quat) -> tuple[float, ...]:
@@ -47,7 +74,8 @@ def optical_wxyz(mj_quat) -> tuple[float, ...]:
 class SimCameras:
     """The render thread and its publishers; `undeclare()` stops both (the node owns it)."""
 
-    def __init__(self, backend, session, keys, names: tuple[str, ...], width: int, height: int, fps: float):
+    def __init__(self, backend, session, keys, names: tuple[str, ...], width: int, height: int, fps: float,
+                 geometry: str = "collision", only_when_subscribed: bool = True):
         from ar_puppeteer.transport.camera import CameraInfo, CameraPose, CameraPublisher
 
         unknown = sorted(set(names) - set(CAMERAS))
@@ -57,7 +85,12 @@ class SimCameras:
             raise ConfigError(f"camera rate must be > 0 Hz, got {fps}")
         self.backend, self.names = backend, tuple(names)
         self.width, self.height, self.fps = int(width), int(height), float(fps)
+        self.option = scene_option(geometry)
+        self.only_when_subscribed = only_when_subscribed
         m = backend.model
+        # Rendering settings only (physics never reads them): no MSAA, a buffer of the camera's size.
+        m.vis.quality.offsamples = 0
+        m.vis.global_.offwidth, m.vis.global_.offheight = self.width, self.height
         self.publishers = []
         for name in self.names:
             cid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, name)
@@ -68,7 +101,10 @@ class SimCameras:
             info = CameraInfo(name, self.width, self.height, self.fps,
                               intrinsics=(fy, fy, self.width / 2, self.height / 2), pose=pose, source="mujoco")
             self.publishers.append(CameraPublisher(session, keys, info))
-        self.frames = 0
+        self.frames = 0                  # render passes (each renders the subscribed cameras)
+        self.published = {name: 0 for name in self.names}
+        self.skipped_unsubscribed = 0    # passes with nobody subscribed: nothing rendered
+        self.last_sim_time_s = 0.0       # physics time of the newest frame
         self.render_s = 0.0              # render + encode + publish, all cameras (bench)
         self.error: BaseException | None = None
         self._stop = threading.Event()
@@ -99,21 +135,30 @@ class SimCameras:
         period = 1.0 / self.fps
         t0 = time.monotonic()
         k = 0
+        rate = _RateMeter(self.names)
         try:
             while not self._stop.is_set():
-                qpos = self.backend.request_qpos(timeout_s=0.2)
+                wanted = [(name, pub) for name, pub in zip(self.names, self.publishers)
+                          if not self.only_when_subscribed or pub.has_subscribers]
+                qpos = self.backend.request_qpos(timeout_s=0.2) if wanted else None
+                if not wanted:
+                    self.skipped_unsubscribed += 1
                 if qpos is not None:
-                    stamp = time.time_ns()
+                    stamp_ns, sim_s = self.backend.qpos_stamp
                     c0 = time.perf_counter()
                     data.qpos[:] = qpos
                     mujoco.mj_kinematics(m, data)
                     mujoco.mj_camlight(m, data)
-                    for name, pub in zip(self.names, self.publishers):
-                        renderer.update_scene(data, camera=name)
+                    for name, pub in wanted:
+                        renderer.update_scene(data, camera=name, scene_option=self.option)
                         renderer.scene.flags[_SHADOW] = renderer.scene.flags[_REFLECTION] = False
-                        pub.publish_image(renderer.render(), stamp)
+                        pub.publish_image(renderer.render(), stamp_ns)
+                        self.published[name] += 1
+                        rate.tick(name)
                     self.render_s += time.perf_counter() - c0
                     self.frames += 1
+                    self.last_sim_time_s = sim_s
+                rate.report(self.publishers)
                 k += 1
                 now = time.monotonic()
                 if now - (t0 + k * period) > period:        # fell behind (a stall): do not catch up
@@ -124,6 +169,10 @@ class SimCameras:
         finally:
             renderer.close()
 
+    def delivered_fps(self) -> dict[str, float | None]:
+        """Per camera, the rate its info answers now."""
+        return {pub.info.name: pub.info.delivered_fps for pub in self.publishers}
+
     def undeclare(self) -> None:
         self._stop.set()
         self._thread.join(5.0)
@@ -133,3 +182,23 @@ class SimCameras:
             except Exception:   # already gone with a closing session
                 pass
         self.publishers = []
+
+
+class _RateMeter:
+    """Frames published per camera over the last RATE_EVERY_S, written into camera info."""
+
+    def __init__(self, names):
+        self.counts = {name: 0 for name in names}
+        self.since = time.monotonic()
+
+    def tick(self, name: str) -> None:
+        self.counts[name] += 1
+
+    def report(self, publishers) -> None:
+        now = time.monotonic()
+        if now - self.since < RATE_EVERY_S:
+            return
+        for pub in publishers:
+            pub.set_delivered_fps(self.counts[pub.info.name] / (now - self.since))
+        self.counts = dict.fromkeys(self.counts, 0)
+        self.since = now
