@@ -81,9 +81,11 @@ def test_the_headset_panel_shows_cycles_and_dims_cameras(rig, tmp_path):  # noqa
                            90, "the page's hello", 0.2)
                 page.click("#enter", timeout=60_000)
                 wait_until(lambda: page.evaluate("window.arpState.mode !== null"), 30, "an XR session", 0.1)
-                wait_until(lambda: _stats(page)["drawn"] >= 3, 60, "camera images drawn", 0.2)
+                # live: drawn and not dimmed (a loaded machine decodes slowly: allow time)
+                wait_until(lambda: _stats(page)["decoded"] >= 3 and not _stats(page)["stale"], 90,
+                           "a live camera image", 0.2)
                 s = _stats(page)
-                assert s["name"] == "front" and not s["stale"], s
+                assert s["name"] == "front", s
                 assert page.evaluate("window.arpState.cameras.mesh.visible")
                 # the panel's pixels are the published frame's own colour
                 seq, rgb = s["seq"], _centre_rgb(page)
