@@ -11,6 +11,13 @@ WebSocket, no TLS, no JSON, no frame conversion). The ratio is the XR server's c
 Assets: bytes of every file the page loads (uncompressed and gzip as served). First render:
 headless Chromium (software WebGL) from navigation start to the first frame with the robot drawn.
 
+Frame time with the camera panel: the page in an XR session under IWER (a Meta Quest 3), its
+render loop's own work per frame (`arpState.frameWorkMs`: input, panels, draw) while no camera
+publishes (the panel hidden: the baseline), then while two cameras publish 320x240 JPEGs at
+30 fps each and the panel shows one (at most 15 images per second reach the page). Against the
+Quest 3's 90 Hz frame budget (11.1 ms). SwiftShader draws on this CPU, so the absolute times are
+far above a Quest's GPU; the ratio is what the panel adds.
+
 Run: /work/venv/bin/python bench/xr.py [--messages N]
 """
 
@@ -187,6 +194,98 @@ def first_render_ms(url: str) -> float | None:
             browser.close()
 
 
+IWER_JS = Path(__file__).resolve().parent.parent / "web" / "node_modules" / "iwer" / "build" / "iwer.min.js"
+QUEST3_BUDGET_MS = 1000.0 / 90.0
+
+
+class PatternCameras:
+    """Two cameras (front, wrist) publishing pre-encoded 320x240 test-pattern JPEGs at 30 fps."""
+
+    def __init__(self, endpoint: str, keys: Keys):
+        import av
+
+        from ar_puppeteer.transport.camera import CameraInfo, CameraPublisher
+        from ar_puppeteer.transport.jpeg import JpegEncoder
+
+        enc = JpegEncoder(320, 240)
+        with av.open("testsrc2=size=320x240:rate=30", format="lavfi") as src:
+            self.jpegs = [enc.encode(f) for _, f in zip(range(30), src.decode(video=0))]
+        self.session = open_session(LinkConfig(mode="client", connect=(endpoint,), role="camera"))
+        self.pubs = [CameraPublisher(self.session, keys, CameraInfo(n, 320, 240, 30.0)) for n in ("front", "wrist")]
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        k, t = 0, time.monotonic()
+        while not self.stop.is_set():
+            for pub in self.pubs:
+                pub.publish_jpeg(self.jpegs[k % len(self.jpegs)])
+            k += 1
+            t += 1 / 30
+            self.stop.wait(max(0.0, t - time.monotonic()))
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(5)
+        for pub in self.pubs:
+            pub.close()
+        self.session.close()
+
+
+def xr_frame_times(url: str, endpoint: str, keys: Keys, seconds: float = 10.0) -> dict | None:
+    """Page work per frame (ms) in an IWER XR session: without cameras, then with the panel."""
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        return None
+    if not IWER_JS.is_file():
+        print(f"(no IWER at {IWER_JS}: run `npm ci` in web/; frame times skipped)")
+        return None
+    args = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+            "--disable-background-networking", "--disable-component-update", "--disable-sync",
+            "--ignore-certificate-errors"]
+    out = {}
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path="/usr/bin/chromium", args=args)
+        try:
+            page = browser.new_context(ignore_https_errors=True,
+                                       viewport={"width": 960, "height": 640}).new_page()
+            page.add_init_script(path=str(IWER_JS))
+            page.add_init_script(script="window.__xrDevice = new IWER.XRDevice(IWER.metaQuest3);"
+                                        "window.__xrDevice.installRuntime({forceInstall: true});")
+            page.goto(url)
+            deadline = time.monotonic() + 90.0   # polled: the page's CSP forbids eval
+            while not page.evaluate("!!(window.arpState && window.arpState.hello) && "
+                                    "!document.getElementById('enter').disabled"):
+                if time.monotonic() > deadline:
+                    raise RuntimeError("the page never connected")
+                time.sleep(0.2)
+            page.click("#enter", timeout=60_000)
+            while page.evaluate("window.arpState.mode === null"):
+                time.sleep(0.1)
+            cams = None
+            try:
+                for phase in ("no camera panel", "camera panel, 2 x 30 fps"):
+                    if phase != "no camera panel":
+                        cams = PatternCameras(endpoint, keys)
+                        while page.evaluate("window.arpState.cameras.stats.decoded") < 3:
+                            time.sleep(0.2)
+                    time.sleep(2.0)
+                    d0 = page.evaluate("window.arpState.cameras.stats.drawn")
+                    page.evaluate("window.arpState.frameWorkMs.length = 0")
+                    time.sleep(seconds)
+                    work = np.asarray(page.evaluate("window.arpState.frameWorkMs"), dtype=float)
+                    drawn = page.evaluate("window.arpState.cameras.stats.drawn") - d0
+                    out[phase] = (work, drawn / seconds)
+            finally:
+                if cams is not None:
+                    cams.close()
+        finally:
+            browser.close()
+    return out
+
+
 def pct(a: np.ndarray, q: float) -> float:
     return float(np.percentile(a, q)) if a.size else float("nan")
 
@@ -198,6 +297,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--messages", type=int, default=600)
     ap.add_argument("--no-browser", action="store_true")
+    ap.add_argument("--frame-seconds", type=float, default=10.0, help="frame-time sample per phase")
     ap.add_argument("--status-hz", type=float, default=60.0, help="XR status rate to the client")
     opts = ap.parse_args()
     from ar_puppeteer.security import pki
@@ -226,6 +326,7 @@ def main() -> int:
             total = sum(sizes[f] for f in page_files)
             total_gz = sum(gz[f] for f in page_files)
             render = None if opts.no_browser else first_render_ms(xr.url)
+            frames = None if opts.no_browser else xr_frame_times(xr.url, endpoint, keys, opts.frame_seconds)
             rejected = dict(xr.rejected)
     finally:
         proc.terminate()
@@ -253,6 +354,16 @@ def main() -> int:
           f"{'met' if total <= 5 * 1024 * 1024 else 'NOT met'} ({total / (5 * 1024 * 1024):.2f} of it)")
     if render is not None:
         print(f"\ntime to first render (headless Chromium, software WebGL): {render:.0f} ms")
+    if frames:
+        base = frames["no camera panel"][0]
+        print("\npage work per XR frame under IWER (Quest 3), headless Chromium, software WebGL (ms)")
+        print(f"{'phase':<28}{'frames':>7}{'p50':>8}{'p99':>8}{'p99 / none':>11}{'panel redraws/s':>16}"
+              f"{'p50 / 11.1 ms':>14}")
+        for phase, (work, redraws) in frames.items():
+            print(f"{phase:<28}{work.size:>7}{pct(work, 50):>8.2f}{pct(work, 99):>8.2f}"
+                  f"{pct(work, 99) / pct(base, 99):>11.2f}{redraws:>16.1f}{pct(work, 50) / QUEST3_BUDGET_MS:>14.2f}")
+    la = os.getloadavg()
+    print(f"\nload average {la[0]:.2f} {la[1]:.2f} {la[2]:.2f} on {os.cpu_count()} cores")
     return 0
 
 

@@ -269,7 +269,9 @@ function readHands(frame) {
 }
 
 let lastPanel = 0;
+state.frameWorkMs = [];  // the loop's own work per frame, newest 600 (bench/xr.py reads it)
 renderer.setAnimationLoop((time, frame) => {
+  const workStart = performance.now();
   if (frame) {
     const hands = readHands(frame);
     if (link.send({ t: 'input', right: hands.right, left: hands.left })) state.sent += 1;
@@ -283,4 +285,6 @@ renderer.setAnimationLoop((time, frame) => {
   if (state.firstRenderMs === null && state.meshesLoaded && arm && arm.root.visible) {
     state.firstRenderMs = performance.now();
   }
+  state.frameWorkMs.push(performance.now() - workStart);
+  if (state.frameWorkMs.length > 600) state.frameWorkMs.shift();
 });
