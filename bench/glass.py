@@ -158,7 +158,7 @@ def main() -> int:
                 browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
                 page = browser.new_page(viewport={"width": 1100, "height": 800})
                 page.goto(ui.url, timeout=120_000)
-                page.wait_for_selector("img[data-camera=glass]", timeout=120_000)
+                page.wait_for_selector("img[data-camera=glass]", state="attached", timeout=300_000)
                 page.evaluate(OBSERVER)
                 time.sleep(args.seconds)
                 seen = page.evaluate("window.__glass")

@@ -261,7 +261,7 @@ def xr_frame_times(url: str, endpoint: str, keys: Keys, seconds: float = 10.0) -
                 if time.monotonic() > deadline:
                     raise RuntimeError("the page never connected")
                 time.sleep(0.2)
-            page.click("#enter", timeout=60_000)
+            page.evaluate("document.getElementById('enter').click()")   # a busy page may never look "stable"
             while page.evaluate("window.arpState.mode === null"):
                 time.sleep(0.1)
             cams = None
