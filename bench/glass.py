@@ -2,7 +2,7 @@
 
     python bench/glass.py [--seconds 20] [--fps 30] [--size 320x240]
 
-A source thread draws frames that carry their own number as 12 black/white blocks (and a moving
+A source thread draws frames that carry their own number as 16 black/white blocks (and a moving
 marker), stamps each with the instant it drew it, JPEG-encodes it (PyAV, as every camera path
 does) and publishes it on `camera/glass/image` through a zenoh router with the follower's access
 control (TLS, a `camera` session). A real Leader subscribes (its desktop view is open in headless
@@ -18,6 +18,10 @@ Stages (ms, p50 / p99 over the frames read back):
   decode    DOM -> decoded image (the browser's JPEG decoder)
   paint     decoded -> the next animation frame
   total     source instant -> painted (the page's clock is the same host's wall clock)
+
+Measuring starts `--warmup` seconds after the first image: frames published while the page was
+still loading reach it in a burst (viser keeps only the newest update of an element while it is
+in its own queue; what is already in the socket's buffers, it cannot take back).
 
 Against the same run's frame period and the 100 ms p50 target, as ratios. Headless Chromium
 renders with SwiftShader on the CPU here: `paint` is that of a software compositor.
@@ -39,7 +43,7 @@ ROOT = Path(__file__).resolve().parent.parent
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-BITS, BLOCK = 12, 16          # frame number in 12 blocks of 16x16 px along the top edge
+BITS, BLOCK = 16, 16          # frame number in 16 blocks of 16x16 px along the top edge
 
 OBSERVER = """() => {
   window.__glass = [];
@@ -122,6 +126,8 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--size", default="320x240")
+    ap.add_argument("--warmup", type=float, default=10.0,
+                    help="seconds after the first image before measuring (the page drains what queued while it loaded)")
     args = ap.parse_args()
     w, h = (int(v) for v in args.size.split("x"))
     if not Path(CHROMIUM).exists():
@@ -158,8 +164,16 @@ def main() -> int:
                 browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
                 page = browser.new_page(viewport={"width": 1100, "height": 800})
                 page.goto(ui.url, timeout=120_000)
-                page.wait_for_selector("img[data-camera=glass]", state="attached", timeout=300_000)
+                t_wait = time.monotonic()
+                while not page.evaluate("!!document.querySelector('img[data-camera=glass]')"):
+                    if time.monotonic() - t_wait > 300:
+                        raise SystemExit("the page never showed the camera (a very busy machine?)")
+                    print(f"waiting for the page: viewers {leader.cameras.viewers}, pushed "
+                          f"{ui.camera_view.pushed}, published {source.pub.seq}", flush=True)
+                    time.sleep(5.0)
                 page.evaluate(OBSERVER)
+                time.sleep(args.warmup)
+                page.evaluate("window.__glass.length = 0")
                 time.sleep(args.seconds)
                 seen = page.evaluate("window.__glass")
                 browser.close()
@@ -168,7 +182,7 @@ def main() -> int:
             source.thread.join(5)
             ui.close()
             leader.stop()
-    # attachment seq (publisher, from 1) -> drawn number: drawn = seq % 4096
+    # attachment seq (publisher, from 1) -> drawn number: drawn = seq % 65536
     by_seq = {seq % (1 << BITS): t for seq, t in received.items()}
     stages = {k: [] for k in ("capture", "jpeg", "zenoh", "to page", "decode", "paint", "total")}
     misread = 0
@@ -189,8 +203,8 @@ def main() -> int:
     period = 1e3 / args.fps
     load = os.getloadavg()
     print(f"\nglass-to-glass, desktop view: {len(stages['total'])} frames read back from the page's "
-          f"pixels ({misread} unmatched) of {len(source.records)} published, {w}x{h} at "
-          f"{args.fps:.0f} fps, {args.seconds:.0f} s")
+          f"pixels ({misread} unmatched), {w}x{h} at {args.fps:.0f} fps, {args.seconds:.0f} s after "
+          f"a {args.warmup:.0f} s warm-up; {len(source.records)} published in all")
     print(f"{'stage':10s} {'p50 ms':>8s} {'p99 ms':>8s} {'p50 / frame period':>19s} {'p50 / 100 ms target':>20s}")
     for name, xs in stages.items():
         print(f"{name:10s} {pct(xs, 50):8.1f} {pct(xs, 99):8.1f} {pct(xs, 50) / period:19.2f} "
