@@ -79,7 +79,7 @@ def test_the_headset_panel_shows_cycles_and_dims_cameras(rig, tmp_path):  # noqa
                 wait_until(lambda: page.evaluate("!!(window.arpState && window.arpState.hello) && "
                                                  "!document.getElementById('enter').disabled"),
                            90, "the page's hello", 0.2)
-                page.click("#enter", timeout=60_000)
+                page.evaluate("document.getElementById('enter').click()")   # a busy page never looks "stable"
                 wait_until(lambda: page.evaluate("window.arpState.mode !== null"), 30, "an XR session", 0.1)
                 # live: drawn and not dimmed (a loaded machine decodes slowly: allow time)
                 wait_until(lambda: _stats(page)["decoded"] >= 3 and not _stats(page)["stale"], 90,
