@@ -14,8 +14,13 @@
    `follower/status` before/after: ticks, overruns (> 1.5 periods), dropped stall time, the
    measured rate and the process's CPU share. Ratios are against `sim`; the run with the two
    simulated cameras (front + wrist, 320x240 at 30 Hz, rendered on their own thread) is also
-   given against the same scene without cameras.
-3. Simulated camera cost: render and JPEG ms per 320x240 frame, per camera (EGL, llvmpipe).
+   given against the same scene without cameras. The cameras render only for subscribers, so a
+   viewer session subscribes to both and counts the frames it receives (target >= 28 Hz each
+   with the stack scene, overruns < 2 %); camera info's `delivered_fps` is printed beside it.
+3. Simulated camera cost: both cameras rendered once plus their JPEGs, ms per pass, with the
+   old render settings (visual meshes, MuJoCo's 4x MSAA and 640x480 offscreen buffer), visual
+   meshes without MSAA, and the follower's settings now (collision geometry, no MSAA, a buffer
+   of the camera's size), as ratios to the old ones in the same run.
 
 On a shared VM the loop numbers depend on the load (stalls are the VM's, not the backend's:
 compare the two columns of the same run).

@@ -170,8 +170,7 @@ def test_the_desktop_panel_shows_every_camera_live_then_stale(rig):
                 assert ui.camera_view.pushed["front"] >= 5
                 # pick one camera: the other leaves the page
                 ui.camera_view.choice.value = "wrist"
-                page.wait_for_function("(() => { const i = document.querySelector("
-                                       "'img[data-camera=\"front\"]'); return !i || !i.checkVisibility(); })()",
+                page.wait_for_function("!document.querySelector('img[data-camera=\"front\"]')",
                                        timeout=60_000)
                 assert page.evaluate(JS_IMG, "wrist") is not None
                 # a camera that stops is dimmed and says STALE, its age counting

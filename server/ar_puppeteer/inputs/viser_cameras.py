@@ -29,6 +29,7 @@ log = logging.getLogger("ar_puppeteer.leader")
 ALL = "all cameras"
 STALE_AFTER_S = 0.5        # a frame older than this is not shown as live
 CAPTION_HZ = 4.0           # a silent camera's age is refreshed this often
+_CLEARED = -2              # `_Shown.seq` of a camera whose element was emptied (not chosen)
 
 
 def caption(frame: LiveFrame, now_ns: int, stale_after_s: float = STALE_AFTER_S) -> str:
@@ -125,11 +126,10 @@ class ViserCameras:
         now = time.time_ns()
         for name, frame in frames.items():
             shown = self._shown[name]
-            visible = pick in (ALL, name)
-            if shown.handle.visible != visible:
-                shown.handle.visible = visible
-                shown.seq = -1                     # resend when shown again
-            if not visible:
+            if pick not in (ALL, name):          # not chosen: its image leaves the page
+                if shown.seq != _CLEARED:
+                    shown.handle.content = ""
+                    shown.seq, shown.text = _CLEARED, ""
                 continue
             text = caption(frame, now, self.stale_after_s)
             if frame.seq == shown.seq:      # a silent camera: its age, at CAPTION_HZ
