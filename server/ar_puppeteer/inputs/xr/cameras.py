@@ -9,9 +9,7 @@ Header: `{"t": "camera", "name", "seq", "age_ms" (capture to send, the leader's 
 Latest only, at a bounded rate: a connection's sender waits for a new frame, sends it, and
 waits for the socket to take it (websockets' `send` returns once the bytes are written or
 buffered under its high-water mark) and for the rate bound (`max_hz`) before it takes the
-newest frame again: frames that arrive meanwhile are skipped, never queued. The kernel would
-otherwise accept megabytes (seconds of images) for a slow page; `TCP_NOTSENT_LOWAT` keeps the
-socket's unsent bytes under `UNSENT_MAX_BYTES`, so a slow page pushes back on the sender at once.
+newest frame again: frames that arrive meanwhile are skipped, never queued.
 
 The page picks its camera with `{"t": "camera", "name": "<camera>", "seq", "ms"}` (the right
 thumbstick press cycles through `names`); until then it gets the first camera. The leader
@@ -22,7 +20,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import socket
 import struct
 
 from ar_puppeteer.core.errors import ConfigError
@@ -31,7 +28,6 @@ from ar_puppeteer.inputs.events import (BAD_TYPE, BAD_VALUE, NOT_AN_OBJECT, Inpu
 from ar_puppeteer.wire.keys import camera_name
 
 MAX_HZ = 15.0          # images per second per headset connection, at most
-UNSENT_MAX_BYTES = 64 * 1024   # unsent bytes the kernel holds for one page (a few images)
 _PREFIX = '{"t":"camera"'
 _U32 = struct.Struct("<I")
 
@@ -60,15 +56,6 @@ def parse_choice(raw) -> str | None:
         return camera_name(name)
     except ConfigError as exc:
         raise InputEventError(BAD_VALUE, str(exc)) from None
-
-
-def _bound_unsent(ws) -> None:
-    sock = getattr(getattr(ws, "transport", None), "get_extra_info", lambda _: None)("socket")
-    if sock is not None and hasattr(socket, "TCP_NOTSENT_LOWAT"):
-        try:
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NOTSENT_LOWAT, UNSENT_MAX_BYTES)
-        except OSError:       # not a TCP socket (tests), or the kernel lacks it: best effort
-            pass
 
 
 class XrCameras:
@@ -105,7 +92,6 @@ class XrCameras:
                 loop.call_soon_threadsafe(new.set)
             except RuntimeError:      # the loop is closing
                 pass
-        _bound_unsent(ws)
         self.cameras.add_listener(wake)
         self.cameras.acquire()
         last = None
