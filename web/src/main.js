@@ -6,6 +6,7 @@ import { Link } from './net.js';
 import { Panel } from './panel.js';
 import { Robot, loadRobot, makeSphere, makeBaseMarker, makeController, setPalette } from './scene.js';
 import { SceneObjects } from './objects.js';
+import { CameraPanel } from './cameras.js';
 
 const state = {
   connected: false, hello: null, status: null, statusCount: 0, sent: 0, mode: null,
@@ -216,8 +217,12 @@ function onScene(msg) {
   if (state.status) objects.setPoses(state.status.objects);
 }
 
-const link = new Link(wsUrl, { onHello, onStatus, onScene, onState: onLinkState });
+let cameraPanel = null;
+const link = new Link(wsUrl, { onHello, onStatus, onScene, onState: onLinkState,
+                               onBinary: (buf) => cameraPanel.onBinary(buf) });
 state.link = link;
+cameraPanel = new CameraPanel(scene, link);
+state.cameras = cameraPanel;  // tests read cameras.stats
 
 // ---------------------------------------------------------------- XR session
 async function chooseMode() {
@@ -293,7 +298,9 @@ function readHands(frame) {
 }
 
 let lastPanel = 0;
+state.frameWorkMs = [];  // the loop's own work per frame, newest 600 (bench/xr.py reads it)
 renderer.setAnimationLoop((time, frame) => {
+  const workStart = performance.now();
   if (frame) {
     const hands = readHands(frame);
     if (link.send({ t: 'input', right: hands.right, left: hands.left })) state.sent += 1;
@@ -302,8 +309,11 @@ renderer.setAnimationLoop((time, frame) => {
     panel.update(panelLines());
     lastPanel = time;
   }
+  cameraPanel.update(frame, frame ? renderer.xr.getReferenceSpace() : null, camera, state.status);
   renderer.render(scene, camera);
   if (state.firstRenderMs === null && state.meshesLoaded && arm && arm.root.visible) {
     state.firstRenderMs = performance.now();
   }
+  state.frameWorkMs.push(performance.now() - workStart);
+  if (state.frameWorkMs.length > 600) state.frameWorkMs.shift();
 });

@@ -55,6 +55,11 @@ class LeaderLinkApi(ABC):
         """`leader/input` samples received and not yet handed to `callback` (still counted)."""
         return 0
 
+    def subscribe_cameras(self, callback: Callable[[str, object], None]) -> Callable[[], None]:
+        """Deliver camera frames (`name, transport.camera.CameraFrame`) to `callback` until the
+        returned call; a link without cameras delivers none."""
+        return lambda: None
+
     def scene(self) -> SceneSnapshot:
         """The follower's world (description, object poses, last reset reply); empty when the
         follower has none (sim, franky)."""

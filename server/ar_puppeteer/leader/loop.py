@@ -36,6 +36,8 @@ from ar_puppeteer.core.grasp import SphereState
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.inputs.events import (QUEUE_FULL, STALE, InputEvent, InputEventError,
                                         check_event, one_shot)
+from ar_puppeteer.inputs.events import QUEUE_FULL, InputEvent, InputEventError, check_event
+from ar_puppeteer.inputs.camera_frames import LiveCameras
 from ar_puppeteer.inputs.zenoh_input import ZenohInput
 from ar_puppeteer.leader import health
 from ar_puppeteer.leader.config import LeaderConfig
@@ -80,6 +82,7 @@ class Leader:
         self._link: LeaderLinkApi | None = None
         self.zenoh_input = ZenohInput(
             self, lambda *callbacks: self._link.subscribe_input(*callbacks))
+        self.cameras = LiveCameras(self.subscribe_cameras)   # the views' images, never the loop's
         self._thread: threading.Thread | None = None
         self._count_lock = threading.RLock()   # submit is counted whole (see input_counts)
         self._rejected: dict[str, int] = {}
@@ -101,6 +104,12 @@ class Leader:
         self.log = RateLimitedLog(log)
         self._waiting_logged = -1.0
         self._status: LeaderStatus = self._build_status(time.monotonic(), _NO_FOLLOWER)
+
+    def subscribe_cameras(self, callback):
+        """Camera frames to `callback` (see `LeaderLinkApi.subscribe_cameras`) until the
+        returned call; nothing before `start()`."""
+        link = self._link
+        return link.subscribe_cameras(callback) if link is not None else (lambda: None)
 
     # --- lifecycle ---------------------------------------------------------------------------
     def start(self, owner_thread: bool = True) -> "Leader":

@@ -19,7 +19,7 @@ import math
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import zenoh
 
@@ -77,6 +77,7 @@ class CameraInfo:
     distortion: tuple[float, ...] = ()
     pose: CameraPose | None = None
     source: str = ""                                               # e.g. "/dev/video0", "mujoco"
+    delivered_fps: float | None = None      # frames actually published per second (None: unmeasured)
 
     def __post_init__(self):
         camera_name(self.name)
@@ -107,6 +108,7 @@ class CameraInfo:
                 "parent": self.pose.parent, "position": list(self.pose.position_m),
                 "wxyz": list(self.pose.wxyz)},
             "source": self.source,
+            "delivered_fps": None if self.delivered_fps is None else round(self.delivered_fps, 2),
         }
 
     @staticmethod
@@ -124,7 +126,8 @@ class CameraInfo:
                 pose=None if pose is None else CameraPose(
                     str(pose["parent"]), tuple(float(v) for v in pose["position"]),
                     tuple(float(v) for v in pose["wxyz"])),
-                source=str(obj.get("source", "")))
+                source=str(obj.get("source", "")),
+                delivered_fps=None if obj.get("delivered_fps") is None else float(obj["delivered_fps"]))
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise ConfigError(f"camera info is malformed: {exc!r}") from None
 
@@ -147,6 +150,17 @@ class CameraPublisher:
 
     def _on_query(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, self._info_json)
+
+    def set_delivered_fps(self, fps: float) -> None:
+        """What the info answers as `delivered_fps` from now on (a producer measures its rate)."""
+        self.info = replace(self.info, delivered_fps=float(fps))
+        self._info_json = json.dumps(self.info.to_json())
+
+    @property
+    def has_subscribers(self) -> bool:
+        """Whether any subscriber (a viewer, the recorder) matches this camera's key now: a
+        renderer skips frames nobody would receive."""
+        return bool(self._pub.matching_status.matching)
 
     @property
     def seq(self) -> int:
@@ -195,6 +209,23 @@ class CameraCounters:
         "attachment": 0, "payload": 0, "format": 0, "sequence": 0})
 
 
+def parse_frame(sample: zenoh.Sample) -> "CameraFrame | str":
+    """One untrusted image sample -> a frame, or the reason it is refused ("attachment",
+    "payload", "format"): the one place camera samples are checked. No JPEG decoding."""
+    now = time.time_ns()
+    try:
+        att = Attachment.decode(None if sample.attachment is None else sample.attachment.to_bytes())
+    except AttachmentError:
+        return "attachment"
+    try:
+        msg = image.decode(sample.payload.to_bytes())
+    except DecodeError:
+        return "payload"
+    if not msg.is_jpeg:
+        return "format"
+    return CameraFrame(msg.data, att.stamp_ns, now, att.seq, att.sender_hex, msg.frame_id)
+
+
 class CameraSubscriber:
     """Keeps the newest `keep` frames of one camera (no JPEG decoding on zenoh's thread).
 
@@ -211,26 +242,15 @@ class CameraSubscriber:
         self._sub = session.declare_subscriber(keys.camera_image(name), self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        now = time.time_ns()
-        try:
-            att = Attachment.decode(None if sample.attachment is None else sample.attachment.to_bytes())
-        except AttachmentError:
-            self._reject("attachment")
+        frame = parse_frame(sample)
+        if isinstance(frame, str):
+            self._reject(frame)
             return
-        try:
-            msg = image.decode(sample.payload.to_bytes())
-        except DecodeError:
-            self._reject("payload")
-            return
-        if not msg.is_jpeg:
-            self._reject("format")
-            return
-        frame = CameraFrame(msg.data, att.stamp_ns, now, att.seq, att.sender_hex, msg.frame_id)
         with self._lock:
-            if att.seq <= self._last_seq.get(att.sender_hex, 0):
+            if frame.seq <= self._last_seq.get(frame.sender_hex, 0):
                 self.counters.rejected["sequence"] += 1
                 return
-            self._last_seq[att.sender_hex] = att.seq
+            self._last_seq[frame.sender_hex] = frame.seq
             self._frames.append(frame)
             self.counters.received += 1
 
@@ -280,3 +300,97 @@ class CameraSubscriber:
 
     def close(self) -> None:
         self._sub.undeclare()
+
+
+class CameraFeed:
+    """Every camera under `<root>/camera/*/image` through one wildcard subscriber: each accepted
+    frame goes to `callback(name, frame)` on zenoh's thread (no decoding; the callback only
+    stores it). The viewers' path (the desktop and headset views of the leader); the same checks
+    as `CameraSubscriber`, per camera and sender."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, callback):
+        self._callback = callback
+        self._prefix, self._suffix = f"{keys.root}/camera/", "/image"
+        self._last_seq: dict[tuple[str, str], int] = {}
+        self._lock = threading.Lock()
+        self.counters = CameraCounters()
+        self.counters.rejected["name"] = 0      # a key segment that is no camera name
+        self._sub = session.declare_subscriber(f"{keys.root}/camera/*/image", self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        name = key[len(self._prefix):-len(self._suffix)]
+        try:
+            camera_name(name)       # viewers print it: letters, digits, '_' and '-' only
+        except ConfigError:
+            frame = "name"
+        else:
+            frame = parse_frame(sample)
+        with self._lock:
+            if isinstance(frame, str):
+                self.counters.rejected[frame] += 1
+                return
+            at = (name, frame.sender_hex)
+            if frame.seq <= self._last_seq.get(at, 0):
+                self.counters.rejected["sequence"] += 1
+                return
+            self._last_seq[at] = frame.seq
+            self.counters.received += 1
+        self._callback(name, frame)
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except zenoh.ZError:        # the session closed first
+            pass
+
+
+class CameraFeedSlot:
+    """A `CameraFeed` declared only while someone wants images, on a session that may open
+    later (the leader's link opens its session in the background): `subscribe(callback)` returns
+    the unsubscribe call; `attach(session, keys)` is called once the session is up. While no
+    viewer is connected the leader subscribes to no camera, so a simulated camera that renders
+    only for subscribers stays idle."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._session: zenoh.Session | None = None
+        self._keys: Keys | None = None
+        self._callback = None
+        self._feed: CameraFeed | None = None
+
+    def _update(self) -> None:      # with the lock held
+        want = self._callback is not None and self._session is not None
+        if want and self._feed is None:
+            self._feed = CameraFeed(self._session, self._keys, self._deliver)
+        elif not want and self._feed is not None:
+            self._feed.close()
+            self._feed = None
+
+    def _deliver(self, name: str, frame: CameraFrame) -> None:
+        callback = self._callback
+        if callback is not None:
+            callback(name, frame)
+
+    def attach(self, session: zenoh.Session, keys: Keys) -> None:
+        with self._lock:
+            self._session, self._keys = session, keys
+            self._update()
+
+    def subscribe(self, callback):
+        with self._lock:
+            self._callback = callback
+            self._update()
+
+        def unsubscribe() -> None:
+            with self._lock:
+                if self._callback is callback:
+                    self._callback = None
+                    self._update()
+        return unsubscribe
+
+    def close(self) -> None:
+        with self._lock:
+            self._callback = None
+            self._update()
+            self._session = None

@@ -36,6 +36,7 @@ from ar_puppeteer.inputs.base import InputDevice
 from ar_puppeteer.inputs.events import InputEvent, InputEventError
 from ar_puppeteer.inputs.palette import palette as get_palette
 from ar_puppeteer.inputs.xr import certs, http
+from ar_puppeteer.inputs.xr.cameras import XrCameras
 from ar_puppeteer.inputs.xr.protocol import (
     CLOSE_BAD_TOKEN,
     MAX_MESSAGE_BYTES,
@@ -149,6 +150,7 @@ class XrServer(InputDevice):
         self._status_cache: tuple[int, dict] | None = None
         self._sockets: set = set()          # open WebSocket connections (loop thread only)
         self.closes: list[str] = []         # why each connection ended (close_cause), oldest first
+        self.cameras = XrCameras(getattr(leader, "cameras", None))   # images (inputs/xr/cameras.py)
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -317,6 +319,7 @@ class XrServer(InputDevice):
         log.info("headset %s connected from %s", conn.source, _peer(ws))
         closed: ConnectionClosed | None = None
         failure: Exception | None = None
+        images = asyncio.create_task(self.cameras.run(ws, conn_id))
         try:
             while True:
                 raw = await ws.recv()
@@ -327,6 +330,7 @@ class XrServer(InputDevice):
             failure = exc
         finally:
             sender.cancel()
+            images.cancel()
             self._sockets.discard(ws)
             self._count("connections", -1)
             self.last_input.pop(conn.source, None)
@@ -353,6 +357,8 @@ class XrServer(InputDevice):
         """One page message: validated, its frame time mapped onto this clock, submitted."""
         self._count("messages_in")
         try:
+            if self.cameras.on_message(conn.conn_id, raw):
+                return True
             msg = parse_input(raw)
             t_s = conn.clock.to_server(msg.ms, arrival_s)
         except InputEventError as err:
