@@ -255,7 +255,7 @@ def test_demo_and_record_take_several_cameras_in_both_forms():
     from ar_puppeteer.apps.demo import DemoOptions, follower_backend_args
     from ar_puppeteer.apps.options import cli
     from ar_puppeteer.apps.record import RecordOptions, camera_channels
-    from ar_puppeteer.follower.node import parse_cli
+    from ar_puppeteer.apps.follower import parse_cli
 
     demo = cli(DemoOptions, ["--backend", "mujoco", "--scene", "stack", "--cameras", "front", "wrist"], "demo")
     _, backend = parse_cli(["--backend", "mujoco", *follower_backend_args(demo)])

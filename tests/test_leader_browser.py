@@ -141,8 +141,8 @@ def _plots_update(page, ui) -> None:
     """The three uPlot charts are in the panel, and what they draw changes as time passes."""
     charts = page.locator(".uplot")
     _wait(lambda: charts.count() == 3 or None, 30.0, "three uPlot charts in the panel")
-    for title in ("Tracking error leader vs follower (rad)", "Command rate (Hz)",
-                  "Latency and lag (ms)"):
+    for title in ("Tracking error |leader - follower| per joint (mrad)",
+                  "Command rate streamed (Hz)", "Lag by stage, hand -> follower (ms)"):
         assert page.get_by_text(title).count() >= 1, title
     rate = charts.nth(1)
     rate.scroll_into_view_if_needed()
