@@ -22,13 +22,11 @@ from ar_puppeteer.leader.loop import Leader, LeaderConfig
 from ar_puppeteer.transport.link import LinkConfig
 import pixels
 from waiting import wait_until as _wait
+from browser import ARGS, CHROMIUM
 
 playwright = pytest.importorskip("playwright.sync_api")
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "artifacts"
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 W, H = 960, 640
 
 

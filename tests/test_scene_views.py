@@ -20,20 +20,12 @@ from ar_puppeteer.transport.link import LinkConfig
 from conftest import free_port
 from mujoco_support import cache_home
 from waiting import wait_until
+from browser import CHROMIUM, DEVICE, IWER, ROOT
+from browser import XR_ARGS as ARGS
 
 playwright = pytest.importorskip("playwright.sync_api")
 
-ROOT = Path(__file__).resolve().parent.parent
 ARTIFACTS = ROOT / "artifacts"
-CHROMIUM = "/usr/bin/chromium"
-IWER = ROOT / "web" / "node_modules" / "iwer" / "build" / "iwer.min.js"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync",
-        "--ignore-certificate-errors"]
-DEVICE = """
-window.__xrDevice = new IWER.XRDevice(IWER.metaQuest3);
-window.__xrDevice.installRuntime({forceInstall: true});
-"""
 W, H = 960, 640
 CUBES = {"cube_red", "cube_green", "cube_blue"}
 

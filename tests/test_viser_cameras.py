@@ -22,10 +22,8 @@ from ar_puppeteer.wire.attachment import Attachment
 from ar_puppeteer.wire.keys import Keys
 from conftest import free_port, router_link
 from waiting import wait_until
+from browser import ARGS, CHROMIUM
 
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 KEYS = Keys()
 
 

@@ -6,8 +6,6 @@ press, and dim a camera that stopped."""
 from __future__ import annotations
 
 import json
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,16 +15,8 @@ from ar_puppeteer.inputs.camera_frames import LiveFrame
 from ar_puppeteer.inputs.xr.server import XrServer
 from test_viser_cameras import colour, rig  # noqa: F401  (the module fixture)
 from waiting import wait_until
-
-ROOT = Path(__file__).resolve().parent.parent
-IWER = ROOT / "web" / "node_modules" / "iwer" / "build" / "iwer.min.js"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync",
-        "--ignore-certificate-errors"]
-DEVICE = """
-window.__xrDevice = new IWER.XRDevice(IWER.metaQuest3);
-window.__xrDevice.installRuntime({forceInstall: true});
-"""
+from browser import DEVICE, IWER
+from browser import XR_ARGS as ARGS
 
 
 def test_camera_choice_messages_are_validated():

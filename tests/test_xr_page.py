@@ -12,7 +12,6 @@ import os
 import signal
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
@@ -26,19 +25,12 @@ from ar_puppeteer.wire import joint_state
 from playwright.sync_api import sync_playwright
 import pixels
 from test_xr_server import ensure_page_built, tolerant_model, wait_aligned, wait_for
+from browser import DEVICE, IWER, ROOT
+from browser import XR_ARGS as CHROMIUM_ARGS
 
-ROOT = Path(__file__).resolve().parent.parent
 ARTIFACTS = ROOT / "artifacts"
-IWER = ROOT / "web" / "node_modules" / "iwer" / "build" / "iwer.min.js"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                 "--ignore-certificate-errors"]
 BLUE, GREEN, RED = 0x2F6FFF, 0x22CC55, 0xFF2020
 GHOST_OK, GHOST_LOCKED = 0x00AFBE, 0x9632E6
-DEVICE = """
-window.__xrDevice = new IWER.XRDevice(IWER.metaQuest3);
-window.__xrDevice.installRuntime({forceInstall: true});
-"""
 
 
 class CommandWatch:
