@@ -15,7 +15,10 @@ Per frame (all booleans, one `flags.<name>` column each):
   `diverged`) from its newest status while that status is fresh. A stale status proves nothing,
   so it does not carry over: `grasped`/`streaming`/faults read False and `locked` True (if a
   leader was ever heard). When the follower is gone nothing can be streaming and the leader
-  locks: `streaming` False, `locked` True.
+  locks: `streaming` False, `locked` True. That lock holds until a status *made after* the
+  follower came back says otherwise: a router that stalls with the follower delivers the
+  leader's queued statuses afterwards, and those were written before the leader noticed.
+  A status's age counts from when it was made (`SenderClock`), not from when it arrived.
 
 Per episode (`health/<name>` in the episode table): counts of each kind of frame, the achieved
 rate and `rate_ok`, false when the rate is below `rate_threshold` x fps or when more than
@@ -24,6 +27,7 @@ rate and `rate_ok`, false when the rate is below `rate_threshold` x fps or when 
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from typing import Mapping
 
@@ -56,11 +60,33 @@ class Judgement:
     max_bad_share: float = 0.1          # missed + late + stale ticks above this share: rate_ok False
 
 
+class SenderClock:
+    """When a message was made, in the receiver's clock, from the sender's own wall-clock stamp.
+
+    The clocks of two hosts differ by an unknown offset, so the fastest transit seen lately
+    (sender stamp to arrival, offset included) is taken as "no delay"; a message that took longer
+    than that spent the difference queued somewhere and was made that much before it arrived."""
+
+    def __init__(self, window: int = 256):
+        self._transits: deque[int] = deque(maxlen=window)   # ns, sender stamp -> arrival
+
+    def made_at(self, arrived_s: float, arrived_wall_ns: int, stamp_ns: int | None) -> float:
+        """The receiver-clock time (same clock as `arrived_s`) the message was made."""
+        if not isinstance(stamp_ns, int) or stamp_ns <= 0:
+            return arrived_s
+        transit = arrived_wall_ns - stamp_ns
+        self._transits.append(transit)
+        return arrived_s - (transit - min(self._transits)) / 1e9
+
+
 def frame_flags(j: Judgement, late_s: float, period_s: float, state_age_s: float,
                 follower_token: bool | None, command_age_s: float | None,
-                leader_age_s: float | None, leader: Mapping | None, leader_ever: bool) -> tuple[bool, ...]:
-    """The flags of one frame, in FLAGS order. Ages are seconds since reception (None: never);
-    `follower_token` None means no liveliness was ever seen (judge by state age alone)."""
+                leader_age_s: float | None, leader: Mapping | None, leader_ever: bool,
+                leader_predates_loss: bool = False) -> tuple[bool, ...]:
+    """The flags of one frame, in FLAGS order. Ages are seconds since reception (the leader's
+    since it was made; None: never); `follower_token` None means no liveliness was ever seen
+    (judge by state age alone); `leader_predates_loss` says the newest leader status was made
+    before the end of the last time this recorder saw the follower lost."""
     state_stale = state_age_s > j.state_timeout_s
     follower_lost = state_stale or follower_token is False
     leader_stale = leader_age_s is None or leader_age_s > j.leader_timeout_s
@@ -69,6 +95,9 @@ def frame_flags(j: Judgement, late_s: float, period_s: float, state_age_s: float
         lf["locked"] = leader_ever
     else:
         lf = {name: bool(leader.get(name, False)) for name in LEADER_FLAGS}
+        if leader_predates_loss:   # written before the leader could know; its lock stands
+            lf["locked"] = True
+            lf["streaming"] = False
     if follower_lost:
         lf["comms_lost"] = True
         lf["locked"] = True

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import queue
 import threading
 import time
@@ -32,7 +33,7 @@ from ar_puppeteer.recorder.channels import Channel
 from ar_puppeteer.recorder.config import RecorderConfig, dataset_features, episode_fields, open_writer
 from ar_puppeteer.recorder.dataset import DatasetWriter
 from ar_puppeteer.recorder.health import FLAGS, LEADER_FLAGS, RECORDER_FLAGS, Judgement
-from ar_puppeteer.recorder.health import episode_health, frame_flags
+from ar_puppeteer.recorder.health import SenderClock, episode_health, frame_flags
 from ar_puppeteer.recorder.saver import EpisodeSaver
 from ar_puppeteer.recorder.spill import FinishedEpisode, SpillDir, default_spill_dir
 from ar_puppeteer.transport.link import StateSubscriber
@@ -56,7 +57,7 @@ class _Latest:
     commands: int = 0
     commands_rejected: int = 0
     command_senders: set[str] = field(default_factory=set)
-    leader: tuple[dict, float] | None = None
+    leader: tuple[dict, float] | None = None          # (status, monotonic time it was made)
     leader_rejected: int = 0
     follower_token: bool | None = None                 # None: no liveliness seen yet
 
@@ -103,6 +104,8 @@ class Recorder:
         self.sample_cpu_s = 0.0            # thread CPU spent sampling frames (benchmark)
         self._thread: threading.Thread | None = None
         self._leader_ever = False
+        self._leader_clock = SenderClock()
+        self._follower_lost_at = -math.inf   # monotonic time of the last frame judged follower-lost
         self.saver: EpisodeSaver | None = None
         self._entities: list = []
         try:
@@ -148,7 +151,7 @@ class Recorder:
             self._latest.command_senders.add(att.sender_hex)
 
     def _on_leader_status(self, sample: zenoh.Sample) -> None:
-        now = time.monotonic()
+        now, wall_ns = time.monotonic(), time.time_ns()
         try:
             status = json.loads(sample.payload.to_bytes())
         except ValueError:
@@ -157,7 +160,7 @@ class Recorder:
             if not isinstance(status, dict):
                 self._latest.leader_rejected += 1
                 return
-            self._latest.leader = (status, now)
+            self._latest.leader = (status, self._leader_clock.made_at(now, wall_ns, status.get("t_ns")))
 
     def _on_follower_token(self, _key: str, present: bool) -> None:
         with self._latest.lock:
@@ -325,11 +328,14 @@ class Recorder:
         state = np.empty(2 * n + 1)
         state[:n], state[n:2 * n], state[2 * n] = st.q, st.qdot, st.gripper_m
         state_age = now - st.received_s
+        if state_age > self.judge.state_timeout_s or token is False:
+            self._follower_lost_at = now
         action = cmd[0] if cmd is not None else np.append(st.q, st.gripper_m)  # nothing commanded: hold
         flags = frame_flags(self.judge, now - deadline, 1.0 / self.cfg.fps, state_age, token,
                             None if cmd is None else now - cmd[1],
                             None if leader is None else now - leader[1],
-                            None if leader is None else leader[0], self._leader_ever)
+                            None if leader is None else leader[0], self._leader_ever,
+                            leader is not None and leader[1] <= self._follower_lost_at)
         if not ep.times:
             ep.start_unix_s = time.time() - (time.monotonic() - now)
         ep.ticks.append(tick)
