@@ -7,18 +7,21 @@ Two ways to run the reader, in a subprocess:
   and PyPI's torchvision does not load beside that CPU wheel, so an empty stand-in module is put
   in its place; the reader's video decoder here is torchcodec, which does not need torchvision.
   This keeps CI's install small (the torchvision that loads is a 5.5 GB CUDA build of torch).
-- `AR_PUPPETEER_LEROBOT_PYTHON=/path/to/venv/bin/python`: the reader as a user installs it,
-  with its real dependencies and no stand-in (docs/recording.md, "Reading a dataset", gives the
-  command that makes such a venv). Checked with lerobot-dataset 0.4.4, torch 2.14.1, torchvision
-  0.29.1 and torchcodec 0.14.0.
+- the reader as a user installs it, with its real dependencies and no stand-in: the venv at
+  `.venv-lerobot/` in the repository when it exists (`.ci/run` makes it; docs/recording.md,
+  "Reading a dataset", gives the command), or any interpreter named by
+  `AR_PUPPETEER_LEROBOT_PYTHON=/path/to/venv/bin/python`. Checked with lerobot-dataset 0.4.4,
+  torch 2.14.1, torchvision 0.29.1 and torchcodec 0.14.0.
 """
 
 from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
 
 READER_ENV = "AR_PUPPETEER_LEROBOT_PYTHON"
+READER_VENV = Path(__file__).resolve().parent.parent / ".venv-lerobot"
 STANDIN_MARK = "#STANDIN"
 
 _STANDIN = (
@@ -32,11 +35,19 @@ _STANDIN = (
 def reader_command(script: str, *args: str) -> list[str]:
     """`[python, "-c", script, *args]` for a reader script that holds a line `#STANDIN` where the
     torchvision stand-in goes when (and only when) the suite's own venv runs it."""
-    python = os.environ.get(READER_ENV)
+    python = user_python()
     body = script.replace(STANDIN_MARK, "" if python else _STANDIN)
     return [python or sys.executable, "-c", body, *args]
 
 
+def user_python() -> str | None:
+    """The interpreter of the reader as a user installs it, or None (the suite's venv + stand-in)."""
+    if os.environ.get(READER_ENV):
+        return os.environ[READER_ENV]
+    python = READER_VENV / "bin" / "python"
+    return str(python) if python.exists() else None
+
+
 def user_reader() -> bool:
     """Whether the reader runs as a user installs it (real torchvision, no stand-in)."""
-    return bool(os.environ.get(READER_ENV))
+    return user_python() is not None

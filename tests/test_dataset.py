@@ -379,3 +379,16 @@ def test_independent_lerobot_reader_loads_the_dataset(tmp_path):
     assert b["index"] == list(range(200))
     want = np.concatenate([_frames(40, i)["action"] for i in range(5)]).astype(np.float32)
     np.testing.assert_allclose(b["action"], want, rtol=1e-6)
+
+
+def test_the_reader_runs_as_users_install_it():
+    """With the user's reader venv (.ci/run makes it) the reader imports its real torchvision:
+    `pip install lerobot-dataset` alone fails there, which a stand-in would hide."""
+    if not user_reader():
+        pytest.skip("no .venv-lerobot (docs/recording.md, 'Reading a dataset'): the suite reads with a stand-in")
+    script = ("import torchvision, torchcodec\nfrom ledataset.datasets.lerobot_dataset import LeRobotDataset\n"
+              "print(torchvision.__version__, hasattr(torchvision, 'io'), LeRobotDataset.__name__)")
+    out = subprocess.run(reader_command(script), capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    version, real, name = out.stdout.split()
+    assert version[0].isdigit() and real == "True" and name == "LeRobotDataset"
