@@ -91,13 +91,13 @@ class FollowerClient:
         self.bound_boot_id: str | None = None   # the follower instance this client is bound to
         self.bind_error: str | None = None      # why the last bind was refused
         self._last_bind_try_s = float("-inf")
+        self._cond = threading.Condition()    # before any subscriber: their callbacks notify it
         try:
             self._cmd = CommandPublisher(self.session, self.keys, self.robot.joint_names)
             self.sender = self._cmd.sender
             self.sender_hex = self._cmd.sender_hex
             self._states = StateSubscriber(self.session, self.keys, self.robot.n_joints,
                                            on_state=self._on_state)
-            self._cond = threading.Condition()
             self._follower = TokenWatcher(self.session, self.keys.follower_alive,
                                           lambda *_: self._notify())
             self._token = (self.session.liveliness().declare_token(self.keys.leader_alive(self.sender_hex))
