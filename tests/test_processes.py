@@ -11,10 +11,10 @@ import time
 
 import pytest
 from ar_puppeteer import cli
-from ar_puppeteer.apps import demo, leader, record
+from ar_puppeteer.apps import demo, leader, record, tune
 from ar_puppeteer.apps import follower as follower_app
 from ar_puppeteer import client
-from ar_puppeteer.recorder import replay
+from ar_puppeteer.recorder import dataset_cli, replay
 from ar_puppeteer.security import pki
 
 STOP_S = 2.0
@@ -87,6 +87,21 @@ def _check_cases(capfd, cases):
         assert code == 2, (args, out.err)
         assert len(lines) == 1 and message in lines[0], (args, out.err)
         assert time.monotonic() - t0 < 10.0, f"{args}: validation took {time.monotonic() - t0:.1f} s"
+
+
+@pytest.mark.parametrize("main, args, prog", [
+    (tune.main, ["--bogus"], "ar-puppeteer tune"),
+    (dataset_cli.main, ["check"], "ar-puppeteer dataset"),
+    (dataset_cli.main, ["frob"], "ar-puppeteer dataset"),
+    (client.main, ["state", "--nope"], "ar-puppeteer probe"),
+    (demo.main, ["--no-such-flag"], "ar-puppeteer demo"),
+])
+def test_a_bad_command_line_is_one_line_for_every_command(capfd, main, args, prog):
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    err = [line for line in capfd.readouterr().err.splitlines() if line.strip()]
+    assert exc.value.code == 2 and len(err) == 1, err
+    assert err[0].startswith(f"{prog}: ") and f"see {prog} --help" in err[0] and "╭" not in err[0], err
 
 
 def test_credentials_missing_say_how_to_pair(capfd, tmp_path, monkeypatch):

@@ -399,17 +399,13 @@ def _probe(cmd: _Common) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Probe runs briefly and owns nothing to save: SIGINT/SIGTERM end it at once."""
-    import tyro
-
-    from ar_puppeteer.apps.options import fail
+    from ar_puppeteer.apps.options import fail, subcommand_cli
     from ar_puppeteer.apps.process import StopSignals
 
     prog = "ar-puppeteer probe"
     with StopSignals():
-        cmd = tyro.extras.subcommand_cli_from_dict(
-            {"state": State, "status": Status, "alive": Alive, "step": Step, "recover": Recover},
-            args=argv,
-            prog=prog, description="headless follower client")
+        cmd = subcommand_cli({"state": State, "status": Status, "alive": Alive, "step": Step,
+                              "recover": Recover}, argv, prog, "headless follower client")
         try:
             return _probe(cmd)
         except (TimeoutError, zenoh.ZError, BindError) as exc:

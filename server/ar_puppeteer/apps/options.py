@@ -14,6 +14,7 @@ Light imports only: `ar-puppeteer follower --help` must not pull in viser.
 from __future__ import annotations
 
 import logging
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -207,23 +208,36 @@ def _one_line(rendered: str, prog: str) -> str:
             if seg and (i == 0 or seg[0].startswith("Unrecognized")):
                 parts.append(" ".join(seg))
     text = "; ".join(parts) or "invalid command line"
-    text = text.replace(f"Missing from {prog}:", "missing").replace("Unrecognized options:",
-                                                                       "unrecognized option")
+    text = re.sub(r"Missing from [^:]*:", "missing", text).replace("Unrecognized options:",
+                                                                      "unrecognized option")
     return f"{prog}: {text} (see {prog} --help)"
 
 
 def cli(cls: type[T], argv: list[str] | None, prog: str, description: str | None = None) -> T:
     """Parse with tyro; a bad command line is one line on stderr and exit 2 (tyro draws a
     multi-line box; `--help` is printed unchanged)."""
+    import tyro
+
+    return quiet_parse(prog, lambda: tyro.cli(cls, args=argv, prog=prog, description=description))
+
+
+def subcommand_cli(commands: dict[str, type], argv: list[str] | None, prog: str, description: str):
+    """`cli` for a command with subcommands (`probe state`, `dataset check`)."""
+    import tyro
+
+    return quiet_parse(prog, lambda: tyro.extras.subcommand_cli_from_dict(
+        commands, args=argv, prog=prog, description=description))
+
+
+def quiet_parse(prog: str, parse: Callable[[], T]) -> T:
+    """Run a tyro parse; turn its boxed error into one line on stderr and exit 2."""
     import contextlib
     import io
-
-    import tyro
 
     box = io.StringIO()
     try:
         with contextlib.redirect_stderr(box):
-            opts = tyro.cli(cls, args=argv, prog=prog, description=description)
+            opts = parse()
     except SystemExit as exc:
         if exc.code not in (0, None):
             sys.stderr.write(_one_line(box.getvalue(), prog) + "\n")

@@ -15,6 +15,7 @@ from typing import Literal
 
 import tyro
 
+from ar_puppeteer.apps.options import cli
 from ar_puppeteer.core.config import ArmGains, load_robot
 from ar_puppeteer.core.errors import ArPuppeteerError
 from ar_puppeteer.core.robot_model import RobotModel
@@ -76,8 +77,7 @@ def run(opts: TuneOptions) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    opts = tyro.cli(TuneOptions, args=argv, prog="ar-puppeteer tune",
-                    description=__doc__.split("\n\n")[0])
+    opts = cli(TuneOptions, argv, "ar-puppeteer tune", __doc__.split("\n\n")[0])
     try:
         return run(opts)
     except ArPuppeteerError as exc:

@@ -110,8 +110,10 @@ def run(cmd: Check | Repair, out=None) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    cmd = tyro.extras.subcommand_cli_from_dict({"check": Check, "repair": Repair}, args=argv,
-                                               description="check or repair a recorded dataset")
+    from ar_puppeteer.apps.options import subcommand_cli
+
+    cmd = subcommand_cli({"check": Check, "repair": Repair}, argv, "ar-puppeteer dataset",
+                         "check or repair a recorded dataset")
     try:
         return run(cmd)
     except DatasetError as exc:
