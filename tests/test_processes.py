@@ -95,6 +95,9 @@ def _check_cases(capfd, cases):
     (dataset_cli.main, ["frob"], "ar-puppeteer dataset"),
     (client.main, ["state", "--nope"], "ar-puppeteer probe"),
     (demo.main, ["--no-such-flag"], "ar-puppeteer demo"),
+    (follower_app.main, ["--no-such-flag"], "ar-puppeteer follower"),
+    (follower_app.main, ["--backend", "mujoco", "--no-such-flag"], "ar-puppeteer follower"),
+    (replay.main, [], "ar-puppeteer replay"),
 ])
 def test_a_bad_command_line_is_one_line_for_every_command(capfd, main, args, prog):
     with pytest.raises(SystemExit) as exc:

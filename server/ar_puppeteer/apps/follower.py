@@ -27,6 +27,8 @@ def parse_cli(argv: list[str] | None) -> tuple[FollowerOptions, Any]:
 
     import tyro
 
+    from ar_puppeteer.apps.options import cli, quiet_parse
+
     args = sys.argv[1:] if argv is None else list(argv)
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--backend", default=FollowerOptions.backend)
@@ -40,16 +42,16 @@ def parse_cli(argv: list[str] | None) -> tuple[FollowerOptions, Any]:
     description = (_node.__doc__.split("\n\n")[0] + f" Backends ({listing}). "
                    "`--backend NAME --help` lists that backend's options.")
     if extra is None:
-        return tyro.cli(FollowerOptions, args=args, prog="ar-puppeteer follower",
-                        description=description), None
+        return cli(FollowerOptions, args, "ar-puppeteer follower", description), None
     clash = {f.name for f in fields(FollowerOptions)} & {f.name for f in fields(extra)}
     if clash:
         raise TypeError(f"backend '{name}' options clash with follower options: {sorted(clash)}")
     omit = tyro.conf.OmitArgPrefixes
     group = name if name.isidentifier() and name != "follower" else "backend"   # the help's group title
-    cli = make_dataclass("FollowerCli", [("follower", Annotated[FollowerOptions, omit]),
+    both = make_dataclass("FollowerCli", [("follower", Annotated[FollowerOptions, omit]),
                                          (group, Annotated[extra, omit])], frozen=True)
-    parsed = tyro.cli(cli, args=args, prog="ar-puppeteer follower", description=description)
+    parsed = quiet_parse("ar-puppeteer follower",
+                         lambda: tyro.cli(both, args=args, prog="ar-puppeteer follower", description=description))
     return parsed.follower, getattr(parsed, group)
 
 

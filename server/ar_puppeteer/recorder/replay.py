@@ -335,7 +335,7 @@ class ReplayOptions(LogOptions, SecurityOptions, ConnectOptions, RobotOptions):
 
 
 def main(argv: list[str] | None = None) -> int:
-    from ar_puppeteer.apps.options import fail
+    from ar_puppeteer.apps.options import cli, fail
     from ar_puppeteer.apps.process import StopSignals
     from ar_puppeteer.core.errors import ConfigError
     from ar_puppeteer.core.robot_model import RobotModel
@@ -343,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
 
     prog = "ar-puppeteer replay"
     with StopSignals():   # nothing to save: a signal ends the replay at once (the follower holds)
-        opts = tyro.cli(ReplayOptions, args=argv, prog=prog, description=__doc__.split("\n\n")[0])
+        opts = cli(ReplayOptions, argv, prog, __doc__.split("\n\n")[0])
         try:
             opts.setup_logging()
             robot, keys = opts.check_robot()
