@@ -13,6 +13,7 @@ from ar_puppeteer.security import endpoints as eps
     ("tls/robot-pc:7447", True, "tls/robot-pc:7447"),     # --insecure only allows tcp/
     ("tls/[fd00::2]:7447", False, "tls/[fd00::2]:7447"),
     ("[::1]:0", False, "tls/[::1]:0"),
+    ("quic/robot-site:7447", False, "quic/robot-site:7447"),
     ("tcp/0.0.0.0:7447", True, "tcp/0.0.0.0:7447"),
 ])
 def test_resolve(text, insecure, want):
@@ -26,7 +27,7 @@ def test_resolve(text, insecure, want):
     ("tls/127.0.0.1:70000", False, "port 70000 is outside 0-65535"),
     ("tls/127.0.0.1:-1", False, "outside 0-65535"),
     ("tls/127.0.0.1", False, "needs HOST:PORT"),
-    ("quic/127.0.0.1:7447", False, "protocol 'quic' is not one of tls, tcp"),
+    ("udp/127.0.0.1:7447", False, "protocol 'udp' is not one of tls, quic, tcp"),
     ("tls/127.0.0.1:7447#iface=eth0", False, "has options"),
     ("tls/fd00::2:7447", False, "IPv6 in brackets"),
     ("tls/:7447", False, "no host"),
@@ -41,5 +42,6 @@ def test_loopback_and_tls_detection():
     assert eps.parse("localhost:1").loopback and eps.parse("[::1]:1").loopback
     assert not eps.parse("0.0.0.0:1").loopback and not eps.parse("robot:1").loopback
     assert eps.uses_tls(["tcp/a:1", "tls/b:2"]) and not eps.uses_tls(["tcp/a:1"])
+    assert eps.uses_tls(["quic/a:1"]) and eps.schemes(["tls/a:1", "quic/b:2", "tls/c:3"]) == ("tls", "quic")
     with pytest.raises(ConfigError, match="no endpoint"):
         eps.resolve([])

@@ -32,14 +32,23 @@ def test_pair_makes_a_ca_and_one_certificate_per_role(tmp_path):
         c.verify_directly_issued_by(ca)
         eku = c.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
         assert ExtendedKeyUsageOID.CLIENT_AUTH in eku
-        # only the follower may serve: a leader's certificate cannot pose as a follower
-        assert (ExtendedKeyUsageOID.SERVER_AUTH in eku) == (role == "follower")
+        # only the two routers may serve: a leader's certificate cannot pose as a follower
+        assert (ExtendedKeyUsageOID.SERVER_AUTH in eku) == (role in ("follower", "relay"))
         assert pki.find_credentials(role, tmp_path).check() == role
     names, ips = pki.sans(_cert(tmp_path / "follower.crt"))
     assert {"robot-pc", "localhost"} <= set(names)
     assert {"192.168.1.20", "fd00::20", "127.0.0.1", "::1"} <= set(ips)
     local_names, local_ips = pki.local_addresses()
     assert set(local_ips) <= set(ips) and any(ipaddress.ip_address(i).version == 6 for i in ips)
+
+
+def test_the_relay_names_the_operator_site_not_the_robot(tmp_path):
+    rep = pki.pair(tmp_path, include_local=False, hosts=["robot-pc"], relay_hosts=["ops-pc", "10.1.0.2"])
+    assert pki.sans(_cert(tmp_path / "relay.crt")) == (("ops-pc",), ("10.1.0.2",))
+    assert pki.sans(_cert(tmp_path / "follower.crt")) == (("robot-pc",), ())
+    assert (rep.relay_names, rep.relay_ips) == (("ops-pc",), ("10.1.0.2",))
+    moved = pki.pair(tmp_path, include_local=False, hosts=["robot-pc"], relay_hosts=["ops-pc"])
+    assert moved.made == ["relay.crt", "relay.key"]          # only the relay's names changed
 
 
 def test_later_runs_reuse_and_reissue_only_what_changed(tmp_path):

@@ -20,6 +20,7 @@ COMMANDS = {
     "dataset": ("ar_puppeteer.recorder.dataset_cli", "check or repair a recorded dataset"),
     "tune": ("ar_puppeteer.apps.tune", "PD gains from the robot model's inertia, stability check"),
     "pair": ("ar_puppeteer.apps.pair", "make the certificates every session uses (mutual TLS)"),
+    "router": ("ar_puppeteer.apps.router", "the operator site's router, relaying to a robot elsewhere"),
 }
 
 

@@ -104,7 +104,7 @@ class SecurityOptions(PkiOptions):
         if listening:
             for text in resolved:
                 ep = eps.parse(text)
-                if ep.port and port_taken(ep.host, ep.port):
+                if ep.port and ep.scheme != "quic" and port_taken(ep.host, ep.port):   # quic: UDP
                     raise ConfigError(f"listen endpoint {ep}: the port is in use (another "
                                       "follower?): stop it or pick another --listen port")
         creds = None

@@ -51,25 +51,49 @@ from a camera process holding the `camera` role (a camera PC then holds no certi
 publish `state`). Asking the follower to bind, to recover a real arm's fault or to re-place a simulated scene's
 objects acts on what the operator works with: leaders only. No other role declares liveliness tokens."""
 
+OPERATOR_SITE = ("leader", "recorder", "camera", "viewer")
+"""Roles whose sessions may sit behind a relay (the operator site's router, docs/remote.md)."""
+
+
+def _union(roles) -> Grant:
+    def merged(attr: str) -> tuple[str, ...]:
+        out: list[str] = []
+        for role in roles:
+            out += [k for k in getattr(GRANTS[role], attr) if k not in out]
+        return tuple(out)
+    return Grant(*(merged(a) for a in ("put", "tokens", "serve", "ask")))
+
+
+GRANTS["relay"] = _union(OPERATOR_SITE)
+"""The relay carries the operator site's sessions over one link, so the robot site's router sees
+one certificate (CN `relay`) for all of them and grants it what any of them may write; the relay
+itself enforces this same table per session (every router of ours is configured with it), so a
+viewer behind the relay still cannot command. Never the follower's writes: `state` and its
+tokens can only come from the robot site."""
+
+PROTOCOLS = ("tls", "quic")
+"""Links whose certificate names the role (mutual TLS over TCP or over QUIC)."""
+
 _READ = ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query")
 _EGRESS = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
            "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
 
 
-def access_control(keys: Keys) -> dict:
-    """The zenoh `access_control` section enforcing GRANTS under `keys.root`."""
-    root = keys.root
+def access_control(keys: Keys | tuple[Keys, ...]) -> dict:
+    """The zenoh `access_control` section enforcing GRANTS under `keys.root` (each robot's
+    root when given several: one router carrying many robots)."""
+    roots = [k.root for k in ((keys,) if isinstance(keys, Keys) else keys)]
 
     def under(rel) -> list[str]:
-        return [f"{root}/{k}" for k in rel]
+        return [f"{root}/{k}" for root in roots for k in rel]
 
     rules = [
         {"id": "read", "permission": "allow", "flows": ["ingress"], "messages": list(_READ),
-         "key_exprs": [f"{root}/**"]},
+         "key_exprs": under(("**",))},
         {"id": "query", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
          "key_exprs": under(QUERYABLE)},
         {"id": "deliver", "permission": "allow", "flows": ["egress"], "messages": list(_EGRESS),
-         "key_exprs": [f"{root}/**"]},
+         "key_exprs": under(("**",))},
     ]
     subjects, policies = [], []
     for role, grant in GRANTS.items():
@@ -82,7 +106,7 @@ def access_control(keys: Keys) -> dict:
                 rules.append({"id": f"{role}-{what}", "permission": "allow", "flows": ["ingress"],
                               "messages": messages, "key_exprs": under(rel)})
                 ids.append(f"{role}-{what}")
-        subjects.append({"id": role, "cert_common_names": [role], "link_protocols": ["tls"]})
+        subjects.append({"id": role, "cert_common_names": [role], "link_protocols": list(PROTOCOLS)})
         policies.append({"id": role, "rules": ids, "subjects": [role]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}

@@ -1,7 +1,8 @@
 """zenoh endpoints as the CLIs take them, and the rule for plain TCP.
 
-An endpoint is `tls/HOST:PORT`, `tcp/HOST:PORT` or just `HOST:PORT` (IPv6 in brackets:
-`tls/[fd00::2]:7447`). A bare `HOST:PORT` means TLS, or plain TCP under `--insecure`. Plain TCP
+An endpoint is `tls/HOST:PORT`, `quic/HOST:PORT` (mutual TLS over UDP, the same certificates),
+`tcp/HOST:PORT` or just `HOST:PORT` (IPv6 in brackets: `tls/[fd00::2]:7447`). A bare
+`HOST:PORT` means TLS, or plain TCP under `--insecure`. Plain TCP
 is refused without `--insecure`: whoever can reach such a port can read everything and move
 the arm. Pure parsing (no zenoh): options are checked before anything starts.
 """
@@ -13,7 +14,8 @@ from dataclasses import dataclass
 
 from ar_puppeteer.core.errors import ConfigError
 
-SCHEMES = ("tls", "tcp")
+SCHEMES = ("tls", "quic", "tcp")
+SECURE = ("tls", "quic")   # mutual TLS: the certificate names the role
 ANY_INTERFACE = ("0.0.0.0", "::")
 
 
@@ -89,4 +91,15 @@ def resolve(endpoints, insecure: bool = False, listening: bool = False,
 
 
 def uses_tls(endpoints) -> bool:
-    return any(str(e).startswith("tls/") for e in endpoints)
+    """Any endpoint over TLS (tls/ or quic/): the session then presents its certificate."""
+    return any(str(e).split("/", 1)[0] in SECURE for e in endpoints)
+
+
+def schemes(endpoints) -> tuple[str, ...]:
+    """The protocols of `endpoints`, in first-seen order."""
+    out: list[str] = []
+    for e in endpoints:
+        scheme = str(e).split("/", 1)[0]
+        if scheme not in out:
+            out.append(scheme)
+    return tuple(out)

@@ -5,11 +5,13 @@ session do what its certificate's common name (the role) allows (`security/acl.p
 PKI directory (default `$XDG_CONFIG_HOME/ar-puppeteer/pki`, mode 0700, keys 0600):
 
     ca.crt  ca.key                  the authority (the key stays on the machine that pairs)
-    <role>.crt  <role>.key          follower, leader, recorder, viewer, camera
+    <role>.crt  <role>.key          follower, leader, recorder, viewer, camera, relay
 
 Keys are ECDSA P-256. Role certificates carry CN = role, extended key usage clientAuth (the
-follower's also serverAuth) and, for the follower, every host name and IP (v4 and v6) it may be
-dialled at, because a connecting session checks the address it dialled against them. Files are
+follower's and the relay's also serverAuth) and, for those two servers, every host name and IP
+(v4 and v6) they may be dialled at, because a connecting session checks the address it dialled
+against them. The relay is the operator site's router (`ar-puppeteer router`, docs/remote.md):
+it serves the operator's sessions and carries them to the robot site's router. Files are
 reused on later runs; a missing or unusable one is made again, and the follower's certificate is
 re-issued when its names change. A lab with its own CA can put its own files in a directory with
 these names (`--pki DIR`), or name them one by one (`--tls-ca/--tls-cert/--tls-key`).
@@ -27,7 +29,9 @@ from pathlib import Path
 
 from ar_puppeteer.core.errors import ArPuppeteerError
 
-ROLES = ("follower", "leader", "recorder", "viewer", "camera")
+ROLES = ("follower", "leader", "recorder", "viewer", "camera", "relay")
+SERVERS = ("follower", "relay")
+"""Roles whose certificate may serve a TLS listener (extended key usage serverAuth)."""
 CA_DAYS = 3650
 ROLE_DAYS = 825
 RENEW_BEFORE_DAYS = 30
@@ -68,6 +72,8 @@ class PairReport:
     reused: list[str] = field(default_factory=list)
     follower_names: tuple[str, ...] = ()
     follower_ips: tuple[str, ...] = ()
+    relay_names: tuple[str, ...] = ()
+    relay_ips: tuple[str, ...] = ()
 
 
 def _now() -> dt.datetime:
@@ -178,11 +184,13 @@ def split_hosts(hosts) -> tuple[list[str], list[str]]:
 
 # --- making and reusing files ---------------------------------------------------------------------
 def pair(directory: Path | None = None, hosts=(), force: bool = False,
-         now: dt.datetime | None = None, include_local: bool = True) -> PairReport:
+         now: dt.datetime | None = None, include_local: bool = True,
+         relay_hosts=()) -> PairReport:
     """Make (or reuse) the CA and every role's certificate in `directory`.
 
     `hosts`: extra names/IPs for the follower's certificate (the robot PC's, when pairing on
-    another machine); `include_local` adds this machine's own names and addresses."""
+    another machine); `relay_hosts` the same for the relay's (the operator site's router);
+    `include_local` adds this machine's own names and addresses to both."""
     from cryptography.hazmat.primitives.asymmetric import ec
 
     d = Path(directory) if directory is not None else default_dir()
@@ -190,11 +198,16 @@ def pair(directory: Path | None = None, hosts=(), force: bool = False,
     os.chmod(d, 0o700)
     now = now or _now()
     report = PairReport(d)
-    names, ips = local_addresses() if include_local else ([], [])
-    extra_names, extra_ips = split_hosts(hosts)
-    names = sorted(set(names) | set(extra_names))
-    ips = sorted(set(ips) | set(extra_ips), key=_ip_order)
-    report.follower_names, report.follower_ips = tuple(names), tuple(ips)
+    local = local_addresses() if include_local else ([], [])
+
+    def server_names(extra) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        extra_names, extra_ips = split_hosts(extra)
+        return (tuple(sorted(set(local[0]) | set(extra_names))),
+                tuple(sorted(set(local[1]) | set(extra_ips), key=_ip_order)))
+
+    served = {"follower": server_names(hosts), "relay": server_names(relay_hosts)}
+    report.follower_names, report.follower_ips = served["follower"]
+    report.relay_names, report.relay_ips = served["relay"]
 
     ca_crt, ca_key = d / "ca.crt", d / "ca.key"
     ca = ca_pkey = None
@@ -222,7 +235,7 @@ def pair(directory: Path | None = None, hosts=(), force: bool = False,
         report.reused.append(ca_crt.name)
     for role in ROLES:
         creds = role_credentials(role, d)
-        want = (tuple(names), tuple(ips)) if role == "follower" else ((), ())
+        want = served.get(role, ((), ()))
         if not force and _reusable(creds, want, now):
             report.reused.append(creds.cert.name)
             continue
@@ -270,7 +283,8 @@ def use_temporary_pki(prefix: str = "ar-puppeteer-") -> Path:
 
     home = Path(tempfile.mkdtemp(prefix=prefix))
     os.environ["XDG_CONFIG_HOME"] = str(home)
-    return pair(include_local=False, hosts=["127.0.0.1", "::1", "localhost"]).directory
+    here = ["127.0.0.1", "::1", "localhost"]
+    return pair(include_local=False, hosts=here, relay_hosts=here).directory
 
 
 # --- x509 helpers -------------------------------------------------------------------------------
@@ -365,7 +379,7 @@ def _issue_role(role: str, key, ca, ca_key, names, ips, now: dt.datetime):
                                       key_agreement=False, key_cert_sign=False, crl_sign=False,
                                       encipher_only=False, decipher_only=False), critical=True)
     usages = [ExtendedKeyUsageOID.CLIENT_AUTH]
-    if role == "follower":   # only the follower may serve: a leader certificate cannot pose as one
+    if role in SERVERS:   # only the routers may serve: a leader certificate cannot pose as one
         usages.insert(0, ExtendedKeyUsageOID.SERVER_AUTH)
     b = b.add_extension(x509.ExtendedKeyUsage(usages), critical=False)
     b = b.add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()),

@@ -32,7 +32,7 @@ import zenoh
 from ar_puppeteer.core.errors import ConfigError
 from ar_puppeteer.core.state import FollowerState
 from ar_puppeteer.security.acl import access_control
-from ar_puppeteer.security.endpoints import uses_tls
+from ar_puppeteer.security.endpoints import SECURE, schemes, uses_tls
 from ar_puppeteer.security.pki import Credentials, find_credentials
 from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.attachment import Attachment, AttachmentError, sender_id
@@ -49,9 +49,10 @@ class LinkConfig:
     role: str = "leader"  # whose certificate a tls/ session presents (security/pki.py ROLES)
     pki: Path | None = None  # PKI directory; None: $XDG_CONFIG_HOME/ar-puppeteer/pki
     credentials: Credentials | None = None  # explicit files (a lab's own CA); else the role's in `pki`
-    acl: Keys | None = None  # router only: enforce security/acl.py for these keys
+    acl: Keys | tuple[Keys, ...] | None = None  # router only: enforce security/acl.py for these keys
     max_message_bytes: int | None = None  # router only: larger messages are dropped on receipt
     follower_id: str | None = None  # leader: bind only a follower reporting this follower_id
+    reconnect_ms: int | None = None  # keep retrying `connect` this often (a relay whose far site is down)
 
     def tls_credentials(self) -> Credentials | None:
         """The checked credentials when any endpoint is tls/, else None (CredentialsError if
@@ -64,16 +65,19 @@ class LinkConfig:
         return find_credentials(self.role, self.pki)
 
 
-def zenoh_config(cfg: LinkConfig) -> zenoh.Config:
+def config_entries(cfg: LinkConfig) -> dict[str, object]:
+    """The zenoh configuration of `cfg` as {path: value}: what `zenoh_config` inserts, and what
+    `nested` turns into a file for the plain `zenohd` binary (docs/remote.md)."""
     if cfg.mode not in ("peer", "client", "router"):
         raise ConfigError(f"zenoh mode '{cfg.mode}' is not one of: peer, client, router")
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(cfg.mode))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
-    conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
-    conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
-    conf.insert_json5("transport/link/tx/lease", json.dumps(cfg.lease_ms))
-    conf.insert_json5("timestamping/enabled", json.dumps(False))
+    out: dict[str, object] = {
+        "mode": cfg.mode, "scouting/multicast/enabled": cfg.multicast_scouting,
+        "listen/endpoints": list(cfg.listen), "connect/endpoints": list(cfg.connect),
+        "transport/link/tx/lease": cfg.lease_ms, "timestamping/enabled": False}
+    if cfg.reconnect_ms is not None:
+        out["connect/exit_on_failure"] = False
+        out["connect/retry"] = {"period_init_ms": int(cfg.reconnect_ms),
+                                "period_max_ms": int(cfg.reconnect_ms), "period_increase_factor": 1}
     creds = cfg.tls_credentials()
     if creds is not None:
         # A client presents its certificate only with enable_mtls; the router then requires one.
@@ -82,18 +86,38 @@ def zenoh_config(cfg: LinkConfig) -> zenoh.Config:
                "verify_name_on_connect": True, "close_link_on_expiration": True}
         if cfg.listen:
             tls.update(listen_certificate=str(creds.cert), listen_private_key=str(creds.key))
-        conf.insert_json5("transport/link/tls", json.dumps(tls))
-        if all(e.startswith("tls/") for e in (*cfg.listen, *cfg.connect)):
-            conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
+        out["transport/link/tls"] = tls
+        protocols = schemes((*cfg.listen, *cfg.connect))
+        if all(p in SECURE for p in protocols):   # no plain link even if asked for later
+            out["transport/link/protocols"] = list(protocols)
     if cfg.acl is not None:
         if creds is None:
             raise ConfigError("access control needs tls/ endpoints (the role is the certificate's name)")
-        conf.insert_json5("access_control", json.dumps(access_control(cfg.acl)))
+        out["access_control"] = access_control(cfg.acl)
     if cfg.max_message_bytes is not None:
-        conf.insert_json5("transport/link/rx/max_message_size", json.dumps(int(cfg.max_message_bytes)))
+        out["transport/link/rx/max_message_size"] = int(cfg.max_message_bytes)
         # Local publishers would otherwise hand large payloads over in shared memory, around
         # the limit; the follower takes its input over the link only.
-        conf.insert_json5("transport/shared_memory/enabled", json.dumps(False))
+        out["transport/shared_memory/enabled"] = False
+    return out
+
+
+def nested(entries: dict[str, object]) -> dict:
+    """{"a/b": v} -> {"a": {"b": v}}: a zenoh configuration file's shape."""
+    doc: dict = {}
+    for path, value in entries.items():
+        node = doc
+        *parents, leaf = path.split("/")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return doc
+
+
+def zenoh_config(cfg: LinkConfig) -> zenoh.Config:
+    conf = zenoh.Config()
+    for path, value in config_entries(cfg).items():
+        conf.insert_json5(path, json.dumps(value))
     return conf
 
 
