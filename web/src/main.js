@@ -184,7 +184,8 @@ function panelLines() {
   if (todo) lines.push([todo, '#ffd27a', 24]);
   lines.push([`input ${ms(s.input_lag_ms && s.input_lag_ms.p99)}  latency ${ms(s.latency_ms)}  lag ${ms(s.lag_ms)}`,
               '#dddddd', 22],
-             [`follower ${s.connection}  rtt ${ms(state.rttMs)}`, '#aab3bf', 22], recLine);
+             [`follower ${s.connection}  page rtt ${ms(state.rttMs)}  robot rtt ${ms(s.network_rtt_ms)}`,
+              '#aab3bf', 22], recLine);
   if (s.trial) lines.push(trialLine(s.trial));
   return lines;
 }

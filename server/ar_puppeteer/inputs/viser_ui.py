@@ -380,6 +380,8 @@ class ViserUi(InputDevice):
             e2e = "n/a" if s.latency_ms is None else f"{s.latency_ms:.1f} ms"
             lag = "n/a" if s.lag_ms is None else f"{s.lag_ms:.0f} ms"
             age = "n/a" if s.follower_age_ms is None else f"{s.follower_age_ms:.0f} ms"
+            net = ("n/a" if s.network_rtt_ms is None else
+                   f"{s.network_rtt_ms:.0f} ms (one way ~{s.network_rtt_ms / 2:.0f})")
             il, ie = s.input_lag_ms, s.input_events
             in_lag = "n/a" if not il else f"{il['p50']:.0f} / {il['p99']:.0f} ms"
             counts = "n/a" if not ie else (f"{ie['received']} = {ie['applied']} + "
@@ -390,7 +392,7 @@ class ViserUi(InputDevice):
                   f"| input lag p50 / p99 (event time -> command) | {in_lag} |\n"
                   f"| input received = applied + coalesced + refused + pending | {counts} |\n"
                   f"| latency (input -> command + link) | {e2e} |\n| lag | {lag} |\n"
-                  f"| follower state age | {age} |\n"
+                  f"| follower state age | {age} |\n| network round trip | {net} |\n"
                   f"| follower latency | {lat} |\n| divergence (rad) | {div} |\n"
                   f"| leader stalls | {s.leader_stalls} |\n"
                   f"| commands sent | {s.commands_sent} |\n"

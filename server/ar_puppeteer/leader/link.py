@@ -40,6 +40,10 @@ class LeaderLinkApi(ABC):
     def recorder_status(self) -> dict | None:
         """The newest `recorder/status` object, or None."""
 
+    def network_rtt_ms(self) -> float | None:
+        """The measured round trip to the follower through the network, ms (None: unknown)."""
+        return None
+
     def recorder_age_s(self) -> float | None:
         """Seconds since the newest `recorder/status` arrived, or None if none did."""
         return None

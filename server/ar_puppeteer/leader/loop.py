@@ -338,11 +338,14 @@ class Leader:
         status = self._build_status(now, follower)
         input_lag = self.input_lag.summary(now)
         arm = self.arm_lag.update(ArmSample(self._status_seq, now, self.teleop.arm.q))
+        probe = getattr(self._link, "network_rtt_ms", None)   # test links may lack it
+        rtt = probe() if probe is not None else None
         stages = {"input": None if input_lag is None else input_lag["p50"],
                   "virtual_arm": None if arm is None else arm * 1e3,
-                  "follower": status.lag_ms, "state_link": status.follower_latency_ms}
+                  "follower": status.lag_ms, "state_link": status.follower_latency_ms,
+                  "network": None if rtt is None else rtt / 2}
         status = replace(status, input_events=self.input_counts(), input_lag_ms=input_lag,
-                         stage_lag_ms=stages)
+                         stage_lag_ms=stages, network_rtt_ms=rtt)
         self._last_status_t = now
         with self._status_lock:
             self._status = status

@@ -99,7 +99,9 @@ class LeaderStatus:
     # received = applied + coalesced + refused + pending (leader/loop.py input_counts)
     input_lag_ms: dict | None = None       # applied input lag {n, p50, p99, max} over 5 s
     stage_lag_ms: dict | None = None       # lag by stage, ms or None each: input (p50 event ->
-    # command), virtual_arm (arm behind the IK target), follower (= lag_ms), state_link
+    # command), virtual_arm (arm behind the IK target), follower (= lag_ms), state_link,
+    # network (half the measured round trip: one way, needs no clock agreement)
+    network_rtt_ms: float | None = None    # query round trip to the follower (transport/rtt.py)
 
     def to_dict(self) -> dict:
         return {
@@ -132,7 +134,7 @@ class LeaderStatus:
             "lag_ms": self.lag_ms,
             "scene": self.scene, "trial": self.trial,
             "input_events": self.input_events, "input_lag_ms": self.input_lag_ms,
-            "stage_lag_ms": self.stage_lag_ms,
+            "stage_lag_ms": self.stage_lag_ms, "network_rtt_ms": self.network_rtt_ms,
         }
 
     def to_json(self) -> str:

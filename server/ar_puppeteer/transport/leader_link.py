@@ -37,6 +37,7 @@ from ar_puppeteer.transport.link import (
     StateSubscriber,
     zenoh_config,
 )
+from ar_puppeteer.transport.rtt import RttProbe
 from ar_puppeteer.transport.scene_link import SceneLink
 from ar_puppeteer.transport.liveliness import TokenWatcher
 from ar_puppeteer.wire.keys import Keys
@@ -140,6 +141,7 @@ class LeaderLink(LeaderLinkApi):
                                 self._on_input_full)
         self._scene = SceneLink(self.session, keys)
         self._cameras.attach(self.session, keys)
+        self._rtt = RttProbe(self.session, keys.follower_status)
         self._binder = Binder(self.session, keys, self.commands,
                               lambda: self.state.latest_with_sender()[1], self.endpoint,
                               self.link.follower_id)
@@ -247,6 +249,9 @@ class LeaderLink(LeaderLinkApi):
         if self.ready:
             self._status_pub.put(status_json)
 
+    def network_rtt_ms(self) -> float | None:
+        return self._rtt.rtt_ms() if self.ready else None
+
     def send_recorder_control(self, message: dict) -> None:
         if self.ready:
             self._recorder_pub.put(json.dumps(message))
@@ -260,6 +265,7 @@ class LeaderLink(LeaderLinkApi):
         if not self._ready.is_set():
             return
         self._binder.close()
+        self._rtt.close()
         self._scene.close()
         self._follower.close()
         self._input.close()

@@ -68,7 +68,7 @@ _STATUS_KEYS = ("seq", "t_ns", "connection", "message", "sphere", "sphere_radius
                 "comms_lost", "follower_present", "operator", "gripper_m", "command_gripper_m",
                 "commands_sent", "follower_latency_ms", "recording", "connection_line",
                 "notice", "follower_age_ms", "recorder_present", "latency_ms", "lag_ms",
-                "input_latency_ms", "input_lag_ms", "trial")
+                "input_latency_ms", "input_lag_ms", "trial", "network_rtt_ms")
 
 
 @dataclass(frozen=True)

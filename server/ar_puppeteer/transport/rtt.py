@@ -1,0 +1,64 @@
+"""The network's round trip to the follower, measured with a query on `follower/status`.
+
+The state's own latency (`follower_latency_ms`: stamp at the follower -> reception here) needs the
+two machines' clocks to agree, which across sites they do only as well as NTP keeps them (a few
+ms, or much worse). A query's round trip needs one clock: the time from sending the query to its
+reply is the path there and back (through every router on the way) plus the follower's reply,
+which is a small JSON built on a zenoh thread (well under a millisecond). Every `period_s` one
+query; the median of the last `window` is reported, so one late reply (a stall at either end)
+does not move the figure.
+"""
+
+from __future__ import annotations
+
+import statistics
+import threading
+import time
+from collections import deque
+
+import zenoh
+
+
+class RttProbe:
+    """Owns one thread that queries `key` every `period_s`; `close()` ends it."""
+
+    def __init__(self, session: zenoh.Session, key: str, period_s: float = 1.0,
+                 timeout_s: float = 2.0, window: int = 8):
+        self._session, self._key = session, key
+        self.period_s, self.timeout_s = period_s, timeout_s
+        self._rtts: deque[float] = deque(maxlen=window)   # s
+        self._lock = threading.Lock()
+        self.lost = 0                     # queries without a reply within timeout_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="rtt-probe", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            rtt = self.ping()
+            with self._lock:
+                if rtt is None:
+                    self.lost += 1
+                else:
+                    self._rtts.append(rtt)
+            self._stop.wait(self.period_s)
+
+    def ping(self) -> float | None:
+        """One round trip (s), or None without a reply in time (or once the session closed)."""
+        t0 = time.perf_counter()
+        try:
+            for reply in self._session.get(self._key, timeout=self.timeout_s):
+                if reply.ok is not None:
+                    return time.perf_counter() - t0
+        except zenoh.ZError:
+            pass
+        return None
+
+    def rtt_ms(self) -> float | None:
+        """Median of the recent round trips, ms (None before the first reply)."""
+        with self._lock:
+            return statistics.median(self._rtts) * 1e3 if self._rtts else None
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(self.timeout_s + 1.0)
