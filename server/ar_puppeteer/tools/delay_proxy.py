@@ -10,9 +10,11 @@ so these proxies do it in one asyncio loop on their own thread:
         wan.restore()
 
 Each direction of each connection (TCP) or each datagram (UDP) waits `delay_ms` plus a uniform
-jitter in [-jitter_ms, +jitter_ms] (netem's convention; never below 0). TCP keeps its byte order,
-so a chunk never overtakes the one before it (jitter then only stretches gaps); UDP datagrams may
-be reordered, as on a real path. `rate_mbit_s` serialises each direction at that rate (a queue
+jitter in [-jitter_ms, +jitter_ms] (netem's convention; never below 0). Order is kept: a chunk or datagram never overtakes the one before it, so under steady traffic
+the delay tends to `delay_ms + jitter_ms` (a late one holds up those behind it, as a queue in a
+router does). `reorder=True` lets UDP datagrams overtake each other instead; reordering by more
+than a few packets makes QUIC declare them lost and shrink its window (netem-style jitter of
++-10 ms on a 200-packet/s flow collapsed QUIC at 150 ms RTT here), which real paths rarely do. `rate_mbit_s` serialises each direction at that rate (a queue
 builds when the sender is faster). `loss` drops that fraction of UDP datagrams (QUIC retransmits);
 TCP has no loss here: on a real path its retransmissions show up as delay.
 
@@ -36,6 +38,7 @@ class LinkShape:
     jitter_ms: float = 0.0           # uniform +- this, per chunk / datagram
     rate_mbit_s: float | None = None  # per direction; None: unlimited
     loss: float = 0.0                # fraction of UDP datagrams dropped (0..1)
+    reorder: bool = False            # UDP: let jitter reorder datagrams (TCP never reorders)
 
     @property
     def rtt_ms(self) -> float:
@@ -253,7 +256,7 @@ class UdpDelayProxy(_Proxy):
         if not self._open.is_set() or (self.shape.loss and random.random() < self.shape.loss):
             self.dropped += 1
             return
-        due = clock.due(self.loop.time(), len(data), False)
+        due = clock.due(self.loop.time(), len(data), not self.shape.reorder)
         self.loop.call_at(due, self._send_if_open, send, data)
 
     def _send_if_open(self, send, data: bytes) -> None:
