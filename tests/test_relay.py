@@ -94,6 +94,47 @@ def test_a_leader_behind_the_relay_binds_and_moves_the_arm(relay, follower):
     assert abs(moved.q[0] - q[0]) < 5e-3
 
 
+# (robot-site role, key relative to the root, must it reach the operator site?)
+ROBOT_SITE_WRITES = [("camera", "camera/wrist/image", True), ("recorder", "recorder/status", True),
+                     ("camera", "state", False), ("viewer", "camera/wrist/image", False)]
+
+
+@pytest.fixture(scope="module")
+def robot_site_sessions(follower):
+    opened = {role: open_session(LinkConfig(mode="client", connect=(follower.endpoint,), role=role))
+              for role in ("camera", "recorder", "viewer")}
+    yield opened
+    for s in opened.values():
+        s.close()
+
+
+@pytest.mark.parametrize("role, key, arrives", ROBOT_SITE_WRITES)
+def test_robot_site_sessions_reach_the_operator_site_as_their_role_allows(
+        relay, follower, robot_site_sessions, role, key, arrives):
+    """A camera on the robot or a recorder on the robot PC, behind the follower's router: the
+    relay sees them over its link to that router and lets through what their roles may write.
+    A recorder's status put after each probe shows when the probe would have arrived."""
+    _, endpoint = relay
+    root = follower.keys.root
+    seen: list[tuple[str, bytes]] = []
+    watcher = open_session(LinkConfig(mode="client", connect=(endpoint,), role="viewer"))
+    try:
+        watcher.declare_subscriber(f"{root}/**", lambda s: seen.append((str(s.key_expr),
+                                                                         s.payload.to_bytes())))
+        probe, marker = f"robot-site {role} {key}".encode(), f"marker {role} {key}".encode()
+        end = time.monotonic() + 15.0
+        mark = (f"{root}/recorder/status", marker)
+        while mark not in seen and time.monotonic() < end:
+            robot_site_sessions[role].put(f"{root}/{key}", probe)
+            robot_site_sessions["recorder"].put(mark[0], marker)
+            time.sleep(0.2)
+        assert mark in seen, "the marker never crossed the relay"
+        time.sleep(0.2)
+        assert ((f"{root}/{key}", probe) in seen) == arrives, (role, key)
+    finally:
+        watcher.close()
+
+
 def test_the_relay_certificate_cannot_pose_as_the_robot(follower):
     """A session presenting the relay's certificate straight to the follower's router may write
     what operator-site roles may, never `state`: the robot's writes come from the robot site."""

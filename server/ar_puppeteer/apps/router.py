@@ -72,7 +72,7 @@ class RouterOptions(LogOptions, SecurityOptions):
                         "who can reach %s can move the arm", ", ".join(down.endpoints))
         return LinkConfig(mode="router", listen=down.endpoints, connect=up.endpoints,
                           lease_ms=self.lease_ms, role=ROLE, pki=self.pki,
-                          credentials=up.credentials, acl=keys if up.tls else None,
+                          credentials=up.credentials, acl=keys if up.tls else None, relay=True,
                           max_message_bytes=self.max_message_bytes,
                           reconnect_ms=self.reconnect_ms), keys
 

@@ -71,6 +71,13 @@ itself enforces this same table per session (every router of ours is configured 
 viewer behind the relay still cannot command. Never the follower's writes: `state` and its
 tokens can only come from the robot site."""
 
+ROBOT_SITE = ("follower", "camera", "recorder")
+"""Roles whose sessions may sit behind the follower's router at the robot site. The relay sees
+them all arrive over its one link to that router, which presents the follower's certificate, so
+in the relay's table the `follower` row is widened to what any of them may write (a camera on the
+robot, a recorder on the robot PC). The robot site's router still checks each of them by its
+own certificate."""
+
 PROTOCOLS = ("tls", "quic")
 """Links whose certificate names the role (mutual TLS over TCP or over QUIC)."""
 
@@ -79,10 +86,14 @@ _EGRESS = ("put", "delete", "declare_subscriber", "query", "reply", "declare_que
            "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
 
 
-def access_control(keys: Keys | tuple[Keys, ...]) -> dict:
+def access_control(keys: Keys | tuple[Keys, ...], relay: bool = False) -> dict:
     """The zenoh `access_control` section enforcing GRANTS under `keys.root` (each robot's
-    root when given several: one router carrying many robots)."""
+    root when given several: one router carrying many robots). `relay`: the table of the
+    operator site's router, whose `follower` row covers the whole robot site (ROBOT_SITE)."""
     roots = [k.root for k in ((keys,) if isinstance(keys, Keys) else keys)]
+    grants = dict(GRANTS)
+    if relay:
+        grants["follower"] = _union(ROBOT_SITE)
 
     def under(rel) -> list[str]:
         return [f"{root}/{k}" for root in roots for k in rel]
@@ -96,7 +107,7 @@ def access_control(keys: Keys | tuple[Keys, ...]) -> dict:
          "key_exprs": under(("**",))},
     ]
     subjects, policies = [], []
-    for role, grant in GRANTS.items():
+    for role, grant in grants.items():
         ids = ["read", "query", "deliver"]
         for what, messages, rel in (("put", ["put"], grant.put),
                                     ("tokens", ["liveliness_token"], grant.tokens),

@@ -50,6 +50,7 @@ class LinkConfig:
     pki: Path | None = None  # PKI directory; None: $XDG_CONFIG_HOME/ar-puppeteer/pki
     credentials: Credentials | None = None  # explicit files (a lab's own CA); else the role's in `pki`
     acl: Keys | tuple[Keys, ...] | None = None  # router only: enforce security/acl.py for these keys
+    relay: bool = False  # router only: the operator site's table (acl.access_control relay=True)
     max_message_bytes: int | None = None  # router only: larger messages are dropped on receipt
     follower_id: str | None = None  # leader: bind only a follower reporting this follower_id
     reconnect_ms: int | None = None  # keep retrying `connect` this often (a relay whose far site is down)
@@ -93,7 +94,7 @@ def config_entries(cfg: LinkConfig) -> dict[str, object]:
     if cfg.acl is not None:
         if creds is None:
             raise ConfigError("access control needs tls/ endpoints (the role is the certificate's name)")
-        out["access_control"] = access_control(cfg.acl)
+        out["access_control"] = access_control(cfg.acl, relay=cfg.relay)
     if cfg.max_message_bytes is not None:
         out["transport/link/rx/max_message_size"] = int(cfg.max_message_bytes)
         # Local publishers would otherwise hand large payloads over in shared memory, around
