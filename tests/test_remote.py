@@ -5,6 +5,7 @@ delay_proxy.py: 80 ms RTT, +-10 ms jitter each way), a real Leader and a scripte
 
 from __future__ import annotations
 
+import json
 import socket
 import threading
 import time
@@ -136,6 +137,9 @@ def test_demo_across_80ms_rtt_streams_without_locks_and_a_cut_locks_and_holds(fo
             assert status["rejected"] == rejected0, "the follower refused commands (stale? step?)"
             assert not status["holding"]
             assert st1.network_rtt_ms is not None and st1.network_rtt_ms >= 0.8 * WAN.rtt_ms
+            shown = json.loads(st1.to_json())                 # what leader/status carries
+            assert shown["network_rtt_ms"] == st1.network_rtt_ms
+            assert shown["stage_lag_ms"]["network"] == pytest.approx(st1.network_rtt_ms / 2)
 
             # The cable is cut: the leader locks within the state timeout plus the link's delay,
             # and the follower's watchdog holds the arm where it is.

@@ -76,7 +76,7 @@ class _Proxy:
         self._host, self._port = host, port
         self.port = 0
         self.loop = asyncio.new_event_loop()
-        self._open = asyncio.Event()     # set while the link is up (created on the loop below)
+        self._open: asyncio.Event | None = None   # set while the link is up (made on the loop)
         self._ready = threading.Event()
         self._error: BaseException | None = None
         self._stop: asyncio.Future | None = None
@@ -84,7 +84,8 @@ class _Proxy:
         self.dropped = 0                 # UDP datagrams dropped (loss or cut)
         self._thread = threading.Thread(target=self._run, name=type(self).__name__, daemon=True)
         self._thread.start()
-        self._ready.wait(10.0)
+        if not self._ready.wait(10.0):
+            raise TimeoutError(f"{type(self).__name__} did not start within 10 s")
         if self._error is not None:
             raise self._error
 
@@ -235,6 +236,7 @@ class UdpDelayProxy(_Proxy):
                  host: str = "127.0.0.1", port: int = 0):
         self._clients: dict[tuple, asyncio.DatagramTransport] = {}
         self._pending: dict[tuple, list[bytes]] = {}   # datagrams waiting for their socket
+        self._closing = False
         super().__init__(upstream, shape, host, port)
 
     async def _serve(self) -> None:
@@ -260,11 +262,14 @@ class UdpDelayProxy(_Proxy):
         self.loop.call_at(due, self._send_if_open, send, data)
 
     def _send_if_open(self, send, data: bytes) -> None:
-        if not self._open.is_set():
+        if not self._open.is_set() or self._closing:
             self.dropped += 1
             return
         self.passed_bytes += len(data)
-        send(data)
+        try:
+            send(data)
+        except (OSError, AttributeError):   # the socket closed while the datagram waited
+            self.dropped += 1
 
     def _to_upstream(self, addr, data: bytes) -> None:
         up = self._clients.get(addr)
@@ -295,6 +300,7 @@ class UdpDelayProxy(_Proxy):
             Up, remote_addr=self.upstream)).add_done_callback(made)
 
     async def _shutdown(self) -> None:
+        self._closing = True      # datagrams still waiting in timers are dropped
         self._down.close()
         for t in self._clients.values():
             t.close()
