@@ -6,6 +6,10 @@ and quic/, and the relay's own certificate cannot pose as the robot."""
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -154,6 +158,28 @@ def test_the_relay_certificate_cannot_pose_as_the_robot(follower):
     finally:
         reader.close()
         forger.close()
+
+
+def test_router_process_relays_logs_the_follower_and_stops_on_sigterm(follower, tmp_path):
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    log = tmp_path / "router.log"
+    with open(log, "wb") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "ar_puppeteer.cli", "router", "--connect",
+                                 follower.endpoint, "--listen", endpoint],
+                                stdout=out, stderr=subprocess.STDOUT,
+                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        wait_until(lambda: "follower is reachable" in log.read_text(), 60.0,
+                   "the router's log line for the follower")
+        assert "router ready" in log.read_text() and "access control: on" in log.read_text()
+        with FollowerClient(endpoint, follower.keys, ROBOT, role="viewer") as viewer:
+            assert viewer.wait_for_state(10.0).q.shape == (ROBOT.n_joints,)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(10.0) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5.0)
 
 
 def test_router_command_prints_a_zenohd_config_with_the_same_table(capsys):
