@@ -139,6 +139,26 @@ def test_robot_site_sessions_reach_the_operator_site_as_their_role_allows(
         watcher.close()
 
 
+def test_the_operator_starts_a_recorder_at_the_robot_site(relay, follower, robot_site_sessions):
+    """`recorder/control` from a leader behind the relay reaches a robot-site recorder (the
+    documented way to record a remote robot exactly as a local one)."""
+    _, endpoint = relay
+    key = f"{follower.keys.root}/recorder/control"
+    got: list[bytes] = []
+    sub = robot_site_sessions["recorder"].declare_subscriber(key, lambda s: got.append(s.payload.to_bytes()))
+    leader = open_session(LinkConfig(mode="client", connect=(endpoint,), role="leader"))
+    try:
+        msg = json.dumps({"cmd": "start", "task": f"remote {endpoint}"}).encode()
+        end = time.monotonic() + 10.0
+        while msg not in got and time.monotonic() < end:
+            leader.put(key, msg)
+            time.sleep(0.2)
+        assert msg in got
+    finally:
+        leader.close()
+        sub.undeclare()
+
+
 def test_the_relay_certificate_cannot_pose_as_the_robot(follower):
     """A session presenting the relay's certificate straight to the follower's router may write
     what operator-site roles may, never `state`: the robot's writes come from the robot site."""
