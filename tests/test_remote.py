@@ -168,6 +168,21 @@ def test_demo_across_80ms_rtt_streams_without_locks_and_a_cut_locks_and_holds(fo
             time.sleep(0.3)
             b = robot_site.wait_for_state().q.copy()
             assert np.abs(b - a).max() < 2e-3, "the follower kept moving without commands"
+
+            # The outage outlasts the lease (the sites drop their link), then the cable is back:
+            # the relay reconnects by itself, and a realign resumes streaming (a fresh binding).
+            wait_until(lambda: not sites.relay.followers(), 10.0, "the link dropped after the lease")
+            sites.link.restore()
+            wait_until(lambda: sites.relay.followers(), 15.0, "the relay reconnected")
+            wait_until(lambda: leader.status().follower_present, 15.0, "fresh states again")
+            assert leader.status().locked, "a lock latches until the operator realigns"
+            pub.put(ev.event_to_json(ev.InputEvent(source="far", realign=True)))
+            pub.put(ev.event_to_json(ev.InputEvent(source="far", realign=False)))
+            wait_until(lambda: not leader.status().locked and leader.status().streaming, 15.0,
+                       "streaming again after the realign")
+            accepted = robot_site.status()["commands_accepted"]
+            robot_site.wait_status(lambda s: s["commands_accepted"] > accepted + 10
+                                   and not s["holding"], 10.0)   # the follower follows again
         finally:
             leader.stop()
             op.close()
