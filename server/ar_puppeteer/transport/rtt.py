@@ -20,10 +20,11 @@ import zenoh
 
 
 class RttProbe:
-    """Owns one thread that queries `key` every `period_s`; `close()` ends it."""
+    """Owns one thread that queries `key` every `period_s`; `close()` ends it (the thread is a
+    daemon and leaves at its next wake-up or when its query returns)."""
 
     def __init__(self, session: zenoh.Session, key: str, period_s: float = 1.0,
-                 timeout_s: float = 2.0, window: int = 8):
+                 timeout_s: float = 1.0, window: int = 8):
         self._session, self._key = session, key
         self.period_s, self.timeout_s = period_s, timeout_s
         self._rtts: deque[float] = deque(maxlen=window)   # s
@@ -60,5 +61,8 @@ class RttProbe:
             return statistics.median(self._rtts) * 1e3 if self._rtts else None
 
     def close(self) -> None:
+        """Stop querying. A query in flight is not waited for (the owner closes the session
+        next, which ends it): a leader stopping while its follower is unreachable must not
+        spend its shutdown grace here."""
         self._stop.set()
-        self._thread.join(self.timeout_s + 1.0)
+        self._thread.join(0.1)
