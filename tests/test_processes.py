@@ -44,7 +44,7 @@ def _cases(pki_dir, foreign, tmp):
         (leader.main, ["--xr-port", "65536"], "--xr-port 65536 is outside 0-65535"),
         (follower_app.main, ["--listen", "tls/127.0.0.1:70000"], "port 70000 is outside 0-65535"),
         (follower_app.main, ["--listen", "tcp/0.0.0.0:7447"], "refusing to listen on tcp/0.0.0.0:7447 without TLS"),
-        (follower_app.main, ["--listen", "udp/127.0.0.1:7447"], "protocol 'udp' is not one of tls, tcp"),
+        (follower_app.main, ["--listen", "udp/127.0.0.1:7447"], "protocol 'udp' is not one of tls, quic, tcp"),
         (leader.main, ["--connect", "tcp/127.0.0.1:7447"], "is plain TCP: use tls/"),
         (leader.main, ["--cert", str(tmp / "nope.pem"), "--key", str(tmp / "nope.key")], "no such file"),
         (leader.main, ["--cert", str(own / "leader.crt"), "--key", str(own / "viewer.key")],
