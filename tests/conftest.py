@@ -53,7 +53,7 @@ def pytest_unconfigure(config):
 
 @pytest.fixture(scope="session")
 def pki_dir() -> Path:
-    """The test run's PKI directory (every role: follower, leader, recorder, viewer, camera)."""
+    """The test run's PKI directory (every role: follower, leader, recorder, viewer, camera, relay)."""
     from ar_puppeteer.security import pki
 
     return pki.default_dir()
