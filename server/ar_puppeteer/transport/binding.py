@@ -27,6 +27,11 @@ if TYPE_CHECKING:
 
 MAX_ANSWER_BYTES = 16384
 RETRIES = 5   # unanswered requests are retried every 0.5 s; a refusal waits for the next realign
+BIND_TIMEOUT_S = 5.0
+"""How long a bind request waits for its reply. Generous on purpose: the reply carries the
+binding's key, and a reply that arrives after the wait is dropped, so the follower has bound a
+sender that never learnt its key and refuses its re-bind (no proof) while its token lives. Over
+a slow relay (150 ms RTT under jitter) 1 s was not always enough. It runs off the owner loop."""
 log = logging.getLogger("ar_puppeteer.leader")
 
 
@@ -165,7 +170,7 @@ class Binder:
                                 f"not the expected '{expected}': not binding")
                 log.error("%s", self.problem)
                 return True
-        answer = bind(self._session, self._keys, self._commands, boot, 1.0)
+        answer = bind(self._session, self._keys, self._commands, boot, BIND_TIMEOUT_S)
         if answer is None:
             self.problem = f"no answer to the bind request at {self.endpoint}"
             return False
