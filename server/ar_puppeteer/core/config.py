@@ -152,6 +152,9 @@ class RobotConfig:
     virtual_arm_substep_s: float
     follower: FollowerConfig
     gripper_unit: str = "m"    # "m" (prismatic) or "rad" (revolute); see GRIPPER_UNITS
+    # A second handle for redundant arms (> 6 joints): the URDF link at the elbow, dragged in
+    # the null space of the end-effector task (core/ik_elbow.py); None = no elbow handle
+    elbow_frame: str | None = None
 
     @property
     def has_gripper(self) -> bool:
@@ -298,6 +301,19 @@ def _resolve_gains(cfg: RobotConfig) -> RobotConfig:
     return replace(cfg, virtual_arm=v_gains, follower=replace(fol, gains=f_gains))
 
 
+def _elbow_frame(model: dict, n: int, where: str) -> str | None:
+    """`[model].elbow_frame`: only an arm with a null space (> 6 joints) has an elbow to drag."""
+    frame = model.get("elbow_frame")
+    if frame is None:
+        return None
+    if not isinstance(frame, str) or not frame:
+        raise ConfigError(f"{where}[model].elbow_frame: expected a URDF link name, got {frame!r}")
+    if n <= 6:
+        raise ConfigError(f"{where}[model].elbow_frame: an elbow handle needs more than 6 arm "
+                          f"joints (a null space to move in), this arm has {n}; remove the key")
+    return frame
+
+
 def load_robot(name_or_path: str | Path = "panda") -> RobotConfig:
     """Load a robot by name (a TOML in `robots_dir()`) or by path to a TOML file."""
     path = Path(name_or_path)
@@ -361,6 +377,7 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotConfig:
         gripper_closed_m=g_closed,
         ee_frame=str(_get(model, "ee_frame", f"{where}[model]")),
         base_frame=str(_get(model, "base_frame", f"{where}[model]")),
+        elbow_frame=_elbow_frame(model, n, where),
         rest_q_rad=_floats(posture, "rest_q_rad", f"{where}[posture]", n),
         rest_gripper_m=g_rest,
         position_margin_rad=_float(limits, "position_margin_rad", w_lim),

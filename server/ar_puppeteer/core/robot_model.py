@@ -84,10 +84,16 @@ class RobotModel:
             frames = sorted({f.name for f in model.frames})
             raise ConfigError(f"{where}[model].ee_frame: unknown frame '{config.ee_frame}'; "
                               f"frames: {frames}")
+        if config.elbow_frame is not None and not model.existFrame(config.elbow_frame):
+            frames = sorted({f.name for f in model.frames})
+            raise ConfigError(f"{where}[model].elbow_frame: unknown frame '{config.elbow_frame}'; "
+                              f"frames: {frames}")
         self.model = model
         self.data = model.createData()
         self.nq = model.nq
         self.ee_frame_id = model.getFrameId(config.ee_frame)
+        self.elbow_frame_id = (None if config.elbow_frame is None
+                               else model.getFrameId(config.elbow_frame))
         margin = config.position_margin_rad
         self.q_min = model.lowerPositionLimit.copy() + margin
         self.q_max = model.upperPositionLimit.copy() - margin

@@ -10,7 +10,10 @@ JSON form (on `<prefix>/<robot>/leader/input`, see docs/protocol.md), every key 
     {"v": 1, "source": "alice", "pose": {"position": [x, y, z], "wxyz": [w, x, y, z]} | null,
      "grasp": false, "place": false, "realign": false, "gripper": 0.0..1.0 | null,
      "record": "start" | "stop" | null, "task": "text" | null, "disconnect": false,
-     "reset_scene": false}
+     "reset_scene": false, "handle": "ee" | "elbow"}
+
+`handle` says what the pose drags: the end-effector's grasp sphere ("ee", the default) or, on
+an arm with an elbow handle (`[model].elbow_frame`), the elbow ("elbow").
 
 `reset_scene: true` asks a simulated follower for a new placement of its objects (a new trial).
 
@@ -41,7 +44,8 @@ _RECORD = ("start", "stop")
 _CONTROL = re.compile("[\x00-\x1f\x7f-\x9f]")   # Unicode category Cc
 _BOOL_KEYS = ("grasp", "place", "realign", "disconnect", "reset_scene")
 KEYS = ("v", "source", "pose", "grasp", "place", "realign", "gripper", "record", "task", "disconnect",
-        "reset_scene")
+        "reset_scene", "handle")
+HANDLES = ("ee", "elbow")   # what a pose drags: the grasp sphere, or the elbow handle
 _POSE_KEYS = ("position", "wxyz")
 
 # Reason codes (the status `rejected` counters use these names), for every input path.
@@ -90,6 +94,7 @@ class InputEvent:
     gap_s: float | None = None      # the source's longest silence before this event, over every
     # event the leader received (leader/input_queue.py sets it; coalescing keeps the longest);
     # None = the step measures it from the events it applies
+    handle: str = "ee"              # what the pose and grasp act on: one of HANDLES
     trail: tuple = ()               # (t_s, pose) of the poses this one replaced while queued
     # (coalescing), oldest first: the step still checks their speed, in order, but moves to
     # this event's pose only
@@ -283,6 +288,8 @@ def check_event(event: object, pose_checked: bool = False) -> InputEventError | 
         r = m[:3, :3]
         if np.max(np.abs(r.T @ r - np.eye(3))) > 1e-6 or np.linalg.det(r) < 0:
             return InputEventError(NON_UNIT_QUATERNION, "pose rotation is not a rotation matrix")
+    if event.handle not in HANDLES:
+        return InputEventError(BAD_VALUE, f"handle {event.handle!r}; valid: {list(HANDLES)}")
     if event.gripper is not None:
         try:
             unit_interval(event.gripper, "gripper")
@@ -340,13 +347,16 @@ def parse_event(raw: bytes | str, source_prefix: str = "zenoh:",
     gripper = obj.get("gripper")
     if gripper is not None:
         gripper = unit_interval(gripper, "gripper")
+    handle = obj.get("handle", "ee")
+    if not isinstance(handle, str):
+        raise InputEventError(BAD_TYPE, f"'handle' must be one of {list(HANDLES)}")
     pose = None if obj.get("pose") is None else pose_from_json(obj["pose"])
     event = InputEvent(source=f"{source_prefix}{name}", pose=pose,
                        grasp=obj.get("grasp", False), place=obj.get("place", False),
                        realign=obj.get("realign", False), gripper=gripper,
                        record=obj.get("record"), task=obj.get("task"),
                        disconnect=obj.get("disconnect", False),
-                       reset_scene=obj.get("reset_scene", False), t_s=t_s)
+                       reset_scene=obj.get("reset_scene", False), handle=handle, t_s=t_s)
     err = check_event(event, pose_checked=True)
     if err is not None:
         raise err
@@ -365,4 +375,6 @@ def event_to_json(event: InputEvent, name: str | None = None) -> str:
     for key in ("gripper", "record", "task"):
         if getattr(event, key) is not None:
             obj[key] = getattr(event, key)
+    if event.handle != "ee":
+        obj["handle"] = event.handle
     return json.dumps(obj)

@@ -39,7 +39,7 @@ MAX_TRAIL = 64               # replaced poses kept for the speed check (> 1 s at
 def coalesces(old: InputEvent, new: InputEvent) -> bool:
     """May `new` replace `old` (both unprocessed) without losing anything but an older pose?"""
     return (old.source == new.source and old.pose is not None and new.pose is not None
-            and old.grasp == new.grasp and old.place == new.place
+            and old.grasp == new.grasp and old.place == new.place and old.handle == new.handle
             and old.realign == new.realign and not one_shot(old) and not one_shot(new))
 
 

@@ -98,6 +98,8 @@ class LeaderStatus:
     input_events: dict | None = None       # {received, applied, coalesced, refused, pending}:
     # received = applied + coalesced + refused + pending (leader/loop.py input_counts)
     input_lag_ms: dict | None = None       # applied input lag {n, p50, p99, max} over 5 s
+    elbow: dict | None = None              # the elbow handle (arms with [model].elbow_frame):
+    # {state, radius_m, position (world, m), fault_reason}; None without one
     stage_lag_ms: dict | None = None       # lag by stage, ms or None each: input (p50 event ->
     # command), virtual_arm (arm behind the IK target), follower (= lag_ms), state_link
 
@@ -132,7 +134,7 @@ class LeaderStatus:
             "lag_ms": self.lag_ms,
             "scene": self.scene, "trial": self.trial,
             "input_events": self.input_events, "input_lag_ms": self.input_lag_ms,
-            "stage_lag_ms": self.stage_lag_ms,
+            "stage_lag_ms": self.stage_lag_ms, "elbow": self.elbow,
         }
 
     def to_json(self) -> str:
@@ -178,6 +180,11 @@ def _message(teleop, presence, locked: bool, reasons: list[str], endpoint: str,
         return "aligned; waiting for the follower to accept this leader" + (
             f" ({follower.bind_problem})" if follower.bind_problem else "")
     sphere = teleop.grasp.shown.value
+    elbow = teleop.elbow_status()
+    if elbow is not None and elbow["state"] == "FAULT":
+        return f"FAULT (elbow): {elbow['fault_reason']}; let go and grasp again"
+    if elbow is not None and elbow["state"] == "GRASPED":
+        return f"streaming, elbow held by {teleop.operator}: the hand stays, the elbow swings"
     if sphere == "FAULT":
         return f"FAULT: {teleop.grasp.fault_reason}; let go and grasp again"
     if sphere == "PARTIAL":
@@ -257,4 +264,4 @@ def build_status(teleop, follower, now: float, seq: int, *, endpoint: str = "",
         notice=text if text and now < until else "", realigns=teleop.realigns,
         lock_events=teleop.lock_events, recorder_present=recorder_present,
         input_latency_ms=in_ms, latency_ms=e2e, lag_ms=None if lag_s is None else lag_s * 1e3,
-        scene=scene, trial=trial)
+        scene=scene, trial=trial, elbow=teleop.elbow_status())

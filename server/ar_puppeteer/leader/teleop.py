@@ -48,10 +48,12 @@ from ar_puppeteer.core.virtual_arm import VirtualArm
 from ar_puppeteer.inputs.events import InputEvent
 from ar_puppeteer.leader import health
 from ar_puppeteer.leader.config import LeaderConfig
+from ar_puppeteer.leader.elbow import NO_ELBOW, ElbowHandle
 from ar_puppeteer.leader.feedforward import TargetVelocity
 
 MAX_ELAPSED_S = 0.1    # a stalled loop ramps the set point at most this much time at once
 SLEW_FRACTION = 0.7    # set point speed, as a fraction of the virtual joint-speed lock threshold
+ELBOW_SPEED_FRACTION = 0.5   # elbow drags move the joints at most this fraction of the limit
 NOTICE_S = 3.0         # how long a transient UI line stays
 LATE_FRACTION = 0.4    # a state older than this fraction of follower_timeout_s is shown "late"
 
@@ -103,6 +105,8 @@ class Teleop:
         self.ik = IkSolver(robot)
         self.gate = SafetyGate(rc.thresholds, rc.n_joints, joint_names=rc.arm_joints)
         self.grasp = Grasp(rc.sphere_radius_m)
+        # Redundant arms with [model].elbow_frame: the second handle (leader/elbow.py)
+        self.elbow = None if rc.elbow_frame is None else ElbowHandle(self.ik, rc.sphere_radius_m)
         self.base = pin.SE3.Identity() if base is None else base.copy()
         self._data = robot.new_data()
         self._sources: dict[str, _Source] = {}
@@ -320,6 +324,8 @@ class Teleop:
             self._log.append(("realign", f"realign ({by}) refused: {why}"))
             return
         self.grasp.release()
+        if self.elbow is not None:
+            self.elbow.grasp.release()
         self.operator = None
         self._align_to(follower.state, now)
         self.initialised = True
@@ -336,6 +342,8 @@ class Teleop:
         if ev.disconnect:
             if self.operator == src:
                 self.grasp.release()
+                if self.elbow is not None:
+                    self.elbow.grasp.release()
                 self.operator = None
             self._sources.pop(src, None)
             if self._grasp_source == src:
@@ -368,6 +376,13 @@ class Teleop:
         ee = self.robot.fk(self.arm.q, self._data)
         if rising_place and ev.pose is not None and self.operator is None:
             self.base = upright(ev.pose)
+        if ev.handle == "elbow":
+            self._apply_elbow(ev, src, t, gap)
+            s.pressed = ev.grasp
+            return
+        if self.elbow is not None and self.elbow.held:
+            s.pressed = ev.grasp        # one handle at a time: the elbow is held
+            return
         if self._grasp_source != src:
             # Another source's button history must not make this press look like a rising edge.
             self.grasp.update(None, s.pressed, ee)
@@ -397,6 +412,41 @@ class Teleop:
         if self.grasp.state is not SphereState.FAULT:
             self.ik_fault = self.velocity_fault = False
 
+    def _apply_elbow(self, ev: InputEvent, src: str, t: float, gap: float) -> None:
+        """An event for the elbow handle: the same grasp rules as the sphere's, and the IK
+        moves the elbow in the null space of the hand's pose, held since the grasp."""
+        elbow = self.elbow
+        if elbow is None:
+            if ev.grasp:
+                self.notice = (NO_ELBOW, self._step_now + NOTICE_S)
+            return
+        if self.grasp.state in (SphereState.GRASPED, SphereState.FAULT):
+            return                      # one handle at a time: the hand is held
+        controller = None if ev.pose is None else self.base.actInv(ev.pose)
+        was = elbow.grasp.state
+        out = elbow.grasp.update(controller, ev.grasp, elbow.pose(self.arm.q))
+        if out.state is SphereState.GRASPED:
+            if was is not SphereState.GRASPED:
+                self._target_q, self._target_t, self._target_ee = self.arm.q, t, None
+                elbow.hold = self.robot.fk(self.arm.q, self._data)
+                self._velocity.reset()
+                self.ik_fault = self.velocity_fault = False
+            elif gap > self.config.max_input_gap_s:
+                self.velocity_fault = True
+                elbow.grasp.fault(f"no input for {gap:.2f} s while grasped (> "
+                                  f"{self.config.max_input_gap_s:.2f} s): let go and grasp again")
+            if elbow.grasp.state is SphereState.GRASPED:
+                self._solve(elbow.hold, t, elbow_m=out.target.translation)
+        if elbow.grasp.state is not SphereState.GRASPED:
+            self._velocity.reset()
+        self.operator = src if elbow.held and ev.grasp else None
+        if elbow.grasp.state is not SphereState.FAULT:
+            self.ik_fault = self.velocity_fault = False
+
+    def elbow_status(self) -> dict | None:
+        """The elbow handle for leader/status (None: this arm has none)."""
+        return None if self.elbow is None else self.elbow.status(self.base, self.arm.q)
+
     def _check_trail(self, ev: InputEvent) -> None:
         """The poses `ev` replaced in the queue (coalescing), checked in order as targets: a
         fast move hidden between two applied poses still faults; the arm is headed for `ev`'s
@@ -411,13 +461,23 @@ class Teleop:
             if self.grasp.state is not SphereState.GRASPED:
                 return
 
-    def _solve(self, target: pin.SE3, t: float) -> None:
+    def _solve(self, target: pin.SE3, t: float, elbow_m: np.ndarray | None = None) -> None:
+        """IK to `target` (and, with `elbow_m`, the elbow toward that point in the null space),
+        speed check, then the new goal; a failure faults the handle being dragged."""
+        grasp = self.grasp if elbow_m is None else self.elbow.grasp
         t0 = time.perf_counter()
-        result = self.ik.solve(target, self._target_q)
+        if elbow_m is None:
+            result = self.ik.solve(target, self._target_q)
+        else:
+            # as fast as the speed check allows over this event's interval, not faster: a far
+            # drag swings the elbow over several events instead of faulting "too fast"
+            dt = max(t - self._target_t, 1.0 / self.config.rate_hz)
+            budget = ELBOW_SPEED_FRACTION * self.thresholds.joint_speed_max_rad_s * dt
+            result = self.elbow.ik.solve(target, elbow_m, self._target_q, budget)
         self.ik_us = (time.perf_counter() - t0) * 1e6
         if not result.converged:
             self.ik_fault = True
-            self.grasp.fault(f"IK: {result.reason or 'did not converge'}")
+            grasp.fault(f"IK: {result.reason or 'did not converge'}")
             return
         dt = max(t - self._target_t, 1.0 / self.config.rate_hz)
         thr = self.thresholds
@@ -427,10 +487,10 @@ class Teleop:
                             ee_from_m=self._target_ee, ee_to_m=ee)
         if not vc.ok:
             self.velocity_fault = True
-            self.grasp.fault(f"too fast: {vc.reason}")
+            grasp.fault(f"too fast: {vc.reason}")
             return
         if self.config.feedforward:
             self._velocity.accepted(self._target_q, result.q, self._target_t, t, self._step_now)
         self._target_q = self._goal_q = result.q
         self._target_t, self._target_ee = t, ee
-        self.grasp.partial = result.orientation_partial
+        grasp.partial = result.orientation_partial
