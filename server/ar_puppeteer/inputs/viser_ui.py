@@ -42,6 +42,7 @@ from ar_puppeteer.inputs.base import InputDevice
 from ar_puppeteer.inputs.drag_clock import DragClock
 from ar_puppeteer.inputs.events import InputEvent
 from ar_puppeteer.inputs.viser_cameras import ViserCameras
+from ar_puppeteer.inputs.viser_elbow import ViserElbow
 from ar_puppeteer.inputs.viser_plots import LivePlots
 from ar_puppeteer.inputs.viser_scene import ViserScene, trial_markdown
 from ar_puppeteer.leader.status import LeaderStatus
@@ -175,6 +176,9 @@ class ViserUi(InputDevice):
         self.drag_events = 0
         # Drag updates dated by viser's client throttle, not their arrival (drag_clock.py).
         self.drag_clock, self.gizmo_clock = DragClock(), DragClock()
+        # redundant arms only: the elbow handle (inputs/viser_elbow.py)
+        self.elbow = None if status.elbow is None else ViserElbow(scene, self, status.elbow,
+                                                                  self.palette)
         self._build_gui()
         self._wire_scene()
         self._last: dict[str, object] = {}
@@ -198,7 +202,7 @@ class ViserUi(InputDevice):
                            t_s=now if t_s is None else t_s, **kw)
         with self._held_lock:
             if event.grasp and event.pose is not None:
-                self._held[client_id] = (event.pose, now)
+                self._held[client_id] = (event.pose, now, event.handle)
             elif "grasp" in kw or event.disconnect:
                 self._held.pop(client_id, None)
         self.emit(event)
@@ -208,11 +212,11 @@ class ViserUi(InputDevice):
         the lock, so a release submitted meanwhile is never followed by a stale press."""
         now = time.monotonic()
         with self._held_lock:
-            for cid, (pose, t) in list(self._held.items()):
+            for cid, (pose, t, handle) in list(self._held.items()):
                 if now - t >= HOLD_RESEND_S:
-                    self._held[cid] = (pose, now)
+                    self._held[cid] = (pose, now, handle)
                     self.emit(InputEvent(source=f"{self.source_prefix}{cid}", pose=pose,
-                                         grasp=True, t_s=now))
+                                         grasp=True, t_s=now, handle=handle))
 
     def _wire_scene(self) -> None:
         server = self.server
@@ -263,6 +267,8 @@ class ViserUi(InputDevice):
         @server.on_client_disconnect
         async def _(client) -> None:
             self._drag.pop(client.client_id, None)
+            if self.elbow is not None:
+                self.elbow.forget(client.client_id)
             self._submit(client.client_id, disconnect=True)
 
     def _build_gui(self) -> None:
@@ -361,6 +367,8 @@ class ViserUi(InputDevice):
             self.ghost.root.visible = s.follower_q is not None
         if self._changed("ee", s.ee.position):
             self.sphere.position = s.ee.position
+        if self.elbow is not None:
+            self.elbow.apply(s.elbow)
         if self._changed("sphere", s.sphere):
             sphere_rgb = self.palette.sphere
             self.sphere.color = sphere_rgb.get(s.sphere, sphere_rgb["IDLE"])
