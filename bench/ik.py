@@ -13,6 +13,10 @@ Peers, timed on the same cases in alternating blocks:
   Python peer measured here (mink is about as fast and needs MuJoCo); target: ours >= 1.5x.
 - naive pinv + clip: Algorithm 1 as usually written (world-aligned J, pinv, np.clip).
 - ours without chord steps (a fresh Jacobian every iteration): what that one trick buys.
+- placo 0.9.0 (C++, a QP per step), with `--placo-python PY`: its wheel needs Pinocchio 3.4, so it
+  runs in its own venv (bench/ik_placo.py says how to make it) on the same cases in the same run,
+  after the in-process solvers (one block per suite, not alternating). Target: ours >= 1.3x at
+  p99 on the jumps.
 Target for ours: drag median <= 35 us on a quiet 2-core VM.
 
 Then every shipped arm (`available_robots()`), ours only, on the same two kinds of case built
@@ -21,6 +25,7 @@ suite turns the hand by 0-25 deg at random (mostly outside what the arm can do):
 is converged with the position within 1 mm; the share marked `orientation_partial` is printed.
 
 Run: python bench/ik.py [--samples N] [--arm-samples M] [--seed S] [--arms panda,so101]
+         [--placo-python .placo-venv/bin/python]
 """
 
 from __future__ import annotations
@@ -35,7 +40,10 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 import gc  # noqa: E402
 import math  # noqa: E402
+import subprocess  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pinocchio as pin  # noqa: E402
@@ -163,6 +171,39 @@ def run(solvers: dict, robot: RobotModel, cases, block: int = 100) -> dict:
     return out
 
 
+def placo_rows(robot: RobotModel, cases, python: str) -> dict:
+    """placo on `cases` in its own interpreter (bench/ik_placo.py), judged like `run` judges."""
+    from ar_puppeteer.core.robot_model import bounded_urdf_xml
+
+    cfg, ik = robot.config, IkConfig()
+    with tempfile.TemporaryDirectory(prefix="ik-placo-") as tmp:
+        urdf = Path(tmp) / "robot.urdf"
+        xml = bounded_urdf_xml(cfg)
+        for root in cfg.package_dirs:          # placo resolves meshes by path only
+            xml = xml.replace("package://", f"{root}/")
+        urdf.write_text(xml)
+        src, dst = Path(tmp) / "in.npz", Path(tmp) / "out.npz"
+        np.savez(src, urdf=str(urdf), ee_frame=cfg.ee_frame, arm_joints=np.array(cfg.arm_joints),
+                 tol_p=ik.tol_position_m, tol_r=ik.tol_rotation_rad,
+                 max_iterations=ik.max_iterations,
+                 q0=np.array([c[0] for c in cases]),
+                 targets=np.array([c[1].homogeneous for c in cases]))
+        env = dict(os.environ, PYTHONPATH="")
+        subprocess.run([python, str(Path(__file__).with_name("ik_placo.py")), str(src), str(dst)],
+                       check=True, env=env)
+        out = np.load(dst)
+        times, qs, conv, iters = out["times_ns"], out["q"], out["converged"], out["iterations"]
+    data, ok = robot.new_data(), 0
+    for q, c, (_, target, _) in zip(qs, conv, cases):
+        pose = robot.fk(q, data)
+        dp = float(np.linalg.norm(pose.translation - target.translation))
+        dr = float(np.linalg.norm(pin.log3(pose.rotation.T @ target.rotation)))
+        ok += bool(c and dp <= 1e-3 and dr <= math.radians(0.5) and robot.within_limits(q, 1e-6))
+    us = times / 1e3
+    return {"median": float(np.median(us)), "p99": float(np.percentile(us, 99)),
+            "iters": float(np.mean(iters)), "success": ok / len(cases)}
+
+
 def turned_cases(robot: RobotModel, rng: np.random.Generator, count: int):
     """(q_start, target) with the hand moved 1-2 cm and turned 0-25 deg about a random axis."""
     span = robot.q_max - robot.q_min
@@ -229,6 +270,8 @@ def main() -> int:
                         help="samples per suite in the per-arm table (0: skip it)")
     parser.add_argument("--arms", default=",".join(available_robots()),
                         help="comma-separated robots for the per-arm table")
+    parser.add_argument("--placo-python", default=None,
+                        help="interpreter of a venv with placo 0.9.0 (see bench/ik_placo.py)")
     args = parser.parse_args()
     robot = RobotModel.load("panda")
     rng = np.random.default_rng(args.seed)
@@ -260,12 +303,14 @@ def main() -> int:
     print("-" * len(header))
     for suite, cases in suites.items():
         rows = run(solvers, robot, cases)
+        if args.placo_python:
+            rows["placo 0.9.0 (QP, C++)"] = placo_rows(robot, cases, args.placo_python)
         for name, r in rows.items():
             print(f"{suite:26s} {name:22s} {r['median']:10.1f} {r['p99']:9.1f} "
                   f"{r['iters']:8.2f} {r['success'] * 100:7.1f}%")
         a = rows["ar_puppeteer IkSolver"]
         short = {"ours, no chord steps": "no-chord", "naive pinv + clip": "naive",
-                 "pink 4.4 (QP, daqp)": "pink"}
+                 "pink 4.4 (QP, daqp)": "pink", "placo 0.9.0 (QP, C++)": "placo"}
         for name, b in rows.items():
             if b is not a:
                 print(f"{suite:26s} {'ratio ' + short[name] + ' / ours':22s} "
