@@ -251,18 +251,23 @@ def test_headset_glb_and_viser_link_poses_build(robot):
     assert np.max(np.abs(moved - rest)) > 0.01     # the links follow the joints
 
 
-def test_mujoco_model_builds_from_the_same_urdf(robot):
+def test_mujoco_model_builds_from_the_same_urdf_and_the_arm_picks_a_cube(robot):
+    """The stack scene sized for the arm ([mujoco.workspace]); a scripted top-down pick
+    (tests/mujoco_pick.py) lifts a cube, or an arm without a gripper touches one."""
     import tomllib
 
+    from ar_puppeteer.follower.mujoco.backend import MujocoBackend
     from ar_puppeteer.follower.mujoco.model import build_model
     from ar_puppeteer.follower.mujoco.scene import load_scene
+    from mujoco_pick import pick_or_touch
 
     cfg = robot.config
     if "mujoco" not in tomllib.loads(cfg.toml_path.read_text()):
         with pytest.raises(ConfigError, match=rf"{cfg.toml_path.name}: the mujoco backend needs"):
             build_model(cfg, load_scene("stack"))
         return
-    built = build_model(cfg, load_scene("stack"))
+    backend = MujocoBackend(robot, scene="stack", seed=48)   # the user mesh cache
+    built = backend.built
     m = built.model
     assert len(built.arm_qpos) == cfg.n_joints and len(built.arm_actuators) == cfg.n_joints
     assert (built.gripper_actuator is not None) == cfg.has_gripper
@@ -273,6 +278,7 @@ def test_mujoco_model_builds_from_the_same_urdf(robot):
         body = m.jnt_bodyid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, cfg.gripper_joint)]
         geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == body]
         assert any(m.geom_contype[g] & 1 or m.geom_conaffinity[g] & 1 for g in geoms)
+    pick_or_touch(robot, backend)
 
 
 def _leader_drags_follower(robot: RobotModel, fp) -> None:

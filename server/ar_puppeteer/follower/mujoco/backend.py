@@ -31,6 +31,7 @@ from ar_puppeteer.follower.backend import Backend, BackendState
 from ar_puppeteer.follower.mujoco.contacts import ObjectContacts
 from ar_puppeteer.follower.mujoco.model import build_model
 from ar_puppeteer.follower.mujoco.scene import load_scene
+from ar_puppeteer.follower.mujoco.scene_fit import fit_to_robot
 
 log = logging.getLogger("ar_puppeteer.follower.mujoco")
 # MuJoCo's warnings (e.g. an unstable state) go to the follower's log, not to a MUJOCO_LOG.TXT
@@ -63,7 +64,8 @@ class MujocoBackend(Backend):
                  cameras: tuple[str, ...] = (), camera_size: tuple[int, int] = (320, 240),
                  camera_fps: float = 30.0):
         super().__init__(robot)
-        self.scene = load_scene(scene or "empty")
+        # sized for this arm ([fit] of the scene, [mujoco.workspace] of the robot)
+        self.scene = fit_to_robot(load_scene(scene or "empty"), robot.config)
         self.built = build_model(robot.config, self.scene, cache_dir)
         self.model = self.built.model
         self.data = mujoco.MjData(self.model)
