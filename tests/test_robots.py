@@ -356,3 +356,36 @@ def test_a_follower_process_follows(follower_proc):
     (the others run the same node in-process above), driven by a leader end to end."""
     fewest = min(ROBOTS, key=lambda name: load_robot(name).n_joints)
     _leader_drags_follower(RobotModel.load(fewest), follower_proc(robot=fewest))
+
+
+def test_the_demo_runs_the_smallest_arm_in_its_mujoco_stack_scene(free_port, tmp_path,
+                                                                     monkeypatch):
+    """`ar-puppeteer demo --robot R --backend mujoco --scene stack` as a process, for the arm
+    with the fewest joints (the others build the same scene and pick in-process above): the
+    leader aligns to the follower and the cubes it reports lie on the table at the arm's size."""
+    from ar_puppeteer.follower.mujoco.scene_fit import load_workspace
+    from ar_puppeteer.wire.keys import Keys
+    from test_leader_app import Proc, _leader_status
+
+    fewest = min((r for r in ROBOTS if load_workspace(load_robot(r)) is not None),
+                 key=lambda name: load_robot(name).n_joints)
+    half = load_workspace(load_robot(fewest)).object_m / 2
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "config"))   # the demo's own pairing
+    demo = Proc("demo", "--robot", fewest, "--backend", "mujoco", "--scene", "stack",
+                "--port", str(free_port), "--xr-port", "0")
+    try:
+        m = demo.wait_for(r"simulated follower pid \d+ on (tls/127\.0\.0\.1:\d+)", 60.0)
+        demo.wait_for(rf"leader ready: open http://127\.0\.0\.1:{free_port}", 60.0)
+
+        def ready(s: dict) -> bool:
+            scene = s.get("scene") or {}
+            return (s["connection"] == "connected" and not s["locked"]
+                    and scene.get("scene") == "stack" and len(scene.get("poses") or {}) == 3)
+
+        st = _leader_status(m.group(1), Keys(robot=fewest), ready, 60.0)
+        assert st["robot"] == fewest
+        zs = [p[2] for p in st["scene"]["poses"].values()]
+        assert all(abs(z - half) < 2e-3 for z in zs), (zs, half)   # the arm's cubes, resting
+    finally:
+        code = demo.stop()
+    assert code == 0, demo.text()
