@@ -14,8 +14,8 @@ MUJOCO_ARMS = [r for r in available_robots()
                if "mujoco" in tomllib.loads(load_robot(r).toml_path.read_text())]
 
 
-def test_every_arm_but_the_kinova_has_a_mujoco_model_and_a_workspace():
-    assert set(available_robots()) - set(MUJOCO_ARMS) == {"kinova"}
+def test_every_arm_has_a_mujoco_model_and_a_workspace():
+    assert set(MUJOCO_ARMS) == set(available_robots())
     for name in MUJOCO_ARMS:
         assert load_workspace(load_robot(name)) is not None, name
 

@@ -33,6 +33,7 @@ from ar_puppeteer.core.errors import ConfigError
 from ar_puppeteer.core.robot_model import bounded_urdf_xml
 from ar_puppeteer.follower.mujoco.meshes import visual_parts
 from ar_puppeteer.render.assets import resolve
+from ar_puppeteer.follower.mujoco.collision_meshes import readable_collision_mesh
 from ar_puppeteer.follower.mujoco.scene import Body, Scene
 
 ROBOT_CONTYPE, ROBOT_CONAFFINITY = 2, 1
@@ -100,14 +101,16 @@ class BuiltModel:
     ee_site: int
 
 
-def _urdf_xml(config: RobotConfig) -> str:
-    """The URDF without visuals, its mesh references made absolute file paths."""
+def _urdf_xml(config: RobotConfig, cache_dir: Path | None = None) -> str:
+    """The URDF without visuals, its mesh references made absolute paths of files MuJoCo reads
+    (COLLADA collision meshes converted: collision_meshes.py)."""
     root = ET.fromstring(bounded_urdf_xml(config))   # continuous joints with their range
     for link in root.findall("link"):
         for visual in link.findall("visual"):
             link.remove(visual)
     for mesh in root.iter("mesh"):
-        mesh.set("filename", str(resolve(mesh.get("filename"), config)))
+        mesh.set("filename", str(readable_collision_mesh(resolve(mesh.get("filename"), config),
+                                                         cache_dir)))
     return ET.tostring(root, encoding="unicode")
 
 
@@ -154,7 +157,7 @@ def _add_cameras(spec: mujoco.MjSpec, config: RobotConfig) -> None:
 
 def build_spec(config: RobotConfig, scene: Scene, cache_dir: Path | None = None) -> mujoco.MjSpec:
     mjc = load_mujoco_config(config)
-    spec = mujoco.MjSpec.from_string(_urdf_xml(config))
+    spec = mujoco.MjSpec.from_string(_urdf_xml(config, cache_dir))
     spec.modelname = f"{config.name}-{scene.name}"
     spec.strippath = False
     spec.compiler.discardvisual = False
