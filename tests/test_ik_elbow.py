@@ -16,6 +16,7 @@ from ar_puppeteer.core.ik_elbow import ElbowIk
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.core.state import FollowerState
 from ar_puppeteer.inputs.events import InputEventError, event_to_json, parse_event
+from ar_puppeteer.leader.status import build_status
 from ar_puppeteer.leader.teleop import FollowerView, Teleop
 
 WITH_ELBOW = [r for r in available_robots() if load_robot(r).elbow_frame is not None]
@@ -147,3 +148,29 @@ def test_the_handle_field_is_validated():
         with pytest.raises(InputEventError) as err:
             parse_event(bad)
         assert err.value.code == code
+
+
+def test_one_handle_at_a_time_and_a_silent_elbow_drag_faults():
+    """While the elbow is held the hand's sphere ignores events (and the reverse); an elbow
+    grasp whose source went silent for more than max_input_gap_s faults like the sphere's."""
+    robot = RobotModel.load(WITH_ELBOW[0])
+    rig = _Rig(robot)
+    teleop = rig.teleop
+    elbow = np.array(teleop.elbow_status()["position"])
+    hand = teleop.ee_world().translation
+    rig.send({"pose": _pose_json(elbow), "grasp": True, "handle": "elbow"})
+    assert teleop.elbow_status()["state"] == "GRASPED"
+    rig.send({"pose": _pose_json(hand), "grasp": True})            # the sphere: ignored
+    assert teleop.grasp.state.value != "GRASPED"
+    rig.t += teleop.config.max_input_gap_s + 0.5                   # silence, still held
+    rig.send({"pose": _pose_json(elbow + [0.0, 0.01, 0.0]), "grasp": True, "handle": "elbow"})
+    status = teleop.elbow_status()
+    assert status["state"] == "FAULT" and "no input for" in status["fault_reason"]
+    assert "FAULT (elbow)" in build_status(teleop, rig.view(), rig.t, 1).message
+    rig.send({"pose": _pose_json(elbow), "grasp": False, "handle": "elbow"})
+    assert teleop.elbow_status()["state"] != "FAULT" and teleop.operator is None
+    rig.send({"pose": _pose_json(hand), "grasp": True})            # now the hand's sphere
+    assert teleop.grasp.state.value == "GRASPED"
+    rig.send({"pose": _pose_json(elbow), "grasp": True, "handle": "elbow"})
+    assert teleop.elbow_status()["state"] != "GRASPED"             # ignored while the hand is held
+    assert teleop.grasp.state.value == "GRASPED"
