@@ -6,8 +6,10 @@ with >= 6 joints; arms with fewer follow the position and mark the orientation t
 take); the derived gains are stable for the virtual arm and the sim follower, and both settle
 on a step; a redundant arm's posture stays away from its limits over a long scripted session;
 the headset GLB and the viser link poses build; MuJoCo compiles the same URDF (fingers and jaws
-with contact) or refuses with a clear error; and a real leader streams to a real follower
-process that follows a drag.
+with contact) or refuses with a clear error, and in the stack scene sized for the arm a scripted
+top-down pick lifts a cube (tests/mujoco_pick.py; gripperless arms touch one); a real leader
+streams to a real follower process that follows a drag; and `demo --backend mujoco --scene
+stack` runs as a process.
 """
 
 from __future__ import annotations
