@@ -6,8 +6,10 @@ with >= 6 joints; arms with fewer follow the position and mark the orientation t
 take); the derived gains are stable for the virtual arm and the sim follower, and both settle
 on a step; a redundant arm's posture stays away from its limits over a long scripted session;
 the headset GLB and the viser link poses build; MuJoCo compiles the same URDF (fingers and jaws
-with contact) or refuses with a clear error; and a real leader streams to a real follower
-process that follows a drag.
+with contact) or refuses with a clear error, and in the stack scene sized for the arm a scripted
+top-down pick lifts a cube (tests/mujoco_pick.py; gripperless arms touch one); a real leader
+streams to a real follower process that follows a drag; and `demo --backend mujoco --scene
+stack` runs as a process.
 """
 
 from __future__ import annotations
@@ -251,18 +253,23 @@ def test_headset_glb_and_viser_link_poses_build(robot):
     assert np.max(np.abs(moved - rest)) > 0.01     # the links follow the joints
 
 
-def test_mujoco_model_builds_from_the_same_urdf(robot):
+def test_mujoco_model_builds_from_the_same_urdf_and_the_arm_picks_a_cube(robot):
+    """The stack scene sized for the arm ([mujoco.workspace]); a scripted top-down pick
+    (tests/mujoco_pick.py) lifts a cube, or an arm without a gripper touches one."""
     import tomllib
 
+    from ar_puppeteer.follower.mujoco.backend import MujocoBackend
     from ar_puppeteer.follower.mujoco.model import build_model
     from ar_puppeteer.follower.mujoco.scene import load_scene
+    from mujoco_pick import pick_or_touch
 
     cfg = robot.config
     if "mujoco" not in tomllib.loads(cfg.toml_path.read_text()):
         with pytest.raises(ConfigError, match=rf"{cfg.toml_path.name}: the mujoco backend needs"):
             build_model(cfg, load_scene("stack"))
         return
-    built = build_model(cfg, load_scene("stack"))
+    backend = MujocoBackend(robot, scene="stack", seed=48)   # the user mesh cache
+    built = backend.built
     m = built.model
     assert len(built.arm_qpos) == cfg.n_joints and len(built.arm_actuators) == cfg.n_joints
     assert (built.gripper_actuator is not None) == cfg.has_gripper
@@ -273,6 +280,7 @@ def test_mujoco_model_builds_from_the_same_urdf(robot):
         body = m.jnt_bodyid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, cfg.gripper_joint)]
         geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == body]
         assert any(m.geom_contype[g] & 1 or m.geom_conaffinity[g] & 1 for g in geoms)
+    pick_or_touch(robot, backend)
 
 
 def _leader_drags_follower(robot: RobotModel, fp) -> None:
@@ -350,3 +358,36 @@ def test_a_follower_process_follows(follower_proc):
     (the others run the same node in-process above), driven by a leader end to end."""
     fewest = min(ROBOTS, key=lambda name: load_robot(name).n_joints)
     _leader_drags_follower(RobotModel.load(fewest), follower_proc(robot=fewest))
+
+
+def test_the_demo_runs_the_smallest_arm_in_its_mujoco_stack_scene(free_port, tmp_path,
+                                                                     monkeypatch):
+    """`ar-puppeteer demo --robot R --backend mujoco --scene stack` as a process, for the arm
+    with the fewest joints (the others build the same scene and pick in-process above): the
+    leader aligns to the follower and the cubes it reports lie on the table at the arm's size."""
+    from ar_puppeteer.follower.mujoco.scene_fit import load_workspace
+    from ar_puppeteer.wire.keys import Keys
+    from test_leader_app import Proc, _leader_status
+
+    fewest = min((r for r in ROBOTS if load_workspace(load_robot(r)) is not None),
+                 key=lambda name: load_robot(name).n_joints)
+    half = load_workspace(load_robot(fewest)).object_m / 2
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "config"))   # the demo's own pairing
+    demo = Proc("demo", "--robot", fewest, "--backend", "mujoco", "--scene", "stack",
+                "--port", str(free_port), "--xr-port", "0")
+    try:
+        m = demo.wait_for(r"simulated follower pid \d+ on (tls/127\.0\.0\.1:\d+)", 60.0)
+        demo.wait_for(rf"leader ready: open http://127\.0\.0\.1:{free_port}", 60.0)
+
+        def ready(s: dict) -> bool:
+            scene = s.get("scene") or {}
+            return (s["connection"] == "connected" and not s["locked"]
+                    and scene.get("scene") == "stack" and len(scene.get("poses") or {}) == 3)
+
+        st = _leader_status(m.group(1), Keys(robot=fewest), ready, 60.0)
+        assert st["robot"] == fewest
+        zs = [p[2] for p in st["scene"]["poses"].values()]
+        assert all(abs(z - half) < 2e-3 for z in zs), (zs, half)   # the arm's cubes, resting
+    finally:
+        code = demo.stop()
+    assert code == 0, demo.text()
