@@ -29,6 +29,7 @@ from ar_puppeteer.core.errors import ArPuppeteerError, UnstableGainsError
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.follower.backend import Backend, BackendState
 from ar_puppeteer.follower.mujoco.contacts import ObjectContacts
+from ar_puppeteer.follower.mujoco.granules import Granules, load_extras
 from ar_puppeteer.follower.mujoco.model import build_model
 from ar_puppeteer.follower.mujoco.scene import load_scene
 
@@ -77,11 +78,19 @@ class MujocoBackend(Backend):
         self._g_hi = max(cfg.gripper_closed_m, cfg.gripper_open_m)
         # +1 when closing lowers the gripper value (the Panda's fingers, the SO-101's jaw)
         self._close_sign = 1.0 if cfg.gripper_closed_m <= cfg.gripper_open_m else -1.0
-        self.object_names = tuple(o.name for o in self.scene.objects)
-        self._obj_at = [b.object_qpos[n] for n in self.object_names]
-        self._obj_dof = [b.object_dof[n] for n in self.object_names]
+        free = tuple(o.name for o in self.scene.objects)
+        self.extras = load_extras(self.scene)
+        # Tool parts (a spoon fixed to the hand) are published as poses after the free objects;
+        # their contact flags and speeds are not (they are the robot's).
+        self._tool = [(p.body.name, self.model.geom(p.body.name).id) for p in self.extras.tool]
+        self.object_names = free + tuple(n for n, _ in self._tool)
+        self.granules = None if self.extras.granules is None else Granules(
+            self.model, self.scene, self.extras.granules)
+        self._obj_at = [b.object_qpos[n] for n in free]
+        self._obj_dof = [b.object_dof[n] for n in free]
         self._contacts = ObjectContacts(
-            self.model, {n: self.model.body(n).id for n in self.object_names}, b.object_dof)
+            self.model, {n: self.model.body(n).id for n in free}, b.object_dof)
+        self._quat = np.zeros(4)
         self.seed = int(seed)
         self.generation = 0              # +1 per scene reset (viewers re-read the description)
         self._pending_reset: tuple[int, dict] | None = None   # (seed, poses) to apply
@@ -226,7 +235,17 @@ class MujocoBackend(Backend):
         for at in self._obj_at:
             x, y, z, w, qx, qy, qz = qpos[at:at + 7].tolist()
             out.append((x, y, z, qx, qy, qz, w))
+        d, quat = self.data, self._quat
+        for _, gid in self._tool:
+            mujoco.mju_mat2Quat(quat, d.geom_xmat[gid])
+            w, qx, qy, qz = quat.tolist()
+            out.append((*d.geom_xpos[gid].tolist(), qx, qy, qz, w))
         return out
+
+    def granules_status(self) -> dict | None:
+        """Grams in the target and source bowls and the grains' positions (granules.py), or
+        None without grains; control thread only (the scene publisher adds it to contacts)."""
+        return None if self.granules is None else self.granules.read(self.data)
 
     def object_contacts(self) -> tuple[list[str], list[float], list[float]]:
         """Objects touching the robot, and each object's linear (m/s) and angular (rad/s)
@@ -252,10 +271,10 @@ class MujocoBackend(Backend):
         `[spawn] gripper_clearance_m` in xy while the TCP is less than 15 cm above the surface)
         is skipped for the next one, so the answer says which seed was used."""
         sp = self.scene.spawn
-        if sp is None:
+        if sp is None and self.granules is None:
             return {"ok": False, "detail": f"scene '{self.scene.name}' has no objects to reset"}
         tcp = self.data.site_xpos[self.built.ee_site]
-        low = tcp[2] - sp.surface_z_m < 0.15
+        low = sp is not None and tcp[2] - sp.surface_z_m < 0.15
         for k in range(tries):
             poses = self.scene.sample_poses(seed + k)
             if not low or all(math.hypot(p[0] - tcp[0], p[1] - tcp[1]) >= sp.gripper_clearance_m
@@ -282,17 +301,27 @@ class MujocoBackend(Backend):
             pos, wxyz = poses[name]
             d.qpos[at:at + 7] = (*pos, *wxyz)
             d.qvel[dof:dof + 6] = 0.0
+        if self.granules is not None:
+            self.granules.place(d, seed)
         fixed = [_describe(b, b.position_m, (math.cos(b.yaw_rad / 2), 0.0, 0.0,
                                              math.sin(b.yaw_rad / 2)), True)
                  for b in self.scene.fixed]
         objects = [_describe(b, *poses[b.name], False) for b in self.scene.objects]
+        objects += [_describe(p.body, p.body.position_m, (1.0, 0.0, 0.0, 0.0), False) | {"tool": True}
+                    for p in self.extras.tool]   # drawn where object_poses puts them
+        g = self.extras.granules
+        grains = None if g is None else {
+            "count": g.count, "diameter_m": g.diameter_m, "mass_kg": g.mass_kg,
+            "rgba": list(g.rgba), "total_g": self.granules.total_g,
+            "source": g.source, "target": g.target}
         with self._lock:
             self._description = {
                 "scene": self.scene.name, "description": self.scene.description,
                 "seed": seed, "generation": self.generation,
                 "frame_id": self.config.base_frame, "bodies": fixed + objects,
                 "trial": None if self.scene.trial is None else self.scene.trial.to_dict(),
-                "surface_z_m": None if self.scene.spawn is None else self.scene.spawn.surface_z_m}
+                "surface_z_m": None if self.scene.spawn is None else self.scene.spawn.surface_z_m,
+                **({} if grains is None else {"granules": grains})}
 
 
 def _describe(body, position, wxyz, fixed: bool) -> dict:

@@ -33,6 +33,7 @@ from ar_puppeteer.core.errors import ConfigError
 from ar_puppeteer.core.robot_model import bounded_urdf_xml
 from ar_puppeteer.follower.mujoco.meshes import visual_parts
 from ar_puppeteer.render.assets import resolve
+from ar_puppeteer.follower.mujoco import granules
 from ar_puppeteer.follower.mujoco.scene import Body, Scene
 
 ROBOT_CONTYPE, ROBOT_CONAFFINITY = 2, 1
@@ -228,6 +229,9 @@ def build_spec(config: RobotConfig, scene: Scene, cache_dir: Path | None = None)
                           contype=SCENE_CONTYPE, conaffinity=SCENE_CONAFFINITY)
         _shape(geom, body)
         _contact(geom, scene)
+    granules.add_to_spec(spec, scene, granules.load_extras(scene), config.ee_frame,
+                         ROBOT_CONTYPE, ROBOT_CONAFFINITY, SCENE_CONTYPE, SCENE_CONAFFINITY,
+                         _shape, _contact)    # rice and a hand-held spoon, if the scene has them
     return spec
 
 

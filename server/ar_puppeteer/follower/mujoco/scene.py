@@ -113,7 +113,8 @@ class Trial:
     within `z_tolerance_m` (from the scene's sizes), the bottom one on the surface, none touching
     the robot nor moving faster than `rest_speed_m_s` / `rest_spin_rad_s`, for `hold_s`.
     `stack`: success when all form one tower (none moving more than `still_m`); `stack_count`:
-    the score is the tallest such tower standing in the fixed body `area`. Both end after
+    the score is the tallest such tower standing in the fixed body `area`; `grams`: the score is
+    the grams of grains in the `[granules]` target bowl (follower/mujoco/granules.py). All end after
     `time_limit_s` (counted from the operator's first grasp)."""
 
     kind: str                 # "stack": one tower of all; "stack_count": tallest tower in `area`
@@ -134,7 +135,7 @@ class Trial:
         return out | ({"area": self.area} if self.area else {})
 
 
-TRIAL_KINDS = ("stack", "stack_count")
+TRIAL_KINDS = ("stack", "stack_count", "grams")
 
 
 @dataclass(frozen=True)
