@@ -204,7 +204,8 @@ function action(s) {
 function trialLine(t) {
   const secs = Math.max(0, Math.ceil(t.remaining_s));
   const clock = `${Math.floor(secs / 60)}:${String(secs % 60).padStart(2, '0')}`;
-  const score = t.score == null ? '' : ` · score ${t.score}/${t.max_score}`;
+  const unit = t.unit || '';
+  const score = t.score == null ? '' : ` · score ${t.score}${unit}/${t.max_score}${unit}`;
   if (t.state === 'success') return [`SUCCESS ${t.elapsed_s.toFixed(1)} s${score || ' · L-trig: new'}`, '#3ccf6e', 26];
   if (t.state === 'timeout') return [`TIME UP${score} · L-trig: new`, '#ff6060', 26];
   if (t.started === false) return [`task ${clock} · starts at grasp`, '#e8b93c', 26];

@@ -8,7 +8,9 @@ A backend has a world when it offers (duck-typed, as `follower/mujoco/backend.py
   `generation`: an int that changes when the world is reset (the description is re-published);
 - optionally `object_contacts()`: (names touching the robot, linear m/s and angular rad/s speed
   per object), control thread: published on `scene/contacts` with each pose message, so the
-  scorer can tell a released, resting cube from a held one (a pose cannot).
+  scorer can tell a released, resting cube from a held one (a pose cannot);
+- optionally `granules_status()`: a dict (grams per bowl, grain positions in mm) added to
+  `scene/contacts` as `granules`, control thread: grains are too many to publish as poses.
 
 Poses go out from the control thread's after-tick hook at `rate_hz` (encoding + put ~20 us, at
 60 Hz ~0.1 % of a core); the description is published at start and after each reset, and
@@ -60,6 +62,7 @@ class ScenePublisher:
         self._contacts = None if self._contacts_of is None else session.declare_publisher(
             keys.scene_contacts, priority=zenoh.Priority.DATA_HIGH,
             congestion_control=zenoh.CongestionControl.DROP, express=True)
+        self._granules_of = getattr(backend, "granules_status", None)
         self._desc = session.declare_publisher(keys.scene_description)
         self._query = session.declare_queryable(keys.scene_description, self._on_query)
 
@@ -89,7 +92,9 @@ class ScenePublisher:
 
     def contacts_json(self, stamp_ns: int, generation) -> str:
         """`scene/contacts` (control thread) for the same tick (and `seq`) as the poses."""
-        return contacts_payload(self._seq, stamp_ns, generation, self.names, *self._contacts_of())
+        granules = None if self._granules_of is None else self._granules_of()
+        return contacts_payload(self._seq, stamp_ns, generation, self.names, *self._contacts_of(),
+                                granules=granules)
 
     def _on_query(self, query: zenoh.Query) -> None:
         query.reply(self.keys.scene_description, self.description_json())
@@ -104,9 +109,13 @@ class ScenePublisher:
 
 
 def contacts_payload(seq: int, stamp_ns: int, generation, names, touching, speed_m_s,
-                     spin_rad_s) -> str:
-    """The JSON of `scene/contacts`: which objects touch the robot, how fast each moves."""
-    return json.dumps({"v": PROTOCOL_VERSION, "seq": seq, "t_ns": stamp_ns,
-                       "generation": generation, "touching": list(touching),
-                       "speed_m_s": {n: round(v, 4) for n, v in zip(names, speed_m_s)},
-                       "spin_rad_s": {n: round(v, 3) for n, v in zip(names, spin_rad_s)}})
+                     spin_rad_s, granules: dict | None = None) -> str:
+    """The JSON of `scene/contacts`: which objects touch the robot, how fast each moves (the
+    speeds name the free objects, the first of `names`), and the grains' aggregate if any."""
+    out = {"v": PROTOCOL_VERSION, "seq": seq, "t_ns": stamp_ns,
+           "generation": generation, "touching": list(touching),
+           "speed_m_s": {n: round(v, 4) for n, v in zip(names, speed_m_s)},
+           "spin_rad_s": {n: round(v, 3) for n, v in zip(names, spin_rad_s)}}
+    if granules is not None:
+        out["granules"] = granules
+    return json.dumps(out)

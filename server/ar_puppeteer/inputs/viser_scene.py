@@ -6,6 +6,7 @@ Fed by the viser refresh thread (the only writer of scene nodes) from the leader
 `/base` frame, the leader's T_world_base, because the follower reports poses in its base frame
 (`panda_link0`): objects sit where they are relative to the follower's base, and move with the
 base when the operator re-places it. Infinite planes (a floor) are not drawn: the grid is.
+Grains (a rice scene) are one point cloud, from the status's `scene.granules` positions.
 No description (sim, franky): nothing is drawn.
 """
 
@@ -37,6 +38,9 @@ class ViserScene:
         self._key = None
         self._sent: dict[str, tuple] = {}
         self.updates = 0                # pose properties sent (tests read it)
+        self._grains = None             # point cloud of a granular scene's grains
+        self._grain_rgb = (245, 240, 215)
+        self._grains_sent = None
 
     def apply(self, description: dict | None, scene_status: dict | None) -> None:
         key = None if description is None else (description.get("boot"),
@@ -48,6 +52,7 @@ class ViserScene:
             self._key = key
         if not scene_status or not self.nodes:
             return
+        self._apply_grains(scene_status.get("granules"))
         for name, pose in (scene_status.get("poses") or {}).items():
             node = self.nodes.get(name)
             if node is None or len(pose) != 7:
@@ -60,12 +65,36 @@ class ViserScene:
             self._sent[name] = tuple(pose)
             self.updates += 1
 
+    def _apply_grains(self, granules: dict | None) -> None:
+        pos = None if not granules else granules.get("positions_mm")
+        if not pos or pos == self._grains_sent:
+            return
+        import numpy as np
+
+        points = np.asarray(pos, dtype=np.float32).reshape(-1, 3) / 1000.0
+        if self._grains is None:
+            self._grains = self.api.add_point_cloud(
+                f"{ROOT}/grains", points=points, colors=self._grain_rgb,
+                point_size=float(granules.get("diameter_m", 0.01)), point_shape="circle")
+        else:
+            self._grains.points = points
+        self._grains_sent = pos
+
     def _build(self, description: dict | None) -> None:
         for node in self.nodes.values():
             node.remove()
         self.nodes, self._sent = {}, {}
+        if self._grains is not None:
+            self._grains.remove()
+            self._grains, self._grains_sent = None, None
         if description is None:
             return
+        grains = description.get("granules")
+        if isinstance(grains, dict) and isinstance(grains.get("rgba"), list):
+            try:
+                self._grain_rgb = _rgb(grains["rgba"])
+            except (TypeError, ValueError):
+                pass
         for body in description.get("bodies", ()):
             try:
                 node = self._add(body)
@@ -113,7 +142,8 @@ def trial_markdown(trial: dict | None, scene: dict | None) -> str:
     if state == "running" and trial.get("started") is False:
         head = f"**{format_clock(trial['remaining_s'])}** (starts at the first grasp)"
     if "score" in trial:
-        head += f" · score **{trial['score']}** / {trial.get('max_score')}"
+        unit = trial.get("unit", "")
+        head += f" · score **{trial['score']}{unit}** / {trial.get('max_score')}{unit}"
     out = f"{head} · seed {trial.get('seed')}  \n{trial.get('detail', '')}"
     reset = (scene or {}).get("reset")
     if reset and not reset.get("ok"):

@@ -87,7 +87,15 @@ class SceneTracker:
                 "boot": None if desc is None else desc.get("boot"),
                 "frame_id": None if desc is None else desc.get("frame_id"),
                 "poses": {n: [round(float(v), 6) for v in p] for n, p in snap.poses.items()},
-                "poses_age_s": age, "stale": not self._fresh(now_s), "reset": snap.reset}
+                "poses_age_s": age, "stale": not self._fresh(now_s), "reset": snap.reset,
+                **self._granules(now_s)}
+
+    def _granules(self, now_s: float) -> dict:
+        """`granules` of the scene status (grain positions for the views), when fresh."""
+        c = self._contacts(now_s)
+        g = None if c is None else c.get("granules")
+        return {} if g is None else {"granules": {"positions_mm": g["positions_mm"],
+                                                  "diameter_m": g["grain_diameter_m"]}}
 
     def trial_status(self, now_s: float) -> dict | None:
         return None if self.trial is None else self.trial.to_dict(now_s)

@@ -28,6 +28,11 @@ Kinds:
   the description, e.g. a white square), each next one centred and resting on the one below; a
   height counts once it has stood for `hold_s`. The trial's score is the best over the trial;
   it runs for `time_limit_s` (success when every object stands in one tower).
+- `grams` (the paper's rice scooping): the score is the grams of grains in the target bowl now,
+  as the follower counts them (`granules` of scene/contacts: grains inside the bowl, touching no
+  part of the robot); the trial runs for `time_limit_s` and its score is the value at the end
+  (a spoonful carried over the bowl does not count until it is poured). Stale or missing counts
+  keep the last value.
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ import time
 from dataclasses import dataclass
 
 RUNNING, SUCCESS, TIMEOUT = "running", "success", "timeout"
-KINDS = ("stack", "stack_count")
+KINDS = ("stack", "stack_count", "grams")
 REST_SPEED_M_S, REST_SPIN_RAD_S = 0.01, 0.1      # defaults of the "resting" thresholds
 
 
@@ -206,7 +211,14 @@ class Trial:
         self.end_s: float | None = None
         self.ended_t_ns: int | None = None
         self.detail = "grasp the sphere to start the timer"
-        self.score = 0                      # stack_count: the best tower height that stood
+        self.score = 0                      # stack_count: the best tower height that stood;
+        # grams: the grams in the target bowl now
+        self.max_score: float = len(self.halves)
+        if rule.kind == "grams":
+            g = desc.get("granules") if isinstance(desc.get("granules"), dict) else {}
+            total = g.get("total_g")
+            self.max_score = float(total) if isinstance(total, (int, float)) else 0.0
+            self.score = 0.0
         self.height = 0                     # stack_count: the current free tower height
         self._hold_since: float | None = None
         self._hold_at: dict[str, tuple[float, float, float]] = {}
@@ -248,6 +260,8 @@ class Trial:
             self._start(now_s)
         if self.rule.kind == "stack_count":
             self._judge_count(now_s, positions, contacts)
+        elif self.rule.kind == "grams":
+            self._judge_grams(contacts)
         else:
             self._judge_tower(now_s, positions, contacts)
         if not self.done and now_s - self.start_s >= self.rule.time_limit_s:
@@ -290,6 +304,16 @@ class Trial:
         if self.score >= len(self.halves):
             self._end(SUCCESS, now_s, f"all {self.score} stacked: success")
 
+    def _judge_grams(self, contacts) -> None:
+        g = None if contacts is None else contacts.get("granules")
+        if g is None:
+            self.detail = f"{self.score:g} g in the target bowl (no fresh grain counts)"
+            return
+        self.score = round(float(g["target_g"]), 1)
+        if g.get("total_g"):
+            self.max_score = float(g["total_g"])
+        self.detail = f"{self.score:g} g in the target bowl, {g.get('source_g', 0):g} g left to scoop"
+
     def to_dict(self, now_s: float) -> dict:
         elapsed = self.elapsed_s(now_s)
         out = {"state": self.state, "success": self.state == SUCCESS, "done": self.done,
@@ -301,6 +325,8 @@ class Trial:
                "started_t_ns": self.started_t_ns, "ended_t_ns": self.ended_t_ns}
         if self.rule.kind == "stack_count":
             out |= {"score": self.score, "height": self.height, "max_score": len(self.halves)}
+        elif self.rule.kind == "grams":
+            out |= {"score": self.score, "max_score": self.max_score, "unit": "g"}
         return out
 
 

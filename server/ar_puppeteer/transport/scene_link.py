@@ -217,4 +217,32 @@ def parse_contacts(raw: bytes) -> dict | None:
                 return None
             vals[n] = float(v)
         out[key] = vals
-    return {"touching": frozenset(touching), **out, "generation": obj.get("generation")}
+    granules = obj.get("granules")
+    if granules is not None:
+        granules = parse_granules(granules)
+        if granules is None:
+            return None
+    return {"touching": frozenset(touching), **out, "generation": obj.get("generation"),
+            **({} if granules is None else {"granules": granules})}
+
+
+MAX_GRAINS = 500
+
+
+def parse_granules(obj) -> dict | None:
+    """The `granules` of scene/contacts (follower/mujoco/granules.py): grams in the target and
+    source bowls, the total, and every grain's position in mm; None when malformed."""
+    if not isinstance(obj, dict):
+        return None
+    out = {}
+    for key in ("target_g", "source_g", "total_g", "grain_diameter_m"):
+        v = obj.get(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            return None
+        out[key] = float(v)
+    pos = obj.get("positions_mm", [])
+    if not isinstance(pos, list) or len(pos) % 3 or len(pos) > 3 * MAX_GRAINS or not all(
+            type(v) is int and abs(v) < 100_000 for v in pos):
+        return None
+    out["positions_mm"] = pos
+    return out

@@ -63,8 +63,8 @@ def load_extras(scene: Scene) -> Extras:
     if g is not None:
         w = f"{where}[granules]"
         count = _get(g, "count", w)
-        if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= 1000:
-            raise ConfigError(f"{w}.count: expected an integer in 1..1000, got {count!r}")
+        if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= 500:
+            raise ConfigError(f"{w}.count: expected an integer in 1..500, got {count!r}")
         for key in ("source", "target"):
             name = _get(g, key, w)
             if name not in fixed or fixed[name].shape != "box":
