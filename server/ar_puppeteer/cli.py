@@ -14,6 +14,7 @@ COMMANDS = {
     "leader": ("ar_puppeteer.apps.leader", "the leader alone (viser UI, headset server)"),
     "follower": ("ar_puppeteer.apps.follower", "the follower process (sim or real backend)"),
     "probe": ("ar_puppeteer.client", "headless client: stream targets, read states, liveliness"),
+    "study": ("ar_puppeteer.apps.study", "a participant through the paper's study (two tasks, Likert)"),
     "record": ("ar_puppeteer.apps.record", "record demonstrations to a LeRobot v3 dataset"),
     "replay": ("ar_puppeteer.recorder.replay", "replay a recorded episode on a follower"),
     "camera": ("ar_puppeteer.apps.camera", "publish a camera (UVC device or FFmpeg input) as JPEG"),

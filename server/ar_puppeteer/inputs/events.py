@@ -10,9 +10,10 @@ JSON form (on `<prefix>/<robot>/leader/input`, see docs/protocol.md), every key 
     {"v": 1, "source": "alice", "pose": {"position": [x, y, z], "wxyz": [w, x, y, z]} | null,
      "grasp": false, "place": false, "realign": false, "gripper": 0.0..1.0 | null,
      "record": "start" | "stop" | null, "task": "text" | null, "disconnect": false,
-     "reset_scene": false}
+     "reset_scene": false, "seed": 0..2^31-1 | null}
 
-`reset_scene: true` asks a simulated follower for a new placement of its objects (a new trial).
+`reset_scene: true` asks a simulated follower for a new placement of its objects (a new trial);
+with `seed` the placement of that seed (a study's fixed layouts), else a fresh one.
 
 The pose is the controller (or drag point) in the leader WORLD frame (+Z up, metres, wxyz).
 """
@@ -41,7 +42,8 @@ _RECORD = ("start", "stop")
 _CONTROL = re.compile("[\x00-\x1f\x7f-\x9f]")   # Unicode category Cc
 _BOOL_KEYS = ("grasp", "place", "realign", "disconnect", "reset_scene")
 KEYS = ("v", "source", "pose", "grasp", "place", "realign", "gripper", "record", "task", "disconnect",
-        "reset_scene")
+        "reset_scene", "seed")
+MAX_SEED = 2**31 - 1
 _POSE_KEYS = ("position", "wxyz")
 
 # Reason codes (the status `rejected` counters use these names), for every input path.
@@ -85,6 +87,7 @@ class InputEvent:
     task: str | None = None         # task text for "start"
     disconnect: bool = False        # the source is gone: release its grasp
     reset_scene: bool = False       # new object placement (trial) from a simulated follower
+    seed: int | None = None         # with reset_scene: the placement's seed (None: a fresh one)
     t_s: float | None = None        # when the pose was sampled, time.monotonic() s (the leader's
     # clock); None = at submission. The speed check measures over these times.
     gap_s: float | None = None      # the source's longest silence before this event, over every
@@ -288,6 +291,10 @@ def check_event(event: object, pose_checked: bool = False) -> InputEventError | 
             unit_interval(event.gripper, "gripper")
         except InputEventError as err:
             return err
+    if event.seed is not None and (type(event.seed) is not int or not 0 <= event.seed <= MAX_SEED):
+        return InputEventError(BAD_VALUE, f"seed {event.seed!r}: an integer in 0..{MAX_SEED} or null")
+    if event.seed is not None and not event.reset_scene:
+        return InputEventError(BAD_VALUE, "seed is only valid with reset_scene: true")
     if event.record is not None and event.record not in _RECORD:
         return InputEventError(BAD_VALUE, f"record {event.record!r}; valid: {list(_RECORD)} or null")
     if event.task is not None:
@@ -346,7 +353,7 @@ def parse_event(raw: bytes | str, source_prefix: str = "zenoh:",
                        realign=obj.get("realign", False), gripper=gripper,
                        record=obj.get("record"), task=obj.get("task"),
                        disconnect=obj.get("disconnect", False),
-                       reset_scene=obj.get("reset_scene", False), t_s=t_s)
+                       reset_scene=obj.get("reset_scene", False), seed=obj.get("seed"), t_s=t_s)
     err = check_event(event, pose_checked=True)
     if err is not None:
         raise err
@@ -362,7 +369,7 @@ def event_to_json(event: InputEvent, name: str | None = None) -> str:
     for key in ("place", "realign", "disconnect", "reset_scene"):
         if getattr(event, key):
             obj[key] = True
-    for key in ("gripper", "record", "task"):
+    for key in ("gripper", "record", "task", "seed"):
         if getattr(event, key) is not None:
             obj[key] = getattr(event, key)
     return json.dumps(obj)

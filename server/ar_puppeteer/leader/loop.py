@@ -286,8 +286,9 @@ class Leader:
         follower = self._follower(now)
         out = self.teleop.step(now, events, follower)
         if link is not None:
-            if any(ev.reset_scene for ev in events):
-                link.reset_scene(None)
+            resets = [ev for ev in events if ev.reset_scene]
+            if resets:
+                link.reset_scene(resets[-1].seed)   # None: the follower picks a fresh seed
             grasped = self.teleop.grasp.state is SphereState.GRASPED
             self.scene.update(now, link.scene(), grasped=grasped)   # the first grasp starts a trial
             if out.aligned_to is not None:

@@ -22,6 +22,8 @@ class MujocoOptions:
     stack) or a path to a scene TOML"""
     seed: int = 0
     """seed of the scene objects' random start poses (the same seed, the same poses)"""
+    trial_time_s: float | None = None
+    """time limit of the scene's scored trial, s (default: the scene's [trial] time_limit_s)"""
     cameras: tuple[str, ...] = ()
     """simulated cameras to render and publish on camera/<name>/image: front, wrist (none by
     default: rendering costs CPU; needs OpenGL offscreen, MUJOCO_GL=egl with Mesa)"""
@@ -39,7 +41,8 @@ def _make(robot, options: MujocoOptions) -> Backend:
     from ar_puppeteer.follower.mujoco.backend import MujocoBackend
     from ar_puppeteer.transport.camera import parse_size
 
-    return MujocoBackend(robot, scene=options.scene, seed=options.seed, cameras=tuple(options.cameras),
+    return MujocoBackend(robot, scene=options.scene, seed=options.seed,
+                         trial_time_s=options.trial_time_s, cameras=tuple(options.cameras),
                          camera_size=parse_size(options.camera_size), camera_fps=options.camera_fps)
 
 

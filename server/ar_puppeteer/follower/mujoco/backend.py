@@ -20,12 +20,13 @@ import logging
 import math
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
-from ar_puppeteer.core.errors import ArPuppeteerError, UnstableGainsError
+from ar_puppeteer.core.errors import ArPuppeteerError, ConfigError, UnstableGainsError
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.follower.backend import Backend, BackendState
 from ar_puppeteer.follower.mujoco.contacts import ObjectContacts
@@ -61,10 +62,17 @@ class MujocoBackend(Backend):
 
     def __init__(self, robot: RobotModel, scene: str | Path | None = None, seed: int = 0,
                  q0: np.ndarray | None = None, cache_dir: Path | None = None,
+                 trial_time_s: float | None = None,
                  cameras: tuple[str, ...] = (), camera_size: tuple[int, int] = (320, 240),
                  camera_fps: float = 30.0):
         super().__init__(robot)
         self.scene = load_scene(scene or "empty")
+        if trial_time_s is not None:     # a shorter (or longer) scored trial than the scene's
+            if self.scene.trial is None or not trial_time_s > 0:
+                raise ConfigError(f"--trial-time-s {trial_time_s}: needs a scene with a [trial] "
+                                  "and a time > 0")
+            self.scene = replace(self.scene, trial=replace(self.scene.trial,
+                                                           time_limit_s=float(trial_time_s)))
         self.built = build_model(robot.config, self.scene, cache_dir)
         self.model = self.built.model
         self.data = mujoco.MjData(self.model)
