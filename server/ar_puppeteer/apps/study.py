@@ -7,7 +7,8 @@ same layouts). Each trial's timer starts at the participant's first grasp and en
 scene's time limit (or success); each trial is one LeRobot episode (the recorder, in this
 process, one dataset per task). After the trials the desktop page's Study panel asks the six
 7-point Likert questions. Results (leader/study_results.py) land in `--out/<participant>/`:
-results.csv / .parquet, answers.json, trials.png, and `dataset-<task>/`.
+results.csv / .parquet, answers.json, trials.png, and `dataset-<task>/`. The questionnaire has
+a page of its own (its address is printed and linked from the desktop page's Study panel).
 
 The leader (desktop page and headset server) runs as in `ar-puppeteer demo`, with the paper's
 palette by default; the follower of each task listens on the same loopback port under the same
@@ -58,8 +59,9 @@ class StudyOptions(LogOptions, SecurityOptions, UiOptions, RobotOptions):
     """scored trials per task"""
     practice_s: float = 300.0
     """practice time per task before its scored trials, s (0: none)"""
-    trial_time_s: float | None = None
-    """time limit of each scored trial, s (default: the scene's, 120 s as in the paper)"""
+    trial_time_s: tuple[float, ...] = ()
+    """time limit of the scored trials, s: one for all tasks or one per task (default: each
+    scene's own, 120 s as in the paper)"""
     answers_timeout_s: float = 0.0
     """give up waiting for the questionnaire after this long, s (0: wait until answered)"""
     palette: str = "paper"
@@ -87,6 +89,7 @@ class StudyRun:
         self.panel = StudyPanel(ui.server, plan.participant)
         self.results = []
         self.answers: dict[str, int] | None = None
+        self.questionnaire_url: str | None = None
 
     def run(self) -> list:
         from ar_puppeteer.leader import study_results
@@ -109,8 +112,8 @@ class StudyRun:
     # --- one task -------------------------------------------------------------------------
     def _task(self, index: int, task: TaskPlan) -> None:
         args = ["--scene", task.scene, "--seed", str(task.practice_seed)]
-        if self.plan.time_limit_s is not None:
-            args += ["--trial-time-s", str(self.plan.time_limit_s)]
+        if task.time_limit_s is not None:
+            args += ["--trial-time-s", str(task.time_limit_s)]
         sup = FollowerSupervisor(self.opts.robot, self.opts.prefix, self.port, self.log_dir,
                                  insecure=self.opts.insecure, pki_dir=self.opts.pki,
                                  follower_id=self.follower_id, backend="mujoco",
@@ -173,15 +176,31 @@ class StudyRun:
 
     # --- the questionnaire ----------------------------------------------------------------
     def _questionnaire(self) -> dict[str, int] | None:
-        self.panel.show("trials done: please answer the questions below")
-        self.panel.ask()
-        limit = self.opts.answers_timeout_s
-        end = time.monotonic() + limit if limit > 0 else None
-        while not self.panel.poll(0.1):
-            if self.stop.is_set() or (end is not None and time.monotonic() > end):
-                print("questionnaire not answered; results written without answers", flush=True)
-                return None
-        return check_answers(self.panel.answers)
+        """On a page of its own (a viser server with nothing but the questions: light enough
+        for any laptop, unlike the 3D leader page); the leader page links to it."""
+        import viser
+
+        from ar_puppeteer.inputs.viser_survey import StudyPanel
+
+        server = viser.ViserServer(host=self.opts.host, port=free_port(), verbose=False)
+        try:
+            self.questionnaire_url = f"http://{self.opts.host}:{server.get_port()}"
+            panel = StudyPanel(server, self.plan.participant)
+            panel.show("the trials are done: please answer six questions")
+            panel.ask()
+            self.panel.show(f"trials done: please answer the questions at "
+                            f"[{self.questionnaire_url}]({self.questionnaire_url})")
+            print(f"questionnaire: open {self.questionnaire_url}", flush=True)
+            limit = self.opts.answers_timeout_s
+            end = time.monotonic() + limit if limit > 0 else None
+            while not panel.poll(0.1):
+                if self.stop.is_set() or (end is not None and time.monotonic() > end):
+                    print("questionnaire not answered; results written without answers",
+                          flush=True)
+                    return None
+            return check_answers(panel.answers)
+        finally:
+            server.stop()
 
     # --- helpers --------------------------------------------------------------------------
     def _trial(self) -> dict | None:
@@ -249,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
             opts.check_ui()
             check_port("--follower-port", opts.follower_port)
             plan = StudyPlan.make(opts.participant, tuple(opts.tasks), opts.trials,
-                                  opts.practice_s, opts.trial_time_s)
+                                  opts.practice_s, tuple(opts.trial_time_s))
             from ar_puppeteer.follower.mujoco.scene import load_scene
 
             for task in plan.tasks:
@@ -276,8 +295,8 @@ def main(argv: list[str] | None = None) -> int:
 def run_study(opts: StudyOptions, plan: StudyPlan, leader_opts: LeaderOptions, port: int,
               follower_id: str, signals: StopSignals | None = None,
               on_ready=None) -> int:
-    """The leader on a thread of its own, the protocol on this one; `on_ready(leader, ui)`
-    (tests) is called once the leader is up."""
+    """The leader on a thread of its own, the protocol on this one; `on_ready(leader, ui, run)`
+    (tests) is called once the leader is up, before the first task."""
     prog = "ar-puppeteer study"
     stop = threading.Event()
     ready = threading.Event()
@@ -303,10 +322,10 @@ def run_study(opts: StudyOptions, plan: StudyPlan, leader_opts: LeaderOptions, p
         ready.wait()
         if "error" in outcome:
             return fail(prog, outcome["error"])
-        if on_ready is not None:
-            on_ready(parts["leader"], parts["ui"])
         log_dir = Path(tempfile.mkdtemp(prefix="ar-puppeteer-study-"))
         run = StudyRun(opts, plan, parts["leader"], parts["ui"], port, follower_id, stop, log_dir)
+        if on_ready is not None:
+            on_ready(parts["leader"], parts["ui"], run)
         run.run()
         return 0
     except ArPuppeteerError as exc:

@@ -3,8 +3,8 @@ after the trials the six 7-point Likert questions, one at a time (leader/study.p
 
 viser callbacks only enqueue (the button pressed); the study's own thread owns the panel and
 the answers (`StudyPanel.poll`), shows the next question and, after the last, a summary with a
-Submit button. A headset participant answers on the desktop page (the questionnaire is not
-part of the XR view).
+Submit button. The study puts the protocol line on the leader's page and the questions on a
+page of their own (apps/study.py); a headset participant answers there, on a desktop.
 """
 
 from __future__ import annotations

@@ -37,6 +37,7 @@ class TaskPlan:
     scene: str                       # urdf/scenes/<scene>.toml, a scene with a scored [trial]
     practice_seed: int
     trial_seeds: tuple[int, ...]     # one per scored trial
+    time_limit_s: float | None = None   # None: the scene's own [trial] time_limit_s (120 s)
 
 
 @dataclass(frozen=True)
@@ -44,26 +45,31 @@ class StudyPlan:
     participant: str
     tasks: tuple[TaskPlan, ...]
     practice_s: float = 300.0        # practice per task (the paper: a few minutes)
-    time_limit_s: float | None = None   # None: each scene's own [trial] time_limit_s (120 s)
 
     @classmethod
     def make(cls, participant: str, scenes: tuple[str, ...] = ("stack10", "rice"),
-             trials: int = 2, practice_s: float = 300.0, time_limit_s: float | None = None,
+             trials: int = 2, practice_s: float = 300.0, time_limits_s: tuple[float, ...] = (),
              seeds: dict[str, tuple[int, ...]] | None = None) -> "StudyPlan":
+        """`time_limits_s`: none (the scenes' own), one for every task, or one per task."""
         if not _PARTICIPANT.match(participant):
             raise ConfigError(f"participant id {participant!r}: 1-32 letters, digits, '-' or '_' "
                               "(it names files)")
-        if trials < 1 or practice_s < 0 or (time_limit_s is not None and not time_limit_s > 0):
-            raise ConfigError("a study needs >= 1 trial per task, practice_s >= 0 and a time "
-                              "limit > 0")
+        if trials < 1 or practice_s < 0 or not all(t > 0 for t in time_limits_s):
+            raise ConfigError("a study needs >= 1 trial per task, practice_s >= 0 and time "
+                              "limits > 0")
+        if len(time_limits_s) not in (0, 1, len(scenes)):
+            raise ConfigError(f"{len(time_limits_s)} time limits for {len(scenes)} tasks: give "
+                              "none, one for all, or one per task")
+        limits = (tuple(time_limits_s) * len(scenes))[:len(scenes)] if time_limits_s else \
+            (None,) * len(scenes)
         seeds = DEFAULT_SEEDS if seeds is None else seeds
         tasks = []
         for scene in scenes:
             s = seeds.get(scene) or tuple(1000 * (len(tasks) + 1) + k for k in range(trials + 1))
             if len(s) < trials + 1:
                 raise ConfigError(f"scene {scene}: {len(s)} seeds for a practice and {trials} trials")
-            tasks.append(TaskPlan(scene, s[0], tuple(s[1:trials + 1])))
-        return cls(participant, tuple(tasks), practice_s, time_limit_s)
+            tasks.append(TaskPlan(scene, s[0], tuple(s[1:trials + 1]), limits[len(tasks)]))
+        return cls(participant, tuple(tasks), practice_s)
 
 
 @dataclass

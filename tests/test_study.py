@@ -1,0 +1,280 @@
+"""`ar-puppeteer study`: a scripted operator runs through the protocol headless.
+
+Real parts: `run_study` with its in-process leader (viser page, no headset server), real MuJoCo
+follower processes (one per task, `stack10` then `rice`), the in-process recorder writing one
+LeRobot dataset per task, and headless Chromium answering the questionnaire on the desktop
+page. The operator submits input events to the leader (the path every input takes). Trials are
+short (`--trial-time-s`); in the stacking trial the operator pushes the cube nearest to the
+white square into it (a freestanding tower of one: score 1), in the rice trial it only grasps.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import threading
+import time
+
+import numpy as np
+import pinocchio as pin
+import pyarrow.parquet as pq
+import pytest
+from ar_puppeteer.apps.leader import LeaderOptions
+from ar_puppeteer.apps.study import StudyOptions, run_study
+from ar_puppeteer.core.errors import ConfigError
+from ar_puppeteer.core.ik import IkSolver
+from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.follower.mujoco.scene import load_scene
+from ar_puppeteer.inputs.events import InputEvent, parse_event
+from ar_puppeteer.leader.study import QUESTIONS, StudyPlan, TrialMeter, TrialResult, check_answers
+from ar_puppeteer.leader.study_results import plot_trials, write_table
+from browser import ARGS, CHROMIUM, ROOT
+from mujoco_support import cache_home
+from waiting import wait_until
+
+SQUARE = np.array([0.5, 0.0])
+ARTIFACTS = ROOT / "artifacts"
+PERIOD_S = 0.02
+
+
+def test_the_plan_fixes_one_seed_per_trial_and_time_limits_per_task():
+    a = StudyPlan.make("P07", trials=2, time_limits_s=(30.0, 10.0))
+    b = StudyPlan.make("P08", trials=2, time_limits_s=(30.0, 10.0))
+    assert [t.trial_seeds for t in a.tasks] == [t.trial_seeds for t in b.tasks] == [(101, 102), (201, 202)]
+    assert [t.time_limit_s for t in a.tasks] == [30.0, 10.0]
+    assert [t.time_limit_s for t in StudyPlan.make("P1", time_limits_s=(5.0,)).tasks] == [5.0, 5.0]
+    for bad in ({"participant": "../x"}, {"participant": "P1", "trials": 0},
+                {"participant": "P1", "time_limits_s": (1.0, 2.0, 3.0)}):
+        with pytest.raises(ConfigError):
+            StudyPlan.make(**bad)
+    with pytest.raises(ConfigError, match="Workload"):
+        check_answers({k: 4 for k, _, _ in QUESTIONS} | {"workload": 8})
+
+
+def test_a_reset_seed_rides_on_leader_input_and_is_validated():
+    ev = parse_event(b'{"source": "s", "reset_scene": true, "seed": 101}')
+    assert ev.reset_scene and ev.seed == 101
+    for bad in (b'{"reset_scene": true, "seed": -1}', b'{"reset_scene": true, "seed": 1.5}',
+                b'{"reset_scene": true, "seed": 2147483648}', b'{"seed": 3}'):
+        with pytest.raises(Exception, match="seed"):
+            parse_event(bad)
+
+
+def test_the_meter_counts_every_lock_and_each_fault_once():
+    class S:
+        def __init__(self, locks, ik=False, vel=False):
+            self.lock_events, self.ik_fault, self.velocity_fault = locks, ik, vel
+
+    m = TrialMeter()
+    for s in (S(3), S(3, ik=True), S(3, ik=True), S(5), S(5, vel=True), S(6)):
+        m.feed(s)
+    assert (m.locks, m.faults) == (3, 2)
+
+
+def test_results_table_and_plot(tmp_path):
+    rows = [TrialResult("P1", "stack10", k, 100 + k, 100 + k, float(k), 10.0, "cubes", 60.0, "timeout",
+                        k, 0, k - 1) for k in (1, 2)]
+    rows.append(TrialResult("P1", "rice", 1, 201, 201, 12.5, 32.0, "g", 120.0, "timeout", 0, 1, 0))
+    csv_path, pq_path = write_table(tmp_path, rows)
+    table = list(csv.DictReader(open(csv_path)))
+    assert [(r["task"], r["trial"], r["score"]) for r in table] == \
+        [("stack10", "1", "1.0"), ("stack10", "2", "2.0"), ("rice", "1", "12.5")]
+    assert pq.read_table(pq_path).column("score").to_pylist() == [1.0, 2.0, 12.5]
+    png = plot_trials(tmp_path / "trials.png", rows)
+    from PIL import Image
+
+    img = np.asarray(Image.open(png).convert("RGB")).astype(int)
+    assert img.shape[1] > 600
+    blue = (np.abs(img - [66, 120, 200]).sum(axis=2) < 10).sum()
+    orange = (np.abs(img - [230, 140, 40]).sum(axis=2) < 10).sum()
+    assert blue > 500 and orange > 500       # a bar per trial of each task
+
+
+class Operator:
+    """Drags the sphere through `Leader.submit`, paced so the follower keeps up (as in
+    tests/test_mujoco_pick_place.py), fingers closed (a paddle to push with)."""
+
+    def __init__(self, leader, robot: RobotModel):
+        self.leader, self.robot = leader, robot
+        self.ik = IkSolver(robot)
+        f = robot.config.follower
+        tau_s = 1.0 / (f.lowpass_alpha * f.control_rate_hz) + \
+            np.array(f.gains.kd_nms_per_rad) / np.array(f.gains.kp_nm_per_rad)
+        self.max_rate = 0.08 / tau_s
+        self.pose = None
+        self.until = lambda: False           # stop dragging once this is true (the trial ended)
+
+    def _ee(self) -> pin.SE3:
+        e = self.leader.status().ee
+        w, x, y, z = e.wxyz
+        return pin.SE3(pin.Quaternion(w, x, y, z).toRotationMatrix(), np.array(e.position))
+
+    def send(self, grasp: bool) -> None:
+        self.leader.submit(InputEvent(source="op", pose=self.pose, grasp=grasp, gripper=1.0))
+
+    def press(self) -> None:
+        """Grasp at the end-effector; a locked arm is realigned first (X), as a person would."""
+        end = time.monotonic() + 30.0
+        while self.leader.status().locked:
+            assert time.monotonic() < end, f"never unlocked: {self.leader.status().lock_reasons}"
+            if self.leader.status().follower_present:
+                self.leader.submit(InputEvent(source="op", realign=True))
+                self.leader.submit(InputEvent(source="op", realign=False))
+            time.sleep(0.3)
+        self.pose = self._ee()
+        self.send(False)
+        self.send(True)
+        wait_until(lambda: self.leader.status().sphere == "GRASPED", 5.0, "GRASPED")
+
+    def release(self) -> None:
+        self.send(False)
+
+    def move(self, xyz, speed_m_s=0.15) -> None:
+        """A straight paced drag to `xyz` (rotation kept); re-grasps after a lock."""
+        for _attempt in range(6):
+            if self.until() or self._drag(np.asarray(xyz, float), speed_m_s):
+                return
+            self.release()
+            self.press()
+        raise AssertionError(f"locked again and again: {self.leader.status().lock_reasons}")
+
+    def _drag(self, goal, speed_m_s) -> bool:
+        start = self.pose.copy()
+        q = np.array(self.leader.status().q)
+        sol = self.ik.solve(pin.SE3(start.rotation, goal), q)
+        assert sol.converged, sol.reason
+        duration = max(np.linalg.norm(goal - start.translation) / speed_m_s,
+                       1.3 * float(np.max(np.abs(sol.q - q) / self.max_rate)))
+        steps = max(1, int(duration / PERIOD_S))
+        for k in range(1, steps + 1):
+            self.pose = pin.SE3(start.rotation, start.translation + (goal - start.translation) * k / steps)
+            self.send(True)
+            time.sleep(PERIOD_S)
+            if self.leader.status().locked or self.until():
+                return self.until()
+        end = time.monotonic() + 10.0       # the follower arrives (joint 7 trails)
+        while time.monotonic() < end:
+            st = self.leader.status()
+            if st.locked:
+                return False
+            if st.follower_q is not None and np.linalg.norm(
+                    self.robot.fk(np.array(st.follower_q)).translation - goal) < 0.006:
+                return True
+            self.send(True)
+            time.sleep(PERIOD_S)
+        return False
+
+
+def _push_plan(seed: int):
+    """Where to push from and to: the cube of `seed`'s layout nearest to the square."""
+    poses = load_scene("stack10").sample_poses(seed)
+    cube = min((np.array(p[:2]) for p, _ in poses.values()), key=lambda c: np.linalg.norm(c - SQUARE))
+    d = (SQUARE - cube) / np.linalg.norm(SQUARE - cube)
+    return cube - d * 0.06, SQUARE - d * 0.03, d
+
+
+def _answer_in_browser(url: str, answers: dict[str, int], done: threading.Event) -> None:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(url)
+            # A click event on the button itself: the leader page's software-WebGL toast may lie
+            # over the panel, which a pointer click would wait for.
+            for i, (key, label, _) in enumerate(QUESTIONS):
+                page.get_by_text(f"Question {i + 1} of {len(QUESTIONS)}").wait_for(timeout=120_000)
+                page.get_by_role("button", name=str(answers[key]), exact=True).dispatch_event("click")
+            page.get_by_role("button", name="Submit answers").dispatch_event("click")
+            page.get_by_text("Thank you").wait_for(timeout=90_000)
+        except Exception:
+            page.screenshot(path=str(ARTIFACTS / "study_questionnaire.png"))
+            raise
+        finally:
+            browser.close()
+            done.set()
+
+
+def test_a_scripted_operator_completes_a_short_study(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(cache_home()))     # the session's mesh cache
+    robot = RobotModel.load("panda")
+    plan = StudyPlan.make("P01", trials=1, practice_s=2.0, time_limits_s=(20.0, 3.0))
+    seed = plan.tasks[0].trial_seeds[0]
+    start, end, d = _push_plan(seed)
+    opts = StudyOptions(participant="P01", out=tmp_path, insecure=True, xr_port=0, port=0,
+                        answers_timeout_s=120.0)
+    from ar_puppeteer.apps.demo import free_port
+
+    port = free_port()
+    leader_opts = LeaderOptions(connect=(f"tcp/127.0.0.1:{port}",), insecure=True, xr_port=0,
+                                port=free_port(), expect_follower_id="study-test", auto_realign_s=0.5,
+                                palette="paper")
+    parts, code = {}, {}
+    ready = threading.Event()
+
+    study_runs = []
+
+    def on_ready(leader, ui, run):
+        parts.update(leader=leader, ui=ui)
+        study_runs.append(run)
+        ready.set()
+
+    study = threading.Thread(target=lambda: code.setdefault(
+        "rc", run_study(opts, plan, leader_opts, port, "study-test", on_ready=on_ready)), daemon=True)
+    study.start()
+    assert ready.wait(60.0)
+    leader = parts["leader"]
+    op = Operator(leader, robot)
+    answers = {k: v for (k, _, _), v in zip(QUESTIONS, (6, 5, 7, 6, 2, 6))}
+    answered = threading.Event()
+    try:
+        # practice: park above where trial 1's push starts (high enough for the reset to keep
+        # its seed: above 15 cm nothing is "under the gripper")
+        wait_until(lambda: (t := leader.status().trial) and t.get("scene") == "stack10", 60.0,
+                   "the stack10 scene")
+        op.press()
+        op.move([*start, 0.17])
+        op.release()
+        wait_until(lambda: (t := leader.status().trial) and t.get("seed") == seed
+                   and t.get("number", 0) >= 2, 30.0, "the scored trial's placement")
+        op.press()                                   # the trial's timer starts here
+        op.until = lambda: leader.status().trial.get("done")
+        t0 = time.monotonic()
+        op.move([*start, 0.015], speed_m_s=0.15)
+        op.move([*end, 0.015], speed_m_s=0.1)
+        op.move([*(end - 0.03 * d), 0.015], speed_m_s=0.1)
+        op.move([*(end - 0.03 * d), 0.12])
+        op.release()
+        print(f"push done in {time.monotonic() - t0:.1f} s: {leader.status().trial['detail']}")
+        op.until = lambda: False
+        wait_until(lambda: (t := leader.status().trial) and t.get("scene") == "rice", 60.0,
+                   "the rice task", 0.2)
+        trial_number = leader.status().trial["number"]
+        wait_until(lambda: leader.status().trial["number"] > trial_number, 30.0, "the rice trial")
+        op.press()
+        run = wait_until(lambda: study_runs and study_runs[0].questionnaire_url and study_runs[0],
+                         60.0, "the questionnaire page")
+        browser = threading.Thread(target=_answer_in_browser,
+                                   args=(run.questionnaire_url, answers, answered), daemon=True)
+        browser.start()
+        study.join(timeout=150.0)
+        assert not study.is_alive(), "the study did not finish"
+    finally:
+        answered.wait(30.0)
+    assert code.get("rc") == 0
+    out = tmp_path / "P01"
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert [(r["task"], r["trial"], r["seed"]) for r in rows] == [
+        ("stack10", "1", str(seed)), ("rice", "1", str(plan.tasks[1].trial_seeds[0]))]
+    stack = rows[0]
+    assert float(stack["score"]) >= 1 and stack["unit"] == "cubes", rows
+    assert float(stack["time_s"]) == pytest.approx(20.0, abs=0.5), rows
+    assert rows[1]["unit"] == "g" and float(rows[1]["max_score"]) == 32.0
+    assert pq.read_table(out / "results.parquet").num_rows == 2
+    assert (out / "trials.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    stored = json.loads((out / "answers.json").read_text())
+    assert stored["participant"] == "P01" and stored["answers"] == answers
+    for task in ("stack10", "rice"):               # each trial one LeRobot episode
+        info = json.loads((out / f"dataset-{task}" / "meta" / "info.json").read_text())
+        assert info["total_episodes"] == 1, info
