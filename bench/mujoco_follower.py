@@ -7,13 +7,14 @@
 1. Step cost, in this process: the follower's own `Controller` ticking a backend on simulated
    1 ms time as fast as it can (no pacing, no zenoh), per tick p50/p99 in microseconds:
    `sim` (Pinocchio ABA), `mujoco` with the empty scene, with `stack` (three cubes resting on
-   the table: 12+ contacts), with `stack10` (the paper's ten cubes), and with a cube held in
-   the fingers (the heaviest contact case).
+   the table: 12+ contacts), with `stack10` (the paper's ten cubes), with a cube held in
+   the fingers, and with `rice` (32 grains resting; the spoon pushed into them: the heaviest
+   contact case).
    The bare `mj_step` of the stack model is the floor. Ratios are against `sim`.
 2. The 1 kHz loop, as a process: a real `ar-puppeteer follower` per backend (one after the
    other), a client streaming valid commands at 50 Hz for `--seconds`, and the follower's
    `follower/status` before/after: ticks, overruns (> 1.5 periods), dropped stall time, the
-   measured rate and the process's CPU share (`stack` and `stack10`: the issue's < 2 % overrun
+   measured rate and the process's CPU share (`stack`, `stack10` and `rice`: the issue's < 2 % overrun
    target on a quiet machine). Ratios are against `sim`; the run with the two
    simulated cameras (front + wrist, 320x240 at 30 Hz, rendered on their own thread) is also
    given against the same scene without cameras. The cameras render only for subscribers, so a
@@ -104,6 +105,28 @@ def step_costs(ticks: int, cache: Path) -> list[tuple[str, float, float]]:
         return q, 0.0, t
 
     timed(stack, grasp, label="mujoco, stack: a cube in the fingers")
+    rice = MujocoBackend(robot, scene="rice", seed=5, cache_dir=cache)
+    timed(rice, label="mujoco, rice: 32 grains resting")
+
+    def into_rice(c, t):
+        """Lower the spoon into the source bowl's grains and hold it there (simulated time)."""
+        ik = IkSolver(robot)
+        sx, sy = rice.granules.source.position_m[:2]
+        q = robot.q_rest.copy()
+        rot = robot.fk(q).rotation
+        for goal, seconds in (((sx + 0.035, sy, 0.2), 3.0), ((sx + 0.035, sy, 0.112), 2.0),
+                              ((sx, sy, 0.112), 1.0)):
+            start = robot.fk(q).translation
+            n = round(seconds / 0.02)
+            for k in range(1, n + 1):
+                q = ik.solve(pin.SE3(rot, start + (np.array(goal) - start) * k / n), q).q
+                for _ in range(20):
+                    t += 0.001
+                    c.set_target(q, robot.config.rest_gripper_m, t)
+                    c.step(t)
+        return q, robot.config.rest_gripper_m, t
+
+    timed(rice, into_rice, label="mujoco, rice: spoon in the grains")
     m, d = stack.model, stack.data
     out = []
     for _ in range(ticks):
@@ -287,7 +310,8 @@ def main() -> int:
                  ("mujoco --scene stack", ["--backend", "mujoco", "--scene", "stack"]),
                  ("mujoco --scene stack10", ["--backend", "mujoco", "--scene", "stack10"]),
                  ("mujoco stack + 2 cameras", ["--backend", "mujoco", "--scene", "stack",
-                                               "--cameras", "front", "wrist"])]
+                                               "--cameras", "front", "wrist"]),
+                 ("mujoco --scene rice", ["--backend", "mujoco", "--scene", "rice"])]
         results = [(name, loop_run(a, args.seconds, tmp, env, cameras=("front", "wrist") if "--cameras" in a else ()))
                    for name, a in cases]
         s = results[0][1]
