@@ -158,7 +158,7 @@ class Operator:
             if st.locked:
                 return False
             if st.follower_q is not None and np.linalg.norm(
-                    self.robot.fk(np.array(st.follower_q)).translation - goal) < 0.006:
+                    self.robot.fk(np.array(st.follower_q)).translation - goal) < 0.01:
                 return True
             self.send(True)
             time.sleep(PERIOD_S)
@@ -170,7 +170,7 @@ def _push_plan(seed: int):
     poses = load_scene("stack10").sample_poses(seed)
     cube = min((np.array(p[:2]) for p, _ in poses.values()), key=lambda c: np.linalg.norm(c - SQUARE))
     d = (SQUARE - cube) / np.linalg.norm(SQUARE - cube)
-    return cube - d * 0.06, SQUARE - d * 0.03, d
+    return cube - d * 0.055, SQUARE - d * 0.03, d
 
 
 def _answer_in_browser(url: str, answers: dict[str, int], done: threading.Event) -> None:
@@ -239,14 +239,15 @@ def test_a_scripted_operator_completes_a_short_study(tmp_path, monkeypatch):
         wait_until(lambda: (t := leader.status().trial) and t.get("seed") == seed
                    and t.get("number", 0) >= 2, 30.0, "the scored trial's placement")
         op.press()                                   # the trial's timer starts here
-        op.until = lambda: leader.status().trial.get("done")
+        number = leader.status().trial["number"]
+        op.until = lambda: (t := leader.status().trial) is None or t["number"] != number or t["done"]
         t0 = time.monotonic()
-        op.move([*start, 0.015], speed_m_s=0.15)
-        op.move([*end, 0.015], speed_m_s=0.1)
-        op.move([*(end - 0.03 * d), 0.015], speed_m_s=0.1)
-        op.move([*(end - 0.03 * d), 0.12])
+        op.move([*start, 0.04], speed_m_s=0.2)      # fingertips 4 cm up: above the cube's centre
+        op.move([*end, 0.04], speed_m_s=0.1)
+        op.move([*(end - 0.03 * d), 0.1])            # back off and up: the cube stands free
         op.release()
         print(f"push done in {time.monotonic() - t0:.1f} s: {leader.status().trial['detail']}")
+        wait_until(lambda: leader.status().trial["done"], 30.0, "the end of the stacking trial")
         op.until = lambda: False
         wait_until(lambda: (t := leader.status().trial) and t.get("scene") == "rice", 60.0,
                    "the rice task", 0.2)
