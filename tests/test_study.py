@@ -187,7 +187,7 @@ def _answer_in_browser(url: str, answers: dict[str, int], done: threading.Event)
                 page.get_by_text(f"Question {i + 1} of {len(QUESTIONS)}").wait_for(timeout=120_000)
                 page.get_by_role("button", name=str(answers[key]), exact=True).dispatch_event("click")
             page.get_by_role("button", name="Submit answers").dispatch_event("click")
-            page.get_by_text("Thank you").wait_for(timeout=90_000)
+            page.get_by_text("Thank you").wait_for(timeout=60_000)   # the page stays up 2 s
         except Exception:
             page.screenshot(path=str(ARTIFACTS / "study_questionnaire.png"))
             raise
@@ -199,7 +199,7 @@ def _answer_in_browser(url: str, answers: dict[str, int], done: threading.Event)
 def test_a_scripted_operator_completes_a_short_study(tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_CACHE_HOME", str(cache_home()))     # the session's mesh cache
     robot = RobotModel.load("panda")
-    plan = StudyPlan.make("P01", trials=1, practice_s=2.0, time_limits_s=(20.0, 3.0))
+    plan = StudyPlan.make("P01", trials=1, practice_s=2.0, time_limits_s=(15.0, 3.0))
     seed = plan.tasks[0].trial_seeds[0]
     start, end, d = _push_plan(seed)
     opts = StudyOptions(participant="P01", out=tmp_path, insecure=True, xr_port=0, port=0,
@@ -234,19 +234,17 @@ def test_a_scripted_operator_completes_a_short_study(tmp_path, monkeypatch):
         wait_until(lambda: (t := leader.status().trial) and t.get("scene") == "stack10", 60.0,
                    "the stack10 scene")
         op.press()
-        op.move([*start, 0.17])
+        op.move([*start, 0.2], speed_m_s=0.25)
         op.release()
         wait_until(lambda: (t := leader.status().trial) and t.get("seed") == seed
                    and t.get("number", 0) >= 2, 30.0, "the scored trial's placement")
         op.press()                                   # the trial's timer starts here
         number = leader.status().trial["number"]
         op.until = lambda: (t := leader.status().trial) is None or t["number"] != number or t["done"]
-        t0 = time.monotonic()
         op.move([*start, 0.04], speed_m_s=0.2)      # fingertips 4 cm up: above the cube's centre
         op.move([*end, 0.04], speed_m_s=0.1)
         op.move([*(end - 0.03 * d), 0.1])            # back off and up: the cube stands free
         op.release()
-        print(f"push done in {time.monotonic() - t0:.1f} s: {leader.status().trial['detail']}")
         wait_until(lambda: leader.status().trial["done"], 30.0, "the end of the stacking trial")
         op.until = lambda: False
         wait_until(lambda: (t := leader.status().trial) and t.get("scene") == "rice", 60.0,
@@ -270,7 +268,7 @@ def test_a_scripted_operator_completes_a_short_study(tmp_path, monkeypatch):
         ("stack10", "1", str(seed)), ("rice", "1", str(plan.tasks[1].trial_seeds[0]))]
     stack = rows[0]
     assert float(stack["score"]) >= 1 and stack["unit"] == "cubes", rows
-    assert float(stack["time_s"]) == pytest.approx(20.0, abs=0.5), rows
+    assert float(stack["time_s"]) == pytest.approx(15.0, abs=0.5), rows
     assert rows[1]["unit"] == "g" and float(rows[1]["max_score"]) == 32.0
     assert pq.read_table(out / "results.parquet").num_rows == 2
     assert (out / "trials.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

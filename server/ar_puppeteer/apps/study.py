@@ -198,6 +198,7 @@ class StudyRun:
                     print("questionnaire not answered; results written without answers",
                           flush=True)
                     return None
+            self.stop.wait(2.0)          # the page says thank you before it closes
             return check_answers(panel.answers)
         finally:
             server.stop()
