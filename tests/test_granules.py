@@ -154,7 +154,7 @@ def test_the_spoon_scoops_rice_into_the_target_bowl(robot, rice):
             c.set_target(q, robot.config.rest_gripper_m, clock["t"])
             c.step(clock["t"])
 
-    def move(xyz, rot=None, speed=0.1, settle=0.5):
+    def move(xyz, rot=None, speed=0.1, settle=0.3):
         nonlocal q, pose
         rot = pose.rotation if rot is None else rot
         start, goal = pose, np.asarray(xyz, float)
@@ -178,11 +178,11 @@ def test_the_spoon_scoops_rice_into_the_target_bowl(robot, rice):
     move([sx + 0.035, sy, 0.112], speed=0.05)
     move([sx - 0.005, sy, 0.112], speed=0.03)
     move([sx - 0.005, sy, 0.122], pitch(0.5), speed=0.03)
-    move([sx - 0.005, sy, 0.25], speed=0.08)
+    move([sx - 0.005, sy, 0.2], speed=0.08)
     carried = b.granules_status()
     assert carried["source_g"] < carried["total_g"] - 3, carried   # grains left the bowl
-    move(np.array([tx, ty, 0.15]) - pitch(0.5) @ cup, pitch(0.5), speed=0.15)
-    move(np.array([tx, ty, 0.07]) - pitch(-1.8) @ cup, pitch(-1.8), settle=1.5)
+    move(np.array([tx, ty, 0.13]) - pitch(0.5) @ cup, pitch(0.5), speed=0.2)
+    move(np.array([tx, ty, 0.07]) - pitch(-1.8) @ cup, pitch(-1.8), settle=1.0)
     poured = b.granules_status()
     assert poured["target_g"] >= 3, poured
     assert poured["target_g"] + poured["source_g"] <= poured["total_g"]

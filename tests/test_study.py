@@ -199,7 +199,7 @@ def _answer_in_browser(url: str, answers: dict[str, int], done: threading.Event)
 def test_a_scripted_operator_completes_a_short_study(tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_CACHE_HOME", str(cache_home()))     # the session's mesh cache
     robot = RobotModel.load("panda")
-    plan = StudyPlan.make("P01", trials=1, practice_s=2.0, time_limits_s=(15.0, 3.0))
+    plan = StudyPlan.make("P01", trials=1, practice_s=1.0, time_limits_s=(10.0, 2.0))
     seed = plan.tasks[0].trial_seeds[0]
     start, end, d = _push_plan(seed)
     opts = StudyOptions(participant="P01", out=tmp_path, insecure=True, xr_port=0, port=0,
@@ -268,7 +268,7 @@ def test_a_scripted_operator_completes_a_short_study(tmp_path, monkeypatch):
         ("stack10", "1", str(seed)), ("rice", "1", str(plan.tasks[1].trial_seeds[0]))]
     stack = rows[0]
     assert float(stack["score"]) >= 1 and stack["unit"] == "cubes", rows
-    assert float(stack["time_s"]) == pytest.approx(15.0, abs=0.5), rows
+    assert float(stack["time_s"]) == pytest.approx(10.0, abs=0.5), rows
     assert rows[1]["unit"] == "g" and float(rows[1]["max_score"]) == 32.0
     assert pq.read_table(out / "results.parquet").num_rows == 2
     assert (out / "trials.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
