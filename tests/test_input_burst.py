@@ -4,7 +4,7 @@ follower process, a leader process (tests/leader_child.py) and the operator in t
 - A burst of 20,000 malformed and 3,000 valid events on `leader/input`: every one the network
   delivered is counted as received, and received = applied + coalesced + refused, by reason;
   the follower is never misjudged (no lock).
-- The leader process stopped (SIGSTOP) for 0.8 s while the operator drags with stamped events:
+- The leader process stopped (SIGSTOP) for 1 s while the operator drags with stamped events:
   poses from the stall are coalesced or refused `stale`, none is applied later than the stall
   plus two command periods, the grasp holds, and the arm goes to where the hand is now.
 """
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -29,8 +30,9 @@ from waiting import wait_until
 
 HERE = Path(__file__).parent
 PERIOD_S = 0.02            # the leader's command period (rate_hz 50)
-STALL_S = 0.8              # below the zenoh lease (1 s): a longer stop closes the leader's
-# link at the router, and the leader then rightly finds its follower's token gone
+STALL_S = 1.0              # below the zenoh lease (LinkConfig.lease_ms, 2.5 s): a stop longer
+# than the lease closes the leader's link, and the leader then rightly finds its follower gone
+TOKEN_GONE = re.compile(r"leader token [0-9a-f]+ gone")   # the follower's log line
 
 
 class LeaderProcess:
@@ -167,13 +169,15 @@ def test_after_a_stall_the_arm_goes_where_the_hand_is_and_nothing_is_replayed_la
     ev0, rej0 = op.status()["input_events"], op.status()["rejected"]
     speed = np.array([0.0, 0.04, 0.0])                      # 40 mm/s, well under the limits
     stop = threading.Event()
-    hand = {"p": start}
+    hand = {"p": start, "sent": 0}
+    tokens_gone = len(TOKEN_GONE.findall(fp.log()))
 
     def drag() -> None:
         t0 = time.monotonic()
         while not stop.is_set():
             hand["p"] = start + speed * min(time.monotonic() - t0, 2.5)
             op.pose(hand["p"], grasp=True)
+            hand["sent"] += 1
             time.sleep(1 / 60)
 
     th = threading.Thread(target=drag)
@@ -193,6 +197,10 @@ def test_after_a_stall_the_arm_goes_where_the_hand_is_and_nothing_is_replayed_la
     assert st["sphere"] == "GRASPED" and not st["locked"], (st["fault_reason"], st["lock_reasons"])
     ev = {k: st["input_events"][k] - ev0[k] for k in ev0}
     stale = st["rejected"].get("stale", 0) - rej0.get("stale", 0)
+    # The link outlived the stall (no token of it went at the router) and lost none of the
+    # stall's poses: they reached the leader late, all at once.
+    assert len(TOKEN_GONE.findall(fp.log())) == tokens_gone, fp.log()[-2000:]
+    assert ev["received"] == hand["sent"], (ev, hand["sent"])
     assert ev["received"] == ev["applied"] + ev["coalesced"] + ev["refused"], ev
     assert ev["coalesced"] + stale >= 20, (ev, stale)        # the stall's poses were not replayed
     lags = [s["input_lag_ms"]["max"] for s in after if s.get("input_lag_ms")]
