@@ -10,12 +10,17 @@ from this process: JSON input events on `leader/input` at 60 Hz, each stamped wi
 (the leader dates it by that), as a headset would send them. The hand
 grasps the sphere at the end-effector's own pose (grasp offset = identity) and then:
 
-- steps: the hand turns 0.08 rad about the base's vertical axis (joint 1 alone), then 0.08 rad
-  about the tool axis (joint 7 alone), each after 0.2 s of silence (the leader's speed check then
-  reads 0.8 rad/s, under its 1 rad/s): t63 / t90 of each stage from the event;
-- drags at 0.2 rad/s, the same two motions: lag of each stage behind the hand, p50 (and p90 for
-  the measured joints) over the steady part (every sample's time minus the time the hand was at
-  that angle);
+- steps: the hand moves as joint 1 alone would move it by 0.08 rad (a turn about the base's
+  vertical axis), then as joint 7 alone would (a turn about the tool axis), each after 0.2 s of
+  silence (the leader's speed check then reads 0.8 rad/s, under its 1 rad/s): t63 / t90 of each
+  stage from the event;
+- drags at 0.2 rad/s, one per joint, in order: the hand's pose is the forward kinematics of that
+  joint alone turning (away from its nearer limit), so every joint is measured while it moves.
+  Lag of each stage behind the hand for that joint, p50 and p90 over the steady part (every
+  sample's time minus the time the hand was at that angle). The hand's angle is the project's
+  IK of the sent poses, as the leader solves them: a redundant arm may share a drag with other
+  joints (the Panda's IK moves joint 1 and 3 about half as fast as the hand's path), which
+  changes the joint's speed, not how far behind it runs;
 - stationary jitter: the hand still, with 0.5 mm rms position and 1 mrad rms rotation noise:
   rms motion of each stage / rms of the hand's own joint-space noise.
 
@@ -27,7 +32,7 @@ Peak target jerk and torque rate come from the follower's own 1 kHz peaks (`foll
 limits), over the whole run, against the Franka limits.
 
 Goal (#24): drag lag hand -> follower measured joints p50 <= 60 ms and p90 <= 80 ms at 0.2 rad/s
-with the default, jitter no worse than the paper's filter, peak jerk and torque rate within the
+on every joint with the default, jitter no worse than the paper's filter, peak jerk and torque rate within the
 Franka limits. The load average is printed with every table (numbers from a busy machine are
 not comparable).
 """
@@ -191,14 +196,14 @@ class Operator:
         self.pub.undeclare()
 
 
-def arc(ee: pin.SE3, angle: float) -> pin.SE3:
-    """The EE pose turned by `angle` about the base z axis (joint 1's axis)."""
-    return pin.SE3(pin.utils.rpyToMatrix(0.0, 0.0, angle), np.zeros(3)) * ee
+def away_from_limit(model, q: np.ndarray, joint: int) -> float:
+    """+1 or -1: the direction in which `joint` has more room before its limit."""
+    return 1.0 if model.q_max[joint] - q[joint] >= q[joint] - model.q_min[joint] else -1.0
 
 
-def twist(ee: pin.SE3, angle: float) -> pin.SE3:
-    """The EE pose turned by `angle` about its own z axis (joint 7's axis for the Panda TCP)."""
-    return ee * pin.SE3(pin.utils.rpyToMatrix(0.0, 0.0, angle), np.zeros(3))
+def along(model, q: np.ndarray, joint: int, angle: float) -> pin.SE3:
+    """The EE pose (base frame) with `joint` alone turned by `angle` from `q`."""
+    return model.fk(q + angle * np.eye(len(q))[joint])
 
 
 # ------------------------------------------------------------------ metrics
@@ -279,6 +284,7 @@ def run_config(model, smoothing: str, gains: str, ff: bool, drag_s: float, tmp: 
                                               st["ee"]["wxyz"][0]]))
             ee = base.inverse() * ee_w
             q0 = np.array(st["q"])
+            n = len(q0)
             op = Operator(session, keys, base)
             op.play(lambda t: ee, 0.3)                        # grasp and hold
             obs.watch_locks = True
@@ -289,20 +295,25 @@ def run_config(model, smoothing: str, gains: str, ff: bool, drag_s: float, tmp: 
                                                  rng.normal(0, 5e-4, 3)), 3.0)
             phases["jitter"] = (t0, time.time_ns() * 1e-9)
             op.play(lambda t: ee, 0.5)
+            # The hand's path in joint space, from the follower's joints (poses by FK; the
+            # grasp offset is the identity, so the hand's pose is the EE's).
+            q_path = q0.copy()
             pose = ee
-            for name, move, seconds in (("step j1", arc, 1.5), ("step j7", twist, 2.5)):
+            for joint, seconds in ((0, 1.5), (n - 1, 2.5)):
                 time.sleep(0.2)
-                start_pose = pose
                 t0 = time.time_ns() * 1e-9
-                pose = move(start_pose, STEP_RAD)
+                angle = away_from_limit(model, q_path, joint) * STEP_RAD
+                pose = along(model, q_path, joint, angle)
+                q_path = q_path + angle * np.eye(n)[joint]
                 op.play(lambda t, p=pose: p, seconds)
-                phases[name] = (t0, time.time_ns() * 1e-9)
-            for name, move in (("drag j1", arc), ("drag j7", twist)):
-                start_pose = pose
+                phases[f"step j{joint + 1}"] = (t0, time.time_ns() * 1e-9)
+            for joint in range(n):
                 t0 = time.time_ns() * 1e-9
-                op.play(lambda t, s=start_pose, m=move: m(s, DRAG_RAD_S * t), drag_s)
-                pose = move(start_pose, DRAG_RAD_S * drag_s)
-                phases[name] = (t0, time.time_ns() * 1e-9)
+                speed = away_from_limit(model, q_path, joint) * DRAG_RAD_S
+                op.play(lambda t, q=q_path, j=joint, v=speed: along(model, q, j, v * t), drag_s)
+                pose = along(model, q_path, joint, speed * drag_s)
+                q_path = q_path + speed * drag_s * np.eye(n)[joint]
+                phases[f"drag j{joint + 1}"] = (t0, time.time_ns() * 1e-9)
                 op.play(lambda t, p=pose: p, 0.5)
             obs.watch_locks = False
             op.send(pose, grasp=False)
@@ -322,10 +333,10 @@ def run_config(model, smoothing: str, gains: str, ff: bool, drag_s: float, tmp: 
     sent_t = np.array([t for t, _ in op.sent])
     q_hand = hand_joints(model, [p for _, p in op.sent], q0)
     res = {"config": f"{smoothing} + {gains} + {'ff' if ff else 'no ff'}", "status": f_status,
-           "leader": leader_status,
+           "leader": leader_status, "n": n,
            "locks": dict(obs.locks)}
     for name, (t0, t1) in phases.items():
-        joint = 0 if name.endswith("j1") else 6
+        joint = int(name.rsplit(" j", 1)[1]) - 1 if name.startswith(("step", "drag")) else 0
         sel = (sent_t >= t0 - 1e-3) & (sent_t <= t1 + 1e-3)
         tr, yr = sent_t[sel], q_hand[sel, joint]
         for stage in ("hand", *STAGES):
@@ -352,6 +363,28 @@ def run_config(model, smoothing: str, gains: str, ff: bool, drag_s: float, tmp: 
                 hand_rms = detrended_rms(sent_t[sel][hw], q_hand[sel][hw])
                 res[(name, stage)] = detrended_rms(t[w], y[w]) / hand_rms
     return res
+
+
+def drags(r: dict, stage: str = "measured", q: str | None = None) -> np.ndarray:
+    """The drag lag of `stage` per joint (p50, or the percentile named by `q`), ms."""
+    return np.array([r[(f"drag j{j + 1}", stage, *((q,) if q else ()))] for j in range(r["n"])])
+
+
+def worst(lags: np.ndarray) -> tuple[float, int]:
+    """The largest lag and its joint (1-based); nan when no joint was measured."""
+    if not np.isfinite(lags).any():
+        return math.nan, 0
+    j = int(np.nanargmax(lags))
+    return float(lags[j]), j + 1
+
+
+def span(x: np.ndarray, w: int = 9) -> str:
+    """`lo..hi` over the joints (one number when they agree to the digit)."""
+    x = x[np.isfinite(x)]
+    if len(x) == 0:
+        return f"{'-':>{w}}"
+    lo, hi = f"{x.min():.0f}", f"{x.max():.0f}"
+    return f"{lo if lo == hi else lo + '..' + hi:>{w}}"
 
 
 def fmt(x, w=6, d=0) -> str:
@@ -386,55 +419,61 @@ def main() -> int:
         print(f"running {smoothing} + {gains} + {'ff' if ff_on else 'no ff'} ...", flush=True)
         results.append(run_config(model, smoothing, gains, ff_on, args.drag_s, tmp))
     base = results[0]
+    n = base["n"]
     print(f"\nlag bench: hand -> follower measured joints, real processes, {os.cpu_count()} CPUs, "
-          f"events {EVENT_HZ:.0f} Hz, drag {DRAG_RAD_S} rad/s, step {STEP_RAD} rad; "
-          f"baseline = {base['config']}; load average {load_start:.1f} at the start, "
-          f"{os.getloadavg()[0]:.1f} now")
-    print(f"{'config':<32} {'j1 t63':>6} {'t90':>5} {'j7 t63':>6} {'t90':>5} {'drag j1':>7} "
-          f"{'p90':>5} {'drag j7':>7} {'p90':>5} {'ratio':>5} {'jitter':>6} {'ratio':>5} "
+          f"events {EVENT_HZ:.0f} Hz, drag {DRAG_RAD_S} rad/s on each joint in turn, step "
+          f"{STEP_RAD} rad; baseline = {base['config']}; load average {load_start:.1f} at the "
+          f"start, {os.getloadavg()[0]:.1f} now")
+    print(f"{'config':<32} {'j1 t63':>6} {'t90':>5} {f'j{n} t63':>6} {'t90':>5} {'drag p50':>8} "
+          f"{'p90':>5} {'ratio':>5} {'jitter':>6} {'ratio':>5} "
           f"{'jerk/lim':>8} {'dtau max':>8} {'clamped':>7}")
     for r in results:
         st = r["status"]["limits"]
         jerk = max(j / lm for j, lm in zip(st["peak_target_jerk_rad_s3"], lim.jerk_max_rad_s3))
-        s1, s7 = r[("step j1", "measured")], r[("step j7", "measured")]
-        d1, d7 = r[("drag j1", "measured")], r[("drag j7", "measured")]
+        s1, sn = r[("step j1", "measured")], r[(f"step j{n}", "measured")]
+        (d, dj), (p, pj) = worst(drags(r)), worst(drags(r, q="p90"))
         jit = r[("jitter", "measured")]
-        p1, p7 = r[("drag j1", "measured", "p90")], r[("drag j7", "measured", "p90")]
-        print(f"{r['config']:<32} {fmt(s1[0])} {fmt(s1[1], 5)} {fmt(s7[0])} {fmt(s7[1], 5)} "
-              f"{fmt(d1, 7, 1)} {fmt(p1, 5)} {fmt(d7, 7, 1)} {fmt(p7, 5)} "
-              f"{fmt(d1 / base[('drag j1', 'measured')], 5, 2)} "
+        print(f"{r['config']:<32} {fmt(s1[0])} {fmt(s1[1], 5)} {fmt(sn[0])} {fmt(sn[1], 5)} "
+              f"{fmt(d, 5)} j{dj} {fmt(p, 5)} {fmt(d / worst(drags(base))[0], 5, 2)} "
               f"{fmt(jit, 6, 3)} {fmt(jit / base[('jitter', 'measured')], 5, 2)} "
               f"{fmt(jerk, 8, 2)} {fmt(max(st['peak_torque_rate_nm_s']), 8)} "
               f"{st['torque_clamped_steps']:>7}")
-    print("(ms; drag = p50 lag behind the hand, p90 its 90th percentile; jitter = rms passed of "
+    print("(ms; drag p50 / p90 = the worst joint's median / 90th-percentile lag behind the hand "
+          "(that joint named), ratio = against the baseline's worst joint; jitter = rms passed of "
           "the hand's noise; jerk/lim = peak target jerk / Franka jerk limit, worst joint; "
           "dtau max = peak torque rate N m/s "
           f"(limit {max(lim.torque_rate_max_nm_s):.0f}); clamped = 1 kHz steps the torque limiter "
           "clamped)")
+    print(f"\ndrag lag per joint, hand -> measured joints, p50 / p90 ms "
+          f"(load average {os.getloadavg()[0]:.1f})")
+    print(f"{'config':<32} " + " ".join(f"{f'j{j + 1}':>9}" for j in range(n)))
+    for r in results:
+        p50, p90 = drags(r), drags(r, q="p90")
+        print(f"{r['config']:<32} " + " ".join(f"{fmt(a, 4)}/{fmt(b, 4)}"
+                                               for a, b in zip(p50, p90)))
     today = results[1] if len(results) > 2 else base
+    order = ("hand", *STAGES)
 
-    def share(r, stage, joint):
-        """This stage's own part of the drag lag: its lag minus the previous stage's."""
-        order = ("hand", *STAGES)
+    def share(r, stage) -> np.ndarray:
+        """This stage's own part of the drag lag per joint: its lag minus the previous stage's."""
         prev = order[order.index(stage) - 1] if stage != "hand" else None
-        return (r[(f"drag {joint}", stage)] - (r[(f"drag {joint}", prev)] if prev else 0.0))
+        return drags(r, stage) - (drags(r, prev) if prev else 0.0)
 
     for r in results:
-        print(f"\nsplit by stage: {r['config']} (load average {os.getloadavg()[0]:.1f}); "
-              f"own = this stage's share of the drag lag, vs paper / vs today = that share minus "
-              f"the same stage's in {base['config']} / {today['config']}")
-        print(f"{'stage':<16} {'j1 t63':>6} {'t90':>5} {'j7 t63':>6} {'t90':>5} {'drag j1':>7} "
-              f"{'drag j7':>7} {'own j1':>6} {'own j7':>6} {'vs paper':>8} {'vs today':>8} "
-              f"{'jitter':>6}")
-        for stage in ("hand", *STAGES):
-            s1, s7 = r[("step j1", stage)], r[("step j7", stage)]
-            o1, o7 = share(r, stage, "j1"), share(r, stage, "j7")
-            vp = (o1 - share(base, stage, "j1"), o7 - share(base, stage, "j7"))
-            vt = (o1 - share(today, stage, "j1"), o7 - share(today, stage, "j7"))
-            print(f"{stage:<16} {fmt(s1[0])} {fmt(s1[1], 5)} {fmt(s7[0])} {fmt(s7[1], 5)} "
-                  f"{fmt(r[('drag j1', stage)], 7, 1)} {fmt(r[('drag j7', stage)], 7, 1)} "
-                  f"{fmt(o1, 6, 1)} {fmt(o7, 6, 1)} {fmt(vp[0], 4)}/{fmt(vp[1], 3)} "
-                  f"{fmt(vt[0], 4)}/{fmt(vt[1], 3)} {fmt(r[('jitter', stage)], 6, 3)}")
+        print(f"\nsplit by stage: {r['config']} (load average {os.getloadavg()[0]:.1f}); drag "
+              f"p50 per joint behind the hand; own = this stage's share of it, lowest..highest "
+              f"over the joints; vs paper / vs today = that share minus the same stage's in "
+              f"{base['config']} / {today['config']}, per joint, lowest..highest")
+        print(f"{'stage':<16} {'j1 t63':>6} {'t90':>5} {f'j{n} t63':>6} {'t90':>5} "
+              + " ".join(f"{f'j{j + 1}':>5}" for j in range(n))
+              + f" {'own':>9} {'vs paper':>9} {'vs today':>9} {'jitter':>6}")
+        for stage in order:
+            s1, sn = r[("step j1", stage)], r[(f"step j{n}", stage)]
+            own = share(r, stage)
+            print(f"{stage:<16} {fmt(s1[0])} {fmt(s1[1], 5)} {fmt(sn[0])} {fmt(sn[1], 5)} "
+                  + " ".join(fmt(x, 5) for x in drags(r, stage))
+                  + f" {span(own)} {span(own - share(base, stage))} "
+                  f"{span(own - share(today, stage))} {fmt(r[('jitter', stage)], 6, 3)}")
     print()
     for r in results:
         st = r["leader"] or {}
