@@ -7,7 +7,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 from ar_puppeteer.core.robot_model import RobotModel
-from ar_puppeteer.inputs.drag_clock import MAX_LEAD_S, UPDATE_FLOOR_S, DragClock
+from ar_puppeteer.inputs.drag_clock import MAX_LEAD_S, UPDATE_FLOOR_S, DragAnchor, DragClock
 from ar_puppeteer.inputs.events import InputEvent
 from ar_puppeteer.leader.teleop import FollowerView, Teleop
 from ar_puppeteer.core.state import FollowerState
@@ -63,3 +63,58 @@ def test_a_slow_drag_from_a_slow_browser_is_no_fast_move():
         results[name] = _drag(teleop, follower, times, arrivals, ee, 0.015)
     assert results["arrival"] is not None and "too fast" in results["arrival"], results
     assert results["drag clock"] is None, results
+
+
+def test_the_anchor_measures_a_drag_from_its_first_update():
+    a = DragAnchor()
+    assert a.update(1, [1.0, 2.0, 3.0]) is None                   # never started: nothing
+    assert a.start(1, [0.3, 0.0, 0.5]) == pytest.approx([0.3, 0.0, 0.5])
+    assert a.update(1, [9.0, 9.0, 9.0]) == pytest.approx([0.3, 0.0, 0.5])     # the anchor
+    assert a.update(1, [9.0, 9.01, 9.02]) == pytest.approx([0.3, 0.01, 0.52])
+    assert a.active(1) and not a.active(2)
+    a.end(1)
+    assert a.update(1, [9.0, 9.0, 9.0]) is None and not a.active(1)
+
+
+def test_the_motion_before_a_drag_was_promoted_is_no_fast_move():
+    """A page at 4 frames/s, the hand pulling 0.1 m/s along +y: viser promotes the press to a
+    drag on the first rendered move (0.25 s after the press; the start reports the click
+    point), and the first update, a throttle period later, carries everything since the press
+    (30 mm), then 25 mm per frame. Measured from the click it reads 0.6 m/s for 50 ms and
+    faults; measured from the first update (DragAnchor) every step is the hand's real speed, and
+    the arm ends where the pointer's motion since then says."""
+    robot = RobotModel.load("panda")
+    q0 = robot.q_rest.copy()
+    state = FollowerState(q=q0, qdot=np.zeros(7), gripper_m=0.04, stamp_ns=0, received_s=0.0,
+                          seq=1)
+    follower = FollowerView(state, alive=True)
+    click = np.array([1.0, 1.0, 1.0])                   # a point on viser's drag plane
+    t_start = 0.25
+    points = [(t_start + UPDATE_FLOOR_S, click + [0.0, 0.030, 0.0])]
+    points += [(t_start + UPDATE_FLOOR_S + 0.25 * k, click + [0.0, 0.030 + 0.025 * k, 0.0])
+               for k in range(1, 5)]
+    out = {}
+    for name in ("from the click", "anchored"):
+        teleop = Teleop(robot)
+        teleop.advance(0.0)
+        teleop.step(0.0, [], follower)
+        centre = robot.fk(teleop.arm.q, robot.new_data()).translation.copy()
+        clock, anchor = DragClock(), DragAnchor()
+        t = clock.start(1, t_start)
+        anchor.start(1, centre)
+        teleop.advance(t)
+        teleop.step(t, [InputEvent(source="viser:1", pose=pin.SE3(np.eye(3), centre),
+                                   grasp=True, t_s=t)], follower)
+        assert teleop.grasp.state.value == "GRASPED"
+        for arrival, p in points:
+            where = (centre + (p - click) if name == "from the click"
+                     else anchor.update(1, p))
+            t = clock.time(1, arrival)
+            teleop.advance(arrival)
+            teleop.step(arrival, [InputEvent(source="viser:1", pose=pin.SE3(np.eye(3), where),
+                                             grasp=True, t_s=t)], follower)
+        out[name] = (teleop.grasp.fault_reason,
+                     robot.fk(teleop.goal_q, robot.new_data()).translation - centre)
+    assert out["from the click"][0] is not None and "too fast" in out["from the click"][0], out
+    assert out["anchored"][0] is None, out
+    assert out["anchored"][1] == pytest.approx([0.0, 0.1, 0.0], abs=1e-3)   # 4 x 25 mm

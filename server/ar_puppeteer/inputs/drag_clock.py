@@ -1,4 +1,5 @@
-"""`DragClock`: sample times for desktop drags, as truthful as viser 1.1.1 lets them be.
+"""`DragClock` and `DragAnchor`: sample times and positions for desktop drags, as truthful as
+viser 1.1.1 lets them be.
 
 viser's drag messages (`SceneNodeDragMessage`, `TransformControlsUpdateMessage`) carry no time
 of the browser's: the headset's frame time has no desktop equivalent there, and the server only
@@ -14,9 +15,22 @@ a lower bound of the real spacing, not the browser's clock: a page slower than 2
 second still reads faster than it moved (a 1 fps page moving 25 mm per update reads 0.5 m/s),
 but a burst can no longer read faster than 50 ms per update. The lead this builds over the
 arrival is capped at `MAX_LEAD_S`, so a long burst cannot date a drag far in the future.
+
+Where a drag's motion is measured from: viser's `start` message reports the click point, but
+viser promotes a press to a drag only once the pointer has moved more than 3 px, and its first
+`update` comes with the next pointer move. So the first update carries all the motion since the
+press (twice a regular step in a smooth page; in a slow page, whose pointer moves are coalesced
+into one per rendered frame, everything the hand did before the page caught up), while the
+server can date it only one throttle period after the start: a slow drag then read as a fast
+move ("too fast: panda_joint2 3.28 rad/s") and the grasp faulted.
+`DragAnchor` measures the pointer's motion from its first update instead; the grasp offset
+absorbs what came before it (a few pixels in a smooth page), and every step the leader judges
+lies between two positions the page sent one after the other.
 """
 
 from __future__ import annotations
+
+import numpy as np
 
 UPDATE_FLOOR_S = 0.05     # viser 1.1.1's client: one drag update per 50 ms at most
 MAX_LEAD_S = 0.5          # an update is never dated more than this after its arrival
@@ -44,3 +58,35 @@ class DragClock:
 
     def end(self, client: int) -> None:
         self._last.pop(client, None)
+
+
+class DragAnchor:
+    """Per client: `start` with the EE position at the drag's start (returns it: the grasp
+    pose), `update` with each drag point (returns the position to send: the start's EE plus
+    the pointer's motion since the drag's first update; None for a drag it never saw start),
+    `end` at its end."""
+
+    def __init__(self):
+        self._drags: dict[int, tuple[np.ndarray | None, np.ndarray]] = {}  # (first point, centre)
+
+    def start(self, client: int, centre) -> np.ndarray:
+        centre = np.array(centre, dtype=float)
+        self._drags[client] = (None, centre)
+        return centre.copy()
+
+    def active(self, client: int) -> bool:
+        return client in self._drags
+
+    def update(self, client: int, point) -> np.ndarray | None:
+        drag = self._drags.get(client)
+        if drag is None:
+            return None
+        point = np.array(point, dtype=float)
+        first, centre = drag
+        if first is None:
+            first = point
+            self._drags[client] = (first, centre)
+        return centre + (point - first)
+
+    def end(self, client: int) -> None:
+        self._drags.pop(client, None)

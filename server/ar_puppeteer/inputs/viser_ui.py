@@ -39,7 +39,7 @@ import pinocchio as pin
 
 from ar_puppeteer.core import frames
 from ar_puppeteer.inputs.base import InputDevice
-from ar_puppeteer.inputs.drag_clock import DragClock
+from ar_puppeteer.inputs.drag_clock import DragAnchor, DragClock
 from ar_puppeteer.inputs.events import InputEvent
 from ar_puppeteer.inputs.viser_cameras import ViserCameras
 from ar_puppeteer.inputs.viser_plots import LivePlots
@@ -168,7 +168,7 @@ class ViserUi(InputDevice):
         self.gizmo = scene.add_transform_controls("/gizmo", scale=0.18, depth_test=False,
                                                   disable_sliders=True, visible=False,
                                                   position=status.ee.position, wxyz=status.ee.wxyz)
-        self._drag: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # client -> (p0, centre0)
+        self.drag_anchor = DragAnchor()   # where each client's drag is measured from
         self._gizmo_active = False
         self._held_lock = threading.Lock()
         self._held: dict[int, tuple[pin.SE3, float]] = {}   # client -> (pose, last sent)
@@ -221,23 +221,24 @@ class ViserUi(InputDevice):
         async def _(event) -> None:
             cid = event.client_id
             arrival = time.monotonic()
-            p = np.asarray(event.end_position, dtype=float)
             if event.phase == "start":
-                centre = np.asarray(self.leader.status().ee.position, dtype=float)
-                self._drag[cid] = (p, centre)
-                self.drag_clock.start(cid, arrival)
-            start = self._drag.get(cid)
-            if start is None:
+                centre = self.drag_anchor.start(cid, self.leader.status().ee.position)
+                self.drag_events += 1
+                self._submit(cid, t_s=self.drag_clock.start(cid, arrival),
+                             pose=pin.SE3(np.eye(3), centre), grasp=True)
+                return
+            if not self.drag_anchor.active(cid):
                 return
             self.drag_events += 1
-            pose = pin.SE3(np.eye(3), start[1] + (p - start[0]))
             if event.phase == "end":
                 # No pose on release: viser reports no hover, so the sphere goes back to IDLE.
-                self._drag.pop(cid, None)
+                self.drag_anchor.end(cid)
                 self.drag_clock.end(cid)
                 self._submit(cid, pose=None, grasp=False)
             else:
-                self._submit(cid, t_s=self.drag_clock.time(cid, arrival), pose=pose, grasp=True)
+                position = self.drag_anchor.update(cid, event.end_position)
+                self._submit(cid, t_s=self.drag_clock.time(cid, arrival),
+                             pose=pin.SE3(np.eye(3), position), grasp=True)
 
         @self.gizmo.on_update
         async def _(event) -> None:
@@ -262,7 +263,7 @@ class ViserUi(InputDevice):
 
         @server.on_client_disconnect
         async def _(client) -> None:
-            self._drag.pop(client.client_id, None)
+            self.drag_anchor.end(client.client_id)
             self._submit(client.client_id, disconnect=True)
 
     def _build_gui(self) -> None:
