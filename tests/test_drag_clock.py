@@ -118,3 +118,48 @@ def test_the_motion_before_a_drag_was_promoted_is_no_fast_move():
     assert out["from the click"][0] is not None and "too fast" in out["from the click"][0], out
     assert out["anchored"][0] is None, out
     assert out["anchored"][1] == pytest.approx([0.0, 0.1, 0.0], abs=1e-3)   # 4 x 25 mm
+
+
+def test_an_update_after_a_resent_pose_is_dated_a_floor_after_it():
+    c = DragClock()
+    c.start(1, 10.0)
+    assert c.time(1, 10.3) == pytest.approx(10.3)
+    c.hold(1, 10.55)                        # the UI re-sent the held pose at 10.55
+    assert c.time(1, 10.56) == pytest.approx(10.55 + UPDATE_FLOOR_S)
+    c.hold(2, 5.0)                          # no drag of client 2: nothing to date
+    assert c.time(2, 4.0) == 4.0
+
+
+def test_a_moving_drag_in_a_slow_page_is_no_fast_move_after_a_resent_pose():
+    """A page at 3 updates/s, 15 mm per update (45 mm/s): 0.25 s after each update the UI
+    re-sends the held pose (dated then), and the next update arrives 10 ms later. Dated on its
+    arrival, the step reads as made in one command period (0.75 m/s) and faults; with the
+    re-send noted by the drag clock it reads as made in 50 ms at most, and the drag goes on."""
+    robot = RobotModel.load("panda")
+    state = FollowerState(q=robot.q_rest.copy(), qdot=np.zeros(7), gripper_m=0.04, stamp_ns=0,
+                          received_s=0.0, seq=1)
+    follower = FollowerView(state, alive=True)
+    out = {}
+    for name in ("arrival", "held"):
+        teleop = Teleop(robot)
+        teleop.advance(0.0)
+        teleop.step(0.0, [], follower)
+        centre = robot.fk(teleop.arm.q, robot.new_data()).translation.copy()
+        clock = DragClock()
+        events = [(0.5, clock.start(1, 0.5), centre)]
+        for k in range(1, 6):
+            last = 0.5 + (k - 1) / 3
+            events.append((last + 0.25, last + 0.25, events[-1][2]))      # the re-sent pose
+            if name == "held":
+                clock.hold(1, last + 0.25)
+            arrival = last + 0.26
+            events.append((arrival, clock.time(1, arrival), centre + [0.0, 0.015 * k, 0.0]))
+        for now, t, where in events:
+            teleop.advance(now)
+            teleop.step(now, [InputEvent(source="viser:1", pose=pin.SE3(np.eye(3), where),
+                                         grasp=True, t_s=t)], follower)
+            if teleop.grasp.fault_reason:
+                break
+        out[name] = teleop.grasp.fault_reason
+    assert out["arrival"] is not None and "too fast" in out["arrival"], out
+    assert out["held"] is None, out

@@ -56,6 +56,14 @@ class DragClock:
         self._last[client] = t
         return t
 
+    def hold(self, client: int, t_s: float) -> None:
+        """The UI re-sent the drag's held pose dated `t_s` (a resting mouse is no silence):
+        the next update is dated at least a floor after it. In a slow page that update may
+        carry motion made before `t_s`, which the re-sent pose claimed had not happened; dated
+        on its arrival just after the re-send it read as a step made in one command period."""
+        if client in self._last:
+            self._last[client] = max(self._last[client], t_s)
+
     def end(self, client: int) -> None:
         self._last.pop(client, None)
 

@@ -211,6 +211,8 @@ class ViserUi(InputDevice):
             for cid, (pose, t) in list(self._held.items()):
                 if now - t >= HOLD_RESEND_S:
                     self._held[cid] = (pose, now)
+                    self.drag_clock.hold(cid, now)
+                    self.gizmo_clock.hold(cid, now)
                     self.emit(InputEvent(source=f"{self.source_prefix}{cid}", pose=pose,
                                          grasp=True, t_s=now))
 
