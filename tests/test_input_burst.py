@@ -192,7 +192,20 @@ def test_after_a_stall_the_arm_goes_where_the_hand_is_and_nothing_is_replayed_la
     finally:
         stop.set()
         th.join(5)
-    st = _quiet(op, 10.0)
+    sent = hand["sent"]
+
+    def all_in() -> dict | None:
+        # every pose sent has arrived (none was lost with the link) and was processed
+        st = op.status()
+        ev = st["input_events"]
+        return st if ev["pending"] == 0 and ev["received"] - ev0["received"] >= sent else None
+
+    try:
+        st = wait_until(all_in, 10.0, "every pose sent received and processed")
+    except AssertionError:
+        raise AssertionError(f"sent {sent}, leader counts since the grasp "
+                             f"{ {k: op.status()['input_events'][k] - ev0[k] for k in ev0} }"
+                             ) from None
     after = op.since(resumed)
     assert st["sphere"] == "GRASPED" and not st["locked"], (st["fault_reason"], st["lock_reasons"])
     ev = {k: st["input_events"][k] - ev0[k] for k in ev0}
@@ -200,7 +213,7 @@ def test_after_a_stall_the_arm_goes_where_the_hand_is_and_nothing_is_replayed_la
     # The link outlived the stall (no token of it went at the router) and lost none of the
     # stall's poses: they reached the leader late, all at once.
     assert len(TOKEN_GONE.findall(fp.log())) == tokens_gone, fp.log()[-2000:]
-    assert ev["received"] == hand["sent"], (ev, hand["sent"])
+    assert ev["received"] == sent, (ev, sent)
     assert ev["received"] == ev["applied"] + ev["coalesced"] + ev["refused"], ev
     assert ev["coalesced"] + stale >= 20, (ev, stale)        # the stall's poses were not replayed
     lags = [s["input_lag_ms"]["max"] for s in after if s.get("input_lag_ms")]
