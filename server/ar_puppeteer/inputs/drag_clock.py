@@ -19,13 +19,13 @@ arrival is capped at `MAX_LEAD_S`, so a long burst cannot date a drag far in the
 Where a drag's motion is measured from: viser's `start` message reports the click point, but
 viser promotes a press to a drag only once the pointer has moved more than 3 px, and its first
 `update` comes with the next pointer move. So the first update carries all the motion since the
-press (twice a regular step in a smooth page; in a slow page, whose pointer moves are coalesced
-into one per rendered frame, everything the hand did before the page caught up), while the
-server can date it only one throttle period after the start: a slow drag then read as a fast
-move ("too fast: panda_joint2 3.28 rad/s") and the grasp faulted.
-`DragAnchor` measures the pointer's motion from its first update instead; the grasp offset
-absorbs what came before it (a few pixels in a smooth page), and every step the leader judges
-lies between two positions the page sent one after the other.
+press (in the browser test at load 13: 30 mm where every later update carried 14 mm), while the
+server could date it only one throttle period after the start, or, after a re-sent held pose,
+one command period after that (`DragClock.hold`). `DragAnchor` measures the
+pointer's motion from its first update instead; the grasp offset absorbs what came before it (a
+few pixels), and every step the leader judges lies between two positions the page sent one after
+the other. Both rules answer one failure: that test's slow page (updates 0.25-1.8 s apart, the
+UI's re-sent pose between them) faulted its drags "too fast: panda_joint2 3.28 rad/s".
 """
 
 from __future__ import annotations

@@ -46,8 +46,8 @@ class LinkConfig:
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = False
     lease_ms: int = 2500  # a hung peer is declared gone after this (liveliness); longer than
-    # a stall the VM may impose, which would otherwise close the stalled side's own link
-    # (docs/protocol.md, "Lease"); not a safety deadline: the watchdog and state ages are
+    # the stalls a busy machine imposes, which would otherwise close the stalled side's own
+    # link (docs/protocol.md, "Lease"); no safety deadline (the watchdog and state ages are)
     role: str = "leader"  # whose certificate a tls/ session presents (security/pki.py ROLES)
     pki: Path | None = None  # PKI directory; None: $XDG_CONFIG_HOME/ar-puppeteer/pki
     credentials: Credentials | None = None  # explicit files (a lab's own CA); else the role's in `pki`
