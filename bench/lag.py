@@ -431,15 +431,16 @@ def main() -> int:
         st = r["status"]["limits"]
         jerk = max(j / lm for j, lm in zip(st["peak_target_jerk_rad_s3"], lim.jerk_max_rad_s3))
         s1, sn = r[("step j1", "measured")], r[(f"step j{n}", "measured")]
-        (d, dj), (p, pj) = worst(drags(r)), worst(drags(r, q="p90"))
+        (d, dj), p = worst(drags(r)), worst(drags(r, q="p90"))[0]
         jit = r[("jitter", "measured")]
         print(f"{r['config']:<32} {fmt(s1[0])} {fmt(s1[1], 5)} {fmt(sn[0])} {fmt(sn[1], 5)} "
               f"{fmt(d, 5)} j{dj} {fmt(p, 5)} {fmt(d / worst(drags(base))[0], 5, 2)} "
               f"{fmt(jit, 6, 3)} {fmt(jit / base[('jitter', 'measured')], 5, 2)} "
               f"{fmt(jerk, 8, 2)} {fmt(max(st['peak_torque_rate_nm_s']), 8)} "
               f"{st['torque_clamped_steps']:>7}")
-    print("(ms; drag p50 / p90 = the worst joint's median / 90th-percentile lag behind the hand "
-          "(that joint named), ratio = against the baseline's worst joint; jitter = rms passed of "
+    print("(ms; drag p50 = the worst joint's median lag behind the hand (that joint named), "
+          "p90 = the highest 90th percentile of any joint, ratio = p50 against the baseline's "
+          "worst joint; jitter = rms passed of "
           "the hand's noise; jerk/lim = peak target jerk / Franka jerk limit, worst joint; "
           "dtau max = peak torque rate N m/s "
           f"(limit {max(lim.torque_rate_max_nm_s):.0f}); clamped = 1 kHz steps the torque limiter "
