@@ -1,16 +1,20 @@
 """The elbow handle on the desktop: a second, smaller sphere at the elbow of a redundant arm.
 
 Only arms whose TOML names an `[model].elbow_frame` get one (`LeaderStatus.elbow` is not None).
-Dragging it works like the grasp sphere (drag start = press, drag end = release, drag points on
-a camera-facing plane added to the sphere's centre at the start) and sends events with
-`handle="elbow"`: the leader then swings the elbow in the null space of the hand's pose.
+Dragging it works like the grasp sphere (drag start = press, drag end = release; the drag is
+measured from its first update and dated by viser's throttle: `DragAnchor`, `DragClock`) and
+sends events with `handle="elbow"`: the leader then swings the elbow in the null space of the hand's pose.
 The callback only builds events (`drag`); the status drives position and colour (`apply`).
 """
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pinocchio as pin
+
+from ar_puppeteer.inputs.drag_clock import DragAnchor, DragClock
 
 ELBOW_SCALE = 0.6        # drawn radius / grasp radius: it must not hide the hand's sphere
 ELBOW_OPACITY = 0.45
@@ -25,7 +29,7 @@ class ViserElbow:
                                           color=palette.sphere["IDLE"], opacity=ELBOW_OPACITY,
                                           subdivisions=2, position=tuple(elbow["position"]),
                                           cast_shadow=False, receive_shadow=False)
-        self._drag: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # client -> (p0, centre0)
+        self.anchor, self.clock = DragAnchor(), DragClock()
         self._state = "IDLE"
         self._centre = np.asarray(elbow["position"], dtype=float)
         self.drag_events = 0
@@ -36,21 +40,24 @@ class ViserElbow:
 
     def drag(self, cid: int, phase: str, end_position) -> None:
         """One drag sample: start grasps at the elbow, update moves it, end lets go."""
-        p = np.asarray(end_position, dtype=float)
+        arrival = time.monotonic()
         if phase == "start":
             elbow = self.ui.leader.status().elbow
-            centre = self._centre if elbow is None else np.asarray(elbow["position"], dtype=float)
-            self._drag[cid] = (p, centre)
-        start = self._drag.get(cid)
-        if start is None:
+            centre = self.anchor.start(cid, self._centre if elbow is None else elbow["position"])
+            self.drag_events += 1
+            self.ui._submit(cid, t_s=self.clock.start(cid, arrival), pose=pin.SE3(np.eye(3), centre),
+                            grasp=True, handle="elbow")
+            return
+        if not self.anchor.active(cid):
             return
         self.drag_events += 1
         if phase == "end":
-            self._drag.pop(cid, None)
+            self.forget(cid)
             self.ui._submit(cid, pose=None, grasp=False, handle="elbow")
             return
-        pose = pin.SE3(np.eye(3), start[1] + (p - start[0]))
-        self.ui._submit(cid, pose=pose, grasp=True, handle="elbow")
+        position = self.anchor.update(cid, end_position)
+        self.ui._submit(cid, t_s=self.clock.time(cid, arrival), pose=pin.SE3(np.eye(3), position),
+                        grasp=True, handle="elbow")
 
     def apply(self, elbow: dict | None) -> None:
         """The status's elbow: the sphere's centre and its state's colour."""
@@ -66,4 +73,5 @@ class ViserElbow:
             self.sphere.color = colours.get(self._state, colours["IDLE"])
 
     def forget(self, cid: int) -> None:
-        self._drag.pop(cid, None)
+        self.anchor.end(cid)
+        self.clock.end(cid)
