@@ -36,7 +36,6 @@ from ar_puppeteer.core.grasp import SphereState
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.inputs.events import (QUEUE_FULL, STALE, InputEvent, InputEventError,
                                         check_event, one_shot)
-from ar_puppeteer.inputs.events import QUEUE_FULL, InputEvent, InputEventError, check_event
 from ar_puppeteer.inputs.camera_frames import LiveCameras
 from ar_puppeteer.inputs.zenoh_input import ZenohInput
 from ar_puppeteer.leader import health
