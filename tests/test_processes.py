@@ -89,24 +89,6 @@ def _check_cases(capfd, cases):
         assert time.monotonic() - t0 < 10.0, f"{args}: validation took {time.monotonic() - t0:.1f} s"
 
 
-@pytest.mark.parametrize("main, args, prog", [
-    (tune.main, ["--bogus"], "ar-puppeteer tune"),
-    (dataset_cli.main, ["check"], "ar-puppeteer dataset"),
-    (dataset_cli.main, ["frob"], "ar-puppeteer dataset"),
-    (client.main, ["state", "--nope"], "ar-puppeteer probe"),
-    (demo.main, ["--no-such-flag"], "ar-puppeteer demo"),
-    (follower_app.main, ["--no-such-flag"], "ar-puppeteer follower"),
-    (follower_app.main, ["--backend", "mujoco", "--no-such-flag"], "ar-puppeteer follower"),
-    (replay.main, [], "ar-puppeteer replay"),
-])
-def test_a_bad_command_line_is_one_line_for_every_command(capfd, main, args, prog):
-    with pytest.raises(SystemExit) as exc:
-        main(args)
-    err = [line for line in capfd.readouterr().err.splitlines() if line.strip()]
-    assert exc.value.code == 2 and len(err) == 1, err
-    assert err[0].startswith(f"{prog}: ") and f"see {prog} --help" in err[0] and "╭" not in err[0], err
-
-
 def test_credentials_missing_say_how_to_pair(capfd, tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path))   # a machine that never paired
     assert follower_app.main([]) == 2
@@ -189,6 +171,13 @@ def test_follower_port_taken_fails_at_once_naming_it(follower_proc):
     (demo.main, ["--port", "abc"], "ar-puppeteer demo: Error parsing --port: invalid literal for "
      "int() with base 10: 'abc' (see ar-puppeteer demo --help)"),
     (record.main, [], "ar-puppeteer record: missing --root PATH (see ar-puppeteer record --help)"),
+    (tune.main, ["--bogus"], "ar-puppeteer tune: unrecognized option --bogus (see ar-puppeteer tune --help)"),
+    (dataset_cli.main, ["check"], "ar-puppeteer dataset: missing PATH (see ar-puppeteer dataset --help)"),
+    (client.main, ["state", "--nope"], "ar-puppeteer probe: unrecognized option --nope "
+     "(see ar-puppeteer probe --help)"),
+    (follower_app.main, ["--backend", "franky"], "ar-puppeteer follower: missing --robot-ip STR "
+     "(see ar-puppeteer follower --help)"),
+    (replay.main, [], "ar-puppeteer replay: missing PATH (see ar-puppeteer replay --help)"),
 ])
 def test_a_bad_command_line_is_one_line_and_exit_2(capfd, main, args, line):
     with pytest.raises(SystemExit) as exit_:

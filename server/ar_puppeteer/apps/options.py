@@ -186,27 +186,52 @@ def check_file(flag: str, path) -> Path:
     return Path(path)
 
 
-_BOX = "╭╮╰╯│─┌┐└┘├┤"
+_RULE = set("╭╮╰╯│─┌┐└┘├┤- ")
 
 
 def _one_line(rendered: str, prog: str) -> str:
-    """tyro's boxed parse error as one line: each box's message (the part above its first rule),
-    plus the unrecognized options, without the help text under a flag."""
+    """tyro's parse error as one line: each block's message (the part between its title and its
+    first rule), plus the unrecognized options, without the help text under a flag. tyro draws
+    blocks as boxes (╭─ title ─╮ │ text │) on a UTF-8 stream and as a title over `----` rules
+    otherwise; both read the same here."""
+    rows: list[tuple[str, int, str]] = []         # (kind, indent, text): title, rule or text
+    boxed = "╭" in rendered
+    for raw in rendered.splitlines():
+        line = raw.rstrip().rstrip("│╮╯").rstrip()
+        if line.lstrip().startswith("│"):
+            line = line.replace("│", " ", 1)
+        if not line.strip():
+            continue
+        if boxed and "╭" in line:
+            rows.append(("title", 0, ""))
+        elif set(line) <= _RULE:
+            rows.append(("rule", 0, ""))
+        else:
+            rows.append(("text", len(line) - len(line.lstrip()), line.strip()))
+    if not boxed:       # a title is a text row right before a rule, outside a block's message
+        in_message = False
+        for i, (kind, _, _) in enumerate(rows):
+            if kind == "rule":
+                in_message = not in_message and i > 0 and rows[i - 1][0] == "title"
+            elif kind == "text" and not in_message and i + 1 < len(rows) and rows[i + 1][0] == "rule":
+                rows[i] = ("title", 0, "")
     parts: list[str] = []
-    for box in rendered.split("╭")[1:]:
-        segments: list[list[str]] = [[]]
-        for raw in box.splitlines()[1:]:
-            line = raw.strip().strip("│╰╯").rstrip()
-            if not line.strip() or set(line.strip()) <= set(_BOX):
-                if line.strip().startswith("─"):     # a rule: the message part ends
-                    segments.append([])
-                continue
-            if len(line) - len(line.lstrip()) >= 6:    # a flag's help text
-                continue
-            segments[-1].append(line.strip())
-        for i, seg in enumerate(segments):
-            if seg and (i == 0 or seg[0].startswith("Unrecognized")):
-                parts.append(" ".join(seg))
+    segments: list[list[tuple[int, str]]] = []
+    previous = ""
+    for kind, indent, text in rows + [("title", 0, "")]:
+        kind, previous = ("skip" if kind == "rule" and previous == "title" else kind), kind
+        if kind == "skip":        # the rule under a plain title
+            continue
+        if kind == "title":
+            for j, seg in enumerate(segments):
+                if seg and (j == 0 or seg[0][1].startswith("Unrecognized")):
+                    base = seg[0][0]
+                    parts.append(" ".join(t for ind, t in seg if ind - base < 6))  # not help text
+            segments = [[]]
+        elif kind == "rule":
+            segments.append([])
+        elif segments:
+            segments[-1].append((indent, text))
     text = "; ".join(parts) or "invalid command line"
     text = re.sub(r"Missing from [^:]*:", "missing", text).replace("Unrecognized options:",
                                                                       "unrecognized option")
