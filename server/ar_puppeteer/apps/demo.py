@@ -200,7 +200,9 @@ def main(argv: list[str] | None = None) -> int:
         opts = cli(DemoOptions, argv, prog)
         try:
             opts.setup_logging()
-            opts.check_robot()
+            pair = opts.pair()
+            if pair is None:
+                opts.check_robot()
             opts.check_ui()
             check_port("--follower-port", opts.follower_port)
             if opts.backend not in SIM_BACKENDS:
@@ -212,11 +214,26 @@ def main(argv: list[str] | None = None) -> int:
                                   "(another demo or follower?); use another port, or 0 for a free one")
             if not opts.insecure:
                 ensure_pki(opts.pki)
-            port = opts.follower_port or free_port()
             follower_id = f"demo-{secrets.token_hex(4)}"
-            endpoint = f"{'tcp' if opts.insecure else 'tls'}/127.0.0.1:{port}"
+            # One follower process per arm (a pair: each its own port, keys, id and watchdog).
+            if pair is None:
+                followers = [(opts.robot, opts.prefix, opts.follower_port or free_port(),
+                              follower_id)]
+            else:
+                from ar_puppeteer.apps.bimanual import arm_follower_id
+
+                followers = [(str(arm.robot.toml_path), pair.arm_prefix(opts.prefix, arm.name),
+                              opts.follower_port + i if opts.follower_port else free_port(),
+                              arm_follower_id(follower_id, arm.name))
+                             for i, arm in enumerate(pair.arms)]
+                for _, _, port, _ in followers[1:]:
+                    if opts.follower_port and port_taken("127.0.0.1", port):
+                        raise ConfigError(f"--follower-port: {port} (for arm 2 of the pair) is "
+                                          "in use on 127.0.0.1; use other ports, or 0")
+            endpoints = tuple(f"{'tcp' if opts.insecure else 'tls'}/127.0.0.1:{port}"
+                              for _, _, port, _ in followers)
             leader_opts = LeaderOptions(
-                robot=opts.robot, connect=(endpoint,), prefix=opts.prefix, host=opts.host,
+                robot=opts.robot, connect=endpoints, prefix=opts.prefix, host=opts.host,
                 port=opts.port, rate_hz=opts.rate_hz, xr_port=opts.xr_port, xr_host=opts.xr_host,
                 insecure=opts.insecure, pki=opts.pki,
                 auto_realign_s=opts.auto_realign_s if opts.auto_realign_s and opts.auto_realign_s > 0
@@ -226,16 +243,18 @@ def main(argv: list[str] | None = None) -> int:
         except ArPuppeteerError as exc:
             return fail(prog, exc)
         log_dir = Path(tempfile.mkdtemp(prefix="ar-puppeteer-demo-"))
-        supervisor = FollowerSupervisor(opts.robot, opts.prefix, port, log_dir, opts.max_restarts,
-                                        insecure=opts.insecure, pki_dir=opts.pki,
-                                        follower_id=follower_id, backend=opts.backend,
-                                        backend_args=follower_backend_args(opts))
+        supervisors = [FollowerSupervisor(robot, prefix, port, log_dir, opts.max_restarts,
+                                          insecure=opts.insecure, pki_dir=opts.pki,
+                                          follower_id=fid, backend=opts.backend,
+                                          backend_args=follower_backend_args(opts))
+                       for robot, prefix, port, fid in followers]
         try:
             return run_leader(leader_opts, signals=signals)
         except ArPuppeteerError as exc:
             return fail(prog, exc)
         finally:
-            supervisor.close()
+            for supervisor in supervisors:
+                supervisor.close()
 
 
 if __name__ == "__main__":

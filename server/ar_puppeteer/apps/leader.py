@@ -83,7 +83,8 @@ class LeaderOptions(LogOptions, SecurityOptions, UiOptions, ConnectOptions, Robo
 
     def check(self) -> Secured:
         """Everything checkable before starting; the checked endpoints and credentials."""
-        self.check_robot()
+        if self.pair() is None:
+            self.check_robot()
         self.check_ui()
         if self.zenoh_mode not in ("client", "peer"):
             raise ConfigError(f"--zenoh-mode {self.zenoh_mode!r} is not one of client, peer")
@@ -103,7 +104,7 @@ class LeaderOptions(LogOptions, SecurityOptions, UiOptions, ConnectOptions, Robo
         return self.check_security("leader", self.connect)
 
 
-def _warn_exposed(what: str, host: str) -> None:
+def warn_exposed(what: str, host: str) -> None:
     if host in _ALL_INTERFACES:
         msg = (f"WARNING: the {what} listens on all interfaces ({host!r}): anyone on the network "
                "can open it and move the robot. Use --host 127.0.0.1 unless you mean it.")
@@ -118,6 +119,11 @@ def run_leader(opts: LeaderOptions, stop: threading.Event | None = None,
     """Run until `stop` is set (or, with `signals`, SIGINT/SIGTERM once up). Returns an exit
     code; ArPuppeteerError when it cannot start (a bad option, the headset port taken)."""
     sec = opts.check()   # before the heavy imports: a bad option answers at once
+    pair = opts.pair()
+    if pair is not None:
+        from ar_puppeteer.apps.bimanual import run_pair_leader
+
+        return run_pair_leader(opts, pair, sec, stop, on_ready, banner, signals)
     from ar_puppeteer.core.robot_model import RobotModel
     from ar_puppeteer.inputs.viser_ui import ViserUi
     from ar_puppeteer.leader.loop import Leader, LeaderConfig
@@ -128,12 +134,12 @@ def run_leader(opts: LeaderOptions, stop: threading.Event | None = None,
     robot = RobotModel.load(opts.robot)
     keys = Keys(opts.prefix, robot.config.name)
     link = sec.link(opts.zenoh_mode, follower_id=opts.expect_follower_id)
-    _warn_exposed("leader UI", opts.host)
+    warn_exposed("leader UI", opts.host)
     realign = opts.auto_realign_s if opts.auto_realign_s else None
     with Leader(robot, link, keys, LeaderConfig(rate_hz=opts.rate_hz,
                                                 auto_realign_after_s=realign)) as leader:
         with ViserUi(leader, host=opts.host, port=opts.port, palette=opts.palette) as ui:
-            xr = _start_xr(leader, opts)
+            xr = start_xr(leader, opts)
             try:
                 if signals is not None:
                     signals.running(stop)
@@ -152,7 +158,7 @@ def run_leader(opts: LeaderOptions, stop: threading.Event | None = None,
     return 0
 
 
-def _start_xr(leader, opts: LeaderOptions):
+def start_xr(leader, opts: LeaderOptions):
     """The headset server, if asked for and installed; a failure never stops the desktop UI."""
     if opts.xr_port == 0:
         return None
@@ -162,7 +168,7 @@ def _start_xr(leader, opts: LeaderOptions):
         log.warning("headset server not available (%s); desktop UI only", exc)
         return None
     host = opts.xr_host if opts.xr_host is not None else opts.host
-    _warn_exposed("headset server", host)
+    warn_exposed("headset server", host)
     try:
         xr = XrServer(leader, host=host, port=opts.xr_port, cert=opts.cert, key=opts.key,
                       token=opts.token, palette=opts.palette)

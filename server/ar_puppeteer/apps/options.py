@@ -43,6 +43,12 @@ class RobotOptions:
         robot = load_robot(self.robot)
         return robot, Keys(self.prefix, robot.name)
 
+    def pair(self):
+        """The bimanual config when `--robot` names one (urdf/pairs/<name>.toml), else None."""
+        from ar_puppeteer.core.pair import is_pair, load_pair
+
+        return load_pair(self.robot) if is_pair(self.robot) else None
+
 
 @dataclass(frozen=True)
 class Secured:

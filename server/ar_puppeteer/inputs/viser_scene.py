@@ -31,8 +31,9 @@ class ViserScene:
 
     MOVED = 1e-5     # m or quaternion units: smaller changes are not sent
 
-    def __init__(self, scene_api):
+    def __init__(self, scene_api, root: str = ROOT):
         self.api = scene_api
+        self.root = root
         self.nodes: dict = {}           # body name -> viser handle
         self._key = None
         self._sent: dict[str, tuple] = {}
@@ -88,7 +89,7 @@ class ViserScene:
         alpha = float(body["rgba"][3]) if len(body["rgba"]) > 3 else 1.0
         if alpha < 1.0:
             kw["opacity"] = alpha
-        path = f"{ROOT}/{name}"
+        path = f"{self.root}/{name}"
         if shape == "box":
             return self.api.add_box(path, dimensions=tuple(size), **kw)
         if shape == "sphere":

@@ -128,7 +128,11 @@ class ViserUi(InputDevice):
 
     def __init__(self, leader, host: str = "127.0.0.1", port: int = 8080,
                  refresh_hz: float = 30.0, camera_offset=(1.1, -1.0, 0.45),
-                 cache_dir=None, palette: str = "default"):
+                 cache_dir=None, palette: str = "default", *, server=None,
+                 name: str | None = None):
+        """`server` and `name`: one arm of several on a viser server someone else owns
+        (inputs/viser_pair.py): its nodes live under `/<name>/`, its panel in a folder of its
+        own, and the owner places the camera and stops the server."""
         import viser
 
         self.palette = get_palette(palette)
@@ -138,34 +142,40 @@ class ViserUi(InputDevice):
         self.refresh_hz = refresh_hz
         self.camera_offset = np.asarray(camera_offset, dtype=float)
         self.stop_event = threading.Event()
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self._owns_server = server is None
+        self.name = name
+        self.server = (viser.ViserServer(host=host, port=port, verbose=False)
+                       if server is None else server)
         self.host, self.port = host, self.server.get_port()
         cfg = leader.robot.config
         scene = self.server.scene
-        scene.set_up_direction("+z")
-        scene.add_grid("/grid", width=4.0, height=4.0, cell_size=0.1, section_size=0.5,
-                       position=(0.0, 0.0, 0.0))
-        self.base_frame = scene.add_frame("/base", show_axes=False)
-        self.world = ViserScene(scene)      # the follower's table and cubes (inputs/viser_scene.py)
+        root = "" if name is None else f"/{name}"
+        if self._owns_server:
+            scene.set_up_direction("+z")
+            scene.add_grid("/grid", width=4.0, height=4.0, cell_size=0.1, section_size=0.5,
+                           position=(0.0, 0.0, 0.0))
+        self.base_frame = scene.add_frame(f"{root}/base", show_axes=False)
+        # the follower's table and cubes (inputs/viser_scene.py)
+        self.world = ViserScene(scene, root=f"{root}/base/scene")
         meshes = load_meshes(cfg, cache_dir)
         parts = mesh_parts(meshes)
         poser = LinkPoser(cfg, meshes.links)
-        self.robot_arm = _Arm(scene, "/base/robot", parts, poser, ghost=False)
-        self.ghost = _Arm(scene, "/base/ghost", parts, poser, ghost=True,
+        self.robot_arm = _Arm(scene, f"{root}/base/robot", parts, poser, ghost=False)
+        self.ghost = _Arm(scene, f"{root}/base/ghost", parts, poser, ghost=True,
                           ghost_rgb=self.palette.ghost["locked"])
         self.ghost.root.visible = False     # no ghost before a follower state has been seen
         self.ghost_state = "locked"
         status = leader.status()
         self.robot_arm.pose(status.q, status.gripper_m)
-        self.sphere = scene.add_icosphere("/sphere", radius=status.sphere_radius_m,
+        self.sphere = scene.add_icosphere(f"{root}/sphere", radius=status.sphere_radius_m,
                                           color=self.palette.sphere["IDLE"],
                                           opacity=SPHERE_OPACITY["IDLE"],
                                           subdivisions=3, position=status.ee.position,
                                           cast_shadow=False, receive_shadow=False)
-        scene.add_icosphere("/sphere/outline", radius=status.sphere_radius_m * SPHERE_OUTLINE_SCALE,
+        scene.add_icosphere(f"{root}/sphere/outline", radius=status.sphere_radius_m * SPHERE_OUTLINE_SCALE,
                             color=SPHERE_OUTLINE_RGB, subdivisions=3, side="back",
                             cast_shadow=False, receive_shadow=False)
-        self.gizmo = scene.add_transform_controls("/gizmo", scale=0.18, depth_test=False,
+        self.gizmo = scene.add_transform_controls(f"{root}/gizmo", scale=0.18, depth_test=False,
                                                   disable_sliders=True, visible=False,
                                                   position=status.ee.position, wxyz=status.ee.wxyz)
         self._drag: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # client -> (p0, centre0)
@@ -253,12 +263,13 @@ class ViserUi(InputDevice):
                  else self.gizmo_clock.start(cid, arrival))
             self._submit(cid, t_s=t, pose=pose, grasp=True)
 
-        @server.on_client_connect
-        async def _(client) -> None:
-            ee = np.asarray(self.leader.status().ee.position, dtype=float)
-            client.camera.up_direction = (0.0, 0.0, 1.0)
-            client.camera.position = tuple(ee + self.camera_offset)
-            client.camera.look_at = tuple(ee)
+        if self._owns_server:
+            @server.on_client_connect
+            async def _(client) -> None:
+                ee = np.asarray(self.leader.status().ee.position, dtype=float)
+                client.camera.up_direction = (0.0, 0.0, 1.0)
+                client.camera.position = tuple(ee + self.camera_offset)
+                client.camera.look_at = tuple(ee)
 
         @server.on_client_disconnect
         async def _(client) -> None:
@@ -266,6 +277,13 @@ class ViserUi(InputDevice):
             self._submit(client.client_id, disconnect=True)
 
     def _build_gui(self) -> None:
+        if self.name is None:
+            self._build_panel()
+            return
+        with self.server.gui.add_folder(f"{self.name} arm"):
+            self._build_panel()
+
+    def _build_panel(self) -> None:
         gui = self.server.gui
         cfg = self.leader.robot.config
         with gui.add_folder("Connection"):
@@ -454,4 +472,5 @@ class ViserUi(InputDevice):
             self._thread.join(timeout=5.0)
             self._thread = None
         self.camera_view.close()
-        self.server.stop()
+        if self._owns_server:
+            self.server.stop()

@@ -1,0 +1,108 @@
+"""Bimanual puppeteering: pair configs, and one leader process with a pipeline per arm driving
+two real follower processes (each its own keys, binding, limits and watchdog)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from contextlib import ExitStack
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from ar_puppeteer.apps.bimanual import make_arm_leaders
+from ar_puppeteer.apps.leader import LeaderOptions
+from ar_puppeteer.core.errors import ConfigError
+from ar_puppeteer.core.pair import available_pairs, is_pair, load_pair
+from ar_puppeteer.inputs.events import InputEvent
+from waiting import wait_until
+
+
+def test_shipped_pairs_compose_two_arms_with_placements():
+    assert {"so101_pair", "panda_pair"} <= set(available_pairs())
+    pair = load_pair("so101_pair")
+    assert [(a.name, a.hand, a.robot.name) for a in pair.arms] == [
+        ("left", "left", "so101"), ("right", "right", "so101")]
+    left, right = pair.arms
+    assert np.allclose(left.base.translation, [0.0, 0.2, 0.0])
+    assert np.allclose(right.base.translation, [0.0, -0.2, 0.0])
+    assert pair.arm_prefix("puppeteer", "left") == "puppeteer/so101_pair/left"
+    assert pair.arm_for_hand("right").name == "right"
+    panda = load_pair("panda_pair")
+    assert [a.robot.n_joints for a in panda.arms] == [7, 7]
+    assert is_pair("panda_pair") and not is_pair("panda")
+
+
+@pytest.mark.parametrize("body, message", [
+    ('[[arm]]\nname="a"\nrobot="so101"\nhand="left"\n[[arm]]\nname="b"\nrobot="so101"\nhand="left"\n',
+     "every arm needs its own hand"),
+    ('[[arm]]\nname="a"\nrobot="so101"\nhand="up"\n', "hand 'up' is not one of left, right"),
+    ('[[arm]]\nname="a"\nrobot="so101"\nhand="left"\nyaw=1\n', "unknown keys ['yaw']"),
+    ('lock="both"\n[[arm]]\nname="a"\nrobot="so101"\nhand="left"\n', "lock 'both' is not one of"),
+    ('[[arm]]\nname="a"\nrobot="nope"\nhand="left"\n', "unknown robot 'nope'"),
+])
+def test_pair_config_errors_name_the_field(tmp_path, body, message):
+    path = tmp_path / "bad_pair.toml"
+    path.write_text(body)
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        load_pair(path)
+
+
+def _grasp_and_move(leader, source, delta, duration_s=0.8, steps=40):
+    ee = leader.status().ee             # world frame, like the events' poses
+    p0 = np.asarray(ee.position, dtype=float)
+    for k in range(steps + 1):
+        pose = pin.SE3(np.eye(3), p0 + np.asarray(delta) * k / steps)
+        leader.submit(InputEvent(source=source, pose=pose, grasp=True))
+        time.sleep(duration_s / steps)
+    return p0
+
+
+@pytest.fixture
+def pair_rig(follower_proc):
+    pair = load_pair("so101_pair")
+    followers = {arm.name: follower_proc(robot="so101", prefix=pair.arm_prefix("puppeteer", arm.name))
+                 for arm in pair.arms}
+    opts = LeaderOptions(robot="so101_pair", connect=tuple(f.endpoint for f in followers.values()),
+                         xr_port=0)
+    with ExitStack() as stack:
+        leaders = make_arm_leaders(opts, pair, opts.check(), stack)
+        for leader in leaders.values():
+            wait_until(lambda: leader.status().streaming, 20.0, "each arm aligned and streaming")
+        yield pair, followers, leaders
+
+
+def test_a_lock_on_one_arm_holds_only_that_arm(pair_rig):
+    pair, followers, leaders = pair_rig
+    left, right = leaders["left"], leaders["right"]
+    assert left.keys.root == "puppeteer/so101_pair/left/so101"
+    assert right.keys.root == "puppeteer/so101_pair/right/so101"
+    # Each leader sees its own arm's follower at its placement.
+    assert np.allclose(left.status().base.position, [0.0, 0.2, 0.0])
+    assert np.allclose(right.status().base.position, [0.0, -0.2, 0.0])
+    # Stop the left follower (a hung process: no state, its token stays until the lease).
+    os.kill(followers["left"].proc.pid, signal.SIGSTOP)
+    try:
+        wait_until(lambda: left.status().locked, 10.0, "the left arm to lock")
+        sent = right.status().commands_sent
+        q0 = np.array(right.status().follower_q)
+        _grasp_and_move(right, "test:right", [0.0, 0.0, 0.04])
+        st = right.status()
+        assert not st.locked and st.streaming, st.lock_reasons
+        assert st.commands_sent > sent + 20, "the right arm kept streaming"
+        wait_until(lambda: np.abs(np.array(right.status().follower_q) - q0).max() > 0.02, 5.0,
+                   "the right follower to move")
+        assert left.status().locked, "the left arm stays locked until it is realigned"
+        left_sent = left.status().commands_sent
+        time.sleep(0.2)
+        assert left.status().commands_sent == left_sent, "nothing streams to the locked arm"
+    finally:
+        os.kill(followers["left"].proc.pid, signal.SIGCONT)
+    right.submit(InputEvent(source="test:right", grasp=False))
+    # The left arm comes back only when its own operator realigns it.
+    wait_until(lambda: left.status().follower_present, 10.0, "the left follower back")
+    left.submit(InputEvent(source="test:left", realign=True))
+    left.submit(InputEvent(source="test:left", realign=False))
+    wait_until(lambda: left.status().streaming, 10.0, "the left arm realigned")
+    assert right.status().streaming
