@@ -53,10 +53,12 @@ state.panel = panel;  // tests read panel.drawn (the wrapped lines)
 
 const objects = new SceneObjects(scene);
 state.objects = objects;  // tests read objects.positions()
-const base = makeBaseMarker();
-scene.add(base);
-let sphere = null;
-let arm = null;
+// One view per arm: its arm, ghost, sphere and base marker. A single-arm leader's hello has no
+// `arms` (one view from its top-level fields); a pair's lists every arm, and its status carries
+// each arm's poses and state in `arms`, in the same order.
+const views = [];
+state.views = views;  // tests read views[i].sphereColor and the arms' link poses
+let arm = null;    // views[0]'s, what single-arm tests read as arpState.arm / .ghost
 let ghost = null;
 // Neutral controller rings: the UI's colours (sphere, ghost) each keep one meaning.
 const controllers = { right: makeController(0xf2f2f2), left: makeController(0x8c96a3) };
@@ -72,55 +74,69 @@ window.addEventListener('resize', () => {
 const token = new URLSearchParams(location.search).get('token') || '';
 const wsUrl = `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/ws?token=${encodeURIComponent(token)}`;
 
+function addView(spec) {
+  const view = { name: spec.name || null, hand: spec.hand || null, arm: null, ghost: null,
+                 sphere: makeSphere(spec.sphere_radius_m), base: makeBaseMarker(),
+                 sphereColor: null };
+  scene.add(view.sphere, view.base);
+  views.push(view);
+  loadRobot(spec.mesh).then((gltf) => {
+    view.arm = new Robot(gltf, spec.links, false);
+    view.ghost = new Robot(gltf, spec.links, true);
+    scene.add(view.arm.root, view.ghost.root);
+    if (view === views[0]) {
+      arm = view.arm;
+      ghost = view.ghost;
+      state.arm = arm;      // tests hide their meshes to compare pictures
+      state.ghost = ghost;
+    }
+    state.meshesLoaded = views.every((v) => v.arm);
+    if (state.status) applyStatus(state.status);
+  }).catch((e) => { state.error = `meshes: ${e}`; });
+}
+
 function onHello(msg) {
   state.hello = msg;
   state.connected = true;
   setPalette(msg.palette);
-  if (!sphere) {
-    sphere = makeSphere(msg.sphere_radius_m);
-    scene.add(sphere);
-  }
-  if (!arm) {
-    loadRobot(msg.mesh).then((gltf) => {
-      arm = new Robot(gltf, msg.links, false);
-      ghost = new Robot(gltf, msg.links, true);
-      scene.add(arm.root, ghost.root);
-      state.arm = arm;      // tests hide their meshes to compare pictures
-      state.ghost = ghost;
-      state.meshesLoaded = true;
-      if (state.status) applyStatus(state.status);
-    }).catch((e) => { state.error = `meshes: ${e}`; });
-  }
+  if (!views.length) for (const spec of msg.arms || [msg]) addView(spec);
   updateConnectScreen();
 }
 
+function applyView(view, s) {
+  if (view.arm) {
+    view.arm.setPoses(s.arm);
+    view.ghost.setPoses(s.ghost);
+    view.ghost.setGhostOk(s.ghost_ok);
+  }
+  if (s.sphere_xr) {
+    view.sphere.position.fromArray(s.sphere_xr.p);
+    view.sphere.userData.setState(s.sphere);
+    view.sphereColor = view.sphere.material.color.getHex();
+  }
+  if (s.base_xr) {
+    view.base.position.fromArray(s.base_xr.p);
+    view.base.quaternion.fromArray(s.base_xr.q);
+  }
+}
+
 function applyStatus(s) {
-  if (arm) {
-    arm.setPoses(s.arm);
-    ghost.setPoses(s.ghost);
-    ghost.setGhostOk(s.ghost_ok);
-  }
-  if (sphere && s.sphere_xr) {
-    sphere.position.fromArray(s.sphere_xr.p);
-    sphere.userData.setState(s.sphere);
-    state.sphereColor = sphere.material.color.getHex();
-  }
+  const parts = s.arms || [s];
+  parts.forEach((part, i) => { if (views[i]) applyView(views[i], part); });
+  if (views[0]) state.sphereColor = views[0].sphereColor;
   if (ghost) state.ghostColor = ghost.material.color.getHex();
   objects.setPoses(s.objects);
-  if (s.base_xr) {
-    base.position.fromArray(s.base_xr.p);
-    base.quaternion.fromArray(s.base_xr.q);
-  }
 }
 
 // A short vibration when the sphere turns red (FAULT) or the ghost locks, on the controllers
 // that have an actuator (WebXR gamepad.hapticActuators; nothing happens where there is none).
-let lastSphere = null;
-let lastLocked = null;
+const lastSphere = {};
+const lastLocked = {};
 let xrSession = null;
-function buzz(why, intensity, ms) {
+function buzz(why, intensity, ms, hand) {
   if (!xrSession) return;
   for (const src of xrSession.inputSources) {
+    if (hand && src.handedness !== hand) continue;
     const act = src.gamepad && src.gamepad.hapticActuators && src.gamepad.hapticActuators[0];
     if (!act || typeof act.pulse !== 'function') continue;
     act.pulse(intensity, ms).then(() => state.haptics.push({ why, hand: src.handedness }))
@@ -128,10 +144,15 @@ function buzz(why, intensity, ms) {
   }
 }
 function hapticCues(s) {
-  if (s.sphere === 'FAULT' && lastSphere !== null && lastSphere !== 'FAULT') buzz('fault', 0.8, 120);
-  if (s.locked && lastLocked === false) buzz('lock', 1.0, 200);
-  lastSphere = s.sphere;
-  lastLocked = s.locked;
+  // A pair buzzes only the hand of the arm that faulted or locked.
+  for (const part of s.arms || [s]) {
+    const key = part.name || '';
+    const was = lastSphere[key];
+    if (part.sphere === 'FAULT' && was !== undefined && was !== 'FAULT') buzz('fault', 0.8, 120, part.hand);
+    if (part.locked && lastLocked[key] === false) buzz('lock', 1.0, 200, part.hand);
+    lastSphere[key] = part.sphere;
+    lastLocked[key] = part.locked;
+  }
 }
 
 function onStatus(s) {
@@ -167,6 +188,7 @@ function panelLines() {
   if (!state.connected) return [[state.refused ? 'REFUSED' : 'NO SERVER', '#ff6060', 34],
                                 [state.refused || 'reconnecting…', '#dddddd', 28]];
   if (!s) return [['WAITING', '#e8b93c', 34], ['waiting for leader status', '#dddddd', 28]];
+  if (s.arms) return pairLines(s);
   // LOCKED is violet like the locked ghost; red is kept for a FAULT.
   const head = s.locked ? ['LOCKED', '#b27bff', 40]
     : s.sphere === 'FAULT' ? ['FAULT', '#ff5050', 40]
@@ -186,6 +208,28 @@ function panelLines() {
               '#dddddd', 22],
              [`follower ${s.connection}  rtt ${ms(state.rttMs)}`, '#aab3bf', 22], recLine);
   if (s.trial) lines.push(trialLine(s.trial));
+  return lines;
+}
+
+function headOf(s) {
+  return s.locked ? ['LOCKED', '#b27bff'] : s.sphere === 'FAULT' ? ['FAULT', '#ff5050']
+    : (s.streaming ? ['STREAMING', '#3ccf6e'] : ['READY', '#8fb8ff']);
+}
+
+// A pair: one line per arm (its hand, its state, why), then what to do, then the numbers.
+function pairLines(s) {
+  const lines = [];
+  for (const part of s.arms) {
+    const [word, colour] = headOf(part);
+    lines.push([`${part.name.toUpperCase()} (${part.hand}) ${word}`, colour, 30]);
+    const why = part.locked ? (part.lock_reasons || []).join('; ') || part.message
+      : `sphere ${part.sphere}${part.fault_reason ? ': ' + part.fault_reason : ''}`;
+    lines.push([why, '#dddddd', 22]);
+  }
+  if (s.arms.some((p) => p.locked)) lines.push(['Press Y (left) to realign the locked arm', '#ffd27a', 24]);
+  else if (s.arms.some((p) => p.sphere === 'FAULT')) lines.push(['Let go of A / X, then grasp again', '#ffd27a', 24]);
+  const ms = (v) => (v == null ? '–' : `${v.toFixed(0)} ms`);
+  lines.push([`latency ${ms(s.latency_ms)}  rtt ${ms(state.rttMs)}  B: place the pair`, '#aab3bf', 22]);
   return lines;
 }
 
@@ -311,7 +355,7 @@ renderer.setAnimationLoop((time, frame) => {
   }
   cameraPanel.update(frame, frame ? renderer.xr.getReferenceSpace() : null, camera, state.status);
   renderer.render(scene, camera);
-  if (state.firstRenderMs === null && state.meshesLoaded && arm && arm.root.visible) {
+  if (state.firstRenderMs === null && state.meshesLoaded && views.every((v) => v.arm && v.arm.root.visible)) {
     state.firstRenderMs = performance.now();
   }
   state.frameWorkMs.push(performance.now() - workStart);

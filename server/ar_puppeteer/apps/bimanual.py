@@ -13,6 +13,7 @@ per arm), or endpoints every arm's link uses (a router both followers reach).
 
 from __future__ import annotations
 
+import logging
 import threading
 from contextlib import ExitStack
 from dataclasses import replace
@@ -37,6 +38,7 @@ def make_arm_leaders(opts, pair: PairConfig, sec: Secured, stack: ExitStack) -> 
     """Start one Leader per arm (closed by `stack`); name -> Leader, in the pair's order."""
     from ar_puppeteer.core.robot_model import RobotModel
     from ar_puppeteer.leader.loop import Leader, LeaderConfig
+    from ar_puppeteer.leader.metrics import RateLimitedLog
     from ar_puppeteer.wire.keys import Keys
 
     realign = opts.auto_realign_s if opts.auto_realign_s else None
@@ -48,6 +50,8 @@ def make_arm_leaders(opts, pair: PairConfig, sec: Secured, stack: ExitStack) -> 
         leader = Leader(RobotModel(arm.robot), link, keys,
                         LeaderConfig(rate_hz=opts.rate_hz, auto_realign_after_s=realign),
                         base=arm.base)
+        # Its terminal lines name the arm (ar_puppeteer.leader.left: LOCKED ...).
+        leader.log = RateLimitedLog(logging.getLogger(f"ar_puppeteer.leader.{arm.name}"))
         leaders[arm.name] = stack.enter_context(leader)
     return leaders
 
@@ -56,7 +60,7 @@ def run_pair_leader(opts, pair: PairConfig, sec: Secured, stop: threading.Event 
                     on_ready: Callable[[object, object], None] | None = None,
                     banner: Callable[[str], None] | None = None, signals=None) -> int:
     """`run_leader` for a pair: `on_ready(leaders, ui)` gets the name -> Leader dict."""
-    from ar_puppeteer.apps.leader import warn_exposed
+    from ar_puppeteer.apps.leader import start_xr, warn_exposed
     from ar_puppeteer.inputs.viser_pair import PairUi
 
     stop = stop or threading.Event()
@@ -66,6 +70,10 @@ def run_pair_leader(opts, pair: PairConfig, sec: Secured, stop: threading.Event 
         leaders = make_arm_leaders(opts, pair, sec, stack)
         ui = stack.enter_context(PairUi(leaders, host=opts.host, port=opts.port,
                                         palette=opts.palette))
+        xr = start_xr({a.name: (a, leaders[a.name]) for a in pair.arms}, opts,
+                      server_cls=_pair_xr_server())
+        if xr is not None:
+            stack.callback(xr.__exit__, None, None, None)
         if signals is not None:
             signals.running(stop)
         arms = ", ".join(f"{name} ({l.robot.config.name}, keys {l.keys.root}/...)"
@@ -77,3 +85,11 @@ def run_pair_leader(opts, pair: PairConfig, sec: Secured, stop: threading.Event 
         while not stop.wait(0.2):
             pass
     return 0
+
+
+def _pair_xr_server():
+    try:
+        from ar_puppeteer.inputs.xr.pair import XrPairServer
+    except ImportError:   # start_xr says the headset server is not available
+        return None
+    return XrPairServer

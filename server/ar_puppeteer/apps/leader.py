@@ -158,8 +158,9 @@ def run_leader(opts: LeaderOptions, stop: threading.Event | None = None,
     return 0
 
 
-def start_xr(leader, opts: LeaderOptions):
-    """The headset server, if asked for and installed; a failure never stops the desktop UI."""
+def start_xr(leader, opts: LeaderOptions, server_cls=None, **extra):
+    """The headset server, if asked for and installed; a failure never stops the desktop UI.
+    `server_cls(leader, ..., **extra)` builds another kind (a pair's, inputs/xr/pair.py)."""
     if opts.xr_port == 0:
         return None
     try:
@@ -170,8 +171,9 @@ def start_xr(leader, opts: LeaderOptions):
     host = opts.xr_host if opts.xr_host is not None else opts.host
     warn_exposed("headset server", host)
     try:
-        xr = XrServer(leader, host=host, port=opts.xr_port, cert=opts.cert, key=opts.key,
-                      token=opts.token, palette=opts.palette)
+        xr = (server_cls or XrServer)(leader, host=host, port=opts.xr_port, cert=opts.cert,
+                                      key=opts.key, token=opts.token, palette=opts.palette,
+                                      **extra)
         xr.__enter__()
         return xr
     except OSError as exc:   # the port is taken: say which, and stop (the user asked for it)

@@ -308,12 +308,7 @@ class XrServer(InputDevice):
         conn = _Connection(conn_id, f"{self.source_prefix}{conn_id}")
         self._count("connections")
         self._sockets.add(ws)
-        await ws.send(json.dumps({
-            "t": "hello", "v": PROTOCOL_VERSION, "conn": conn_id, "source": conn.source,
-            "robot": self.robot.name, "links": list(self.mesh_links), "mesh": self.mesh_url,
-            "sphere_radius_m": self.robot.sphere_radius_m, "status_hz": self.status_hz,
-            # null: the page keeps its own default colours (tuned for the headset)
-            "palette": None if self.palette.name == "default" else self.palette.to_web()}))
+        await ws.send(json.dumps(self.hello_message(conn)))
         sender = asyncio.create_task(self._send_status(ws, conn))
         opened = time.monotonic()
         log.info("headset %s connected from %s", conn.source, _peer(ws))
@@ -336,6 +331,15 @@ class XrServer(InputDevice):
             self.last_input.pop(conn.source, None)
             self.emit(InputEvent(source=conn.source, disconnect=True))
             self._log_close(conn, time.monotonic() - opened, closed, failure)
+
+    def hello_message(self, conn: _Connection) -> dict:
+        """The first message on a socket: the robot, its meshes and the page's settings."""
+        return {
+            "t": "hello", "v": PROTOCOL_VERSION, "conn": conn.conn_id, "source": conn.source,
+            "robot": self.robot.name, "links": list(self.mesh_links), "mesh": self.mesh_url,
+            "sphere_radius_m": self.robot.sphere_radius_m, "status_hz": self.status_hz,
+            # null: the page keeps its own default colours (tuned for the headset)
+            "palette": None if self.palette.name == "default" else self.palette.to_web()}
 
     def _log_close(self, conn: _Connection, open_s: float, closed, failure) -> None:
         """Every close is logged with its cause: a normal one (1000/1001) as INFO, any other
