@@ -3,6 +3,7 @@ two real follower processes (each its own keys, binding, limits and watchdog).""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import time
@@ -59,10 +60,13 @@ def _grasp_and_move(leader, source, delta, duration_s=0.8, steps=40):
     return p0
 
 
-@pytest.fixture
-def pair_rig(follower_proc):
+@pytest.fixture(scope="module")
+def pair_rig(follower_proc_module):
+    """Two SO-101 follower processes (one per arm, each on its arm's keys) and the leader's
+    per-arm pipelines, shared by the tests below (each leaves both arms aligned)."""
     pair = load_pair("so101_pair")
-    followers = {arm.name: follower_proc(robot="so101", prefix=pair.arm_prefix("puppeteer", arm.name))
+    followers = {arm.name: follower_proc_module(robot="so101",
+                                                prefix=pair.arm_prefix("puppeteer", arm.name))
                  for arm in pair.arms}
     opts = LeaderOptions(robot="so101_pair", connect=tuple(f.endpoint for f in followers.values()),
                          xr_port=0)
@@ -106,3 +110,52 @@ def test_a_lock_on_one_arm_holds_only_that_arm(pair_rig):
     left.submit(InputEvent(source="test:left", realign=False))
     wait_until(lambda: left.status().streaming, 10.0, "the left arm realigned")
     assert right.status().streaming
+
+
+def test_one_dataset_records_both_arms_with_per_arm_names(pair_rig, tmp_path):
+    from ar_puppeteer.recorder.arm_feed import RecordedArm
+    from ar_puppeteer.recorder.recorder import Recorder, RecorderConfig, open_writer
+    from ar_puppeteer.transport.link import LinkConfig, open_session
+    from test_dataset import run_lerobot_reader
+
+    pair, followers, leaders = pair_rig
+    sessions = [open_session(LinkConfig(mode="client", connect=(f.endpoint,), role="recorder"))
+                for f in followers.values()]
+    arms = [RecordedArm(f"{a.name}_", leaders[a.name].keys, a.robot, s)
+            for a, s in zip(pair.arms, sessions)]
+    cfg = RecorderConfig(root=tmp_path / "ds", fps=30, spill_dir=tmp_path / "spill")
+    robot = pair.arms[0].robot
+    rec = None
+    try:
+        writer = open_writer(robot, cfg, arms=arms, robot_type=pair.name)
+        rec = Recorder(sessions[0], arms[0].keys, robot, cfg, writer=writer, arms=arms)
+        rec.start()
+        assert rec.wait_follower(5.0)
+        rec.request("start", "both arms")
+        wait_until(lambda: rec.status().get("recording"), 5.0, "the episode to start")
+        _grasp_and_move(leaders["left"], "test:left", [0.0, 0.0, 0.03], duration_s=0.6, steps=30)
+        leaders["left"].submit(InputEvent(source="test:left", grasp=False))
+        time.sleep(0.3)
+        rec.request("stop")
+        wait_until(lambda: rec.status().get("total_episodes") == 1, 10.0, "the episode saved")
+    finally:
+        if rec is not None:
+            rec.close()
+        for s in sessions:
+            s.close()
+    got = run_lerobot_reader(tmp_path / "ds", tmp_path)
+    joints = robot.arm_joints
+    grip = robot.gripper_joint
+    want_action = [f"{arm}_{j}.pos" for arm in ("left", "right") for j in (*joints, grip)]
+    assert got["names"]["action"] == want_action
+    assert got["names"]["observation.state"][:len(joints)] == [f"left_{j}.pos" for j in joints]
+    assert got["names"]["observation.state"][2 * len(joints) + 1] == f"right_{joints[0]}.pos"
+    assert got["robot_type"] == "so101_pair" and got["episodes"] == 1
+    action = np.array(got["action"])
+    n1 = len(joints) + 1
+    assert action.shape[1] == 2 * n1
+    left_moved = np.abs(action[:, :len(joints)] - action[0, :len(joints)]).max()
+    right_moved = np.abs(action[:, n1:n1 + len(joints)] - action[0, n1:n1 + len(joints)]).max()
+    assert left_moved > 0.05 and right_moved < 0.01, (left_moved, right_moved)
+    info = json.loads((tmp_path / "ds" / "meta" / "info.json").read_text())
+    assert [a["prefix"] for a in info["ar_puppeteer"]["arms"]] == ["left_", "right_"]

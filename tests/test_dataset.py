@@ -331,6 +331,8 @@ _LEROBOT_READER = textwrap.dedent("""
                 "locked": [bool(it[flag]) for it in items] if flag else None,
                 "stats_mean": ds.meta.stats["action"]["mean"].tolist(),
                 "ep_lengths": [int(x) for x in ds.meta.episodes["length"]],
+                "names": {k: ds.features[k].get("names") for k in ("observation.state", "action")},
+                "robot_type": ds.meta.robot_type,
             }
         except Exception as exc:
             out[root] = {"error": f"{type(exc).__name__}: {exc}"}

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated
 
@@ -92,6 +92,13 @@ def connect_with_retry(link, wait_s: float):
             time.sleep(0.2)
 
 
+def pair_arm_keys(opts: RecordOptions, pair) -> list:
+    """Each arm's keys (`<prefix>/<pair>/<arm>/<robot>/`), in the pair's column order."""
+    from ar_puppeteer.wire.keys import Keys
+
+    return [Keys(pair.arm_prefix(opts.prefix, arm.name), arm.robot.name) for arm in pair.arms]
+
+
 def camera_channels(opts: RecordOptions) -> list:
     """One recorder channel per --camera (recorder/camera_channel.py)."""
     from ar_puppeteer.core.errors import ConfigError
@@ -112,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     from ar_puppeteer.apps.options import check_positive, cli, fail
     from ar_puppeteer.apps.process import StopSignals
     from ar_puppeteer.core.errors import ArPuppeteerError, ConfigError
+    from ar_puppeteer.recorder.arm_feed import RecordedArm
     from ar_puppeteer.recorder.recorder import Recorder, RecorderConfig, open_writer
 
     prog = "ar-puppeteer record"
@@ -121,7 +129,11 @@ def main(argv: list[str] | None = None) -> int:
         opts = cli(RecordOptions, argv, prog, __doc__.split("\n\n")[0])
         try:
             opts.setup_logging()
-            robot, keys = opts.check_robot()
+            pair = opts.pair()
+            if pair is None:
+                robot, keys = opts.check_robot()
+            else:
+                robot, keys = pair.arms[0].robot, pair_arm_keys(opts, pair)[0]
             if opts.mode not in ("client", "peer"):
                 raise ConfigError(f"--mode {opts.mode!r} is not one of client, peer")
             check_positive("--fps", opts.fps, 1000)
@@ -140,18 +152,36 @@ def main(argv: list[str] | None = None) -> int:
             if opts.scene:
                 from ar_puppeteer.recorder.scene_channel import SceneChannel
                 channels.append(SceneChannel.for_scene(opts.scene))
-            writer = open_writer(robot, cfg, channels)   # lock first: a second recorder leaves the root untouched
+            arm_specs = None if pair is None else [
+                RecordedArm(f"{arm.name}_", k, arm.robot)
+                for arm, k in zip(pair.arms, pair_arm_keys(opts, pair))]
+            # lock first: a second recorder leaves the root untouched
+            writer = open_writer(robot, cfg, channels, arm_specs,
+                                 robot_type=None if pair is None else pair.name)
         except ArPuppeteerError as exc:
             return fail(prog, exc)
-        session, reason = connect_with_retry(link, opts.wait)
-        if session is None:
-            writer.close()
-            log.error("follower unreachable at %s: %s (is it running? --wait S retries for S seconds)",
-                      ",".join(link.connect), reason)
-            return EXIT_UNREACHABLE
+        # A pair with one endpoint per arm: one session per arm's follower, else one for all.
+        links = ([replace(link, connect=(ep,)) for ep in link.connect]
+                 if pair is not None and len(link.connect) == len(pair.arms) > 1 else [link])
+        sessions = []
+        for one in links:
+            session, reason = connect_with_retry(one, opts.wait)
+            if session is None:
+                for s in sessions:
+                    s.close()
+                writer.close()
+                log.error("follower unreachable at %s: %s (is it running? --wait S retries for "
+                          "S seconds)", ",".join(one.connect), reason)
+                return EXIT_UNREACHABLE
+            sessions.append(session)
+        session = sessions[0]
+        if arm_specs is not None:
+            arm_specs = [replace(a, session=sessions[i if len(sessions) > 1 else 0])
+                         for i, a in enumerate(arm_specs)]
         try:
             try:
-                rec = Recorder(session, keys, robot, cfg, writer=writer, channels=channels)
+                rec = Recorder(session, keys, robot, cfg, writer=writer, channels=channels,
+                               arms=arm_specs)
             except ArPuppeteerError as exc:
                 writer.close()
                 return fail(prog, exc)
@@ -169,4 +199,5 @@ def main(argv: list[str] | None = None) -> int:
             log.info("recorder stopped: %d episodes in %s", rec.writer.total_episodes, opts.root)
             return EXIT_OK
         finally:
-            session.close()
+            for s in sessions:
+                s.close()

@@ -33,11 +33,22 @@ class RecorderConfig:
     retry_every_s: float = 5.0          # how often a failed episode write is retried
 
 
-def dataset_features(robot: RobotConfig, channels: Sequence[Channel] = ()) -> dict[str, Feature]:
-    """The recorder's per-frame features: the built-in ones plus every channel's."""
-    arm = robot.arm_joints
-    state_names = (*(f"{j}.pos" for j in arm), *(f"{j}.vel" for j in arm), f"{robot.gripper_joint}.pos")
-    action_names = (*(f"{j}.pos" for j in arm), f"{robot.gripper_joint}.pos")
+def arm_columns(robot: RobotConfig, prefix: str = "") -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(state names, action names) of one arm: [q, qdot, gripper] and [q, gripper]."""
+    arm = [f"{prefix}{j}" for j in robot.arm_joints]
+    grip = f"{prefix}{robot.gripper_joint}.pos"
+    return ((*(f"{j}.pos" for j in arm), *(f"{j}.vel" for j in arm), grip),
+            (*(f"{j}.pos" for j in arm), grip))
+
+
+def dataset_features(robot: RobotConfig, channels: Sequence[Channel] = (),
+                     arms: Sequence | None = None) -> dict[str, Feature]:
+    """The recorder's per-frame features: the built-in ones plus every channel's. `arms` (a
+    bimanual recording: `RecordedArm`s, each with its `prefix` and `robot`): state and action
+    are every arm's columns one after the other, named by arm (`left_shoulder_pan.pos`)."""
+    parts = [arm_columns(a.robot, a.prefix) for a in arms] if arms else [arm_columns(robot)]
+    state_names = tuple(n for st, _ in parts for n in st)
+    action_names = tuple(n for _, ac in parts for n in ac)
     feats = {
         "observation.state": Feature("float32", (len(state_names),), state_names),
         "action": Feature("float32", (len(action_names),), action_names),
@@ -64,13 +75,21 @@ def episode_fields(channels: Sequence[Channel] = ()) -> dict[str, str]:
     return fields
 
 
-def open_writer(robot: RobotConfig, cfg: RecorderConfig, channels: Sequence[Channel] = ()) -> DatasetWriter:
+def open_writer(robot: RobotConfig, cfg: RecorderConfig, channels: Sequence[Channel] = (),
+                arms: Sequence | None = None, robot_type: str | None = None) -> DatasetWriter:
     """Lock, validate (repairing crash leftovers) and open `cfg.root` for this recorder. A new
-    root gets its meta/info.json only once the recorder is up (`Recorder` calls `create()`)."""
+    root gets its meta/info.json only once the recorder is up (`Recorder` calls `create()`).
+    `arms`: a bimanual recording (see `dataset_features`); info.json then lists them, so
+    replay can split every frame back into per-arm commands."""
     if cfg.fps <= 0:
         raise ConfigError(f"--fps must be positive, got {cfg.fps}")
-    return DatasetWriter(cfg.root, cfg.fps, dataset_features(robot, channels), robot_type=robot.name, create=False,
+    info = {"joint_names": list(robot.joint_names), "rate_threshold": cfg.rate_threshold,
+            "max_bad_share": cfg.max_bad_share}
+    if arms:
+        info["joint_names"] = [f"{a.prefix}{j}" for a in arms for j in a.robot.joint_names]
+        info["arms"] = [{"prefix": a.prefix, "robot": a.robot.name, "n_joints": a.robot.n_joints}
+                        for a in arms]
+    return DatasetWriter(cfg.root, cfg.fps, dataset_features(robot, channels, arms),
+                         robot_type=robot_type or robot.name, create=False,
                          file_size_mb=cfg.file_size_mb, episode_fields=episode_fields(channels),
-                         extra_info={"ar_puppeteer": {"joint_names": list(robot.joint_names),
-                                                      "rate_threshold": cfg.rate_threshold,
-                                                      "max_bad_share": cfg.max_bad_share}})
+                         extra_info={"ar_puppeteer": info})

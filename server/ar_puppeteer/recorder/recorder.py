@@ -28,6 +28,7 @@ import zenoh
 
 from ar_puppeteer.core.config import RobotConfig
 from ar_puppeteer.inputs.events import check_task_text
+from ar_puppeteer.recorder.arm_feed import ArmFeed, RecordedArm, combine_flags
 from ar_puppeteer.recorder.channels import Channel
 from ar_puppeteer.recorder.config import RecorderConfig, dataset_features, episode_fields, open_writer
 from ar_puppeteer.recorder.dataset import DatasetWriter
@@ -35,30 +36,13 @@ from ar_puppeteer.recorder.health import FLAGS, LEADER_FLAGS, RECORDER_FLAGS, Ju
 from ar_puppeteer.recorder.health import episode_health, frame_flags
 from ar_puppeteer.recorder.saver import EpisodeSaver
 from ar_puppeteer.recorder.spill import FinishedEpisode, SpillDir, default_spill_dir
-from ar_puppeteer.transport.link import StateSubscriber
-from ar_puppeteer.transport.liveliness import TokenWatcher
-from ar_puppeteer.wire import PROTOCOL_VERSION, joint_state
-from ar_puppeteer.wire.attachment import Attachment, AttachmentError
+from ar_puppeteer.wire import PROTOCOL_VERSION
 from ar_puppeteer.wire.keys import Keys
 
 log = logging.getLogger("ar_puppeteer.recorder")
 
 __all__ = ["Recorder", "RecorderConfig", "dataset_features", "episode_fields", "open_writer",
            "LEADER_FLAGS", "RECORDER_FLAGS", "FLAGS"]
-
-
-@dataclass
-class _Latest:
-    """Newest command / leader status / follower token, written by zenoh threads."""
-
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    command: tuple[np.ndarray, float] | None = None   # (position n+1, monotonic receive time)
-    commands: int = 0
-    commands_rejected: int = 0
-    command_senders: set[str] = field(default_factory=set)
-    leader: tuple[dict, float] | None = None
-    leader_rejected: int = 0
-    follower_token: bool | None = None                 # None: no liveliness seen yet
 
 
 @dataclass
@@ -82,17 +66,24 @@ class Recorder:
     """Owns the zenoh subscriptions, the sampler loop and the saver (and through it the writer)."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, robot: RobotConfig, cfg: RecorderConfig,
-                 writer: DatasetWriter | None = None, channels: Sequence[Channel] = ()):
+                 writer: DatasetWriter | None = None, channels: Sequence[Channel] = (),
+                 arms: Sequence[RecordedArm] | None = None):
+        """`arms`: a bimanual recording, one `RecordedArm` per arm in column order (each on its
+        own keys, and its own session if it has one); `keys` and `robot` are then the first
+        arm's, where control and status are served too (every arm's keys serve them)."""
         self.session, self.keys, self.robot, self.cfg = session, keys, robot, cfg
         self.channels = list(channels)
+        self.arms = tuple(arms) if arms else (RecordedArm("", keys, robot),)
         self.n = robot.n_joints
         self.judge = Judgement(
-            state_timeout_s=cfg.state_timeout_s or robot.thresholds.follower_timeout_s,
+            state_timeout_s=cfg.state_timeout_s or min(a.robot.thresholds.follower_timeout_s
+                                                       for a in self.arms),
             command_timeout_s=cfg.command_timeout_s, leader_timeout_s=cfg.leader_timeout_s,
             rate_threshold=cfg.rate_threshold, max_bad_share=cfg.max_bad_share)
-        self.writer = writer or open_writer(robot, cfg, self.channels)   # logs any repair it made
+        self.writer = writer or open_writer(robot, cfg, self.channels,
+                                            self.arms if arms else None)   # logs any repair
         self.stop_event = threading.Event()
-        self._latest = _Latest()
+        self.feeds: list[ArmFeed] = []
         self._control: queue.Queue[dict] = queue.Queue()
         self._episode: _Episode | None = None
         self._status_lock = threading.Lock()
@@ -106,16 +97,15 @@ class Recorder:
         self.saver: EpisodeSaver | None = None
         self._entities: list = []
         try:
-            self._states = StateSubscriber(session, keys, self.n)
-            self._entities += [
-                session.declare_subscriber(keys.command, self._on_command),
-                session.declare_subscriber(keys.leader_status, self._on_leader_status),
-                session.declare_subscriber(keys.recorder_control, self._on_control),
-                TokenWatcher(session, keys.follower_alive, self._on_follower_token),
-            ]
-            self._status_pub = session.declare_publisher(keys.recorder_status)
-            self._entities += [self._status_pub,
-                               session.declare_queryable(keys.recorder_status, self._on_status_query)]
+            self._status_pubs = []
+            for arm in self.arms:
+                s = arm.session or session
+                self.feeds.append(ArmFeed(s, arm, self._status_dirty.set))
+                pub = s.declare_publisher(arm.keys.recorder_status)
+                self._status_pubs.append(pub)
+                self._entities += [
+                    s.declare_subscriber(arm.keys.recorder_control, self._on_control), pub,
+                    s.declare_queryable(arm.keys.recorder_status, self._on_status_query)]
             for ch in self.channels:
                 ch.open(session, keys)
             # the recorder is up: only now does a new root become a dataset (a failed start
@@ -131,39 +121,7 @@ class Recorder:
             raise
         self._refresh_status()
 
-    # ---- zenoh callbacks: store or enqueue only
-    def _on_command(self, sample: zenoh.Sample) -> None:
-        now = time.monotonic()
-        try:
-            att = Attachment.decode(None if sample.attachment is None else sample.attachment.to_bytes())
-            pos = joint_state.decode(sample.payload.to_bytes()).position
-        except (AttachmentError, joint_state.DecodeError):
-            pos, att = None, None
-        with self._latest.lock:
-            if pos is None or pos.shape != (self.n + 1,) or not np.all(np.isfinite(pos)):
-                self._latest.commands_rejected += 1
-                return
-            self._latest.command = (pos, now)
-            self._latest.commands += 1
-            self._latest.command_senders.add(att.sender_hex)
-
-    def _on_leader_status(self, sample: zenoh.Sample) -> None:
-        now = time.monotonic()
-        try:
-            status = json.loads(sample.payload.to_bytes())
-        except ValueError:
-            status = None
-        with self._latest.lock:
-            if not isinstance(status, dict):
-                self._latest.leader_rejected += 1
-                return
-            self._latest.leader = (status, now)
-
-    def _on_follower_token(self, _key: str, present: bool) -> None:
-        with self._latest.lock:
-            self._latest.follower_token = present
-        self._status_dirty.set()
-
+    # ---- zenoh callbacks: store or enqueue only (the arms' own: arm_feed.py)
     def _on_control(self, sample: zenoh.Sample) -> None:
         try:
             msg = json.loads(sample.payload.to_bytes())
@@ -172,7 +130,7 @@ class Recorder:
         self._control.put(msg if isinstance(msg, dict) else {"cmd": None, "raw": True})
 
     def _on_status_query(self, query: zenoh.Query) -> None:
-        query.reply(self.keys.recorder_status, json.dumps(self.status()))
+        query.reply(query.key_expr, json.dumps(self.status()))   # whichever arm's key
 
     # ---- public API
     def request(self, cmd: str, task: str | None = None) -> None:
@@ -182,9 +140,12 @@ class Recorder:
     def wait_follower(self, timeout_s: float) -> bool:
         """Whether a follower state arrived within `timeout_s` (the CLI waits before --task)."""
         end = time.monotonic() + timeout_s
-        while self._states.latest() is None and time.monotonic() < end:
+        while not self._all_states() and time.monotonic() < end:
             time.sleep(0.02)
-        return self._states.latest() is not None
+        return self._all_states()
+
+    def _all_states(self) -> bool:
+        return all(f.states.latest() is not None for f in self.feeds)
 
     def status(self) -> dict:
         with self._status_lock:
@@ -217,8 +178,8 @@ class Recorder:
             except zenoh.ZError:
                 pass
         self._entities.clear()
-        if hasattr(self, "_states"):
-            self._states.close()
+        for feed in self.feeds:
+            feed.close()
 
     # ---- the owner loop
     def run(self) -> None:
@@ -300,12 +261,15 @@ class Recorder:
             if why:
                 self._error(f"start: {why}")
                 return
-        state = self._states.latest()
-        with self._latest.lock:
-            token = self._latest.follower_token
-        if state is None or time.monotonic() - state.received_s > self.judge.state_timeout_s or token is False:
-            self._error(f"start: no recent follower state on {self.keys.state}; is the follower running?")
-            return
+        for feed in self.feeds:
+            state = feed.states.latest()
+            with feed.latest.lock:
+                token = feed.latest.follower_token
+            if (state is None or time.monotonic() - state.received_s > self.judge.state_timeout_s
+                    or token is False):
+                self._error(f"start: no recent follower state on {feed.keys.state}; is the "
+                            "follower running?")
+                return
         self.last_error = None
         index = self.saver.next_index()
         self._episode = _Episode(index=index, task=task, tick0=tick, t_nominal0=deadline)
@@ -316,20 +280,29 @@ class Recorder:
 
     def _sample(self, tick: int, deadline: float, now: float) -> None:
         ep = self._episode
-        n = self.n
-        st = self._states.latest()
-        with self._latest.lock:
-            cmd, leader, token = self._latest.command, self._latest.leader, self._latest.follower_token
-        if leader is not None:
-            self._leader_ever = True
-        state = np.empty(2 * n + 1)
-        state[:n], state[n:2 * n], state[2 * n] = st.q, st.qdot, st.gripper_m
-        state_age = now - st.received_s
-        action = cmd[0] if cmd is not None else np.append(st.q, st.gripper_m)  # nothing commanded: hold
-        flags = frame_flags(self.judge, now - deadline, 1.0 / self.cfg.fps, state_age, token,
-                            None if cmd is None else now - cmd[1],
-                            None if leader is None else now - leader[1],
-                            None if leader is None else leader[0], self._leader_ever)
+        states, actions, ages, per_arm = [], [], [], []
+        for feed in self.feeds:
+            n = feed.n
+            st = feed.states.latest()
+            with feed.latest.lock:
+                cmd, leader = feed.latest.command, feed.latest.leader
+                token = feed.latest.follower_token
+            if leader is not None:
+                self._leader_ever = True
+            state = np.empty(2 * n + 1)
+            state[:n], state[n:2 * n], state[2 * n] = st.q, st.qdot, st.gripper_m
+            states.append(state)
+            ages.append(now - st.received_s)
+            # nothing commanded: hold
+            actions.append(cmd[0] if cmd is not None else np.append(st.q, st.gripper_m))
+            per_arm.append(frame_flags(self.judge, now - deadline, 1.0 / self.cfg.fps, ages[-1],
+                                       token, None if cmd is None else now - cmd[1],
+                                       None if leader is None else now - leader[1],
+                                       None if leader is None else leader[0], self._leader_ever))
+        state = states[0] if len(states) == 1 else np.concatenate(states)
+        action = actions[0] if len(actions) == 1 else np.concatenate(actions)
+        state_age = max(ages)
+        flags = combine_flags(per_arm, FLAGS)
         if not ep.times:
             ep.start_unix_s = time.time() - (time.monotonic() - now)
         ep.ticks.append(tick)
@@ -398,11 +371,20 @@ class Recorder:
     # ---- status
     def _refresh_status(self) -> dict:
         ep = self._episode
-        with self._latest.lock:
-            commands, rejected = self._latest.commands, self._latest.commands_rejected
-            senders = len(self._latest.command_senders)
-            token = self._latest.follower_token
-        st = self._states.latest()
+        commands = rejected = senders = 0
+        present, tokens = True, []
+        for feed in self.feeds:
+            with feed.latest.lock:
+                commands += feed.latest.commands
+                rejected += feed.latest.commands_rejected
+                senders += len(feed.latest.command_senders)
+                token = feed.latest.follower_token
+            st = feed.states.latest()
+            tokens.append(token)
+            present &= (st is not None and token is not False
+                        and time.monotonic() - st.received_s < self.judge.state_timeout_s)
+        token = tokens[0] if len(tokens) == 1 else (
+            False if False in tokens else (None if None in tokens else True))
         live = self._health(ep) if ep is not None and ep.times else None
         saver = self.saver.status()
         status = {
@@ -417,8 +399,7 @@ class Recorder:
             "last_episode": saver["last_saved"], "error": self.last_error,
             "write_error": saver["write_error"], "pending_episodes": saver["pending_episodes"],
             "pending_in_memory": saver["pending_in_memory"], "pending_files": saver["pending_files"],
-            "follower_present": (st is not None and token is not False
-                                 and time.monotonic() - st.received_s < self.judge.state_timeout_s),
+            "follower_present": present,
             "follower_token": token,
             "commands_received": commands, "commands_rejected": rejected, "command_senders": senders,
         }
@@ -427,7 +408,9 @@ class Recorder:
         return status
 
     def _publish_status(self) -> None:
-        try:
-            self._status_pub.put(json.dumps(self._refresh_status()))
-        except zenoh.ZError as exc:      # no router right now: the status is still queryable later
-            log.debug("recorder/status not published: %s", exc)
+        payload = json.dumps(self._refresh_status())
+        for pub in self._status_pubs:
+            try:
+                pub.put(payload)
+            except zenoh.ZError as exc:  # no router right now: the status is still queryable later
+                log.debug("recorder/status not published: %s", exc)
