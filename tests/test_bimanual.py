@@ -14,6 +14,7 @@ import pinocchio as pin
 import pytest
 from ar_puppeteer.apps.bimanual import make_arm_leaders
 from ar_puppeteer.apps.leader import LeaderOptions
+from ar_puppeteer.client import FollowerClient
 from ar_puppeteer.core.errors import ConfigError
 from ar_puppeteer.core.pair import available_pairs, is_pair, load_pair
 from ar_puppeteer.inputs.events import InputEvent
@@ -112,7 +113,7 @@ def test_a_lock_on_one_arm_holds_only_that_arm(pair_rig):
     assert right.status().streaming
 
 
-def test_one_dataset_records_both_arms_with_per_arm_names(pair_rig, tmp_path):
+def test_one_dataset_records_both_arms_and_replay_drives_both(pair_rig, tmp_path):
     from ar_puppeteer.recorder.arm_feed import RecordedArm
     from ar_puppeteer.recorder.recorder import Recorder, RecorderConfig, open_writer
     from ar_puppeteer.transport.link import LinkConfig, open_session
@@ -159,3 +160,23 @@ def test_one_dataset_records_both_arms_with_per_arm_names(pair_rig, tmp_path):
     assert left_moved > 0.05 and right_moved < 0.01, (left_moved, right_moved)
     info = json.loads((tmp_path / "ds" / "meta" / "info.json").read_text())
     assert [a["prefix"] for a in info["ar_puppeteer"]["arms"]] == ["left_", "right_"]
+
+    # Replay drives both arms, each from its own columns, on its own follower (the leaders go
+    # first: a follower bound to a live leader refuses every other sender).
+    for leader in leaders.values():
+        leader.stop()
+    from ar_puppeteer.recorder import replay
+
+    last = {name: np.array(got["action"][-1][i * n1:i * n1 + len(joints)])
+            for i, name in enumerate(("left", "right"))}
+    out = tmp_path / "replay.json"
+    code = replay.main(["--robot", "so101_pair", "--connect", *(f.endpoint for f in followers.values()),
+                        "--approach", "--json-out", str(out), str(tmp_path / "ds")])
+    report = json.loads(out.read_text())
+    assert code == 0, report
+    assert set(report) == {"left", "right"}
+    for name in ("left", "right"):
+        assert report[name]["frames_sent"] == report[name]["frames"] > 10
+        with FollowerClient(followers[name].endpoint, leaders[name].keys, robot) as fc:
+            q = fc.wait_for_state(5.0).q
+        assert np.abs(q - last[name]).max() < 0.05, (name, q, last[name])

@@ -346,6 +346,15 @@ def main(argv: list[str] | None = None) -> int:
         opts = tyro.cli(ReplayOptions, args=argv, prog=prog, description=__doc__.split("\n\n")[0])
         try:
             opts.setup_logging()
+            pair = opts.pair()
+            if pair is not None:     # every arm's columns to its own follower (pair_replay.py)
+                from ar_puppeteer.recorder.pair_replay import run_pair_replay
+
+                if opts.wait < 0:
+                    raise ConfigError(f"--wait {opts.wait} must be >= 0")
+                sec = opts.check_security("leader", opts.connect)
+                info, episode = read_info(opts.dataset), read_episode(opts.dataset, opts.episode)
+                return run_pair_replay(opts, pair, sec, info, episode)
             robot, keys = opts.check_robot()
             if opts.wait < 0:
                 raise ConfigError(f"--wait {opts.wait} must be >= 0")
