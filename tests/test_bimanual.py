@@ -51,6 +51,14 @@ def test_pair_config_errors_name_the_field(tmp_path, body, message):
         load_pair(path)
 
 
+def test_a_single_arm_command_given_a_pair_says_how_to_name_one_arm():
+    from ar_puppeteer.core.config import load_robot
+
+    with pytest.raises(ConfigError, match=r"'so101_pair' is a pair of arms: this command takes one "
+                       r"arm, e\.g\. --robot so101 --prefix puppeteer/so101_pair/left"):
+        load_robot("so101_pair")
+
+
 def _grasp_and_move(leader, source, delta, duration_s=0.8, steps=40):
     ee = leader.status().ee             # world frame, like the events' poses
     p0 = np.asarray(ee.position, dtype=float)
@@ -111,6 +119,72 @@ def test_a_lock_on_one_arm_holds_only_that_arm(pair_rig):
     left.submit(InputEvent(source="test:left", realign=False))
     wait_until(lambda: left.status().streaming, 10.0, "the left arm realigned")
     assert right.status().streaming
+
+
+def _follower_ee(leader) -> np.ndarray:
+    model = leader.robot
+    return (leader.base_pose() * model.fk(np.array(leader.status().follower_q),
+                                          model.new_data())).translation
+
+
+def test_desktop_page_drags_either_sphere(pair_rig, free_port):
+    """One viser page shows both arms; a mouse drag on either sphere moves that arm only."""
+    from pathlib import Path
+
+    from ar_puppeteer.inputs.viser_pair import PairUi
+    from browser import ARGS, CHROMIUM
+
+    if not Path(CHROMIUM).exists():
+        pytest.skip(f"{CHROMIUM} not installed")
+    playwright = pytest.importorskip("playwright.sync_api")
+    _, _, leaders = pair_rig
+    offset = np.array([0.6, -0.5, 0.25])        # camera from the front right, close
+    forward = -offset / np.linalg.norm(offset)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    w, h = 640, 420
+    with PairUi(leaders, port=free_port) as ui, playwright.sync_playwright() as p:
+        assert set(ui.views) == {"left", "right"}
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": w, "height": h})
+            page.goto(ui.url, timeout=60_000)
+            page.wait_for_function("[...document.querySelectorAll('canvas')].some("
+                                   "(c) => c.width >= 400 && c.height >= 300)", timeout=60_000)
+            wait_until(lambda: ui.server.get_clients(), 10.0, "the page's viser client")
+            for name in ("right", "left"):
+                other = "left" if name == "right" else "right"
+                leader = leaders[name]
+                ee = np.array(leader.status().ee.position)
+                for client in ui.server.get_clients().values():   # this sphere mid-screen
+                    client.camera.up_direction = (0.0, 0.0, 1.0)
+                    client.camera.position = tuple(ee + offset)
+                    client.camera.look_at = tuple(ee)
+                time.sleep(1.5)                   # software WebGL: a few frames to get there
+                p0, other0 = _follower_ee(leader), _follower_ee(leaders[other])
+                moved = None
+                for _attempt in range(3):
+                    wait_until(lambda: leader.status().streaming, 15.0, f"{name} streaming")
+                    page.mouse.move(w / 2, h / 2)
+                    time.sleep(0.3)
+                    page.mouse.down()
+                    for k in range(1, 13):
+                        page.mouse.move(w / 2 + 5 * k, h / 2)
+                        time.sleep(0.08)
+                    page.mouse.up()
+                    try:
+                        moved = wait_until(lambda: np.dot(_follower_ee(leader) - p0, right) > 0.015,
+                                           6.0, f"the {name} follower to move")
+                        break
+                    except AssertionError:
+                        continue
+                assert moved, f"dragging the {name} sphere did not move its arm"
+                assert np.linalg.norm(_follower_ee(leaders[other]) - other0) < 0.005, \
+                    f"the {other} arm held while the {name} one was dragged"
+                wait_until(lambda: leader.status().sphere in ("IDLE", "HOVER"), 5.0, "released")
+            assert "left **" in ui.summary_text() and "right **" in ui.summary_text()
+        finally:
+            browser.close()
 
 
 def test_one_dataset_records_both_arms_and_replay_drives_both(pair_rig, tmp_path):

@@ -298,13 +298,25 @@ def _resolve_gains(cfg: RobotConfig) -> RobotConfig:
     return replace(cfg, virtual_arm=v_gains, follower=replace(fol, gains=f_gains))
 
 
+def _pair_hint(name: str) -> str:
+    """What to do when a single-arm command is given a pair (core/pair.py)."""
+    from ar_puppeteer.core.pair import is_pair, load_pair
+
+    if not is_pair(name):
+        return ""
+    arm = load_pair(name).arms[0]
+    return (f" ('{name}' is a pair of arms: this command takes one arm, e.g. --robot "
+            f"{arm.robot.name} --prefix puppeteer/{name}/{arm.name} for its '{arm.name}' arm)")
+
+
 def load_robot(name_or_path: str | Path = "panda") -> RobotConfig:
     """Load a robot by name (a TOML in `robots_dir()`) or by path to a TOML file."""
     path = Path(name_or_path)
     if path.suffix != ".toml":
         path = robots_dir() / f"{name_or_path}.toml"
         if not path.is_file():
-            raise ConfigError(f"unknown robot '{name_or_path}'; available: {available_robots()}")
+            raise ConfigError(f"unknown robot '{name_or_path}'; available: {available_robots()}"
+                              + _pair_hint(str(name_or_path)))
     if not path.is_file():
         raise ConfigError(f"robot config {path} does not exist; available: {available_robots()}")
     try:
