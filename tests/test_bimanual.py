@@ -15,10 +15,13 @@ import pytest
 from ar_puppeteer.apps.bimanual import make_arm_leaders
 from ar_puppeteer.apps.leader import LeaderOptions
 from ar_puppeteer.client import FollowerClient
+from ar_puppeteer.core.config import robots_dir
 from ar_puppeteer.core.errors import ConfigError
 from ar_puppeteer.core.pair import available_pairs, is_pair, load_pair
 from ar_puppeteer.inputs.events import InputEvent
 from waiting import wait_until
+
+ROBOTS = robots_dir()
 
 
 def test_shipped_pairs_compose_two_arms_with_placements():
@@ -254,3 +257,75 @@ def test_one_dataset_records_both_arms_and_replay_drives_both(pair_rig, tmp_path
         with FollowerClient(followers[name].endpoint, leaders[name].keys, robot) as fc:
             q = fc.wait_for_state(5.0).q
         assert np.abs(q - last[name]).max() < 0.05, (name, q, last[name])
+
+
+def test_lock_all_holds_the_other_arm_only_on_a_new_lock():
+    from types import SimpleNamespace
+
+    from ar_puppeteer.core.config import load_robot
+    from ar_puppeteer.core.safety import SafetyGate
+    from ar_puppeteer.leader.pair_lock import LockTogether
+
+    shown = {"left": (True, ("waiting for follower state",)), "right": (True, ("waiting",))}
+
+    class Arm:   # what LockTogether reads of a Leader: its status snapshot
+        def __init__(self, name):
+            self.name = name
+
+        def status(self):
+            locked, reasons = shown[self.name]
+            return SimpleNamespace(locked=locked, lock_reasons=reasons)
+
+    together = LockTogether({"left": Arm("left"), "right": Arm("right")})
+    assert together.hold_for("left") is None and together.hold_for("right") is None
+    shown["left"] = shown["right"] = (False, ())        # both aligned: the start-up locks held nobody
+    assert together.hold_for("right") is None
+    shown["left"] = (True, ("follower lost",))
+    why = together.hold_for("right")
+    assert why.startswith("held: the left arm locked (follower lost)")
+    assert together.hold_for("right") is None, "once per new lock"
+    assert together.hold_for("left") is None, "a lock does not hold its own arm"
+    shown["right"] = (True, (why,))                     # the hold itself holds nobody back
+    assert together.hold_for("left") is None
+    # The gate latches a hold like a failing check: only a realign clears it.
+    robot = load_robot("so101")
+    gate = SafetyGate(robot.thresholds, robot.n_joints)
+    q = np.array(robot.rest_q_rad)
+    assert gate.check(0.0, q, np.zeros_like(q), q, 0.0).locked     # starts locked
+    gate.request_realign()
+    assert not gate.check(0.0, q, np.zeros_like(q), q, 0.0).locked
+    gate.hold(why)
+    d = gate.check(0.01, q, np.zeros_like(q), q, 0.0)
+    assert d.locked and d.reasons[0] == why and gate.reason_counts["held"] == 1
+    gate.request_realign()
+    assert not gate.check(0.02, q, np.zeros_like(q), q, 0.0).locked
+
+
+def test_lock_all_pair_locks_both_arms_when_one_follower_stalls(pair_rig, tmp_path):
+    """Runs after the tests above stopped their leaders (the followers take a new leader once
+    the old one is gone)."""
+    pair, followers, old = pair_rig
+    for leader in old.values():
+        leader.stop()
+    body = (ROBOTS / "pairs" / "so101_pair.toml").read_text().replace('lock = "arm"', 'lock = "all"')
+    path = tmp_path / "so101_pair.toml"
+    path.write_text(body)
+    opts = LeaderOptions(robot=str(path), connect=tuple(f.endpoint for f in followers.values()),
+                         xr_port=0)
+    with ExitStack() as stack:
+        leaders = make_arm_leaders(opts, load_pair(path), opts.check(), stack)
+        for leader in leaders.values():
+            wait_until(lambda: leader.status().streaming, 20.0, "each arm aligned and streaming")
+        os.kill(followers["left"].proc.pid, signal.SIGSTOP)
+        try:
+            wait_until(lambda: leaders["right"].status().locked, 10.0, "the right arm held")
+        finally:
+            os.kill(followers["left"].proc.pid, signal.SIGCONT)
+        reasons = leaders["right"].status().lock_reasons
+        assert reasons[0].startswith("held: the left arm locked"), reasons
+        wait_until(lambda: leaders["left"].status().follower_present, 10.0, "left follower back")
+        for name in ("left", "right"):                   # each arm realigns on its own
+            leaders[name].submit(InputEvent(source="test", realign=True))
+            leaders[name].submit(InputEvent(source="test", realign=False))
+        for leader in leaders.values():
+            wait_until(lambda: leader.status().streaming, 10.0, "both arms realigned")

@@ -39,6 +39,7 @@ def make_arm_leaders(opts, pair: PairConfig, sec: Secured, stack: ExitStack) -> 
     from ar_puppeteer.core.robot_model import RobotModel
     from ar_puppeteer.leader.loop import Leader, LeaderConfig
     from ar_puppeteer.leader.metrics import RateLimitedLog
+    from ar_puppeteer.leader.pair_lock import LockTogether
     from ar_puppeteer.wire.keys import Keys
 
     realign = opts.auto_realign_s if opts.auto_realign_s else None
@@ -52,7 +53,13 @@ def make_arm_leaders(opts, pair: PairConfig, sec: Secured, stack: ExitStack) -> 
                         base=arm.base)
         # Its terminal lines name the arm (ar_puppeteer.leader.left: LOCKED ...).
         leader.log = RateLimitedLog(logging.getLogger(f"ar_puppeteer.leader.{arm.name}"))
-        leaders[arm.name] = stack.enter_context(leader)
+        leaders[arm.name] = leader
+    if pair.lock == "all":
+        together = LockTogether(leaders)
+        for name, leader in leaders.items():
+            leader.held_by = lambda name=name: together.hold_for(name)
+    for leader in leaders.values():
+        stack.enter_context(leader)
     return leaders
 
 

@@ -4,7 +4,7 @@ A pair is N named arms (two for the shipped pairs, nothing here assumes two), ea
 robot config (`urdf/<robot>.toml`) placed in one world frame, with the headset hand that
 drives it. Every arm keeps its own pipeline: its own keys (`arm_prefix`), leader loop, safety
 gate, follower, binding, limits and watchdog. `lock` says whether a lock on one arm holds that
-arm only (`arm`, the default and for now the only mode).
+arm only (`arm`, the default) or every arm of the pair (`all`, leader/pair_lock.py).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from ar_puppeteer.core.config import RobotConfig, load_robot, robots_dir
 from ar_puppeteer.core.errors import ConfigError
 
 HANDS = ("left", "right")
-LOCK_MODES = ("arm",)
+LOCK_MODES = ("arm", "all")
 _NAME = re.compile(r"^[A-Za-z0-9_\-]{1,32}$")
 
 

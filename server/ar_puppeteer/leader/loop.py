@@ -28,6 +28,7 @@ import logging
 import threading
 import time
 from dataclasses import replace
+from typing import Callable
 
 import pinocchio as pin
 
@@ -103,6 +104,9 @@ class Leader:
         self.arm_lag = LagMeter()     # the virtual arm behind its IK target (the same matching)
         self.log = RateLimitedLog(log)
         self._waiting_logged = -1.0
+        # A pair whose lock holds every arm (leader/pair_lock.py): the reason this arm must lock
+        # now, asked once per tick by the owner thread; None = nothing holds it.
+        self.held_by: Callable[[], str | None] | None = None
         self._status: LeaderStatus = self._build_status(time.monotonic(), _NO_FOLLOWER)
 
     def subscribe_cameras(self, callback):
@@ -284,6 +288,9 @@ class Leader:
         link = self._link
         self.clock.tick(now)
         follower = self._follower(now)
+        held = self.held_by() if self.held_by is not None else None
+        if held is not None and not self.teleop.gate.locked:
+            self.teleop.gate.hold(held)
         out = self.teleop.step(now, events, follower)
         if link is not None:
             if any(ev.reset_scene for ev in events):

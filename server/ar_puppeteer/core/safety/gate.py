@@ -22,7 +22,7 @@ from ar_puppeteer.core.safety.vectors import finite_float, joint_floats
 WAITING = "waiting for follower state"
 UNTIL_REALIGN = "locked until realign (leader := follower)"
 CATEGORIES = ("waiting_for_follower", "follower_timeout", "divergence", "virtual_speed",
-              "invalid_leader", "invalid_follower", "invalid_clock")
+              "invalid_leader", "invalid_follower", "invalid_clock", "held")
 
 
 @dataclass(frozen=True)
@@ -69,6 +69,16 @@ class SafetyGate:
         The request is used up by that next check: if it fails, a new realign is needed.
         """
         self._realign_pending = True
+
+    def hold(self, reason: str) -> None:
+        """Lock for a reason outside these checks (another arm of a pair locked, and the pair
+        locks every arm): latched like a failing check, cleared only by a realign."""
+        self.reason_counts["held"] += 1
+        if not self._locked:
+            self.lock_events += 1
+        self._locked = True
+        self._latched = (reason,)
+        self._realign_pending = False
 
     def _problems(self, now_s, leader_q, leader_qdot, follower_q, follower_stamp_s):
         thr, n, names = self.thresholds, self.n, self.names
