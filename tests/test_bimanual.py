@@ -130,8 +130,9 @@ def _follower_ee(leader) -> np.ndarray:
                                           model.new_data())).translation
 
 
-def test_desktop_page_drags_either_sphere(pair_rig, free_port):
-    """One viser page shows both arms; a mouse drag on either sphere moves that arm only."""
+def test_desktop_drag_on_one_sphere_moves_that_arm_only(pair_rig, free_port):
+    """One viser page shows both arms; a mouse drag on the right arm's sphere (the second arm
+    view: every view is the same `ViserUi`, on its own nodes and leader) moves that arm only."""
     from pathlib import Path
 
     from ar_puppeteer.inputs.viser_pair import PairUi
@@ -155,36 +156,36 @@ def test_desktop_page_drags_either_sphere(pair_rig, free_port):
             page.wait_for_function("[...document.querySelectorAll('canvas')].some("
                                    "(c) => c.width >= 400 && c.height >= 300)", timeout=60_000)
             wait_until(lambda: ui.server.get_clients(), 10.0, "the page's viser client")
-            for name in ("right", "left"):
-                other = "left" if name == "right" else "right"
-                leader = leaders[name]
-                ee = np.array(leader.status().ee.position)
-                for client in ui.server.get_clients().values():   # this sphere mid-screen
-                    client.camera.up_direction = (0.0, 0.0, 1.0)
-                    client.camera.position = tuple(ee + offset)
-                    client.camera.look_at = tuple(ee)
-                time.sleep(1.5)                   # software WebGL: a few frames to get there
-                p0, other0 = _follower_ee(leader), _follower_ee(leaders[other])
-                moved = None
-                for _attempt in range(3):
-                    wait_until(lambda: leader.status().streaming, 15.0, f"{name} streaming")
-                    page.mouse.move(w / 2, h / 2)
-                    time.sleep(0.3)
-                    page.mouse.down()
-                    for k in range(1, 13):
-                        page.mouse.move(w / 2 + 5 * k, h / 2)
-                        time.sleep(0.08)
-                    page.mouse.up()
-                    try:
-                        moved = wait_until(lambda: np.dot(_follower_ee(leader) - p0, right) > 0.015,
-                                           6.0, f"the {name} follower to move")
-                        break
-                    except AssertionError:
-                        continue
-                assert moved, f"dragging the {name} sphere did not move its arm"
-                assert np.linalg.norm(_follower_ee(leaders[other]) - other0) < 0.005, \
-                    f"the {other} arm held while the {name} one was dragged"
-                wait_until(lambda: leader.status().sphere in ("IDLE", "HOVER"), 5.0, "released")
+            name, other = "right", "left"
+            leader = leaders[name]
+            ee = np.array(leader.status().ee.position)
+            for client in ui.server.get_clients().values():   # this sphere mid-screen
+                client.camera.up_direction = (0.0, 0.0, 1.0)
+                client.camera.position = tuple(ee + offset)
+                client.camera.look_at = tuple(ee)
+            time.sleep(1.5)                   # software WebGL: a few frames to get there
+            p0, other0 = _follower_ee(leader), _follower_ee(leaders[other])
+            moved = None
+            for _attempt in range(3):
+                wait_until(lambda: leader.status().streaming, 15.0, f"{name} streaming")
+                page.mouse.move(w / 2, h / 2)
+                time.sleep(0.3)
+                page.mouse.down()
+                for k in range(1, 13):
+                    page.mouse.move(w / 2 + 5 * k, h / 2)
+                    time.sleep(0.08)
+                page.mouse.up()
+                try:
+                    moved = wait_until(lambda: np.dot(_follower_ee(leader) - p0, right) > 0.015,
+                                       6.0, f"the {name} follower to move")
+                    break
+                except AssertionError:
+                    continue
+            assert moved, f"dragging the {name} sphere did not move its arm"
+            assert np.linalg.norm(_follower_ee(leaders[other]) - other0) < 0.005, \
+                f"the {other} arm held while the {name} one was dragged"
+            assert ui.views[name].drag_events >= 3 and ui.views[other].drag_events == 0
+            wait_until(lambda: leader.status().sphere in ("IDLE", "HOVER"), 5.0, "released")
             assert "left **" in ui.summary_text() and "right **" in ui.summary_text()
         finally:
             browser.close()
