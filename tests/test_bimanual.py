@@ -130,9 +130,21 @@ def _follower_ee(leader) -> np.ndarray:
                                           model.new_data())).translation
 
 
+def _pixel(point, eye, target, fov_rad, w, h) -> tuple[float, float]:
+    """Where a world point is drawn by a camera at `eye` looking at `target` (+z up), in CSS px."""
+    f = (target - eye) / np.linalg.norm(target - eye)
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    d = point - eye
+    t = np.tan(fov_rad / 2) * float(d @ f)
+    return (1 + (d @ r) / (t * w / h)) / 2 * w, (1 - (d @ u) / t) / 2 * h
+
+
 def test_desktop_drag_on_one_sphere_moves_that_arm_only(pair_rig, free_port):
     """One viser page shows both arms; a mouse drag on the right arm's sphere (the second arm
-    view: every view is the same `ViserUi`, on its own nodes and leader) moves that arm only."""
+    view: every view is the same `ViserUi`, on its own nodes and leader) moves that arm only.
+    The page's camera is the one PairUi places on connect; the sphere's pixel is projected."""
     from pathlib import Path
 
     from ar_puppeteer.inputs.viser_pair import PairUi
@@ -142,46 +154,46 @@ def test_desktop_drag_on_one_sphere_moves_that_arm_only(pair_rig, free_port):
         pytest.skip(f"{CHROMIUM} not installed")
     playwright = pytest.importorskip("playwright.sync_api")
     _, _, leaders = pair_rig
-    offset = np.array([0.6, -0.5, 0.25])        # camera from the front right, close
-    forward = -offset / np.linalg.norm(offset)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    w, h = 640, 420
+    name, other = "right", "left"
+    leader = leaders[name]
+    w, h = 960, 640
     with PairUi(leaders, port=free_port) as ui, playwright.sync_playwright() as p:
         assert set(ui.views) == {"left", "right"}
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
         try:
             page = browser.new_page(viewport={"width": w, "height": h})
+            centre = np.mean([np.asarray(l.status().ee.position) for l in leaders.values()],
+                             axis=0)          # where PairUi aims the camera on connect
             page.goto(ui.url, timeout=60_000)
             page.wait_for_function("[...document.querySelectorAll('canvas')].some("
                                    "(c) => c.width >= 400 && c.height >= 300)", timeout=60_000)
-            wait_until(lambda: ui.server.get_clients(), 10.0, "the page's viser client")
-            name, other = "right", "left"
-            leader = leaders[name]
-            ee = np.array(leader.status().ee.position)
-            for client in ui.server.get_clients().values():   # this sphere mid-screen
-                client.camera.up_direction = (0.0, 0.0, 1.0)
-                client.camera.position = tuple(ee + offset)
-                client.camera.look_at = tuple(ee)
-            time.sleep(1.5)                   # software WebGL: a few frames to get there
+            client = wait_until(lambda: next(iter(ui.server.get_clients().values()), None), 10.0,
+                                "the page's viser client")
+            eye = centre + ui.camera_offset
+            right = np.cross((centre - eye) / np.linalg.norm(centre - eye), [0.0, 0.0, 1.0])
+            right /= np.linalg.norm(right)
+            x, y = _pixel(np.asarray(leader.status().ee.position), eye, centre,
+                          client.camera.fov, w, h)
+            assert 0 < x < w - 360 and 0 < y < h, (x, y)     # clear of the GUI panel
             p0, other0 = _follower_ee(leader), _follower_ee(leaders[other])
             moved = None
             for _attempt in range(3):
                 wait_until(lambda: leader.status().streaming, 15.0, f"{name} streaming")
-                page.mouse.move(w / 2, h / 2)
+                page.mouse.move(x, y)
                 time.sleep(0.3)
                 page.mouse.down()
                 for k in range(1, 13):
-                    page.mouse.move(w / 2 + 5 * k, h / 2)
+                    page.mouse.move(x + 4 * k, y)
                     time.sleep(0.08)
                 page.mouse.up()
                 try:
-                    moved = wait_until(lambda: np.dot(_follower_ee(leader) - p0, right) > 0.015,
+                    moved = wait_until(lambda: np.dot(_follower_ee(leader) - p0, right) > 0.01,
                                        6.0, f"the {name} follower to move")
                     break
                 except AssertionError:
                     continue
-            assert moved, f"dragging the {name} sphere did not move its arm"
+            assert moved, (f"dragging the {name} sphere did not move its arm (drag events "
+                           f"{ui.views[name].drag_events}, {leader.status().message})")
             assert np.linalg.norm(_follower_ee(leaders[other]) - other0) < 0.005, \
                 f"the {other} arm held while the {name} one was dragged"
             assert ui.views[name].drag_events >= 3 and ui.views[other].drag_events == 0

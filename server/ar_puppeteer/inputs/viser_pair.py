@@ -29,7 +29,9 @@ class PairUi:
 
     def __init__(self, arms: dict, host: str = "127.0.0.1", port: int = 8080,
                  palette: str = "default", cache_dir=None,
-                 camera_offset=(1.3, -1.4, 0.8)):
+                 camera_offset=(0.75, -0.85, 0.5)):
+        """`camera_offset` (m, from the middle of the end effectors) is for arms 40 cm apart;
+        it grows with the distance between the bases, so every arm is in view."""
         import viser
 
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
@@ -48,7 +50,10 @@ class PairUi:
         except BaseException:
             self.close()
             raise
-        offset = np.asarray(camera_offset, dtype=float)
+        bases = [np.asarray(l.status().base.position, dtype=float) for l in self.leaders.values()]
+        spread = max((float(np.linalg.norm(a - b)) for a in bases for b in bases), default=0.0)
+        offset = np.asarray(camera_offset, dtype=float) * max(1.0, spread / 0.4)
+        self.camera_offset = offset
 
         @self.server.on_client_connect
         async def _(client) -> None:
