@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import threading
 import time
 from contextlib import ExitStack
 
@@ -342,3 +343,31 @@ def test_lock_all_pair_locks_both_arms_when_one_follower_stalls(pair_rig, tmp_pa
             leaders[name].submit(InputEvent(source="test", realign=False))
         for leader in leaders.values():
             wait_until(lambda: leader.status().streaming, 10.0, "both arms realigned")
+
+
+def test_pair_leader_serves_the_headset_both_arms(tmp_path, free_port, monkeypatch):
+    """`leader --robot <pair>` starts the pair's headset server: its hello lists every arm."""
+    import ssl
+
+    from ar_puppeteer.apps.leader import run_leader
+    from websockets.sync.client import connect
+
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path))    # the headset's self-signed cert
+    stop, ready = threading.Event(), threading.Event()
+    opts = LeaderOptions(robot="so101_pair", connect=("tcp/127.0.0.1:1", "tcp/127.0.0.1:2"),
+                         insecure=True, port=0, xr_port=free_port, xr_host="127.0.0.1", token="t0k")
+    runner = threading.Thread(target=run_leader, args=(opts,),
+                              kwargs={"stop": stop, "on_ready": lambda *_: ready.set(),
+                                      "banner": lambda line: None}, daemon=True)
+    runner.start()
+    try:
+        assert ready.wait(60.0), "the pair leader never became ready"
+        tls = ssl.create_default_context()
+        tls.check_hostname, tls.verify_mode = False, ssl.CERT_NONE
+        with connect(f"wss://127.0.0.1:{free_port}/ws?token=t0k", ssl=tls) as ws:
+            hello = json.loads(ws.recv(timeout=10))
+        assert [(a["name"], a["hand"]) for a in hello["arms"]] == [("left", "left"),
+                                                                    ("right", "right")]
+    finally:
+        stop.set()
+        runner.join(20.0)

@@ -77,8 +77,7 @@ def run_pair_leader(opts, pair: PairConfig, sec: Secured, stop: threading.Event 
         leaders = make_arm_leaders(opts, pair, sec, stack)
         ui = stack.enter_context(PairUi(leaders, host=opts.host, port=opts.port,
                                         palette=opts.palette))
-        xr = start_xr({a.name: (a, leaders[a.name]) for a in pair.arms}, opts,
-                      server_cls=_pair_xr_server())
+        xr = start_xr({a.name: (a, leaders[a.name]) for a in pair.arms}, opts, pair=True)
         if xr is not None:
             stack.callback(xr.__exit__, None, None, None)
         if signals is not None:
@@ -92,11 +91,3 @@ def run_pair_leader(opts, pair: PairConfig, sec: Secured, stop: threading.Event 
         while not stop.wait(0.2):
             pass
     return 0
-
-
-def _pair_xr_server():
-    try:
-        from ar_puppeteer.inputs.xr.pair import XrPairServer
-    except ImportError:   # start_xr says the headset server is not available
-        return None
-    return XrPairServer

@@ -158,22 +158,23 @@ def run_leader(opts: LeaderOptions, stop: threading.Event | None = None,
     return 0
 
 
-def start_xr(leader, opts: LeaderOptions, server_cls=None, **extra):
+def start_xr(leader, opts: LeaderOptions, pair: bool = False):
     """The headset server, if asked for and installed; a failure never stops the desktop UI.
-    `server_cls(leader, ..., **extra)` builds another kind (a pair's, inputs/xr/pair.py)."""
+    `pair`: a pair's (inputs/xr/pair.py); `leader` then maps arm name -> (PairArm, Leader)."""
     if opts.xr_port == 0:
         return None
     try:
         from ar_puppeteer.inputs.xr.server import XrServer
+        if pair:
+            from ar_puppeteer.inputs.xr.pair import XrPairServer as XrServer
     except ImportError as exc:
         log.warning("headset server not available (%s); desktop UI only", exc)
         return None
     host = opts.xr_host if opts.xr_host is not None else opts.host
     warn_exposed("headset server", host)
     try:
-        xr = (server_cls or XrServer)(leader, host=host, port=opts.xr_port, cert=opts.cert,
-                                      key=opts.key, token=opts.token, palette=opts.palette,
-                                      **extra)
+        xr = XrServer(leader, host=host, port=opts.xr_port, cert=opts.cert, key=opts.key,
+                      token=opts.token, palette=opts.palette)
         xr.__enter__()
         return xr
     except OSError as exc:   # the port is taken: say which, and stop (the user asked for it)
