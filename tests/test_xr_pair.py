@@ -155,3 +155,36 @@ def test_two_controllers_at_once_each_drives_its_own_arm(rig):
     wait_for(lambda: all(leaders[h].status().sphere in ("IDLE", "HOVER") for h in HANDS), 5,
              "both released")
     assert not any(leaders[h].status().locked for h in HANDS)
+
+
+def test_pair_events_route_hands_place_the_pair_and_realign_locked_arms():
+    """Plain values: each hand's pose, grasp and trigger go to its arm; B places every arm at
+    its placement around the heading; Y realigns only the locked arms, once per press."""
+    from ar_puppeteer.core import frames
+    from ar_puppeteer.inputs.xr.pair import ArmRoute, PairButtons, pair_events
+    from ar_puppeteer.inputs.xr.protocol import Hand, XrInput
+
+    pair = load_pair("so101_pair")
+    routes = tuple(ArmRoute(a.name, a.hand, a.base) for a in pair.arms)
+    left = Hand((-0.2, 1.0, -0.4), (0.0, 0.0, 0.0, 1.0), trigger=0.3, a=True)
+    right = Hand((0.2, 1.1, -0.5), (0.0, 0.0, 0.0, 1.0), trigger=0.9)
+    buttons = PairButtons()
+    out = pair_events("xr:1", XrInput(1, 10.0, right, left), buttons, 1.0, routes, {})
+    assert out["left"].grasp and not out["right"].grasp
+    assert (out["left"].gripper, out["right"].gripper) == (0.3, 0.9)
+    assert np.allclose(out["left"].pose.translation, frames.xr_to_world(left.position,
+                                                                        left.quat_xyzw).translation)
+    assert not any(ev.place or ev.realign for ev in out.values())
+    # B: both arms placed, 40 cm apart as in the pair, around the right controller's heading.
+    pressed = Hand(right.position, right.quat_xyzw, b=True)
+    out = pair_events("xr:1", XrInput(2, 20.0, pressed, left), buttons, 1.1, routes, {})
+    assert out["left"].place and out["right"].place
+    gap = out["left"].pose.translation - out["right"].pose.translation
+    assert np.linalg.norm(gap) == pytest.approx(0.4, abs=1e-9) and abs(gap[2]) < 1e-9
+    out = pair_events("xr:1", XrInput(3, 30.0, pressed, left), buttons, 1.2, routes, {})
+    assert not any(ev.place for ev in out.values()), "B held: placed once"
+    # Y: only the locked arm is realigned.
+    y = Hand(left.position, left.quat_xyzw, b=True)
+    out = pair_events("xr:1", XrInput(4, 40.0, right, y), buttons, 1.3, routes,
+                      {"left": False, "right": True})
+    assert out["right"].realign and not out["left"].realign
