@@ -77,6 +77,10 @@ def run_pair_leader(opts, pair: PairConfig, sec: Secured, stop: threading.Event 
         leaders = make_arm_leaders(opts, pair, sec, stack)
         ui = stack.enter_context(PairUi(leaders, host=opts.host, port=opts.port,
                                         palette=opts.palette))
+        hint = (f"ar-puppeteer record --robot {opts.robot} --connect "
+                f"{' '.join(sec.endpoints)} --root DATASET_DIR")   # one dataset for the pair
+        for view in ui.views.values():
+            view.record_hint = hint
         xr = start_xr({a.name: (a, leaders[a.name]) for a in pair.arms}, opts, pair=True)
         if xr is not None:
             stack.callback(xr.__exit__, None, None, None)

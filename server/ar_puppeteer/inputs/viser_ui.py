@@ -144,6 +144,7 @@ class ViserUi(InputDevice):
         self.stop_event = threading.Event()
         self._owns_server = server is None
         self.name = name
+        self.record_hint: str | None = None   # the recorder command, when not this arm's alone
         self.server = (viser.ViserServer(host=host, port=port, verbose=False)
                        if server is None else server)
         self.host, self.port = host, self.server.get_port()
@@ -434,9 +435,9 @@ class ViserUi(InputDevice):
         rec = s.recording
         if not s.recorder_present:
             rec_md = ("**no recorder answers**: start one in another terminal:  \n`"
-                      + RECORD_HINT.format(robot=self.leader.robot.config.name,
-                                           endpoint=s.follower_endpoint or "tcp/HOST:7447")
-                      + "`")
+                      + (self.record_hint or RECORD_HINT.format(
+                          robot=self.leader.robot.config.name,
+                          endpoint=s.follower_endpoint or "tcp/HOST:7447")) + "`")
         else:
             rec = rec or {}
             rec_md = (f"recorder: **{'recording' if rec.get('active') else 'idle'}**"
