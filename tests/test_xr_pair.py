@@ -135,12 +135,12 @@ def test_two_controllers_at_once_each_drives_its_own_arm(rig):
     assert np.abs(follower_q(leaders["left"]) - q0["left"]).max() < 0.01, "the left arm held"
     assert leaders["left"].status().sphere in ("GRASPED", "PARTIAL")
 
-    # Both hands at once, in opposite directions along XR x (world x: frames.C_WORLD_XR).
+    # Both hands at once: the left one up (XR +y, world +z), the right one along XR +x (world +x).
     q1 = {h: follower_q(leaders[h]) for h in HANDS}
     ee1 = {h: np.array(leaders[h].status().ee.position) for h in HANDS}
     right_now = starts["right"] + [0.0, 0.04, 0.0]
     for k in range(1, 21):
-        set_controller(page, "left", starts["left"] + [-0.002 * k, 0.0, 0.0])
+        set_controller(page, "left", starts["left"] + [0.0, 0.002 * k, 0.0])
         set_controller(page, "right", right_now + [0.002 * k, 0.0, 0.0])
         time.sleep(0.05)
     for h in HANDS:
@@ -149,7 +149,8 @@ def test_two_controllers_at_once_each_drives_its_own_arm(rig):
     time.sleep(0.3)
     d_left = np.array(leaders["left"].status().ee.position) - ee1["left"]
     d_right = np.array(leaders["right"].status().ee.position) - ee1["right"]
-    assert d_left[0] < -0.03 and d_right[0] > 0.03, (d_left, d_right)
+    assert d_left[2] > 0.03 and d_right[0] > 0.03, (d_left, d_right, [
+        leaders[h].status().sphere for h in HANDS])
     for hand, (name,) in HANDS.items():
         button(page, hand, name, 0.0)
     wait_for(lambda: all(leaders[h].status().sphere in ("IDLE", "HOVER") for h in HANDS), 5,
