@@ -125,6 +125,20 @@ def test_a_lock_on_one_arm_holds_only_that_arm(pair_rig):
     assert right.status().streaming
 
 
+def test_desktop_page_holds_every_arm_on_one_server(pair_rig, free_port):
+    """One viser server, one view per arm with its own nodes and leader, one line per arm."""
+    from ar_puppeteer.inputs.viser_pair import PairUi
+
+    _, _, leaders = pair_rig
+    with PairUi(leaders, port=free_port) as ui:
+        assert set(ui.views) == {"left", "right"}
+        assert all(v.server is ui.server and v.leader is leaders[n] for n, v in ui.views.items())
+        assert ui.views["left"].sphere.name == "/left/sphere"
+        assert ui.views["right"].base_frame.name == "/right/base"
+        assert ui.summary_text() == ("left **streaming** · sphere IDLE  \n"
+                                     "right **streaming** · sphere IDLE")
+
+
 def test_one_dataset_records_both_arms_and_replay_drives_both(pair_rig, tmp_path):
     from ar_puppeteer.recorder.arm_feed import RecordedArm
     from ar_puppeteer.recorder.recorder import Recorder, RecorderConfig, open_writer
