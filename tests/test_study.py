@@ -199,7 +199,7 @@ def _answer_in_browser(url: str, answers: dict[str, int], done: threading.Event)
 def test_a_scripted_operator_completes_a_short_study(tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_CACHE_HOME", str(cache_home()))     # the session's mesh cache
     robot = RobotModel.load("panda")
-    plan = StudyPlan.make("P01", trials=1, practice_s=1.0, time_limits_s=(10.0, 2.0))
+    plan = StudyPlan.make("P01", trials=2, practice_s=1.0, time_limits_s=(10.0, 2.0))
     seed = plan.tasks[0].trial_seeds[0]
     start, end, d = _push_plan(seed)
     opts = StudyOptions(participant="P01", out=tmp_path, insecure=True, xr_port=0, port=0,
@@ -247,6 +247,12 @@ def test_a_scripted_operator_completes_a_short_study(tmp_path, monkeypatch):
         op.release()
         wait_until(lambda: leader.status().trial["done"], 30.0, "the end of the stacking trial")
         op.until = lambda: False
+        # the second stacking trial: a grasp starts its timer, then it runs out untouched
+        # (score 0); then rice
+        wait_until(lambda: (t := leader.status().trial) and t["number"] > number and not t["done"],
+                   30.0, "the second stacking trial")
+        op.press()
+        op.release()
         wait_until(lambda: (t := leader.status().trial) and t.get("scene") == "rice", 60.0,
                    "the rice task", 0.2)
         trial_number = leader.status().trial["number"]
@@ -264,16 +270,18 @@ def test_a_scripted_operator_completes_a_short_study(tmp_path, monkeypatch):
     assert code.get("rc") == 0
     out = tmp_path / "P01"
     rows = list(csv.DictReader(open(out / "results.csv")))
-    assert [(r["task"], r["trial"], r["seed"]) for r in rows] == [
-        ("stack10", "1", str(seed)), ("rice", "1", str(plan.tasks[1].trial_seeds[0]))]
+    assert [(r["task"], r["trial"], r["seed_planned"]) for r in rows] == [
+        (task.scene, str(k + 1), str(task.trial_seeds[k])) for task in plan.tasks for k in range(2)]
+    assert rows[0]["seed"] == str(seed)            # the seed the follower used (planned: seed_planned)
     stack = rows[0]
     assert float(stack["score"]) >= 1 and stack["unit"] == "cubes", rows
     assert float(stack["time_s"]) == pytest.approx(10.0, abs=0.5), rows
-    assert rows[1]["unit"] == "g" and float(rows[1]["max_score"]) == 32.0
-    assert pq.read_table(out / "results.parquet").num_rows == 2
+    assert float(rows[1]["score"]) == 0, rows           # nobody touched the second layout
+    assert all(r["unit"] == "g" and float(r["max_score"]) == 32.0 for r in rows[2:]), rows
+    assert pq.read_table(out / "results.parquet").num_rows == 4
     assert (out / "trials.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     stored = json.loads((out / "answers.json").read_text())
     assert stored["participant"] == "P01" and stored["answers"] == answers
     for task in ("stack10", "rice"):               # each trial one LeRobot episode
         info = json.loads((out / f"dataset-{task}" / "meta" / "info.json").read_text())
-        assert info["total_episodes"] == 1, info
+        assert info["total_episodes"] == 2, info

@@ -23,10 +23,8 @@ from test_xr_page import button, set_controller
 from test_xr_server import ensure_page_built, wait_for
 
 
-# A page per arm costs ~5 s on a quiet machine (GLB decode and software WebGL), so CI runs the arm
-# least like the Panda (5 joints, a jaw, the smallest GLB); `available_robots()` here runs all.
-HEADSET_ARMS = ["so101"]
-assert set(HEADSET_ARMS) <= set(available_robots())
+# Every shipped arm (a page costs ~5 s on a quiet machine: GLB decode and software WebGL).
+HEADSET_ARMS = sorted(available_robots())
 
 
 @pytest.fixture(scope="module")

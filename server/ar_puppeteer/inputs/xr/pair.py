@@ -20,9 +20,9 @@ from dataclasses import dataclass
 import pinocchio as pin
 
 from ar_puppeteer.core import frames
-from ar_puppeteer.inputs.events import InputEvent, InputEventError
+from ar_puppeteer.inputs.events import InputEvent
 from ar_puppeteer.inputs.xr import http
-from ar_puppeteer.inputs.xr.protocol import Hand, XrInput, objects_xr, parse_input, status_message
+from ar_puppeteer.inputs.xr.protocol import Hand, XrInput, objects_xr, status_message
 from ar_puppeteer.inputs.xr.server import XrServer, _Connection
 from ar_puppeteer.render.assets import load_meshes
 from ar_puppeteer.render.link_poses import LinkPoser
@@ -117,17 +117,10 @@ class XrPairServer(XrServer):
         return msg
 
     def on_message(self, conn: _Connection, raw, arrival_s: float) -> bool:
-        self._count("messages_in")
-        try:
-            if self.cameras.on_message(conn.conn_id, raw):
-                return True
-            msg = parse_input(raw)
-            t_s = conn.clock.to_server(msg.ms, arrival_s)
-        except InputEventError as err:
-            self.reject(err)
-            return False
-        conn.echo = (msg.seq, msg.ms)
-        self.last_input[conn.source] = msg
+        got = self.receive(conn, raw, arrival_s)
+        if isinstance(got, bool):
+            return got
+        msg, t_s = got
         buttons = self._pair_buttons.setdefault(conn.conn_id, PairButtons())
         locked = {name: leader.status().locked for name, (_, leader) in self.arms.items()}
         ok = True

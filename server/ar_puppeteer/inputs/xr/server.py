@@ -357,8 +357,9 @@ class XrServer(InputDevice):
                 conn.source, open_s, cause)
         self.closes.append(cause)
 
-    def on_message(self, conn: _Connection, raw, arrival_s: float) -> bool:
-        """One page message: validated, its frame time mapped onto this clock, submitted."""
+    def receive(self, conn: _Connection, raw, arrival_s: float):
+        """One page message validated and its frame time mapped onto this clock: `(msg, t_s)`,
+        or True for a camera-panel message (handled), False for a refused one (counted)."""
         self._count("messages_in")
         try:
             if self.cameras.on_message(conn.conn_id, raw):
@@ -370,6 +371,14 @@ class XrServer(InputDevice):
             return False
         conn.echo = (msg.seq, msg.ms)
         self.last_input[conn.source] = msg
+        return msg, t_s
+
+    def on_message(self, conn: _Connection, raw, arrival_s: float) -> bool:
+        """One page message: received (above), then submitted as this arm's event."""
+        got = self.receive(conn, raw, arrival_s)
+        if isinstance(got, bool):
+            return got
+        msg, t_s = got
         return self.emit(event_from_input(conn.source, msg, conn.buttons, t_s,
                                           self.leader.status().recording))
 
