@@ -277,6 +277,11 @@ def loop_run(args: list[str], seconds: float, log_dir: Path, env: dict, cameras=
             proc.wait(5)
 
 
+def _ratio(a: float, b: float, width: int) -> str:
+    """a / b, or '-' when b is below the 0.01 % the tables print (a ratio to zero says nothing)."""
+    return f"{a / b:{width}.2f}" if b >= 0.005 else f"{'-':>{width}s}"
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="1 kHz loop run per backend")
@@ -321,15 +326,16 @@ def main() -> int:
         for name, r in results:
             print(f"{name:24s} {r['rate_hz']:8.1f} {r['overrun_pct']:11.2f} {r['dropped_s']:10.3f} "
                   f"{r['cpu_pct']:7.1f} {r['accepted']:9d} "
-                  f"{r['overrun_pct'] / max(s['overrun_pct'], 1e-9):15.2f} "
-                  f"{r['cpu_pct'] / max(s['cpu_pct'], 1e-9):10.2f}")
+                  f"{_ratio(r['overrun_pct'], s['overrun_pct'], 15)} "
+                  f"{_ratio(r['cpu_pct'], s['cpu_pct'], 10)}")
+        print("(- : the baseline had none at the table's resolution, 0.01 %: no ratio)")
         none, cams = results[1][1], results[3][1]
         for cam in ("front", "wrist"):
             print(f"camera {cam}: {cams['camera_hz'][cam]:.1f} Hz received by a subscriber "
                   f"(target 30, >= 28 wanted); camera info delivered_fps {cams['info_fps'][cam]}")
         print(f"overruns with 2 cameras rendering 30 Hz / without, same scene: "
               f"{cams['overrun_pct']:.2f} % / {none['overrun_pct']:.2f} % = "
-              f"{cams['overrun_pct'] / max(none['overrun_pct'], 1e-9):.2f}x")
+              f"{_ratio(cams['overrun_pct'], none['overrun_pct'], 0)}x")
         load = os.getloadavg()
         print(f"\nload average during the run: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
               f"on {os.cpu_count()} cores")
