@@ -17,7 +17,9 @@ per second and the longest gap between two; locks (leader `lock_events`) and the
 follower status samples (10 Hz) that were holding (its watchdog: no valid command for 90 ms);
 commands the follower refused; lag by stage, medians of leader/status `stage_lag_ms`: input
 (event -> command), virtual arm (behind its IK target), follower (measured joints behind the
-commands, as seen at the leader: includes the round trip) and network (half the round trip).
+commands, as seen at the leader: includes the round trip) and network (half the round trip);
+realigns the cell pressed before it streamed (the previous cell's leader can hold the binding
+until its token lapses).
 Everything runs on this machine: compare rows of one run, with the load average beside them.
 """
 
@@ -82,8 +84,16 @@ def run_cell(robot, follower_port: int, keys, shape, scheme: str | None, drag_s:
     leader.start()
     out: dict = {}
     try:
-        end = time.monotonic() + 30
+        # The previous cell's leader may still hold the follower's binding until its token
+        # lapses (a relay torn down: the zenoh lease, 2.5 s); a refused bind waits for a
+        # realign, so press it every 3 s as an operator would (counted in the table).
+        end, next_realign, realigns = time.monotonic() + 30, time.monotonic() + 3, 0
         while time.monotonic() < end and (leader.status().locked or not leader.status().streaming):
+            if time.monotonic() >= next_realign:
+                for flag in (True, False):
+                    pub.put(ev.event_to_json(ev.InputEvent(source="bench", realign=flag)),
+                            timestamp=op.new_timestamp())
+                next_realign, realigns = time.monotonic() + 3, realigns + 1
             time.sleep(0.05)
         st0 = leader.status()
         start = pin.SE3(np.eye(3), np.array(st0.ee.position))
@@ -131,6 +141,7 @@ def run_cell(robot, follower_port: int, keys, shape, scheme: str | None, drag_s:
             "locks": st1.lock_events - st0.lock_events,
             "holding": 100.0 * sum(holding) / max(1, len(holding)),
             "refused": sum(watcher.status()["rejected"].values()) - rejected0,
+            "realigns": realigns,
             **{k: median(s.get(k) for s in stages)
                for k in ("input", "virtual_arm", "follower", "network")},
         }
@@ -179,7 +190,7 @@ def main() -> int:
           "each way")
     print(f"{'link':>6} {'rtt set':>7} {'rtt':>7} {'cmd Hz':>7} {'gap ms':>7} {'locks':>5} "
           f"{'hold %':>6} {'refused':>7} {'input':>7} {'v.arm':>7} {'follow':>7} {'x base':>6} "
-          f"{'net':>7}  load")
+          f"{'net':>7} {'realign':>7}  load")
     base = None
     try:
         for name, scheme, shape in cells:
@@ -191,7 +202,7 @@ def main() -> int:
             print(f"{name:>6} {fmt(shape.rtt_ms)} {fmt(r['rtt'], 1)} {fmt(r['rate'], 1)} "
                   f"{fmt(r['gap'])} {r['locks']:>5} {r['holding']:>6.1f} {r['refused']:>7} "
                   f"{fmt(r['input'])} {fmt(r['virtual_arm'])} {fmt(r['follower'])} "
-                  f"{fmt(ratio, 2, 6)} {fmt(r['network'])}  {load:.2f}", flush=True)
+                  f"{fmt(ratio, 2, 6)} {fmt(r['network'])} {r['realigns']:>7}  {load:.2f}", flush=True)
     finally:
         follower.terminate()
         follower.wait(10)
