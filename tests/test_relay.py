@@ -133,6 +133,16 @@ def test_robot_site_sessions_reach_the_operator_site_as_their_role_allows(
             robot_site_sessions["recorder"].put(mark[0], marker)
             time.sleep(0.2)
         assert mark in seen, "the marker never crossed the relay"
+        # The route now exists (the marker crossed), so a probe put from here on arrives if its
+        # role may write it: one more probe, then a second marker (a probe put while the
+        # subscription was still propagating may have been dropped before any route existed).
+        mark2 = (mark[0], marker + b" again")
+        robot_site_sessions[role].put(f"{root}/{key}", probe)
+        robot_site_sessions["recorder"].put(*mark2)
+        end = time.monotonic() + 15.0
+        while mark2 not in seen and time.monotonic() < end:
+            time.sleep(0.05)
+        assert mark2 in seen, "the second marker never crossed the relay"
         time.sleep(0.2)
         assert ((f"{root}/{key}", probe) in seen) == arrives, (role, key)
     finally:
