@@ -392,14 +392,7 @@ class Teleop:
         out = self.grasp.update(controller, ev.grasp, ee)
         s.pressed = ev.grasp
         if out.state is SphereState.GRASPED:
-            if was is not SphereState.GRASPED:
-                self._target_q, self._target_t, self._target_ee = self.arm.q, t, None
-                self._velocity.reset()
-                self.ik_fault = self.velocity_fault = False
-            elif gap > self.config.max_input_gap_s:
-                self.velocity_fault = True
-                self.grasp.fault(f"no input for {gap:.2f} s while grasped (> "
-                                 f"{self.config.max_input_gap_s:.2f} s): let go and grasp again")
+            self._held_grasp_rules(self.grasp, was, t, gap)
             if self.grasp.state is SphereState.GRASPED and out.target is not None:
                 if was is SphereState.GRASPED:
                     self._check_trail(ev)
@@ -411,6 +404,21 @@ class Teleop:
         self.operator = src if held else None
         if self.grasp.state is not SphereState.FAULT:
             self.ik_fault = self.velocity_fault = False
+
+    def _held_grasp_rules(self, grasp, was: SphereState, t: float, gap: float) -> bool:
+        """Either handle, on an event that leaves it grasped: a new grasp starts its targets and
+        clears faults (returns True); a grasp whose source went silent longer than
+        `max_input_gap_s` faults, since the next pose may be anywhere."""
+        if was is not SphereState.GRASPED:
+            self._target_q, self._target_t, self._target_ee = self.arm.q, t, None
+            self._velocity.reset()
+            self.ik_fault = self.velocity_fault = False
+            return True
+        if gap > self.config.max_input_gap_s:
+            self.velocity_fault = True
+            grasp.fault(f"no input for {gap:.2f} s while grasped (> "
+                        f"{self.config.max_input_gap_s:.2f} s): let go and grasp again")
+        return False
 
     def _apply_elbow(self, ev: InputEvent, src: str, t: float, gap: float) -> None:
         """An event for the elbow handle: the same grasp rules as the sphere's, and the IK
@@ -426,15 +434,8 @@ class Teleop:
         was = elbow.grasp.state
         out = elbow.grasp.update(controller, ev.grasp, elbow.pose(self.arm.q))
         if out.state is SphereState.GRASPED:
-            if was is not SphereState.GRASPED:
-                self._target_q, self._target_t, self._target_ee = self.arm.q, t, None
+            if self._held_grasp_rules(elbow.grasp, was, t, gap):
                 elbow.hold = self.robot.fk(self.arm.q, self._data)
-                self._velocity.reset()
-                self.ik_fault = self.velocity_fault = False
-            elif gap > self.config.max_input_gap_s:
-                self.velocity_fault = True
-                elbow.grasp.fault(f"no input for {gap:.2f} s while grasped (> "
-                                  f"{self.config.max_input_gap_s:.2f} s): let go and grasp again")
             if elbow.grasp.state is SphereState.GRASPED:
                 self._solve(elbow.hold, t, elbow_m=out.target.translation)
         if elbow.grasp.state is not SphereState.GRASPED:
