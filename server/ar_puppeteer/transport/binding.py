@@ -8,6 +8,15 @@ re-binds (after a realign) with a proof of that key. `bind` is that one round tr
 sender: `FollowerClient.bind` (and replay through it) and `Binder`, which runs it on a thread
 of its own for the leader, so the owner loop never waits on the network, and says whether the
 follower whose state is newest has accepted this leader.
+
+A new binding's reply that never arrives (lost, or later than the wait) leaves the follower
+bound to a sender id whose key the leader does not hold: every re-bind of that id would be
+refused (no proof) while its liveliness token lives. So after an unanswered request for a new
+binding the `Binder` retires the sender id: the owner (`LeaderLink`) takes a fresh random one
+and a new token and drops the old token, which frees the follower by its own rule (a bound
+leader whose token is gone may be replaced), and the next request is a new binding the
+follower judges like any other. A refusal naming a retired id as the bound leader only means
+the follower has not yet seen that token go: it is retried, not settled.
 """
 
 from __future__ import annotations
@@ -101,14 +110,20 @@ class Binder:
     """Binds the leader to the follower it aligned to, off the owner loop; `close()` stops it.
 
     `latest_boot()` gives the boot id of the newest state; `commands` is the leader's command
-    publisher (its sequence number goes into the request, the binding's key into it). With `expect_follower_id`, a follower whose status reports another id is never bound
-    (the demo's leader talks only to the follower it started)."""
+    publisher (its sequence number goes into the request, the binding's key into it). With
+    `expect_follower_id`, a follower whose status reports another id is never bound (the demo's
+    leader talks only to the follower it started). `renew_sender` (from the owner of the
+    publisher and of its liveliness token) gives the publisher a fresh sender id with a token of
+    its own and drops the old token; without it an unanswered bind is only retried."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, commands: "CommandPublisher",
                  latest_boot: Callable[[], str], endpoint: str,
-                 expect_follower_id: str | None = None):
+                 expect_follower_id: str | None = None,
+                 renew_sender: Callable[[], None] | None = None):
         self._session, self._keys, self._commands = session, keys, commands
         self._latest_boot = latest_boot
+        self._renew_sender = renew_sender
+        self.retired: list[str] = []        # sender ids given up after an unanswered new binding
         self.endpoint, self.expect_follower_id = endpoint, expect_follower_id
         self.problem: str | None = None     # why the last attempt did not bind, for the UI/log
         self._lock = threading.Lock()
@@ -170,9 +185,17 @@ class Binder:
                                 f"not the expected '{expected}': not binding")
                 log.error("%s", self.problem)
                 return True
+        new_binding = self._commands.key_for(boot) is None
         answer = bind(self._session, self._keys, self._commands, boot, BIND_TIMEOUT_S)
         if answer is None:
             self.problem = f"no answer to the bind request at {self.endpoint}"
+            if new_binding and self._renew_sender is not None:
+                self._retire_sender()
+            return False
+        if (answer.get("ok") is not True and answer.get("reason") == "bound"
+                and answer.get("bound_leader") in self.retired):
+            self.problem = ("the follower is still bound to this leader's retired sender id "
+                            "(its token is going); retrying")
             return False
         if answer.get("ok") is True:
             with self._lock:
@@ -183,3 +206,16 @@ class Binder:
             self.problem = f"bind refused ({answer.get('reason')}): {answer.get('detail')}"
             log.warning("%s", self.problem)
         return True
+
+    def _retire_sender(self) -> None:
+        """The unanswered request may have bound the current sender id: give it up (the old
+        token goes, the follower may then bind the fresh id)."""
+        old = self._commands.sender_hex
+        try:
+            self._renew_sender()
+        except zenoh.ZError as exc:      # the session is closing: nothing to bind any more
+            log.warning("could not take a fresh sender id: %s", exc)
+            return
+        self.retired = (self.retired + [old])[-8:]
+        log.warning("no answer to the bind request for sender %s: it may be bound to a key this "
+                    "leader never received; binding again as %s", old, self._commands.sender_hex)

@@ -9,7 +9,9 @@ thread (transport/binding.py) then asks that follower, named by the boot id of t
 checked against `LinkConfig.follower_id` when one is expected, to bind this leader; the reply's
 key then tags every command (`wire/auth.py`). Commands go out only while the newest state comes
 from the follower that accepted: a restarted follower gets none until the leader has realigned
-and bound again (with a new key).
+and bound again (with a new key). A new binding's request left unanswered makes the leader
+take a fresh sender id and token (`_renew_sender`), so a follower that did bind the old id
+without the leader learning its key is freed at once instead of when the session ends.
 """
 
 from __future__ import annotations
@@ -144,7 +146,15 @@ class LeaderLink(LeaderLinkApi):
         self._rtt = RttProbe(self.session, keys.follower_status)
         self._binder = Binder(self.session, keys, self.commands,
                               lambda: self.state.latest_with_sender()[1], self.endpoint,
-                              self.link.follower_id)
+                              self.link.follower_id, self._renew_sender)
+
+    def _renew_sender(self) -> None:
+        """A fresh sender id with its own token, then the old token goes (binder thread; no
+        command is sent meanwhile: not bound). See `Binder`."""
+        old = self._token
+        self.sender_hex = self.commands.renew_sender()
+        self._token = self.session.liveliness().declare_token(self.keys.leader_alive(self.sender_hex))
+        old.undeclare()
 
     def _on_follower_status(self, sample: zenoh.Sample) -> None:
         status = small_json(sample.payload, MAX_FOLLOWER_STATUS_BYTES)

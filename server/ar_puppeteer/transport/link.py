@@ -20,6 +20,7 @@ no shared memory from local processes). See docs/protocol.md, "Security".
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -187,6 +188,15 @@ class CommandPublisher(JointStatePublisher):
 
     def set_binding(self, boot_id: str, key: bytes) -> None:
         self._binding = (boot_id, key)
+
+    def renew_sender(self) -> str:
+        """Take a fresh random sender id and forget the binding; returns the new id's hex. For a
+        bind whose reply never came (`transport/binding.py`): the old id may be bound to a key
+        this publisher never learnt. Call it only while no command is sent (not bound)."""
+        self._binding = None
+        self.sender = os.urandom(16)
+        self.sender_hex = self.sender.hex()
+        return self.sender_hex
 
     def key_for(self, boot_id: str) -> bytes | None:
         """The key this publisher holds for follower `boot_id`, or None."""

@@ -1,0 +1,72 @@
+"""The leader's zenoh link (transport/leader_link.py) against a real in-process follower: a
+bind whose reply never reaches the leader must not leave the follower bound to a sender id
+whose key the leader never learnt."""
+
+from __future__ import annotations
+
+import socket
+from contextlib import closing
+
+from ar_puppeteer.core.config import load_robot
+from ar_puppeteer.follower.node import FollowerNode
+from ar_puppeteer.follower.options import FollowerOptions
+from ar_puppeteer.transport import binding
+from ar_puppeteer.transport.leader_link import LeaderLink
+from ar_puppeteer.transport.link import LinkConfig
+from waiting import wait_until
+
+ROBOT = load_robot("panda")
+
+
+def _tls_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tls/127.0.0.1:{s.getsockname()[1]}"   # mutual TLS, the test run's PKI
+
+
+class _Unanswered:
+    """A bind query as the follower's handler sees it, whose reply goes nowhere: the follower
+    judges the request (and may bind its sender) but the leader gets no answer."""
+
+    def __init__(self, query):
+        self.payload = query.payload
+        self.replies = 0
+
+    def reply(self, *args, **kwargs) -> None:
+        self.replies += 1
+
+
+def test_a_lost_bind_reply_is_followed_by_a_fresh_sender_id_that_binds(monkeypatch):
+    monkeypatch.setattr(binding, "BIND_TIMEOUT_S", 1.0)   # the wait for a reply that never comes
+    endpoint = _tls_endpoint()
+    node = FollowerNode(FollowerOptions(listen=(endpoint,), rt_priority=0), robot=ROBOT)
+    lost: list[_Unanswered] = []
+    serve = node._on_bind          # the follower's own handler, answered except the first time
+
+    def on_bind(query) -> None:
+        if lost:
+            serve(query)
+        else:
+            lost.append(_Unanswered(query))
+            serve(lost[0])
+    node._on_bind = on_bind        # before start(): start() declares the queryable with it
+    with node, closing(LeaderLink(LinkConfig(mode="client", connect=(endpoint,)), node.keys,
+                                  ROBOT.joint_names, ROBOT.n_joints)) as link:
+        assert link.wait_ready(10.0)
+        state = wait_until(link.state.latest, 10.0, "a follower state at the leader")
+        first = link.sender_hex
+        wait_until(lambda: first in node.status()["leaders_alive"], 5.0, "the leader's token")
+        link.on_aligned(state)
+        wait_until(lambda: node.status()["bound_leader"] == first, 5.0,
+                   "the follower binding the first sender id (its reply dropped)")
+        assert lost[0].replies == 1 and not link.bound()
+        wait_until(link.bound, 10.0, "the leader bound after the unanswered bind")
+        st = node.status()
+        assert link.sender_hex != first and st["bound_leader"] == link.sender_hex
+        assert st["binds"]["accepted"] == 2 and st["binds"]["refused"]["auth"] == 0
+        assert first not in st["leaders_alive"] and link.sender_hex in st["leaders_alive"]
+        assert link._binder.retired == [first] and link.bind_problem is None
+        link.send_command(state.q, state.gripper_m)   # tagged under the new binding's key
+        st = wait_until(lambda: (s := node.status())["commands_accepted"] >= 1 and s, 5.0,
+                        "the new sender's command accepted")
+        assert sum(st["rejected"].values()) == 0
