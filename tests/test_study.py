@@ -26,7 +26,16 @@ from ar_puppeteer.core.ik import IkSolver
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.follower.mujoco.scene import load_scene
 from ar_puppeteer.inputs.events import InputEvent, parse_event
-from ar_puppeteer.leader.study import QUESTIONS, StudyPlan, TrialMeter, TrialResult, check_answers
+from ar_puppeteer.leader.study import (
+    NOT_STARTED,
+    QUESTIONS,
+    StartWatch,
+    StudyPlan,
+    TrialMeter,
+    TrialResult,
+    check_answers,
+    result_of,
+)
 from ar_puppeteer.leader.study_results import plot_trials, write_table
 from browser import ARGS, CHROMIUM, ROOT
 from mujoco_support import cache_home
@@ -69,6 +78,35 @@ def test_the_meter_counts_every_lock_and_each_fault_once():
     for s in (S(3), S(3, ik=True), S(3, ik=True), S(5), S(5, vel=True), S(6)):
         m.feed(s)
     assert (m.locks, m.faults) == (3, 2)
+
+
+def test_a_trial_nobody_grasps_ends_not_started_scored_zero(tmp_path):
+    """The timer starts at the first grasp; a placement nobody grasps ends after the trial's
+    time limit (or `start_within_s`) as not started, score 0, and is recorded as such."""
+    trial = {"state": "running", "done": False, "started": False, "number": 3, "seed": 101,
+             "kind": "stack_count", "score": 2, "max_score": 10.0, "unit": "cubes",
+             "elapsed_s": 0.0, "time_limit_s": 30.0}
+    watch = StartWatch(placed_s=100.0)
+    assert watch.left_s(trial, 120.0) == pytest.approx(10.0)
+    assert not watch.expired(trial, 129.9) and watch.expired(trial, 130.0)
+    assert not watch.expired({**trial, "started": True}, 500.0)   # its own timer ends it
+    assert not watch.expired({**trial, "done": True}, 500.0)
+    short = StartWatch(placed_s=100.0, limit_s=5.0)
+    assert not short.expired(trial, 104.9) and short.expired(trial, 105.0)
+    plan = StudyPlan.make("P1", trials=1, start_within_s=5.0)
+    assert plan.start_within_s == 5.0
+    with pytest.raises(ConfigError, match="start_within_s"):
+        StudyPlan.make("P1", start_within_s=0.0)
+    counted = result_of("P1", plan.tasks[0], 1, watch.ended(trial), TrialMeter(), None)
+    tower = result_of("P1", plan.tasks[0], 1, watch.ended(
+        {**trial, "kind": "stack", "score": None, "max_score": None, "success": True}),
+        TrialMeter(), None)
+    assert (counted.state, counted.score, counted.max_score, counted.time_s) == \
+        (NOT_STARTED, 0.0, 10.0, 0.0)
+    assert (tower.state, tower.score, tower.max_score) == (NOT_STARTED, 0.0, 1.0)
+    csv_path, _ = write_table(tmp_path, [counted])
+    row = next(csv.DictReader(open(csv_path)))
+    assert (row["state"], row["score"], row["time_s"]) == ("not_started", "0.0", "0.0")
 
 
 def test_results_table_and_plot(tmp_path):
@@ -247,12 +285,10 @@ def test_a_scripted_operator_completes_a_short_study(tmp_path, monkeypatch):
         op.release()
         wait_until(lambda: leader.status().trial["done"], 30.0, "the end of the stacking trial")
         op.until = lambda: False
-        # the second stacking trial: a grasp starts its timer, then it runs out untouched
-        # (score 0); then rice
+        # the second stacking trial: nobody grasps, so its timer never starts; it ends as not
+        # started after its time limit (score 0); then rice
         wait_until(lambda: (t := leader.status().trial) and t["number"] > number and not t["done"],
                    30.0, "the second stacking trial")
-        op.press()
-        op.release()
         wait_until(lambda: (t := leader.status().trial) and t.get("scene") == "rice", 60.0,
                    "the rice task", 0.2)
         trial_number = leader.status().trial["number"]
@@ -276,7 +312,8 @@ def test_a_scripted_operator_completes_a_short_study(tmp_path, monkeypatch):
     stack = rows[0]
     assert float(stack["score"]) >= 1 and stack["unit"] == "cubes", rows
     assert float(stack["time_s"]) == pytest.approx(10.0, abs=0.5), rows
-    assert float(rows[1]["score"]) == 0, rows           # nobody touched the second layout
+    assert float(rows[1]["score"]) == 0 and rows[1]["state"] == "not_started", rows   # untouched
+    assert float(rows[1]["time_s"]) == 0 and rows[0]["state"] != "not_started", rows
     assert all(r["unit"] == "g" and float(r["max_score"]) == 32.0 for r in rows[2:]), rows
     assert pq.read_table(out / "results.parquet").num_rows == 4
     assert (out / "trials.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

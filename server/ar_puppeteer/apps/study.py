@@ -4,7 +4,8 @@ Per task (default: `stack10`, the ten-cube stacking, then `rice`, rice scooping)
 follower process with the task's scene, a practice period (not scored), then two scored trials,
 each on a placement from a fixed seed (leader/study.py DEFAULT_SEEDS: every participant gets the
 same layouts). Each trial's timer starts at the participant's first grasp and ends at the
-scene's time limit (or success); each trial is one LeRobot episode (the recorder, in this
+scene's time limit (or success); a trial nobody grasps ends unscored as `not_started` after
+`--start-within-s` (default: its time limit) and the study moves on; each trial is one LeRobot episode (the recorder, in this
 process, one dataset per task). After the trials the desktop page's Study panel asks the six
 7-point Likert questions. Results (leader/study_results.py) land in `--out/<participant>/`:
 results.csv / .parquet, answers.json, trials.png, and `dataset-<task>/`. The questionnaire has
@@ -38,7 +39,14 @@ from ar_puppeteer.apps.options import (
 from ar_puppeteer.apps.process import StopSignals
 from ar_puppeteer.core.errors import ArPuppeteerError, ConfigError
 from ar_puppeteer.inputs.events import InputEvent
-from ar_puppeteer.leader.study import StudyPlan, TaskPlan, TrialMeter, check_answers, result_of
+from ar_puppeteer.leader.study import (
+    StartWatch,
+    StudyPlan,
+    TaskPlan,
+    TrialMeter,
+    check_answers,
+    result_of,
+)
 from ar_puppeteer.leader.trial import format_clock
 
 log = logging.getLogger("ar_puppeteer.study")
@@ -62,6 +70,9 @@ class StudyOptions(LogOptions, SecurityOptions, UiOptions, RobotOptions):
     trial_time_s: tuple[float, ...] = ()
     """time limit of the scored trials, s: one for all tasks or one per task (default: each
     scene's own, 120 s as in the paper)"""
+    start_within_s: float = 0.0
+    """a scored trial nobody grasps within this long after its placement ends as not_started,
+    score 0, s (0: the trial's own time limit)"""
     answers_timeout_s: float = 0.0
     """give up waiting for the questionnaire after this long, s (0: wait until answered)"""
     palette: str = "paper"
@@ -144,6 +155,7 @@ class StudyRun:
         trial = self._wait(lambda: (t := self._trial()) is not None and t.get("number", 0) > before
                            and t.get("scene") == task.scene and t, 20.0,
                            f"the placement of seed {seed}", sup)
+        watch = StartWatch(time.monotonic(), self.plan.start_within_s)
         rec.request("start", f"{task.scene} trial {k} (participant {self.plan.participant}, "
                              f"seed {trial.get('seed')})")
         meter = TrialMeter()
@@ -154,8 +166,12 @@ class StudyRun:
             meter.feed(st)
             trial = st.trial or trial
             episode = rec.status().get("episode", episode) if episode is None else episode
+            if watch.expired(trial, time.monotonic()):
+                trial = watch.ended(trial)
+                break
             line = (f"{format_clock(trial['remaining_s'])} left" if trial.get("started")
-                    else "starts at your first grasp")
+                    else f"starts at your first grasp (skipped in "
+                         f"{format_clock(max(0.0, watch.left_s(trial, time.monotonic())))})")
             self.panel.show(f"**{task.scene}** · trial {k}/{len(task.trial_seeds)} · {line}"
                             + (f" · score {trial['score']}{trial.get('unit', '')}"
                                if "score" in trial else ""))
@@ -167,7 +183,7 @@ class StudyRun:
         result = result_of(self.plan.participant, task, k, trial, meter, episode)
         self.results.append(result)
         log.info("trial done: %s", result.row())
-        print(f"{task.scene} trial {k}: score {result.score:g} {result.unit}, "
+        print(f"{task.scene} trial {k}: {result.state}, score {result.score:g} {result.unit}, "
               f"{result.time_s:.1f} s, {result.locks} locks, {result.faults} faults", flush=True)
 
     def _recorder(self, task: TaskPlan):
@@ -269,7 +285,8 @@ def main(argv: list[str] | None = None) -> int:
             opts.check_ui()
             check_port("--follower-port", opts.follower_port)
             plan = StudyPlan.make(opts.participant, tuple(opts.tasks), opts.trials,
-                                  opts.practice_s, tuple(opts.trial_time_s))
+                                  opts.practice_s, tuple(opts.trial_time_s),
+                                  start_within_s=opts.start_within_s or None)
             from ar_puppeteer.follower.mujoco.scene import load_scene
 
             for task in plan.tasks:

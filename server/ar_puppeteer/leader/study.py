@@ -6,6 +6,11 @@ The protocol: per task (the paper's ten-cube stacking, then rice scooping), a pr
 the task's scene, then two scored trials, each on a fresh placement from a fixed seed so every
 participant gets the same layouts (the seeds are part of the plan and land in the results).
 After the trials, six 7-point Likert questions.
+
+A scored trial's timer starts at the participant's first grasp (leader/trial.py), so a trial
+nobody grasps would never end: `StartWatch` ends it as `not_started` (score 0) once its
+placement has waited `start_within_s` (default: the trial's own time limit), and the study
+moves on.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ LIKERT = tuple(range(1, 8))
 # Practice seed, then one seed per scored trial: the same for every participant.
 DEFAULT_SEEDS: dict[str, tuple[int, ...]] = {"stack10": (100, 101, 102), "rice": (200, 201, 202)}
 _PARTICIPANT = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,31}$")
+NOT_STARTED = "not_started"          # a scored trial nobody grasped in time (results.csv `state`)
 
 
 @dataclass(frozen=True)
@@ -45,11 +51,14 @@ class StudyPlan:
     participant: str
     tasks: tuple[TaskPlan, ...]
     practice_s: float = 300.0        # practice per task (the paper: a few minutes)
+    start_within_s: float | None = None   # a scored trial not grasped this long after its
+    # placement ends as not started (None: after the trial's own time limit)
 
     @classmethod
     def make(cls, participant: str, scenes: tuple[str, ...] = ("stack10", "rice"),
              trials: int = 2, practice_s: float = 300.0, time_limits_s: tuple[float, ...] = (),
-             seeds: dict[str, tuple[int, ...]] | None = None) -> "StudyPlan":
+             seeds: dict[str, tuple[int, ...]] | None = None,
+             start_within_s: float | None = None) -> "StudyPlan":
         """`time_limits_s`: none (the scenes' own), one for every task, or one per task."""
         if not _PARTICIPANT.match(participant):
             raise ConfigError(f"participant id {participant!r}: 1-32 letters, digits, '-' or '_' "
@@ -57,6 +66,9 @@ class StudyPlan:
         if trials < 1 or practice_s < 0 or not all(t > 0 for t in time_limits_s):
             raise ConfigError("a study needs >= 1 trial per task, practice_s >= 0 and time "
                               "limits > 0")
+        if start_within_s is not None and not start_within_s > 0:
+            raise ConfigError(f"start_within_s {start_within_s}: give a time > 0 s, or none "
+                              "(the trial's own time limit)")
         if len(time_limits_s) not in (0, 1, len(scenes)):
             raise ConfigError(f"{len(time_limits_s)} time limits for {len(scenes)} tasks: give "
                               "none, one for all, or one per task")
@@ -69,7 +81,32 @@ class StudyPlan:
             if len(s) < trials + 1:
                 raise ConfigError(f"scene {scene}: {len(s)} seeds for a practice and {trials} trials")
             tasks.append(TaskPlan(scene, s[0], tuple(s[1:trials + 1]), limits[len(tasks)]))
-        return cls(participant, tuple(tasks), practice_s)
+        return cls(participant, tuple(tasks), practice_s, start_within_s)
+
+
+@dataclass(frozen=True)
+class StartWatch:
+    """Ends a scored trial nobody starts: `placed_s` (time.monotonic()) is when its placement
+    appeared, `limit_s` how long it may wait for the first grasp (None: the trial's own
+    `time_limit_s`, so an untouched trial takes no longer than a used one)."""
+
+    placed_s: float
+    limit_s: float | None = None
+
+    def left_s(self, trial: dict, now_s: float) -> float:
+        """Seconds until an unstarted `trial` (the leader's trial status) ends unscored."""
+        limit = self.limit_s if self.limit_s is not None else float(trial["time_limit_s"])
+        return limit - (now_s - self.placed_s)
+
+    def expired(self, trial: dict, now_s: float) -> bool:
+        return not trial.get("started") and not trial.get("done") and self.left_s(trial, now_s) <= 0
+
+    @staticmethod
+    def ended(trial: dict) -> dict:
+        """The trial status as the study records it: not started, nothing scored, no time."""
+        return {**trial, "state": NOT_STARTED, "done": True, "success": False, "elapsed_s": 0.0,
+                "score": None if trial.get("score") is None else 0.0,
+                "detail": "nobody grasped the sphere: not started"}
 
 
 @dataclass
@@ -105,7 +142,7 @@ class TrialResult:
     max_score: float
     unit: str                       # "cubes" or "g"
     time_s: float                   # elapsed from the first grasp to the end
-    state: str                      # success | timeout
+    state: str                      # success | timeout | not_started (NOT_STARTED: score 0)
     locks: int
     faults: int
     episode: int | None             # the LeRobot episode index of this trial
