@@ -24,12 +24,10 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parent.parent / "tests"))
 
+from browser import ARGS, CHROMIUM  # noqa: E402  (tests/browser.py: the one Chromium set-up)
 from leader import free_port, pct, run_leader, start_follower  # noqa: E402  (bench/leader.py)
-
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
 
 def start_camera(name: str, endpoint: str, log: Path) -> subprocess.Popen:

@@ -40,9 +40,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+sys.path.insert(0, str(ROOT / "tests"))
+from browser import ARGS, CHROMIUM  # noqa: E402  (tests/browser.py: the one Chromium set-up)
 BITS, BLOCK = 16, 16          # frame number in 16 blocks of 16x16 px along the top edge
 
 OBSERVER = """() => {

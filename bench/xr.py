@@ -44,6 +44,9 @@ from ar_puppeteer.transport.link import LinkConfig, open_session
 from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.keys import Keys
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from browser import CHROMIUM, DEVICE, IWER, XR_ARGS  # noqa: E402  (tests/browser.py: the one Chromium set-up)
+
 RATE_HZ = 72.0
 
 
@@ -174,11 +177,8 @@ def first_render_ms(url: str) -> float | None:
         from playwright.sync_api import sync_playwright
     except ImportError:
         return None
-    args = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
-            "--disable-background-networking", "--disable-component-update", "--disable-sync",
-            "--ignore-certificate-errors"]
     with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path="/usr/bin/chromium", args=args)
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=XR_ARGS)
         try:
             page = browser.new_context(ignore_https_errors=True,
                                        viewport={"width": 960, "height": 640}).new_page()
@@ -194,7 +194,6 @@ def first_render_ms(url: str) -> float | None:
             browser.close()
 
 
-IWER_JS = Path(__file__).resolve().parent.parent / "web" / "node_modules" / "iwer" / "build" / "iwer.min.js"
 QUEST3_BUDGET_MS = 1000.0 / 90.0
 
 
@@ -239,21 +238,17 @@ def xr_frame_times(url: str, endpoint: str, keys: Keys, seconds: float = 10.0) -
         from playwright.sync_api import sync_playwright
     except ImportError:
         return None
-    if not IWER_JS.is_file():
-        print(f"(no IWER at {IWER_JS}: run `npm ci` in web/; frame times skipped)")
+    if not IWER.is_file():
+        print(f"(no IWER at {IWER}: run `npm ci` in web/; frame times skipped)")
         return None
-    args = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
-            "--disable-background-networking", "--disable-component-update", "--disable-sync",
-            "--ignore-certificate-errors"]
     out = {}
     with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path="/usr/bin/chromium", args=args)
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=XR_ARGS)
         try:
             page = browser.new_context(ignore_https_errors=True,
                                        viewport={"width": 960, "height": 640}).new_page()
-            page.add_init_script(path=str(IWER_JS))
-            page.add_init_script(script="window.__xrDevice = new IWER.XRDevice(IWER.metaQuest3);"
-                                        "window.__xrDevice.installRuntime({forceInstall: true});")
+            page.add_init_script(path=str(IWER))
+            page.add_init_script(script=DEVICE)
             page.goto(url)
             deadline = time.monotonic() + 90.0   # polled: the page's CSP forbids eval
             while not page.evaluate("!!(window.arpState && window.arpState.hello) && "

@@ -2,7 +2,8 @@
 and Meta's IWER emulator (a Quest 3) injected by an init script, never shipped in the page.
 
 Without the background-networking flags Chromium keeps opening connections this machine's
-closed network refuses; the headset page is HTTPS with a self-signed certificate.
+closed network refuses; the headset page is HTTPS with a self-signed certificate. The browser
+benches (bench/glass.py, camera_view.py, xr.py) import these too: one set of flags.
 """
 
 from __future__ import annotations
