@@ -70,3 +70,45 @@ def test_a_lost_bind_reply_is_followed_by_a_fresh_sender_id_that_binds(monkeypat
         st = wait_until(lambda: (s := node.status())["commands_accepted"] >= 1 and s, 5.0,
                         "the new sender's command accepted")
         assert sum(st["rejected"].values()) == 0
+
+
+def test_a_refusal_naming_the_retired_sender_is_retried_not_settled():
+    """The follower may judge the fresh id's request before it has seen the old token go: its
+    refusal `bound` naming the retired id is retried (with the same fresh id), not taken as
+    final; a refusal naming anyone else is final. A stand-in follower answers in that order."""
+    import json
+    import threading
+
+    from ar_puppeteer.transport.link import CommandPublisher, open_session
+    from ar_puppeteer.wire.keys import Keys
+
+    keys, boot = Keys(robot="panda"), "ab" * 16
+    session = open_session(LinkConfig(mode="peer", listen=(), connect=()))
+    commands = CommandPublisher(session, keys, ROBOT.joint_names)
+    first = commands.sender_hex
+    asked, settled = [], threading.Event()
+    answers = [None, {"ok": False, "reason": "bound", "bound_leader": first, "detail": "token"},
+               {"ok": True, "reason": None, "key": "cd" * 32}]
+
+    def on_bind(query) -> None:
+        asked.append(json.loads(query.payload.to_bytes())["sender"])
+        answer = answers[min(len(asked), len(answers)) - 1]
+        if answer is not None:
+            query.reply(keys.follower_bind, json.dumps({"v": 1, "boot_id": boot, **answer}))
+        if len(asked) >= len(answers):
+            settled.set()
+    queryable = session.declare_queryable(keys.follower_bind, on_bind)
+    binder = binding.Binder(session, keys, commands, lambda: boot, "(in process)",
+                            renew_sender=commands.renew_sender)
+    try:
+        binder.request()
+        assert settled.wait(10.0), asked
+        wait_until(binder.bound, 5.0, "bound after the retried refusal")
+        fresh = commands.sender_hex
+        assert asked == [first, fresh, fresh] and fresh != first
+        assert binder.retired == [first] and commands.key_for(boot) == bytes.fromhex("cd" * 32)
+    finally:
+        binder.close()
+        queryable.undeclare()
+        commands.close()
+        session.close()
