@@ -15,7 +15,9 @@ Layout (36 bytes, little-endian, struct format `<2sBBQq16s`; 52 with a command's
 The sender id is `int(str(zid), 16).to_bytes(16, "big")`: its hex is the session id zenoh
 prints, left-padded with zeros to 32 digits (zenoh drops leading zeros when printing). Beware
 `bytes(zid)`: the same 16 bytes in little-endian order. A sample whose attachment is missing or
-malformed is refused by the receiver.
+malformed is refused by the receiver. A leader whose bind went unanswered takes a random
+sender id instead (docs/protocol.md, "A lost bind reply"): the id names a sender, it is no
+session proof.
 """
 
 from __future__ import annotations
