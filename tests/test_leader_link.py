@@ -4,15 +4,20 @@ whose key the leader never learnt."""
 
 from __future__ import annotations
 
+import json
 import socket
+import threading
 from contextlib import closing
 
+import pytest
+from ar_puppeteer.client import BindError, FollowerClient
 from ar_puppeteer.core.config import load_robot
 from ar_puppeteer.follower.node import FollowerNode
 from ar_puppeteer.follower.options import FollowerOptions
 from ar_puppeteer.transport import binding
 from ar_puppeteer.transport.leader_link import LeaderLink
-from ar_puppeteer.transport.link import LinkConfig
+from ar_puppeteer.transport.link import CommandPublisher, LinkConfig, open_session
+from ar_puppeteer.wire.keys import Keys
 from waiting import wait_until
 
 ROBOT = load_robot("panda")
@@ -70,18 +75,17 @@ def test_a_lost_bind_reply_is_followed_by_a_fresh_sender_id_that_binds(monkeypat
         st = wait_until(lambda: (s := node.status())["commands_accepted"] >= 1 and s, 5.0,
                         "the new sender's command accepted")
         assert sum(st["rejected"].values()) == 0
+        with FollowerClient(endpoint, node.keys, ROBOT, auto_bind=False) as other:
+            other.wait_for_state(5.0)         # another leader: refused while this one is bound
+            with pytest.raises(BindError, match="bound"):
+                other.bind()
+        assert node.status()["bound_leader"] == link.sender_hex
 
 
 def test_a_refusal_naming_the_retired_sender_is_retried_not_settled():
     """The follower may judge the fresh id's request before it has seen the old token go: its
     refusal `bound` naming the retired id is retried (with the same fresh id), not taken as
     final; a refusal naming anyone else is final. A stand-in follower answers in that order."""
-    import json
-    import threading
-
-    from ar_puppeteer.transport.link import CommandPublisher, open_session
-    from ar_puppeteer.wire.keys import Keys
-
     keys, boot = Keys(robot="panda"), "ab" * 16
     session = open_session(LinkConfig(mode="peer", listen=(), connect=()))
     commands = CommandPublisher(session, keys, ROBOT.joint_names)
