@@ -45,7 +45,8 @@ from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.keys import Keys
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from browser import CHROMIUM, DEVICE, IWER, XR_ARGS  # noqa: E402  (tests/browser.py: the one Chromium set-up)
+# tests/browser.py: the one Chromium set-up (path, flags, IWER and its device)
+from browser import CHROMIUM, DEVICE, IWER, XR_ARGS  # noqa: E402
 
 RATE_HZ = 72.0
 

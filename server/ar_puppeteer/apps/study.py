@@ -5,9 +5,9 @@ follower process with the task's scene, a practice period (not scored), then two
 each on a placement from a fixed seed (leader/study.py DEFAULT_SEEDS: every participant gets the
 same layouts). Each trial's timer starts at the participant's first grasp and ends at the
 scene's time limit (or success); a trial nobody grasps ends unscored as `not_started` after
-`--start-within-s` (default: its time limit) and the study moves on; each trial is one LeRobot episode (the recorder, in this
-process, one dataset per task). After the trials the desktop page's Study panel asks the six
-7-point Likert questions. Results (leader/study_results.py) land in `--out/<participant>/`:
+`--start-within-s` (default: its time limit) and the study moves on. Each trial is one LeRobot
+episode (the recorder, in this process, one dataset per task). After the trials the desktop
+page's Study panel asks the six 7-point Likert questions. Results (leader/study_results.py) land in `--out/<participant>/`:
 results.csv / .parquet, answers.json, trials.png, and `dataset-<task>/`. The questionnaire has
 a page of its own (its address is printed and linked from the desktop page's Study panel).
 
