@@ -1,4 +1,5 @@
-"""The headless client API and `ar-puppeteer probe` against a real follower subprocess."""
+"""The headless client API and `ar-puppeteer probe` against a real follower subprocess; its
+binding after a lost bind reply against an in-process follower and a stand-in."""
 
 from __future__ import annotations
 
@@ -8,9 +9,13 @@ import sys
 
 import pytest
 from ar_puppeteer import client as client_mod
-from ar_puppeteer.client import FollowerClient
+from ar_puppeteer.client import BindError, FollowerClient
 from ar_puppeteer.core.config import load_robot
+from ar_puppeteer.transport.link import JointStatePublisher, open_session
 from ar_puppeteer.wire.keys import Keys
+from conftest import router_link
+from lost_reply import follower_losing_first_reply
+from waiting import wait_until
 
 ROBOT = load_robot("panda")
 
@@ -77,3 +82,69 @@ def test_client_api_roundtrip(follower):
         assert later.seq > s.seq and later.received_s >= s.received_s
     with pytest.raises(Exception):
         fc.send(s.q, s.gripper_m)   # closed session
+
+
+def test_an_unanswered_bind_gives_the_client_a_fresh_sender_id_that_binds():
+    """The follower bound the client's first sender id but its reply (with the key) was lost:
+    the client gives that id up (its token goes) and binds again as a fresh one."""
+    with follower_losing_first_reply(ROBOT) as (node, endpoint, lost), \
+            FollowerClient(endpoint, node.keys, ROBOT, auto_bind=False) as fc:
+        state = fc.wait_for_state(10.0)
+        first = fc.sender_hex
+        wait_until(lambda: first in node.status()["leaders_alive"], 5.0, "the client's token")
+        with pytest.raises(BindError, match="no answer"):
+            fc.bind()
+        assert lost[0].replies == 1 and node.status()["bound_leader"] == first
+        assert fc.sender_hex != first and fc.sender == bytes.fromhex(fc.sender_hex)
+        assert fc.bound_boot_id is None
+        answer = fc.bind()          # a refusal 'bound' naming `first` on the way is retried
+        st = node.status()
+        assert answer["ok"] is True and fc.bound_boot_id == fc.boot_id
+        assert st["bound_leader"] == fc.sender_hex and st["binds"]["accepted"] == 2
+        assert st["binds"]["refused"]["auth"] == 0
+        assert first not in st["leaders_alive"] and fc.sender_hex in st["leaders_alive"]
+        fc.send(state.q, state.gripper_m)           # tagged under the new binding's key
+        st = wait_until(lambda: (s := node.status())["commands_accepted"] >= 1 and s, 5.0,
+                        "the fresh sender's command accepted")
+        assert sum(st["rejected"].values()) == 0
+
+
+def test_client_retries_a_refusal_naming_its_retired_sender_id():
+    """A stand-in follower answers the client's bind requests with: nothing, a refusal 'bound'
+    naming the client's first (retired) id, then acceptance. The second bind() retries the
+    refusal with the fresh id and binds; the first id's token is gone, the fresh one's is up."""
+    keys = Keys(robot="panda")
+    cfg, endpoint = router_link(keys, acl=False)
+    answers = [None, {"ok": False, "reason": "bound", "detail": "token alive"},
+               {"ok": True, "reason": None, "key": "cd" * 32}]
+    asked: list[str] = []
+    with open_session(cfg) as session:
+        states = JointStatePublisher(session, keys.state, ROBOT.joint_names)
+        boot = states.sender_hex
+
+        def on_bind(query) -> None:
+            asked.append(json.loads(query.payload.to_bytes())["sender"])
+            answer = answers[min(len(asked), len(answers)) - 1]
+            if answer is not None:
+                named = {"bound_leader": asked[0]} if answer["reason"] == "bound" else {}
+                query.reply(keys.follower_bind, json.dumps({"v": 1, "boot_id": boot, **answer,
+                                                            **named}))
+        queryable = session.declare_queryable(keys.follower_bind, on_bind)
+        with FollowerClient(endpoint, keys, ROBOT, auto_bind=False) as fc:
+            first = fc.sender_hex
+            wait_until(lambda: (states.publish([0.0] * 8), fc.latest_state())[1], 5.0,
+                       "the stand-in's state at the client")
+            with pytest.raises(BindError, match="no answer"):
+                fc.bind(1.0)
+            fresh = fc.sender_hex
+            assert fresh != first and asked == [first]
+            assert fc.bind(2.0)["ok"] is True
+            assert asked == [first, fresh, fresh] and fc.bound_boot_id == boot
+            assert not _token_alive(session, keys, first) and _token_alive(session, keys, fresh)
+        queryable.undeclare()
+        states.close()
+
+
+def _token_alive(session, keys: Keys, sender_hex: str) -> bool:
+    return any(r.ok is not None for r in
+               session.liveliness().get(keys.leader_alive(sender_hex), timeout=1.0))

@@ -5,58 +5,27 @@ whose key the leader never learnt."""
 from __future__ import annotations
 
 import json
-import socket
 import threading
 from contextlib import closing
 
 import pytest
 from ar_puppeteer.client import BindError, FollowerClient
 from ar_puppeteer.core.config import load_robot
-from ar_puppeteer.follower.node import FollowerNode
-from ar_puppeteer.follower.options import FollowerOptions
 from ar_puppeteer.transport import binding
 from ar_puppeteer.transport.leader_link import LeaderLink
 from ar_puppeteer.transport.link import CommandPublisher, LinkConfig, open_session
 from ar_puppeteer.wire.keys import Keys
+from lost_reply import follower_losing_first_reply
 from waiting import wait_until
 
 ROBOT = load_robot("panda")
 
 
-def _tls_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tls/127.0.0.1:{s.getsockname()[1]}"   # mutual TLS, the test run's PKI
-
-
-class _Unanswered:
-    """A bind query as the follower's handler sees it, whose reply goes nowhere: the follower
-    judges the request (and may bind its sender) but the leader gets no answer."""
-
-    def __init__(self, query):
-        self.payload = query.payload
-        self.replies = 0
-
-    def reply(self, *args, **kwargs) -> None:
-        self.replies += 1
-
-
 def test_a_lost_bind_reply_is_followed_by_a_fresh_sender_id_that_binds(monkeypatch):
     monkeypatch.setattr(binding, "BIND_TIMEOUT_S", 1.0)   # the wait for a reply that never comes
-    endpoint = _tls_endpoint()
-    node = FollowerNode(FollowerOptions(listen=(endpoint,), rt_priority=0), robot=ROBOT)
-    lost: list[_Unanswered] = []
-    serve = node._on_bind          # the follower's own handler, answered except the first time
-
-    def on_bind(query) -> None:
-        if lost:
-            serve(query)
-        else:
-            lost.append(_Unanswered(query))
-            serve(lost[0])
-    node._on_bind = on_bind        # before start(): start() declares the queryable with it
-    with node, closing(LeaderLink(LinkConfig(mode="client", connect=(endpoint,)), node.keys,
-                                  ROBOT.joint_names, ROBOT.n_joints)) as link:
+    with follower_losing_first_reply(ROBOT) as (node, endpoint, lost), \
+            closing(LeaderLink(LinkConfig(mode="client", connect=(endpoint,)), node.keys,
+                               ROBOT.joint_names, ROBOT.n_joints)) as link:
         assert link.wait_ready(10.0)
         state = wait_until(link.state.latest, 10.0, "a follower state at the leader")
         first = link.sender_hex

@@ -45,7 +45,7 @@ from ar_puppeteer.transport.link import (
     StateSubscriber,
     open_session,
 )
-from ar_puppeteer.transport.binding import bind as bind_follower
+from ar_puppeteer.transport.binding import SenderBinding, fresh_sender
 from ar_puppeteer.transport.liveliness import TokenWatcher
 from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.attachment import Attachment
@@ -94,8 +94,7 @@ class FollowerClient:
         self._cond = threading.Condition()    # before any subscriber: their callbacks notify it
         try:
             self._cmd = CommandPublisher(self.session, self.keys, self.robot.joint_names)
-            self.sender = self._cmd.sender
-            self.sender_hex = self._cmd.sender_hex
+            self._binding = SenderBinding(self.session, self.keys, self._cmd, self._renew_sender)
             self._states = StateSubscriber(self.session, self.keys, self.robot.n_joints,
                                            on_state=self._on_state)
             self._follower = TokenWatcher(self.session, self.keys.follower_alive,
@@ -131,25 +130,49 @@ class FollowerClient:
 
     # binding
     @property
+    def sender(self) -> bytes:
+        """This client's sender id (changes after an unanswered bind: `bind`)."""
+        return self._cmd.sender
+
+    @property
+    def sender_hex(self) -> str:
+        return self._cmd.sender_hex
+
+    @property
     def boot_id(self) -> str:
         """The boot id of the follower whose state this client saw last ("" before any)."""
         return self._states.latest_with_sender()[1]
 
     def bind(self, timeout_s: float = 3.0) -> dict:
         """Ask the follower to bind this client: the follower whose newest state this client
-        has (waits for one). Returns the follower's answer; BindError if it refused."""
+        has (waits for one). Returns the follower's answer; BindError if it refused or did not
+        answer. A request for a new binding left unanswered may still have bound this client's
+        sender id to a key it never got, so the client then takes a fresh sender id and token
+        and drops the old token (`transport/binding.py`): call `bind()` again. A refusal
+        `bound` naming a retired id of this client is retried for up to `timeout_s`."""
         self.wait_for_state(timeout_s)
         boot = self.boot_id
-        answer = bind_follower(self.session, self.keys, self._cmd, boot, timeout_s)
+        old = self.sender_hex
+        end = time.monotonic() + timeout_s
+        answer, settled = self._binding.attempt(boot, timeout_s)
+        while answer is not None and not settled and time.monotonic() < end:
+            time.sleep(0.1)           # the follower has not yet seen the retired id's token go
+            answer, settled = self._binding.attempt(boot, max(0.5, end - time.monotonic()))
         if answer is None:
             self.bind_error = f"no answer on {self.keys.follower_bind} within {timeout_s} s" + (
                 "" if self.role == "leader" else f" (only a leader may bind, this is a {self.role})")
+            if self.sender_hex != old:
+                self.bind_error += (f"; sender {old} may be bound to a key this client never "
+                                    f"received: it binds again as {self.sender_hex}")
             raise BindError(self.bind_error)
         if not answer.get("ok"):
             self.bind_error = f"{answer.get('reason')}: {answer.get('detail')}"
             raise BindError(f"bind refused ({self.bind_error})")
         self.bound_boot_id, self.bind_error = boot, None
         return answer
+
+    def _renew_sender(self) -> None:
+        self._token = fresh_sender(self.session, self.keys, self._cmd, self._token)
 
     def _ensure_bound(self) -> None:
         """Until this client has been bound once, try to bind before sending (at most every

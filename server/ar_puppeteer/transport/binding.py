@@ -4,19 +4,20 @@ A bind request is a query on `follower/bind` naming the follower's boot id (the 
 `state` samples the leader aligned to), the leader's sender id and its last sequence number;
 the follower answers once (docs/protocol.md, "Binding"). An accepted new binding's answer
 carries the key every command must then be tagged with (`wire/auth.py`); the bound leader
-re-binds (after a realign) with a proof of that key. `bind` is that one round trip, for every
-sender: `FollowerClient.bind` (and replay through it) and `Binder`, which runs it on a thread
-of its own for the leader, so the owner loop never waits on the network, and says whether the
-follower whose state is newest has accepted this leader.
+re-binds (after a realign) with a proof of that key. `bind` is that one round trip and
+`SenderBinding` adds the rule below to it, once for every sender: `FollowerClient.bind` (and
+replay through it) and `Binder`, which runs it on a thread of its own for the leader, so the
+owner loop never waits on the network, and says whether the follower whose state is newest has
+accepted this leader.
 
 A new binding's reply that never arrives (lost, or later than the wait) leaves the follower
 bound to a sender id whose key the leader does not hold: every re-bind of that id would be
 refused (no proof) while its liveliness token lives. So after an unanswered request for a new
-binding the `Binder` retires the sender id: the owner (`LeaderLink`) takes a fresh random one
-and a new token and drops the old token, which frees the follower by its own rule (a bound
-leader whose token is gone may be replaced), and the next request is a new binding the
-follower judges like any other. A refusal naming a retired id as the bound leader only means
-the follower has not yet seen that token go: it is retried, not settled.
+binding the sender id is retired: its owner (`LeaderLink`, `FollowerClient`) takes a fresh
+random one and a new token and drops the old token (`fresh_sender`), which frees the follower
+by its own rule (a bound leader whose token is gone may be replaced), and the next request is
+a new binding the follower judges like any other. A refusal naming a retired id as the bound
+leader only means the follower has not yet seen that token go: it is retried, not settled.
 """
 
 from __future__ import annotations
@@ -102,6 +103,60 @@ def bind(session: zenoh.Session, keys: Keys, commands: "CommandPublisher", boot_
     return answer
 
 
+def fresh_sender(session: zenoh.Session, keys: Keys, commands: "CommandPublisher",
+                 token: zenoh.LivelinessToken | None) -> zenoh.LivelinessToken | None:
+    """Give `commands` a fresh random sender id, declare that id's liveliness token, then
+    undeclare `token` (the old id's); returns the new token. In that order, so the sender is
+    never without a token. A sender that declares none (`token` None) gets none."""
+    commands.renew_sender()
+    if token is None:
+        return None
+    new = session.liveliness().declare_token(keys.leader_alive(commands.sender_hex))
+    token.undeclare()
+    return new
+
+
+class SenderBinding:
+    """`bind` with the lost-reply rule (module docstring), for one sender: after an unanswered
+    request for a new binding it calls `renew_sender` (the owner of the publisher and of its
+    token: `fresh_sender`) and remembers the retired id; a refusal `bound` naming a retired id
+    is not final. Without `renew_sender` an unanswered request changes nothing."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, commands: "CommandPublisher",
+                 renew_sender: Callable[[], None] | None = None):
+        self._session, self._keys, self._commands = session, keys, commands
+        self._renew_sender = renew_sender
+        self.retired: list[str] = []        # sender ids given up after an unanswered new binding
+
+    def attempt(self, boot_id: str, timeout_s: float) -> tuple[dict | None, bool]:
+        """One bind round trip: (the answer or None, whether it settles the request). Not
+        settled: no answer (the sender id was retired if the request was for a new binding),
+        or a refusal `bound` naming a retired id of this sender (ask again shortly)."""
+        new_binding = self._commands.key_for(boot_id) is None
+        answer = bind(self._session, self._keys, self._commands, boot_id, timeout_s)
+        if answer is None:
+            if new_binding and self._renew_sender is not None:
+                self._retire()
+            return None, False
+        if (answer.get("ok") is not True and answer.get("reason") == "bound"
+                and answer.get("bound_leader") in self.retired):
+            return answer, False
+        return answer, True
+
+    def _retire(self) -> None:
+        """The unanswered request may have bound the current sender id: give it up (the old
+        token goes, the follower may then bind the fresh id)."""
+        old = self._commands.sender_hex
+        try:
+            self._renew_sender()
+        except zenoh.ZError as exc:      # the session is closing: nothing to bind any more
+            log.warning("could not take a fresh sender id: %s", exc)
+            return
+        self.retired = (self.retired + [old])[-8:]
+        log.warning("no answer to the bind request for sender %s: it may be bound to a key never "
+                    "received; binding again as %s", old, self._commands.sender_hex)
+
+
 def query_status(session: zenoh.Session, keys: Keys, timeout_s: float) -> dict | None:
     return _first_answer(session, keys.follower_status, timeout_s)
 
@@ -120,10 +175,9 @@ class Binder:
                  latest_boot: Callable[[], str], endpoint: str,
                  expect_follower_id: str | None = None,
                  renew_sender: Callable[[], None] | None = None):
-        self._session, self._keys, self._commands = session, keys, commands
+        self._session, self._keys = session, keys
+        self._sender = SenderBinding(session, keys, commands, renew_sender)
         self._latest_boot = latest_boot
-        self._renew_sender = renew_sender
-        self.retired: list[str] = []        # sender ids given up after an unanswered new binding
         self.endpoint, self.expect_follower_id = endpoint, expect_follower_id
         self.problem: str | None = None     # why the last attempt did not bind, for the UI/log
         self._lock = threading.Lock()
@@ -141,6 +195,11 @@ class Binder:
             with self._lock:
                 self._wanted = boot
             self._wake.set()
+
+    @property
+    def retired(self) -> list[str]:
+        """Sender ids given up after an unanswered request for a new binding."""
+        return self._sender.retired
 
     def bound(self) -> bool:
         """Whether the follower whose state is newest has accepted this leader."""
@@ -185,15 +244,11 @@ class Binder:
                                 f"not the expected '{expected}': not binding")
                 log.error("%s", self.problem)
                 return True
-        new_binding = self._commands.key_for(boot) is None
-        answer = bind(self._session, self._keys, self._commands, boot, BIND_TIMEOUT_S)
+        answer, settled = self._sender.attempt(boot, BIND_TIMEOUT_S)
         if answer is None:
             self.problem = f"no answer to the bind request at {self.endpoint}"
-            if new_binding and self._renew_sender is not None:
-                self._retire_sender()
             return False
-        if (answer.get("ok") is not True and answer.get("reason") == "bound"
-                and answer.get("bound_leader") in self.retired):
+        if not settled:
             self.problem = ("the follower is still bound to this leader's retired sender id "
                             "(its token is going); retrying")
             return False
@@ -206,16 +261,3 @@ class Binder:
             self.problem = f"bind refused ({answer.get('reason')}): {answer.get('detail')}"
             log.warning("%s", self.problem)
         return True
-
-    def _retire_sender(self) -> None:
-        """The unanswered request may have bound the current sender id: give it up (the old
-        token goes, the follower may then bind the fresh id)."""
-        old = self._commands.sender_hex
-        try:
-            self._renew_sender()
-        except zenoh.ZError as exc:      # the session is closing: nothing to bind any more
-            log.warning("could not take a fresh sender id: %s", exc)
-            return
-        self.retired = (self.retired + [old])[-8:]
-        log.warning("no answer to the bind request for sender %s: it may be bound to a key this "
-                    "leader never received; binding again as %s", old, self._commands.sender_hex)

@@ -30,7 +30,7 @@ from ar_puppeteer.leader.link import LeaderLinkApi
 from ar_puppeteer.leader.scene import EMPTY as EMPTY_SCENE
 from ar_puppeteer.leader.scene import SceneSnapshot
 from ar_puppeteer.leader.teleop import FollowerView
-from ar_puppeteer.transport.binding import Binder, small_json
+from ar_puppeteer.transport.binding import Binder, fresh_sender, small_json
 from ar_puppeteer.transport.input_pump import InputPump
 from ar_puppeteer.transport.camera import CameraFeedSlot
 from ar_puppeteer.transport.link import (
@@ -151,10 +151,8 @@ class LeaderLink(LeaderLinkApi):
     def _renew_sender(self) -> None:
         """A fresh sender id with its own token, then the old token goes (binder thread; no
         command is sent meanwhile: not bound). See `Binder`."""
-        old = self._token
-        self.sender_hex = self.commands.renew_sender()
-        self._token = self.session.liveliness().declare_token(self.keys.leader_alive(self.sender_hex))
-        old.undeclare()
+        self._token = fresh_sender(self.session, self.keys, self.commands, self._token)
+        self.sender_hex = self.commands.sender_hex
 
     def _on_follower_status(self, sample: zenoh.Sample) -> None:
         status = small_json(sample.payload, MAX_FOLLOWER_STATUS_BYTES)
