@@ -1,11 +1,13 @@
-"""The leader's zenoh link (transport/leader_link.py) against a real in-process follower: a
-bind whose reply never reaches the leader must not leave the follower bound to a sender id
-whose key the leader never learnt."""
+"""The leader's zenoh link (transport/leader_link.py) and its bind thread (transport/binding.py)
+against a real in-process follower or a stand-in: a bind whose reply never reaches the leader
+must not leave the follower bound to a sender id whose key the leader never learnt, and a bind
+waiting for a reply must not outlive `close()`."""
 
 from __future__ import annotations
 
 import json
 import threading
+import time
 from contextlib import closing
 
 import pytest
@@ -21,8 +23,7 @@ from waiting import wait_until
 ROBOT = load_robot("panda")
 
 
-def test_a_lost_bind_reply_is_followed_by_a_fresh_sender_id_that_binds(monkeypatch):
-    monkeypatch.setattr(binding, "BIND_TIMEOUT_S", 1.0)   # the wait for a reply that never comes
+def test_a_lost_bind_reply_is_followed_by_a_fresh_sender_id_that_binds():
     with follower_losing_first_reply(ROBOT) as (node, endpoint, lost), \
             closing(LeaderLink(LinkConfig(mode="client", connect=(endpoint,)), node.keys,
                                ROBOT.joint_names, ROBOT.n_joints)) as link:
@@ -82,6 +83,38 @@ def test_a_refusal_naming_the_retired_sender_is_retried_not_settled():
         assert binder.retired == [first] and commands.key_for(boot) == bytes.fromhex("cd" * 32)
     finally:
         binder.close()
+        queryable.undeclare()
+        commands.close()
+        session.close()
+
+
+def test_close_ends_the_bind_thread_while_its_request_waits_for_a_reply():
+    """A stand-in follower keeps the bind query open and never answers. `close()` ends the
+    bind thread anyway, well before the request's own timeout, and a request cut short by the
+    close is not taken for an unanswered one (no fresh sender id while closing)."""
+    keys, boot = Keys(robot="panda"), "ab" * 16
+    session = open_session(LinkConfig(mode="peer", listen=(), connect=()))
+    commands = CommandPublisher(session, keys, ROBOT.joint_names)
+    first = commands.sender_hex
+    held, asked = [], threading.Event()
+
+    def on_bind(query) -> None:
+        held.append(query)            # a query held is not finished: the leader keeps waiting
+        asked.set()
+    queryable = session.declare_queryable(keys.follower_bind, on_bind)
+    binder = binding.Binder(session, keys, commands, lambda: boot, "(in process)",
+                            renew_sender=commands.renew_sender, timeout_s=20.0)
+    try:
+        binder.request()
+        assert asked.wait(5.0)
+        start = time.monotonic()
+        binder.close()
+        closed_in_s = time.monotonic() - start
+        assert not binder._thread.is_alive()
+        assert closed_in_s < binder.timeout_s / 2   # the wait was interrupted, not waited out
+        assert commands.sender_hex == first and binder.retired == [] and len(held) == 1
+    finally:
+        held.clear()
         queryable.undeclare()
         commands.close()
         session.close()

@@ -109,6 +109,7 @@ class FollowerClient:
     def close(self) -> None:
         if self.session.is_closed():
             return
+        self._binding.close()         # a bind() waiting on another thread returns at once
         if self._token is not None:
             self._token.undeclare()
         self._follower.close()

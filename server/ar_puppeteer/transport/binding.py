@@ -37,6 +37,7 @@ if TYPE_CHECKING:
 
 MAX_ANSWER_BYTES = 16384
 RETRIES = 5   # unanswered requests are retried every 0.5 s; a refusal waits for the next realign
+STATUS_TIMEOUT_S = 1.0   # the wait for follower/status before binding an expected follower
 BIND_TIMEOUT_S = 5.0
 """How long a bind request waits for its reply. Generous on purpose: the reply carries the
 binding's key, and a reply that arrives after the wait is dropped, so the follower has bound a
@@ -56,9 +57,11 @@ def small_json(payload: zenoh.ZBytes | None, limit: int = MAX_ANSWER_BYTES) -> d
     return obj if isinstance(obj, dict) else None
 
 
-def _first_answer(session: zenoh.Session, key: str, timeout_s: float, payload=None) -> dict | None:
+def _first_answer(session: zenoh.Session, key: str, timeout_s: float, payload=None,
+                  cancel: zenoh.CancellationToken | None = None) -> dict | None:
     try:
-        for reply in session.get(key, payload=payload, timeout=timeout_s):
+        for reply in session.get(key, payload=payload, timeout=timeout_s,
+                                 cancellation_token=cancel):
             if reply.ok is not None:
                 return small_json(reply.ok.payload)
     except zenoh.ZError:
@@ -67,17 +70,19 @@ def _first_answer(session: zenoh.Session, key: str, timeout_s: float, payload=No
 
 
 def request_bind(session: zenoh.Session, keys: Keys, boot_id: str, sender_hex: str, seq: int,
-                 timeout_s: float, proof: str | None = None) -> dict | None:
+                 timeout_s: float, proof: str | None = None,
+                 cancel: zenoh.CancellationToken | None = None) -> dict | None:
     """The follower's answer (`ok`, `reason`, `detail`, `key`, ...), or None when none came:
-    timeout, or the router's access control dropped the request (only a `leader` may bind)."""
+    timeout, `cancel` cancelled, or the router's access control dropped the request (only a
+    `leader` may bind)."""
     obj = {"v": 1, "boot_id": boot_id, "sender": sender_hex, "seq": int(seq)}
     if proof is not None:
         obj["proof"] = proof
-    return _first_answer(session, keys.follower_bind, timeout_s, json.dumps(obj))
+    return _first_answer(session, keys.follower_bind, timeout_s, json.dumps(obj), cancel)
 
 
 def bind(session: zenoh.Session, keys: Keys, commands: "CommandPublisher", boot_id: str,
-         timeout_s: float) -> dict | None:
+         timeout_s: float, cancel: zenoh.CancellationToken | None = None) -> dict | None:
     """Bind `commands`' session to follower `boot_id`: a bind request (with a proof when this
     publisher already holds that follower's key), and on acceptance the publisher tags its
     commands with the binding's key. Returns the answer (None: no answer); an accepted answer
@@ -85,7 +90,8 @@ def bind(session: zenoh.Session, keys: Keys, commands: "CommandPublisher", boot_
     seq = commands.seq
     held = commands.key_for(boot_id)
     proof = None if held is None else bind_proof(held, boot_id, commands.sender_hex, seq)
-    answer = request_bind(session, keys, boot_id, commands.sender_hex, seq, timeout_s, proof)
+    answer = request_bind(session, keys, boot_id, commands.sender_hex, seq, timeout_s, proof,
+                          cancel)
     if answer is None or answer.get("ok") is not True:
         return answer
     key = answer.get("key")
@@ -120,22 +126,28 @@ class SenderBinding:
     """`bind` with the lost-reply rule (module docstring), for one sender: after an unanswered
     request for a new binding it calls `renew_sender` (the owner of the publisher and of its
     token: `fresh_sender`) and remembers the retired id; a refusal `bound` naming a retired id
-    is not final. Without `renew_sender` an unanswered request changes nothing."""
+    is not final. Without `renew_sender` an unanswered request changes nothing. `close()`
+    cancels the request in flight (and any later one) at once: a wait for a reply that never
+    comes does not outlive its owner, and a cancelled request retires nothing."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, commands: "CommandPublisher",
                  renew_sender: Callable[[], None] | None = None):
         self._session, self._keys, self._commands = session, keys, commands
         self._renew_sender = renew_sender
         self.retired: list[str] = []        # sender ids given up after an unanswered new binding
+        self.cancel = zenoh.CancellationToken()   # every request's, so `close()` ends its wait
+
+    def close(self) -> None:
+        self.cancel.cancel()
 
     def attempt(self, boot_id: str, timeout_s: float) -> tuple[dict | None, bool]:
         """One bind round trip: (the answer or None, whether it settles the request). Not
         settled: no answer (the sender id was retired if the request was for a new binding),
         or a refusal `bound` naming a retired id of this sender (ask again shortly)."""
         new_binding = self._commands.key_for(boot_id) is None
-        answer = bind(self._session, self._keys, self._commands, boot_id, timeout_s)
+        answer = bind(self._session, self._keys, self._commands, boot_id, timeout_s, self.cancel)
         if answer is None:
-            if new_binding and self._renew_sender is not None:
+            if new_binding and self._renew_sender is not None and not self.cancel.is_cancelled:
                 self._retire()
             return None, False
         if (answer.get("ok") is not True and answer.get("reason") == "bound"
@@ -157,8 +169,9 @@ class SenderBinding:
                     "received; binding again as %s", old, self._commands.sender_hex)
 
 
-def query_status(session: zenoh.Session, keys: Keys, timeout_s: float) -> dict | None:
-    return _first_answer(session, keys.follower_status, timeout_s)
+def query_status(session: zenoh.Session, keys: Keys, timeout_s: float,
+                 cancel: zenoh.CancellationToken | None = None) -> dict | None:
+    return _first_answer(session, keys.follower_status, timeout_s, cancel=cancel)
 
 
 class Binder:
@@ -174,8 +187,9 @@ class Binder:
     def __init__(self, session: zenoh.Session, keys: Keys, commands: "CommandPublisher",
                  latest_boot: Callable[[], str], endpoint: str,
                  expect_follower_id: str | None = None,
-                 renew_sender: Callable[[], None] | None = None):
+                 renew_sender: Callable[[], None] | None = None, timeout_s: float | None = None):
         self._session, self._keys = session, keys
+        self.timeout_s = BIND_TIMEOUT_S if timeout_s is None else timeout_s
         self._sender = SenderBinding(session, keys, commands, renew_sender)
         self._latest_boot = latest_boot
         self.endpoint, self.expect_follower_id = endpoint, expect_follower_id
@@ -208,9 +222,12 @@ class Binder:
             return boot != "" and boot == self._bound
 
     def close(self) -> None:
+        """Stop the thread and wait for it: a request in flight is cancelled, so this returns
+        at once; the join's bound (a request's longest wait, and a margin) holds even if not."""
         self._stop.set()
         self._wake.set()
-        self._thread.join(timeout=3.0)
+        self._sender.close()
+        self._thread.join(timeout=STATUS_TIMEOUT_S + self.timeout_s + 1.0)
 
     def _run(self) -> None:
         tries = 0
@@ -235,7 +252,7 @@ class Binder:
         """One try; True when it is settled (bound, refused, or not the expected follower)."""
         expected = self.expect_follower_id
         if expected is not None:
-            status = query_status(self._session, self._keys, 1.0)
+            status = query_status(self._session, self._keys, STATUS_TIMEOUT_S, self._sender.cancel)
             if status is None or status.get("boot_id") != boot:
                 self.problem = f"no follower/status from follower {boot} at {self.endpoint}"
                 return False
@@ -244,7 +261,7 @@ class Binder:
                                 f"not the expected '{expected}': not binding")
                 log.error("%s", self.problem)
                 return True
-        answer, settled = self._sender.attempt(boot, BIND_TIMEOUT_S)
+        answer, settled = self._sender.attempt(boot, self.timeout_s)
         if answer is None:
             self.problem = f"no answer to the bind request at {self.endpoint}"
             return False
