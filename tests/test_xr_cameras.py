@@ -15,7 +15,7 @@ from ar_puppeteer.inputs.camera_frames import LiveFrame
 from ar_puppeteer.inputs.xr.server import XrServer
 from test_viser_cameras import colour, rig  # noqa: F401  (the module fixture)
 from waiting import wait_until
-from browser import DEVICE, IWER
+from browser import CHROMIUM, DEVICE, IWER
 from browser import XR_ARGS as ARGS
 
 
@@ -59,7 +59,7 @@ def test_the_headset_panel_shows_cycles_and_dims_cameras(rig, tmp_path):  # noqa
     xr.start()
     try:
         with playwright.sync_playwright() as p:
-            browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=ARGS)
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
             try:
                 page = browser.new_context(viewport={"width": 640, "height": 400},
                                            ignore_https_errors=True).new_page()

@@ -25,7 +25,7 @@ from ar_puppeteer.wire import joint_state
 from playwright.sync_api import sync_playwright
 import pixels
 from test_xr_server import ensure_page_built, tolerant_model, wait_aligned, wait_for
-from browser import DEVICE, IWER, ROOT
+from browser import CHROMIUM, DEVICE, IWER, ROOT
 from browser import XR_ARGS as CHROMIUM_ARGS
 
 ARTIFACTS = ROOT / "artifacts"
@@ -74,7 +74,7 @@ def rig(follower_proc_module, tmp_path_factory):
         xr.start()
         wait_aligned(leader)
         pw = sync_playwright().start()
-        browser = pw.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         context = browser.new_context(viewport={"width": 720, "height": 480},
                                       ignore_https_errors=True)
         page = context.new_page()

@@ -17,7 +17,7 @@ from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.inputs.xr.server import XrServer
 from ar_puppeteer.leader.loop import Leader
 from ar_puppeteer.transport.link import LinkConfig
-from browser import DEVICE, IWER
+from browser import CHROMIUM, DEVICE, IWER
 from browser import XR_ARGS as CHROMIUM_ARGS
 from test_xr_page import button, set_controller
 from test_xr_server import ensure_page_built, wait_for
@@ -36,7 +36,7 @@ def browser():
     ensure_page_built()
     pw = sync_playwright().start()
     try:
-        b = pw.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
             yield b
         finally:
