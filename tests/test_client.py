@@ -6,6 +6,9 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
+import time
+from contextlib import closing, contextmanager
 
 import pytest
 from ar_puppeteer import client as client_mod
@@ -109,40 +112,82 @@ def test_an_unanswered_bind_gives_the_client_a_fresh_sender_id_that_binds():
         assert sum(st["rejected"].values()) == 0
 
 
+@contextmanager
+def _stand_in_follower(on_bind):
+    """An in-process router standing in for a follower: its state publisher (boot id: its
+    session's) and each bind query handed to `on_bind(query, asked, boot)`, `asked` holding
+    the sender ids of the requests so far. Yields (endpoint, keys, session, states, asked)."""
+    keys = Keys(robot="panda")
+    cfg, endpoint = router_link(keys, acl=False)
+    asked: list[str] = []
+    with open_session(cfg) as session:
+        states = JointStatePublisher(session, keys.state, ROBOT.joint_names)
+
+        def handle(query) -> None:
+            asked.append(json.loads(query.payload.to_bytes())["sender"])
+            on_bind(query, asked, states.sender_hex)
+        queryable = session.declare_queryable(keys.follower_bind, handle)
+        try:
+            yield endpoint, keys, session, states, asked
+        finally:
+            queryable.undeclare()
+            states.close()
+
+
+def _client_with_state(endpoint: str, keys: Keys, states: JointStatePublisher) -> FollowerClient:
+    fc = FollowerClient(endpoint, keys, ROBOT, auto_bind=False)
+    wait_until(lambda: (states.publish([0.0] * 8), fc.latest_state())[1], 5.0,
+               "the stand-in's state at the client")
+    return fc
+
+
 def test_client_retries_a_refusal_naming_its_retired_sender_id():
     """A stand-in follower answers the client's bind requests with: nothing, a refusal 'bound'
     naming the client's first (retired) id, then acceptance. The second bind() retries the
     refusal with the fresh id and binds; the first id's token is gone, the fresh one's is up."""
-    keys = Keys(robot="panda")
-    cfg, endpoint = router_link(keys, acl=False)
     answers = [None, {"ok": False, "reason": "bound", "detail": "token alive"},
                {"ok": True, "reason": None, "key": "cd" * 32}]
-    asked: list[str] = []
-    with open_session(cfg) as session:
-        states = JointStatePublisher(session, keys.state, ROBOT.joint_names)
-        boot = states.sender_hex
 
-        def on_bind(query) -> None:
-            asked.append(json.loads(query.payload.to_bytes())["sender"])
-            answer = answers[min(len(asked), len(answers)) - 1]
-            if answer is not None:
-                named = {"bound_leader": asked[0]} if answer["reason"] == "bound" else {}
-                query.reply(keys.follower_bind, json.dumps({"v": 1, "boot_id": boot, **answer,
-                                                            **named}))
-        queryable = session.declare_queryable(keys.follower_bind, on_bind)
-        with FollowerClient(endpoint, keys, ROBOT, auto_bind=False) as fc:
-            first = fc.sender_hex
-            wait_until(lambda: (states.publish([0.0] * 8), fc.latest_state())[1], 5.0,
-                       "the stand-in's state at the client")
-            with pytest.raises(BindError, match="no answer"):
-                fc.bind(1.0)
-            fresh = fc.sender_hex
-            assert fresh != first and asked == [first]
-            assert fc.bind(2.0)["ok"] is True
-            assert asked == [first, fresh, fresh] and fc.bound_boot_id == boot
-            assert not _token_alive(session, keys, first) and _token_alive(session, keys, fresh)
-        queryable.undeclare()
-        states.close()
+    def on_bind(query, asked, boot) -> None:
+        answer = answers[min(len(asked), len(answers)) - 1]
+        if answer is not None:
+            named = {"bound_leader": asked[0]} if answer["reason"] == "bound" else {}
+            query.reply(query.key_expr, json.dumps({"v": 1, "boot_id": boot, **answer, **named}))
+    with _stand_in_follower(on_bind) as (endpoint, keys, session, states, asked), \
+            closing(_client_with_state(endpoint, keys, states)) as fc:
+        first = fc.sender_hex
+        with pytest.raises(BindError, match="no answer"):
+            fc.bind(1.0)
+        fresh = fc.sender_hex
+        assert fresh != first and asked == [first]
+        assert fc.bind(2.0)["ok"] is True
+        assert asked == [first, fresh, fresh] and fc.bound_boot_id == states.sender_hex
+        assert not _token_alive(session, keys, first) and _token_alive(session, keys, fresh)
+
+
+def test_close_ends_a_bind_waiting_for_a_reply_on_another_thread():
+    """The stand-in keeps the bind query open and never answers: `close()` cancels the wait,
+    the waiting `bind()` raises at once, and the cancelled request retires no sender id."""
+    held = []
+    with _stand_in_follower(lambda query, asked, boot: held.append(query)) as (
+            endpoint, keys, _session, states, asked), \
+            closing(_client_with_state(endpoint, keys, states)) as fc:
+        first, outcome = fc.sender_hex, []
+
+        def bind() -> None:
+            try:
+                outcome.append(fc.bind(20.0))
+            except BindError as exc:
+                outcome.append(exc)
+        waiter = threading.Thread(target=bind)
+        waiter.start()
+        wait_until(lambda: asked, 5.0, "the bind request at the stand-in")
+        start = time.monotonic()
+        fc.close()
+        waiter.join(10.0)
+        assert not waiter.is_alive() and time.monotonic() - start < 10.0
+        assert isinstance(outcome[0], BindError) and fc.sender_hex == first
+        held.clear()
 
 
 def _token_alive(session, keys: Keys, sender_hex: str) -> bool:
