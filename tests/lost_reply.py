@@ -32,7 +32,8 @@ class Unanswered:
 
 
 @contextmanager
-def follower_losing_first_reply(robot: RobotConfig) -> Iterator[tuple[FollowerNode, str, list[Unanswered]]]:
+def follower_losing_first_reply(
+        robot: RobotConfig) -> Iterator[tuple[FollowerNode, str, list[Unanswered]]]:
     """A started follower node, its endpoint, and the list holding the one lost request (empty
     until the first bind request came). The leader's query ends without an answer at once (the
     query is dropped unanswered), so no test waits out a bind timeout."""

@@ -182,7 +182,8 @@ class Binder:
     `expect_follower_id`, a follower whose status reports another id is never bound (the demo's
     leader talks only to the follower it started). `renew_sender` (from the owner of the
     publisher and of its liveliness token) gives the publisher a fresh sender id with a token of
-    its own and drops the old token; without it an unanswered bind is only retried."""
+    its own and drops the old token; without it an unanswered bind is only retried.
+    `timeout_s`: how long a bind request waits for its reply (default `BIND_TIMEOUT_S`)."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, commands: "CommandPublisher",
                  latest_boot: Callable[[], str], endpoint: str,
@@ -252,7 +253,8 @@ class Binder:
         """One try; True when it is settled (bound, refused, or not the expected follower)."""
         expected = self.expect_follower_id
         if expected is not None:
-            status = query_status(self._session, self._keys, STATUS_TIMEOUT_S, self._sender.cancel)
+            status = query_status(self._session, self._keys, STATUS_TIMEOUT_S,
+                                  self._sender.cancel)
             if status is None or status.get("boot_id") != boot:
                 self.problem = f"no follower/status from follower {boot} at {self.endpoint}"
                 return False
