@@ -1,62 +1,32 @@
-"""The leader's zenoh link (transport/leader_link.py) against a real in-process follower: a
-bind whose reply never reaches the leader must not leave the follower bound to a sender id
-whose key the leader never learnt."""
+"""The leader's zenoh link (transport/leader_link.py) and its bind thread (transport/binding.py)
+against a real in-process follower or a stand-in: a bind whose reply never reaches the leader
+must not leave the follower bound to a sender id whose key the leader never learnt, and a bind
+waiting for a reply must not outlive `close()`."""
 
 from __future__ import annotations
 
 import json
-import socket
 import threading
+import time
 from contextlib import closing
 
 import pytest
 from ar_puppeteer.client import BindError, FollowerClient
 from ar_puppeteer.core.config import load_robot
-from ar_puppeteer.follower.node import FollowerNode
-from ar_puppeteer.follower.options import FollowerOptions
 from ar_puppeteer.transport import binding
 from ar_puppeteer.transport.leader_link import LeaderLink
 from ar_puppeteer.transport.link import CommandPublisher, LinkConfig, open_session
 from ar_puppeteer.wire.keys import Keys
+from lost_reply import follower_losing_first_reply
 from waiting import wait_until
 
 ROBOT = load_robot("panda")
 
 
-def _tls_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tls/127.0.0.1:{s.getsockname()[1]}"   # mutual TLS, the test run's PKI
-
-
-class _Unanswered:
-    """A bind query as the follower's handler sees it, whose reply goes nowhere: the follower
-    judges the request (and may bind its sender) but the leader gets no answer."""
-
-    def __init__(self, query):
-        self.payload = query.payload
-        self.replies = 0
-
-    def reply(self, *args, **kwargs) -> None:
-        self.replies += 1
-
-
-def test_a_lost_bind_reply_is_followed_by_a_fresh_sender_id_that_binds(monkeypatch):
-    monkeypatch.setattr(binding, "BIND_TIMEOUT_S", 1.0)   # the wait for a reply that never comes
-    endpoint = _tls_endpoint()
-    node = FollowerNode(FollowerOptions(listen=(endpoint,), rt_priority=0), robot=ROBOT)
-    lost: list[_Unanswered] = []
-    serve = node._on_bind          # the follower's own handler, answered except the first time
-
-    def on_bind(query) -> None:
-        if lost:
-            serve(query)
-        else:
-            lost.append(_Unanswered(query))
-            serve(lost[0])
-    node._on_bind = on_bind        # before start(): start() declares the queryable with it
-    with node, closing(LeaderLink(LinkConfig(mode="client", connect=(endpoint,)), node.keys,
-                                  ROBOT.joint_names, ROBOT.n_joints)) as link:
+def test_a_lost_bind_reply_is_followed_by_a_fresh_sender_id_that_binds():
+    with follower_losing_first_reply(ROBOT) as (node, endpoint, lost), \
+            closing(LeaderLink(LinkConfig(mode="client", connect=(endpoint,)), node.keys,
+                               ROBOT.joint_names, ROBOT.n_joints)) as link:
         assert link.wait_ready(10.0)
         state = wait_until(link.state.latest, 10.0, "a follower state at the leader")
         first = link.sender_hex
@@ -113,6 +83,38 @@ def test_a_refusal_naming_the_retired_sender_is_retried_not_settled():
         assert binder.retired == [first] and commands.key_for(boot) == bytes.fromhex("cd" * 32)
     finally:
         binder.close()
+        queryable.undeclare()
+        commands.close()
+        session.close()
+
+
+def test_close_ends_the_bind_thread_while_its_request_waits_for_a_reply():
+    """A stand-in follower keeps the bind query open and never answers. `close()` ends the
+    bind thread anyway, well before the request's own timeout, and a request cut short by the
+    close is not taken for an unanswered one (no fresh sender id while closing)."""
+    keys, boot = Keys(robot="panda"), "ab" * 16
+    session = open_session(LinkConfig(mode="peer", listen=(), connect=()))
+    commands = CommandPublisher(session, keys, ROBOT.joint_names)
+    first = commands.sender_hex
+    held, asked = [], threading.Event()
+
+    def on_bind(query) -> None:
+        held.append(query)            # a query held is not finished: the leader keeps waiting
+        asked.set()
+    queryable = session.declare_queryable(keys.follower_bind, on_bind)
+    binder = binding.Binder(session, keys, commands, lambda: boot, "(in process)",
+                            renew_sender=commands.renew_sender, timeout_s=20.0)
+    try:
+        binder.request()
+        assert asked.wait(5.0)
+        start = time.monotonic()
+        binder.close()
+        closed_in_s = time.monotonic() - start
+        assert not binder._thread.is_alive()
+        assert closed_in_s < binder.timeout_s / 2   # the wait was interrupted, not waited out
+        assert commands.sender_hex == first and binder.retired == [] and len(held) == 1
+    finally:
+        held.clear()
         queryable.undeclare()
         commands.close()
         session.close()
