@@ -20,11 +20,7 @@ from dataclasses import replace
 from typing import Callable
 
 from ar_puppeteer.apps.options import Secured
-from ar_puppeteer.core.pair import PairConfig
-
-
-def arm_follower_id(base_id: str | None, arm: str) -> str | None:
-    return None if not base_id else f"{base_id}-{arm}"
+from ar_puppeteer.core.pair import PairConfig, arm_follower_id  # noqa: F401 (re-exported)
 
 
 def arm_endpoints(sec: Secured, pair: PairConfig, index: int) -> Secured:

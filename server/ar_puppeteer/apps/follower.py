@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
             # its caller).
             nice_note = (raise_nice(-10, "follower zenoh and main threads") if opts.rt_priority > 0
                          else None)
-            node = FollowerNode(opts, backend_options=backend_options)
+            node = _make_node(opts, backend_options)
         except ArPuppeteerError as exc:
             return fail(prog, exc)
         if nice_note is not None:
@@ -97,6 +97,18 @@ def main(argv: list[str] | None = None) -> int:
             node.stop()
         log.info("follower stopped")
         return 0
+
+
+def _make_node(opts: FollowerOptions, backend_options: Any):
+    """A FollowerNode, or for `--robot <pair>` a PairFollower: every arm's own node in one
+    simulated world (follower/pair_host.py); both start, wait and stop alike."""
+    from ar_puppeteer.core.pair import is_pair, load_pair
+
+    if is_pair(opts.robot):
+        from ar_puppeteer.follower.pair_host import PairFollower
+
+        return PairFollower(opts, load_pair(opts.robot), backend_options)
+    return FollowerNode(opts, backend_options=backend_options)
 
 
 def _start_error(exc: Exception, listen: tuple[str, ...]) -> str:

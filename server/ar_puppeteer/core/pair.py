@@ -64,6 +64,11 @@ class PairConfig:
         return f"{prefix}/{self.name}/{self.arm(arm).name}"
 
 
+def arm_follower_id(base_id: str | None, arm: str) -> str | None:
+    """The follower id of one arm's follower, from the pair's (`demo-1a2b` -> `demo-1a2b-left`)."""
+    return None if not base_id else f"{base_id}-{arm}"
+
+
 def pairs_dir() -> Path:
     return robots_dir() / "pairs"
 

@@ -87,6 +87,8 @@ class Controller:
         self.tick_gap_max_s = 0.0   # longest interval between two ticks (a reader may reset it)
         self.dropped_s = 0.0        # time lost to stalls longer than max_catchup_s
         self.busy_s = 0.0           # time spent inside step() (the bench reads it)
+        self._t0 = 0.0
+        self._goal: list[float] | None = None   # this tick's target (None: hold)
 
     def start(self, state: BackendState, now_s: float) -> None:
         """Begin holding the measured position."""
@@ -128,7 +130,17 @@ class Controller:
 
     def step(self, now_s: float) -> int:
         """One loop iteration covering the time since the previous one; returns sub-steps run."""
-        t0 = time.perf_counter()
+        n, dt = self.begin(now_s)
+        for _ in range(n):
+            self.substep(dt)
+        return self.finish(n)
+
+    def begin(self, now_s: float) -> tuple[int, float]:
+        """The first half of `step`: the time since the previous tick (stalls clamped), the
+        watchdog's hold or resume; returns (sub-steps, their dt). A host that steps several
+        arms' physics in one world (follower/pair_host.py) calls `substep` itself, in lockstep
+        with the others, then `finish`."""
+        self._t0 = time.perf_counter()
         elapsed = now_s - self._last_tick_s
         self._last_tick_s = now_s
         if elapsed > 1.5 * self.period_s:
@@ -139,7 +151,6 @@ class Controller:
             self.dropped_s += elapsed - self.max_catchup_s
             elapsed = self.max_catchup_s
         n = 1 if elapsed <= self.max_substep_s else math.ceil(elapsed / self.max_substep_s)
-        dt = elapsed / n
         target = self._target
         hold = target is None or now_s - self._last_valid_s > self.watchdog_s
         if hold != self.holding:
@@ -149,32 +160,36 @@ class Controller:
                 self._gripper_cmd = self.backend.read_state().gripper_m
             else:
                 self.shaper.resume()
-        goal = None
+        self._goal = None
         if not hold:
             self._gripper_cmd = target[1]
-            goal = target[0]
-        backend, kp, kd, grip = self.backend, self._kp, self._kd, self._gripper_cmd
-        shaper, tlim = self.shaper, self.torque_limiter.limit
-        limiter = shaper.limiter
-        ff, peak = shaper.feedforward, self.peak_qdot
-        qf = self._qf
-        for _ in range(n):
-            st = backend.read_state()
-            qf = shaper.step(goal, dt)
-            if ff:
-                tau = [p * (f - x) + d * (w - v) for p, d, f, x, w, v in
-                       zip(kp, kd, qf, st.q, limiter.v, st.qdot)]
-            else:   # the paper's PD: damping on the measured velocity alone
-                tau = [p * (f - x) - d * v for p, d, f, x, v in zip(kp, kd, qf, st.q, st.qdot)]
-            backend.apply_command(tlim(tau, dt), qf, grip, dt)
-            for i, v in enumerate(st.qdot):   # measured peak speed
-                if v > peak[i] or -v > peak[i]:
-                    peak[i] = abs(v)
+            self._goal = target[0]
+        return n, elapsed / n
+
+    def substep(self, dt: float) -> None:
+        """One PD step of `dt` s towards the goal `begin` chose: measure, shape, torque, apply."""
+        backend, kp, kd = self.backend, self._kp, self._kd
+        shaper = self.shaper
+        st = backend.read_state()
+        qf = shaper.step(self._goal, dt)
+        if shaper.feedforward:
+            tau = [p * (f - x) + d * (w - v) for p, d, f, x, w, v in
+                   zip(kp, kd, qf, st.q, shaper.limiter.v, st.qdot)]
+        else:   # the paper's PD: damping on the measured velocity alone
+            tau = [p * (f - x) - d * v for p, d, f, x, v in zip(kp, kd, qf, st.q, st.qdot)]
+        backend.apply_command(self.torque_limiter.limit(tau, dt), qf, self._gripper_cmd, dt)
+        peak = self.peak_qdot
+        for i, v in enumerate(st.qdot):   # measured peak speed
+            if v > peak[i] or -v > peak[i]:
+                peak[i] = abs(v)
         self._qf = qf
         self.state = st
+
+    def finish(self, n: int) -> int:
+        """The last half of `step`: count the tick and its `n` sub-steps."""
         self.ticks += 1
         self.substeps += n
-        self.busy_s += time.perf_counter() - t0
+        self.busy_s += time.perf_counter() - self._t0
         return n
 
     def run(self, stop: threading.Event, on_tick: Callable[[float], None] | None = None,

@@ -80,7 +80,10 @@ class FollowerNode:
     def __init__(self, options: FollowerOptions = FollowerOptions(), robot: RobotConfig | None = None,
                  backend: Backend | None = None,
                  on_command: Callable[[Verdict, int], None] | None = None,
-                 backend_options: Any = None):
+                 backend_options: Any = None, drive_control: bool = True):
+        """`drive_control=False`: no control thread of its own; a host that steps several arms
+        in one simulated world (follower/pair_host.py) runs this node's controller and calls
+        `after_tick` from its one control thread. Everything else stays this node's own."""
         self.options = options
         self._security = options.check()
         self.listen = self._security.endpoints
@@ -98,6 +101,7 @@ class FollowerNode:
             max_step_rad=fcfg.max_step_rad, max_command_age_s=fcfg.max_command_age_s,
             future_tolerance_s=options.future_tolerance_s, rebind_after_s=options.rebind_after_s))
         self.on_command = on_command
+        self.drive_control = drive_control
         self.stop_event = threading.Event()
         self._lock = threading.Lock()          # validator + counters (zenoh threads)
         self._reject_log = _RateLimitedLog()
@@ -158,14 +162,17 @@ class FollowerNode:
         if callable(getattr(self.backend, "reset_objects", None)):
             self._entities.append(s.declare_queryable(k.follower_reset_scene, self._on_reset_query))
         if has_world(self.backend):
-            self._scene = ScenePublisher(s, k, self.backend, self.robot.base_frame, o.scene_rate_hz)
+            frame = getattr(self.backend, "scene_frame_id", None) or self.robot.base_frame
+            self._scene = ScenePublisher(s, k, self.backend, frame, o.scene_rate_hz)
             self._entities.append(self._scene)
         start_cameras = getattr(self.backend, "start_cameras", None)   # simulated cameras (mujoco)
         cameras = start_cameras(s, k) if start_cameras is not None else None
         if cameras is not None:
             self._entities.append(cameras)
-        self._thread = threading.Thread(target=self._control_thread, name="follower-control", daemon=True)
-        self._thread.start()
+        if self.drive_control:
+            self._thread = threading.Thread(target=self._control_thread, name="follower-control",
+                                            daemon=True)
+            self._thread.start()
         self._state_thread = threading.Thread(target=self._state_loop, name="follower-state",
                                               daemon=True)
         self._state_thread.start()
@@ -217,12 +224,12 @@ class FollowerNode:
     def _control_thread(self) -> None:
         self.realtime["control"] = request_fifo(self.options.rt_priority, "follower control thread")
         try:
-            self.controller.run(self.stop_event, self._after_tick)
+            self.controller.run(self.stop_event, self.after_tick)
         except Exception:
             log.exception("control loop failed; stopping the follower")
             self.stop_event.set()
 
-    def _after_tick(self, now_s: float) -> None:
+    def after_tick(self, now_s: float) -> None:
         """Control-thread hook: a pending `recover` runs here, between ticks, never concurrently
         with a backend call."""
         if self._recover_request is not None:

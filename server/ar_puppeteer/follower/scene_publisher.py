@@ -63,6 +63,7 @@ class ScenePublisher:
             keys.scene_contacts, priority=zenoh.Priority.DATA_HIGH,
             congestion_control=zenoh.CongestionControl.DROP, express=True)
         self._granules_of = getattr(backend, "granules_status", None)
+        self._by_arm_of = getattr(backend, "contacts_by_arm", None)   # a shared world of arms
         self._desc = session.declare_publisher(keys.scene_description)
         self._query = session.declare_queryable(keys.scene_description, self._on_query)
 
@@ -93,8 +94,9 @@ class ScenePublisher:
     def contacts_json(self, stamp_ns: int, generation) -> str:
         """`scene/contacts` (control thread) for the same tick (and `seq`) as the poses."""
         granules = None if self._granules_of is None else self._granules_of()
+        by_arm = None if self._by_arm_of is None else self._by_arm_of()
         return contacts_payload(self._seq, stamp_ns, generation, self.names, *self._contacts_of(),
-                                granules=granules)
+                                granules=granules, by_arm=by_arm)
 
     def _on_query(self, query: zenoh.Query) -> None:
         query.reply(self.keys.scene_description, self.description_json())
@@ -109,13 +111,17 @@ class ScenePublisher:
 
 
 def contacts_payload(seq: int, stamp_ns: int, generation, names, touching, speed_m_s,
-                     spin_rad_s, granules: dict | None = None) -> str:
+                     spin_rad_s, granules: dict | None = None,
+                     by_arm: dict[str, list[str]] | None = None) -> str:
     """The JSON of `scene/contacts`: which objects touch the robot, how fast each moves (the
-    speeds name the free objects, the first of `names`), and the grains' aggregate if any."""
+    speeds name the free objects, the first of `names`), the grains' aggregate if any, and in
+    a world of several arms which objects touch each arm (`touching_by`)."""
     out = {"v": PROTOCOL_VERSION, "seq": seq, "t_ns": stamp_ns,
            "generation": generation, "touching": list(touching),
            "speed_m_s": {n: round(v, 4) for n, v in zip(names, speed_m_s)},
            "spin_rad_s": {n: round(v, 3) for n, v in zip(names, spin_rad_s)}}
     if granules is not None:
         out["granules"] = granules
+    if by_arm is not None:
+        out["touching_by"] = {arm: list(objs) for arm, objs in by_arm.items()}
     return json.dumps(out)

@@ -33,6 +33,14 @@ Kinds:
   part of the robot); the trial runs for `time_limit_s` and its score is the value at the end
   (a spoonful carried over the bowl does not count until it is poured). Stale or missing counts
   keep the last value.
+- `handover` (a pair of arms in one world): the description names the `giver` and the
+  `receiver` arm, and scene/contacts says which objects touch which arm (`touching_by`). An
+  object is *handed over* once it was, in one sample, touching the receiver, not touching the
+  giver, with its bottom at least `lift_m` above the surface (held in the air by the receiver
+  alone). Success once every object was handed over and then rests free (as above: touching no
+  arm, not moving) on the surface inside the `area` body for `hold_s`, none moving more than
+  `still_m`. The score counts the stages reached: 1 picked (held by the giver off the table),
+  2 handed over, 3 placed (success). Without per-arm contact flags nothing counts.
 """
 
 from __future__ import annotations
@@ -42,7 +50,8 @@ import time
 from dataclasses import dataclass
 
 RUNNING, SUCCESS, TIMEOUT = "running", "success", "timeout"
-KINDS = ("stack", "stack_count", "grams")
+KINDS = ("stack", "stack_count", "grams", "handover")
+AREA_KINDS = ("stack_count", "handover")
 REST_SPEED_M_S, REST_SPIN_RAD_S = 0.01, 0.1      # defaults of the "resting" thresholds
 
 
@@ -56,7 +65,10 @@ class TrialRule:
     still_m: float
     rest_speed_m_s: float = REST_SPEED_M_S
     rest_spin_rad_s: float = REST_SPIN_RAD_S
-    area: str | None = None         # stack_count: the fixed body whose footprint is the target
+    area: str | None = None         # stack_count, handover: the fixed body that is the target
+    lift_m: float = 0.03            # handover: held "off the table" = bottom this far above it
+    giver: str | None = None        # handover: the arm that picks, and the one that places
+    receiver: str | None = None
 
     @classmethod
     def from_description(cls, desc: dict) -> "TrialRule | None":
@@ -70,15 +82,23 @@ class TrialRule:
                                                "z_tolerance_m", "still_m")}
             nums["rest_speed_m_s"] = float(raw.get("rest_speed_m_s", REST_SPEED_M_S))
             nums["rest_spin_rad_s"] = float(raw.get("rest_spin_rad_s", REST_SPIN_RAD_S))
+            if raw["kind"] == "handover":
+                nums["lift_m"] = float(raw.get("lift_m", 0.03))
         except (KeyError, TypeError, ValueError):
             return None
         if not all(math.isfinite(v) and v > 0 for v in nums.values()):
             return None
+        kind = raw["kind"]
         area = raw.get("area")
-        if raw["kind"] == "stack_count" and (not isinstance(area, str)
-                                             or area_of(desc, area) is None):
+        if kind in AREA_KINDS and (not isinstance(area, str) or area_of(desc, area) is None):
             return None
-        return cls(kind=raw["kind"], area=area if raw["kind"] == "stack_count" else None, **nums)
+        roles = {}
+        if kind == "handover":
+            roles = {k: raw.get(k) for k in ("giver", "receiver")}
+            if not all(isinstance(v, str) and v for v in roles.values()) or \
+                    roles["giver"] == roles["receiver"]:
+                return None
+        return cls(kind=kind, area=area if kind in AREA_KINDS else None, **nums, **roles)
 
 
 @dataclass(frozen=True)
@@ -219,6 +239,10 @@ class Trial:
             total = g.get("total_g")
             self.max_score = float(total) if isinstance(total, (int, float)) else 0.0
             self.score = 0.0
+        if rule.kind == "handover":
+            self.max_score = 3              # picked, handed over, placed
+        self.picked: set[str] = set()       # handover: held by the giver off the table
+        self.handed: set[str] = set()       # handover: held by the receiver alone off the table
         self.height = 0                     # stack_count: the current free tower height
         self._hold_since: float | None = None
         self._hold_at: dict[str, tuple[float, float, float]] = {}
@@ -262,6 +286,8 @@ class Trial:
             self._judge_count(now_s, positions, contacts)
         elif self.rule.kind == "grams":
             self._judge_grams(contacts)
+        elif self.rule.kind == "handover":
+            self._judge_handover(now_s, positions, contacts)
         else:
             self._judge_tower(now_s, positions, contacts)
         if not self.done and now_s - self.start_s >= self.rule.time_limit_s:
@@ -304,6 +330,53 @@ class Trial:
         if self.score >= len(self.halves):
             self._end(SUCCESS, now_s, f"all {self.score} stacked: success")
 
+    def _judge_handover(self, now_s, positions, contacts) -> None:
+        rule, names = self.rule, list(self.halves)
+        by = None if contacts is None else contacts.get("touching_by")
+        if positions is None or by is None or any(n not in positions for n in names):
+            self._hold_since = None
+            self.detail = "no fresh object poses" if positions is None else \
+                "no per-arm contact flags from the follower"
+            return
+        giver, receiver = by.get(rule.giver, ()), by.get(rule.receiver, ())
+        for n in names:
+            lifted = positions[n][2] - self.surface_z_m - self.halves[n] >= rule.lift_m
+            if lifted and n in giver:
+                self.picked.add(n)
+            if lifted and n in receiver and n not in giver:
+                self.handed.add(n)
+        self.score = max(self.score, 2 if len(self.handed) == len(names) else
+                         1 if self.picked or self.handed else 0)
+        waiting = [n for n in names if n not in self.handed]
+        why = None
+        if waiting:
+            why = (f"hand {waiting[0]} from the {rule.giver} arm to the {rule.receiver} arm"
+                   if waiting[0] in self.picked else f"pick {waiting[0]} with the {rule.giver} arm")
+        else:
+            blocked = not_free(rule, names, contacts)
+            for n in names:
+                x, y, z = positions[n]
+                if not self.area.contains(x, y):
+                    why = f"place {n} in the {rule.area}"
+                elif abs(z - self.surface_z_m - self.halves[n]) > rule.z_tolerance_m:
+                    why = f"{n} is not resting on the table"
+                elif n in blocked:
+                    why = blocked[n]
+                if why:
+                    break
+        if why is not None:
+            self._hold_since, self.detail = None, why
+            return
+        moved = self._hold_since is not None and any(
+            math.dist(positions[n], self._hold_at[n]) > rule.still_m for n in self._hold_at)
+        if self._hold_since is None or moved:
+            self._hold_since, self._hold_at = now_s, {n: positions[n] for n in names}
+        held = now_s - self._hold_since
+        self.detail = f"placed, holding {held:.1f} / {rule.hold_s:.1f} s"
+        if held >= rule.hold_s:
+            self.score = 3
+            self._end(SUCCESS, now_s, "handed over and placed: success")
+
     def _judge_grams(self, contacts) -> None:
         g = None if contacts is None else contacts.get("granules")
         if g is None:
@@ -327,6 +400,10 @@ class Trial:
             out |= {"score": self.score, "height": self.height, "max_score": len(self.halves)}
         elif self.rule.kind == "grams":
             out |= {"score": self.score, "max_score": self.max_score, "unit": "g"}
+        elif self.rule.kind == "handover":
+            out |= {"score": self.score, "max_score": self.max_score,
+                    "giver": self.rule.giver, "receiver": self.rule.receiver,
+                    "handed": sorted(self.handed)}
         return out
 
 

@@ -222,8 +222,16 @@ def parse_contacts(raw: bytes) -> dict | None:
         granules = parse_granules(granules)
         if granules is None:
             return None
+    by_arm = obj.get("touching_by")      # a shared world of several arms: objects per arm
+    if by_arm is not None:
+        if not isinstance(by_arm, dict) or len(by_arm) > MAX_OBJECTS or not all(
+                isinstance(a, str) and isinstance(v, list) and len(v) <= MAX_OBJECTS
+                and all(isinstance(n, str) for n in v) for a, v in by_arm.items()):
+            return None
+        by_arm = {a: frozenset(v) for a, v in by_arm.items()}
     return {"touching": frozenset(touching), **out, "generation": obj.get("generation"),
-            **({} if granules is None else {"granules": granules})}
+            **({} if granules is None else {"granules": granules}),
+            **({} if by_arm is None else {"touching_by": by_arm})}
 
 
 MAX_GRAINS = 500

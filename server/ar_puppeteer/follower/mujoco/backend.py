@@ -49,6 +49,59 @@ class SimulationError(ArPuppeteerError):
     """MuJoCo found the simulation numerically unstable; the follower stops instead of jumping."""
 
 
+def stability_margin(model: mujoco.MjModel, q_at, arm_dof, q0, kd_nms_per_rad, dt_s: float,
+                     limit: float = 1.0) -> float:
+    """dt * max eig(M^-1 Kd) of one arm at `q0`, on MuJoCo's own mass matrix; raises
+    UnstableGainsError at or above `limit`."""
+    d = mujoco.MjData(model)
+    d.qpos[q_at] = q0
+    mujoco.mj_forward(model, d)
+    full = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, d, full)
+    dof = np.asarray(arm_dof)
+    minv = np.linalg.inv(full)[np.ix_(dof, dof)]
+    margin = float(dt_s * np.max(np.linalg.eigvals(minv @ np.diag(kd_nms_per_rad)).real))
+    if margin >= limit:
+        raise UnstableGainsError(
+            f"mujoco follower: dt * max eig(M^-1 Kd) = {margin:.2f} at dt={dt_s * 1e3:.2f} ms "
+            f"must be < {limit}: lower kd_nms_per_rad or add armature_kgm2")
+    return margin
+
+
+def unstable_error(data: mujoco.MjData, sim_time_s: float) -> "SimulationError":
+    """The error for a state MuJoCo reset (its answer to a blow-up), naming its warnings."""
+    names = ("BADQACC", "BADQPOS", "BADQVEL", "BADCTRL")
+    seen = [n for n in names if data.warning[int(getattr(mujoco.mjtWarning, f"mjWARN_{n}"))].number]
+    return SimulationError(
+        f"MuJoCo found the simulation unstable ({', '.join(seen) or 'state reset'}) at "
+        f"t={sim_time_s:.3f} s and reset it; stopping rather than let the arm jump. "
+        "Check the [follower] gains (armature_kgm2, kd_nms_per_rad) and the scene's [contact]")
+
+
+class GripperHold:
+    """The gripper's setpoint like the Franka Hand: a target within GRASP_BAND_M of the opening
+    while the fingers squeeze (the controller's "stay where you are" when it starts holding)
+    keeps the squeeze; any clearly different target is taken as is."""
+
+    def __init__(self, config):
+        self.lo = min(config.gripper_closed_m, config.gripper_open_m)
+        self.hi = max(config.gripper_closed_m, config.gripper_open_m)
+        # +1 when closing lowers the gripper value (the Panda's fingers, the SO-101's jaw)
+        self.close_sign = 1.0 if config.gripper_closed_m <= config.gripper_open_m else -1.0
+        self.ctrl, self.squeezing = 0.0, False
+
+    def reset(self, ctrl: float) -> None:
+        self.ctrl, self.squeezing = ctrl, False
+
+    def setpoint(self, target_m: float, opening_m: float) -> float:
+        target = min(max(target_m, self.lo), self.hi)
+        if self.squeezing and abs(target - opening_m) < GRASP_BAND_M:
+            return self.ctrl               # "hold here" while grasping: keep the grasp force
+        self.squeezing = (opening_m - target) * self.close_sign > GRASP_BAND_M
+        self.ctrl = target
+        return target
+
+
 def _span(addresses: tuple[int, ...]):
     """A slice when the addresses are contiguous (cheaper to read than an index array)."""
     lo = addresses[0]
@@ -83,11 +136,7 @@ class MujocoBackend(Backend):
         self._u_at = _span(b.arm_actuators)
         self._finger_qpos = list(b.finger_qpos)
         self._q0 = robot.q_rest.copy() if q0 is None else np.asarray(q0, dtype=float).copy()
-        cfg = robot.config
-        self._g_lo = min(cfg.gripper_closed_m, cfg.gripper_open_m)
-        self._g_hi = max(cfg.gripper_closed_m, cfg.gripper_open_m)
-        # +1 when closing lowers the gripper value (the Panda's fingers, the SO-101's jaw)
-        self._close_sign = 1.0 if cfg.gripper_closed_m <= cfg.gripper_open_m else -1.0
+        self._grip = GripperHold(robot.config)
         free = tuple(o.name for o in self.scene.objects)
         self.extras = load_extras(self.scene)
         # Tool parts (a spoon fixed to the hand) are published as poses after the free objects;
@@ -106,7 +155,6 @@ class MujocoBackend(Backend):
         self._pending_reset: tuple[int, dict] | None = None   # (seed, poses) to apply
         self._description: dict = {}
         self._tau = [0.0] * robot.nq
-        self._grip_ctrl, self._squeezing = 0.0, False
         self.sim_time_s = 0.0
         self.connected = False
         self._state: BackendState | None = None
@@ -127,29 +175,18 @@ class MujocoBackend(Backend):
     def check_stable(self, kd_nms_per_rad, dt_s: float, limit: float = 1.0) -> float:
         """dt * max eig(M^-1 Kd) on MuJoCo's own inertia at the start pose (explicit damping of
         the PD's D term is stable below 2; keep < 1), as the sim backend checks it."""
-        d = mujoco.MjData(self.model)
-        d.qpos[self._q_at] = self._q0
-        mujoco.mj_forward(self.model, d)
-        full = np.zeros((self.model.nv, self.model.nv))
-        mujoco.mj_fullM(self.model, d, full)
-        dof = np.asarray(self.built.arm_dof)
-        minv = np.linalg.inv(full)[np.ix_(dof, dof)]
-        margin = float(dt_s * np.max(np.linalg.eigvals(minv @ np.diag(kd_nms_per_rad)).real))
-        if margin >= limit:
-            raise UnstableGainsError(
-                f"mujoco follower: dt * max eig(M^-1 Kd) = {margin:.2f} at dt={dt_s * 1e3:.2f} ms "
-                f"must be < {limit}: lower kd_nms_per_rad or add armature_kgm2")
-        return margin
+        return stability_margin(self.model, self._q_at, self.built.arm_dof, self._q0,
+                                kd_nms_per_rad, dt_s, limit)
 
     def connect(self) -> BackendState:
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         d.qpos[self._q_at] = self._q0
-        g = min(max(self.config.rest_gripper_m, self._g_lo), self._g_hi)
+        g = min(max(self.config.rest_gripper_m, self._grip.lo), self._grip.hi)
         d.qpos[self._finger_qpos] = g
         if self._grip_at is not None:
             d.ctrl[self._grip_at] = g
-        self._grip_ctrl, self._squeezing = g, False
+        self._grip.reset(g)
         self._place_objects(self.seed)
         mujoco.mj_forward(m, d)
         self._last_time_s = float(d.time)
@@ -170,14 +207,14 @@ class MujocoBackend(Backend):
         ctrl = self._ctrl
         ctrl[self._u_at] = tau_nm
         if self._grip_at is not None:
-            ctrl[self._grip_at] = self._gripper_ctrl(gripper_target_m)
+            ctrl[self._grip_at] = self._grip.setpoint(gripper_target_m, self._state.gripper_m)
         dt = dt_s if dt_s < MAX_STEP_S else MAX_STEP_S
         if dt != self._dt:                 # a pybind property write: only when it changes
             self.model.opt.timestep = self._dt = dt
         _mj_step(self.model, self.data)
         t = self.data.time
         if t < self._last_time_s + 0.5 * dt:   # MuJoCo reset the state (its answer to a blow-up)
-            self._unstable()
+            raise unstable_error(self.data, self.sim_time_s)
         self._last_time_s = t
         self.sim_time_s += dt
         self._tau = tau_nm
@@ -212,24 +249,6 @@ class MujocoBackend(Backend):
         """`backend_status` of follower/status: which scene, seed and generation."""
         return {"scene": self.scene.name, "seed": self.seed, "generation": self.generation,
                 "sim_time_s": round(self.sim_time_s, 3)}
-
-    def _gripper_ctrl(self, target_m: float) -> float:
-        target = min(max(target_m, self._g_lo), self._g_hi)
-        opening = self._state.gripper_m
-        if self._squeezing and abs(target - opening) < GRASP_BAND_M:
-            return self._grip_ctrl          # "hold here" while grasping: keep the grasp force
-        self._squeezing = (opening - target) * self._close_sign > GRASP_BAND_M
-        self._grip_ctrl = target
-        return target
-
-    def _unstable(self) -> None:
-        names = ("BADQACC", "BADQPOS", "BADQVEL", "BADCTRL")
-        seen = [n for n in names
-                if self.data.warning[int(getattr(mujoco.mjtWarning, f"mjWARN_{n}"))].number]
-        raise SimulationError(
-            f"MuJoCo found the simulation unstable ({', '.join(seen) or 'state reset'}) at "
-            f"t={self.sim_time_s:.3f} s and reset it; stopping rather than let the arm jump. "
-            "Check the [follower] gains (armature_kgm2, kd_nms_per_rad) and the scene's [contact]")
 
     def _snapshot(self) -> None:
         qpos = self._qpos

@@ -20,14 +20,20 @@ class ObjectContacts:
     so a read is a handful of array operations (the control thread pays it at the pose rate)."""
 
     def __init__(self, model: mujoco.MjModel, object_bodies: dict[str, int],
-                 object_dof: dict[str, int]):
+                 object_dof: dict[str, int], robot_bodies=None):
+        """`robot_bodies`: the body ids that count as the robot (default: every body but the
+        world's and the objects'; one arm's bodies in a shared world, follower/mujoco/world.py)."""
         self.names = tuple(object_bodies)
         of_body = np.full(model.nbody, -1, dtype=np.int64)   # body id -> object index
         for i, name in enumerate(self.names):
             of_body[object_bodies[name]] = i
-        robot = np.ones(model.nbody, dtype=bool)   # every body but the world's and the objects'
-        robot[0] = False                           # fixed scene geoms live on the world body
-        robot[list(object_bodies.values())] = False
+        if robot_bodies is None:
+            robot = np.ones(model.nbody, dtype=bool)   # every body but the world's and the objects'
+            robot[0] = False                           # fixed scene geoms live on the world body
+            robot[list(object_bodies.values())] = False
+        else:
+            robot = np.zeros(model.nbody, dtype=bool)
+            robot[list(robot_bodies)] = True
         body = np.asarray(model.geom_bodyid)
         self._object_of_geom, self._robot_geom = of_body[body], robot[body]
         self._dof6 = np.array([object_dof[n] + k for n in self.names for k in range(6)],
@@ -36,13 +42,17 @@ class ObjectContacts:
     def read(self, data: mujoco.MjData) -> tuple[list[str], list[float], list[float]]:
         """(names touching the robot, linear speed m/s per object, angular speed rad/s per
         object), in `names` order for the speeds."""
-        n = data.ncon
-        touching: list[str] = []
-        if n:
-            geoms = data.contact.geom[:n]                     # (n, 2) geom ids
-            obj, robot = self._object_of_geom[geoms], self._robot_geom[geoms]
-            hit = np.concatenate((obj[robot[:, 1], 0], obj[robot[:, 0], 1]))
-            touching = [self.names[i] for i in sorted(set(hit[hit >= 0].tolist()))]
+        touching = self.touching(data)
         v = data.qvel[self._dof6].reshape(-1, 2, 3)
         speed = np.sqrt(np.einsum("ijk,ijk->ij", v, v))      # (objects, linear | angular)
         return touching, speed[:, 0].tolist(), speed[:, 1].tolist()
+
+    def touching(self, data: mujoco.MjData) -> list[str]:
+        """The objects in contact with the robot's geoms now, in `names` order."""
+        n = data.ncon
+        if not n:
+            return []
+        geoms = data.contact.geom[:n]                     # (n, 2) geom ids
+        obj, robot = self._object_of_geom[geoms], self._robot_geom[geoms]
+        hit = np.concatenate((obj[robot[:, 1], 0], obj[robot[:, 0], 1]))
+        return [self.names[i] for i in sorted(set(hit[hit >= 0].tolist()))]

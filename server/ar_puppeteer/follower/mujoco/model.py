@@ -156,19 +156,24 @@ def _add_cameras(spec: mujoco.MjSpec, config: RobotConfig) -> None:
                                           xyaxes=[0.0, -1.0, 0.0, -1.0, 0.0, 0.0], fovy=75.0)
 
 
+def set_options(spec: mujoco.MjSpec, scene: Scene, control_rate_hz: float) -> None:
+    """The scene's `[physics]` solver options; the timestep is nominal (the backend sets each dt)."""
+    opt, ph = spec.option, scene.physics
+    opt.timestep = 1.0 / control_rate_hz
+    opt.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{ph.integrator.upper()}")
+    opt.cone = getattr(mujoco.mjtCone, f"mjCONE_{ph.cone.upper()}")
+    opt.solver = getattr(mujoco.mjtSolver, f"mjSOL_{ph.solver.upper()}")
+    opt.impratio, opt.iterations = ph.impratio, ph.iterations
+    opt.ls_iterations, opt.noslip_iterations = ph.ls_iterations, ph.noslip_iterations
+
+
 def build_spec(config: RobotConfig, scene: Scene, cache_dir: Path | None = None) -> mujoco.MjSpec:
     mjc = load_mujoco_config(config)
     spec = mujoco.MjSpec.from_string(_urdf_xml(config, cache_dir))
     spec.modelname = f"{config.name}-{scene.name}"
     spec.strippath = False
     spec.compiler.discardvisual = False
-    opt, ph = spec.option, scene.physics
-    opt.timestep = 1.0 / config.follower.control_rate_hz   # nominal: the backend sets each dt
-    opt.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{ph.integrator.upper()}")
-    opt.cone = getattr(mujoco.mjtCone, f"mjCONE_{ph.cone.upper()}")
-    opt.solver = getattr(mujoco.mjtSolver, f"mjSOL_{ph.solver.upper()}")
-    opt.impratio, opt.iterations = ph.impratio, ph.iterations
-    opt.ls_iterations, opt.noslip_iterations = ph.ls_iterations, ph.noslip_iterations
+    set_options(spec, scene, config.follower.control_rate_hz)
 
     joints = {j.name: j for j in spec.joints}
     missing = [j for j in (*config.arm_joints, *mjc.finger_joints) if j not in joints]
@@ -215,6 +220,15 @@ def build_spec(config: RobotConfig, scene: Scene, cache_dir: Path | None = None)
         grip.forcerange, grip.forcelimited = [-mjc.gripper_force_max_n,
                                               mjc.gripper_force_max_n], True
 
+    add_scene_bodies(spec, scene)
+    granules.add_to_spec(spec, scene, granules.load_extras(scene), config.ee_frame,
+                         ROBOT_CONTYPE, ROBOT_CONAFFINITY, SCENE_CONTYPE, SCENE_CONAFFINITY,
+                         _shape, _contact)    # rice and a hand-held spoon, if the scene has them
+    return spec
+
+
+def add_scene_bodies(spec: mujoco.MjSpec, scene: Scene) -> None:
+    """A light, the scene's fixed bodies (world geoms) and its free objects."""
     world = spec.worldbody
     spec.visual.headlight.ambient = [0.3, 0.3, 0.3]
     world.add_light(name="top", pos=[0.4, 0.0, 2.0], dir=[0, 0, -1], diffuse=[0.6, 0.6, 0.6])
@@ -232,10 +246,6 @@ def build_spec(config: RobotConfig, scene: Scene, cache_dir: Path | None = None)
                           contype=SCENE_CONTYPE, conaffinity=SCENE_CONAFFINITY)
         _shape(geom, body)
         _contact(geom, scene)
-    granules.add_to_spec(spec, scene, granules.load_extras(scene), config.ee_frame,
-                         ROBOT_CONTYPE, ROBOT_CONAFFINITY, SCENE_CONTYPE, SCENE_CONAFFINITY,
-                         _shape, _contact)    # rice and a hand-held spoon, if the scene has them
-    return spec
 
 
 def build_model(config: RobotConfig, scene: Scene, cache_dir: Path | None = None) -> BuiltModel:
@@ -245,16 +255,25 @@ def build_model(config: RobotConfig, scene: Scene, cache_dir: Path | None = None
         m = spec.compile()
     except ValueError as exc:
         raise ConfigError(f"MuJoCo cannot compile {config.name} with scene {scene.name}: {exc}") from None
+    return arm_indices(m, config, mjc, scene)
 
+
+def arm_indices(m: mujoco.MjModel, config: RobotConfig, mjc: MujocoRobotConfig, scene: Scene,
+                prefix: str = "") -> BuiltModel:
+    """Where one arm (its elements named `prefix` + the URDF's names) and the scene's objects
+    live in the compiled model."""
     def jid(name: str) -> int:
-        return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
+        return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, prefix + name)
 
     def aid(name: str) -> int:
-        return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+        return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, prefix + name)
+
+    def oid(name: str) -> int:
+        return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
 
     arm = [jid(n) for n in config.arm_joints]
     g = jid(config.gripper_joint) if mjc.finger_joints else None
-    objs = {b.name: jid(b.name) for b in scene.objects}
+    objs = {b.name: oid(b.name) for b in scene.objects}
     return BuiltModel(
         model=m,
         arm_qpos=tuple(int(m.jnt_qposadr[j]) for j in arm),
@@ -266,4 +285,4 @@ def build_model(config: RobotConfig, scene: Scene, cache_dir: Path | None = None
         gripper_actuator=None if g is None else aid("gripper"),
         object_qpos={n: int(m.jnt_qposadr[j]) for n, j in objs.items()},
         object_dof={n: int(m.jnt_dofadr[j]) for n, j in objs.items()},
-        ee_site=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "ee"))
+        ee_site=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, prefix + "ee"))

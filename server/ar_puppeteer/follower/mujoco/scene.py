@@ -115,7 +115,9 @@ class Trial:
     `stack`: success when all form one tower (none moving more than `still_m`); `stack_count`:
     the score is the tallest such tower standing in the fixed body `area`; `grams`: the score is
     the grams of grains in the `[granules]` target bowl (follower/mujoco/granules.py). All end after
-    `time_limit_s` (counted from the operator's first grasp)."""
+    `time_limit_s` (counted from the operator's first grasp). `handover` (a pair of arms in one
+    world, follower/mujoco/world.py): success when every object was held by the receiving arm
+    alone at least `lift_m` above the surface, then rests free in `area` for `hold_s`."""
 
     kind: str                 # "stack": one tower of all; "stack_count": tallest tower in `area`
     time_limit_s: float
@@ -126,16 +128,19 @@ class Trial:
     rest_speed_m_s: float = 0.01
     rest_spin_rad_s: float = 0.1
     area: str | None = None
+    lift_m: float | None = None   # handover: "off the table" = bottom this far above the surface
 
     def to_dict(self) -> dict:
         out = {"kind": self.kind, "time_limit_s": self.time_limit_s, "hold_s": self.hold_s,
                "xy_tolerance_m": self.xy_tolerance_m, "z_tolerance_m": self.z_tolerance_m,
                "still_m": self.still_m, "rest_speed_m_s": self.rest_speed_m_s,
                "rest_spin_rad_s": self.rest_spin_rad_s}
-        return out | ({"area": self.area} if self.area else {})
+        return out | ({"area": self.area} if self.area else {}) | (
+            {} if self.lift_m is None else {"lift_m": self.lift_m})
 
 
-TRIAL_KINDS = ("stack", "stack_count", "grams")
+TRIAL_KINDS = ("stack", "stack_count", "grams", "handover")
+_AREA_KINDS = ("stack_count", "handover")    # trials judged in a target area (`area`)
 
 
 @dataclass(frozen=True)
@@ -291,19 +296,19 @@ def _regions(raw, where: str, n_objects: int) -> tuple[Region, ...]:
 
 
 _TRIAL_NUMS = ("time_limit_s", "hold_s", "xy_tolerance_m", "z_tolerance_m", "still_m")
-_TRIAL_OPTIONAL = ("rest_speed_m_s", "rest_spin_rad_s")
+_TRIAL_OPTIONAL = ("rest_speed_m_s", "rest_spin_rad_s", "lift_m")
 
 
 def _trial(raw: dict, where: str, fixed: tuple[Body, ...]) -> Trial:
     kind = str(_get(raw, "kind", where))
     if kind not in TRIAL_KINDS:
         raise ConfigError(f"{where}.kind: '{kind}' is not one of {list(TRIAL_KINDS)}")
-    known = {"kind", *_TRIAL_NUMS, *_TRIAL_OPTIONAL} | ({"area"} if kind == "stack_count" else set())
+    known = {"kind", *_TRIAL_NUMS, *_TRIAL_OPTIONAL} | ({"area"} if kind in _AREA_KINDS else set())
     unknown = sorted(set(raw) - known)
     if unknown:
         raise ConfigError(f"{where}: unknown keys {unknown}; valid: {sorted(known)}")
     area = None
-    if kind == "stack_count":
+    if kind in _AREA_KINDS:
         area = str(_get(raw, "area", where))
         areas = [b.name for b in fixed if b.shape in ("box", "plane") and all(b.size_m[:2])]
         if area not in areas:

@@ -151,7 +151,7 @@ def fit_to_robot(scene: Scene, config: RobotConfig) -> Scene:
     tr = scene.trial
     trial = None if tr is None else replace(
         tr, xy_tolerance_m=tr.xy_tolerance_m * obj, z_tolerance_m=tr.z_tolerance_m * obj,
-        still_m=tr.still_m * obj)
+        still_m=tr.still_m * obj, lift_m=None if tr.lift_m is None else tr.lift_m * obj)
     return replace(scene, fixed=tuple(_fixed(b, reach) if b.shape != "plane" or any(b.size_m)
                                       else replace(b, position_m=_xy(b.position_m, reach))
                                       for b in scene.fixed),
