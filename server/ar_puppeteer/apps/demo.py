@@ -101,11 +101,14 @@ class FollowerSupervisor:
     def __init__(self, robot: str, prefix: str, port: int, log_dir: Path,
                  max_restarts: int = 5, window_s: float = 60.0, insecure: bool = False,
                  pki_dir: Path | None = None, follower_id: str = "", backend: str = "sim",
-                 backend_args: tuple[str, ...] = ()):
-        self.endpoint = f"{'tcp' if insecure else 'tls'}/127.0.0.1:{port}"
+                 backend_args: tuple[str, ...] = (), ports: tuple[int, ...] = ()):
+        """`ports`: a process hosting every arm of a pair listens on one port per arm."""
+        scheme = 'tcp' if insecure else 'tls'
+        self.endpoints = tuple(f"{scheme}/127.0.0.1:{p}" for p in (ports or (port,)))
+        self.endpoint = self.endpoints[0]
         self._lifeline_r, self._lifeline_w = lifeline_pipe()
         self.cmd = [sys.executable, "-m", "ar_puppeteer.cli", "follower", "--robot", robot,
-                    "--prefix", prefix, "--backend", backend, "--listen", self.endpoint,
+                    "--prefix", prefix, "--backend", backend, "--listen", *self.endpoints,
                     "--follower-id", follower_id, "--lifeline-fd", str(self._lifeline_r),
                     *backend_args]
         if insecure:
@@ -138,8 +141,8 @@ class FollowerSupervisor:
                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
         with self._lock:
             self.proc = proc
-        print(f"simulated follower pid {proc.pid} on {self.endpoint} (log {self.log_path})",
-              flush=True)
+        print(f"simulated follower pid {proc.pid} on {', '.join(self.endpoints)} "
+              f"(log {self.log_path})", flush=True)
 
     def _tail(self, n: int = 8) -> str:
         try:
@@ -209,6 +212,8 @@ def main(argv: list[str] | None = None) -> int:
                 raise ConfigError(f"--backend {opts.backend!r} is not one of {', '.join(SIM_BACKENDS)}")
             if opts.backend != "mujoco" and (opts.scene is not None or opts.seed is not None or opts.cameras):
                 raise ConfigError("--scene, --seed and --cameras need --backend mujoco")
+            if pair is not None and opts.cameras:
+                raise ConfigError("--cameras: simulated cameras are single-arm only for now")
             if opts.follower_port and port_taken("127.0.0.1", opts.follower_port):
                 raise ConfigError(f"--follower-port {opts.follower_port} is in use on 127.0.0.1 "
                                   "(another demo or follower?); use another port, or 0 for a free one")
@@ -232,6 +237,9 @@ def main(argv: list[str] | None = None) -> int:
                                           "in use on 127.0.0.1; use other ports, or 0")
             endpoints = tuple(f"{'tcp' if opts.insecure else 'tls'}/127.0.0.1:{port}"
                               for _, _, port, _ in followers)
+            # A pair on MuJoCo: one process, one world with every arm (follower/pair_host.py),
+            # each arm still on its own port, keys, id, binding and watchdog.
+            shared = pair is not None and opts.backend == "mujoco"
             leader_opts = LeaderOptions(
                 robot=opts.robot, connect=endpoints, prefix=opts.prefix, host=opts.host,
                 port=opts.port, rate_hz=opts.rate_hz, xr_port=opts.xr_port, xr_host=opts.xr_host,
@@ -243,11 +251,18 @@ def main(argv: list[str] | None = None) -> int:
         except ArPuppeteerError as exc:
             return fail(prog, exc)
         log_dir = Path(tempfile.mkdtemp(prefix="ar-puppeteer-demo-"))
-        supervisors = [FollowerSupervisor(robot, prefix, port, log_dir, opts.max_restarts,
-                                          insecure=opts.insecure, pki_dir=opts.pki,
-                                          follower_id=fid, backend=opts.backend,
-                                          backend_args=follower_backend_args(opts))
-                       for robot, prefix, port, fid in followers]
+        if shared:
+            supervisors = [FollowerSupervisor(
+                opts.robot, opts.prefix, followers[0][2], log_dir, opts.max_restarts,
+                insecure=opts.insecure, pki_dir=opts.pki, follower_id=follower_id,
+                backend=opts.backend, backend_args=follower_backend_args(opts),
+                ports=tuple(port for _, _, port, _ in followers))]
+        else:
+            supervisors = [FollowerSupervisor(robot, prefix, port, log_dir, opts.max_restarts,
+                                              insecure=opts.insecure, pki_dir=opts.pki,
+                                              follower_id=fid, backend=opts.backend,
+                                              backend_args=follower_backend_args(opts))
+                           for robot, prefix, port, fid in followers]
         try:
             return run_leader(leader_opts, signals=signals)
         except ArPuppeteerError as exc:

@@ -77,22 +77,24 @@ class PairFollower:
         self.realtime: dict[str, str] = {}
         self._thread: threading.Thread | None = None
         self._status_threads: list[threading.Thread] = []
+        self._active: tuple[FollowerNode, ...] = ()     # started nodes (replaced, never mutated)
         self.error: str | None = None
 
     def start(self) -> "PairFollower":
-        started = []
+        """Starts the control thread first: a node that is up ticks (and publishes its state)
+        at once, while the world waits, unstepped, for the others (opening a router session
+        takes a while; a leader bound to the first arm would otherwise see it silent)."""
+        self._thread = threading.Thread(target=self._control_thread, name="pair-control",
+                                        daemon=True)
+        self._thread.start()
         try:
             for node in self.nodes.values():
                 node.realtime.update(self.realtime)
                 node.start()
-                started.append(node)
+                self._active = self._active + (node,)     # the control thread takes it from here
         except BaseException:
-            for node in started:
-                node.stop()
+            self.stop()
             raise
-        self._thread = threading.Thread(target=self._control_thread, name="pair-control",
-                                        daemon=True)
-        self._thread.start()
         log.info("pair follower ready: %s, %d arms in one MuJoCo world (scene %s): %s",
                  self.pair.name, len(self.nodes), self.world.scene.name,
                  ", ".join(f"{n} on {e}" for n, e in zip(self.nodes, self.listen)))
@@ -138,17 +140,24 @@ class PairFollower:
             self.stop_event.set()
 
     def _run(self) -> None:
-        nodes = list(self.nodes.values())
-        ctrls = [n.controller for n in nodes]
-        world = self.world
+        world, stop = self.world, self.stop_event
         reduce_timer_slack()
-        period = min(c.period_s for c in ctrls)
+        period = min(n.controller.period_s for n in self.nodes.values())
         clock = time.monotonic
         deadline = clock()
-        for c in ctrls:                      # hold where each arm is, from now
-            c.start(c.backend.read_state(), deadline)
-        stop = self.stop_event
+        nodes: tuple[FollowerNode, ...] = ()
         while not stop.is_set():
+            if len(nodes) < len(self.nodes):   # still starting: tick the started arms, no physics
+                nodes, ctrls = self._active, [n.controller for n in self._active]
+                now = clock()
+                for c in ctrls:
+                    c.begin(now)
+                    c.finish(0)
+                for node in nodes:
+                    node.after_tick(now)
+                time.sleep(period)
+                deadline = clock()
+                continue
             now = clock()
             plans = [c.begin(now) for c in ctrls]
             n = max(k for k, _ in plans)
