@@ -177,3 +177,159 @@ def test_handover_trial_needs_the_receiver_alone_to_hold_it_then_a_rest_in_the_s
     blind = Trial(rule, DESC, start_s=0.0)
     blind.update(0.1, {"cube": air}, {"touching": frozenset(), "speed_m_s": {}, "spin_rad_s": {}})
     assert blind.score == 0 and "per-arm" in blind.detail
+
+
+# --- acceptance: a real pair follower process, the real pair leader, a scripted operator ---
+
+SEED = 3
+
+
+class _BaseIk:
+    """The operator's IK in the world frame: targets are taken into the arm's base frame."""
+
+    def __init__(self, ik, base: pin.SE3):
+        self.ik, self.base_inv = ik, base.inverse()
+
+    def solve(self, target: pin.SE3, q):
+        return self.ik.solve(self.base_inv * target, q)
+
+
+def _placed_hand(op, robot: RobotModel, base: pin.SE3, describe):
+    """tests/test_mujoco_pick_place.py's paced Hand, for an arm placed at `base` (world poses)."""
+    from test_mujoco_pick_place import Hand
+
+    class PlacedHand(Hand):
+        def follower_ee(self) -> pin.SE3:
+            return base * super().follower_ee()
+
+    hand = PlacedHand(op, robot, describe)
+    hand.ik = _BaseIk(hand.ik, base)
+    return hand
+
+
+def _start_pair_follower(tmp_path, *args: str, ready_timeout_s: float = 120.0):
+    from conftest import free_port
+
+    ports = (free_port(), free_port())
+    endpoints = tuple(f"tls/127.0.0.1:{p}" for p in ports)
+    log_path = tmp_path / "pair-follower.log"
+    cmd = [sys.executable, "-m", "ar_puppeteer.cli", "follower", "--robot", "panda_pair",
+           "--backend", "mujoco", "--listen", *endpoints, "--follower-id", "hand", *args]
+    with open(log_path, "wb") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
+                                env={**os.environ, "PYTHONUNBUFFERED": "1",
+                                     "XDG_CACHE_HOME": str(cache_home())})
+    end = time.monotonic() + ready_timeout_s
+    while time.monotonic() < end and proc.poll() is None:
+        if "pair follower ready" in log_path.read_text(errors="replace"):
+            return proc, endpoints, log_path
+        time.sleep(0.05)
+    proc.kill()
+    raise RuntimeError(f"pair follower did not become ready:\n{log_path.read_text()}")
+
+
+def _follower_status(session, keys) -> dict:
+    replies = list(session.get(keys.follower_status, timeout=5.0))
+    return json.loads(replies[0].ok.payload.to_bytes())
+
+
+def test_a_scripted_operator_hands_the_cube_over_through_leader_input(tmp_path):
+    from ar_puppeteer.apps.bimanual import make_arm_leaders
+    from ar_puppeteer.apps.leader import LeaderOptions
+    from test_mujoco_pick_place import Operator
+
+    pair = load_pair("panda_pair")
+    proc, endpoints, log_path = _start_pair_follower(tmp_path, "--scene", "handover",
+                                                     "--seed", str(SEED))
+    opts = LeaderOptions(robot="panda_pair", connect=endpoints, xr_port=0,
+                         expect_follower_id="hand")
+    with ExitStack() as stack:
+        stack.callback(lambda: (proc.terminate(), proc.wait(10.0)))
+        leaders = make_arm_leaders(opts, pair, opts.check(), stack)
+        ops = {a.name: Operator(e, leaders[a.name].keys) for a, e in zip(pair.arms, endpoints)}
+        for op in ops.values():
+            stack.callback(op.close)
+        left_op, right_op = ops["left"], ops["right"]
+
+        def describe() -> str:
+            return (f"left {left_op.status().get('lock_reasons')}, right "
+                    f"{right_op.status().get('lock_reasons')}, cube "
+                    f"{np.round(left_op.poses().get('cube', np.zeros(7)), 3).tolist()}, trial "
+                    f"{(left_op.status().get('trial') or {}).get('detail')}")
+
+        for op in ops.values():
+            wait_until(lambda: op.status().get("streaming"), 30.0, "each arm streaming")
+        wait_until(lambda: "cube" in left_op.poses(), 10.0, "the cube's pose")
+        # The shared scene comes once, from the first arm's follower, in its base frame.
+        assert right_op.poses() == {}
+        st = {n: _follower_status(op.session, leaders[n].keys) for n, op in ops.items()}
+        assert st["left"]["boot_id"] != st["right"]["boot_id"]      # each arm its own node
+        assert st["left"]["backend_status"]["shared_world"] and st["right"]["follower_id"] == "hand-right"
+
+        # A bad command to the right arm: refused by the right arm's follower only.
+        right_keys = leaders["right"].keys
+        right_op.session.put(right_keys.command, b"\x00not a command")
+        wait_until(lambda: sum(_follower_status(right_op.session, right_keys)["rejected"].values())
+                   > sum(st["right"]["rejected"].values()), 5.0, "the right follower to refuse it")
+        assert sum(_follower_status(left_op.session, leaders["left"].keys)["rejected"].values()) \
+            == sum(st["left"]["rejected"].values())
+        assert left_op.status()["streaming"] and right_op.status()["streaming"]
+
+        base0 = pair.arms[0].base
+        cube = left_op.poses()["cube"]
+        c_world = base0 * pin.SE3(np.eye(3), cube[:3])     # the poses are in the left base frame
+        cx, cy = c_world.translation[:2]
+        left = _placed_hand(left_op, RobotModel(pair.arms[0].robot), pair.arms[0].base, describe)
+        right = _placed_hand(right_op, RobotModel(pair.arms[1].robot), pair.arms[1].base, describe)
+        top_down = left.pose.rotation                       # both rest poses hold the hand vertical
+        yaw = 2 * math.atan2(cube[5], cube[6]) - math.atan2(top_down[1, 0], top_down[0, 0])
+        turn = (yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
+        facing = pin.utils.rpyToMatrix(0, 0, turn) @ top_down
+        # The left arm picks the cube on its side.
+        left.press()
+        left.move([cx, cy, 0.10], facing, speed_m_s=0.25)
+        assert left.grip(0.0, settle_s=0.3) > 0.035
+        left.move([cx, cy, 0.02], speed_m_s=0.06)
+        g = left.grip(1.0, settle_s=0.4)
+        assert 0.02 < g < 0.026, f"left fingers at {g} m; {describe()}"
+        handover = np.array([0.5, 0.0, 0.22])
+        left.move(handover, speed_m_s=0.25)
+        left.op.send(left.pose, False, left.closure)    # lets go of the sphere: the arm holds
+        # The right arm comes down on it from above, its jaws across the other two faces.
+        across = pin.utils.rpyToMatrix(0, 0, math.pi / 2 if turn < 0 else -math.pi / 2) @ facing
+        right.press()
+        right.move(handover + [0.0, 0.0, 0.1], across, speed_m_s=0.25)
+        assert right.grip(0.0, settle_s=0.3) > 0.035
+        right.move(handover, speed_m_s=0.06)
+        g = right.grip(1.0, settle_s=0.4)
+        assert 0.02 < g < 0.026, f"right fingers at {g} m; {describe()}"
+        # The left opens and leaves; the right carries it to the square and puts it down.
+        right.op.send(right.pose, False, right.closure)
+        left.press()
+        left.grip(0.0, settle_s=0.3)
+        left.move(handover + [0.0, 0.15, 0.1], speed_m_s=0.25)
+        left.op.send(left.pose, False, left.closure)
+        right.press()
+        trial = left_op.status()["trial"]
+        assert trial["score"] == 2 and trial["handed"] == ["cube"], describe()
+        square = np.array([0.5, -0.65])
+        right.move([*square, 0.12], speed_m_s=0.25)
+        right.move([*square, 0.027], speed_m_s=0.06)
+        right.grip(0.0, settle_s=0.3)
+        right.move([*square, 0.15], speed_m_s=0.25)
+        wait_until(lambda: left_op.status()["trial"]["state"] == SUCCESS, 5.0,
+                   f"the handover trial's success ({describe()})")
+        trial = left_op.status()["trial"]
+        assert trial["score"] == trial["max_score"] == 3 and trial["elapsed_s"] > 1.0
+
+        # Each arm its own watchdog: the right arm's leader stops; that arm holds, the left
+        # arm streams on and its follower keeps following.
+        leaders["right"].stop()
+        wait_until(lambda: _follower_status(right_op.session, right_keys)["status"] == "holding",
+                   5.0, "the right follower holding")
+        assert _follower_status(left_op.session, leaders["left"].keys)["status"] == "following"
+        sent = left_op.status()["commands_sent"]
+        left.press()
+        left.move(handover + [0.0, 0.15, 0.0], speed_m_s=0.25)
+        assert left_op.status()["streaming"] and left_op.status()["commands_sent"] > sent + 10
+        assert proc.poll() is None, log_path.read_text()
