@@ -266,6 +266,18 @@ def test_a_scripted_operator_hands_the_cube_over_through_leader_input(tmp_path):
         assert st["left"]["boot_id"] != st["right"]["boot_id"]      # each arm its own node
         assert st["left"]["backend_status"]["shared_world"] and st["right"]["follower_id"] == "hand-right"
 
+        # The pair's desktop page draws the scene once (the left arm's view), where it is.
+        from ar_puppeteer.inputs.viser_pair import PairUi
+        from conftest import free_port
+
+        ui = stack.enter_context(PairUi(leaders, port=free_port()))
+        wait_until(lambda: {"table", "cube", "target_square"} <= set(ui.views["left"].world.nodes),
+                   10.0, "the scene drawn in the left arm's view")
+        assert ui.views["right"].world.nodes == {}
+        table = pair.arms[0].base.translation + np.asarray(
+            ui.views["left"].world.nodes["table"].position)
+        assert np.allclose(table, [0.5, 0.0, -0.02], atol=1e-6), table
+
         # A bad command to the right arm: refused by the right arm's follower only.
         right_keys = leaders["right"].keys
         right_op.session.put(right_keys.command, b"\x00not a command")
