@@ -128,6 +128,21 @@ def test_a_pair_of_n_arms_builds_one_model(tmp_path):
                        atol=1e-6)
 
 
+def test_a_pair_follower_takes_one_endpoint_per_arm_and_needs_the_shared_world():
+    from ar_puppeteer.core.errors import ConfigError
+    from ar_puppeteer.follower.options import FollowerOptions
+    from ar_puppeteer.follower.pair_host import PairFollower, arm_endpoints
+
+    assert arm_endpoints(("tls/127.0.0.1:7447",), 3) == (
+        "tls/127.0.0.1:7447", "tls/127.0.0.1:7448", "tls/127.0.0.1:7449")
+    assert arm_endpoints(("tls/a:1", "tls/b:2"), 2) == ("tls/a:1", "tls/b:2")
+    with pytest.raises(ConfigError, match=r"one endpoint per arm \(2\) or one"):
+        arm_endpoints(("tls/a:1", "tls/b:2", "tls/c:3"), 2)
+    with pytest.raises(ConfigError, match="only with --backend mujoco.*--robot panda --prefix "
+                       "puppeteer/panda_pair/left"):
+        PairFollower(FollowerOptions(robot="panda_pair", backend="sim"), load_pair("panda_pair"))
+
+
 RULE = {"kind": "handover", "time_limit_s": 60.0, "hold_s": 1.0, "xy_tolerance_m": 0.02,
         "z_tolerance_m": 0.006, "still_m": 0.002, "area": "target_square", "lift_m": 0.03,
         "giver": "left", "receiver": "right"}

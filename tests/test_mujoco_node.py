@@ -106,7 +106,7 @@ def test_scene_options_belong_to_the_mujoco_backend():
     assert out.returncode == 0 and "--scene" in out.stdout and "--seed" in out.stdout
     out = follower("--backend", "mujoco", "--scene", "kitchen")
     assert out.returncode == 2 and \
-        "unknown scene 'kitchen'; available: ['empty', 'rice', 'stack', 'stack10']" in out.stdout + out.stderr
+        "unknown scene 'kitchen'; available: ['empty', 'handover', 'rice', 'stack', 'stack10']" in out.stdout + out.stderr
 
 
 def test_demo_supervisor_runs_a_mujoco_follower_with_its_scene(tmp_path):
