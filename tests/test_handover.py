@@ -91,6 +91,12 @@ def test_one_world_holds_both_arms_at_their_placements_each_driven_on_its_own(pa
     assert np.abs(q_right - q_right0).max() < 2e-3, q_right - q_right0
     assert ctrls[1].holding and not ctrls[0].holding
     assert world.steps - steps == 600
+    # A scene reset (the first arm's follower/reset_scene) re-places the objects, arms stay.
+    before = world.object_poses()[0]
+    got = left.reset_objects(7)
+    assert got["ok"] and got["generation"] == world.description()["generation"] == 1
+    assert world.object_poses()[0][:2] != before[:2]
+    assert np.allclose(world.data.qpos[list(right.built.arm_qpos)], q_right, atol=1e-9)
 
 
 def test_any_pair_of_mujoco_arms_shares_a_world_with_the_scene_sized_for_it():
