@@ -114,24 +114,25 @@ def test_any_pair_of_mujoco_arms_shares_a_world_with_the_scene_sized_for_it():
     assert bodies["table"]["pose"]["position"][1] == pytest.approx(-0.2)
 
 
-def test_a_pair_of_n_arms_builds_one_model(tmp_path):
+def test_n_arms_of_different_robots_build_one_model(tmp_path):
+    """Three arms, two robots, one turned 90 deg: every end effector where the leader puts it."""
+    from ar_puppeteer.core.config import load_robot
     from ar_puppeteer.core.pair import PairArm, PairConfig
     from ar_puppeteer.follower.mujoco.world import SharedWorld
 
-    so101 = load_pair("so101_pair").arms[0].robot
-    arms = tuple(PairArm(n, so101, "left" if i % 2 == 0 else "right", (0.0, y, 0.0), yaw)
-                 for i, (n, y, yaw) in enumerate((("a", 0.3, 0.0), ("b", 0.0, 0.0),
-                                                  ("c", -0.3, math.pi / 2))))
+    so101, panda = load_robot("so101"), load_robot("panda")
+    arms = (PairArm("a", so101, "left", (0.0, 0.3, 0.0), 0.0),
+            PairArm("b", so101, "right", (0.0, 0.0, 0.0), 0.0),
+            PairArm("c", panda, "left", (0.3, -0.6, 0.0), math.pi / 2))
     world = SharedWorld(PairConfig("trio", tmp_path / "trio.toml", arms), "stack",
                         cache_dir=mesh_cache_dir())
     world.connect()
-    per_arm = len(world.arms[0].built.arm_qpos) + len(world.arms[0].built.finger_qpos)
-    assert world.model.nq == 3 * per_arm + 7 * 3          # three arms, three free cubes
+    n_q = sum(len(v.built.arm_qpos) + len(v.built.finger_qpos) for v in world.arms)
+    assert world.model.nq == n_q + 7 * 3                  # three arms, three free cubes
     assert [v.arm for v in world.arms] == ["a", "b", "c"]
-    c = world.arms[2]
-    ee = c.robot.fk(c.robot.q_rest)
-    assert np.allclose(world.data.site_xpos[c.built.ee_site], (arms[2].base * ee).translation,
-                       atol=1e-6)
+    for view, arm in zip(world.arms, arms):
+        ee = arm.base * view.robot.fk(view.robot.q_rest)
+        assert np.allclose(world.data.site_xpos[view.built.ee_site], ee.translation, atol=1e-6)
 
 
 def test_a_pair_follower_takes_one_endpoint_per_arm_and_needs_the_shared_world():

@@ -77,7 +77,7 @@ class SharedWorld:
         self._obj_dof = [b0.object_dof[n] for n in self.object_names]
         bodies = {n: self.model.body(n).id for n in self.object_names}
         self._contacts = ObjectContacts(self.model, bodies, b0.object_dof)
-        roots = [self.model.body(f"{a.name}_{self._root_name(a)}").id for a in pair.arms]
+        roots = [self.model.body(f"{a.name}_{root}").id for a, root in zip(pair.arms, self._roots)]
         rootid = np.asarray(self.model.body_rootid)
         self._per_arm = {a.name: ObjectContacts(self.model, bodies, b0.object_dof,
                                                 np.flatnonzero(rootid == r).tolist())
@@ -104,10 +104,6 @@ class SharedWorld:
         self._place_objects(self.seed)
 
     # building
-    @staticmethod
-    def _root_name(arm) -> str:
-        return arm.robot.base_frame
-
     def _build(self, cache_dir):
         scene = self.scene
         rates = [a.robot.follower.control_rate_hz for a in self.pair.arms]
@@ -116,14 +112,16 @@ class SharedWorld:
         spec.strippath = False
         set_options(spec, scene, max(rates))
         bare = replace(scene, fixed=(), objects=(), spawn=None)   # the arm, its finger contacts
+        self._roots = []
         for arm in self.pair.arms:
             child = build_spec(arm.robot, bare, cache_dir)
             child.option.timestep = spec.option.timestep
+            # The URDF's root link, the frame Pinocchio's (and the leader's) kinematics start
+            # from: placed at the arm's base, as the leader draws it.
             root = child.worldbody.first_body()
-            if root is None or root.name != arm.robot.base_frame:
-                raise ConfigError(f"{arm.robot.toml_path.name}: the URDF's root link is "
-                                  f"{None if root is None else root.name!r}, expected the base "
-                                  f"frame '{arm.robot.base_frame}'")
+            if root is None:
+                raise ConfigError(f"{arm.robot.toml_path.name}: the URDF has no link")
+            self._roots.append(root.name)
             frame = spec.worldbody.add_frame(pos=list(arm.base_xyz_m),
                                              quat=_quat_yaw(arm.base_yaw_rad))
             frame.attach_body(root, f"{arm.name}_", "")
