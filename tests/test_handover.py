@@ -69,6 +69,22 @@ def test_one_world_holds_both_arms_at_their_placements_each_driven_on_its_own(pa
         want = arm.base * fk
         got = world.data.site_xpos[view.built.ee_site]
         assert np.allclose(got, want.translation, atol=1e-6), (arm.name, got, want.translation)
+    # Each arm's collision geoms collide with the scene and with the other arm, not with itself.
+    m = world.model
+
+    def collide(g1: int, g2: int) -> bool:
+        return bool(m.geom_contype[g1] & m.geom_conaffinity[g2] or
+                    m.geom_contype[g2] & m.geom_conaffinity[g1])
+    rootid = np.asarray(m.body_rootid)
+    solid = [g for g in range(m.ngeom) if m.geom_contype[g]]
+    of_arm = {v.arm: [g for g in solid if rootid[m.geom_bodyid[g]] == rootid[m.site_bodyid[
+        v.built.ee_site]]] for v in world.arms}
+    table = m.geom("table").id
+    lg, rg = of_arm["left"], of_arm["right"]
+    assert len(lg) > 5 and len(rg) > 5
+    assert all(collide(g, table) for g in lg + rg)
+    assert all(collide(a, b) for a in lg for b in rg)
+    assert not any(collide(a, b) for a in lg for b in lg)
     # The first arm's view carries the world (published once per pair); the other does not.
     assert hasattr(left, "object_poses") and not hasattr(right, "object_poses")
     # Writing controls never steps the physics: only SharedWorld.step does (one stepper).
@@ -318,39 +334,56 @@ def test_a_scripted_operator_hands_the_cube_over_through_leader_input(tmp_path):
         top_down = left.pose.rotation                       # both rest poses hold the hand vertical
         yaw = 2 * math.atan2(cube[5], cube[6]) - math.atan2(top_down[1, 0], top_down[0, 0])
         turn = (yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
-        facing = pin.utils.rpyToMatrix(0, 0, turn) @ top_down
-        # The left arm picks the cube on its side.
+        # Jaws across the two cube faces that lie most along x (the rest pose's close along y):
+        # turned about them, the hand can then point its fingers at the other arm.
+        facing = pin.utils.rpyToMatrix(0, 0, turn + math.pi / 2) @ top_down
+        # The left arm picks the cube on its side, by its upper part (TCP 1.5 cm above its
+        # centre), and lifts it.
+        grip_off = 0.015
         left.press()
         left.move([cx, cy, 0.10], facing, speed_m_s=0.25)
         assert left.grip(0.0, settle_s=0.3) > 0.035
-        left.move([cx, cy, 0.02], speed_m_s=0.06)
+        left.move([cx, cy, CUBE_M / 2 + grip_off], speed_m_s=0.06)
         g = left.grip(1.0, settle_s=0.4)
         assert 0.02 < g < 0.026, f"left fingers at {g} m; {describe()}"
-        handover = np.array([0.5, 0.0, 0.22])
-        left.move(handover, speed_m_s=0.25)
+        left.move([cx, cy, 0.2], speed_m_s=0.2)
+        # It presents the cube between the arms: the hand turned about its jaws' axis until the
+        # fingers point at the right arm, so the cube's far half sticks out of them.
+        k = facing[:, 1]                                    # the jaws' closing axis (world)
+        turns = [pin.exp3(k * th) for th in (math.pi / 2, -math.pi / 2)]
+        present = min((t @ facing for t in turns), key=lambda r: r[1, 2])   # approach most -y
+        a = present[:, 2]
+        handover = np.array([0.5, 0.02, 0.25])              # where the cube's centre goes
+        left.move(handover - a * grip_off, present, speed_m_s=0.15)
         left.op.send(left.pose, False, left.closure)    # lets go of the sphere: the arm holds
-        # The right arm comes down on it from above, its jaws across the other two faces.
-        across = pin.utils.rpyToMatrix(0, 0, math.pi / 2 if turn < 0 else -math.pi / 2) @ facing
+        c = base0 * pin.SE3(np.eye(3), left_op.poses()["cube"][:3])
+        centre = c.translation
+        # The right arm comes down on the far half from above, its jaws on the same two faces.
+        down = np.array([0.0, 0.0, -1.0])
+        tops = [np.column_stack([np.cross(s * k, down), s * k, down]) for s in (1.0, -1.0)]
+        across = min(tops, key=lambda r: np.linalg.norm(pin.log3(right.pose.rotation.T @ r)))
+        reach = centre + a * grip_off
         right.press()
-        right.move(handover + [0.0, 0.0, 0.1], across, speed_m_s=0.25)
+        right.move(reach + [0.0, 0.0, 0.1], across, speed_m_s=0.25)
         assert right.grip(0.0, settle_s=0.3) > 0.035
-        right.move(handover, speed_m_s=0.06)
+        right.move(reach, speed_m_s=0.05)
         g = right.grip(1.0, settle_s=0.4)
         assert 0.02 < g < 0.026, f"right fingers at {g} m; {describe()}"
-        # The left opens and leaves; the right carries it to the square and puts it down.
+        # The left opens and pulls back; the right carries it to the square and puts it down.
         right.op.send(right.pose, False, right.closure)
         left.press()
         left.grip(0.0, settle_s=0.3)
-        left.move(handover + [0.0, 0.15, 0.1], speed_m_s=0.25)
+        left.move(left.pose.translation - a * 0.08, speed_m_s=0.1)
+        left.move(left.pose.translation + [0.0, 0.0, 0.1], speed_m_s=0.2)
         left.op.send(left.pose, False, left.closure)
         right.press()
         trial = left_op.status()["trial"]
         assert trial["score"] == 2 and trial["handed"] == ["cube"], describe()
-        square = np.array([0.5, -0.65])
-        right.move([*square, 0.12], speed_m_s=0.25)
-        right.move([*square, 0.027], speed_m_s=0.06)
+        square = np.array([0.5, -0.65, 0.0]) + a * grip_off    # the cube's centre over it
+        right.move(square + [0.0, 0.0, 0.12], speed_m_s=0.25)
+        right.move(square + [0.0, 0.0, CUBE_M / 2 + 0.002], speed_m_s=0.05)
         right.grip(0.0, settle_s=0.3)
-        right.move([*square, 0.15], speed_m_s=0.25)
+        right.move(square + [0.0, 0.0, 0.15], speed_m_s=0.25)
         wait_until(lambda: left_op.status()["trial"]["state"] == SUCCESS, 5.0,
                    f"the handover trial's success ({describe()})")
         trial = left_op.status()["trial"]
@@ -364,6 +397,6 @@ def test_a_scripted_operator_hands_the_cube_over_through_leader_input(tmp_path):
         assert _follower_status(left_op.session, leaders["left"].keys)["status"] == "following"
         sent = left_op.status()["commands_sent"]
         left.press()
-        left.move(handover + [0.0, 0.15, 0.0], speed_m_s=0.25)
+        left.move(left.pose.translation + [0.0, 0.1, 0.0], speed_m_s=0.25)
         assert left_op.status()["streaming"] and left_op.status()["commands_sent"] > sent + 10
         assert proc.poll() is None, log_path.read_text()

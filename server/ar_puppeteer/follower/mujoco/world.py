@@ -10,8 +10,9 @@ scene, by `[fit]` for the first arm's workspace.
 Each arm is driven through its own `ArmView` (arm_view.py), a Backend the arm's own
 FollowerNode and Controller use as for a single arm; only `step` advances the physics, called
 by the one control thread of follower/pair_host.py once every arm has applied its torques for
-the sub-step. The arms' geoms collide with the scene and the objects, not with each other
-(nor with themselves, as for one arm): the operators keep the arms apart.
+the sub-step. Each arm's geoms collide with the scene, the objects and the other arms, not
+with each other (as for one arm: its controller keeps its own links apart): one collision bit
+per arm.
 
 The first arm's view carries the world (objects, contacts, description, reset), so the scene is
 published once for the pair, on that arm's keys, in that arm's base frame: every view that
@@ -35,6 +36,8 @@ from ar_puppeteer.follower.mujoco.backend import MAX_STEP_S, _describe, unstable
 from ar_puppeteer.follower.mujoco.contacts import ObjectContacts
 from ar_puppeteer.follower.mujoco.granules import load_extras
 from ar_puppeteer.follower.mujoco.model import (
+    ROBOT_CONAFFINITY,
+    ROBOT_CONTYPE,
     _quat_yaw,
     add_scene_bodies,
     arm_indices,
@@ -113,9 +116,18 @@ class SharedWorld:
         set_options(spec, scene, max(rates))
         bare = replace(scene, fixed=(), objects=(), spawn=None)   # the arm, its finger contacts
         self._roots = []
-        for arm in self.pair.arms:
+        n = len(self.pair.arms)
+        if n > 29:
+            raise ConfigError(f"pair {self.pair.name}: {n} arms, a shared world holds at most 29")
+        bits = [1 << (2 + i) for i in range(n)]    # one collision bit per arm (1, 2: scene, robot)
+        for i, arm in enumerate(self.pair.arms):
             child = build_spec(arm.robot, bare, cache_dir)
             child.option.timestep = spec.option.timestep
+            others = sum(bits) - bits[i]
+            for geom in child.geoms:     # collide with the scene and the other arms, not itself
+                if geom.contype == ROBOT_CONTYPE:
+                    geom.contype = ROBOT_CONTYPE | bits[i]
+                    geom.conaffinity = ROBOT_CONAFFINITY | others
             # The URDF's root link, the frame Pinocchio's (and the leader's) kinematics start
             # from: placed at the arm's base, as the leader draws it.
             root = child.worldbody.first_body()
