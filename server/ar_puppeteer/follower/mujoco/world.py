@@ -11,8 +11,7 @@ Each arm is driven through its own `ArmView` (arm_view.py), a Backend the arm's 
 FollowerNode and Controller use as for a single arm; only `step` advances the physics, called
 by the one control thread of follower/pair_host.py once every arm has applied its torques for
 the sub-step. Each arm's geoms collide with the scene, the objects and the other arms, not
-with each other (as for one arm: its controller keeps its own links apart): one collision bit
-per arm.
+with its own links (as for one arm: its controller keeps them apart): one collision bit per arm.
 
 The first arm's view carries the world (objects, contacts, description, reset), so the scene is
 published once for the pair, on that arm's keys, in that arm's base frame: every view that
