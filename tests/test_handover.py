@@ -166,6 +166,40 @@ def test_a_pair_follower_takes_one_endpoint_per_arm_and_needs_the_shared_world()
         PairFollower(FollowerOptions(robot="panda_pair", backend="sim"), load_pair("panda_pair"))
 
 
+def test_the_pair_host_is_the_one_thread_stepping_the_world():
+    import threading
+
+    from ar_puppeteer.follower.mujoco import MujocoOptions
+    from ar_puppeteer.follower.options import FollowerOptions
+    from ar_puppeteer.follower.pair_host import PairFollower
+    from conftest import free_port
+
+    listen = (f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}")
+    opts = FollowerOptions(robot="panda_pair", backend="mujoco", insecure=True, rt_priority=0,
+                           listen=listen)
+    host = PairFollower(opts, load_pair("panda_pair"), MujocoOptions(scene="handover"))
+    world = host.world
+    stepper: set[str] = set()
+    step = world.step
+
+    def counted(dt_s: float) -> None:
+        stepper.add(threading.current_thread().name)
+        step(dt_s)
+    world.step = counted
+    with host:
+        waiter = threading.Thread(target=host.wait, daemon=True)
+        waiter.start()
+        wait_until(lambda: world.sim_time_s > 0.5, 10.0, "half a second simulated")
+        assert stepper == {"pair-control"}
+        assert all(n._thread is None and n.controller.ticks > 100 for n in host.nodes.values())
+        assert [n.keys.root for n in host.nodes.values()] == [
+            "puppeteer/panda_pair/left/panda", "puppeteer/panda_pair/right/panda"]
+        assert host.nodes["right"].listen == listen[1:]
+        host.nodes["right"].stop_event.set()        # a node that stops stops the process
+        waiter.join(5.0)
+        assert not waiter.is_alive() and host.stop_event.is_set()
+
+
 RULE = {"kind": "handover", "time_limit_s": 60.0, "hold_s": 1.0, "xy_tolerance_m": 0.02,
         "z_tolerance_m": 0.006, "still_m": 0.002, "area": "target_square", "lift_m": 0.03,
         "giver": "left", "receiver": "right"}
