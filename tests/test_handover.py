@@ -371,6 +371,11 @@ def test_a_scripted_operator_hands_the_cube_over_through_leader_input(tmp_path):
         # Jaws across the two cube faces that lie most along x (the rest pose's close along y):
         # turned about them, the hand can then point its fingers at the other arm.
         facing = pin.utils.rpyToMatrix(0, 0, turn + math.pi / 2) @ top_down
+        # The pair's trial (judged by the first arm's leader) starts at either arm's first grasp.
+        assert left_op.status()["trial"]["started"] is False
+        right.press()
+        wait_until(lambda: left_op.status()["trial"]["started"], 5.0, "the trial's timer")
+        right.op.send(right.pose, False, right.closure)
         # The left arm picks the cube on its side, by its upper part (TCP 1.5 cm above its
         # centre), and lifts it.
         grip_off = 0.015

@@ -50,6 +50,10 @@ def make_arm_leaders(opts, pair: PairConfig, sec: Secured, stack: ExitStack) -> 
         # Its terminal lines name the arm (ar_puppeteer.leader.left: LOCKED ...).
         leader.log = RateLimitedLog(logging.getLogger(f"ar_puppeteer.leader.{arm.name}"))
         leaders[arm.name] = leader
+    for name, leader in leaders.items():   # any arm's first grasp starts the pair's trial
+        others = [other for n, other in leaders.items() if n != name]
+        leader.pair_grasped = lambda others=others: any(
+            o.status().sphere in ("GRASPED", "PARTIAL") for o in others)
     if pair.lock == "all":
         together = LockTogether(leaders)
         for name, leader in leaders.items():

@@ -106,6 +106,8 @@ class Leader:
         # A pair whose lock holds every arm (leader/pair_lock.py): the reason this arm must lock
         # now, asked once per tick by the owner thread; None = nothing holds it.
         self.held_by: Callable[[], str | None] | None = None
+        # A pair: whether another arm's sphere is grasped (its first grasp starts a shared trial)
+        self.pair_grasped: Callable[[], bool] | None = None
         self._status: LeaderStatus = self._build_status(time.monotonic(), _NO_FOLLOWER)
 
     def subscribe_cameras(self, callback):
@@ -295,7 +297,8 @@ class Leader:
             resets = [ev for ev in events if ev.reset_scene]
             if resets:
                 link.reset_scene(resets[-1].seed)   # None: the follower picks a fresh seed
-            grasped = self.teleop.grasp.state is SphereState.GRASPED
+            grasped = self.teleop.grasp.state is SphereState.GRASPED or (
+                self.pair_grasped is not None and self.pair_grasped())
             self.scene.update(now, link.scene(), grasped=grasped)   # the first grasp starts a trial
             if out.aligned_to is not None:
                 link.on_aligned(out.aligned_to)
