@@ -20,6 +20,9 @@
    given against the same scene without cameras. The cameras render only for subscribers, so a
    viewer session subscribes to both and counts the frames it receives (target >= 28 Hz each
    with the stack scene, overruns < 2 %); camera info's `delivered_fps` is printed beside it.
+   `pair, handover` (`--robot panda_pair`): one process hosting both Pandas of the pair in one world (one control
+   thread ticks both arms' controllers and the shared physics); the left arm streams, the right
+   holds; the status is the left arm's (the tick count is the shared loop's).
 3. Simulated camera cost: both cameras rendered once plus their JPEGs, ms per pass, with the
    old render settings (visual meshes, MuJoCo's 4x MSAA and 640x480 offscreen buffer), visual
    meshes without MSAA, and the follower's settings now (collision geometry, no MSAA, a buffer
@@ -238,20 +241,24 @@ def loop_run(args: list[str], seconds: float, log_dir: Path, env: dict, cameras=
     from ar_puppeteer.wire.keys import Keys
 
     robot = RobotModel.load("panda")
-    port = free_port()
-    endpoint = f"tls/127.0.0.1:{port}"
-    log = log_dir / f"follower-{port}.log"
+    pair = "panda_pair" in args     # one process, both Pandas in one world: the left arm streams
+    ports = [free_port() for _ in range(2 if pair else 1)]
+    endpoints = [f"tls/127.0.0.1:{port}" for port in ports]
+    endpoint = endpoints[0]
+    keys = Keys("puppeteer/panda_pair/left", "panda") if pair else Keys()
+    ready = "pair follower ready" if pair else "follower ready"
+    log = log_dir / f"follower-{ports[0]}.log"
     with open(log, "wb") as out:
         proc = subprocess.Popen([sys.executable, "-m", "ar_puppeteer.cli", "follower",
-                                 "--listen", endpoint, *args], stdout=out,
+                                 "--listen", *endpoints, *args], stdout=out,
                                 stderr=subprocess.STDOUT, env=env)
     try:
         deadline = time.monotonic() + 120
-        while "follower ready" not in log.read_text(errors="replace"):
+        while ready not in log.read_text(errors="replace"):
             if proc.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"follower did not start:\n{log.read_text(errors='replace')}")
             time.sleep(0.1)
-        with FollowerClient(endpoint, Keys()) as fc, CameraWatch(endpoint, cameras) as watch:
+        with FollowerClient(endpoint, keys) as fc, CameraWatch(endpoint, cameras) as watch:
             fc.wait_for_state(10.0)
             time.sleep(3.0 if cameras else 1.0)   # past start-up (the renderer compiles its shaders)
             a, cpu0, t0 = fc.status(), _cpu_s(proc.pid), time.monotonic()
@@ -316,7 +323,9 @@ def main() -> int:
                  ("mujoco --scene stack10", ["--backend", "mujoco", "--scene", "stack10"]),
                  ("mujoco stack + 2 cameras", ["--backend", "mujoco", "--scene", "stack",
                                                "--cameras", "front", "wrist"]),
-                 ("mujoco --scene rice", ["--backend", "mujoco", "--scene", "rice"])]
+                 ("mujoco --scene rice", ["--backend", "mujoco", "--scene", "rice"]),
+                 ("mujoco pair, handover", ["--robot", "panda_pair", "--backend", "mujoco",
+                                            "--scene", "handover"])]
         results = [(name, loop_run(a, args.seconds, tmp, env, cameras=("front", "wrist") if "--cameras" in a else ()))
                    for name, a in cases]
         s = results[0][1]
