@@ -20,9 +20,9 @@
    given against the same scene without cameras. The cameras render only for subscribers, so a
    viewer session subscribes to both and counts the frames it receives (target >= 28 Hz each
    with the stack scene, overruns < 2 %); camera info's `delivered_fps` is printed beside it.
-   `pair, handover` (`--robot panda_pair`): one process hosting both Pandas of the pair in one world (one control
-   thread ticks both arms' controllers and the shared physics); the left arm streams, the right
-   holds; the status is the left arm's (the tick count is the shared loop's).
+   `pair, handover` (`--robot panda_pair`): one process hosting both Pandas of the pair in one
+   world (one control thread ticks both arms' controllers and the shared physics); the left arm
+   streams, the right holds; the status is the left arm's (its ticks are the shared loop's).
 3. Simulated camera cost: both cameras rendered once plus their JPEGs, ms per pass, with the
    old render settings (visual meshes, MuJoCo's 4x MSAA and 640x480 offscreen buffer), visual
    meshes without MSAA, and the follower's settings now (collision geometry, no MSAA, a buffer
