@@ -74,11 +74,19 @@ window.addEventListener('resize', () => {
 const token = new URLSearchParams(location.search).get('token') || '';
 const wsUrl = `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/ws?token=${encodeURIComponent(token)}`;
 
-function addView(spec) {
+function addView(spec, single) {
+  // The elbow handle (arms whose TOML names an elbow_frame; single-arm only): a second sphere
+  // with the grasp sphere's colours, at its own grasp radius, so "inside" is what is drawn.
+  const elbow = single && spec.elbow_radius_m ? makeSphere(spec.elbow_radius_m) : null;
   const view = { name: spec.name || null, hand: spec.hand || null, arm: null, ghost: null,
                  sphere: makeSphere(spec.sphere_radius_m), base: makeBaseMarker(),
-                 sphereColor: null };
+                 sphereColor: null, elbow, elbowColor: null };
   scene.add(view.sphere, view.base);
+  if (elbow) {
+    elbow.name = 'elbow';
+    elbow.visible = false;   // until a status places it
+    scene.add(elbow);
+  }
   views.push(view);
   loadRobot(spec.mesh).then((gltf) => {
     view.arm = new Robot(gltf, spec.links, false);
@@ -99,7 +107,7 @@ function onHello(msg) {
   state.hello = msg;
   state.connected = true;
   setPalette(msg.palette);
-  if (!views.length) for (const spec of msg.arms || [msg]) addView(spec);
+  if (!views.length) for (const spec of msg.arms || [msg]) addView(spec, !msg.arms);
   updateConnectScreen();
 }
 
@@ -114,6 +122,12 @@ function applyView(view, s) {
     view.sphere.userData.setState(s.sphere);
     view.sphereColor = view.sphere.material.color.getHex();
   }
+  if (view.elbow && s.elbow_xr) {
+    view.elbow.visible = true;
+    view.elbow.position.fromArray(s.elbow_xr.p);
+    view.elbow.userData.setState(s.elbow_xr.state);
+    view.elbowColor = view.elbow.material.color.getHex();
+  }
   if (s.base_xr) {
     view.base.position.fromArray(s.base_xr.p);
     view.base.quaternion.fromArray(s.base_xr.q);
@@ -123,7 +137,10 @@ function applyView(view, s) {
 function applyStatus(s) {
   const parts = s.arms || [s];
   parts.forEach((part, i) => { if (views[i]) applyView(views[i], part); });
-  if (views[0]) state.sphereColor = views[0].sphereColor;
+  if (views[0]) {
+    state.sphereColor = views[0].sphereColor;
+    state.elbowColor = views[0].elbowColor;
+  }
   if (ghost) state.ghostColor = ghost.material.color.getHex();
   objects.setPoses(s.objects);
 }
@@ -132,6 +149,7 @@ function applyStatus(s) {
 // that have an actuator (WebXR gamepad.hapticActuators; nothing happens where there is none).
 const lastSphere = {};
 const lastLocked = {};
+const lastElbow = {};
 let xrSession = null;
 function buzz(why, intensity, ms, hand) {
   if (!xrSession) return;
@@ -149,6 +167,9 @@ function hapticCues(s) {
     const key = part.name || '';
     const was = lastSphere[key];
     if (part.sphere === 'FAULT' && was !== undefined && was !== 'FAULT') buzz('fault', 0.8, 120, part.hand);
+    const elbow = part.elbow_xr ? part.elbow_xr.state : null;
+    if (elbow === 'FAULT' && lastElbow[key] !== undefined && lastElbow[key] !== 'FAULT') buzz('fault', 0.8, 120, part.hand);
+    lastElbow[key] = elbow;
     if (part.locked && lastLocked[key] === false) buzz('lock', 1.0, 200, part.hand);
     lastSphere[key] = part.sphere;
     lastLocked[key] = part.locked;
@@ -190,12 +211,15 @@ function panelLines() {
   if (!s) return [['WAITING', '#e8b93c', 34], ['waiting for leader status', '#dddddd', 28]];
   if (s.arms) return pairLines(s);
   // LOCKED is violet like the locked ghost; red is kept for a FAULT.
+  const elbow = s.elbow_xr;
   const head = s.locked ? ['LOCKED', '#b27bff', 40]
-    : s.sphere === 'FAULT' ? ['FAULT', '#ff5050', 40]
+    : faulted(s) ? ['FAULT', '#ff5050', 40]
       : (s.streaming ? ['STREAMING', '#3ccf6e', 40] : ['READY', '#8fb8ff', 40]);
   const why = s.notice ? s.notice
     : s.locked ? (s.lock_reasons || []).join('; ') || s.message
-      : `sphere ${s.sphere}${s.fault_reason ? ': ' + s.fault_reason : ''}`;
+      : elbow && elbow.state !== 'IDLE' && elbow.state !== 'HOVER'
+        ? `elbow ${elbow.state}${elbow.fault_reason ? ': ' + elbow.fault_reason : ''}`
+        : `sphere ${s.sphere}${s.fault_reason ? ': ' + s.fault_reason : ''}`;
   const ms = (v) => (v == null ? '–' : `${v.toFixed(0)} ms`);
   const rec = s.recording;
   const recLine = !s.recorder_present ? ['Y: no recorder (ar-puppeteer record)', '#7d8590', 22]
@@ -210,6 +234,10 @@ function panelLines() {
               '#aab3bf', 22], recLine);
   if (s.trial) lines.push(trialLine(s.trial));
   return lines;
+}
+
+function faulted(s) {
+  return s.sphere === 'FAULT' || !!(s.elbow_xr && s.elbow_xr.state === 'FAULT');
 }
 
 function headOf(s) {
@@ -242,7 +270,7 @@ function action(s) {
     if (!s.follower_present) return 'Waiting for the follower to answer';
     return 'Press X (left) to realign: leader := follower';
   }
-  if (s.sphere === 'FAULT') return 'Let go of A, then grasp again';
+  if (faulted(s)) return 'Let go of A, then grasp again';
   return '';
 }
 

@@ -20,7 +20,8 @@ on the floor; a ray within ~12 deg of vertical has no such heading, and its top 
 
 Server -> page: `{"t": "hello", ...}` once, then `{"t": "status", ...}` (`status_message`): the
 leader status fields the page shows, plus the arm's and the ghost's link poses and the sphere
-and base already in XR coordinates, so the page does no kinematics and no frame conversion.
+and base already in XR coordinates, so the page does no kinematics and no frame conversion; on
+an arm with an elbow handle also `elbow_xr` (its centre, state and fault), else null.
 A simulated follower's world: `{"t": "scene", ...}` (`scene_message`, the bodies' shapes) on
 connect and on every new placement, and each status's `objects` (`objects_xr`, their poses).
 
@@ -161,9 +162,10 @@ class Buttons:
 
 
 def event_from_input(source: str, msg: XrInput, buttons: Buttons, t_s: float,
-                     recording: dict | None) -> InputEvent:
+                     recording: dict | None, handle: str = "ee") -> InputEvent:
     """The InputEvent for one page message; `recording` is the leader status' `recording`
-    (left Y starts an episode, with the last task or HEADSET_TASK, or stops the running one)."""
+    (left Y starts an episode, with the last task or HEADSET_TASK, or stops the running one);
+    `handle` is what the right controller's pose and A act on (inputs/xr/elbow.py picks it)."""
     right, left = msg.right, msg.left
     b, x, y = bool(right and right.b), bool(left and left.a), bool(left and left.b)
     reset = bool(left and left.trigger >= RESET_TRIGGER)
@@ -185,7 +187,7 @@ def event_from_input(source: str, msg: XrInput, buttons: Buttons, t_s: float,
     return InputEvent(source=source, pose=pose, grasp=bool(right and right.a),
                       place=place and pose is not None, realign=realign,
                       gripper=right.trigger if right is not None else None, t_s=t_s,
-                      reset_scene=reset_scene, **toggle)
+                      reset_scene=reset_scene, handle=handle, **toggle)
 
 
 def _pose_xr(pose_j: dict) -> dict:
@@ -213,6 +215,10 @@ def status_message(status, poser: LinkPoser) -> dict:
     msg["ghost_ok"] = bool(fq is not None and not d.get("locked"))   # teal aligned, violet locked
     msg["base_xr"] = _pose_xr(d["base"])
     msg["sphere_xr"] = _pose_xr(d["ee"])
+    elbow = d.get("elbow")
+    msg["elbow_xr"] = None if elbow is None else {
+        **_pose_xr({"position": elbow["position"], "wxyz": (1.0, 0.0, 0.0, 0.0)}),
+        "state": elbow["state"], "fault_reason": elbow["fault_reason"]}
     return msg
 
 

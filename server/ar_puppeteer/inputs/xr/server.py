@@ -37,6 +37,7 @@ from ar_puppeteer.inputs.events import InputEvent, InputEventError
 from ar_puppeteer.inputs.palette import palette as get_palette
 from ar_puppeteer.inputs.xr import certs, http
 from ar_puppeteer.inputs.xr.cameras import XrCameras
+from ar_puppeteer.inputs.xr.elbow import HandleRoute
 from ar_puppeteer.inputs.xr.protocol import (
     CLOSE_BAD_TOKEN,
     MAX_MESSAGE_BYTES,
@@ -101,6 +102,7 @@ class _Connection:
     source: str
     clock: PageClock = field(default_factory=PageClock)
     buttons: Buttons = field(default_factory=Buttons)
+    route: HandleRoute = field(default_factory=HandleRoute)   # grasp sphere or elbow handle
     echo: tuple[int, float] | None = None      # (seq, ms) of the newest valid message
     scene_key: str | None = None               # the placement whose bodies this page has
     # (None: no world; a page never hears of scenes unless its follower has one)
@@ -338,6 +340,9 @@ class XrServer(InputDevice):
             "t": "hello", "v": PROTOCOL_VERSION, "conn": conn.conn_id, "source": conn.source,
             "robot": self.robot.name, "links": list(self.mesh_links), "mesh": self.mesh_url,
             "sphere_radius_m": self.robot.sphere_radius_m, "status_hz": self.status_hz,
+            # the elbow handle's grasp radius (arms with [model].elbow_frame), else null
+            "elbow_radius_m": (None if self.robot.elbow_frame is None
+                               else self.robot.sphere_radius_m),
             # null: the page keeps its own default colours (tuned for the headset)
             "palette": None if self.palette.name == "default" else self.palette.to_web()}
 
@@ -374,13 +379,19 @@ class XrServer(InputDevice):
         return msg, t_s
 
     def on_message(self, conn: _Connection, raw, arrival_s: float) -> bool:
-        """One page message: received (above), then submitted as this arm's event."""
+        """One page message: received (above), then submitted as this arm's event, for the
+        handle the right controller is on (inputs/xr/elbow.py; the one it left gets a
+        pose-less event first, so its sphere stops showing HOVER)."""
         got = self.receive(conn, raw, arrival_s)
         if isinstance(got, bool):
             return got
         msg, t_s = got
+        status = self.leader.status()
+        handle, clear = conn.route.pick(msg.right, status)
+        if clear is not None:
+            self.emit(InputEvent(source=conn.source, handle=clear, t_s=t_s))
         return self.emit(event_from_input(conn.source, msg, conn.buttons, t_s,
-                                          self.leader.status().recording))
+                                          status.recording, handle))
 
     def _scene_description(self) -> dict | None:
         get = getattr(self.leader, "scene_description", None)
