@@ -83,7 +83,6 @@ function addView(spec, single) {
                  sphereColor: null, elbow, elbowColor: null };
   scene.add(view.sphere, view.base);
   if (elbow) {
-    elbow.name = 'elbow';
     elbow.visible = false;   // until a status places it
     scene.add(elbow);
   }
