@@ -1,8 +1,9 @@
 """The headset's elbow handle (inputs/xr/elbow.py, web/src/main.js): which handle a message acts
 on, then real Chromium with IWER (injected by the test), the real XR server and Leader and an
 in-process follower node: the right controller grabs the Panda's elbow sphere with A and moves
-it; the virtual arm's elbow goes toward the controller while its hand keeps its pose. An arm
-without `[model].elbow_frame` draws no elbow sphere."""
+it; the virtual arm's elbow goes toward the controller while its hand keeps its pose, and the
+desktop's input-gap rule faults it (red). An arm without `[model].elbow_frame` draws no elbow
+sphere."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from ar_puppeteer.leader.loop import Leader
 from ar_puppeteer.transport.link import LinkConfig
 from browser import CHROMIUM, DEVICE, IWER
 from browser import XR_ARGS as CHROMIUM_ARGS
-from test_xr_page import BLUE, GREEN, button, page_state, received_right, set_controller
+from test_xr_page import BLUE, GREEN, RED, button, page_state, received_right, set_controller
 from test_xr_server import ensure_page_built, wait_aligned, wait_for
 
 HAND_TOL_M, HAND_TOL_RAD = 2e-4, 2e-3      # the IK goal's hand: the solver's 0.1 mm / 1 mrad, doubled
@@ -166,6 +167,16 @@ def test_the_right_controller_swings_the_elbow_and_the_hand_stays(browser, free_
             # the page drew the sphere where the elbow went; release ends the drag
             wait_for(lambda: np.allclose(page_state(page, "views[0].elbow.position.toArray()"),
                                          _elbow_xr(xr), atol=2e-3), 5, "the sphere at the elbow")
+            # the desktop's rules: a held elbow whose input went silent > max_input_gap_s (1 s)
+            # faults (red, a vibration, the panel's way out) until A is released
+            page.evaluate("(ms) => { const t = performance.now(); while (performance.now() - t"
+                          " < ms) {} }", 1500)
+            wait_for(lambda: page_state(page, "status.elbow_xr.state") == "FAULT"
+                     and page_state(page, "elbowColor") == RED, 10, "red elbow (FAULT)")
+            assert "no input for" in leader.status().elbow["fault_reason"]
+            wait_for(lambda: "Let go of A, then grasp again" in
+                     [d["text"] for d in page_state(page, "panel.drawn")], 5, "the panel's way out")
+            assert any(h["why"] == "fault" for h in page_state(page, "haptics"))
             button(page, "right", "a-button", 0.0)
             wait_for(lambda: leader.status().operator is None
                      and leader.status().elbow["state"] in ("IDLE", "HOVER"), 5, "released")
