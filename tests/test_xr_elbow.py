@@ -121,6 +121,8 @@ def test_the_right_controller_swings_the_elbow_and_the_hand_stays(browser, free_
             time.sleep(0.2)
             offset = received_right(xr) - probe
             elbow0_xr = _elbow_xr(xr)
+            assert np.allclose(elbow0_xr, frames.C_WORLD_XR.T @ leader.status().elbow["position"],
+                               atol=1e-4)                      # the status' elbow, in XR axes
             set_controller(page, "right", elbow0_xr - offset)
             wait_for(lambda: page_state(page, "status.elbow_xr.state") == "HOVER"
                      and page_state(page, "elbowColor") == BLUE, 10, "blue elbow sphere (HOVER)")
