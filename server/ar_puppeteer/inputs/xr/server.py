@@ -336,13 +336,12 @@ class XrServer(InputDevice):
 
     def hello_message(self, conn: _Connection) -> dict:
         """The first message on a socket: the robot, its meshes and the page's settings."""
+        elbow = self.leader.status().elbow      # the elbow handle (arms with an elbow_frame)
         return {
             "t": "hello", "v": PROTOCOL_VERSION, "conn": conn.conn_id, "source": conn.source,
             "robot": self.robot.name, "links": list(self.mesh_links), "mesh": self.mesh_url,
             "sphere_radius_m": self.robot.sphere_radius_m, "status_hz": self.status_hz,
-            # the elbow handle's grasp radius (arms with [model].elbow_frame), else null
-            "elbow_radius_m": (None if self.robot.elbow_frame is None
-                               else self.robot.sphere_radius_m),
+            "elbow_radius_m": None if elbow is None else elbow["radius_m"],   # its grasp radius
             # null: the page keeps its own default colours (tuned for the headset)
             "palette": None if self.palette.name == "default" else self.palette.to_web()}
 
