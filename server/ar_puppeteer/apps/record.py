@@ -56,6 +56,10 @@ class RecordOptions(LogOptions, SecurityOptions, ConnectOptions, RobotOptions):
     """where episodes the dataset cannot take yet are kept (default $XDG_STATE_HOME/ar-puppeteer/pending)"""
     retry_s: float = 5.0
     """how often an episode the dataset could not take (disk full, read-only) is retried"""
+    timeline: str = "auto"
+    """how frames are dated: arrival (the newest of everything as it arrives here: a recorder at
+    the robot site), robot (the robot's instants, from the states' stamps and the measured delay
+    to the robot: a recorder at another site) or auto (robot from a 10 ms round trip up)"""
     task: str | None = None
     """start one episode with this task text at launch (stop it with recorder/control or SIGINT)"""
     camera: Annotated[tuple[tuple[str, ...], ...], tyro.conf.UseAppendAction] = ()
@@ -147,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
                                  leader_timeout_s=opts.leader_timeout_s,
                                  state_timeout_s=opts.state_timeout_s,
                                  file_size_mb=opts.file_size_mb, spill_dir=opts.spill_dir,
-                                 retry_every_s=opts.retry_s)
+                                 retry_every_s=opts.retry_s, timeline=opts.timeline)
             channels = camera_channels(opts)
             if opts.scene:
                 from ar_puppeteer.recorder.scene_channel import SceneChannel

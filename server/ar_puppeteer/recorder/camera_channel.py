@@ -86,12 +86,15 @@ class CameraChannel:
     def sample(self, now_s: float) -> Mapping[str, Any]:    # pragma: no cover - sample_tick is used
         raise NotImplementedError("a camera channel is sampled with sample_tick(tick, now_s)")
 
-    def sample_tick(self, tick: int, now_s: float) -> Mapping[str, Any]:
+    def sample_tick(self, tick: int, now_s: float, robot_wall_ns: int | None = None) -> Mapping[str, Any]:
         """Tick `tick` of the episode (frame `tick` of its video), sampled at `now_s` (monotonic
-        s, the instant the row's joints were read): the newest frame captured by then."""
+        s, the instant the row's joints were read): the newest frame captured by then. A
+        recorder on the robot's timeline gives that instant on the robot's clock
+        (`robot_wall_ns`), the clock a robot-site camera stamps its frames with."""
         import time
 
-        wall_ns = time.time_ns() - int((time.monotonic() - now_s) * 1e9)
+        wall_ns = robot_wall_ns if robot_wall_ns is not None else (
+            time.time_ns() - int((time.monotonic() - now_s) * 1e9))
         age, stale = self.track.sample(tick, wall_ns)
         return {self._age: np.float32(age), self._stale: bool(stale)}
 

@@ -31,6 +31,16 @@ class RecorderConfig:
     file_size_mb: float = DEFAULT_FILE_SIZE_MB
     spill_dir: Path | None = None       # side files (default: $XDG_STATE_HOME/ar-puppeteer/pending)
     retry_every_s: float = 5.0          # how often a failed episode write is retried
+    timeline: str = "auto"              # frames dated by arrival | robot | auto (recorder.py)
+    remote_rtt_s: float = 0.01          # auto: the robot timeline from this round trip up
+
+
+TIMELINES = ("auto", "arrival", "robot")
+
+
+def check_timeline(cfg: RecorderConfig) -> None:
+    if cfg.timeline not in TIMELINES:
+        raise ConfigError(f"--timeline {cfg.timeline!r} is not one of {', '.join(TIMELINES)}")
 
 
 def arm_columns(robot: RobotConfig, prefix: str = "") -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -83,6 +93,7 @@ def open_writer(robot: RobotConfig, cfg: RecorderConfig, channels: Sequence[Chan
     replay can split every frame back into per-arm commands."""
     if cfg.fps <= 0:
         raise ConfigError(f"--fps must be positive, got {cfg.fps}")
+    check_timeline(cfg)
     info = {"joint_names": list(robot.joint_names), "rate_threshold": cfg.rate_threshold,
             "max_bad_share": cfg.max_bad_share}
     if arms:

@@ -11,6 +11,21 @@ is that nominal time (LeRobot's contract: k / fps); `sample.time_s` is when it w
 sampled, on the same origin, and `sample.state_age_s` how old the follower state was then. A tick
 missed entirely (the process was not scheduled) is skipped, not back-filled with copies, and
 counted (`frames_missed`). What each frame can be trusted for is judged here alone: health.py.
+
+Two timelines (`RecorderConfig.timeline`, chosen per episode at its start):
+- **arrival**: a frame holds the newest of everything as it arrived here at the tick. At the
+  robot site that is what the robot had: the local recording.
+- **robot**: a frame describes the robot's instant `u = tick - delay_s` (in our clock; the
+  robot's clock is `u + offset`, robot_clock.py): the state the robot measured by then (by its
+  stamp) and the command, leader status and token the robot site had by then
+  (`ArmFeed.at`). `delay_s` is fixed at the episode start from the measured state lag, so the
+  newest data has arrived when the frame is built. The first frame is the instant the start
+  message reached the robot site (one way after it reached us), the last the instant the stop
+  did, so the frames span what a recorder at the robot site, started by the same messages,
+  records. `timestamp` keeps LeRobot's k / fps; `sample.time_s` and `health/start_unix_s` are on
+  the robot's clock.
+- **auto** (default): robot when the measured round trip to the follower is at least
+  `remote_rtt_s` (10 ms), else arrival; a local recording is unchanged.
 """
 
 from __future__ import annotations
@@ -30,7 +45,13 @@ from ar_puppeteer.core.config import RobotConfig
 from ar_puppeteer.inputs.events import check_task_text
 from ar_puppeteer.recorder.arm_feed import ArmFeed, RecordedArm, combine_flags
 from ar_puppeteer.recorder.channels import Channel
-from ar_puppeteer.recorder.config import RecorderConfig, dataset_features, episode_fields, open_writer
+from ar_puppeteer.recorder.config import (
+    RecorderConfig,
+    check_timeline,
+    dataset_features,
+    episode_fields,
+    open_writer,
+)
 from ar_puppeteer.recorder.dataset import DatasetWriter
 from ar_puppeteer.recorder.health import FLAGS, LEADER_FLAGS, RECORDER_FLAGS, Judgement
 from ar_puppeteer.recorder.health import episode_health, frame_flags
@@ -40,6 +61,7 @@ from ar_puppeteer.wire import PROTOCOL_VERSION
 from ar_puppeteer.wire.keys import Keys
 
 log = logging.getLogger("ar_puppeteer.recorder")
+BUILD_MARGIN_S = 0.03    # robot timeline: frames are built this much after the states' 95th-percentile lag
 
 __all__ = ["Recorder", "RecorderConfig", "dataset_features", "episode_fields", "open_writer",
            "LEADER_FLAGS", "RECORDER_FLAGS", "FLAGS"]
@@ -60,6 +82,10 @@ class _Episode:
     action: list[np.ndarray] = field(default_factory=list)
     flags: list[tuple[bool, ...]] = field(default_factory=list)
     extra: dict[str, list] = field(default_factory=dict)
+    timeline: str = "arrival"                          # or "robot" (module docstring)
+    delay_s: float = 0.0                               # robot: frame instant = tick - delay_s
+    begin_u: float = -float("inf")                     # robot: no frame before this instant
+    end_u: float | None = None                         # robot: stop requested; last instant
 
 
 class Recorder:
@@ -71,6 +97,7 @@ class Recorder:
         """`arms`: a bimanual recording, one `RecordedArm` per arm in column order (each on its
         own keys, and its own session if it has one); `keys` and `robot` are then the first
         arm's, where control and status are served too (every arm's keys serve them)."""
+        check_timeline(cfg)
         self.session, self.keys, self.robot, self.cfg = session, keys, robot, cfg
         self.channels = list(channels)
         self.arms = tuple(arms) if arms else (RecordedArm("", keys, robot),)
@@ -100,7 +127,8 @@ class Recorder:
             self._status_pubs = []
             for arm in self.arms:
                 s = arm.session or session
-                self.feeds.append(ArmFeed(s, arm, self._status_dirty.set))
+                self.feeds.append(ArmFeed(s, arm, self._status_dirty.set, probe_period_s=None
+                                          if cfg.timeline == "arrival" else 0.5))
                 pub = s.declare_publisher(arm.keys.recorder_status)
                 self._status_pubs.append(pub)
                 self._entities += [
@@ -193,8 +221,12 @@ class Recorder:
                 self._handle_control(tick, deadline)
                 if self._episode is not None:
                     c0 = time.thread_time()
-                    self._sample(tick, deadline, time.monotonic())
+                    now = time.monotonic()
+                    self._sample(tick, deadline, now)
                     self.sample_cpu_s += time.thread_time() - c0
+                    ep = self._episode
+                    if ep.end_u is not None and now - ep.delay_s >= ep.end_u:
+                        self._finish()       # robot timeline: the stop reached the robot site
                 now = time.monotonic()
                 if now >= next_status or self._status_dirty.is_set():
                     self._status_dirty.clear()
@@ -221,8 +253,11 @@ class Recorder:
                 task = msg.get("task")
                 self._start(tick, deadline, task if isinstance(task, str) and task.strip() else "")
             elif cmd == "stop":
-                if self._episode is None:
+                if self._episode is None or self._episode.end_u is not None:
                     self._error("stop: no episode is being recorded")
+                elif self._episode.timeline == "robot":   # record on until the robot site's stop
+                    self.last_error = None
+                    self._episode.end_u = time.monotonic() + self._one_way_s()
                 else:
                     self.last_error = None
                     self._finish()
@@ -245,6 +280,8 @@ class Recorder:
         self._publish_status()
 
     def _start(self, tick: int, deadline: float, task: str) -> None:
+        if self._episode is not None and self._episode.end_u is not None:
+            self._finish()                   # a pending robot-timeline stop: end it here
         if self._episode is not None:
             self._error(f"start: episode {self._episode.index} is already recording; send stop first")
             return
@@ -273,51 +310,98 @@ class Recorder:
         self.last_error = None
         index = self.saver.next_index()
         self._episode = _Episode(index=index, task=task, tick0=tick, t_nominal0=deadline)
+        if self._timeline() == "robot":
+            ep = self._episode
+            ep.timeline = "robot"
+            ep.delay_s = self._build_delay_s()
+            ep.begin_u = time.monotonic() + self._one_way_s()
         for ch in self.channels:
             ch.episode_started(index, task)
-        log.info("episode %d started: %s", index, task)
+        log.info("episode %d started: %s (%s timeline%s)", index, task, self._episode.timeline,
+                 f", frames {self._episode.delay_s * 1e3:.0f} ms behind the robot"
+                 if self._episode.timeline == "robot" else "")
         self._publish_status()
+
+    # ---- the robot timeline
+    def _timeline(self) -> str:
+        """This episode's timeline: the configured one, or for auto, robot when the measured
+        round trip to any arm's follower reaches `remote_rtt_s` (a first measurement is waited
+        for, up to 1 s)."""
+        if self.cfg.timeline != "auto":
+            return self.cfg.timeline
+        end = time.monotonic() + 1.0
+        while not all(f.clock.known for f in self.feeds) and time.monotonic() < end:
+            time.sleep(0.01)
+        rtts = [f.clock.rtt_s() for f in self.feeds]
+        return "robot" if any(r is not None and r >= self.cfg.remote_rtt_s for r in rtts) else "arrival"
+
+    def _one_way_s(self) -> float:
+        return max((f.clock.one_way_s() or 0.0) for f in self.feeds)
+
+    def _build_delay_s(self) -> float:
+        """How far behind the robot's present frames are built: the states' measured lag (95th
+        percentile) plus a margin for what the recent ones did not show, at most 1 s."""
+        lags = [f.clock.state_lag_s() for f in self.feeds]
+        lag = max((x for x in lags if x is not None), default=self._one_way_s())
+        return min(1.0, max(lag, self._one_way_s()) + BUILD_MARGIN_S)
 
     def _sample(self, tick: int, deadline: float, now: float) -> None:
         ep = self._episode
+        robot = ep.timeline == "robot"
+        u = now - ep.delay_s                  # the instant this frame describes (our clock)
+        if robot:
+            if u < ep.begin_u:                # the start has not reached the robot site yet
+                return
+            if not ep.times:
+                ep.tick0, ep.t_nominal0 = tick, deadline - ep.delay_s
         states, actions, ages, per_arm = [], [], [], []
         for feed in self.feeds:
             n = feed.n
-            st = feed.states.latest()
-            with feed.latest.lock:
-                cmd, leader = feed.latest.command, feed.latest.leader
-                token = feed.latest.follower_token
+            if robot:
+                one_way = feed.clock.one_way_s() or 0.0
+                view = feed.at(u, one_way, feed.clock.offset_ns() or 0)
+                t_ref = u - one_way           # when what the robot site had by u reached us
+            else:
+                view, t_ref = feed.newest(now), now
+            st, cmd, leader, token = view.state, view.command, view.leader, view.follower_token
             if leader is not None:
                 self._leader_ever = True
             state = np.empty(2 * n + 1)
             state[:n], state[n:2 * n], state[2 * n] = st.q, st.qdot, st.gripper_m
             states.append(state)
-            ages.append(now - st.received_s)
+            ages.append(view.state_age_s)
             if ages[-1] > self.judge.state_timeout_s or token is False:
-                feed.follower_lost_at = now
+                feed.follower_lost_at = t_ref
             # nothing commanded: hold
             actions.append(cmd[0] if cmd is not None else np.append(st.q, st.gripper_m))
             per_arm.append(frame_flags(self.judge, now - deadline, 1.0 / self.cfg.fps, ages[-1],
-                                       token, None if cmd is None else now - cmd[1],
-                                       None if leader is None else now - leader[1],
+                                       token, None if cmd is None else t_ref - cmd[1],
+                                       None if leader is None else t_ref - leader[1],
                                        None if leader is None else leader[0], self._leader_ever,
                                        leader is not None and leader[1] <= feed.follower_lost_at))
         state = states[0] if len(states) == 1 else np.concatenate(states)
         action = actions[0] if len(actions) == 1 else np.concatenate(actions)
         state_age = max(ages)
         flags = combine_flags(per_arm, FLAGS)
+        offset_s = (self.feeds[0].clock.offset_ns() or 0) / 1e9 if robot else 0.0
         if not ep.times:
-            ep.start_unix_s = time.time() - (time.monotonic() - now)
+            ep.start_unix_s = time.time() - (time.monotonic() - u) + offset_s
         ep.ticks.append(tick)
-        ep.times.append(now)
+        ep.times.append(u)
         ep.late.append(max(0.0, now - deadline))
         ep.state_age.append(state_age)
         ep.state.append(state)
         ep.action.append(action)
         ep.flags.append(flags)
+        robot_wall_ns = time.time_ns() - int((time.monotonic() - u - offset_s) * 1e9)
         for ch in self.channels:
             sample_tick = getattr(ch, "sample_tick", None)    # channels that need the tick (video)
-            values = sample_tick(tick - ep.tick0, now) if sample_tick else ch.sample(now)
+            if sample_tick is None:
+                values = ch.sample(u)
+            elif robot:                        # images by their capture stamps (robot clock)
+                values = sample_tick(tick - ep.tick0, u, robot_wall_ns=robot_wall_ns)
+            else:
+                values = sample_tick(tick - ep.tick0, u)
             for name, value in values.items():
                 ep.extra.setdefault(name, []).append(value)
 
@@ -405,6 +489,9 @@ class Recorder:
             "follower_present": present,
             "follower_token": token,
             "commands_received": commands, "commands_rejected": rejected, "command_senders": senders,
+            "timeline": None if ep is None else ep.timeline,
+            "frame_delay_ms": None if ep is None else round(ep.delay_s * 1e3, 1),
+            "robot_clock": [f.clock.summary() for f in self.feeds],
         }
         with self._status_lock:
             self._status = status

@@ -7,10 +7,15 @@ reply is the path there and back (through every router on the way) plus the foll
 which is a small JSON built on a zenoh thread (well under a millisecond). Every `period_s` one
 query; the median of the last `window` is reported, so one late reply (a stall at either end)
 does not move the figure.
+
+`on_reply(sent_wall_ns, reply_t_ns, received_wall_ns)` (optional) also gets every reply's timing
+with the `t_ns` stamp the follower put in it (its wall clock when it answered; None if absent):
+what a recorder needs to place the robot's clock against its own (recorder/robot_clock.py).
 """
 
 from __future__ import annotations
 
+import json
 import statistics
 import threading
 import time
@@ -24,8 +29,9 @@ class RttProbe:
     daemon and leaves at its next wake-up or when its query returns)."""
 
     def __init__(self, session: zenoh.Session, key: str, period_s: float = 1.0,
-                 timeout_s: float = 1.0, window: int = 8):
+                 timeout_s: float = 1.0, window: int = 8, on_reply=None):
         self._session, self._key = session, key
+        self._on_reply = on_reply
         self.period_s, self.timeout_s = period_s, timeout_s
         self._rtts: deque[float] = deque(maxlen=window)   # s
         self._lock = threading.Lock()
@@ -46,11 +52,14 @@ class RttProbe:
 
     def ping(self) -> float | None:
         """One round trip (s), or None without a reply in time (or once the session closed)."""
-        t0 = time.perf_counter()
+        t0, wall0 = time.perf_counter(), time.time_ns()
         try:
             for reply in self._session.get(self._key, timeout=self.timeout_s):
                 if reply.ok is not None:
-                    return time.perf_counter() - t0
+                    rtt = time.perf_counter() - t0
+                    if self._on_reply is not None:
+                        self._on_reply(wall0, _stamp(reply.ok.payload.to_bytes()), wall0 + int(rtt * 1e9))
+                    return rtt
         except zenoh.ZError:
             pass
         return None
@@ -66,3 +75,12 @@ class RttProbe:
         spend its shutdown grace here."""
         self._stop.set()
         self._thread.join(0.1)
+
+
+def _stamp(payload: bytes) -> int | None:
+    """The `t_ns` of a JSON reply (None if it is not one or has none)."""
+    try:
+        t = json.loads(payload).get("t_ns")
+    except (ValueError, AttributeError):
+        return None
+    return t if isinstance(t, int) and not isinstance(t, bool) else None
