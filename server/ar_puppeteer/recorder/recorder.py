@@ -61,6 +61,7 @@ from ar_puppeteer.wire import PROTOCOL_VERSION
 from ar_puppeteer.wire.keys import Keys
 
 log = logging.getLogger("ar_puppeteer.recorder")
+ARRIVED = "\0arrived_s"    # a control message's arrival (monotonic s), beside its own keys
 BUILD_MARGIN_S = 0.03    # robot timeline: frames are built this much after the states' 95th-percentile lag
 
 __all__ = ["Recorder", "RecorderConfig", "dataset_features", "episode_fields", "open_writer",
@@ -86,6 +87,7 @@ class _Episode:
     delay_s: float = 0.0                               # robot: frame instant = tick - delay_s
     begin_u: float = -float("inf")                     # robot: no frame before this instant
     end_u: float | None = None                         # robot: stop requested; last instant
+    offsets_ns: tuple[int, ...] = ()                   # robot: each arm's clock offset, fixed
 
 
 class Recorder:
@@ -155,7 +157,9 @@ class Recorder:
             msg = json.loads(sample.payload.to_bytes())
         except ValueError:
             msg = None
-        self._control.put(msg if isinstance(msg, dict) else {"cmd": None, "raw": True})
+        msg = msg if isinstance(msg, dict) else {"cmd": None, "raw": True}
+        msg[ARRIVED] = time.monotonic()      # the robot timeline counts from the arrival
+        self._control.put(msg)
 
     def _on_status_query(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, json.dumps(self.status()))   # whichever arm's key
@@ -219,14 +223,13 @@ class Recorder:
             while not self.stop_event.is_set():
                 deadline = t0 + tick * period
                 self._handle_control(tick, deadline)
+                ep = self._episode
+                if ep is not None and ep.end_u is not None and time.monotonic() - ep.delay_s >= ep.end_u:
+                    self._finish()           # robot timeline: the stop has reached the robot site
                 if self._episode is not None:
                     c0 = time.thread_time()
-                    now = time.monotonic()
-                    self._sample(tick, deadline, now)
+                    self._sample(tick, deadline, time.monotonic())
                     self.sample_cpu_s += time.thread_time() - c0
-                    ep = self._episode
-                    if ep.end_u is not None and now - ep.delay_s >= ep.end_u:
-                        self._finish()       # robot timeline: the stop reached the robot site
                 now = time.monotonic()
                 if now >= next_status or self._status_dirty.is_set():
                     self._status_dirty.clear()
@@ -248,16 +251,18 @@ class Recorder:
                 msg = self._control.get_nowait()
             except queue.Empty:
                 return
+            arrived = msg.pop(ARRIVED, None)
             cmd = msg.get("cmd")
             if cmd == "start":
                 task = msg.get("task")
-                self._start(tick, deadline, task if isinstance(task, str) and task.strip() else "")
+                self._start(tick, deadline, task if isinstance(task, str) and task.strip() else "",
+                            arrived)
             elif cmd == "stop":
                 if self._episode is None or self._episode.end_u is not None:
                     self._error("stop: no episode is being recorded")
                 elif self._episode.timeline == "robot":   # record on until the robot site's stop
                     self.last_error = None
-                    self._episode.end_u = time.monotonic() + self._one_way_s()
+                    self._episode.end_u = (arrived or time.monotonic()) + self._one_way_s()
                 else:
                     self.last_error = None
                     self._finish()
@@ -279,7 +284,7 @@ class Recorder:
         self.last_error = text
         self._publish_status()
 
-    def _start(self, tick: int, deadline: float, task: str) -> None:
+    def _start(self, tick: int, deadline: float, task: str, arrived_s: float | None = None) -> None:
         if self._episode is not None and self._episode.end_u is not None:
             self._finish()                   # a pending robot-timeline stop: end it here
         if self._episode is not None:
@@ -314,7 +319,10 @@ class Recorder:
             ep = self._episode
             ep.timeline = "robot"
             ep.delay_s = self._build_delay_s()
-            ep.begin_u = time.monotonic() + self._one_way_s()
+            # one offset per arm for the whole episode: its frames stay 1/fps apart on the
+            # robot's clock (a new shortest round trip moves the estimate by a few ms)
+            ep.offsets_ns = tuple(f.clock.offset_ns() or 0 for f in self.feeds)
+            ep.begin_u = (arrived_s or time.monotonic()) + self._one_way_s()
         for ch in self.channels:
             ch.episode_started(index, task)
         log.info("episode %d started: %s (%s timeline%s)", index, task, self._episode.timeline,
@@ -355,11 +363,11 @@ class Recorder:
             if not ep.times:
                 ep.tick0, ep.t_nominal0 = tick, deadline - ep.delay_s
         states, actions, ages, per_arm = [], [], [], []
-        for feed in self.feeds:
+        for i, feed in enumerate(self.feeds):
             n = feed.n
             if robot:
                 one_way = feed.clock.one_way_s() or 0.0
-                view = feed.at(u, one_way, feed.clock.offset_ns() or 0)
+                view = feed.at(u, one_way, ep.offsets_ns[i])
                 t_ref = u - one_way           # when what the robot site had by u reached us
             else:
                 view, t_ref = feed.newest(now), now
@@ -383,7 +391,7 @@ class Recorder:
         action = actions[0] if len(actions) == 1 else np.concatenate(actions)
         state_age = max(ages)
         flags = combine_flags(per_arm, FLAGS)
-        offset_s = (self.feeds[0].clock.offset_ns() or 0) / 1e9 if robot else 0.0
+        offset_s = ep.offsets_ns[0] / 1e9 if robot else 0.0
         if not ep.times:
             ep.start_unix_s = time.time() - (time.monotonic() - u) + offset_s
         ep.ticks.append(tick)

@@ -1,0 +1,185 @@
+"""Recording a robot in another building: a real follower process at the robot site, the relay
+and a shaped link (80 ms RTT, +-10 ms jitter each way, tools/two_sites.py), a real Leader driven
+on `leader/input` at the operator site, and two recorders recording the same drag at the same
+time: one at the operator site (behind the relay: the robot timeline, chosen by itself) and one
+at the robot site (on the follower's router: arrival, the local recording). A robot-site logger
+keeps every state with its stamp and every command with its arrival there: what the robot had.
+
+The operator-site dataset must be the robot-site one: the same span within a tick, each frame
+the state the robot had measured by the frame's instant (the same sample) and the command the
+robot site had by then, frame instants on the robot's clock."""
+
+from __future__ import annotations
+
+import bisect
+import threading
+import time
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from ar_puppeteer.core.robot_model import RobotModel
+from ar_puppeteer.inputs import events as ev
+from ar_puppeteer.leader.loop import Leader, LeaderConfig
+from ar_puppeteer.recorder.dataset import read_episode, read_episodes
+from ar_puppeteer.recorder.recorder import Recorder, RecorderConfig
+from ar_puppeteer.tools.delay_proxy import LinkShape
+from ar_puppeteer.tools.two_sites import TwoSites
+from ar_puppeteer.transport.link import LinkConfig, open_session
+from ar_puppeteer.wire import joint_state
+from ar_puppeteer.wire.attachment import Attachment
+from waiting import wait_until
+
+WAN = LinkShape(delay_ms=40.0, jitter_ms=10.0)       # 80 ms RTT
+FPS = 30
+
+
+class RobotSiteLog:
+    """Every state (stamp ns, q) and command (arrival wall ns, position) as the robot site has them."""
+
+    def __init__(self, session, keys):
+        self.states: list[tuple[int, np.ndarray]] = []
+        self.commands: list[tuple[int, np.ndarray]] = []
+        self._lock = threading.Lock()
+        self._subs = [session.declare_subscriber(keys.state, self._state),
+                      session.declare_subscriber(keys.command, self._command)]
+
+    def _state(self, sample) -> None:
+        att = Attachment.decode(sample.attachment.to_bytes())
+        msg = joint_state.decode(sample.payload.to_bytes())
+        with self._lock:
+            self.states.append((att.stamp_ns, np.concatenate([msg.position[:7], msg.velocity[:7],
+                                                              msg.position[7:8]])))
+
+    def _command(self, sample) -> None:
+        now = time.time_ns()
+        pos = joint_state.decode(sample.payload.to_bytes()).position
+        with self._lock:
+            self.commands.append((now, pos.copy()))
+
+    @staticmethod
+    def at(items, t_ns: int):
+        """(time, value) of the newest item at or before t_ns."""
+        i = bisect.bisect_right([t for t, _ in items], t_ns) - 1
+        return items[max(i, 0)]
+
+
+def _recorder(endpoint: str, keys, robot, root, tmp_path) -> tuple:
+    s = open_session(LinkConfig(mode="client", connect=(endpoint,), role="recorder"))
+    rec = Recorder(s, keys, robot, RecorderConfig(root=root, fps=FPS, spill_dir=tmp_path / "spill"))
+    rec.start()
+    return s, rec
+
+
+def _absolute_s(root) -> np.ndarray:
+    """Each frame's instant, wall clock s (the recorder's start_unix_s is frame 0's)."""
+    ep = read_episode(root, 0)
+    return read_episodes(root)[0]["health/start_unix_s"] + ep["sample.time_s"] - ep["sample.time_s"][0]
+
+
+def test_operator_site_recording_equals_the_robot_site_one(follower_proc, tmp_path):
+    model = RobotModel.load("panda")
+    fp = follower_proc()
+    far_root, near_root = tmp_path / "operator-site", tmp_path / "robot-site"
+    with TwoSites(fp.port, WAN) as sites:
+        near_s, near = _recorder(fp.endpoint, fp.keys, model.config, near_root, tmp_path)
+        far_s, far = _recorder(sites.endpoint, fp.keys, model.config, far_root, tmp_path)
+        truth_s = open_session(LinkConfig(mode="client", connect=(fp.endpoint,), role="viewer"))
+        truth = RobotSiteLog(truth_s, fp.keys)
+        leader = Leader(model, LinkConfig(mode="client", connect=(sites.endpoint,)), fp.keys,
+                        LeaderConfig(rate_hz=50.0))
+        op = open_session(LinkConfig(mode="client", connect=(sites.endpoint,)))
+        leader.start()
+        try:
+            pub = op.declare_publisher(fp.keys.leader_input)
+
+            def send(pose, grasp=True):
+                pub.put(ev.event_to_json(ev.InputEvent(source="far", pose=pose, grasp=grasp)),
+                        timestamp=op.new_timestamp())
+
+            wait_until(lambda: not leader.status().locked and leader.status().streaming, 20.0,
+                       "the leader aligned and streaming across the relay")
+            wait_until(lambda: far.status()["follower_present"] and near.status()["follower_present"]
+                       and (far.status()["robot_clock"][0]["rtt_ms"] or 0) > 0, 10.0,
+                       "both recorders hear the follower")
+            start = pin.SE3(np.eye(3), np.array(leader.status().ee.position))
+            send(start)
+            wait_until(lambda: leader.status().sphere == "GRASPED", 5.0, "GRASPED across the relay")
+            op.put(fp.keys.recorder_control, '{"cmd": "start", "task": "drag across the link"}')
+            wait_until(lambda: far.status()["recording"] and near.status()["recording"], 5.0,
+                       "both recording")
+            assert far.status()["timeline"] == "robot" and near.status()["timeline"] == "arrival"
+            n = 150                                          # 2.5 s at 60 Hz, 8 cm, smooth ends
+            for k in range(n + 1):
+                s = 0.5 - 0.5 * np.cos(np.pi * k / n)
+                send(pin.SE3(np.eye(3), start.translation + np.array([0.0, 0.08 * s, 0.03 * s])))
+                time.sleep(1.0 / 60.0)
+            time.sleep(0.3)
+            op.put(fp.keys.recorder_control, '{"cmd": "stop"}')
+            wait_until(lambda: far.status()["total_episodes"] == 1
+                       and near.status()["total_episodes"] == 1, 10.0, "both episodes written")
+            assert leader.status().lock_events == 0, leader.status().lock_reasons
+        finally:
+            leader.stop()
+            op.close()
+            for rec in (far, near):
+                rec.close()
+            for s in (far_s, near_s, truth_s):
+                s.close()
+
+    far_ep, near_ep = read_episode(far_root, 0), read_episode(near_root, 0)
+    t_far, t_near = _absolute_s(far_root), _absolute_s(near_root)
+    period = 1.0 / FPS
+    # the same span: first and last frames within a tick (+ the link's jitter) of each other
+    assert abs(t_far[0] - t_near[0]) <= period + 0.015, (t_far[0] - t_near[0])
+    assert abs(t_far[-1] - t_near[-1]) <= period + 0.015, (t_far[-1] - t_near[-1])
+    assert abs(len(t_far) - len(t_near)) <= 2, (len(t_far), len(t_near))
+    moved = np.abs(far_ep["action"][:, :7] - far_ep["action"][0, :7]).max()
+    assert moved > 0.05, "the drag moved the arm"
+
+    # Frame instants on the robot's clock, holding what the robot had then: the state measured
+    # nearest before (the very sample: float32-equal), aged from that measurement, and the
+    # command the robot site had received by then.
+    state_hits, action_err, age_err = 0, [], []
+    for k, t in enumerate(t_far):
+        t_ns = int(t * 1e9)
+        stamp, q = RobotSiteLog.at(truth.states, t_ns)
+        state_hits += np.array_equal(far_ep["observation.state"][k], q.astype(np.float32))
+        age_err.append(abs(far_ep["sample.state_age_s"][k] - (t_ns - stamp) / 1e9))
+        _, cmd = RobotSiteLog.at(truth.commands, t_ns)
+        action_err.append(np.abs(far_ep["action"][k] - cmd.astype(np.float32)).max())
+    action_err = np.array(action_err)
+    # the clocks' offset is estimated, so a state stamped within a few ms of an instant can fall
+    # on either side; a command reached the robot one (jittered) way after the operator site
+    assert state_hits >= 0.8 * len(t_far), f"{state_hits} of {len(t_far)} states are the robot's"
+    assert np.median(age_err) < 0.005 and max(age_err) < 0.015, max(age_err)
+    steps = np.abs(np.diff(np.array([c for _, c in truth.commands]), axis=0)).max()
+    assert np.mean(action_err < 1e-6) >= 0.6, action_err
+    assert action_err.max() <= 2 * steps + 1e-6, (action_err.max(), steps)
+
+    # Operator site against robot site, frame by frame at the nearest instant (at most half a
+    # tick apart, + jitter; a tick either recorder missed, or one more frame at an end, has no
+    # partner): state and action differ only by the motion in that fraction of a tick.
+    j = np.clip(np.searchsorted(t_near, t_far), 1, len(t_near) - 1)
+    j -= (t_far - t_near[j - 1]) < (t_near[j] - t_far)
+    dt = np.abs(t_far - t_near[j])
+    pair = dt <= 0.5 * period + 0.015
+    assert pair.mean() >= 0.9, dt
+    far_ep = {k: v[pair] for k, v in far_ep.items()}
+    j, dt = j[pair], dt[pair]
+    d_state = np.abs(far_ep["observation.state"][:, :7] - near_ep["observation.state"][j, :7]).max()
+    d_action = np.abs(far_ep["action"][:, :7] - near_ep["action"][j, :7]).max()
+    speed = np.abs(np.diff(far_ep["observation.state"][:, :7], axis=0)).max() / period   # rad/s
+    assert d_state <= speed * (0.5 * period + 0.015) + 1e-4, (d_state, speed)
+    assert d_action <= speed * (0.5 * period + 0.015) + 2 * steps, (d_action, speed)
+    # what an arrival-dated operator-site recording gets wrong: action minus state, about one
+    # round trip apart in robot time; here it is the robot site's
+    lead_far = np.mean(far_ep["action"][:, :7] - far_ep["observation.state"][:, :7], axis=0)
+    lead_near = np.mean(near_ep["action"][:, :7] - near_ep["observation.state"][:, :7], axis=0)
+    np.testing.assert_allclose(lead_far, lead_near, atol=max(2e-3, 0.2 * np.abs(lead_near).max()))
+    print(f"\noperator vs robot site: max |state| {d_state:.5f} rad, max |action| {d_action:.5f} rad, "
+          f"{state_hits}/{len(t_far)} states identical, {np.mean(action_err < 1e-6):.0%} actions "
+          f"identical, nearest-frame dt max {dt.max() * 1e3:.1f} ms, frames {len(t_far)}/{len(t_near)}")
+    assert not far_ep["flags.state_stale"].any() and not far_ep["flags.locked"].any()
+    assert np.array_equal(far_ep["flags.command_stale"][2:-2], near_ep["flags.command_stale"][j][2:-2]) \
+        or far_ep["flags.command_stale"].mean() < 0.1
