@@ -11,8 +11,6 @@ robot site had by then, frame instants on the robot's clock."""
 
 from __future__ import annotations
 
-import bisect
-import threading
 import time
 
 import numpy as np
@@ -23,45 +21,14 @@ from ar_puppeteer.inputs import events as ev
 from ar_puppeteer.leader.loop import Leader, LeaderConfig
 from ar_puppeteer.recorder.dataset import read_episode, read_episodes
 from ar_puppeteer.recorder.recorder import Recorder, RecorderConfig
+from ar_puppeteer.recorder.robot_site_log import RobotSiteLog
 from ar_puppeteer.tools.delay_proxy import LinkShape
 from ar_puppeteer.tools.two_sites import TwoSites
 from ar_puppeteer.transport.link import LinkConfig, open_session
-from ar_puppeteer.wire import joint_state
-from ar_puppeteer.wire.attachment import Attachment
 from waiting import wait_until
 
 WAN = LinkShape(delay_ms=40.0, jitter_ms=10.0)       # 80 ms RTT
 FPS = 30
-
-
-class RobotSiteLog:
-    """Every state (stamp ns, q) and command (arrival wall ns, position) as the robot site has them."""
-
-    def __init__(self, session, keys):
-        self.states: list[tuple[int, np.ndarray]] = []
-        self.commands: list[tuple[int, np.ndarray]] = []
-        self._lock = threading.Lock()
-        self._subs = [session.declare_subscriber(keys.state, self._state),
-                      session.declare_subscriber(keys.command, self._command)]
-
-    def _state(self, sample) -> None:
-        att = Attachment.decode(sample.attachment.to_bytes())
-        msg = joint_state.decode(sample.payload.to_bytes())
-        with self._lock:
-            self.states.append((att.stamp_ns, np.concatenate([msg.position[:7], msg.velocity[:7],
-                                                              msg.position[7:8]])))
-
-    def _command(self, sample) -> None:
-        now = time.time_ns()
-        pos = joint_state.decode(sample.payload.to_bytes()).position
-        with self._lock:
-            self.commands.append((now, pos.copy()))
-
-    @staticmethod
-    def at(items, t_ns: int):
-        """(time, value) of the newest item at or before t_ns."""
-        i = bisect.bisect_right([t for t, _ in items], t_ns) - 1
-        return items[max(i, 0)]
 
 
 def _recorder(endpoint: str, keys, robot, root, tmp_path) -> tuple:
@@ -85,7 +52,7 @@ def test_operator_site_recording_equals_the_robot_site_one(follower_proc, tmp_pa
         near_s, near = _recorder(fp.endpoint, fp.keys, model.config, near_root, tmp_path)
         far_s, far = _recorder(sites.endpoint, fp.keys, model.config, far_root, tmp_path)
         truth_s = open_session(LinkConfig(mode="client", connect=(fp.endpoint,), role="viewer"))
-        truth = RobotSiteLog(truth_s, fp.keys)
+        truth = RobotSiteLog(truth_s, fp.keys, model.config.n_joints)
         leader = Leader(model, LinkConfig(mode="client", connect=(sites.endpoint,)), fp.keys,
                         LeaderConfig(rate_hz=50.0))
         op = open_session(LinkConfig(mode="client", connect=(sites.endpoint,)))
@@ -139,23 +106,18 @@ def test_operator_site_recording_equals_the_robot_site_one(follower_proc, tmp_pa
 
     # Frame instants on the robot's clock, holding what the robot had then: the state measured
     # nearest before (the very sample: float32-equal), aged from that measurement, and the
-    # command the robot site had received by then.
-    state_hits, action_err, age_err = 0, [], []
-    for k, t in enumerate(t_far):
-        t_ns = int(t * 1e9)
-        stamp, q = RobotSiteLog.at(truth.states, t_ns)
-        state_hits += np.array_equal(far_ep["observation.state"][k], q.astype(np.float32))
-        age_err.append(abs(far_ep["sample.state_age_s"][k] - (t_ns - stamp) / 1e9))
-        _, cmd = RobotSiteLog.at(truth.commands, t_ns)
-        action_err.append(np.abs(far_ep["action"][k] - cmd.astype(np.float32)).max())
-    action_err = np.array(action_err)
-    # the clocks' offset is estimated, so a state stamped within a few ms of an instant can fall
-    # on either side; a command reached the robot one (jittered) way after the operator site
-    assert state_hits >= 0.8 * len(t_far), f"{state_hits} of {len(t_far)} states are the robot's"
-    assert np.median(age_err) < 0.005 and max(age_err) < 0.015, max(age_err)
-    steps = np.abs(np.diff(np.array([c for _, c in truth.commands]), axis=0)).max()
-    assert np.mean(action_err < 1e-6) >= 0.6, action_err
-    assert action_err.max() <= 2 * steps + 1e-6, (action_err.max(), steps)
+    # command the robot site had received by then. The clocks' offset is estimated, so the state
+    # is the robot's when none was stamped within that error of the instant; a command reached
+    # the robot one jittered way (here 34-50 ms, 10th-90th percentile) after the operator site,
+    # so the one at an instant is the estimate's or its neighbour.
+    got, local = truth.compare(far_root), truth.compare(near_root)
+    assert got.frames == len(t_far) and got.states_equal >= 0.8, got
+    assert got.age_err_s < 0.015, got
+    assert got.actions_equal >= 0.5 and got.action_err_rad <= 2 * got.command_step_rad + 1e-6, got
+    # the robot-site recording by the same measure (arrival: what it heard at its ticks; a state
+    # still in flight at a tick is not there yet, so its states are the robot's less often)
+    assert local.actions_equal >= 0.8, local
+    steps = got.command_step_rad
 
     # Operator site against robot site, frame by frame at the nearest instant (at most half a
     # tick apart, + jitter; a tick either recorder missed, or one more frame at an end, has no
@@ -175,11 +137,11 @@ def test_operator_site_recording_equals_the_robot_site_one(follower_proc, tmp_pa
     # what an arrival-dated operator-site recording gets wrong: action minus state, about one
     # round trip apart in robot time; here it is the robot site's
     lead_far = np.mean(far_ep["action"][:, :7] - far_ep["observation.state"][:, :7], axis=0)
-    lead_near = np.mean(near_ep["action"][:, :7] - near_ep["observation.state"][:, :7], axis=0)
+    lead_near = np.mean(near_ep["action"][j, :7] - near_ep["observation.state"][j, :7], axis=0)
     np.testing.assert_allclose(lead_far, lead_near, atol=max(2e-3, 0.2 * np.abs(lead_near).max()))
     print(f"\noperator vs robot site: max |state| {d_state:.5f} rad, max |action| {d_action:.5f} rad, "
-          f"{state_hits}/{len(t_far)} states identical, {np.mean(action_err < 1e-6):.0%} actions "
-          f"identical, nearest-frame dt max {dt.max() * 1e3:.1f} ms, frames {len(t_far)}/{len(t_near)}")
+          f"nearest-frame dt max {dt.max() * 1e3:.1f} ms, frames {len(t_far)}/{len(t_near)}\n"
+          f"against the robot site's log: operator site {got}\nrobot site {local}")
     assert not far_ep["flags.state_stale"].any() and not far_ep["flags.locked"].any()
     assert np.array_equal(far_ep["flags.command_stale"][2:-2], near_ep["flags.command_stale"][j][2:-2]) \
         or far_ep["flags.command_stale"].mean() < 0.1

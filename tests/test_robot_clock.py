@@ -31,6 +31,7 @@ def test_offset_and_one_way_under_jitter():
     assert abs(c.offset_ns() - OFFSET_NS) < 10 * MS
     assert c.one_way_s() == pytest.approx(0.040, abs=0.005)
     assert c.rtt_s() == pytest.approx(0.080, abs=0.010)
+    assert 0.060 <= c.min_rtt_s() < c.rtt_s()
     # states: measured at the robot, 40 +- 10 ms on the way; the 95th percentile of their lag
     for k in range(200):
         stamp = t + k * 10 * MS + OFFSET_NS

@@ -332,15 +332,16 @@ class Recorder:
 
     # ---- the robot timeline
     def _timeline(self) -> str:
-        """This episode's timeline: the configured one, or for auto, robot when the measured
-        round trip to any arm's follower reaches `remote_rtt_s` (a first measurement is waited
-        for, up to 1 s)."""
+        """This episode's timeline: the configured one, or for auto, robot when the shortest
+        recent round trip to any arm's follower reaches `remote_rtt_s` (the shortest, so that a
+        loaded machine's queuing cannot make a local follower look far; a first measurement is
+        waited for, up to 1 s)."""
         if self.cfg.timeline != "auto":
             return self.cfg.timeline
         end = time.monotonic() + 1.0
         while not all(f.clock.known for f in self.feeds) and time.monotonic() < end:
             time.sleep(0.01)
-        rtts = [f.clock.rtt_s() for f in self.feeds]
+        rtts = [f.clock.min_rtt_s() for f in self.feeds]
         return "robot" if any(r is not None and r >= self.cfg.remote_rtt_s for r in rtts) else "arrival"
 
     def _one_way_s(self) -> float:

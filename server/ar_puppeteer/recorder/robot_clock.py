@@ -65,6 +65,12 @@ class RobotClock:
         with self._lock:
             return statistics.median(r for r, _ in self._probes) / 1e9 if self._probes else None
 
+    def min_rtt_s(self) -> float | None:
+        """Shortest round trip of the window (s): the path itself, without the queuing a busy
+        machine adds (a loaded loopback still answers in ~1 ms now and then; a far site never)."""
+        with self._lock:
+            return min(r for r, _ in self._probes) / 1e9 if self._probes else None
+
     def one_way_s(self) -> float | None:
         rtt = self.rtt_s()
         return None if rtt is None else rtt / 2
