@@ -83,6 +83,7 @@ def test_operator_site_recording_equals_the_robot_site_one(follower_proc, tmp_pa
                 time.sleep(1.0 / 60.0)
             time.sleep(0.3)
             op.put(fp.keys.recorder_control, '{"cmd": "stop"}')
+            by_receipt = far.status()["actions_by_receipt"]
             wait_until(lambda: far.status()["total_episodes"] == 1
                        and near.status()["total_episodes"] == 1, 10.0, "both episodes written")
             assert leader.status().lock_events == 0, leader.status().lock_reasons
@@ -106,14 +107,16 @@ def test_operator_site_recording_equals_the_robot_site_one(follower_proc, tmp_pa
 
     # Frame instants on the robot's clock, holding what the robot had then: the state measured
     # nearest before (the very sample: float32-equal), aged from that measurement, and the
-    # command the robot site had received by then. The clocks' offset is estimated, so the state
-    # is the robot's when none was stamped within that error of the instant; a command reached
-    # the robot one jittered way (here 34-50 ms, 10th-90th percentile) after the operator site,
-    # so the one at an instant is the estimate's or its neighbour.
+    # command the follower had received by then, from the follower's own receipts (its status
+    # lists when each command reached it). The clocks' offset is estimated, so the state is the
+    # robot's when none was stamped within that error of the instant; the log's own arrival
+    # times are a router hop from the follower's, so a command arriving at an instant can fall
+    # on either side.
     got, local = truth.compare(far_root), truth.compare(near_root)
     assert got.frames == len(t_far) and got.states_equal >= 0.8, got
     assert got.age_err_s < 0.015, got
-    assert got.actions_equal >= 0.5 and got.action_err_rad <= 2 * got.command_step_rad + 1e-6, got
+    assert by_receipt >= 0.8 * n * FPS / 60.0, by_receipt      # frames built before the stop
+    assert got.actions_equal >= 0.85 and got.action_err_rad <= got.command_step_rad + 1e-6, got
     # the robot-site recording by the same measure (arrival: what it heard at its ticks; a state
     # still in flight at a tick is not there yet, so its states are the robot's less often)
     assert local.actions_equal >= 0.8, local

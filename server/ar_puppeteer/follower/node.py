@@ -20,6 +20,7 @@ import logging
 import secrets
 import threading
 import time
+from collections import deque
 from typing import Any, Callable
 
 import zenoh
@@ -50,6 +51,9 @@ from ar_puppeteer.wire.keys import Keys
 log = logging.getLogger("ar_puppeteer.follower")
 MAX_COMMAND_BYTES = 4096
 """A command is ~270 bytes; a larger payload is refused (`payload`) before it is even copied."""
+RECEIPTS_S, MAX_RECEIPTS = 1.5, 128
+"""Published statuses list the commands accepted in the last RECEIPTS_S (at most the newest
+MAX_RECEIPTS): when each reached the follower, for recorders at another site (docs/protocol.md)."""
 
 
 class _RateLimitedLog:
@@ -123,6 +127,7 @@ class FollowerNode:
         self._state_thread: threading.Thread | None = None
         self._status_pub = None
         self.realtime: dict[str, str] = {}      # thread -> scheduling note
+        self._receipts: deque[tuple[int, int]] = deque(maxlen=MAX_RECEIPTS)  # (seq, received ns)
         self.state_gap_max_s = 0.0              # longest interval between two state samples
         self._gap_window = 0.0                  # the same since the last published status
 
@@ -301,6 +306,7 @@ class FollowerNode:
                 cmd = verdict.command
                 self.controller.set_target(cmd.q, cmd.gripper_m, now_s)
                 self.commands_accepted += 1
+                self._receipts.append((cmd.seq, now_ns))
             else:
                 self.rejected[verdict.reason] += 1
                 self.last_reject_reason, self.last_reject_detail = verdict.reason, verdict.detail
@@ -459,6 +465,12 @@ class FollowerNode:
         if self._status_pub is not None:
             st = self.status()
             c = self.controller
+            since = st["t_ns"] - int(RECEIPTS_S * 1e9)
+            with self._lock:
+                got = [r for r in self._receipts if r[1] > since]
+                full = len(got) < MAX_RECEIPTS
+            st["commands_received"] = {"since_ns": since if full else got[0][1] - 1,
+                                       "sender": st["bound_leader"], "seq_ns": [list(r) for r in got]}
             st["state_gap_max_recent_s"] = round(self._gap_window, 4)
             st["tick_gap_max_recent_s"] = round(c.tick_gap_max_s, 4)
             self._gap_window = 0.0

@@ -9,7 +9,9 @@ recorder's owner loop reads them.
 For a recorder at another site than the robot (recorder.py, "robot" timeline) a feed also keeps
 the last few seconds of what it heard, each with its time, and the robot's clock (robot_clock.py,
 fed by a `follower/status` query every `probe_period_s` and by every state's stamp), so a frame
-can be built for an instant in the robot's past: `at(u)`.
+can be built for an instant in the robot's past: `at(u)`. A follower that lists the commands it
+accepted in its published status (receipts.py) says when each reached it; other commands' arrival
+there is estimated as their arrival here plus the one-way delay.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import zenoh
 from ar_puppeteer.core.config import RobotConfig
 from ar_puppeteer.core.state import FollowerState
 from ar_puppeteer.recorder.health import SenderClock
+from ar_puppeteer.recorder.receipts import Receipts
 from ar_puppeteer.recorder.robot_clock import RobotClock
 from ar_puppeteer.transport.link import StateSubscriber
 from ar_puppeteer.transport.liveliness import TokenWatcher
@@ -38,6 +41,7 @@ from ar_puppeteer.wire.keys import Keys
 
 ALL_OF = frozenset({"streaming"})   # a pair's frame flag is set when every arm's is (else: any)
 HISTORY_S = 3.0                     # how far back a feed keeps what it heard (robot timeline)
+MAX_STATUS_BYTES = 65536            # a follower status is ~3-8 kB; larger is not parsed
 
 
 @dataclass(frozen=True)
@@ -64,20 +68,24 @@ class _Latest:
     leader_rejected: int = 0
     follower_token: bool | None = None                 # None: no liveliness seen yet
     # the last HISTORY_S of the same, oldest first (robot timeline): (monotonic arrival, ...)
-    commands_seen: deque = field(default_factory=lambda: deque(maxlen=4096))  # (t, position)
+    commands_seen: deque = field(default_factory=lambda: deque(maxlen=4096))  # (t, pos, sender, seq)
     leaders_seen: deque = field(default_factory=lambda: deque(maxlen=1024))   # (t, status, made)
     tokens_seen: deque = field(default_factory=lambda: deque(maxlen=64))      # (t, present)
 
 
 class View(NamedTuple):
     """What one arm's frame holds at an instant: the state (None: none yet), its age (s), the
-    command and leader status as `_Latest` keeps them (None: none), the follower token."""
+    command position and its age (s) there (None: none), the leader status as `_Latest` keeps
+    it (None: none), the follower token, and whether the follower itself said when the command
+    reached it (False: estimated, or the arrival timeline)."""
 
     state: FollowerState | None
     state_age_s: float
-    command: tuple[np.ndarray, float] | None
+    command: np.ndarray | None
+    command_age_s: float | None
     leader: tuple[dict, float] | None
     follower_token: bool | None
+    command_receipt: bool = False
 
 
 def _newest_at_or_before(items, t: float, at=lambda item: item[0]):
@@ -100,6 +108,7 @@ class ArmFeed:
         self.leader_clock = SenderClock()      # when each leader status was made (health.py)
         self.follower_lost_at = -math.inf      # monotonic time of the last frame judged follower-lost
         self.clock = RobotClock()
+        self.receipts = Receipts(HISTORY_S)
         self._state_lock = threading.Lock()
         self._states_seen: deque[FollowerState] = deque(maxlen=2048)   # oldest first
         self._on_token_change = on_token
@@ -108,6 +117,8 @@ class ArmFeed:
         self.states = StateSubscriber(session, arm.keys, self.n, on_state=self._on_state)
         try:
             if probe_period_s is not None:
+                self._entities.append(session.declare_subscriber(arm.keys.follower_status,
+                                                                 self._on_follower_status))
                 self._probe = RttProbe(session, arm.keys.follower_status, period_s=probe_period_s,
                                        window=16, on_reply=self.clock.add_probe)
             self._entities += [
@@ -133,7 +144,18 @@ class ArmFeed:
             self.latest.command = (pos, now)
             self.latest.commands += 1
             self.latest.command_senders.add(att.sender_hex)
-            _keep(self.latest.commands_seen, (now, pos), now)
+            _keep(self.latest.commands_seen, (now, pos, att.sender_hex, att.seq), now)
+
+    def _on_follower_status(self, sample: zenoh.Sample) -> None:
+        if len(sample.payload) > MAX_STATUS_BYTES:
+            self.receipts.malformed += 1
+            return
+        try:
+            status = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            status = None
+        if isinstance(status, dict):
+            self.receipts.add_status(status)
 
     def _on_state(self, state: FollowerState) -> None:
         self.clock.add_state(state.stamp_ns, time.time_ns())
@@ -167,7 +189,9 @@ class ArmFeed:
         st = self.states.latest()
         with self.latest.lock:
             cmd, leader, token = self.latest.command, self.latest.leader, self.latest.follower_token
-        return View(st, math.nan if st is None else now - st.received_s, cmd, leader, token)
+        return View(st, math.nan if st is None else now - st.received_s,
+                    None if cmd is None else cmd[0], None if cmd is None else now - cmd[1],
+                    leader, token)
 
     def at(self, u: float, one_way_s: float, offset_ns: int) -> View:
         """The robot timeline: what the robot site held at our monotonic instant `u` (the
@@ -184,13 +208,21 @@ class ArmFeed:
         st = st or self.states.latest()
         sent_by = u - one_way_s
         with self.latest.lock:
-            cmd = _newest_at_or_before(self.latest.commands_seen, sent_by)
+            commands = list(self.latest.commands_seen)
             leader = _newest_at_or_before(self.latest.leaders_seen, sent_by)
             token = _newest_at_or_before(self.latest.tokens_seen, u + one_way_s)
+        cmd, cmd_age, receipt = None, None, False
+        shift_ns = robot_ns + int((one_way_s - u) * 1e9)   # our instant + one way -> robot's clock
+        for arrived, pos, sender, seq in reversed(commands):
+            there = self.receipts.received_ns(sender, seq)     # the follower's own word
+            at = there if there is not None else int(arrived * 1e9) + shift_ns
+            if at <= robot_ns:
+                cmd, cmd_age, receipt = pos, (robot_ns - at) / 1e9, there is not None
+                break
+        receipt = receipt and self.receipts.covers(robot_ns)
         age = math.nan if st is None else (robot_ns - st.stamp_ns) / 1e9
-        return View(st, age, None if cmd is None else (cmd[1], cmd[0]),
-                    None if leader is None else (leader[1], leader[2]),
-                    None if token is None else token[1])
+        return View(st, age, cmd, cmd_age, None if leader is None else (leader[1], leader[2]),
+                    None if token is None else token[1], receipt)
 
     def close(self) -> None:
         if self._probe is not None:

@@ -73,7 +73,8 @@ class CameraChannel:
     def open(self, session, keys) -> None:
         from ar_puppeteer.transport.camera import CameraSubscriber
 
-        sub = CameraSubscriber(session, keys, self.name)
+        # 2 s of frames: a recorder on the robot timeline picks them up to 1.5 s late (recorder.py)
+        sub = CameraSubscriber(session, keys, self.name, keep=64)
         self.track = CameraTrack(sub, self.fps, self.width, self.height, self.config, self.stale_after_s)
         info = sub.query_info(timeout_s=0.5)
         if info is None:

@@ -43,7 +43,7 @@ import zenoh
 
 from ar_puppeteer.core.config import RobotConfig
 from ar_puppeteer.inputs.events import check_task_text
-from ar_puppeteer.recorder.arm_feed import ArmFeed, RecordedArm, combine_flags
+from ar_puppeteer.recorder.arm_feed import HISTORY_S, ArmFeed, RecordedArm, combine_flags
 from ar_puppeteer.recorder.channels import Channel
 from ar_puppeteer.recorder.config import (
     RecorderConfig,
@@ -63,6 +63,7 @@ from ar_puppeteer.wire.keys import Keys
 log = logging.getLogger("ar_puppeteer.recorder")
 ARRIVED = "\0arrived_s"    # a control message's arrival (monotonic s), beside its own keys
 BUILD_MARGIN_S = 0.03    # robot timeline: frames are built this much after the states' 95th-percentile lag
+MAX_DELAY_S = 1.5        # robot timeline: frames are never built later than this behind the robot
 
 __all__ = ["Recorder", "RecorderConfig", "dataset_features", "episode_fields", "open_writer",
            "LEADER_FLAGS", "RECORDER_FLAGS", "FLAGS"]
@@ -88,6 +89,8 @@ class _Episode:
     begin_u: float = -float("inf")                     # robot: no frame before this instant
     end_u: float | None = None                         # robot: stop requested; last instant
     offsets_ns: tuple[int, ...] = ()                   # robot: each arm's clock offset, fixed
+    receipt_frames: int = 0                            # robot: arm-frames paired by the follower's receipts
+    next_k: int = 0                                    # robot: the next frame's index
 
 
 class Recorder:
@@ -223,13 +226,14 @@ class Recorder:
             while not self.stop_event.is_set():
                 deadline = t0 + tick * period
                 self._handle_control(tick, deadline)
-                ep = self._episode
-                if ep is not None and ep.end_u is not None and time.monotonic() - ep.delay_s >= ep.end_u:
-                    self._finish()           # robot timeline: the stop has reached the robot site
                 if self._episode is not None:
                     c0 = time.thread_time()
-                    self._sample(tick, deadline, time.monotonic())
+                    now = time.monotonic()
+                    self._sample(tick, deadline, now)
                     self.sample_cpu_s += time.thread_time() - c0
+                    ep = self._episode
+                    if ep.end_u is not None and now - ep.delay_s >= ep.end_u:
+                        self._finish()       # robot timeline: the stop has reached the robot site
                 now = time.monotonic()
                 if now >= next_status or self._status_dirty.is_set():
                     self._status_dirty.clear()
@@ -318,11 +322,15 @@ class Recorder:
         if self._timeline() == "robot":
             ep = self._episode
             ep.timeline = "robot"
+            end = time.monotonic() + 1.5         # whether the follower reports its receipts
+            while not all(f.receipts.settled for f in self.feeds) and time.monotonic() < end:
+                time.sleep(0.01)
             ep.delay_s = self._build_delay_s()
             # one offset per arm for the whole episode: its frames stay 1/fps apart on the
             # robot's clock (a new shortest round trip moves the estimate by a few ms)
             ep.offsets_ns = tuple(f.clock.offset_ns() or 0 for f in self.feeds)
             ep.begin_u = (arrived_s or time.monotonic()) + self._one_way_s()
+            ep.tick0, ep.t_nominal0 = 0, ep.begin_u
         for ch in self.channels:
             ch.episode_started(index, task)
         log.info("episode %d started: %s (%s timeline%s)", index, task, self._episode.timeline,
@@ -349,20 +357,42 @@ class Recorder:
 
     def _build_delay_s(self) -> float:
         """How far behind the robot's present frames are built: the states' measured lag (95th
-        percentile) plus a margin for what the recent ones did not show, at most 1 s."""
+        percentile) plus a margin for what the recent ones did not show; with a follower that
+        reports its command receipts, also until the status covering the instant has arrived
+        (its interval + one way + the margin). At most MAX_DELAY_S."""
         lags = [f.clock.state_lag_s() for f in self.feeds]
-        lag = max((x for x in lags if x is not None), default=self._one_way_s())
-        return min(1.0, max(lag, self._one_way_s()) + BUILD_MARGIN_S)
+        one_way = self._one_way_s()
+        lag = max((x for x in lags if x is not None), default=one_way)
+        delay = max(lag, one_way)
+        for f in self.feeds:
+            interval = f.receipts.interval_s()
+            if interval is not None:
+                delay = max(delay, interval + (f.clock.one_way_s() or 0.0))
+        return min(MAX_DELAY_S, delay + BUILD_MARGIN_S)
 
     def _sample(self, tick: int, deadline: float, now: float) -> None:
         ep = self._episode
-        robot = ep.timeline == "robot"
-        u = now - ep.delay_s                  # the instant this frame describes (our clock)
-        if robot:
-            if u < ep.begin_u:                # the start has not reached the robot site yet
+        if ep.timeline != "robot":
+            self._frame(ep, tick, deadline, now, now, False)
+            return
+        # The robot timeline: frame k is the instant begin_u + k / fps, built once its data is
+        # due (delay_s later) from what the feeds kept; a late loop catches up from there, so
+        # no instant is skipped unless it is older than what is kept.
+        period = 1.0 / self.cfg.fps
+        while True:
+            u = ep.begin_u + ep.next_k * period
+            if u + ep.delay_s > now or (ep.end_u is not None and u >= ep.end_u):
                 return
-            if not ep.times:
-                ep.tick0, ep.t_nominal0 = tick, deadline - ep.delay_s
+            if now - u > HISTORY_S - 0.5:     # gone from the feeds: missed, like a skipped tick
+                ep.next_k = int((now - (HISTORY_S - 0.5) - ep.begin_u) / period) + 1
+                continue
+            self._frame(ep, ep.next_k, u + ep.delay_s, now, u, True)
+            ep.next_k += 1
+
+    def _frame(self, ep: _Episode, tick: int, deadline: float, now: float, u: float,
+               robot: bool) -> None:
+        """One frame for the instant `u` (our monotonic clock; the tick itself on the arrival
+        timeline), built at `now` for a `deadline`."""
         states, actions, ages, per_arm = [], [], [], []
         for i, feed in enumerate(self.feeds):
             n = feed.n
@@ -373,6 +403,7 @@ class Recorder:
             else:
                 view, t_ref = feed.newest(now), now
             st, cmd, leader, token = view.state, view.command, view.leader, view.follower_token
+            ep.receipt_frames += view.command_receipt
             if leader is not None:
                 self._leader_ever = True
             state = np.empty(2 * n + 1)
@@ -382,9 +413,9 @@ class Recorder:
             if ages[-1] > self.judge.state_timeout_s or token is False:
                 feed.follower_lost_at = t_ref
             # nothing commanded: hold
-            actions.append(cmd[0] if cmd is not None else np.append(st.q, st.gripper_m))
+            actions.append(cmd if cmd is not None else np.append(st.q, st.gripper_m))
             per_arm.append(frame_flags(self.judge, now - deadline, 1.0 / self.cfg.fps, ages[-1],
-                                       token, None if cmd is None else t_ref - cmd[1],
+                                       token, view.command_age_s,
                                        None if leader is None else t_ref - leader[1],
                                        None if leader is None else leader[0], self._leader_ever,
                                        leader is not None and leader[1] <= feed.follower_lost_at))
@@ -462,6 +493,10 @@ class Recorder:
             health["rate_threshold_hz"], health["frames_late"], health["frames_stale"],
             health["frames_missed"], "" if health["rate_ok"] else " RATE NOT OK",
             health["largest_gap_s"], health["frames_locked"])
+        if ep.timeline == "robot":
+            log.info("episode %d: robot timeline, %.0f ms behind the robot; %d of %d actions paired "
+                     "by the follower's own receipts, the rest by the estimated one-way delay",
+                     ep.index, ep.delay_s * 1e3, ep.receipt_frames, len(ep.times) * len(self.feeds))
         self._publish_status()
 
     # ---- status
@@ -500,6 +535,7 @@ class Recorder:
             "commands_received": commands, "commands_rejected": rejected, "command_senders": senders,
             "timeline": None if ep is None else ep.timeline,
             "frame_delay_ms": None if ep is None else round(ep.delay_s * 1e3, 1),
+            "actions_by_receipt": None if ep is None else ep.receipt_frames,
             "robot_clock": [f.clock.summary() for f in self.feeds],
         }
         with self._status_lock:
