@@ -8,9 +8,10 @@ end-effector back and forth (6 cm, 0.25 Hz, hand events at 60 Hz, leader at 50 H
 recorders recording the same episode at once: at the robot site (the local recording), at the
 operator site on the robot timeline (`--timeline auto` picks it), and at the operator site dated
 by arrival (`--timeline arrival`: what an operator-site recording was before; the baseline).
-Each dataset is checked against a robot-site log of every state (by stamp) and command (by
-arrival there), frame by frame at the frame's instant (recorder/robot_site_log.py): the share of
-frames holding exactly the robot's state and command, and the largest joint differences.
+Each dataset is checked against a robot-site log of every state (by stamp), every command (by
+the follower's own receipts, and by its arrival at the log) frame by frame at the frame's
+instant (recorder/robot_site_log.py): the share of frames holding exactly the robot's state and
+command, and the largest joint differences.
 Everything runs on this machine: compare rows of one run, with the load average beside them.
 """
 
@@ -101,7 +102,8 @@ def run_cell(robot, shape, drag_s: float, fps: int, tmp: Path) -> list[tuple[str
                 leader.stop()
                 while recs:
                     recs.pop().close()
-            return [(name, truth.compare(cell / f"ds{i}"), clock)
+            return [(name, truth.compare(cell / f"ds{i}", by_follower=True),
+                     truth.compare(cell / f"ds{i}"), clock)
                     for i, (name, _, _) in enumerate(RECORDERS)]
     finally:
         while recs:
@@ -130,7 +132,7 @@ def main() -> int:
     print(f"bench/remote_record.py: drag {args.drag_s:g} s per round trip, {args.fps} fps, hand at "
           f"{EVENT_HZ:g} Hz, leader {RATE_HZ:g} Hz, tls/, jitter +-{args.jitter_ms:g} ms each way; "
           "frames against the robot site's log at each frame's instant")
-    print(f"{'rtt':>4} {'recorder':>25} {'frames':>6} {'state =':>7} {'action =':>8} "
+    print(f"{'rtt':>4} {'recorder':>25} {'frames':>6} {'state =':>7} {'action =':>8} {'(log)':>6} "
           f"{'state err':>9} {'x arr':>6} {'action err':>10} {'x arr':>6} {'cmd step':>8} "
           f"{'rtt est':>7} {'lag est':>7}  load")
     for rtt in (float(r) for r in args.rtts.split(",")):
@@ -138,15 +140,19 @@ def main() -> int:
                         args.fps, tmp)
         base = rows[-1][1]
         load = os.getloadavg()[0]
-        for name, a, clock in rows:
+        for name, a, logged, clock in rows:
             print(f"{rtt:>4g} {name:>25} {a.frames:>6} {a.states_equal:>7.0%} {a.actions_equal:>8.0%} "
+                  f"{logged.actions_equal:>6.0%} "
                   f"{fmt(a.state_err_rad * 1e3, 2, 9)} {fmt(a.state_err_rad / base.state_err_rad, 2, 6)} "
                   f"{fmt(a.action_err_rad * 1e3, 2, 10)} "
                   f"{fmt(a.action_err_rad / base.action_err_rad, 2, 6)} "
                   f"{fmt(a.command_step_rad * 1e3, 2, 8)} {fmt(clock['rtt_ms'], 1)} "
                   f"{fmt(clock['state_lag_ms'], 1)}  {load:.2f}", flush=True)
-    print("state/action err: largest |recorded - robot's| over the arm joints, mrad; 'x arr': ratio "
-          "to the operator-site recording dated by arrival (the baseline, same run)")
+    print("state =: frames holding the state the robot measured nearest before the frame's instant; "
+          "action =: the command the follower says it had received by then (its receipts); (log): "
+          "the command that had reached the robot-site log by then; state/action err: largest "
+          "|recorded - robot's| over the arm joints, mrad; 'x arr': ratio to the operator-site "
+          "recording dated by arrival (the baseline, same run)")
     return 0
 
 

@@ -98,28 +98,35 @@ def test_operator_site_recording_equals_the_robot_site_one(follower_proc, tmp_pa
     far_ep, near_ep = read_episode(far_root, 0), read_episode(near_root, 0)
     t_far, t_near = _absolute_s(far_root), _absolute_s(near_root)
     period = 1.0 / FPS
-    # the same span: first and last frames within a tick (+ the link's jitter) of each other
-    assert abs(t_far[0] - t_near[0]) <= period + 0.015, (t_far[0] - t_near[0])
-    assert abs(t_far[-1] - t_near[-1]) <= period + 0.015, (t_far[-1] - t_near[-1])
+    # the same span: first and last frames within a tick of each other (+ the link's jitter and
+    # the robot-site recorder's own scheduling: it starts at its first tick after the message)
+    assert abs(t_far[0] - t_near[0]) <= period + 0.03, (t_far[0] - t_near[0])
+    assert abs(t_far[-1] - t_near[-1]) <= period + 0.03, (t_far[-1] - t_near[-1])
     assert abs(len(t_far) - len(t_near)) <= 2, (len(t_far), len(t_near))
+    # an exact grid of robot instants: timestamp k / fps is the frame's instant, nothing skipped
+    np.testing.assert_allclose(far_ep["sample.time_s"], far_ep["timestamp"], atol=1e-6)
+    health = read_episodes(far_root)[0]
+    assert health["health/frames_missed"] == 0 and health["health/frames_late"] == 0, health
+    assert health["health/rate_ok"], health
     moved = np.abs(far_ep["action"][:, :7] - far_ep["action"][0, :7]).max()
     assert moved > 0.05, "the drag moved the arm"
 
     # Frame instants on the robot's clock, holding what the robot had then: the state measured
     # nearest before (the very sample: float32-equal), aged from that measurement, and the
-    # command the follower had received by then, from the follower's own receipts (its status
-    # lists when each command reached it). The clocks' offset is estimated, so the state is the
-    # robot's when none was stamped within that error of the instant; the log's own arrival
-    # times are a router hop from the follower's, so a command arriving at an instant can fall
-    # on either side.
-    got, local = truth.compare(far_root), truth.compare(near_root)
+    # command the follower had received by then, as the follower itself lists its receipts. The
+    # clocks' offset is estimated, so the state is the robot's when none was stamped within that
+    # error of the instant.
+    got = truth.compare(far_root, by_follower=True)
     assert got.frames == len(t_far) and got.states_equal >= 0.8, got
     assert got.age_err_s < 0.015, got
     assert by_receipt >= 0.8 * n * FPS / 60.0, by_receipt      # frames built before the stop
-    assert got.actions_equal >= 0.85 and got.action_err_rad <= got.command_step_rad + 1e-6, got
-    # the robot-site recording by the same measure (arrival: what it heard at its ticks; a state
-    # still in flight at a tick is not there yet, so its states are the robot's less often)
-    assert local.actions_equal >= 0.8, local
+    assert got.actions_equal >= 0.97 and got.action_err_rad <= got.command_step_rad + 1e-6, got
+    # Against the log's own arrival times (a subscriber a router hop from the follower, in this
+    # busy process: it hears a command 0.1-0.9 ms after the follower on a quiet machine, more on
+    # a loaded one), the operator-site recording and the robot-site one (arrival: what it heard
+    # at its ticks; a state still in flight at a tick is not there yet) agree as often.
+    logged, local = truth.compare(far_root), truth.compare(near_root)
+    assert logged.actions_equal >= 0.8 and local.actions_equal >= 0.8, (logged, local)
     steps = got.command_step_rad
 
     # Operator site against robot site, frame by frame at the nearest instant (at most half a
@@ -144,7 +151,8 @@ def test_operator_site_recording_equals_the_robot_site_one(follower_proc, tmp_pa
     np.testing.assert_allclose(lead_far, lead_near, atol=max(2e-3, 0.2 * np.abs(lead_near).max()))
     print(f"\noperator vs robot site: max |state| {d_state:.5f} rad, max |action| {d_action:.5f} rad, "
           f"nearest-frame dt max {dt.max() * 1e3:.1f} ms, frames {len(t_far)}/{len(t_near)}\n"
-          f"against the robot site's log: operator site {got}\nrobot site {local}")
+          f"against the follower's receipts: operator site {got}\nagainst the log's arrivals: "
+          f"operator site {logged}\nrobot site {local}")
     assert not far_ep["flags.state_stale"].any() and not far_ep["flags.locked"].any()
     assert np.array_equal(far_ep["flags.command_stale"][2:-2], near_ep["flags.command_stale"][j][2:-2]) \
         or far_ep["flags.command_stale"].mean() < 0.1

@@ -359,15 +359,15 @@ class Recorder:
         """How far behind the robot's present frames are built: the states' measured lag (95th
         percentile) plus a margin for what the recent ones did not show; with a follower that
         reports its command receipts, also until the status covering the instant has arrived
-        (its interval + one way + the margin). At most MAX_DELAY_S."""
+        (its interval + the states' lag + twice the margin). At most MAX_DELAY_S."""
         lags = [f.clock.state_lag_s() for f in self.feeds]
         one_way = self._one_way_s()
         lag = max((x for x in lags if x is not None), default=one_way)
         delay = max(lag, one_way)
         for f in self.feeds:
             interval = f.receipts.interval_s()
-            if interval is not None:
-                delay = max(delay, interval + (f.clock.one_way_s() or 0.0))
+            if interval is not None:     # a status is larger than a state: its own lag's margin
+                delay = max(delay, interval + lag + BUILD_MARGIN_S)
         return min(MAX_DELAY_S, delay + BUILD_MARGIN_S)
 
     def _sample(self, tick: int, deadline: float, now: float) -> None:
@@ -414,7 +414,8 @@ class Recorder:
                 feed.follower_lost_at = t_ref
             # nothing commanded: hold
             actions.append(cmd if cmd is not None else np.append(st.q, st.gripper_m))
-            per_arm.append(frame_flags(self.judge, now - deadline, 1.0 / self.cfg.fps, ages[-1],
+            per_arm.append(frame_flags(self.judge, 0.0 if robot else now - deadline,
+                                       1.0 / self.cfg.fps, ages[-1],
                                        token, view.command_age_s,
                                        None if leader is None else t_ref - leader[1],
                                        None if leader is None else leader[0], self._leader_ever,
@@ -428,7 +429,8 @@ class Recorder:
             ep.start_unix_s = time.time() - (time.monotonic() - u) + offset_s
         ep.ticks.append(tick)
         ep.times.append(u)
-        ep.late.append(max(0.0, now - deadline))
+        # on the robot timeline the frame is its instant's whatever the build time: never late
+        ep.late.append(0.0 if robot else max(0.0, now - deadline))
         ep.state_age.append(state_age)
         ep.state.append(state)
         ep.action.append(action)

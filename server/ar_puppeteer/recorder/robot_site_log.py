@@ -4,7 +4,10 @@ command with the time it reached the robot site's router, logged by a session th
 `RobotSiteLog.compare(root)` reads episode 0 of a dataset and, for each frame, looks up the state
 the robot had measured by the frame's instant (its robot-clock time: `health/start_unix_s` plus
 `sample.time_s`) and the command the robot site had received by then: how many frames hold
-exactly those, and by how much the others differ. tests/test_remote_record.py and
+exactly those, and by how much the others differ. With `by_follower` the command is the one
+the follower itself says it had received by then (its published receipts): the log, a
+subscriber one router hop from the follower, hears each command a little after the follower
+does (0.1-0.9 ms on a quiet machine, up to tens of ms on a loaded one). tests/test_remote_record.py and
 bench/remote_record.py use it; run at the robot site it needs the sites' clocks to agree only as
 well as the recording itself assumes.
 """
@@ -12,6 +15,7 @@ well as the recording itself assumes.
 from __future__ import annotations
 
 import bisect
+import json
 import threading
 import time
 from dataclasses import dataclass
@@ -19,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ar_puppeteer.recorder.dataset import read_episode, read_episodes
+from ar_puppeteer.recorder.receipts import Receipts
 from ar_puppeteer.wire import joint_state
 from ar_puppeteer.wire.attachment import Attachment, AttachmentError
 
@@ -42,8 +47,11 @@ class RobotSiteLog:
         self._lock = threading.Lock()
         self.states: list[tuple[int, np.ndarray]] = []     # (stamp ns, [q, qdot, gripper])
         self.commands: list[tuple[int, np.ndarray]] = []   # (arrival wall ns, position)
+        self.command_ids: list[tuple[str, int]] = []       # (sender hex, seq) of each command
+        self.receipts = Receipts(keep_s=3600.0)            # what the follower says it received
         self._subs = [session.declare_subscriber(keys.state, self._state),
-                      session.declare_subscriber(keys.command, self._command)]
+                      session.declare_subscriber(keys.command, self._command),
+                      session.declare_subscriber(keys.follower_status, self._status)]
 
     def _state(self, sample) -> None:
         try:
@@ -59,20 +67,41 @@ class RobotSiteLog:
     def _command(self, sample) -> None:
         now = time.time_ns()
         try:
+            att = Attachment.decode(None if sample.attachment is None else sample.attachment.to_bytes())
             pos = joint_state.decode(sample.payload.to_bytes()).position
-        except joint_state.DecodeError:
+        except (AttachmentError, joint_state.DecodeError):
             return
         with self._lock:
             self.commands.append((now, pos.copy()))
+            self.command_ids.append((att.sender_hex, att.seq))
+
+    def _status(self, sample) -> None:
+        try:
+            status = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        if isinstance(status, dict):
+            self.receipts.add_status(status)
+
+    def follower_commands(self) -> list[tuple[int, np.ndarray]]:
+        """The commands the follower listed as accepted, by its own reception time (ns)."""
+        with self._lock:
+            pairs = list(zip(self.command_ids, self.commands))
+        out = [(self.receipts.received_ns(*ident), pos) for ident, (_, pos) in pairs]
+        return sorted(((t, p) for t, p in out if t is not None), key=lambda x: x[0])
 
     @staticmethod
     def _at(items: list, t_ns: int):
         i = bisect.bisect_right([t for t, _ in items], t_ns) - 1
         return items[max(i, 0)]
 
-    def compare(self, root, episode: int = 0) -> Agreement:
+    def compare(self, root, episode: int = 0, by_follower: bool = False) -> Agreement:
+        """`by_follower`: the command at an instant is the newest the follower says it had
+        received by then (its receipts) instead of the newest that had reached this log."""
         with self._lock:
             states, commands = list(self.states), list(self.commands)
+        if by_follower:
+            commands = self.follower_commands()
         ep = read_episode(root, episode)
         t = read_episodes(root)[episode]["health/start_unix_s"] + ep["sample.time_s"] - ep["sample.time_s"][0]
         n = self.n
