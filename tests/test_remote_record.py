@@ -69,12 +69,13 @@ def test_operator_site_recording_equals_the_robot_site_one(follower_proc, tmp_pa
             wait_until(lambda: far.status()["follower_present"] and near.status()["follower_present"]
                        and (far.status()["robot_clock"][0]["rtt_ms"] or 0) > 0, 10.0,
                        "both recorders hear the follower")
-            start = pin.SE3(np.eye(3), np.array(leader.status().ee.position))
-            send(start)
-            wait_until(lambda: leader.status().sphere == "GRASPED", 5.0, "GRASPED across the relay")
             op.put(fp.keys.recorder_control, '{"cmd": "start", "task": "drag across the link"}')
             wait_until(lambda: far.status()["recording"] and near.status()["recording"], 5.0,
                        "both recording")
+            # grasped only now: a held grasp without input for a while faults (leader/teleop)
+            start = pin.SE3(np.eye(3), np.array(leader.status().ee.position))
+            send(start)
+            wait_until(lambda: leader.status().sphere == "GRASPED", 5.0, "GRASPED across the relay")
             assert far.status()["timeline"] == "robot" and near.status()["timeline"] == "arrival"
             n = 150                                          # 2.5 s at 60 Hz, 8 cm, smooth ends
             for k in range(n + 1):

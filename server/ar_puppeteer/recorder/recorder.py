@@ -63,6 +63,7 @@ from ar_puppeteer.wire.keys import Keys
 log = logging.getLogger("ar_puppeteer.recorder")
 ARRIVED = "\0arrived_s"    # a control message's arrival (monotonic s), beside its own keys
 BUILD_MARGIN_S = 0.03    # robot timeline: frames are built this much after the states' 95th-percentile lag
+AUTO_PROBES = 3          # auto: round trips measured before the timeline is chosen
 MAX_DELAY_S = 1.5        # robot timeline: frames are never built later than this behind the robot
 
 __all__ = ["Recorder", "RecorderConfig", "dataset_features", "episode_fields", "open_writer",
@@ -342,15 +343,20 @@ class Recorder:
     def _timeline(self) -> str:
         """This episode's timeline: the configured one, or for auto, robot when the shortest
         recent round trip to any arm's follower reaches `remote_rtt_s` (the shortest, so that a
-        loaded machine's queuing cannot make a local follower look far; a first measurement is
-        waited for, up to 1 s)."""
+        loaded machine's queuing cannot make a local follower look far). Every arm that once
+        answered faster is local: arrival at once (a local episode starts on its tick). Else up
+        to AUTO_PROBES round trips are waited for (at most 1.5 s, right after the recorder
+        started; the robot timeline's first frame is dated by the start's arrival all the same)."""
         if self.cfg.timeline != "auto":
             return self.cfg.timeline
-        end = time.monotonic() + 1.0
-        while not all(f.clock.known for f in self.feeds) and time.monotonic() < end:
+        thr, end = self.cfg.remote_rtt_s, time.monotonic() + 1.5
+        while True:
+            rtts = [f.clock.min_rtt_s() for f in self.feeds]
+            if all(r is not None and r < thr for r in rtts):
+                return "arrival"
+            if all(f.clock.probes >= AUTO_PROBES for f in self.feeds) or time.monotonic() >= end:
+                return "robot" if any(r is not None and r >= thr for r in rtts) else "arrival"
             time.sleep(0.01)
-        rtts = [f.clock.min_rtt_s() for f in self.feeds]
-        return "robot" if any(r is not None and r >= self.cfg.remote_rtt_s for r in rtts) else "arrival"
 
     def _one_way_s(self) -> float:
         return max((f.clock.one_way_s() or 0.0) for f in self.feeds)

@@ -55,6 +55,12 @@ class RobotClock:
         with self._lock:
             return bool(self._probes)
 
+    @property
+    def probes(self) -> int:
+        """Round trips in the window."""
+        with self._lock:
+            return len(self._probes)
+
     def offset_ns(self) -> int | None:
         """Robot wall clock minus ours (ns), from the shortest round trip in the window."""
         with self._lock:
