@@ -104,3 +104,12 @@ def test_at_takes_states_by_stamp_and_commands_by_receipt_or_by_arrival_plus_one
     np.testing.assert_allclose(v.command[:7], 0.7)
     v = f.at(mono_of(to_wall(arrived[0]) - 1 * MS), one_way, 0)   # before any: nothing to pair
     assert v.command is None and v.command_age_s is None
+
+
+def test_a_timeline_that_is_not_one_of_the_three_is_refused_with_the_choices(tmp_path):
+    from ar_puppeteer.core.errors import ConfigError
+    from ar_puppeteer.recorder.config import RecorderConfig, open_writer
+
+    with pytest.raises(ConfigError, match="not one of auto, arrival, robot"):
+        open_writer(load_robot("panda"), RecorderConfig(root=tmp_path / "ds", timeline="sideways"))
+    assert not (tmp_path / "ds").exists()
