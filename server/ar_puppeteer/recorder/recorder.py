@@ -11,6 +11,21 @@ is that nominal time (LeRobot's contract: k / fps); `sample.time_s` is when it w
 sampled, on the same origin, and `sample.state_age_s` how old the follower state was then. A tick
 missed entirely (the process was not scheduled) is skipped, not back-filled with copies, and
 counted (`frames_missed`). What each frame can be trusted for is judged here alone: health.py.
+
+Two timelines (`RecorderConfig.timeline`, chosen per episode at its start):
+- **arrival**: a frame holds the newest of everything as it arrived here at the tick. At the
+  robot site that is what the robot had: the local recording.
+- **robot**: a frame describes the robot's instant `u = tick - delay_s` (in our clock; the
+  robot's clock is `u + offset`, robot_clock.py): the state the robot measured by then (by its
+  stamp) and the command, leader status and token the robot site had by then
+  (`ArmFeed.at`). `delay_s` is fixed at the episode start from the measured state lag, so the
+  newest data has arrived when the frame is built. The first frame is the instant the start
+  message reached the robot site (one way after it reached us), the last the instant the stop
+  did, so the frames span what a recorder at the robot site, started by the same messages,
+  records. `timestamp` keeps LeRobot's k / fps; `sample.time_s` and `health/start_unix_s` are on
+  the robot's clock.
+- **auto** (default): robot when the measured round trip to the follower is at least
+  `remote_rtt_s` (10 ms), else arrival; a local recording is unchanged.
 """
 
 from __future__ import annotations
@@ -28,9 +43,15 @@ import zenoh
 
 from ar_puppeteer.core.config import RobotConfig
 from ar_puppeteer.inputs.events import check_task_text
-from ar_puppeteer.recorder.arm_feed import ArmFeed, RecordedArm, combine_flags
+from ar_puppeteer.recorder.arm_feed import HISTORY_S, ArmFeed, RecordedArm, combine_flags
 from ar_puppeteer.recorder.channels import Channel
-from ar_puppeteer.recorder.config import RecorderConfig, dataset_features, episode_fields, open_writer
+from ar_puppeteer.recorder.config import (
+    RecorderConfig,
+    check_timeline,
+    dataset_features,
+    episode_fields,
+    open_writer,
+)
 from ar_puppeteer.recorder.dataset import DatasetWriter
 from ar_puppeteer.recorder.health import FLAGS, LEADER_FLAGS, RECORDER_FLAGS, Judgement
 from ar_puppeteer.recorder.health import episode_health, frame_flags
@@ -40,6 +61,10 @@ from ar_puppeteer.wire import PROTOCOL_VERSION
 from ar_puppeteer.wire.keys import Keys
 
 log = logging.getLogger("ar_puppeteer.recorder")
+ARRIVED = "\0arrived_s"    # a control message's arrival (monotonic s), beside its own keys
+BUILD_MARGIN_S = 0.03    # robot timeline: frames are built this much after the states' 95th-percentile lag
+AUTO_PROBES = 3          # auto: round trips measured before the timeline is chosen
+MAX_DELAY_S = 1.5        # robot timeline: frames are never built later than this behind the robot
 
 __all__ = ["Recorder", "RecorderConfig", "dataset_features", "episode_fields", "open_writer",
            "LEADER_FLAGS", "RECORDER_FLAGS", "FLAGS"]
@@ -60,6 +85,13 @@ class _Episode:
     action: list[np.ndarray] = field(default_factory=list)
     flags: list[tuple[bool, ...]] = field(default_factory=list)
     extra: dict[str, list] = field(default_factory=dict)
+    timeline: str = "arrival"                          # or "robot" (module docstring)
+    delay_s: float = 0.0                               # robot: frame instant = tick - delay_s
+    begin_u: float = -float("inf")                     # robot: no frame before this instant
+    end_u: float | None = None                         # robot: stop requested; last instant
+    offsets_ns: tuple[int, ...] = ()                   # robot: each arm's clock offset, fixed
+    receipt_frames: int = 0                            # robot: arm-frames paired by the follower's receipts
+    next_k: int = 0                                    # robot: the next frame's index
 
 
 class Recorder:
@@ -71,6 +103,7 @@ class Recorder:
         """`arms`: a bimanual recording, one `RecordedArm` per arm in column order (each on its
         own keys, and its own session if it has one); `keys` and `robot` are then the first
         arm's, where control and status are served too (every arm's keys serve them)."""
+        check_timeline(cfg)
         self.session, self.keys, self.robot, self.cfg = session, keys, robot, cfg
         self.channels = list(channels)
         self.arms = tuple(arms) if arms else (RecordedArm("", keys, robot),)
@@ -100,7 +133,8 @@ class Recorder:
             self._status_pubs = []
             for arm in self.arms:
                 s = arm.session or session
-                self.feeds.append(ArmFeed(s, arm, self._status_dirty.set))
+                self.feeds.append(ArmFeed(s, arm, self._status_dirty.set, probe_period_s=None
+                                          if cfg.timeline == "arrival" else 0.5))
                 pub = s.declare_publisher(arm.keys.recorder_status)
                 self._status_pubs.append(pub)
                 self._entities += [
@@ -127,7 +161,9 @@ class Recorder:
             msg = json.loads(sample.payload.to_bytes())
         except ValueError:
             msg = None
-        self._control.put(msg if isinstance(msg, dict) else {"cmd": None, "raw": True})
+        msg = msg if isinstance(msg, dict) else {"cmd": None, "raw": True}
+        msg[ARRIVED] = time.monotonic()      # the robot timeline counts from the arrival
+        self._control.put(msg)
 
     def _on_status_query(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, json.dumps(self.status()))   # whichever arm's key
@@ -193,8 +229,12 @@ class Recorder:
                 self._handle_control(tick, deadline)
                 if self._episode is not None:
                     c0 = time.thread_time()
-                    self._sample(tick, deadline, time.monotonic())
+                    now = time.monotonic()
+                    self._sample(tick, deadline, now)
                     self.sample_cpu_s += time.thread_time() - c0
+                    ep = self._episode
+                    if ep.end_u is not None and now - ep.delay_s >= ep.end_u:
+                        self._finish()       # robot timeline: the stop has reached the robot site
                 now = time.monotonic()
                 if now >= next_status or self._status_dirty.is_set():
                     self._status_dirty.clear()
@@ -216,13 +256,18 @@ class Recorder:
                 msg = self._control.get_nowait()
             except queue.Empty:
                 return
+            arrived = msg.pop(ARRIVED, None)
             cmd = msg.get("cmd")
             if cmd == "start":
                 task = msg.get("task")
-                self._start(tick, deadline, task if isinstance(task, str) and task.strip() else "")
+                self._start(tick, deadline, task if isinstance(task, str) and task.strip() else "",
+                            arrived)
             elif cmd == "stop":
-                if self._episode is None:
+                if self._episode is None or self._episode.end_u is not None:
                     self._error("stop: no episode is being recorded")
+                elif self._episode.timeline == "robot":   # record on until the robot site's stop
+                    self.last_error = None
+                    self._episode.end_u = (arrived or time.monotonic()) + self._one_way_s()
                 else:
                     self.last_error = None
                     self._finish()
@@ -244,7 +289,9 @@ class Recorder:
         self.last_error = text
         self._publish_status()
 
-    def _start(self, tick: int, deadline: float, task: str) -> None:
+    def _start(self, tick: int, deadline: float, task: str, arrived_s: float | None = None) -> None:
+        if self._episode is not None and self._episode.end_u is not None:
+            self._finish()                   # a pending robot-timeline stop: end it here
         if self._episode is not None:
             self._error(f"start: episode {self._episode.index} is already recording; send stop first")
             return
@@ -273,51 +320,136 @@ class Recorder:
         self.last_error = None
         index = self.saver.next_index()
         self._episode = _Episode(index=index, task=task, tick0=tick, t_nominal0=deadline)
+        if self._timeline() == "robot":
+            ep = self._episode
+            ep.timeline = "robot"
+            end = time.monotonic() + 1.5         # whether the follower reports its receipts
+            while not all(f.receipts.settled for f in self.feeds) and time.monotonic() < end:
+                time.sleep(0.01)
+            ep.delay_s = self._build_delay_s()
+            # one offset per arm for the whole episode: its frames stay 1/fps apart on the
+            # robot's clock (a new shortest round trip moves the estimate by a few ms)
+            ep.offsets_ns = tuple(f.clock.offset_ns() or 0 for f in self.feeds)
+            ep.begin_u = (arrived_s or time.monotonic()) + self._one_way_s()
+            ep.tick0, ep.t_nominal0 = 0, ep.begin_u
         for ch in self.channels:
             ch.episode_started(index, task)
-        log.info("episode %d started: %s", index, task)
+        log.info("episode %d started: %s (%s timeline%s)", index, task, self._episode.timeline,
+                 f", frames {self._episode.delay_s * 1e3:.0f} ms behind the robot"
+                 if self._episode.timeline == "robot" else "")
         self._publish_status()
+
+    # ---- the robot timeline
+    def _timeline(self) -> str:
+        """This episode's timeline: the configured one, or for auto, robot when the shortest
+        recent round trip to any arm's follower reaches `remote_rtt_s` (the shortest, so that a
+        loaded machine's queuing cannot make a local follower look far). Every arm that once
+        answered faster is local: arrival at once (a local episode starts on its tick). Else up
+        to AUTO_PROBES round trips are waited for (at most 1.5 s, right after the recorder
+        started; the robot timeline's first frame is dated by the start's arrival all the same)."""
+        if self.cfg.timeline != "auto":
+            return self.cfg.timeline
+        thr, end = self.cfg.remote_rtt_s, time.monotonic() + 1.5
+        while True:
+            rtts = [f.clock.min_rtt_s() for f in self.feeds]
+            if all(r is not None and r < thr for r in rtts):
+                return "arrival"
+            if all(f.clock.probes >= AUTO_PROBES for f in self.feeds) or time.monotonic() >= end:
+                return "robot" if any(r is not None and r >= thr for r in rtts) else "arrival"
+            time.sleep(0.01)
+
+    def _one_way_s(self) -> float:
+        return max((f.clock.one_way_s() or 0.0) for f in self.feeds)
+
+    def _build_delay_s(self) -> float:
+        """How far behind the robot's present frames are built: the states' measured lag (95th
+        percentile) plus a margin for what the recent ones did not show; with a follower that
+        reports its command receipts, also until the status covering the instant has arrived
+        (its interval + the states' lag + twice the margin). At most MAX_DELAY_S."""
+        lags = [f.clock.state_lag_s() for f in self.feeds]
+        one_way = self._one_way_s()
+        lag = max((x for x in lags if x is not None), default=one_way)
+        delay = max(lag, one_way)
+        for f in self.feeds:
+            interval = f.receipts.interval_s()
+            if interval is not None:     # a status is larger than a state: its own lag's margin
+                delay = max(delay, interval + lag + BUILD_MARGIN_S)
+        return min(MAX_DELAY_S, delay + BUILD_MARGIN_S)
 
     def _sample(self, tick: int, deadline: float, now: float) -> None:
         ep = self._episode
+        if ep.timeline != "robot":
+            self._frame(ep, tick, deadline, now, now, False)
+            return
+        # The robot timeline: frame k is the instant begin_u + k / fps, built once its data is
+        # due (delay_s later) from what the feeds kept; a late loop catches up from there, so
+        # no instant is skipped unless it is older than what is kept.
+        period = 1.0 / self.cfg.fps
+        while True:
+            u = ep.begin_u + ep.next_k * period
+            if u + ep.delay_s > now or (ep.end_u is not None and u >= ep.end_u):
+                return
+            if now - u > HISTORY_S - 0.5:     # gone from the feeds: missed, like a skipped tick
+                ep.next_k = int((now - (HISTORY_S - 0.5) - ep.begin_u) / period) + 1
+                continue
+            self._frame(ep, ep.next_k, u + ep.delay_s, now, u, True)
+            ep.next_k += 1
+
+    def _frame(self, ep: _Episode, tick: int, deadline: float, now: float, u: float,
+               robot: bool) -> None:
+        """One frame for the instant `u` (our monotonic clock; the tick itself on the arrival
+        timeline), built at `now` for a `deadline`."""
         states, actions, ages, per_arm = [], [], [], []
-        for feed in self.feeds:
+        for i, feed in enumerate(self.feeds):
             n = feed.n
-            st = feed.states.latest()
-            with feed.latest.lock:
-                cmd, leader = feed.latest.command, feed.latest.leader
-                token = feed.latest.follower_token
+            if robot:
+                one_way = feed.clock.one_way_s() or 0.0
+                view = feed.at(u, one_way, ep.offsets_ns[i])
+                t_ref = u - one_way           # when what the robot site had by u reached us
+            else:
+                view, t_ref = feed.newest(now), now
+            st, cmd, leader, token = view.state, view.command, view.leader, view.follower_token
+            ep.receipt_frames += view.command_receipt
             if leader is not None:
                 self._leader_ever = True
             state = np.empty(2 * n + 1)
             state[:n], state[n:2 * n], state[2 * n] = st.q, st.qdot, st.gripper_m
             states.append(state)
-            ages.append(now - st.received_s)
+            ages.append(view.state_age_s)
             if ages[-1] > self.judge.state_timeout_s or token is False:
-                feed.follower_lost_at = now
+                feed.follower_lost_at = t_ref
             # nothing commanded: hold
-            actions.append(cmd[0] if cmd is not None else np.append(st.q, st.gripper_m))
-            per_arm.append(frame_flags(self.judge, now - deadline, 1.0 / self.cfg.fps, ages[-1],
-                                       token, None if cmd is None else now - cmd[1],
-                                       None if leader is None else now - leader[1],
+            actions.append(cmd if cmd is not None else np.append(st.q, st.gripper_m))
+            per_arm.append(frame_flags(self.judge, 0.0 if robot else now - deadline,
+                                       1.0 / self.cfg.fps, ages[-1],
+                                       token, view.command_age_s,
+                                       None if leader is None else t_ref - leader[1],
                                        None if leader is None else leader[0], self._leader_ever,
                                        leader is not None and leader[1] <= feed.follower_lost_at))
         state = states[0] if len(states) == 1 else np.concatenate(states)
         action = actions[0] if len(actions) == 1 else np.concatenate(actions)
         state_age = max(ages)
         flags = combine_flags(per_arm, FLAGS)
+        offset_s = ep.offsets_ns[0] / 1e9 if robot else 0.0
         if not ep.times:
-            ep.start_unix_s = time.time() - (time.monotonic() - now)
+            ep.start_unix_s = time.time() - (time.monotonic() - u) + offset_s
         ep.ticks.append(tick)
-        ep.times.append(now)
-        ep.late.append(max(0.0, now - deadline))
+        ep.times.append(u)
+        # on the robot timeline the frame is its instant's whatever the build time: never late
+        ep.late.append(0.0 if robot else max(0.0, now - deadline))
         ep.state_age.append(state_age)
         ep.state.append(state)
         ep.action.append(action)
         ep.flags.append(flags)
+        robot_wall_ns = time.time_ns() - int((time.monotonic() - u - offset_s) * 1e9)
         for ch in self.channels:
             sample_tick = getattr(ch, "sample_tick", None)    # channels that need the tick (video)
-            values = sample_tick(tick - ep.tick0, now) if sample_tick else ch.sample(now)
+            if sample_tick is None:
+                values = ch.sample(u)
+            elif robot:                        # images by their capture stamps (robot clock)
+                values = sample_tick(tick - ep.tick0, u, robot_wall_ns=robot_wall_ns)
+            else:
+                values = sample_tick(tick - ep.tick0, u)
             for name, value in values.items():
                 ep.extra.setdefault(name, []).append(value)
 
@@ -369,6 +501,10 @@ class Recorder:
             health["rate_threshold_hz"], health["frames_late"], health["frames_stale"],
             health["frames_missed"], "" if health["rate_ok"] else " RATE NOT OK",
             health["largest_gap_s"], health["frames_locked"])
+        if ep.timeline == "robot":
+            log.info("episode %d: robot timeline, %.0f ms behind the robot; %d of %d actions paired "
+                     "by the follower's own receipts, the rest by the estimated one-way delay",
+                     ep.index, ep.delay_s * 1e3, ep.receipt_frames, len(ep.times) * len(self.feeds))
         self._publish_status()
 
     # ---- status
@@ -405,6 +541,10 @@ class Recorder:
             "follower_present": present,
             "follower_token": token,
             "commands_received": commands, "commands_rejected": rejected, "command_senders": senders,
+            "timeline": None if ep is None else ep.timeline,
+            "frame_delay_ms": None if ep is None else round(ep.delay_s * 1e3, 1),
+            "actions_by_receipt": None if ep is None else ep.receipt_frames,
+            "robot_clock": [f.clock.summary() for f in self.feeds],
         }
         with self._status_lock:
             self._status = status
