@@ -9,7 +9,9 @@ scene TOML (urdf/scenes/rice.toml).
 - **The tool** is a few boxes fixed to the robot's end-effector body, as if gripped for the
   whole scene (a weld is steadier than a simulated grasp and costs nothing). Its parts collide
   with the scene like the robot's own geoms, and the follower publishes each part's pose as an
-  object pose, so both views draw it with the arm.
+  object pose, so both views draw it with the arm. The scene draws the tool in a *grip frame*
+  (origin where it is held, +z along the handle out of the hand, y across the grip); each robot
+  says where that frame lies in its end-effector frame (`tool_mount`), so one spoon fits every arm.
 
 Grain contacts dominate the step cost (each grain rests on ~4 neighbours), so a granular scene
 uses few, large grains and cheap contact options (docs/simulation.md, "Rice scooping").
@@ -25,7 +27,9 @@ import numpy as np
 import tomllib
 
 from ar_puppeteer.core.errors import ConfigError
+from ar_puppeteer.core.config import RobotConfig
 from ar_puppeteer.follower.mujoco.scene import Body, Scene, _body, _get, _num, _nums
+from ar_puppeteer.follower.mujoco.scene_fit import load_workspace
 
 
 @dataclass(frozen=True)
@@ -45,6 +49,62 @@ class GranuleConfig:
 class ToolPart:
     body: Body                          # shape, size, rgba; position_m/yaw_rad in the EE frame
     pitch_rad: float = 0.0              # rotation about the EE frame's y axis (after yaw)
+
+
+@dataclass(frozen=True)
+class ToolMount:
+    """Where a robot holds a tool: the grip frame in its end-effector frame."""
+
+    origin_m: tuple[float, float, float]      # where the tool is held, EE frame
+    rotation: tuple[tuple[float, ...], ...]   # 3x3, columns: the grip frame's x, y, z in the EE frame
+
+
+def _unit(value, where: str) -> np.ndarray:
+    if not (isinstance(value, list) and len(value) == 3 and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            for v in value)) or not np.linalg.norm(value) > 0:
+        raise ConfigError(f"{where}: expected 3 numbers, a non-zero axis of the end-effector "
+                          f"frame, got {value!r}")
+    return np.asarray(value, float) / np.linalg.norm(value)
+
+
+def tool_mount(config: RobotConfig) -> ToolMount:
+    """How `config`'s arm holds a scene's tool, from what its TOML already says about grasping
+    (`[mujoco.workspace]`): held at `grasp_point_m`, the handle along `approach_axis`, across
+    the jaws' `closing_axis`. An arm without jaws names the across axis in `[mujoco.tool]`
+    (`across_axis`); `[mujoco.tool]` may also override `origin_m`. Raises an actionable
+    ConfigError when the TOML does not say enough to hold a tool."""
+    name = config.toml_path.name
+    ws = load_workspace(config)
+    raw = tomllib.loads(config.toml_path.read_text()).get("mujoco", {}).get("tool", {})
+    where = f"{name}[mujoco.tool]"
+    unknown = sorted(set(raw) - {"origin_m", "across_axis"})
+    if unknown:
+        raise ConfigError(f"{where}: unknown keys {unknown}; valid: ['across_axis', 'origin_m']")
+    if ws is None:
+        raise ConfigError(f"{name}: a scene with a hand-held tool needs [mujoco.workspace] "
+                          "(approach_axis, grasp_point_m, closing_axis or [mujoco.tool] "
+                          "across_axis) to know how the arm holds it; see urdf/panda.toml")
+    z = np.asarray(ws.approach_axis, float)
+    if "across_axis" in raw:
+        y = _unit(raw["across_axis"], f"{where}.across_axis")
+    elif ws.closing_axis is not None:
+        y = np.asarray(ws.closing_axis, float)
+    else:
+        raise ConfigError(f"{name}: the arm has no jaws to say how a hand-held tool is turned: "
+                          "add [mujoco.tool] across_axis = [x, y, z] (an end-effector axis "
+                          "orthogonal to [mujoco.workspace].approach_axis); see urdf/ur5.toml")
+    if abs(float(y @ z)) > 1e-6:
+        raise ConfigError(f"{where}.across_axis {y.tolist()} must be orthogonal to "
+                          f"[mujoco.workspace].approach_axis {z.tolist()}")
+    origin = raw.get("origin_m", list(ws.grasp_point_m))
+    if not (isinstance(origin, list) and len(origin) == 3 and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            for v in origin)):
+        raise ConfigError(f"{where}.origin_m: expected 3 numbers (m, end-effector frame), "
+                          f"got {origin!r}")
+    rot = np.column_stack([np.cross(y, z), y, z])
+    return ToolMount(tuple(float(v) for v in origin), tuple(tuple(r) for r in rot.tolist()))
 
 
 @dataclass(frozen=True)
@@ -89,21 +149,32 @@ def load_extras(scene: Scene) -> Extras:
     return Extras(granules, tuple(tool))
 
 
-def _part_quat(part: ToolPart) -> list[float]:
+def part_pose(part: ToolPart, mount: ToolMount) -> tuple[list[float], list[float]]:
+    """A tool part's position and wxyz quaternion in the EE frame (the scene gives them in the
+    grip frame)."""
     q = np.zeros(4)
     mujoco.mju_euler2Quat(q, [0.0, part.pitch_rad, part.body.yaw_rad], "xyz")
-    return q.tolist()
+    rot = np.asarray(mount.rotation)
+    if np.array_equal(rot, np.eye(3)) and not any(mount.origin_m):
+        return list(part.body.position_m), q.tolist()      # the grip frame is the EE frame
+    qm, out = np.zeros(4), np.zeros(4)
+    mujoco.mju_mat2Quat(qm, rot.ravel())
+    mujoco.mju_mulQuat(out, qm, q)
+    pos = np.asarray(mount.origin_m) + rot @ np.asarray(part.body.position_m)
+    return pos.tolist(), out.tolist()
 
 
-def add_to_spec(spec: mujoco.MjSpec, scene: Scene, extras: Extras, ee_body: str,
+def add_to_spec(spec: mujoco.MjSpec, scene: Scene, extras: Extras, config: RobotConfig,
                 robot_contype: int, robot_conaffinity: int, scene_contype: int,
                 scene_conaffinity: int, shape, contact) -> None:
     """The grains (free bodies `grain_<i>`, added last so their qpos is one block) and the tool
-    parts (geoms on the EE body)."""
-    ee = spec.body(ee_body)
+    parts (geoms on the EE body, placed by the robot's `tool_mount`)."""
+    ee = spec.body(config.ee_frame)
+    mount = tool_mount(config) if extras.tool else None
     for part in extras.tool:
         b = part.body
-        geom = ee.add_geom(name=b.name, pos=list(b.position_m), quat=_part_quat(part),
+        pos, quat = part_pose(part, mount)
+        geom = ee.add_geom(name=b.name, pos=pos, quat=quat,
                            rgba=list(b.rgba), contype=robot_contype,
                            conaffinity=robot_conaffinity, group=3, mass=0.0)
         shape(geom, b)

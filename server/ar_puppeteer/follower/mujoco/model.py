@@ -221,7 +221,7 @@ def build_spec(config: RobotConfig, scene: Scene, cache_dir: Path | None = None)
                                               mjc.gripper_force_max_n], True
 
     add_scene_bodies(spec, scene)
-    granules.add_to_spec(spec, scene, granules.load_extras(scene), config.ee_frame,
+    granules.add_to_spec(spec, scene, granules.load_extras(scene), config,
                          ROBOT_CONTYPE, ROBOT_CONAFFINITY, SCENE_CONTYPE, SCENE_CONAFFINITY,
                          _shape, _contact)    # rice and a hand-held spoon, if the scene has them
     return spec
