@@ -346,6 +346,11 @@ def test_a_scripted_operator_hands_the_cube_over_through_leader_input(tmp_path):
         wait_until(lambda: {"table", "cube", "target_square"} <= set(ui.views["left"].world.nodes),
                    10.0, "the scene drawn in the left arm's view")
         assert ui.views["right"].world.nodes == {}
+        # ... and its task once, on the page, not a dead "no scene" copy per arm
+        assert ui.views["left"].md_trial is None and ui.views["right"].md_trial is None
+        assert ui.scene_owner() == "left"
+        wait_until(lambda: "starts at the first grasp" in ui.md_task.content, 5.0,
+                   "the pair page's Task panel")
         table = pair.arms[0].base.translation + np.asarray(
             ui.views["left"].world.nodes["table"].position)
         assert np.allclose(table, [0.5, 0.0, -0.02], atol=1e-6), table
@@ -438,4 +443,19 @@ def test_a_scripted_operator_hands_the_cube_over_through_leader_input(tmp_path):
         left.press()
         left.move(left.pose.translation + [0.0, 0.1, 0.0], speed_m_s=0.25)
         assert left_op.status()["streaming"] and left_op.status()["commands_sent"] > sent + 10
+        assert "SUCCESS" in ui.md_task.content and "score **3** / 3" in ui.md_task.content
+
+        # The pair page's Reset resets the shared world once, through the arm hosting the scene.
+        before = left_op.status()["scene"]
+        assert ui.request_scene_reset(0) == "left"
+        wait_until(lambda: left_op.status()["scene"]["generation"] == before["generation"] + 1,
+                   5.0, "the shared world's reset")
+        seed = left_op.status()["scene"]["seed"]
+        assert seed != before["seed"]
+        wait_until(lambda: f"score **0** / 3 · seed {seed}" in ui.md_task.content, 5.0,
+                   f"the new trial on the pair page ({ui.md_task.content!r})")
+        time.sleep(0.3)
+        after = left_op.status()
+        assert after["scene"]["generation"] == before["generation"] + 1 and after["scene"]["reset"]["ok"]
+        assert after["trial"]["state"] == "running" and after["trial"]["score"] == 0
         assert proc.poll() is None, log_path.read_text()

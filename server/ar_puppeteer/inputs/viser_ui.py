@@ -130,10 +130,11 @@ class ViserUi(InputDevice):
     def __init__(self, leader, host: str = "127.0.0.1", port: int = 8080,
                  refresh_hz: float = 30.0, camera_offset=(1.1, -1.0, 0.45),
                  cache_dir=None, palette: str = "default", *, server=None,
-                 name: str | None = None):
+                 name: str | None = None, task_panel: bool = True):
         """`server` and `name`: one arm of several on a viser server someone else owns
         (inputs/viser_pair.py): its nodes live under `/<name>/`, its panel in a folder of its
-        own, and the owner places the camera and stops the server."""
+        own, and the owner places the camera and stops the server. `task_panel=False`: no Task
+        folder (the owner shows the shared world's task once)."""
         import viser
 
         self.palette = get_palette(palette)
@@ -145,6 +146,7 @@ class ViserUi(InputDevice):
         self.stop_event = threading.Event()
         self._owns_server = server is None
         self.name = name
+        self.task_panel = task_panel
         self.record_hint: str | None = None   # the recorder command, when not this arm's alone
         self.server = (viser.ViserServer(host=host, port=port, verbose=False)
                        if server is None else server)
@@ -313,9 +315,11 @@ class ViserUi(InputDevice):
             self.base_yaw = gui.add_slider("Base yaw (deg)", min=-180, max=180, step=1,
                                            initial_value=0)
             place = gui.add_button("Place base")
-        with gui.add_folder("Task"):
-            self.md_trial = gui.add_markdown("no scene")
-            reset = gui.add_button("Reset scene (new seed)")
+        self.md_trial = reset = None
+        if self.task_panel:
+            with gui.add_folder("Task"):
+                self.md_trial = gui.add_markdown("no scene")
+                reset = gui.add_button("Reset scene (new seed)")
         with gui.add_folder("Recording", expand_by_default=False):
             self.task = gui.add_text("Task", initial_value="")
             rec_start = gui.add_button("Start episode", disabled=True)
@@ -330,9 +334,10 @@ class ViserUi(InputDevice):
             self.md_numbers = gui.add_markdown("")
         self._robot_line = f"robot `{cfg.name}`"
 
-        @reset.on_click
-        async def _(event) -> None:
-            self._submit(event.client.client_id, reset_scene=True)
+        if reset is not None:
+            @reset.on_click
+            async def _(event) -> None:
+                self.request_scene_reset(event.client.client_id)
 
         @realign.on_click
         async def _(event) -> None:
@@ -365,6 +370,10 @@ class ViserUi(InputDevice):
         @rec_stop.on_click
         async def _(event) -> None:
             self._submit(event.client.client_id, record="stop")
+
+    def request_scene_reset(self, client_id: int) -> None:
+        """Queue a reset of this arm's follower scene (a new seed), like the Task panel's button."""
+        self._submit(client_id, reset_scene=True)
 
     # --- output: status -> scene ---------------------------------------------------------------
     def _changed(self, key: str, value) -> bool:
@@ -403,7 +412,7 @@ class ViserUi(InputDevice):
         self._status_lines(s)
         self.world.apply(self.leader.scene_description(), s.scene)
         trial_md = trial_markdown(s.trial, s.scene)
-        if self._changed("trial", trial_md):
+        if self.md_trial is not None and self._changed("trial", trial_md):
             self.md_trial.content = trial_md
         if numbers:
             div = ("n/a" if s.divergence_rad is None else
