@@ -95,6 +95,14 @@ def test_the_spoon_cup_is_in_front_of_the_grip_and_reaches_into_the_source_bowl(
     ee_rot = d.site_xmat[built.ee_site].reshape(3, 3)
     assert np.allclose(ee_rot.T @ (d.geom_xpos[cup] - d.site_xpos[built.ee_site]), cup_ee,
                        atol=1e-6)
+    closed = d.geom_xpos[cup].copy()          # held by the hand: opening the jaws leaves it
+    for a in built.finger_qpos:
+        d.qpos[a] = config.gripper_open_m
+    mujoco.mj_forward(m, d)
+    assert np.allclose(d.geom_xpos[cup], closed, atol=1e-9), (d.geom_xpos[cup], closed)
+    for a in built.finger_qpos:
+        d.qpos[a] = 0.0
+    mujoco.mj_forward(m, d)
     # ... beyond every collision geom of the hand (the fingers, the jaw, the flange)
     ee_body = int(m.site_bodyid[built.ee_site])
     hand = [g for g in range(m.ngeom) if m.geom_group[g] == 3 and m.geom_contype[g] == 2

@@ -164,17 +164,41 @@ def part_pose(part: ToolPart, mount: ToolMount) -> tuple[list[float], list[float
     return pos.tolist(), out.tolist()
 
 
+def _hand_body(spec: mujoco.MjSpec, config: RobotConfig):
+    """The body a tool is fixed to, and the EE frame's pose in it (None: the EE body itself).
+    An EE frame that rides on a jaw (the Z1's `gripperMover`) would swing the tool with the
+    trigger: the tool goes on the body carrying that jaw, where the EE frame is at the jaw's
+    zero (closed, as on the handle)."""
+    body, at = spec.body(config.ee_frame), None
+    arm = set(config.arm_joints)
+    while any(j.name not in arm for j in body.joints):
+        at = _compose((list(body.pos), list(body.quat)), at or ([0.0, 0.0, 0.0], [1.0, 0, 0, 0]))
+        body = body.parent
+    return body, at
+
+
+def _compose(outer, inner) -> tuple[list[float], list[float]]:
+    """outer * inner of two (position, wxyz quaternion) poses."""
+    (p1, q1), (p2, q2) = outer, inner
+    rot, q = np.zeros(9), np.zeros(4)
+    mujoco.mju_quat2Mat(rot, np.asarray(q1, float))
+    mujoco.mju_mulQuat(q, np.asarray(q1, float), np.asarray(q2, float))
+    return (np.asarray(p1) + rot.reshape(3, 3) @ np.asarray(p2)).tolist(), q.tolist()
+
+
 def add_to_spec(spec: mujoco.MjSpec, scene: Scene, extras: Extras, config: RobotConfig,
                 robot_contype: int, robot_conaffinity: int, scene_contype: int,
                 scene_conaffinity: int, shape, contact) -> None:
     """The grains (free bodies `grain_<i>`, added last so their qpos is one block) and the tool
-    parts (geoms on the EE body, placed by the robot's `tool_mount`)."""
-    ee = spec.body(config.ee_frame)
+    parts (geoms on the hand, placed by the robot's `tool_mount`)."""
+    hand, at = _hand_body(spec, config)
     mount = tool_mount(config) if extras.tool else None
     for part in extras.tool:
         b = part.body
         pos, quat = part_pose(part, mount)
-        geom = ee.add_geom(name=b.name, pos=pos, quat=quat,
+        if at is not None:
+            pos, quat = _compose(at, (pos, quat))
+        geom = hand.add_geom(name=b.name, pos=pos, quat=quat,
                            rgba=list(b.rgba), contype=robot_contype,
                            conaffinity=robot_conaffinity, group=3, mass=0.0)
         shape(geom, b)

@@ -20,8 +20,9 @@ Then horizontal positions and extents of fixed bodies and the spawn area scale b
 robot reach / scene reach (heights stay: the table top is at the base's height); objects'
 sizes, the spacing between them and the trial's tolerances scale by robot object / scene object,
 masses by its cube (same density). A scene without [fit], or a robot without a workspace, is
-used as written. The axes and the grasp point are not used here: they say how this arm grasps top-down, for scripted
-operators (tests/test_mujoco_robots.py) and docs.
+used as written. The axes and the grasp point are not used here: they say how this arm grasps
+top-down, for scripted operators (tests/test_mujoco_robots.py), docs, and where it holds a
+scene's hand tool (granules.py `tool_mount`).
 """
 
 from __future__ import annotations
