@@ -95,6 +95,9 @@ def test_the_spoon_cup_is_in_front_of_the_grip_and_reaches_into_the_source_bowl(
     ee_rot = d.site_xmat[built.ee_site].reshape(3, 3)
     assert np.allclose(ee_rot.T @ (d.geom_xpos[cup] - d.site_xpos[built.ee_site]), cup_ee,
                        atol=1e-6)
+    spoon = {g for g in range(m.ngeom) if m.geom(g).name.startswith("spoon_")}
+    assert len(spoon) == 5 and not [k for k in range(d.ncon)
+                                    if set(d.contact.geom[k].tolist()) & spoon]   # clear at rest
     closed = d.geom_xpos[cup].copy()          # held by the hand: opening the jaws leaves it
     for a in built.finger_qpos:
         d.qpos[a] = config.gripper_open_m
