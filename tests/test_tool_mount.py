@@ -107,13 +107,14 @@ def test_the_spoon_cup_is_in_front_of_the_grip_and_reaches_into_the_source_bowl(
         d.qpos[a] = 0.0
     mujoco.mj_forward(m, d)
     # ... beyond every collision geom of the hand (the fingers, the jaw, the flange)
-    ee_body = int(m.site_bodyid[built.ee_site])
+    wrist = int(m.jnt_bodyid[m.joint(config.arm_joints[-1]).id])    # all past the last joint
     hand = [g for g in range(m.ngeom) if m.geom_group[g] == 3 and m.geom_contype[g] == 2
-            and _under(m, int(m.geom_bodyid[g]), ee_body) and not m.geom(g).name.startswith("spoon")]
+            and _under(m, int(m.geom_bodyid[g]), wrist) and g not in spoon]
+    assert hand
     axis_w = ee_rot @ approach
     ahead = lambda g: (d.geom_xpos[g] - d.site_xpos[built.ee_site]) @ axis_w
     farthest = max((ahead(g) + m.geom_rbound[g] for g in hand), default=0.0)
-    assert ahead(cup) > farthest, (ahead(cup), farthest)
+    assert ahead(cup) > farthest, (ahead(cup), farthest, [m.geom(g).name for g in hand])
     # with the arm over the source bowl, the whole cup lies within the bowl's footprint
     src = {b.name: b for b in scene.fixed}["bowl_source"]
     top = src.position_m[2] + src.size_m[2] / 2
