@@ -26,10 +26,10 @@ import mujoco
 import numpy as np
 import tomllib
 
-from ar_puppeteer.core.errors import ConfigError
 from ar_puppeteer.core.config import RobotConfig
+from ar_puppeteer.core.errors import ConfigError
 from ar_puppeteer.follower.mujoco.scene import Body, Scene, _body, _get, _num, _nums
-from ar_puppeteer.follower.mujoco.scene_fit import load_workspace
+from ar_puppeteer.follower.mujoco.scene_fit import _axis, load_workspace
 
 
 @dataclass(frozen=True)
@@ -47,8 +47,8 @@ class GranuleConfig:
 
 @dataclass(frozen=True)
 class ToolPart:
-    body: Body                          # shape, size, rgba; position_m/yaw_rad in the EE frame
-    pitch_rad: float = 0.0              # rotation about the EE frame's y axis (after yaw)
+    body: Body                          # shape, size, rgba; position_m/yaw_rad in the grip frame
+    pitch_rad: float = 0.0              # rotation about the grip frame's y axis (after yaw)
 
 
 @dataclass(frozen=True)
@@ -57,15 +57,6 @@ class ToolMount:
 
     origin_m: tuple[float, float, float]      # where the tool is held, EE frame
     rotation: tuple[tuple[float, ...], ...]   # 3x3, columns: the grip frame's x, y, z in the EE frame
-
-
-def _unit(value, where: str) -> np.ndarray:
-    if not (isinstance(value, list) and len(value) == 3 and all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-            for v in value)) or not np.linalg.norm(value) > 0:
-        raise ConfigError(f"{where}: expected 3 numbers, a non-zero axis of the end-effector "
-                          f"frame, got {value!r}")
-    return np.asarray(value, float) / np.linalg.norm(value)
 
 
 def tool_mount(config: RobotConfig) -> ToolMount:
@@ -87,7 +78,7 @@ def tool_mount(config: RobotConfig) -> ToolMount:
                           "across_axis) to know how the arm holds it; see urdf/panda.toml")
     z = np.asarray(ws.approach_axis, float)
     if "across_axis" in raw:
-        y = _unit(raw["across_axis"], f"{where}.across_axis")
+        y = np.asarray(_axis(raw, "across_axis", where), float)
     elif ws.closing_axis is not None:
         y = np.asarray(ws.closing_axis, float)
     else:
