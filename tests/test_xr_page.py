@@ -203,9 +203,11 @@ def test_enter_ar_and_place_base_with_b(rig):
     assert np.allclose(leader.status().base.position, want.translation, atol=2e-3)
     b = leader.status().base
     assert b.position[2] == pytest.approx(want.translation[2], abs=2e-3)  # XR y -> world z
-    # The page draws the base marker where the leader put it (in XR coordinates).
-    marker = page.evaluate("(() => { const s = window.arpState.status; return s.base_xr.p; })()")
-    assert np.allclose(marker, msg.right.position, atol=5e-3)
+    # The page draws the base marker where the leader put it (in XR coordinates), once the
+    # next status reaches it (statuses stream on their own clock, not with the B press).
+    marker_js = "(() => { const s = window.arpState.status; return s.base_xr.p; })()"
+    wait_for(lambda: np.allclose(page.evaluate(marker_js), msg.right.position, atol=5e-3), 5,
+             "the page's base marker at the placed base", 0.05)
 
 
 B_POSES = {   # (yaw, pitch, roll) of the pointing ray, degrees: IWER's set pose is the ray
