@@ -13,7 +13,7 @@ from ar_puppeteer.core.config import robots_dir
 from ar_puppeteer.core.errors import ConfigError
 from ar_puppeteer.core.ik import IkSolver
 from ar_puppeteer.core.robot_model import RobotModel
-from ar_puppeteer.follower.mujoco.scene import available_scenes, load_scene, scenes_dir
+from ar_puppeteer.follower.mujoco.scene import available_scenes, load_scene, reset_clear_of, scenes_dir
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -167,3 +167,28 @@ def test_bad_stack10_files_say_what_is_wrong(tmp_path, edit, match):
     assert changed != text
     with pytest.raises(ConfigError, match=match):
         load_scene(_write(tmp_path, changed)).sample_poses(0)
+
+
+def test_a_reset_skips_seeds_that_put_an_object_under_a_low_gripper():
+    """One rule for a single arm's world and a pair's (every TCP counts): a seed whose cube
+    would land under a gripper near the table is passed over, a raised gripper blocks nothing,
+    and when no seed is clear the reply says what to do instead of re-placing anything."""
+    scene = load_scene("stack")
+    first = scene.sample_poses(5)
+    x, y, _ = first["cube_red"][0]
+    applied = []
+
+    def apply(seed, poses):
+        applied.append(seed)
+        return seed, len(applied)
+
+    low, high = (x, y, 0.05), (x, y, 0.30)
+    reply = reset_clear_of(scene, [high], 5, 50, apply)
+    assert reply["ok"] and reply["seed"] == 5 and applied == [5]
+    reply = reset_clear_of(scene, [high, low], 5, 50, apply)
+    assert reply["ok"] and reply["seed"] > 5 and "skipped: gripper in the way" in reply["detail"]
+    clear = scene.sample_poses(reply["seed"])
+    assert all(math.hypot(p[0] - x, p[1] - y) >= scene.spawn.gripper_clearance_m
+               for p, _ in clear.values())
+    reply = reset_clear_of(scene, [low], 5, 1, apply)
+    assert not reply["ok"] and "lift the arm" in reply["detail"] and len(applied) == 2

@@ -32,7 +32,7 @@ from ar_puppeteer.follower.backend import Backend, BackendState
 from ar_puppeteer.follower.mujoco.contacts import ObjectContacts
 from ar_puppeteer.follower.mujoco.granules import Granules, load_extras
 from ar_puppeteer.follower.mujoco.model import build_model
-from ar_puppeteer.follower.mujoco.scene import load_scene
+from ar_puppeteer.follower.mujoco.scene import load_scene, reset_clear_of
 from ar_puppeteer.follower.mujoco.scene_fit import fit_to_robot
 
 log = logging.getLogger("ar_puppeteer.follower.mujoco")
@@ -302,19 +302,13 @@ class MujocoBackend(Backend):
         sp = self.scene.spawn
         if sp is None and self.granules is None:
             return {"ok": False, "detail": f"scene '{self.scene.name}' has no objects to reset"}
-        tcp = self.data.site_xpos[self.built.ee_site]
-        low = sp is not None and tcp[2] - sp.surface_z_m < 0.15
-        for k in range(tries):
-            poses = self.scene.sample_poses(seed + k)
-            if not low or all(math.hypot(p[0] - tcp[0], p[1] - tcp[1]) >= sp.gripper_clearance_m
-                              for p, _ in poses.values()):
-                self._pending_reset = (seed + k, poses)
-                self._apply_reset()
-                return {"ok": True, "seed": self.seed, "generation": self.generation,
-                        "detail": f"objects re-placed from seed {self.seed}"
-                                  + (f" ({k} seed(s) skipped: gripper in the way)" if k else "")}
-        return {"ok": False, "detail": f"no seed from {seed} to {seed + tries - 1} keeps the "
-                "objects clear of the gripper; lift the arm and reset again"}
+        return reset_clear_of(self.scene, [self.data.site_xpos[self.built.ee_site]], seed,
+                              tries, self._reset_now)
+
+    def _reset_now(self, seed: int, poses: dict) -> tuple[int, int]:
+        self._pending_reset = (seed, poses)
+        self._apply_reset()
+        return self.seed, self.generation
 
     def _apply_reset(self) -> None:
         (seed, poses), self._pending_reset = self._pending_reset, None

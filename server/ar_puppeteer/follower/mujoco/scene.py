@@ -179,6 +179,28 @@ class Scene:
         return out
 
 
+LOW_TCP_M = 0.15   # a TCP lower than this above the spawn surface keeps new objects clear of it
+
+
+def reset_clear_of(scene: Scene, tcps_xyz, seed: int, tries: int, apply) -> dict:
+    """A scene reset's reply, for one arm's world or a pair's: the first seed from `seed` whose
+    objects stay `[spawn] gripper_clearance_m` (xy) from every TCP less than LOW_TCP_M above the
+    surface (a reset never drops a cube into a low gripper) goes to `apply(seed, poses)`, which
+    re-places them and returns the (seed, generation) now in force; after `tries` seeds, none."""
+    sp = scene.spawn
+    low = [] if sp is None else [t for t in tcps_xyz if t[2] - sp.surface_z_m < LOW_TCP_M]
+    for k in range(tries):
+        poses = scene.sample_poses(seed + k)
+        if all(math.hypot(p[0] - t[0], p[1] - t[1]) >= sp.gripper_clearance_m
+               for p, _ in poses.values() for t in low):
+            used, generation = apply(seed + k, poses)
+            return {"ok": True, "seed": used, "generation": generation,
+                    "detail": f"objects re-placed from seed {used}"
+                              + (f" ({k} seed(s) skipped: gripper in the way)" if k else "")}
+    return {"ok": False, "detail": f"no seed from {seed} to {seed + tries - 1} keeps the objects "
+            "clear of the grippers; lift the arm(s) and reset again"}
+
+
 def _get(table: dict, key: str, where: str):
     if key not in table:
         raise ConfigError(f"{where}: missing key '{key}' (present: {sorted(table) or 'none'})")

@@ -44,7 +44,7 @@ from ar_puppeteer.follower.mujoco.model import (
     load_mujoco_config,
     set_options,
 )
-from ar_puppeteer.follower.mujoco.scene import load_scene
+from ar_puppeteer.follower.mujoco.scene import load_scene, reset_clear_of
 from ar_puppeteer.follower.mujoco.scene_fit import fit_to_robot
 
 _mj_step = mujoco.mj_step
@@ -224,19 +224,13 @@ class SharedWorld:
         sp = self.scene.spawn
         if sp is None:
             return {"ok": False, "detail": f"scene '{self.scene.name}' has no objects to reset"}
-        low = [tcp for tcp in (self.data.site_xpos[v.built.ee_site] for v in self.arms)
-               if tcp[2] - sp.surface_z_m < 0.15]
-        for k in range(tries):
-            poses = self.scene.sample_poses(seed + k)
-            if all(math.hypot(p[0] - t[0], p[1] - t[1]) >= sp.gripper_clearance_m
-                   for p, _ in poses.values() for t in low):
-                self._pending_reset = (seed + k, poses)
-                self._apply_reset()
-                return {"ok": True, "seed": self.seed, "generation": self.generation,
-                        "detail": f"objects re-placed from seed {self.seed}"
-                                  + (f" ({k} seed(s) skipped: gripper in the way)" if k else "")}
-        return {"ok": False, "detail": f"no seed from {seed} to {seed + tries - 1} keeps the "
-                "objects clear of the grippers; lift the arms and reset again"}
+        return reset_clear_of(self.scene, [self.data.site_xpos[v.built.ee_site] for v in self.arms],
+                              seed, tries, self._reset_now)
+
+    def _reset_now(self, seed: int, poses: dict) -> tuple[int, int]:
+        self._pending_reset = (seed, poses)
+        self._apply_reset()
+        return self.seed, self.generation
 
     def _apply_reset(self) -> None:
         (seed, poses), self._pending_reset = self._pending_reset, None
