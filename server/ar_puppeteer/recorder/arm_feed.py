@@ -88,7 +88,7 @@ class View(NamedTuple):
     command_receipt: bool = False
 
 
-def _newest_at_or_before(items, t: float, at=lambda item: item[0]):
+def newest_at_or_before(items, t: float, at=lambda item: item[0]):
     """The newest of `items` (oldest first) whose time is <= t, scanning from the newest."""
     for item in reversed(items):
         if at(item) <= t:
@@ -202,15 +202,15 @@ class ArmFeed:
         by `u + one_way_s` (it came from there). The state's age counts from its measurement."""
         robot_ns = time.time_ns() - int((time.monotonic() - u) * 1e9) + offset_ns
         with self._state_lock:
-            st = _newest_at_or_before(self._states_seen, robot_ns, lambda s: s.stamp_ns)
+            st = newest_at_or_before(self._states_seen, robot_ns, lambda s: s.stamp_ns)
             if st is None and self._states_seen:
                 st = self._states_seen[0]           # nothing that old is kept: the oldest we have
         st = st or self.states.latest()
         sent_by = u - one_way_s
         with self.latest.lock:
             commands = list(self.latest.commands_seen)
-            leader = _newest_at_or_before(self.latest.leaders_seen, sent_by)
-            token = _newest_at_or_before(self.latest.tokens_seen, u + one_way_s)
+            leader = newest_at_or_before(self.latest.leaders_seen, sent_by)
+            token = newest_at_or_before(self.latest.tokens_seen, u + one_way_s)
         cmd, cmd_age, receipt = None, None, False
         shift_ns = robot_ns + int((one_way_s - u) * 1e9)   # our instant + one way -> robot's clock
         for arrived, pos, sender, seq in reversed(commands):

@@ -12,6 +12,9 @@ A channel may also refuse an episode start (`start_refusal()` returns the reason
 channel before any object pose arrived). A channel's `sample()` runs on the sampler thread: it must only read the newest value its own
 callbacks stored (no blocking, no disk). `episode_finished()` may return frames-free metadata
 (e.g. success, seed) and precomputed stats for features stored outside parquet (video).
+On the robot timeline (recorder.py) a channel that has `sample_at_robot(robot_wall_ns, leader)`
+is given the frame's instant on the robot's clock and the leader status the first arm's feed
+holds for it instead (the scene channel: the poses stamped by then, that status's trial).
 """
 
 from __future__ import annotations

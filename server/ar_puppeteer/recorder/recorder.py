@@ -399,7 +399,7 @@ class Recorder:
                robot: bool) -> None:
         """One frame for the instant `u` (our monotonic clock; the tick itself on the arrival
         timeline), built at `now` for a `deadline`."""
-        states, actions, ages, per_arm = [], [], [], []
+        states, actions, ages, per_arm, leaders = [], [], [], [], []
         for i, feed in enumerate(self.feeds):
             n = feed.n
             if robot:
@@ -409,6 +409,7 @@ class Recorder:
             else:
                 view, t_ref = feed.newest(now), now
             st, cmd, leader, token = view.state, view.command, view.leader, view.follower_token
+            leaders.append(None if leader is None else leader[0])
             ep.receipt_frames += view.command_receipt
             if leader is not None:
                 self._leader_ever = True
@@ -444,7 +445,10 @@ class Recorder:
         robot_wall_ns = time.time_ns() - int((time.monotonic() - u - offset_s) * 1e9)
         for ch in self.channels:
             sample_tick = getattr(ch, "sample_tick", None)    # channels that need the tick (video)
-            if sample_tick is None:
+            at_robot = getattr(ch, "sample_at_robot", None)   # channels dated by the robot's clock
+            if robot and at_robot is not None:   # (the scene: the first arm's keys, its leader)
+                values = at_robot(robot_wall_ns, leaders[0])
+            elif sample_tick is None:
                 values = ch.sample(u)
             elif robot:                        # images by their capture stamps (robot clock)
                 values = sample_tick(tick - ep.tick0, u, robot_wall_ns=robot_wall_ns)

@@ -18,6 +18,13 @@ Per episode: `success` (the trial's verdict at the last frame), `duration_s` (th
 time then: time to success when it succeeded) and `seed` (the placement's seed, -1 if unknown).
 A trial that ended (its `ended_t_ns`, wall clock) before the episode started is not the
 episode's: its frames and metadata then say no success, duration 0 and seed -1.
+
+Two timelines, as the recorder's (recorder.py): on the arrival timeline a frame holds the newest
+poses and trial that arrived (`sample`). On the robot timeline a frame is the robot's instant T
+(`sample_at_robot`): the poses are those the follower stamped (robot clock) nearest at or before
+T, from the last HISTORY_S of what arrived, as the arm feed keeps states; the trial is the one in
+the leader status the recorder's first arm feed dates for T (the status the robot site had by
+then), so the flags and the poses describe the same instant as the arm's state.
 """
 
 from __future__ import annotations
@@ -25,10 +32,12 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections import deque
 from typing import Mapping
 
 import numpy as np
 
+from ar_puppeteer.recorder.arm_feed import HISTORY_S, newest_at_or_before
 from ar_puppeteer.recorder.layout import Feature
 from ar_puppeteer.wire import tf_message
 
@@ -55,6 +64,7 @@ class SceneChannel:
         self._lock = threading.Lock()
         self._poses = np.zeros(7 * len(self.names), dtype=np.float32)
         self._have_poses = False
+        self._poses_seen: deque[tuple[int, np.ndarray]] = deque(maxlen=4096)   # (stamp ns, row), oldest first
         self._trial: dict | None = None
         self._last_trial: dict | None = None
         self._frames = 0
@@ -89,6 +99,11 @@ class SceneChannel:
                     row[7 * i:7 * i + 7] = (*t.translation_m, *t.rotation_xyzw)
             if np.all(np.isfinite(row)):
                 self._poses, self._have_poses = row, True
+                stamp = transforms[0].stamp_ns if transforms and transforms[0].stamp_ns > 0 \
+                    else time.time_ns()              # unstamped: dated by its arrival
+                self._poses_seen.append((stamp, row))
+                while self._poses_seen and self._poses_seen[0][0] < stamp - HISTORY_S * 1e9:
+                    self._poses_seen.popleft()
 
     def _on_status(self, sample) -> None:
         raw = sample.payload.to_bytes()
@@ -114,8 +129,24 @@ class SceneChannel:
                 f"simulate this scene (--backend mujoco --scene ...)? Objects expected: {', '.join(self.names)}")
 
     def sample(self, now_s: float) -> Mapping[str, np.ndarray]:
+        """The arrival timeline: the newest poses and trial."""
         with self._lock:
             poses, have, trial = self._poses, self._have_poses, self._trial
+        return self._row(poses, have, trial)
+
+    def sample_at_robot(self, robot_wall_ns: int, leader: dict | None) -> Mapping[str, np.ndarray]:
+        """The robot timeline: the poses stamped nearest at or before `robot_wall_ns` (the
+        frame's instant on the robot's clock; the oldest kept if none is that old) and the trial
+        of `leader`, the leader status the first arm's feed holds for that instant (None: none)."""
+        with self._lock:
+            seen = newest_at_or_before(self._poses_seen, robot_wall_ns)
+            if seen is None and self._poses_seen:
+                seen = self._poses_seen[0]
+            poses, have = (seen[1], True) if seen is not None else (self._poses, self._have_poses)
+        trial = leader.get("trial") if isinstance(leader, dict) else None
+        return self._row(poses, have, trial if isinstance(trial, dict) else None)
+
+    def _row(self, poses: np.ndarray, have: bool, trial: dict | None) -> Mapping[str, np.ndarray]:
         if not have:
             self.scene_poses_missing += 1
         self._frames += 1
