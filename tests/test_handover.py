@@ -305,14 +305,24 @@ def _follower_status(session, keys) -> dict:
     return json.loads(replies[0].ok.payload.to_bytes())
 
 
-def test_a_scripted_operator_hands_the_cube_over_through_leader_input(tmp_path):
+def test_a_scripted_operator_hands_the_cube_over_through_leader_input(tmp_path, recorders):
+    """Also `record --robot panda_pair --scene handover` (on the robot timeline) records the
+    handover: both arms' columns, the one world's cube in environment_state, the first arm's
+    trial as next.success."""
     from ar_puppeteer.apps.bimanual import make_arm_leaders
     from ar_puppeteer.apps.leader import LeaderOptions
     from test_mujoco_pick_place import Operator
+    from test_recorder_support import recorder_status
 
     pair = load_pair("panda_pair")
     proc, endpoints, log_path = _start_pair_follower(tmp_path, "--scene", "handover",
                                                      "--seed", str(SEED))
+    root = tmp_path / "ds"
+    # the recorder starts meanwhile (its --connect takes both arms' endpoints, the factory's
+    # spill dir would come between them)
+    rp = recorders(root, endpoints[0], endpoints[1], "--spill-dir", str(tmp_path / "spill"),
+                   "--robot", "panda_pair", "--scene", "handover", "--fps", "10",
+                   "--timeline", "robot", wait_ready=False)
     opts = LeaderOptions(robot="panda_pair", connect=endpoints, xr_port=0,
                          expect_follower_id="hand")
     with ExitStack() as stack:
@@ -378,6 +388,17 @@ def test_a_scripted_operator_hands_the_cube_over_through_leader_input(tmp_path):
         facing = pin.utils.rpyToMatrix(0, 0, turn + math.pi / 2) @ top_down
         # The pair's trial (judged by the first arm's leader) starts at either arm's first grasp.
         assert left_op.status()["trial"]["started"] is False
+        left_keys = leaders["left"].keys
+        wait_until(lambda: "recorder ready" in rp.log() or rp.proc.poll() is not None, 60.0,
+                   "the pair recorder")
+        assert rp.proc.poll() is None, rp.log()
+        start = json.dumps({"cmd": "start", "task": "hand the cube over"})
+        left_op.session.put(left_keys.recorder_control, start)
+        recording = wait_until(lambda: (recorder_status(left_op.session, left_keys) or {}).get("recording")
+                               and recorder_status(left_op.session, left_keys), 10.0,
+                               f"the pair recorder recording ({recorder_status(left_op.session, left_keys)})")
+        # frames on the robot's timeline: the scene by its stamps, the trial dated as the flags
+        assert recording["timeline"] == "robot" and len(recording["robot_clock"]) == 2
         right.press()
         wait_until(lambda: left_op.status()["trial"]["started"], 5.0, "the trial's timer")
         right.op.send(right.pose, False, right.closure)
@@ -432,6 +453,13 @@ def test_a_scripted_operator_hands_the_cube_over_through_leader_input(tmp_path):
                    f"the handover trial's success ({describe()})")
         trial = left_op.status()["trial"]
         assert trial["score"] == trial["max_score"] == 3 and trial["elapsed_s"] > 1.0
+        square_at = left_op.poses()["cube"]
+        time.sleep(0.3)                                     # frames after the success
+        left_op.session.put(left_keys.recorder_control, json.dumps({"cmd": "stop"}))
+        wait_until(lambda: recorder_status(left_op.session, left_keys)["total_episodes"] == 1,
+                   10.0, "the pair episode saved")
+        rp.stop()
+        _check_pair_scene_dataset(root, pair, cube, square_at, trial)
 
         # Each arm its own watchdog: the right arm's leader stops; that arm holds, the left
         # arm streams on and its follower keeps following.
@@ -459,3 +487,29 @@ def test_a_scripted_operator_hands_the_cube_over_through_leader_input(tmp_path):
         assert after["scene"]["generation"] == before["generation"] + 1 and after["scene"]["reset"]["ok"]
         assert after["trial"]["state"] == "running" and after["trial"]["score"] == 0
         assert proc.poll() is None, log_path.read_text()
+
+
+def _check_pair_scene_dataset(root, pair, cube0, cube_end, trial) -> None:
+    """The handover as `record --robot panda_pair --scene handover` stored it: both arms'
+    columns, the cube of the one world (the first arm's follower publishes it, in that arm's
+    base frame) from where it lay to the square, and the first arm's leader's trial."""
+    from ar_puppeteer.recorder.layout import read_episode, read_episodes, read_info
+    from ar_puppeteer.recorder.scene_channel import DONE, ENV, SUCCESS
+
+    info, ep, meta = read_info(root), read_episode(root, 0), read_episodes(root)[0]
+    n = pair.arms[0].robot.n_joints
+    assert info["robot_type"] == "panda_pair"
+    assert info["features"][ENV]["names"] == [f"cube.{a}" for a in ("x", "y", "z", "qx", "qy", "qz", "qw")]
+    assert ep["observation.state"].shape[1] == 2 * (2 * n + 1) and ep["action"].shape[1] == 2 * (n + 1)
+    env = ep[ENV]
+    assert env.shape == (len(ep["index"]), 7)
+    np.testing.assert_allclose(env[0, :3], cube0[:3], atol=0.01)      # where it lay at the start
+    np.testing.assert_allclose(env[-1, :3], cube_end[:3], atol=0.01)  # in the square at the end
+    assert np.linalg.norm(env[-1, :2] - env[0, :2]) > 0.3                # handed across
+    assert env[:, 2].max() > cube0[2] + 0.1                             # lifted between the arms
+    success = ep[SUCCESS].ravel().astype(bool)
+    first = int(np.argmax(success))
+    assert not success[0] and success[-1] and success[first:].all()
+    assert ep[DONE].ravel().astype(bool)[-1]
+    assert meta["success"] and meta["seed"] == SEED
+    assert meta["duration_s"] == pytest.approx(trial["elapsed_s"], abs=0.5)
