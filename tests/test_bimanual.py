@@ -186,6 +186,20 @@ def test_one_dataset_records_both_arms_and_replay_drives_both(pair_rig, tmp_path
     assert left_moved > 0.05 and right_moved < 0.01, (left_moved, right_moved)
     info = json.loads((tmp_path / "ds" / "meta" / "info.json").read_text())
     assert [a["prefix"] for a in info["ar_puppeteer"]["arms"]] == ["left_", "right_"]
+    # Beside the pair's flags, each arm's own: only the left arm was grasped; the pair's flag
+    # is any arm's, `streaming` every arm's.
+    from ar_puppeteer.recorder.health import FLAGS
+    from ar_puppeteer.recorder.layout import read_episode
+
+    ep = read_episode(tmp_path / "ds", 0)
+    for name in FLAGS:
+        assert info["features"][f"flags.left_{name}"]["dtype"] == "bool"
+        left, right = ep[f"flags.left_{name}"].astype(bool), ep[f"flags.right_{name}"].astype(bool)
+        want = (left & right) if name == "streaming" else (left | right)
+        np.testing.assert_array_equal(ep[f"flags.{name}"].astype(bool), want, err_msg=name)
+    assert ep["flags.left_locked"].dtype == bool
+    assert ep["flags.left_grasped"].astype(bool).sum() > 10 and not ep["flags.right_grasped"].any()
+    assert ep["flags.grasped"].astype(bool).sum() == ep["flags.left_grasped"].astype(bool).sum()
 
     # Replay drives both arms, each from its own columns, on its own follower (the leaders go
     # first: a follower bound to a live leader refuses every other sender).

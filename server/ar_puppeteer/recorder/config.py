@@ -51,11 +51,20 @@ def arm_columns(robot: RobotConfig, prefix: str = "") -> tuple[tuple[str, ...], 
             (*(f"{j}.pos" for j in arm), grip))
 
 
+def per_arm_flags(arms: Sequence | None) -> tuple[str, ...]:
+    """The per-arm flag columns of a recording of several arms, arm by arm in FLAGS order
+    (`flags.left_grasped` ... `flags.right_late`); none for one arm (its flags are the frame's)."""
+    if not arms or len(arms) < 2:
+        return ()
+    return tuple(f"flags.{a.prefix}{name}" for a in arms for name in FLAGS)
+
+
 def dataset_features(robot: RobotConfig, channels: Sequence[Channel] = (),
                      arms: Sequence | None = None) -> dict[str, Feature]:
     """The recorder's per-frame features: the built-in ones plus every channel's. `arms` (a
     bimanual recording: `RecordedArm`s, each with its `prefix` and `robot`): state and action
-    are every arm's columns one after the other, named by arm (`left_shoulder_pan.pos`)."""
+    are every arm's columns one after the other, named by arm (`left_shoulder_pan.pos`), and
+    beside the pair's combined flags each arm's own (`flags.left_locked`, `per_arm_flags`)."""
     parts = [arm_columns(a.robot, a.prefix) for a in arms] if arms else [arm_columns(robot)]
     state_names = tuple(n for st, _ in parts for n in st)
     action_names = tuple(n for _, ac in parts for n in ac)
@@ -67,6 +76,8 @@ def dataset_features(robot: RobotConfig, channels: Sequence[Channel] = (),
     }
     for name in FLAGS:
         feats[f"flags.{name}"] = Feature("bool", (1,))
+    for column in per_arm_flags(arms):
+        feats[column] = Feature("bool", (1,))
     for ch in channels:
         clash = sorted(set(ch.features) & set(feats))
         if clash:

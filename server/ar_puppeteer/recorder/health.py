@@ -3,7 +3,8 @@
 Pure logic (no zenoh): the sampler hands in the ages of the newest follower state, command and
 leader status at the moment it samples, and whether the follower's liveliness token is present.
 
-Per frame (all booleans, one `flags.<name>` column each):
+Per frame (all booleans, one `flags.<name>` column each; a pair of arms also stores each arm's
+as `flags.<arm>_<name>`, combined by arm_feed.combine_flags):
 - `state_stale`: the follower state is older than `state_timeout_s`;
 - `comms_lost`: the follower is gone as the recorder sees it (its liveliness token vanished,
   which happens within milliseconds of a crash, or its state is stale: a hung follower keeps its

@@ -51,6 +51,7 @@ from ar_puppeteer.recorder.config import (
     dataset_features,
     episode_fields,
     open_writer,
+    per_arm_flags,
 )
 from ar_puppeteer.recorder.dataset import DatasetWriter
 from ar_puppeteer.recorder.health import FLAGS, LEADER_FLAGS, RECORDER_FLAGS, Judgement
@@ -84,6 +85,7 @@ class _Episode:
     state: list[np.ndarray] = field(default_factory=list)
     action: list[np.ndarray] = field(default_factory=list)
     flags: list[tuple[bool, ...]] = field(default_factory=list)
+    arm_flags: list[tuple[bool, ...]] = field(default_factory=list)   # a pair: every arm's, in turn
     extra: dict[str, list] = field(default_factory=dict)
     timeline: str = "arrival"                          # or "robot" (module docstring)
     delay_s: float = 0.0                               # robot: frame instant = tick - delay_s
@@ -442,6 +444,8 @@ class Recorder:
         ep.state.append(state)
         ep.action.append(action)
         ep.flags.append(flags)
+        if len(per_arm) > 1:
+            ep.arm_flags.append(tuple(f for arm in per_arm for f in arm))
         robot_wall_ns = time.time_ns() - int((time.monotonic() - u - offset_s) * 1e9)
         for ch in self.channels:
             sample_tick = getattr(ch, "sample_tick", None)    # channels that need the tick (video)
@@ -487,6 +491,10 @@ class Recorder:
         }
         for i, name in enumerate(FLAGS):
             frames[f"flags.{name}"] = flags[:, i]
+        if ep.arm_flags:                 # a pair: each arm's own flags beside the combined ones
+            arm_flags = np.asarray(ep.arm_flags, dtype=bool)
+            for i, column in enumerate(per_arm_flags(self.arms)):
+                frames[column] = arm_flags[:, i]
         for ch in self.channels:   # optional: a channel may amend its columns (e.g. next.done)
             amend = getattr(ch, "finish_frames", None)
             if amend is not None:
