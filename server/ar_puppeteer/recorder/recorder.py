@@ -51,6 +51,7 @@ from ar_puppeteer.recorder.config import (
     dataset_features,
     episode_fields,
     open_writer,
+    per_arm_flags,
 )
 from ar_puppeteer.recorder.dataset import DatasetWriter
 from ar_puppeteer.recorder.health import FLAGS, LEADER_FLAGS, RECORDER_FLAGS, Judgement
@@ -84,6 +85,7 @@ class _Episode:
     state: list[np.ndarray] = field(default_factory=list)
     action: list[np.ndarray] = field(default_factory=list)
     flags: list[tuple[bool, ...]] = field(default_factory=list)
+    arm_flags: list[tuple[bool, ...]] = field(default_factory=list)   # a pair: every arm's, in turn
     extra: dict[str, list] = field(default_factory=dict)
     timeline: str = "arrival"                          # or "robot" (module docstring)
     delay_s: float = 0.0                               # robot: frame instant = tick - delay_s
@@ -399,7 +401,7 @@ class Recorder:
                robot: bool) -> None:
         """One frame for the instant `u` (our monotonic clock; the tick itself on the arrival
         timeline), built at `now` for a `deadline`."""
-        states, actions, ages, per_arm = [], [], [], []
+        states, actions, ages, per_arm, leaders = [], [], [], [], []
         for i, feed in enumerate(self.feeds):
             n = feed.n
             if robot:
@@ -409,6 +411,7 @@ class Recorder:
             else:
                 view, t_ref = feed.newest(now), now
             st, cmd, leader, token = view.state, view.command, view.leader, view.follower_token
+            leaders.append(None if leader is None else leader[0])
             ep.receipt_frames += view.command_receipt
             if leader is not None:
                 self._leader_ever = True
@@ -441,10 +444,15 @@ class Recorder:
         ep.state.append(state)
         ep.action.append(action)
         ep.flags.append(flags)
+        if len(per_arm) > 1:
+            ep.arm_flags.append(tuple(f for arm in per_arm for f in arm))
         robot_wall_ns = time.time_ns() - int((time.monotonic() - u - offset_s) * 1e9)
         for ch in self.channels:
             sample_tick = getattr(ch, "sample_tick", None)    # channels that need the tick (video)
-            if sample_tick is None:
+            at_robot = getattr(ch, "sample_at_robot", None)   # channels dated by the robot's clock
+            if robot and at_robot is not None:   # (the scene: the first arm's keys, its leader)
+                values = at_robot(robot_wall_ns, leaders[0])
+            elif sample_tick is None:
                 values = ch.sample(u)
             elif robot:                        # images by their capture stamps (robot clock)
                 values = sample_tick(tick - ep.tick0, u, robot_wall_ns=robot_wall_ns)
@@ -483,6 +491,10 @@ class Recorder:
         }
         for i, name in enumerate(FLAGS):
             frames[f"flags.{name}"] = flags[:, i]
+        if ep.arm_flags:                 # a pair: each arm's own flags beside the combined ones
+            arm_flags = np.asarray(ep.arm_flags, dtype=bool)
+            for i, column in enumerate(per_arm_flags(self.arms)):
+                frames[column] = arm_flags[:, i]
         for ch in self.channels:   # optional: a channel may amend its columns (e.g. next.done)
             amend = getattr(ch, "finish_frames", None)
             if amend is not None:
