@@ -32,7 +32,8 @@ from ar_puppeteer.follower.backend import Backend, BackendState
 from ar_puppeteer.follower.mujoco.contacts import ObjectContacts
 from ar_puppeteer.follower.mujoco.granules import Granules, load_extras
 from ar_puppeteer.follower.mujoco.model import build_model
-from ar_puppeteer.follower.mujoco.scene import load_scene, reset_clear_of
+from ar_puppeteer.follower.mujoco.objects import SceneObjects
+from ar_puppeteer.follower.mujoco.scene import load_scene
 from ar_puppeteer.follower.mujoco.scene_fit import fit_to_robot
 
 log = logging.getLogger("ar_puppeteer.follower.mujoco")
@@ -110,7 +111,7 @@ def _span(addresses: tuple[int, ...]):
     return np.asarray(addresses)
 
 
-class MujocoBackend(Backend):
+class MujocoBackend(SceneObjects, Backend):
     name = "mujoco"
     mode = "torque"
 
@@ -145,20 +146,13 @@ class MujocoBackend(Backend):
         self.object_names = free + tuple(n for n, _ in self._tool)
         self.granules = None if self.extras.granules is None else Granules(
             self.model, self.scene, self.extras.granules)
-        self._obj_at = [b.object_qpos[n] for n in free]
-        self._obj_dof = [b.object_dof[n] for n in free]
         self._contacts = ObjectContacts(
             self.model, {n: self.model.body(n).id for n in free}, b.object_dof)
         self._quat = np.zeros(4)
-        self.seed = int(seed)
-        self.generation = 0              # +1 per scene reset (viewers re-read the description)
-        self._pending_reset: tuple[int, dict] | None = None   # (seed, poses) to apply
-        self._description: dict = {}
         self._tau = [0.0] * robot.nq
         self.sim_time_s = 0.0
         self.connected = False
         self._state: BackendState | None = None
-        self._lock = threading.Lock()    # only for the description swap, never per tick
         # Views of MjData's arrays, taken once: every `data.qpos` access builds a new one (~1 us).
         self._qpos, self._qvel, self._ctrl = self.data.qpos, self.data.qvel, self.data.ctrl
         self._grip_at, self._gq_at = b.gripper_actuator, b.gripper_qpos
@@ -169,7 +163,7 @@ class MujocoBackend(Backend):
         self.qpos_stamp = (0, 0.0)       # (wall ns, physics s) of the last copy (request_qpos)
         self._qpos_ready = threading.Event()
         self.camera_options = (tuple(cameras), tuple(camera_size), float(camera_fps))
-        self._place_objects(self.seed)   # the description exists before connect()
+        self._init_objects(seed, [b.object_qpos[n] for n in free], [b.object_dof[n] for n in free])
 
     # the Backend interface
     def check_stable(self, kd_nms_per_rad, dt_s: float, limit: float = 1.0) -> float:
@@ -201,7 +195,7 @@ class MujocoBackend(Backend):
 
     def apply_command(self, tau_nm, q_target_rad, gripper_target_m, dt_s) -> None:
         if self._pending_reset is not None:
-            self._apply_reset()
+            self._apply_pending_reset()
         if dt_s <= 0.0:
             return
         ctrl = self._ctrl
@@ -281,51 +275,18 @@ class MujocoBackend(Backend):
         speed, in `object_names` order (follower/mujoco/contacts.py); control thread only."""
         return self._contacts.read(self.data)
 
-    def description(self) -> dict:
-        """The scene as JSON-ready data (any thread): shapes, sizes, colours, fixed poses, the
-        objects' start poses, seed and generation. A new dict after each reset."""
-        with self._lock:
-            return self._description
-
-    def request_reset(self, seed: int) -> None:
-        """Any thread: re-place the objects from `seed` at the next control step (the arm does
-        not move; the operator moves it). The poses are drawn here, so a seed the spawn region
-        cannot satisfy raises ConfigError to the caller, never in the control loop."""
-        seed = int(seed)
-        self._pending_reset = (seed, self.scene.sample_poses(seed))
+    def _low_tcps(self) -> list:
+        return [self.data.site_xpos[self.built.ee_site]]
 
     def reset_objects(self, seed: int, tries: int = 50) -> dict:
-        """Control thread only, between steps: re-place the objects from `seed` now. The arm
-        stays where it is; a seed that would put an object under a low gripper (within
-        `[spawn] gripper_clearance_m` in xy while the TCP is less than 15 cm above the surface)
-        is skipped for the next one, so the answer says which seed was used."""
-        sp = self.scene.spawn
-        if sp is None and self.granules is None:
+        if self.scene.spawn is None and self.granules is None:
             return {"ok": False, "detail": f"scene '{self.scene.name}' has no objects to reset"}
-        return reset_clear_of(self.scene, [self.data.site_xpos[self.built.ee_site]], seed,
-                              tries, self._reset_now)
+        return super().reset_objects(seed, tries)
 
-    def _reset_now(self, seed: int, poses: dict) -> tuple[int, int]:
-        self._pending_reset = (seed, poses)
-        self._apply_reset()
-        return self.seed, self.generation
-
-    def _apply_reset(self) -> None:
-        (seed, poses), self._pending_reset = self._pending_reset, None
-        self.seed = seed
-        self.generation += 1
-        self._place_objects(seed, poses)
-        mujoco.mj_forward(self.model, self.data)
-
-    def _place_objects(self, seed: int, poses: dict | None = None) -> None:
-        d = self.data
-        poses = self.scene.sample_poses(seed) if poses is None else poses
-        for name, at, dof in zip(self.object_names, self._obj_at, self._obj_dof):
-            pos, wxyz = poses[name]
-            d.qpos[at:at + 7] = (*pos, *wxyz)
-            d.qvel[dof:dof + 6] = 0.0
+    def _placed(self, seed: int, poses: dict) -> dict:
+        """The grains go back to the source bowl; the description is in the robot base frame."""
         if self.granules is not None:
-            self.granules.place(d, seed)
+            self.granules.place(self.data, seed)
         fixed = [_describe(b, b.position_m, (math.cos(b.yaw_rad / 2), 0.0, 0.0,
                                              math.sin(b.yaw_rad / 2)), True)
                  for b in self.scene.fixed]
@@ -337,9 +298,7 @@ class MujocoBackend(Backend):
             "count": g.count, "diameter_m": g.diameter_m, "mass_kg": g.mass_kg,
             "rgba": list(g.rgba), "total_g": self.granules.total_g,
             "source": g.source, "target": g.target}
-        with self._lock:
-            self._description = {
-                "scene": self.scene.name, "description": self.scene.description,
+        return {"scene": self.scene.name, "description": self.scene.description,
                 "seed": seed, "generation": self.generation,
                 "frame_id": self.config.base_frame, "bodies": fixed + objects,
                 "trial": None if self.scene.trial is None else self.scene.trial.to_dict(),

@@ -21,7 +21,6 @@ draws an arm's scene under its base (desktop and headset) thus draws it once, wh
 from __future__ import annotations
 
 import math
-import threading
 from dataclasses import replace
 from pathlib import Path
 
@@ -44,13 +43,14 @@ from ar_puppeteer.follower.mujoco.model import (
     load_mujoco_config,
     set_options,
 )
-from ar_puppeteer.follower.mujoco.scene import load_scene, reset_clear_of
+from ar_puppeteer.follower.mujoco.objects import SceneObjects
+from ar_puppeteer.follower.mujoco.scene import load_scene
 from ar_puppeteer.follower.mujoco.scene_fit import fit_to_robot
 
 _mj_step = mujoco.mj_step
 
 
-class SharedWorld:
+class SharedWorld(SceneObjects):
     """The model, the data and the objects of a pair's world; `arms` are the per-arm views.
     Only the pair host's control thread calls `connect`, `step` and the object readers."""
 
@@ -75,8 +75,6 @@ class SharedWorld:
         self.data = mujoco.MjData(self.model)
         self.object_names = tuple(o.name for o in self.scene.objects)
         b0 = built[0]
-        self._obj_at = [b0.object_qpos[n] for n in self.object_names]
-        self._obj_dof = [b0.object_dof[n] for n in self.object_names]
         bodies = {n: self.model.body(n).id for n in self.object_names}
         self._contacts = ObjectContacts(self.model, bodies, b0.object_dof)
         roots = [self.model.body(f"{a.name}_{root}").id for a, root in zip(pair.arms, self._roots)]
@@ -86,11 +84,6 @@ class SharedWorld:
                          for a, r in zip(pair.arms, roots)}
         # T_world_base0: the published poses are in the first arm's base frame
         self._yaw0, self._xyz0 = first.base_yaw_rad, np.asarray(first.base_xyz_m, dtype=float)
-        self.seed = int(seed)
-        self.generation = 0
-        self._pending_reset: tuple[int, dict] | None = None
-        self._description: dict = {}
-        self._lock = threading.Lock()     # the description swap only
         self._dt = float(self.model.opt.timestep)
         self._last_time_s = 0.0
         self.sim_time_s = 0.0
@@ -103,7 +96,8 @@ class SharedWorld:
             cls = SceneArmView if i == 0 else ArmView
             views.append(cls(RobotModel(arm.robot), self, arm.name, b))
         self.arms = tuple(views)
-        self._place_objects(self.seed)
+        self._init_objects(seed, [b0.object_qpos[n] for n in self.object_names],
+                           [b0.object_dof[n] for n in self.object_names])
 
     # building
     def _build(self, cache_dir):
@@ -169,7 +163,7 @@ class SharedWorld:
     def step(self, dt_s: float) -> None:
         """Advance the world by `dt_s` with the controls every arm's view has written."""
         if self._pending_reset is not None:
-            self._apply_reset()
+            self._apply_pending_reset()
         if dt_s <= 0.0:
             return
         dt = dt_s if dt_s < MAX_STEP_S else MAX_STEP_S
@@ -211,50 +205,24 @@ class SharedWorld:
     def contacts_by_arm(self) -> dict[str, list[str]]:
         return {name: c.touching(self.data) for name, c in self._per_arm.items()}
 
-    def description(self) -> dict:
-        with self._lock:
-            return self._description
-
-    def request_reset(self, seed: int) -> None:
-        seed = int(seed)
-        self._pending_reset = (seed, self.scene.sample_poses(seed))
+    def _low_tcps(self) -> list:
+        return [self.data.site_xpos[v.built.ee_site] for v in self.arms]
 
     def reset_objects(self, seed: int, tries: int = 50) -> dict:
         """As MujocoBackend.reset_objects, keeping the objects clear of every arm's gripper."""
-        sp = self.scene.spawn
-        if sp is None:
+        if self.scene.spawn is None:
             return {"ok": False, "detail": f"scene '{self.scene.name}' has no objects to reset"}
-        return reset_clear_of(self.scene, [self.data.site_xpos[v.built.ee_site] for v in self.arms],
-                              seed, tries, self._reset_now)
+        return super().reset_objects(seed, tries)
 
-    def _reset_now(self, seed: int, poses: dict) -> tuple[int, int]:
-        self._pending_reset = (seed, poses)
-        self._apply_reset()
-        return self.seed, self.generation
-
-    def _apply_reset(self) -> None:
-        (seed, poses), self._pending_reset = self._pending_reset, None
-        self.seed = seed
-        self.generation += 1
-        self._place_objects(seed, poses)
-        mujoco.mj_forward(self.model, self.data)
-
-    def _place_objects(self, seed: int, poses: dict | None = None) -> None:
-        d = self.data
-        poses = self.scene.sample_poses(seed) if poses is None else poses
-        for name, at, dof in zip(self.object_names, self._obj_at, self._obj_dof):
-            pos, wxyz = poses[name]
-            d.qpos[at:at + 7] = (*pos, *wxyz)
-            d.qvel[dof:dof + 6] = 0.0
+    def _placed(self, seed: int, poses: dict) -> dict:
+        """The description is in the first arm's base frame, with every arm's placement."""
         fixed = [_describe(b, *self.to_base0(b.position_m, (math.cos(b.yaw_rad / 2), 0.0, 0.0,
                                                             math.sin(b.yaw_rad / 2))), True)
                  for b in self.scene.fixed]
         objects = [_describe(b, *self.to_base0(*poses[b.name]), False) for b in self.scene.objects]
         first = self.pair.arms[0]
         trial = None if self.scene.trial is None else self.scene.trial.to_dict() | self._roles()
-        with self._lock:
-            self._description = {
-                "scene": self.scene.name, "description": self.scene.description,
+        return {"scene": self.scene.name, "description": self.scene.description,
                 "seed": seed, "generation": self.generation,
                 "frame_id": f"{first.name}_{first.robot.base_frame}", "bodies": fixed + objects,
                 "trial": trial, "pair": self.pair.name,
