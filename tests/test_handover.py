@@ -318,11 +318,9 @@ def test_a_scripted_operator_hands_the_cube_over_through_leader_input(tmp_path, 
     proc, endpoints, log_path = _start_pair_follower(tmp_path, "--scene", "handover",
                                                      "--seed", str(SEED))
     root = tmp_path / "ds"
-    # the recorder starts meanwhile (its --connect takes both arms' endpoints, the factory's
-    # spill dir would come between them)
-    rp = recorders(root, endpoints[0], endpoints[1], "--spill-dir", str(tmp_path / "spill"),
-                   "--robot", "panda_pair", "--scene", "handover", "--fps", "10",
-                   "--timeline", "robot", wait_ready=False)
+    # the recorder starts meanwhile (its --connect takes both arms' endpoints)
+    rp = recorders(root, endpoints[0], endpoints[1], "--robot", "panda_pair", "--scene",
+                   "handover", "--fps", "10", "--timeline", "robot", wait_ready=False)
     opts = LeaderOptions(robot="panda_pair", connect=endpoints, xr_port=0,
                          expect_follower_id="hand")
     with ExitStack() as stack:

@@ -44,11 +44,12 @@ class RecorderFactory:
     def __call__(self, root: Path, endpoint: str, *args: str, ready_timeout_s: float = 60.0,
                  env: dict | None = None, wait_ready: bool = True) -> RecorderProcess:
         """Start `ar-puppeteer record` (side files under the test's tmp dir unless --spill-dir is
-        given); wait for "recorder ready" unless `wait_ready` is False."""
+        given); wait for "recorder ready" unless `wait_ready` is False. `args` follow the first
+        endpoint directly, so more endpoints for `--connect` (a pair's arms) may lead them."""
         log_path = self.tmp_dir / f"recorder-{len(self.started)}.log"
         spill = () if "--spill-dir" in args else ("--spill-dir", str(self.tmp_dir / "spill"))
         cmd = [sys.executable, "-m", "ar_puppeteer.cli", "record", "--root", str(root),
-               "--connect", endpoint, *spill, *args]
+               "--connect", endpoint, *args, *spill]
         with open(log_path, "wb") as out:
             proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
                                     env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})

@@ -136,8 +136,12 @@ class SenderBinding:
         self._renew_sender = renew_sender
         self.retired: list[str] = []        # sender ids given up after an unanswered new binding
         self.cancel = zenoh.CancellationToken()   # every request's, so `close()` ends its wait
+        # Set before the cancel: a request's wait can end while `cancel()` runs, before the
+        # token reads cancelled, and that ending must not count as an unanswered request.
+        self._closed = threading.Event()
 
     def close(self) -> None:
+        self._closed.set()
         self.cancel.cancel()
 
     def attempt(self, boot_id: str, timeout_s: float) -> tuple[dict | None, bool]:
@@ -147,7 +151,7 @@ class SenderBinding:
         new_binding = self._commands.key_for(boot_id) is None
         answer = bind(self._session, self._keys, self._commands, boot_id, timeout_s, self.cancel)
         if answer is None:
-            if new_binding and self._renew_sender is not None and not self.cancel.is_cancelled:
+            if new_binding and self._renew_sender is not None and not self._closed.is_set():
                 self._retire()
             return None, False
         if (answer.get("ok") is not True and answer.get("reason") == "bound"

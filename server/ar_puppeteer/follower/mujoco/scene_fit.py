@@ -21,7 +21,7 @@ robot reach / scene reach (heights stay: the table top is at the base's height);
 sizes, the spacing between them and the trial's tolerances scale by robot object / scene object,
 masses by its cube (same density). A scene without [fit], or a robot without a workspace, is
 used as written. The axes and the grasp point are not used here: they say how this arm grasps
-top-down, for scripted operators (tests/test_mujoco_robots.py), docs, and where it holds a
+top-down, for scripted operators (tests/test_robots.py), docs, and where it holds a
 scene's hand tool (granules.py `tool_mount`).
 """
 
