@@ -68,10 +68,11 @@ def rig(follower_proc_module, tmp_path_factory):
         leader.stop()
 
 
-def _reset(leader) -> int:
-    """A new placement through the leader's input path; returns the new generation."""
+def _reset(leader, seed: int | None = None) -> int:
+    """A new placement through the leader's input path (`seed`: that placement, None: a fresh
+    random one); returns the new generation."""
     gen = leader.status().trial["generation"]
-    assert leader.submit_json(json.dumps({"source": "test", "reset_scene": True}))
+    assert leader.submit_json(json.dumps({"source": "test", "reset_scene": True, "seed": seed}))
     wait_until(lambda: leader.status().trial["generation"] == gen + 1, 20.0, "the reset")
     return gen + 1
 
@@ -111,7 +112,9 @@ def test_the_desktop_view_draws_the_cubes_and_they_move_on_the_follower(rig):
         except AssertionError:
             raise AssertionError(f"red pixel counts seen: {seen[-5:]}") from None
         red0 = np.array(leader.status().scene["poses"]["cube_red"][:3])
-        _reset(leader)
+        # a fixed placement: seed 16 moves the red cube 16 cm, to the middle of the spawn area,
+        # in sight (a random one could put it under the panel's edge or behind the arm)
+        _reset(leader, seed=16)
         try:
             red1 = np.array(wait_until(
                 lambda: (p := leader.status().scene["poses"].get("cube_red")) and
