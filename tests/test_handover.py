@@ -27,6 +27,7 @@ import pytest
 from ar_puppeteer.core.pair import load_pair
 from ar_puppeteer.core.robot_model import RobotModel
 from ar_puppeteer.follower.controller import Controller
+from ar_puppeteer.follower.pair_host import lockstep_tick
 from ar_puppeteer.leader.trial import SUCCESS, Trial, TrialRule
 from mujoco_support import cache_home, mesh_cache_dir
 from waiting import wait_until
@@ -44,18 +45,11 @@ def panda_world():
 
 
 def _lockstep(world, ctrls, seconds: float, t0: float, dt: float = 0.001) -> float:
-    """What the pair host's control thread does, on simulated time."""
+    """The pair host's control tick (`lockstep_tick`), on simulated time."""
     t = t0
     for _ in range(round(seconds / dt)):
         t += dt
-        plans = [c.begin(t) for c in ctrls]
-        n = max(k for k, _ in plans)
-        for _ in range(n):
-            for c in ctrls:
-                c.substep(dt)
-            world.step(dt)
-        for c in ctrls:
-            c.finish(n)
+        lockstep_tick(world, ctrls, t)
     return t
 
 

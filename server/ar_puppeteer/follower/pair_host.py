@@ -45,6 +45,22 @@ def arm_endpoints(listen: tuple[str, ...], n_arms: int) -> tuple[str, ...]:
     return tuple(f"{head}:{int(port) + i}" for i in range(n_arms))
 
 
+
+def lockstep_tick(world, ctrls, now_s: float) -> int:
+    """One control tick of every arm on one world: each controller decides (watchdog: hold or
+    follow) and plans its sub-steps; per sub-step every arm writes its torques, then the world
+    takes one MuJoCo step. Returns the number of sub-steps."""
+    plans = [c.begin(now_s) for c in ctrls]
+    n = max(k for k, _ in plans)
+    dt = max(k * d for k, d in plans) / n
+    for _ in range(n):
+        for c in ctrls:
+            c.substep(dt)
+        world.step(dt)
+    for c in ctrls:
+        c.finish(n)
+    return n
+
 class PairFollower:
     """`with PairFollower(opts, pair, mujoco_options) as host: host.wait()`; `nodes`: arm name
     -> FollowerNode, in the pair's order."""
@@ -159,15 +175,7 @@ class PairFollower:
                 deadline = clock()
                 continue
             now = clock()
-            plans = [c.begin(now) for c in ctrls]
-            n = max(k for k, _ in plans)
-            dt = max(k * d for k, d in plans) / n
-            for _ in range(n):
-                for c in ctrls:
-                    c.substep(dt)
-                world.step(dt)
-            for c in ctrls:
-                c.finish(n)
+            lockstep_tick(world, ctrls, now)
             for node in nodes:
                 node.after_tick(now)
             deadline += period
